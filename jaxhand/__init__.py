@@ -5,3 +5,8 @@ a transform ``T_a_b`` maps points in frame b to frame a.
 """
 
 __all__: list[str] = []
+
+# objects / scene / camera / dataset (helper G)
+from jaxhand.objects import CLASSES, ObjectSpec, sample_object  # noqa: E402
+
+__all__ += ["CLASSES", "ObjectSpec", "sample_object"]

@@ -1,0 +1,514 @@
+"""Tabletop objects the paper detects and grasps (cube, cup, bowl, bottle) plus two small ones (ball, can).
+
+Each object is an :class:`ObjectSpec` (kind, size parameters in metres, colours, mass, friction) that becomes
+MJCF through :func:`object_asset_xml` (meshes, texture, material; goes inside ``<asset>``) and
+:func:`object_body_xml` (a ``<body>`` with a ``<freejoint>``; goes inside ``<worldbody>``).
+
+Body frame: origin at the centre of the object's collision bounding box, +z up when upright, so an upright
+object resting on a surface at height ``s`` has its body at ``z = s + object_half_height(spec)``.
+A cup's handle points along the body's +x axis.
+
+Collision geometry is what MJX (mujoco 3.17) can collide with everything a hand is made of (capsules, boxes,
+spheres) and with the floor plane: boxes, spheres, capsules and convex meshes (given as vertices only,
+MuJoCo takes their hull). No cylinders (MJX has no cylinder-box or cylinder-mesh pair) and no geom margins
+(MJX has no margin for meshes). Every hull face has at most ``N_SIDES`` vertices (MJX's hull faces are capped
+at 20). Collision geoms are in geom group 3 (hidden in default renders); visual geoms are in group 2 with
+``contype = conaffinity = 0`` and zero mass, and may be hollow (cups, bowls) or non-convex.
+The body's mass is carried by its collision geoms alone, so its inertia is that of the solid collision shape.
+
+Geom names are ``{name}_col{i}`` (collision) and ``{name}_vis{i}`` (visual); the joint is ``{name}_free``;
+a site ``{name}_center`` marks the body origin. Asset names are prefixed with ``{name}_``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+CLASSES: tuple[str, ...] = ("cube", "cup", "bowl", "bottle", "ball", "can")
+"""Object kinds, in category order (COCO category id = index + 1)."""
+
+N_SIDES = 12
+"""Polygon sides of revolved collision hulls (cup, bowl, bottle body, can)."""
+
+_VIS_SIDES = 32  # visual meshes are only rendered, so they can be smooth
+
+# Meaning of ObjectSpec.size per kind (all metres); the sampler ranges are realistic tabletop sizes that a
+# ~19 cm adult hand can grasp.
+SIZE_FIELDS: dict[str, tuple[str, ...]] = {
+    "cube": ("edge",),
+    "cup": ("radius_bottom", "radius_top", "height"),
+    "bowl": ("radius_bottom", "radius_top", "height"),
+    "bottle": ("radius", "height", "neck_radius", "neck_length", "shoulder_length"),
+    "ball": ("radius",),
+    "can": ("radius", "height"),
+}
+
+TEXTURES: tuple[str, ...] = ("none", "checker", "gradient", "noise")
+
+_SIZE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
+    "cube": {"edge": (0.04, 0.07)},
+    "cup": {"radius_top": (0.035, 0.045), "height": (0.07, 0.10), "bottom_ratio": (0.70, 0.90)},
+    "bowl": {"radius_top": (0.060, 0.075), "height": (0.05, 0.07), "bottom_ratio": (0.40, 0.55)},
+    "bottle": {"radius": (0.030, 0.035), "height": (0.18, 0.22), "neck_radius": (0.012, 0.016),
+               "neck_length": (0.03, 0.05), "shoulder_length": (0.03, 0.05)},
+    "ball": {"radius": (0.030, 0.045)},
+    "can": {"radius": (0.026, 0.034), "height": (0.09, 0.125)},
+}
+_MASS_RANGES: dict[str, tuple[float, float]] = {
+    "cube": (0.04, 0.25), "cup": (0.10, 0.35), "bowl": (0.15, 0.40),
+    "bottle": (0.20, 0.80), "ball": (0.05, 0.20), "can": (0.15, 0.40),
+}
+# Base colours per kind (a palette of plausible ones); the sampler jitters them.
+_PALETTES: dict[str, tuple[tuple[float, float, float], ...]] = {
+    "cube": ((0.85, 0.15, 0.12), (0.15, 0.35, 0.85), (0.95, 0.80, 0.10), (0.20, 0.70, 0.25), (0.70, 0.50, 0.30)),
+    "cup": ((0.95, 0.95, 0.92), (0.20, 0.30, 0.60), (0.80, 0.20, 0.20), (0.30, 0.30, 0.30), (0.95, 0.60, 0.15)),
+    "bowl": ((0.96, 0.94, 0.90), (0.60, 0.40, 0.25), (0.25, 0.55, 0.65), (0.85, 0.75, 0.55), (0.55, 0.15, 0.20)),
+    "bottle": ((0.30, 0.60, 0.35), (0.45, 0.70, 0.90), (0.85, 0.85, 0.85), (0.40, 0.22, 0.10), (0.15, 0.20, 0.50)),
+    "ball": ((0.90, 0.45, 0.10), (0.95, 0.90, 0.20), (0.20, 0.50, 0.90), (0.90, 0.20, 0.50), (0.95, 0.95, 0.95)),
+    "can": ((0.80, 0.10, 0.10), (0.75, 0.75, 0.78), (0.10, 0.40, 0.20), (0.10, 0.20, 0.60), (0.95, 0.75, 0.10)),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectSpec:
+    """One object instance.
+
+    Attributes:
+      kind: one of :data:`CLASSES`.
+      size: per-kind parameters in metres, named by ``SIZE_FIELDS[kind]``:
+        cube (edge,) full edge length; cup and bowl (radius_bottom, radius_top, height) outer radii of the
+        base and rim and the outer height (a cup has a handle outside that envelope, visual only); bottle
+        (radius, height, neck_radius, neck_length, shoulder_length) body radius, total height, neck radius
+        and length, and the height of the tapered shoulder between body and neck; ball (radius,);
+        can (radius, height).
+      rgba: base colour, 4 floats in [0, 1].
+      mass: kilograms, > 0.
+      friction: MuJoCo (sliding, torsional, rolling) coefficients, >= 0.
+      texture: one of :data:`TEXTURES` (visual only).
+      rgba2: second texture colour (checker / gradient), 4 floats in [0, 1].
+
+    Raises:
+      ValueError: unknown kind or texture, wrong number of size parameters, non-finite or non-positive
+        sizes, inconsistent sizes (e.g. a cup wider at the base than at the rim is allowed, a bottle neck
+        wider than its body is not), colours outside [0, 1], mass <= 0, negative friction.
+    """
+
+    kind: str
+    size: tuple[float, ...]
+    rgba: tuple[float, float, float, float] = (0.7, 0.7, 0.7, 1.0)
+    mass: float = 0.1
+    friction: tuple[float, float, float] = (0.8, 0.01, 0.0001)
+    texture: str = "none"
+    rgba2: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 1.0)
+
+    def __post_init__(self):
+        if self.kind not in CLASSES:
+            raise ValueError(f"unknown object kind {self.kind!r}; expected one of {CLASSES}")
+        size = tuple(float(s) for s in self.size)
+        fields = SIZE_FIELDS[self.kind]
+        if len(size) != len(fields):
+            raise ValueError(f"{self.kind} size needs {len(fields)} values {fields}, got {len(size)}")
+        if not all(math.isfinite(s) and s > 0 for s in size):
+            raise ValueError(f"{self.kind} sizes must be finite and > 0, got {size}")
+        if self.kind == "bottle":
+            radius, height, neck_r, neck_len, shoulder = size
+            if neck_r >= radius:
+                raise ValueError(f"bottle neck_radius {neck_r} must be < radius {radius}")
+            if neck_len + shoulder >= height:
+                raise ValueError(f"bottle neck_length + shoulder_length must be < height {height}")
+        object.__setattr__(self, "size", size)
+        for name in ("rgba", "rgba2"):
+            c = tuple(float(v) for v in getattr(self, name))
+            if len(c) != 4 or not all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in c):
+                raise ValueError(f"{name} must be 4 floats in [0, 1], got {getattr(self, name)}")
+            object.__setattr__(self, name, c)
+        mass = float(self.mass)
+        if not (math.isfinite(mass) and mass > 0):
+            raise ValueError(f"mass must be finite and > 0 kg, got {self.mass}")
+        object.__setattr__(self, "mass", mass)
+        fr = tuple(float(v) for v in self.friction)
+        if len(fr) != 3 or not all(math.isfinite(v) and v >= 0 for v in fr):
+            raise ValueError(f"friction must be 3 finite floats >= 0, got {self.friction}")
+        object.__setattr__(self, "friction", fr)
+        if self.texture not in TEXTURES:
+            raise ValueError(f"unknown texture {self.texture!r}; expected one of {TEXTURES}")
+
+    @property
+    def params(self) -> dict[str, float]:
+        """Size parameters by name (metres)."""
+        return dict(zip(SIZE_FIELDS[self.kind], self.size))
+
+
+def _u(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
+    return float(rng.uniform(lo_hi[0], lo_hi[1]))
+
+
+def sample_object(kind: str, rng: np.random.Generator) -> ObjectSpec:
+    """Draws one object of ``kind`` with randomized size, colour, texture, mass and friction.
+
+    Args:
+      kind: one of :data:`CLASSES`.
+      rng: NumPy generator; the draw is a deterministic function of its state.
+
+    Returns:
+      ObjectSpec. Sizes (metres): cube edge 4-7 cm; cup 7-10 cm tall, rim radius 3.5-4.5 cm; bowl 12-15 cm
+      across, 5-7 cm tall; bottle 6-7 cm across, 18-22 cm tall; ball radius 3-4.5 cm; can radius 2.6-3.4 cm,
+      9-12.5 cm tall. Sliding friction 0.5-1.2.
+
+    Raises:
+      ValueError: unknown kind. TypeError: rng is not a numpy Generator.
+    """
+    if kind not in CLASSES:
+        raise ValueError(f"unknown object kind {kind!r}; expected one of {CLASSES}")
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    r = _SIZE_RANGES[kind]
+    if kind == "cube":
+        size = (_u(rng, r["edge"]),)
+    elif kind in ("cup", "bowl"):
+        top = _u(rng, r["radius_top"])
+        size = (top * _u(rng, r["bottom_ratio"]), top, _u(rng, r["height"]))
+    elif kind == "bottle":
+        size = (_u(rng, r["radius"]), _u(rng, r["height"]), _u(rng, r["neck_radius"]),
+                _u(rng, r["neck_length"]), _u(rng, r["shoulder_length"]))
+    elif kind == "ball":
+        size = (_u(rng, r["radius"]),)
+    else:  # can
+        size = (_u(rng, r["radius"]), _u(rng, r["height"]))
+    palette = _PALETTES[kind]
+    base = np.asarray(palette[int(rng.integers(len(palette)))])
+    rgb = np.clip(base + rng.normal(0.0, 0.06, 3), 0.0, 1.0)
+    rgb2 = np.clip(rgb * _u(rng, (0.3, 0.7)) + rng.normal(0.0, 0.05, 3), 0.0, 1.0)
+    # Most objects are plain coloured, like the paper's; some carry a pattern so the detector sees texture.
+    texture = TEXTURES[int(rng.choice(len(TEXTURES), p=(0.55, 0.15, 0.15, 0.15)))]
+    return ObjectSpec(
+        kind=kind,
+        size=size,
+        rgba=(*rgb.tolist(), 1.0),
+        mass=_u(rng, _MASS_RANGES[kind]),
+        friction=(_u(rng, (0.5, 1.2)), _u(rng, (0.005, 0.02)), 1e-4),
+        texture=texture,
+        rgba2=(*rgb2.tolist(), 1.0),
+    )
+
+
+def object_half_extents(spec: ObjectSpec, visual: bool = False) -> np.ndarray:
+    """Half extents [3] float64 (metres) of the object's axis-aligned bounding box in its body frame.
+
+    The box is centred at the body origin for the collision geometry; with ``visual=True`` it covers the
+    visual geometry too (a cup's handle widens +x; the box is then no longer centred in x, and the value
+    returned is the largest distance from the origin per axis).
+    """
+    p = spec.params
+    if spec.kind == "cube":
+        e = np.full(3, p["edge"] / 2)
+    elif spec.kind in ("cup", "bowl"):
+        rmax = max(p["radius_top"], p["radius_bottom"])
+        e = np.array([rmax, rmax, p["height"] / 2])
+        if visual and spec.kind == "cup":
+            e[0] = p["radius_top"] + _cup_handle_reach(spec)
+    elif spec.kind == "bottle":
+        e = np.array([p["radius"], p["radius"], p["height"] / 2])
+    elif spec.kind == "ball":
+        e = np.full(3, p["radius"])
+    else:
+        e = np.array([p["radius"], p["radius"], p["height"] / 2])
+    return e.astype(np.float64)
+
+
+def object_half_height(spec: ObjectSpec) -> float:
+    """Half the upright collision height (metres): the body origin's height above a supporting surface."""
+    return float(object_half_extents(spec)[2])
+
+
+def object_bottom_z(spec: ObjectSpec) -> float:
+    """z (metres) of the lowest collision point in the body frame when upright (= -half height)."""
+    return -object_half_height(spec)
+
+
+def object_rest_z(spec: ObjectSpec, surface_z: float = 0.0) -> float:
+    """Body-origin z (metres) at which the upright object rests on a horizontal surface at ``surface_z``."""
+    return float(surface_z) + object_half_height(spec)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Geometry helpers
+
+
+def _ring(radius: float, z: float, n: int) -> np.ndarray:
+    # Vertices on a regular n-gon circumscribing the circle of ``radius``: the hull then contains the
+    # nominal round shape, and the flat sides face +-x and +-y (a grasp across the object hits faces).
+    t = (np.arange(n) + 0.5) * (2 * np.pi / n)
+    rc = radius / np.cos(np.pi / n)
+    return np.stack([rc * np.cos(t), rc * np.sin(t), np.full(n, z)], axis=1)
+
+
+def _hull_vertices(profile: list[tuple[float, float]], n: int = N_SIDES) -> np.ndarray:
+    """Vertices [len(profile)*n, 3] of a revolved convex hull; profile is (radius, z) pairs."""
+    return np.concatenate([_ring(r, z, n) for r, z in profile], axis=0)
+
+
+def _revolve_surface(profile: list[tuple[float, float]], n: int = _VIS_SIDES):
+    """Closed triangle surface of revolution of a profile polyline whose ends lie on the axis (r = 0).
+
+    Returns (vertices [V,3], faces [F,3] int, texcoords [V,2]) with outward (counter-clockwise) winding.
+    The seam is duplicated so texture u runs 0..1 around the axis and v along the profile's arc length.
+    """
+    prof = np.asarray(profile, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(prof, axis=0), axis=1)
+    v_coord = np.concatenate([[0.0], np.cumsum(seg)]) / max(seg.sum(), 1e-12)
+    t = np.linspace(0.0, 2 * np.pi, n + 1)
+    verts, uvs = [], []
+    for (r, z), v in zip(prof, v_coord):
+        verts.append(np.stack([r * np.cos(t), r * np.sin(t), np.full(n + 1, z)], axis=1))
+        uvs.append(np.stack([t / (2 * np.pi), np.full(n + 1, v)], axis=1))
+    verts = np.concatenate(verts)
+    uvs = np.concatenate(uvs)
+    faces = []
+    m = n + 1
+    for i in range(len(prof) - 1):
+        for j in range(n):
+            a, b = i * m + j, i * m + j + 1
+            c, d = (i + 1) * m + j + 1, (i + 1) * m + j
+            if prof[i, 0] > 1e-12:
+                faces.append((a, b, c))
+            if prof[i + 1, 0] > 1e-12:
+                faces.append((a, c, d))
+    faces = np.asarray(faces, dtype=np.int64)
+    # Signed volume decides the winding: flip so normals point out.
+    tri = verts[faces]
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6.0
+    if vol < 0:
+        faces = faces[:, ::-1]
+    return verts, faces, uvs
+
+
+def _fmt(a) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
+
+
+def _wall(kind_params: dict[str, float], thickness: float):
+    """Profile (r, z) of a thin-walled open vessel (cup, bowl) from outer base centre to inner base centre."""
+    rb, rt, h = kind_params["radius_bottom"], kind_params["radius_top"], kind_params["height"]
+    z0, z1 = -h / 2, h / 2
+    return [(0.0, z0), (rb, z0), (rt, z1), (rt - thickness, z1), (rb - thickness, z0 + thickness),
+            (0.0, z0 + thickness)]
+
+
+def _bowl_outer(p: dict[str, float], k: int = 5) -> list[tuple[float, float]]:
+    # A rounded bowl: radius grows like sin (concave in z), so the revolved solid stays convex.
+    rb, rt, h = p["radius_bottom"], p["radius_top"], p["height"]
+    s = np.linspace(0.0, 1.0, k)
+    return [(rb + (rt - rb) * math.sin(0.5 * math.pi * si), -h / 2 + h * si) for si in s]
+
+
+def _cup_handle_reach(spec: ObjectSpec) -> float:
+    return 0.45 * spec.params["height"]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# MJCF
+
+
+def _material_xml(spec: ObjectSpec, name: str) -> str:
+    rgba = _fmt(spec.rgba)
+    if spec.texture == "none":
+        return f'<material name="{name}_mat" rgba="{rgba}" specular="0.3" shininess="0.3"/>'
+    rgb1, rgb2 = _fmt(spec.rgba[:3]), _fmt(spec.rgba2[:3])
+    if spec.texture == "checker":
+        tex = f'builtin="checker" rgb1="{rgb1}" rgb2="{rgb2}"'
+        rep = "4 4"
+    elif spec.texture == "gradient":
+        tex = f'builtin="gradient" rgb1="{rgb1}" rgb2="{rgb2}"'
+        rep = "1 1"
+    else:  # noise: flat colour with random speckles of the second colour
+        tex = f'builtin="flat" rgb1="{rgb1}" rgb2="{rgb1}" mark="random" markrgb="{rgb2}" random="0.15"'
+        rep = "1 1"
+    return (f'<texture name="{name}_tex" type="2d" {tex} width="64" height="64"/>'
+            f'<material name="{name}_mat" texture="{name}_tex" texrepeat="{rep}" rgba="1 1 1 1" '
+            f'specular="0.3" shininess="0.3"/>')
+
+
+def _meshes(spec: ObjectSpec, name: str) -> list[str]:
+    p = spec.params
+    out = []
+
+    def vis_mesh(mname, profile):
+        v, f, uv = _revolve_surface(profile)
+        out.append(f'<mesh name="{mname}" vertex="{_fmt(v)}" face="{_fmt(f)}" texcoord="{_fmt(uv)}" '
+                   f'inertia="shell"/>')
+
+    if spec.kind == "cup":
+        h = p["height"]
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(p["radius_bottom"], -h / 2), (p["radius_top"], h / 2)]))}"/>')
+        vis_mesh(f"{name}_shell", _wall(p, thickness=min(0.004, 0.1 * p["radius_bottom"])))
+    elif spec.kind == "bowl":
+        outer = _bowl_outer(p)
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices(outer))}"/>')
+        th = min(0.004, 0.1 * p["radius_bottom"])
+        inner = [(max(r - th, 1e-4), z + th * (1.0 - i / (len(outer) - 1))) for i, (r, z) in enumerate(outer)]
+        inner[-1] = (outer[-1][0] - th, outer[-1][1])
+        profile = [(0.0, outer[0][1])] + outer + inner[::-1] + [(0.0, inner[0][1])]
+        vis_mesh(f"{name}_shell", profile)
+    elif spec.kind == "bottle":
+        r, h, rn, ln, ls = p["radius"], p["height"], p["neck_radius"], p["neck_length"], p["shoulder_length"]
+        z0, zs = -h / 2, h / 2 - ln - ls
+        # Collision: body + shoulder as one convex hull (the shoulder narrows to the neck radius); the neck
+        # is a capsule.
+        shoulder = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in (0.0, 0.5, 1.0)]
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(r, z0)] + shoulder))}"/>')
+        fine = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in np.linspace(0, 1, 8)]
+        vis_mesh(f"{name}_shell", [(0.0, z0), (r, z0)] + fine + [(rn, h / 2), (0.0, h / 2)])
+    elif spec.kind == "can":
+        hh = p["height"] / 2
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(p["radius"], -hh), (p["radius"], hh)]))}"/>')
+    return out
+
+
+def object_asset_xml(spec: ObjectSpec, name: str) -> str:
+    """MJCF children of ``<asset>`` the object's body refers to (meshes, texture, material).
+
+    Args:
+      spec: the object. name: the body name used with :func:`object_body_xml` (asset names get its prefix).
+
+    Returns:
+      str of ``<mesh>``/``<texture>``/``<material>`` elements (no enclosing ``<asset>``).
+
+    Raises:
+      ValueError: empty name or one with characters unsafe in MJCF names.
+    """
+    _check_name(name)
+    return "\n".join(_meshes(spec, name) + [_material_xml(spec, name)])
+
+
+def _check_name(name: str) -> None:
+    if not isinstance(name, str) or not name or any(c in name for c in "\"'<>& \t\n"):
+        raise ValueError(f"object name must be a non-empty string without quotes, spaces or <>&, got {name!r}")
+
+
+def _vec(x, n: int, what: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    if a.shape != (n,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"{what} must be {n} finite numbers, got {x!r}")
+    return a
+
+
+def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int = 1, conaffinity: int = 1,
+                    condim: int = 4, solref: str | None = None) -> str:
+    """MJCF ``<body>`` (with ``<freejoint>``) of the object, for ``<worldbody>``.
+
+    The model must also hold ``object_asset_xml(spec, name)`` in its ``<asset>``.
+
+    Args:
+      spec: the object.
+      name: body name (unique in the model).
+      pos: [3] body position in the world (metres); use ``object_rest_z`` for z.
+      quat: optional [4] MuJoCo (w, x, y, z) orientation; normalized here.
+      contype, conaffinity: collision bitmasks of the collision geoms (prune pairs for MJX through these).
+      condim: contact dimensionality of the collision geoms (1, 3, 4 or 6; 4 adds torsional friction).
+      solref: optional MuJoCo solref string for the collision geoms.
+
+    Returns:
+      str, one ``<body>`` element.
+
+    Raises:
+      ValueError: bad name, pos/quat not finite of the right length, zero quaternion, bad condim.
+    """
+    _check_name(name)
+    p3 = _vec(pos, 3, "pos")
+    attrs = f'name="{name}" pos="{_fmt(p3)}"'
+    if quat is not None:
+        q = _vec(quat, 4, "quat")
+        nq = np.linalg.norm(q)
+        if nq < 1e-12:
+            raise ValueError("quat must be non-zero")
+        attrs += f' quat="{_fmt(q / nq)}"'
+    if condim not in (1, 3, 4, 6):
+        raise ValueError(f"condim must be 1, 3, 4 or 6, got {condim}")
+    fr = _fmt(spec.friction)
+    sr = f' solref="{solref}"' if solref else ""
+    # Collision geoms: hidden group 3, share the mass; rgba kept so debug renders of group 3 look right.
+    col = (f'contype="{int(contype)}" conaffinity="{int(conaffinity)}" condim="{condim}" friction="{fr}"{sr} '
+           f'group="3" rgba="{_fmt(spec.rgba)}"')
+    vis = f'contype="0" conaffinity="0" group="2" mass="0" material="{name}_mat"'
+    p = spec.params
+    geoms: list[str] = []
+    cols: list[str] = []  # (type-and-size attributes) of collision geoms; the mass is split over them
+
+    if spec.kind == "cube":
+        e = p["edge"] / 2
+        cols.append(f'type="box" size="{_fmt([e, e, e])}"')
+        geoms.append(f'<geom name="{name}_vis0" type="box" size="{_fmt([e, e, e])}" {vis}/>')
+    elif spec.kind == "ball":
+        cols.append(f'type="sphere" size="{p["radius"]:.6g}"')
+        geoms.append(f'<geom name="{name}_vis0" type="sphere" size="{p["radius"]:.6g}" {vis}/>')
+    elif spec.kind == "can":
+        r, hh = p["radius"], p["height"] / 2
+        cols.append(f'type="mesh" mesh="{name}_hull"')
+        geoms.append(f'<geom name="{name}_vis0" type="cylinder" size="{r:.6g} {hh - 0.002:.6g}" {vis}/>')
+        # Rolled rims at both ends, slightly narrower, as on a real can.
+        for k, z in enumerate((hh - 0.001, -(hh - 0.001))):
+            geoms.append(f'<geom name="{name}_vis{k + 1}" type="cylinder" size="{r * 0.94:.6g} 0.001" '
+                         f'pos="0 0 {z:.6g}" {vis}/>')
+    elif spec.kind == "cup":
+        cols.append(f'type="mesh" mesh="{name}_hull"')
+        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
+        # Handle: a "C" of capsules in the xz-plane on the +x side.
+        h, rt, rb = p["height"], p["radius_top"], p["radius_bottom"]
+        reach = _cup_handle_reach(spec)
+        tube = 0.0055
+        za, zb = 0.3 * h, -0.25 * h
+        x_wall = lambda z: rb + (rt - rb) * (z + h / 2) / h - 0.002
+        pts = [(x_wall(za), za), (x_wall(za) + 0.6 * reach, za + 0.02 * h), (x_wall(0.0) + reach - tube, 0.02 * h),
+               (x_wall(zb) + 0.6 * reach, zb - 0.02 * h), (x_wall(zb), zb)]
+        for k in range(len(pts) - 1):
+            (x1, z1), (x2, z2) = pts[k], pts[k + 1]
+            geoms.append(f'<geom name="{name}_vis{k + 1}" type="capsule" size="{tube:.6g}" '
+                         f'fromto="{_fmt([x1, 0, z1, x2, 0, z2])}" {vis}/>')
+    elif spec.kind == "bowl":
+        cols.append(f'type="mesh" mesh="{name}_hull"')
+        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
+    elif spec.kind == "bottle":
+        r, h, rn, ln = p["radius"], p["height"], p["neck_radius"], p["neck_length"]
+        cols.append(f'type="mesh" mesh="{name}_hull"')
+        # Neck capsule: its top cap ends flush with the bottle's top.
+        z_top = h / 2 - rn
+        z_bot = h / 2 - ln - 0.5 * rn
+        cols.append(f'type="capsule" size="{rn:.6g}" fromto="0 0 {z_bot:.6g} 0 0 {z_top:.6g}"')
+        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
+        cap_h = min(0.012, 0.5 * ln)
+        geoms.append(f'<geom name="{name}_vis1" type="cylinder" size="{rn * 1.12:.6g} {cap_h / 2:.6g}" '
+                     f'pos="0 0 {h / 2 - cap_h / 2:.6g}" contype="0" conaffinity="0" group="2" mass="0" '
+                     f'rgba="{_fmt(spec.rgba2)}"/>')
+    if spec.kind == "bottle":
+        masses = _bottle_mass_split(spec)
+    else:
+        masses = [spec.mass]
+    col_xml = [f'<geom name="{name}_col{i}" {c} mass="{m:.6g}" {col}/>' for i, (c, m) in enumerate(zip(cols, masses))]
+    body = [f'<body {attrs}>', f'<freejoint name="{name}_free"/>', *col_xml, *geoms,
+            f'<site name="{name}_center" size="0.002" group="5"/>', "</body>"]
+    return "\n".join(body)
+
+
+def _bottle_mass_split(spec: ObjectSpec) -> list[float]:
+    # Split the mass over body hull and neck capsule by approximate volume (cylinder vs. capsule).
+    p = spec.params
+    v_body = math.pi * p["radius"] ** 2 * (p["height"] - p["neck_length"])
+    v_neck = math.pi * p["neck_radius"] ** 2 * p["neck_length"]
+    f = v_body / (v_body + v_neck)
+    return [spec.mass * f, spec.mass * (1 - f)]
+
+
+def object_mjcf(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, floor: bool = True,
+                **body_kwargs) -> str:
+    """Standalone MJCF model: the object (upright at rest on a floor plane at z = 0 unless ``pos`` is
+    given) and, if ``floor``, the plane. For tests and quick looks; ``body_kwargs`` go to
+    :func:`object_body_xml`."""
+    if pos is None:
+        pos = (0.0, 0.0, object_rest_z(spec))
+    floor_xml = '<geom name="floor" type="plane" size="1 1 0.05" rgba="0.5 0.5 0.5 1"/>' if floor else ""
+    return (f'<mujoco model="{name}">\n<asset>\n{object_asset_xml(spec, name)}\n</asset>\n<worldbody>\n'
+            '<light pos="0 0 2" dir="0 0 -1"/>\n'
+            f'{floor_xml}\n{object_body_xml(spec, name, pos, quat, **body_kwargs)}\n</worldbody>\n</mujoco>\n')
