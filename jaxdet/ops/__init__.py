@@ -1,8 +1,10 @@
 """Jit-compiled detection primitives with torchvision semantics (boxes, anchors, NMS, soft-NMS, RoI ops)."""
 from jaxdet.ops.anchors import base_anchors, generate_anchors, num_anchors
 from jaxdet.ops.boxes import BBOX_XFORM_CLIP, box_area, box_iou, clip_boxes, decode_boxes, encode_boxes
+from jaxdet.ops.nms import batched_nms, nms
 
 __all__ = [
     "BBOX_XFORM_CLIP", "box_area", "box_iou", "clip_boxes", "encode_boxes", "decode_boxes",
     "base_anchors", "generate_anchors", "num_anchors",
+    "nms", "batched_nms",
 ]

@@ -1,0 +1,181 @@
+"""Hard non-maximum suppression (torchvision semantics) as static-shape, jit- and vmap-able JAX.
+
+Algorithm (default ``method="fixpoint"``): sort by score, build the strictly-upper-triangular suppression matrix
+``S[j, i] = IoU(j, i) > T`` over the sorted boxes once (one fused O(N^2) kernel, 36 MB of bools at N = 6000),
+then iterate ``keep <- valid & ~any_j(S[j, :] & keep[j])`` to its fixed point. The greedy answer is the unique
+fixed point (entry i depends only on entries before it), and after n sweeps the first n entries are final, so
+the loop is exact; it stops as soon as a sweep changes nothing, which takes a handful of sweeps on detector
+output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain) rather than N.
+``method="greedy"`` is the textbook loop: up to max_output steps, each taking the best live box and computing
+its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxdet.ops.boxes import _check_boxes, _iou_pairs
+
+_METHODS = ("fixpoint", "fixpoint_bool", "greedy")
+
+
+def _check_inputs(boxes, scores, max_output, valid, classes=None):
+    _check_boxes("boxes", boxes, ndim=2)
+    n = jnp.shape(boxes)[0]
+    if jnp.shape(scores) != (n,):
+        raise ValueError(f"scores must have shape [N] = ({n},), got {tuple(jnp.shape(scores))}")
+    if valid is not None and jnp.shape(valid) != (n,):
+        raise ValueError(f"valid must have shape [N] = ({n},), got {tuple(jnp.shape(valid))}")
+    if classes is not None and jnp.shape(classes) != (n,):
+        raise ValueError(f"classes must have shape [N] = ({n},), got {tuple(jnp.shape(classes))}")
+    if not isinstance(max_output, int) or isinstance(max_output, bool) or max_output < 0:
+        raise ValueError(f"max_output must be a static int >= 0, got {max_output!r}")
+
+
+def _valid_mask(scores, valid):
+    ok = ~jnp.isnan(scores)
+    if valid is not None:
+        ok = ok & jnp.asarray(valid, dtype=bool)
+    return ok
+
+
+def _empty(max_output):
+    return jnp.full((max_output,), -1, jnp.int32), jnp.zeros((), jnp.int32)
+
+
+def _sort_desc(scores, ok):
+    """Indices sorting valid boxes first by descending score; ties keep the lower index first."""
+    n = scores.shape[0]
+    neg = jnp.where(ok, -scores, 0).astype(jnp.float32)
+    _, _, order = lax.sort((~ok, neg, lax.iota(jnp.int32, n)), num_keys=2, is_stable=True)
+    return order
+
+
+def _pack_rows(x):
+    """Pack bool ``[N, ...]`` along axis 0 into uint32 words ``[ceil(N / 32), ...]`` (bit r of word w = row 32w+r)."""
+    n = x.shape[0]
+    pad = (-n) % 32
+    x = jnp.pad(x, [(0, pad)] + [(0, 0)] * (x.ndim - 1))
+    x = x.reshape((x.shape[0] // 32, 32) + x.shape[1:]).astype(jnp.uint32)
+    shifts = jnp.arange(32, dtype=jnp.uint32).reshape((1, 32) + (1,) * (x.ndim - 2))
+    return jnp.sum(x << shifts, axis=1, dtype=jnp.uint32)
+
+
+def _fixpoint_keep(b, ok, iou_threshold, same, packed=True):
+    n = b.shape[0]
+    tri = lax.broadcasted_iota(jnp.int32, (n, n), 0) < lax.broadcasted_iota(jnp.int32, (n, n), 1)
+    sup = (_iou_pairs(b[:, None, :], b[None, :, :]) > iou_threshold) & tri & ok[:, None]
+    if same is not None:
+        sup = sup & same
+    if packed:
+        # 32 suppressors per word: each sweep reads N * N / 8 bytes instead of N * N.
+        sup_p = _pack_rows(sup)
+
+        def suppressed(keep):
+            return jnp.any((sup_p & _pack_rows(keep)[:, None]) != 0, axis=0)
+    else:
+        def suppressed(keep):
+            return jnp.any(sup & keep[:, None], axis=0)
+
+    def cond(c):
+        return c[1]
+
+    def body(c):
+        keep, _ = c
+        new = ok & ~suppressed(keep)
+        return new, jnp.any(new != keep)
+
+    keep, _ = lax.while_loop(cond, body, (ok, jnp.any(ok)))
+    return keep
+
+
+def _greedy_keep(b, ok, iou_threshold, cls, max_output):
+    n = b.shape[0]
+    idx = jnp.arange(n)
+
+    def cond(c):
+        k, alive, _ = c
+        return (k < max_output) & jnp.any(alive)
+
+    def body(c):
+        k, alive, keep = c
+        i = jnp.argmax(alive)  # sorted order: the first live box is the best one
+        hit = _iou_pairs(b[i][None, :], b)[...] > iou_threshold
+        if cls is not None:
+            hit = hit & (cls == cls[i])
+        alive = alive & ~hit & (idx != i)
+        return k + 1, alive, keep.at[i].set(True)
+
+    _, _, keep = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), ok, jnp.zeros((n,), bool)))
+    return keep
+
+
+def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    boxes = jnp.asarray(boxes)
+    scores = jnp.asarray(scores)
+    n = boxes.shape[0]
+    if n == 0 or max_output == 0:
+        return _empty(max_output)
+    ok = _valid_mask(scores, valid)
+    order = _sort_desc(scores, ok)
+    b = boxes[order].astype(jnp.float32)
+    ok_s = ok[order]
+    cls = None if classes is None else jnp.asarray(classes)[order]
+    if method.startswith("fixpoint"):
+        same = None if cls is None else cls[:, None] == cls[None, :]
+        keep = _fixpoint_keep(b, ok_s, iou_threshold, same, packed=method == "fixpoint")
+    else:
+        keep = _greedy_keep(b, ok_s, iou_threshold, cls, max_output)
+    (pos,) = jnp.nonzero(keep, size=max_output, fill_value=n)
+    out = jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1).astype(jnp.int32)
+    num = jnp.minimum(jnp.sum(keep, dtype=jnp.int32), max_output)
+    return out, num
+
+
+def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "fixpoint"):
+    """Greedy hard NMS with torchvision's semantics.
+
+    A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold``.
+    NaN scores and boxes with ``valid == False`` are never kept and never suppress others. Equal scores are
+    ranked by lower index first (torchvision leaves that order unspecified). Boxes with zero area have IoU 0
+    with everything (see :func:`box_iou`), so they are kept unless another rule drops them.
+
+    Args:
+      boxes: ``[N, 4]`` float xyxy pixels.
+      scores: ``[N]`` float.
+      iou_threshold: float (may be traced).
+      max_output: static int, size of the output.
+      valid: optional ``[N]`` bool mask for padded inputs.
+      method: "fixpoint" (default; bit-packed suppression matrix), "fixpoint_bool" (unpacked) or "greedy";
+        all return the same answer (see module docstring).
+    Returns:
+      ``(indices int32[max_output], num_valid int32[])``: indices into boxes of the kept boxes in descending
+      score order, padded with -1; num_valid = min(number kept, max_output).
+    Raises:
+      ValueError: wrong shapes or ranks, bad max_output or method.
+    """
+    _check_inputs(boxes, scores, max_output, valid)
+    return _nms_impl(boxes, scores, None, iou_threshold, max_output, valid, method)
+
+
+def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid=None,
+                method: str = "fixpoint"):
+    """Class-aware NMS: boxes only suppress boxes of the same class, as torchvision's ``batched_nms``.
+
+    torchvision gets there by offsetting each class's boxes by ``class * (max_coordinate + 1)``; this
+    implementation masks cross-class pairs out of the suppression test instead, which gives the result that
+    trick aims for without its float32 rounding at large offsets.
+
+    Args:
+      boxes: ``[N, 4]`` float xyxy; scores: ``[N]`` float; classes: ``[N]`` int class ids.
+      iou_threshold, max_output, valid, method: as :func:`nms`.
+    Returns:
+      ``(indices int32[max_output], num_valid int32[])`` over all classes, descending score order, -1 padded.
+    Raises:
+      ValueError: wrong shapes or ranks, bad max_output or method.
+    """
+    _check_inputs(boxes, scores, max_output, valid, classes)
+    return _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method)

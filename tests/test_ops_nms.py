@@ -1,0 +1,154 @@
+"""nms / batched_nms against a float64 NumPy greedy NMS written from the definition (torchvision semantics)."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from jaxdet import ops
+
+N = 40
+METHODS = ("fixpoint", "fixpoint_bool", "greedy")
+
+
+@functools.lru_cache(maxsize=None)
+def jitted(method, batched=False, max_output=N):
+    if batched:
+        return jax.jit(lambda b, s, c, t, v: ops.batched_nms(b, s, c, t, max_output, valid=v, method=method))
+    return jax.jit(lambda b, s, t, v: ops.nms(b, s, t, max_output, valid=v, method=method))
+
+
+def iou64(a, b):
+    iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
+    ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
+    inter = iw * ih
+    union = max(a[2] - a[0], 0) * max(a[3] - a[1], 0) + max(b[2] - b[0], 0) * max(b[3] - b[1], 0) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def ref_nms(boxes, scores, thr, classes=None, valid=None):
+    boxes = boxes.astype(np.float64)
+    live = [i for i in range(len(scores)) if not np.isnan(scores[i]) and (valid is None or valid[i])]
+    keep = []
+    for i in sorted(live, key=lambda i: (-scores[i], i)):
+        if all(iou64(boxes[i], boxes[j]) <= thr or (classes is not None and classes[i] != classes[j])
+               for j in keep):
+            keep.append(i)
+    return keep
+
+
+def rand_case(rng, n=N, scale=60.0):
+    xy = rng.uniform(0, scale, size=(n, 2))
+    wh = rng.uniform(2, scale / 2, size=(n, 2))
+    return np.concatenate([xy, xy + wh], 1).astype(np.float32), rng.random(n).astype(np.float32)
+
+
+def check(got, want, max_output=N):
+    idx, num = (np.asarray(x) for x in got)
+    want = want[:max_output]
+    assert int(num) == len(want)
+    assert list(idx[:len(want)]) == want
+    assert np.all(idx[len(want):] == -1)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_random_against_reference(method):
+    rng = np.random.default_rng()
+    for thr in (0.3, 0.5, 0.7):
+        b, s = rand_case(rng)
+        check(jitted(method)(b, s, thr, np.ones(N, bool)), ref_nms(b, s, thr))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_batched_against_reference(method):
+    rng = np.random.default_rng()
+    b, s = rand_case(rng)
+    c = rng.integers(0, 3, N).astype(np.int32)
+    check(jitted(method, True)(b, s, c, 0.4, np.ones(N, bool)), ref_nms(b, s, 0.4, classes=c))
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_edge_cases(method):
+    rng = np.random.default_rng()
+    f = jitted(method)
+    b, s = rand_case(rng)
+    # identical boxes, equal scores: only the lowest index survives
+    bb = np.repeat(b[:1], N, 0)
+    check(f(bb, np.full(N, 0.5, np.float32), 0.5, np.ones(N, bool)), [0])
+    # equal scores on distinct boxes: lower index first
+    ss = np.full(N, 0.5, np.float32)
+    check(f(b, ss, 0.5, np.ones(N, bool)), ref_nms(b, ss, 0.5))
+    # NaN scores are never selected and never suppress
+    sn = s.copy()
+    sn[::3] = np.nan
+    check(f(b, sn, 0.5, np.ones(N, bool)), ref_nms(b, sn, 0.5))
+    # all NaN / all invalid: nothing
+    check(f(b, np.full(N, np.nan, np.float32), 0.5, np.ones(N, bool)), [])
+    check(f(b, s, 0.5, np.zeros(N, bool)), [])
+    # padded input through the mask
+    v = np.arange(N) < 25
+    check(f(b, s, 0.5, v), ref_nms(b, s, 0.5, valid=v))
+    # zero-area and inverted boxes overlap nothing, so they are kept
+    bz = b.copy()
+    bz[:5, 2:] = bz[:5, :2]
+    bz[5:8] = bz[5:8][:, [2, 3, 0, 1]]
+    check(f(bz, s, 0.5, np.ones(N, bool)), ref_nms(bz, s, 0.5))
+    # boxes far outside the image behave like any others
+    check(f(b - 1000.0, s, 0.5, np.ones(N, bool)), ref_nms(b - 1000.0, s, 0.5))
+
+
+def test_truncation_and_no_boxes():
+    rng = np.random.default_rng()
+    b, s = rand_case(rng)
+    want = ref_nms(b, s, 0.7)
+    for method in METHODS:
+        check(jitted(method, max_output=5)(b, s, 0.7, np.ones(N, bool)), want, max_output=5)
+    idx, num = ops.nms(np.zeros((0, 4), np.float32), np.zeros((0,), np.float32), 0.5, 7)
+    assert idx.shape == (7,) and np.all(np.asarray(idx) == -1) and int(num) == 0
+    idx, num = ops.batched_nms(np.zeros((0, 4), np.float32), np.zeros((0,)), np.zeros((0,), np.int32), 0.5, 3)
+    assert np.all(np.asarray(idx) == -1) and int(num) == 0
+
+
+def test_vmap_over_batch():
+    rng = np.random.default_rng()
+    cases = [rand_case(rng) for _ in range(3)]
+    b = jnp.stack([c[0] for c in cases])
+    s = jnp.stack([c[1] for c in cases])
+    idx, num = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, 0.5, N)))(b, s)
+    for k, (bk, sk) in enumerate(cases):
+        check((idx[k], num[k]), ref_nms(bk, sk, 0.5))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.floats(0.1, 0.9))
+def test_property_score_ordered_subset_without_overlaps(seed, thr):
+    rng = np.random.default_rng(seed)
+    b, s = rand_case(rng)
+    idx, num = jitted("fixpoint")(b, s, np.float32(thr), np.ones(N, bool))
+    kept = np.asarray(idx)[:int(num)]
+    assert len(set(kept.tolist())) == len(kept) and np.all((kept >= 0) & (kept < N))
+    assert np.all(np.diff(s[kept]) <= 0)
+    for i in range(len(kept)):
+        for j in range(i):
+            assert iou64(b[kept[i]].astype(np.float64), b[kept[j]].astype(np.float64)) <= thr + 1e-6
+    # maximal: every dropped box overlaps a kept box that ranks above it
+    for d in set(range(N)) - set(kept.tolist()):
+        assert any(iou64(b[d], b[k]) > thr - 1e-6 and (s[k], -k) >= (s[d], -d) for k in kept)
+
+
+def test_bad_inputs_raise():
+    b = np.zeros((4, 4), np.float32)
+    with pytest.raises(ValueError, match="scores"):
+        ops.nms(b, np.zeros(3), 0.5, 4)
+    with pytest.raises(ValueError, match="boxes"):
+        ops.nms(np.zeros((4, 5)), np.zeros(4), 0.5, 4)
+    with pytest.raises(ValueError, match="max_output"):
+        ops.nms(b, np.zeros(4), 0.5, -1)
+    with pytest.raises(ValueError, match="valid"):
+        ops.nms(b, np.zeros(4), 0.5, 4, valid=np.ones(3, bool))
+    with pytest.raises(ValueError, match="classes"):
+        ops.batched_nms(b, np.zeros(4), np.zeros(2, np.int32), 0.5, 4)
+    with pytest.raises(ValueError, match="method"):
+        ops.nms(b, np.zeros(4), 0.5, 4, method="magic")
