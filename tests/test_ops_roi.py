@@ -1,0 +1,213 @@
+"""roi_pool / roi_align against float64 NumPy transcriptions of torchvision's CPU kernels (NHWC here)."""
+import functools
+import math
+
+import jax
+import jax.test_util  # noqa: F401  (check_grads)
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdet import ops
+
+N, H, W, C = 2, 7, 9, 3
+PH, PW = 3, 2
+
+
+def ref_bilinear(f, y, x):
+    h, w = f.shape[:2]
+    if y < -1.0 or y > h or x < -1.0 or x > w:
+        return np.zeros(f.shape[2])
+    y, x = max(y, 0.0), max(x, 0.0)
+    yl, xl = int(y), int(x)
+    if yl >= h - 1:
+        yh = yl = h - 1
+        y = float(yl)
+    else:
+        yh = yl + 1
+    if xl >= w - 1:
+        xh = xl = w - 1
+        x = float(xl)
+    else:
+        xh = xl + 1
+    ly, lx = y - yl, x - xl
+    hy, hx = 1 - ly, 1 - lx
+    return hy * hx * f[yl, xl] + hy * lx * f[yl, xh] + ly * hx * f[yh, xl] + ly * lx * f[yh, xh]
+
+
+def ref_roi_align(feat, boxes, bidx, ph, pw, scale, g, aligned):
+    feat = feat.astype(np.float64)
+    out = np.zeros((len(boxes), ph, pw, feat.shape[3]))
+    off = 0.5 if aligned else 0.0
+    for r, (bx, n) in enumerate(zip(boxes.astype(np.float64), bidx)):
+        x1, y1, x2, y2 = bx * scale - off
+        rw, rh = x2 - x1, y2 - y1
+        if not aligned:
+            rw, rh = max(rw, 1.0), max(rh, 1.0)
+        bh, bw = rh / ph, rw / pw
+        for p in range(ph):
+            for q in range(pw):
+                acc = 0.0
+                for iy in range(g):
+                    y = y1 + p * bh + (iy + 0.5) * bh / g
+                    for ix in range(g):
+                        x = x1 + q * bw + (ix + 0.5) * bw / g
+                        acc = acc + ref_bilinear(feat[n], y, x)
+                out[r, p, q] = acc / (g * g)
+    return out
+
+
+def c_round(v):
+    return math.floor(abs(v) + 0.5) * (1 if v >= 0 else -1)
+
+
+def ref_roi_pool(feat, boxes, bidx, ph, pw, scale):
+    feat = feat.astype(np.float64)
+    _, h, w, c = feat.shape
+    out = np.zeros((len(boxes), ph, pw, c))
+    for r, (bx, n) in enumerate(zip(boxes.astype(np.float64), bidx)):
+        xs, ys, xe, ye = (c_round(v * scale) for v in bx)
+        rw, rh = max(xe - xs + 1, 1), max(ye - ys + 1, 1)
+        # The kernel computes bin sizes and edges in T = float.
+        bh, bw = np.float32(rh) / np.float32(ph), np.float32(rw) / np.float32(pw)
+        for p in range(ph):
+            hs = min(max(int(np.floor(np.float32(p) * bh)) + ys, 0), h)
+            he = min(max(int(np.ceil(np.float32(p + 1) * bh)) + ys, 0), h)
+            for q in range(pw):
+                ws = min(max(int(np.floor(np.float32(q) * bw)) + xs, 0), w)
+                we = min(max(int(np.ceil(np.float32(q + 1) * bw)) + xs, 0), w)
+                if he <= hs or we <= ws:
+                    continue
+                out[r, p, q] = feat[n, hs:he, ws:we].reshape(-1, c).max(axis=0)
+    return out
+
+
+def make_boxes(rng, scale):
+    """Random RoIs plus the edge cases: outside, partly outside, zero-area, inverted, whole map, tiny."""
+    fh, fw = H / scale, W / scale
+    xy = rng.uniform(-0.2, 0.9, (6, 2)) * [fw, fh]
+    wh = rng.uniform(0.05, 0.8, (6, 2)) * [fw, fh]
+    rand = np.concatenate([xy, xy + wh], 1)
+    edge = np.array([[-3 * fw, -2 * fh, -fw, -fh], [-0.5 * fw, 0.3 * fh, 0.4 * fw, 1.6 * fh],
+                     [0.3 * fw, 0.3 * fh, 0.3 * fw, 0.3 * fh], [0.8 * fw, 0.7 * fh, 0.2 * fw, 0.1 * fh],
+                     [0, 0, fw, fh], [0.51 * fw, 0.49 * fh, 0.52 * fw, 0.5 * fh], [fw, fh, 2 * fw, 2 * fh]])
+    boxes = np.concatenate([rand, edge]).astype(np.float32)
+    return boxes, rng.integers(0, N, len(boxes)).astype(np.int32)
+
+
+@functools.lru_cache(maxsize=None)
+def align_fn(scale, g, aligned):
+    return jax.jit(lambda f, b, i: ops.roi_align(f, b, i, (PH, PW), scale, g, aligned))
+
+
+@functools.lru_cache(maxsize=None)
+def pool_fn(scale):
+    return jax.jit(lambda f, b, i: ops.roi_pool(f, b, i, (PH, PW), scale))
+
+
+@pytest.mark.parametrize("scale,g,aligned", [(1.0, 2, False), (0.5, 2, True), (0.25, 1, False), (1.0, 3, True)])
+def test_roi_align_reference(scale, g, aligned):
+    rng = np.random.default_rng()
+    feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
+    boxes, bidx = make_boxes(rng, scale)
+    got = align_fn(scale, g, aligned)(feat, boxes, bidx)
+    assert got.shape == (len(boxes), PH, PW, C) and got.dtype == jnp.float32
+    np.testing.assert_allclose(got, ref_roi_align(feat, boxes, bidx, PH, PW, scale, g, aligned), atol=2e-5)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5, 0.25])
+def test_roi_pool_reference(scale):
+    rng = np.random.default_rng()
+    feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
+    boxes, bidx = make_boxes(rng, scale)
+    # Half-cell corners exercise round-half-away-from-zero.
+    boxes[0] = np.array([0.5, 1.5, 2.5, 4.5], np.float32) / scale
+    got = pool_fn(scale)(feat, boxes, bidx)
+    np.testing.assert_allclose(got, ref_roi_pool(feat, boxes, bidx, PH, PW, scale), atol=1e-6)
+
+
+def fd_grad(fn, feat, gout, eps):
+    """Central differences of sum(gout * fn(feat)) for every feature entry, in float64.
+
+    The ops act channel by channel, so all K = feat.size perturbed copies ride along the channel axis of
+    one reference call: copy k sits in channels [k * C, (k + 1) * C).
+    """
+    n, h, w, c = feat.shape
+    k = feat.size
+    eye = np.eye(k).reshape(k, n, h, w, c).transpose(1, 2, 3, 0, 4) * eps  # [n, h, w, K, C]
+    base = feat.astype(np.float64)[:, :, :, None, :]
+    plus = fn((base + eye).reshape(n, h, w, k * c)).reshape(-1, k, c)
+    minus = fn((base - eye).reshape(n, h, w, k * c)).reshape(-1, k, c)
+    g = gout.reshape(-1, 1, c)
+    return (np.sum(g * (plus - minus), axis=(0, 2)) / (2 * eps)).reshape(feat.shape)
+
+
+def test_roi_align_gradient_matches_finite_differences():
+    rng = np.random.default_rng()
+    feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
+    boxes, bidx = make_boxes(rng, 0.5)
+    boxes, bidx = boxes[[0, 1, 2, 7, 10]], bidx[[0, 1, 2, 7, 10]]
+    gout = rng.normal(size=(len(boxes), PH, PW, C))
+    f = lambda x: jnp.sum(jnp.asarray(gout, jnp.float32) * ops.roi_align(x, boxes, bidx, (PH, PW), 0.5, 2, True))
+    got = jax.jit(jax.grad(f))(feat)
+    want = fd_grad(lambda x: ref_roi_align(x, boxes, bidx, PH, PW, 0.5, 2, True), feat, gout, 0.5)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+    # and JAX's own central differences in float32 on random directions
+    jax.test_util.check_grads(jax.jit(lambda x: ops.roi_align(x, boxes, bidx, (PH, PW), 0.5, 2, True)), (feat,),
+                              order=1, modes=["rev"], eps=1e-2, atol=2e-2, rtol=2e-2)
+
+
+def test_roi_pool_gradient_goes_to_argmax():
+    rng = np.random.default_rng()
+    feat = rng.permutation(N * H * W * C).reshape(N, H, W, C).astype(np.float32) / 10  # no ties
+    boxes, bidx = make_boxes(rng, 1.0)
+    gout = rng.normal(size=(len(boxes), PH, PW, C))
+    f = lambda x: jnp.sum(jnp.asarray(gout, jnp.float32) * ops.roi_pool(x, boxes, bidx, (PH, PW), 1.0))
+    got = jax.jit(jax.grad(f))(feat)
+    want = fd_grad(lambda x: ref_roi_pool(x, boxes, bidx, PH, PW, 1.0), feat, gout, 1e-3)
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_roi_pool_ties_pick_first_in_row_major_order():
+    feat = np.zeros((1, 4, 4, 1), np.float32)
+    feat[0, 1, 3, 0] = feat[0, 2, 0, 0] = 5.0
+    g = jax.jit(jax.grad(lambda x: jnp.sum(ops.roi_pool(x, np.array([[0, 0, 3, 3]], np.float32),
+                                                 np.zeros(1, np.int32), 1, 1.0))))(feat)
+    assert g[0, 1, 3, 0] == 1.0 and g.sum() == 1.0
+
+
+def test_vmap_no_boxes_and_bf16():
+    rng = np.random.default_rng()
+    feat = rng.normal(size=(3, 1, H, W, C)).astype(np.float32)
+    boxes = np.stack([make_boxes(rng, 1.0)[0] for _ in range(3)])
+    zeros = np.zeros(boxes.shape[:2], np.int32)
+    got = jax.jit(jax.vmap(lambda f, b, i: ops.roi_align(f, b, i, (PH, PW), 1.0, 2, True)))(feat, boxes, zeros)
+    pooled = jax.jit(jax.vmap(lambda f, b, i: ops.roi_pool(f, b, i, (PH, PW), 1.0)))(feat, boxes, zeros)
+    for k in range(3):
+        np.testing.assert_allclose(got[k], ref_roi_align(feat[k], boxes[k], zeros[k], PH, PW, 1.0, 2, True),
+                                   atol=2e-5)
+        np.testing.assert_allclose(pooled[k], ref_roi_pool(feat[k], boxes[k], zeros[k], PH, PW, 1.0), atol=1e-6)
+    assert ops.roi_align(feat[0], np.zeros((0, 4), np.float32), np.zeros(0, np.int32), 2).shape == (0, 2, 2, C)
+    assert ops.roi_pool(feat[0], np.zeros((0, 4), np.float32), np.zeros(0, np.int32), 2).shape == (0, 2, 2, C)
+    half = align_fn(1.0, 2, True)(jnp.asarray(feat[0], jnp.bfloat16), boxes[0], zeros[0])
+    assert half.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(half, np.float32), got[0], atol=5e-2)
+
+
+def test_bad_inputs_raise():
+    f = np.zeros((1, 4, 4, 2), np.float32)
+    b = np.zeros((2, 4), np.float32)
+    i = np.zeros(2, np.int32)
+    for op in (ops.roi_pool, ops.roi_align):
+        with pytest.raises(ValueError, match="NHWC"):
+            op(f[0], b, i, 2)
+        with pytest.raises(ValueError, match="boxes"):
+            op(f, np.zeros((2, 5)), i, 2)
+        with pytest.raises(ValueError, match="box_batch_index"):
+            op(f, b, np.zeros(3, np.int32), 2)
+        with pytest.raises(TypeError, match="box_batch_index"):
+            op(f, b, np.zeros(2, np.float32), 2)
+        with pytest.raises(ValueError, match="output_size"):
+            op(f, b, i, (2, 0))
+    with pytest.raises(ValueError, match="sampling_ratio"):
+        ops.roi_align(f, b, i, 2, 1.0, 0)
