@@ -1,0 +1,163 @@
+"""soft_nms / batched_soft_nms against a float64 NumPy soft-NMS written from seed eq. (8) and Bodla et al."""
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from jaxdet import ops
+
+N, K = 40, 25
+
+
+def iou64(a, b):
+    iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
+    ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
+    inter = iw * ih
+    union = max(a[2] - a[0], 0) * max(a[3] - a[1], 0) + max(b[2] - b[0], 0) * max(b[3] - b[1], 0) - inter
+    return inter / union if union > 0 else 0.0
+
+
+def ref_soft_nms(boxes, scores, method, t, sigma, thr, max_output, classes=None, valid=None):
+    boxes = boxes.astype(np.float64)
+    s = scores.astype(np.float64).copy()
+    live = [i for i in range(len(s)) if not np.isnan(s[i]) and s[i] >= thr and (valid is None or valid[i])]
+    out = []
+    while live and len(out) < max_output:
+        m = max(live, key=lambda i: (s[i], -i))
+        out.append((m, s[m]))
+        live.remove(m)
+        for i in list(live):
+            if classes is not None and classes[i] != classes[m]:
+                continue
+            o = iou64(boxes[m], boxes[i])
+            if method == "linear":
+                s[i] *= (1 - o) if o >= t else 1.0  # seed eq. (8)
+            else:
+                s[i] *= math.exp(-o * o / sigma)
+            if s[i] < thr:
+                live.remove(i)
+    return out
+
+
+@functools.lru_cache(maxsize=None)
+def jitted(method, batched=False, max_output=K, unroll=4):
+    if batched:
+        return jax.jit(lambda b, s, c, v: ops.batched_soft_nms(
+            b, s, c, method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.05, max_output=max_output,
+            valid=v, unroll=unroll))
+    return jax.jit(lambda b, s, v: ops.soft_nms(b, s, method=method, iou_threshold=0.3, sigma=0.5,
+                                                score_threshold=0.05, max_output=max_output, valid=v,
+                                                unroll=unroll))
+
+
+def rand_case(rng, n=N, scale=60.0):
+    xy = rng.uniform(0, scale, size=(n, 2))
+    wh = rng.uniform(5, scale / 2, size=(n, 2))
+    return np.concatenate([xy, xy + wh], 1).astype(np.float32), rng.random(n).astype(np.float32)
+
+
+def check(got, want, max_output=K):
+    idx, sc, num = (np.asarray(x) for x in got)
+    assert int(num) == len(want)
+    assert list(idx[:len(want)]) == [i for i, _ in want]
+    np.testing.assert_allclose(sc[:len(want)], [v for _, v in want], rtol=1e-5, atol=1e-6)
+    assert np.all(idx[len(want):] == -1) and np.all(sc[len(want):] == 0)
+
+
+@pytest.mark.parametrize("method", ["linear", "gaussian"])
+def test_random_against_reference(method):
+    rng = np.random.default_rng()
+    for _ in range(2):
+        b, s = rand_case(rng)
+        check(jitted(method)(b, s, np.ones(N, bool)), ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, K))
+
+
+@pytest.mark.parametrize("method", ["linear", "gaussian"])
+def test_batched_against_reference(method):
+    rng = np.random.default_rng()
+    b, s = rand_case(rng)
+    c = rng.integers(0, 3, N).astype(np.int32)
+    check(jitted(method, True)(b, s, c, np.ones(N, bool)),
+          ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, K, classes=c))
+
+
+def test_unroll_does_not_change_results():
+    rng = np.random.default_rng()
+    b, s = rand_case(rng)
+    want = ref_soft_nms(b, s, "linear", 0.3, 0.5, 0.05, K)
+    for u in (1, 3):
+        check(jitted("linear", unroll=u)(b, s, np.ones(N, bool)), want)
+
+
+def test_edge_cases():
+    rng = np.random.default_rng()
+    f = jitted("linear")
+    b, s = rand_case(rng)
+    ones = np.ones(N, bool)
+    # identical boxes: IoU 1 >= T zeroes the rest (linear); gaussian keeps decaying them
+    bb = np.repeat(b[:1], N, 0)
+    check(f(bb, s, ones), ref_soft_nms(bb, s, "linear", 0.3, 0.5, 0.05, K))
+    check(jitted("gaussian")(bb, s, ones), ref_soft_nms(bb, s, "gaussian", 0.3, 0.5, 0.05, K))
+    # equal scores: lower index first
+    eq = np.full(N, 0.5, np.float32)
+    check(f(b, eq, ones), ref_soft_nms(b, eq, "linear", 0.3, 0.5, 0.05, K))
+    # NaN scores never selected; below-threshold scores dropped from the start
+    sn = s.copy()
+    sn[::4] = np.nan
+    sn[1::4] = 0.01
+    got = f(b, sn, ones)
+    check(got, ref_soft_nms(b, sn, "linear", 0.3, 0.5, 0.05, K))
+    assert not set(np.asarray(got[0]).tolist()) & set(range(0, N, 4)) - {-1}
+    check(f(b, np.full(N, np.nan, np.float32), ones), [])
+    check(f(b, s, np.zeros(N, bool)), [])
+    v = np.arange(N) % 2 == 0
+    check(f(b, s, v), ref_soft_nms(b, s, "linear", 0.3, 0.5, 0.05, K, valid=v))
+    # zero-area / inverted boxes and boxes far outside the image
+    bz = b.copy() - 500.0
+    bz[:5, 2:] = bz[:5, :2]
+    bz[5:8] = bz[5:8][:, [2, 3, 0, 1]]
+    check(f(bz, s, ones), ref_soft_nms(bz, s, "linear", 0.3, 0.5, 0.05, K))
+    # no boxes at all
+    idx, sc, num = ops.soft_nms(np.zeros((0, 4), np.float32), np.zeros(0, np.float32), max_output=4)
+    assert np.all(np.asarray(idx) == -1) and np.all(np.asarray(sc) == 0) and int(num) == 0
+
+
+def test_vmap_over_batch():
+    rng = np.random.default_rng()
+    cases = [rand_case(rng) for _ in range(3)]
+    fn = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, method="gaussian", score_threshold=0.05,
+                                                    max_output=K)))
+    idx, sc, num = fn(jnp.stack([c[0] for c in cases]), jnp.stack([c[1] for c in cases]))
+    for k, (b, s) in enumerate(cases):
+        check((idx[k], sc[k], num[k]), ref_soft_nms(b, s, "gaussian", 0.3, 0.5, 0.05, K))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1), st.sampled_from(["linear", "gaussian"]))
+def test_property_never_raises_a_score(seed, method):
+    rng = np.random.default_rng(seed)
+    b, s = rand_case(rng)
+    idx, sc, num = (np.asarray(x) for x in jitted(method)(b, s, np.ones(N, bool)))
+    sel, got = idx[:int(num)], sc[:int(num)]
+    assert len(set(sel.tolist())) == len(sel)
+    assert np.all(got <= s[sel] + 1e-7)
+    assert np.all(np.diff(got) <= 1e-7)  # each pick is the best current score, and scores only decay
+    assert np.all(got >= 0.05)
+
+
+def test_bad_inputs_raise():
+    b = np.zeros((4, 4), np.float32)
+    with pytest.raises(ValueError, match="scores"):
+        ops.soft_nms(b, np.zeros(5), max_output=3)
+    with pytest.raises(ValueError, match="boxes"):
+        ops.soft_nms(np.zeros((4,)), np.zeros(4), max_output=3)
+    with pytest.raises(ValueError, match="method"):
+        ops.soft_nms(b, np.zeros(4), method="cubic", max_output=3)
+    with pytest.raises(ValueError, match="max_output"):
+        ops.soft_nms(b, np.zeros(4), max_output=2.5)
+    with pytest.raises(ValueError, match="classes"):
+        ops.batched_soft_nms(b, np.zeros(4), np.zeros(3, np.int32), max_output=3)
