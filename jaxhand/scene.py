@@ -1,0 +1,637 @@
+"""Tabletop world for the simulated robot: table, floor, lights, randomized objects, a Kinect v2-like RGB-D
+camera and optionally a hand on an actuated 6-DoF wrist mount; offscreen rendering of colour, depth and
+per-object segmentation.
+
+World frame: z up, the floor at z = 0, the table centred on the z axis with its top at
+``SceneConfig.table_height``. The robot (and the camera on its head) stands on the -y side looking along +y.
+
+Rendering uses ``mujoco.Renderer``; set ``MUJOCO_GL=egl`` before importing mujoco (it runs with Mesa's
+llvmpipe on CPU-only machines, and on GPUs). Object geoms: collision in group 3 (hidden), visual in group 2
+(rendered), see :mod:`jaxhand.objects`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from jaxhand import camera as cam
+from jaxhand.objects import (
+    CLASSES,
+    ObjectSpec,
+    object_asset_xml,
+    object_body_xml,
+    object_half_extents,
+    object_rest_z,
+    sample_object,
+)
+
+CAMERA_NAME = "kinect"
+HAND_PREFIX = "hand/"
+ARM_JOINTS = ("arm_x", "arm_y", "arm_z", "arm_yaw", "arm_pitch", "arm_roll")
+"""Joints of the wrist mount, in qpos order: slides along world x, y, z (metres, relative to the mount's
+base), then hinges about z, y, x (radians; applied in that order, i.e. R = Rz(yaw) Ry(pitch) Rx(roll))."""
+
+# Segmentation labels besides object indices (>= 0).
+SEG_BACKGROUND = -1
+SEG_HAND = -2
+
+
+@dataclasses.dataclass
+class CameraConfig:
+    """Kinect v2-like RGB-D camera and its randomized placement.
+
+    Attributes:
+      height, width: image size (pixels); 424 x 512 is the Kinect v2 depth sensor, smaller sizes keep the
+        field of view.
+      fovy_deg: vertical field of view (degrees); 60 as the Kinect v2 depth camera (square pixels give a 69.8
+        degree horizontal FOV against its 70.6).
+      distance: range (metres) of the camera's distance to the point it looks at on the table.
+      elevation_deg: range of the viewing direction's angle below the horizontal.
+      azimuth_deg: range of the camera's angle around the vertical, 0 = straight from the -y side.
+      target_jitter: the look-at point is uniform in +-this (metres) around the objects' mean position on
+        the table, in x and y.
+      znear, zfar: clip planes (metres). max_range: depth beyond it reads 0, like the Kinect's 4.5 m.
+    """
+
+    height: int = cam.KINECT_V2_DEPTH_HW[0]
+    width: int = cam.KINECT_V2_DEPTH_HW[1]
+    fovy_deg: float = cam.KINECT_V2_DEPTH_FOV_DEG[1]
+    distance: tuple[float, float] = (0.55, 0.9)
+    elevation_deg: tuple[float, float] = (35.0, 70.0)
+    azimuth_deg: tuple[float, float] = (-35.0, 35.0)
+    target_jitter: float = 0.05
+    znear: float = 0.05
+    zfar: float = 8.0
+    max_range: float = cam.KINECT_V2_RANGE_M[1]
+
+    def intrinsics(self) -> cam.Intrinsics:
+        return cam.Intrinsics.from_fovy(math.radians(self.fovy_deg), self.height, self.width)
+
+
+@dataclasses.dataclass
+class SceneConfig:
+    """Randomized tabletop scene.
+
+    Attributes:
+      camera: CameraConfig.
+      table_height: table top z (metres). table_half_size: (x, y) half sizes of the top (metres).
+      workspace_half: (x, y) half sizes (metres) of the table-centred region where object centres go.
+      num_objects: inclusive (min, max) objects per scene.
+      kinds: object kinds to draw from (uniformly).
+      p_touch: probability that an object is placed touching an earlier one.
+      p_occlude: probability that an object is placed just behind or in front of an earlier one along the
+        camera's view (partial occlusion); otherwise placement is uniform without overlap.
+      max_tries: placement attempts per object before it is dropped.
+      num_lights: inclusive (min, max) extra lights. shadows: lights cast shadows.
+      arm_base: world position (metres) of the wrist mount's base (used when a hand is attached).
+    """
+
+    camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
+    table_height: float = 0.75
+    table_half_size: tuple[float, float] = (0.5, 0.4)
+    workspace_half: tuple[float, float] = (0.25, 0.18)
+    num_objects: tuple[int, int] = (2, 6)
+    kinds: tuple[str, ...] = CLASSES
+    p_touch: float = 0.35
+    p_occlude: float = 0.3
+    max_tries: int = 60
+    num_lights: tuple[int, int] = (1, 3)
+    shadows: bool = True
+    arm_base: tuple[float, float, float] = (0.0, -0.45, 1.1)
+
+    def validate(self) -> None:
+        """Raises ValueError on inconsistent settings."""
+        lo, hi = self.num_objects
+        if not (0 <= lo <= hi):
+            raise ValueError(f"num_objects must be 0 <= min <= max, got {self.num_objects}")
+        for k in self.kinds:
+            if k not in CLASSES:
+                raise ValueError(f"unknown object kind {k!r} in kinds")
+        if not self.kinds and hi > 0:
+            raise ValueError("kinds is empty")
+        if not (0 <= self.p_touch and 0 <= self.p_occlude and self.p_touch + self.p_occlude <= 1):
+            raise ValueError(f"p_touch and p_occlude must be >= 0 and sum to <= 1, got {self.p_touch}, {self.p_occlude}")
+        if any(w > t for w, t in zip(self.workspace_half, self.table_half_size)):
+            raise ValueError("workspace_half must lie inside table_half_size")
+        c = self.camera
+        if c.height <= 0 or c.width <= 0:
+            raise ValueError(f"camera size must be positive, got {c.height}x{c.width}")
+        if not (0 < c.znear < c.zfar):
+            raise ValueError(f"need 0 < znear < zfar, got {c.znear}, {c.zfar}")
+
+
+def default_config() -> SceneConfig:
+    """Default scene: Kinect v2 resolution 424 x 512, 2 to 6 objects of all kinds."""
+    return SceneConfig()
+
+
+def small_config(height: int = 96, width: int = 128) -> SceneConfig:
+    """Preset for tests and previews: small images, otherwise the defaults."""
+    return SceneConfig(camera=CameraConfig(height=height, width=width))
+
+
+@dataclasses.dataclass(frozen=True)
+class PlacedObject:
+    """An object in a scene: ``name`` (MJCF body name), ``spec``, world ``pos`` [3] of the body origin
+    (metres) and ``yaw`` (radians about world z; the object is upright)."""
+
+    name: str
+    spec: ObjectSpec
+    pos: tuple[float, float, float]
+    yaw: float
+
+    @property
+    def quat(self) -> tuple[float, float, float, float]:
+        """MuJoCo (w, x, y, z) quaternion of the yaw."""
+        return (math.cos(self.yaw / 2), 0.0, 0.0, math.sin(self.yaw / 2))
+
+    @property
+    def category(self) -> int:
+        """Index of the kind in :data:`jaxhand.objects.CLASSES`."""
+        return CLASSES.index(self.spec.kind)
+
+
+@dataclasses.dataclass(frozen=True)
+class Appearance:
+    """Randomized looks: table and floor colours and textures, lights, headlight, sky."""
+
+    table_rgb: tuple[float, float, float]
+    table_rgb2: tuple[float, float, float]
+    table_texture: str
+    floor_rgb: tuple[float, float, float]
+    floor_rgb2: tuple[float, float, float]
+    wall_rgb: tuple[float, float, float]
+    lights: tuple[tuple[tuple[float, float, float], tuple[float, float, float], float], ...]  # (pos, dir, diffuse)
+    ambient: float
+    headlight: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A sampled scene: everything needed to build and render it.
+
+    Attributes:
+      objects: placed objects; segmentation label i is ``objects[i]``.
+      camera_pose: T_world_cam [4, 4] float64, OpenCV camera axes.
+      intrinsics: camera intrinsics.
+      table_z: table top height (metres).
+      appearance: looks.
+      config: the SceneConfig used.
+      hand_xml: optional standalone MJCF of a hand attached to the wrist mount (root = first worldbody body).
+      arm_qpos: [6] wrist mount joint values (see :data:`ARM_JOINTS`) used when a hand is attached.
+    """
+
+    objects: tuple[PlacedObject, ...]
+    camera_pose: np.ndarray
+    intrinsics: cam.Intrinsics
+    table_z: float
+    appearance: Appearance
+    config: SceneConfig
+    hand_xml: str | None = None
+    arm_qpos: tuple[float, ...] = (0.0,) * 6
+
+    @property
+    def xml(self) -> str:
+        """MJCF of the world without the hand (the wrist mount is included when a hand is attached)."""
+        return scene_xml(self)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sampling
+
+
+def _support(obj: PlacedObject, direction: np.ndarray) -> float:
+    """Extent (metres) of the object's footprint from its centre along a unit horizontal direction."""
+    s = obj.spec
+    e = object_half_extents(s)
+    ang = math.atan2(direction[1], direction[0]) - obj.yaw
+    if s.kind == "cube":
+        return float(e[0] * (abs(math.cos(ang)) + abs(math.sin(ang))))
+    r = float(e[0])
+    if s.kind == "cup" and math.cos(ang) > math.cos(math.radians(70)):
+        return float(object_half_extents(s, visual=True)[0])  # handle side
+    return r
+
+
+def _radius(spec: ObjectSpec) -> float:
+    """Circumscribed footprint radius (metres), including a cup's handle."""
+    e = object_half_extents(spec, visual=True)
+    if spec.kind == "cube":
+        return float(math.hypot(e[0], e[1]))
+    return float(max(e[0], e[1]))
+
+
+def _u(rng, lo_hi):
+    return float(rng.uniform(lo_hi[0], lo_hi[1]))
+
+
+def _sample_view(rng: np.random.Generator, cfg: SceneConfig) -> tuple[float, float, float]:
+    c = cfg.camera
+    return _u(rng, c.distance), math.radians(_u(rng, c.elevation_deg)), math.radians(_u(rng, c.azimuth_deg))
+
+
+def _view_dir(az: float) -> np.ndarray:
+    """Unit horizontal direction the camera looks along at azimuth ``az``."""
+    return np.array([-math.sin(az), math.cos(az)])
+
+
+def _camera_pose(rng: np.random.Generator, cfg: SceneConfig, view, objs) -> np.ndarray:
+    dist, el, az = view
+    j = cfg.camera.target_jitter
+    centre = np.mean([o.pos[:2] for o in objs], axis=0) if objs else np.zeros(2)
+    target = np.array([centre[0] + rng.uniform(-j, j), centre[1] + rng.uniform(-j, j), cfg.table_height + 0.03])
+    eye = target + dist * np.array([math.cos(el) * math.sin(az), -math.cos(el) * math.cos(az), math.sin(el)])
+    return cam.look_at(eye, target)
+
+
+def _place_objects(rng: np.random.Generator, cfg: SceneConfig, view_dir: np.ndarray) -> list[PlacedObject]:
+    n = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
+    wx, wy = cfg.workspace_half
+    placed: list[PlacedObject] = []
+    for i in range(n):
+        spec = sample_object(cfg.kinds[int(rng.integers(len(cfg.kinds)))], rng)
+        mode = rng.choice(3, p=(cfg.p_touch, cfg.p_occlude, 1 - cfg.p_touch - cfg.p_occlude)) if placed else 2
+        for _ in range(cfg.max_tries):
+            yaw = _u(rng, (-math.pi, math.pi))
+            nb = placed[int(rng.integers(len(placed)))] if placed else None
+            if mode == 0:  # touching nb
+                if nb.spec.kind == "cube":
+                    a = nb.yaw + 0.5 * math.pi * int(rng.integers(4))
+                else:
+                    a = _u(rng, (-math.pi, math.pi))
+                d = np.array([math.cos(a), math.sin(a)])
+                # Face a cube's side, and a cup's handle, away from the neighbour.
+                if spec.kind in ("cube", "cup"):
+                    yaw = a
+                probe = PlacedObject("probe", spec, (0.0, 0.0, 0.0), yaw)
+                dist = _support(nb, d) + _support(probe, -d) + _u(rng, (0.0005, 0.003))
+                xy = np.asarray(nb.pos[:2]) + dist * d
+                skip = nb
+            elif mode == 1:  # behind or in front of nb along the camera's view, shifted sideways
+                side = np.array([-view_dir[1], view_dir[0]])
+                sgn = 1.0 if rng.random() < 0.6 else -1.0
+                rr = _radius(nb.spec) + _radius(spec)
+                along = rr + _u(rng, (0.002, 0.04))
+                lateral = _u(rng, (-0.6, 0.6)) * rr
+                xy = np.asarray(nb.pos[:2]) + sgn * along * view_dir + lateral * side
+                skip = None
+            else:
+                xy = np.array([_u(rng, (-wx, wx)), _u(rng, (-wy, wy))])
+                skip = None
+            if abs(xy[0]) > wx + 0.05 or abs(xy[1]) > wy + 0.05:
+                continue
+            r_new = _radius(spec)
+            if any(o is not skip and np.hypot(*(xy - np.asarray(o.pos[:2]))) < r_new + _radius(o.spec) + 0.002
+                   for o in placed):
+                continue
+            if skip is not None:
+                # The touching pair must not overlap either (cubes placed off their face normals).
+                probe = PlacedObject("probe", spec, (xy[0], xy[1], 0.0), yaw)
+                d = (xy - np.asarray(nb.pos[:2])) / max(np.linalg.norm(xy - np.asarray(nb.pos[:2])), 1e-9)
+                if np.linalg.norm(xy - np.asarray(nb.pos[:2])) < _support(nb, d) + _support(probe, -d):
+                    continue
+            z = object_rest_z(spec, cfg.table_height)
+            placed.append(PlacedObject(f"obj{len(placed)}", spec, (float(xy[0]), float(xy[1]), float(z)), float(yaw)))
+            break
+    return placed
+
+
+def _sample_appearance(rng: np.random.Generator, cfg: SceneConfig) -> Appearance:
+    woods = ((0.55, 0.38, 0.22), (0.75, 0.6, 0.42), (0.9, 0.9, 0.88), (0.35, 0.35, 0.38), (0.6, 0.65, 0.7))
+    base = np.clip(np.asarray(woods[int(rng.integers(len(woods)))]) + rng.normal(0, 0.04, 3), 0, 1)
+    table_texture = ("none", "gradient", "noise", "checker")[int(rng.choice(4, p=(0.4, 0.2, 0.3, 0.1)))]
+    floor = np.clip(rng.uniform(0.2, 0.6) + rng.normal(0, 0.06, 3), 0, 1)
+    wall = np.clip(rng.uniform(0.5, 0.95) + rng.normal(0, 0.05, 3), 0, 1)
+    n_lights = int(rng.integers(cfg.num_lights[0], cfg.num_lights[1] + 1))
+    lights = []
+    for _ in range(n_lights):
+        pos = np.array([_u(rng, (-1.2, 1.2)), _u(rng, (-1.2, 1.0)), _u(rng, (1.8, 2.8))])
+        target = np.array([_u(rng, (-0.2, 0.2)), _u(rng, (-0.2, 0.2)), cfg.table_height])
+        d = (target - pos) / np.linalg.norm(target - pos)
+        lights.append((tuple(pos.tolist()), tuple(d.tolist()), _u(rng, (0.35, 0.8))))
+    return Appearance(
+        table_rgb=tuple(base.tolist()), table_rgb2=tuple(np.clip(base * 0.75, 0, 1).tolist()),
+        table_texture=table_texture, floor_rgb=tuple(floor.tolist()),
+        floor_rgb2=tuple(np.clip(floor * 0.7, 0, 1).tolist()), wall_rgb=tuple(wall.tolist()),
+        lights=tuple(lights), ambient=_u(rng, (0.15, 0.35)), headlight=_u(rng, (0.1, 0.35)))
+
+
+def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, hand_xml: str | None = None,
+                 arm_qpos=None) -> Scene:
+    """Draws a random scene (objects, camera, looks) from ``rng``.
+
+    Args:
+      rng: NumPy generator; the scene is a deterministic function of its state.
+      cfg: SceneConfig (``default_config()`` if None).
+      hand_xml: optional standalone hand MJCF (e.g. ``jaxhand.mjcf.hand_xml(hand)``) to attach to the
+        wrist mount.
+      arm_qpos: optional [6] wrist mount pose (:data:`ARM_JOINTS`); random above the table if None.
+
+    Returns: Scene. Raises: ValueError on a bad config; TypeError if rng is not a Generator.
+    """
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    cfg = default_config() if cfg is None else cfg
+    cfg.validate()
+    view = _sample_view(rng, cfg)
+    objs = _place_objects(rng, cfg, _view_dir(view[2]))
+    T = _camera_pose(rng, cfg, view, objs)
+    app = _sample_appearance(rng, cfg)
+    if arm_qpos is None:
+        base = np.asarray(cfg.arm_base)
+        goal = np.array([_u(rng, (-0.25, 0.25)), _u(rng, (-0.15, 0.2)), cfg.table_height + _u(rng, (0.15, 0.3))])
+        arm_qpos = (*(goal - base).tolist(), _u(rng, (-0.6, 0.6)), _u(rng, (0.6, 1.3)), _u(rng, (-0.4, 0.4)))
+    arm = tuple(float(v) for v in np.asarray(arm_qpos, dtype=np.float64).reshape(-1))
+    if len(arm) != 6 or not all(math.isfinite(v) for v in arm):
+        raise ValueError(f"arm_qpos must be 6 finite numbers, got {arm_qpos!r}")
+    return Scene(objects=tuple(objs), camera_pose=T, intrinsics=cfg.camera.intrinsics(),
+                 table_z=cfg.table_height, appearance=app, config=cfg, hand_xml=hand_xml, arm_qpos=arm)
+
+
+def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearance: Appearance | None = None,
+               hand_xml: str | None = None, arm_qpos=(0.0,) * 6) -> Scene:
+    """A scene with given objects (PlacedObject sequence) and T_world_cam [4, 4] (OpenCV axes), e.g. for
+    tests or a fixed demo. Looks default to a plain grey table and one light.
+    Raises ValueError on duplicate object names or a bad pose."""
+    cfg = default_config() if cfg is None else cfg
+    cfg.validate()
+    objects = tuple(objects)
+    names = [o.name for o in objects]
+    if len(set(names)) != len(names):
+        raise ValueError(f"object names must be unique, got {names}")
+    T = np.asarray(camera_pose, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"camera_pose must be a finite [4, 4], got shape {T.shape}")
+    if appearance is None:
+        appearance = Appearance(table_rgb=(0.6, 0.6, 0.62), table_rgb2=(0.5, 0.5, 0.5), table_texture="none",
+                                floor_rgb=(0.3, 0.3, 0.3), floor_rgb2=(0.2, 0.2, 0.2), wall_rgb=(0.8, 0.8, 0.8),
+                                lights=(((0.3, -0.6, 2.5), (-0.1, 0.25, -0.96), 0.6),), ambient=0.3, headlight=0.3)
+    return Scene(objects=objects, camera_pose=T, intrinsics=cfg.camera.intrinsics(), table_z=cfg.table_height,
+                 appearance=appearance, config=cfg, hand_xml=hand_xml,
+                 arm_qpos=tuple(float(v) for v in arm_qpos))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# MJCF
+
+
+def _f(a) -> str:
+    return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
+
+
+def _arm_xml(cfg: SceneConfig) -> str:
+    # A 6-DoF wrist mount (3 slides + 3 hinges in one body) with position servos, gravity-compensated so it
+    # holds a pose; its forearm is visual only. The hand is attached at the site "arm_wrist_site".
+    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0")
+    kinds = ("slide",) * 3 + ("hinge",) * 3
+    rng_ = ("-1 1",) * 3 + ("-3.1416 3.1416",) * 3
+    joints = "".join(f'<joint name="{n}" type="{k}" axis="{a}" range="{r}" damping="{50 if k == "slide" else 5}"/>'
+                     for n, k, a, r in zip(ARM_JOINTS, kinds, axes, rng_))
+    return (f'<body name="arm_mount" pos="{_f(cfg.arm_base)}" gravcomp="1">{joints}'
+            '<inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.01"/>'
+            '<geom name="arm_forearm" type="capsule" fromto="0 0 0 -0.22 0 0.0" size="0.03" contype="0" '
+            'conaffinity="0" group="1" rgba="0.25 0.25 0.28 1" mass="0"/>'
+            '<site name="arm_wrist_site" pos="0 0 0" size="0.005" group="5"/>'
+            '</body>')
+
+
+def _arm_actuators() -> str:
+    kp = (2000, 2000, 2000, 300, 300, 300)
+    return "".join(f'<position name="{n}_servo" joint="{n}" kp="{k}" ctrllimited="false"/>'
+                   for n, k in zip(ARM_JOINTS, kp))
+
+
+def _tex_xml(name: str, kind: str, rgb1, rgb2, size=256) -> str:
+    if kind == "none":
+        return f'<texture name="{name}" type="2d" builtin="flat" rgb1="{_f(rgb1)}" rgb2="{_f(rgb1)}" width="8" height="8"/>'
+    if kind == "noise":
+        return (f'<texture name="{name}" type="2d" builtin="flat" rgb1="{_f(rgb1)}" rgb2="{_f(rgb1)}" mark="random" '
+                f'markrgb="{_f(rgb2)}" random="0.2" width="{size}" height="{size}"/>')
+    return f'<texture name="{name}" type="2d" builtin="{kind}" rgb1="{_f(rgb1)}" rgb2="{_f(rgb2)}" width="{size}" height="{size}"/>'
+
+
+def scene_xml(scene: Scene) -> str:
+    """MJCF string of a scene's world without the hand (see :func:`build_model` to attach it)."""
+    cfg, app, c = scene.config, scene.appearance, scene.config.camera
+    tz = scene.table_z
+    hx, hy = cfg.table_half_size
+    th = 0.02
+    extent = 2.0
+    W, H = c.width, c.height
+    shadow = "true" if cfg.shadows else "false"
+    lights = "".join(f'<light name="light{i}" pos="{_f(p)}" dir="{_f(d)}" diffuse="{_f([df] * 3)}" '
+                     f'specular="0.1 0.1 0.1" castshadow="{shadow}"/>' for i, (p, d, df) in enumerate(app.lights))
+    T = scene.camera_pose
+    cam_xml = (f'<camera name="{CAMERA_NAME}" pos="{_f(T[:3, 3])}" xyaxes="{_f(cam.mujoco_xyaxes(T))}" '
+               f'fovy="{c.fovy_deg:.6g}"/>')
+    legs = "".join(f'<geom name="table_leg{k}" type="box" size="0.025 0.025 {(tz - 2 * th) / 2:.6g}" '
+                   f'pos="{sx * (hx - 0.05):.6g} {sy * (hy - 0.05):.6g} {(tz - 2 * th) / 2:.6g}" material="table_mat" '
+                   'contype="0" conaffinity="0"/>' for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))))
+    assets = "\n".join(object_asset_xml(o.spec, o.name) for o in scene.objects)
+    bodies = "\n".join(object_body_xml(o.spec, o.name, o.pos, o.quat) for o in scene.objects)
+    arm = _arm_xml(cfg) if scene.hand_xml is not None else ""
+    actuators = f"<actuator>{_arm_actuators()}</actuator>" if scene.hand_xml is not None else ""
+    return f"""<mujoco model="tabletop">
+<compiler angle="radian"/>
+<option timestep="0.002"/>
+<statistic extent="{extent}" center="0 0 {tz:.6g}"/>
+<visual>
+  <global offwidth="{max(W, 640)}" offheight="{max(H, 480)}"/>
+  <map znear="{c.znear / extent:.6g}" zfar="{c.zfar / extent:.6g}"/>
+  <quality shadowsize="2048"/>
+  <headlight ambient="{_f([app.ambient] * 3)}" diffuse="{_f([app.headlight] * 3)}" specular="0.05 0.05 0.05"/>
+</visual>
+<asset>
+  <texture name="sky" type="skybox" builtin="gradient" rgb1="{_f(app.wall_rgb)}" rgb2="{_f(np.asarray(app.wall_rgb) * 0.6)}" width="64" height="64"/>
+  {_tex_xml("table_tex", app.table_texture, app.table_rgb, app.table_rgb2)}
+  <material name="table_mat" texture="table_tex" texrepeat="3 3" specular="0.2" shininess="0.2"/>
+  {_tex_xml("floor_tex", "checker", app.floor_rgb, app.floor_rgb2, size=128)}
+  <material name="floor_mat" texture="floor_tex" texrepeat="8 8" specular="0.05"/>
+  <material name="wall_mat" rgba="{_f(app.wall_rgb)} 1" specular="0"/>
+{assets}
+</asset>
+<worldbody>
+  {lights}
+  <geom name="floor" type="plane" size="4 4 0.1" material="floor_mat"/>
+  <geom name="wall" type="box" size="4 0.02 1.5" pos="0 2.5 1.5" material="wall_mat" contype="0" conaffinity="0"/>
+  <geom name="table_top" type="box" size="{hx:.6g} {hy:.6g} {th:.6g}" pos="0 0 {tz - th:.6g}" material="table_mat"/>
+  {legs}
+  {cam_xml}
+  {arm}
+{bodies}
+</worldbody>
+{actuators}
+</mujoco>
+"""
+
+
+def build_model(scene: Scene):
+    """Compiles the scene into a ``mujoco.MjModel``, attaching ``scene.hand_xml`` (if any) to the wrist
+    mount under the name prefix :data:`HAND_PREFIX`: the hand MJCF's worldbody children go to the mount's
+    site ``arm_wrist_site`` with their own poses, so the hand's base frame is the wrist frame.
+
+    Raises: ValueError if the hand MJCF does not parse or compile (MuJoCo's message attached)."""
+    import mujoco
+
+    xml = scene_xml(scene)
+    if scene.hand_xml is None:
+        return mujoco.MjModel.from_xml_string(xml)
+    spec = mujoco.MjSpec.from_string(xml)
+    try:
+        hand = mujoco.MjSpec.from_string(scene.hand_xml)
+    except Exception as e:  # MuJoCo raises ValueError-like errors of its own types
+        raise ValueError(f"hand_xml does not parse: {e}") from e
+    site = spec.site("arm_wrist_site")
+    spec.attach(hand, prefix=HAND_PREFIX, site=site)
+    for b in spec.bodies:
+        if b.name.startswith(HAND_PREFIX):
+            b.gravcomp = 1.0
+    try:
+        return spec.compile()
+    except Exception as e:
+        raise ValueError(f"scene with hand does not compile: {e}") from e
+
+
+def initial_data(model, scene: Scene):
+    """``mujoco.MjData`` at the scene's pose (objects as placed, wrist mount at ``scene.arm_qpos``, its
+    servos holding it there), after ``mj_forward``."""
+    import mujoco
+
+    data = mujoco.MjData(model)
+    if scene.hand_xml is not None:
+        for name, v in zip(ARM_JOINTS, scene.arm_qpos):
+            data.qpos[model.jnt_qposadr[model.joint(name).id]] = v
+            data.ctrl[model.actuator(f"{name}_servo").id] = v
+    mujoco.mj_forward(model, data)
+    return data
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Rendering
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderOutput:
+    """One RGB-D frame.
+
+    Attributes:
+      rgb: [H, W, 3] uint8.
+      depth: [H, W] float32 z-depth in metres (distance along the optical axis); 0 where nothing is within
+        the camera's ``max_range`` (no reading).
+      segmentation: [H, W] int32: object index i (``scene.objects[i]``) where its visual geoms are the
+        nearest surface, :data:`SEG_HAND` on the hand or arm, :data:`SEG_BACKGROUND` elsewhere.
+      intrinsics: camera intrinsics. T_world_cam: [4, 4] float64 pose (OpenCV axes) read from MuJoCo.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray
+    intrinsics: cam.Intrinsics
+    T_world_cam: np.ndarray
+
+
+def geom_labels(model, scene: Scene) -> np.ndarray:
+    """[ngeom] int32: segmentation label of every geom (object index, SEG_HAND, or SEG_BACKGROUND)."""
+    labels = np.full(model.ngeom, SEG_BACKGROUND, dtype=np.int32)
+    body_label = {}
+    for i, o in enumerate(scene.objects):
+        body_label[model.body(o.name).id] = i
+    hand_bodies = set()
+    for b in range(model.nbody):
+        name = model.body(b).name
+        if name.startswith(HAND_PREFIX) or name == "arm_mount":
+            hand_bodies.add(b)
+    for g in range(model.ngeom):
+        b = int(model.geom_bodyid[g])
+        if b in body_label:
+            labels[g] = body_label[b]
+        elif b in hand_bodies:
+            labels[g] = SEG_HAND
+    return labels
+
+
+class SceneRenderer:
+    """Offscreen renderer of one scene's model (an OpenGL context; close it, or use ``with``).
+
+    ``render(data=None)`` returns a :class:`RenderOutput` of the Kinect camera; pass a ``mujoco.MjData``
+    to render a simulated state (e.g. after settling or during a grasp), else the scene's initial pose."""
+
+    def __init__(self, scene: Scene, model=None):
+        import mujoco
+
+        self.scene = scene
+        self.model = build_model(scene) if model is None else model
+        self.data = initial_data(self.model, scene)
+        c = scene.config.camera
+        self._renderer = mujoco.Renderer(self.model, c.height, c.width)
+        self._labels = geom_labels(self.model, scene)
+        self._cam_id = self.model.camera(CAMERA_NAME).id
+        self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+
+    def render(self, data=None) -> RenderOutput:
+        data = self.data if data is None else data
+        r = self._renderer
+        c = self.scene.config.camera
+        r.update_scene(data, CAMERA_NAME)
+        rgb = r.render().copy()
+        r.enable_depth_rendering()
+        r.update_scene(data, CAMERA_NAME)
+        depth = r.render().astype(np.float32)
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        r.update_scene(data, CAMERA_NAME)
+        seg_raw = r.render()
+        r.disable_segmentation_rendering()
+        depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= c.max_range), depth, 0.0).astype(np.float32)
+        ids, types = seg_raw[..., 0], seg_raw[..., 1]
+        is_geom = (types == self._geom_type) & (ids >= 0)
+        seg = np.full(ids.shape, SEG_BACKGROUND, dtype=np.int32)
+        seg[is_geom] = self._labels[ids[is_geom]]
+        T = cam.pose_from_mujoco(data.cam_xpos[self._cam_id], data.cam_xmat[self._cam_id])
+        return RenderOutput(rgb=rgb, depth=depth, segmentation=seg, intrinsics=self.scene.intrinsics, T_world_cam=T)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def render(scene: Scene, data=None) -> RenderOutput:
+    """Renders one frame of ``scene`` (builds the model, renders, frees the GL context)."""
+    with SceneRenderer(scene) as r:
+        return r.render(data)
+
+
+def visible_boxes(segmentation, num_objects: int, min_area: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes of the visible pixels of each object.
+
+    Args:
+      segmentation: [H, W] int labels (object index >= 0). num_objects: N.
+      min_area: objects with fewer visible pixels get no box.
+
+    Returns:
+      boxes [N, 4] float32 xyxy (pixel edges: x0 = first column, x1 = last column + 1; 0 where absent),
+      areas [N] int64 visible pixel counts (0 where absent or below min_area).
+
+    Raises: ValueError if segmentation is not 2-D integer.
+    """
+    seg = np.asarray(segmentation)
+    if seg.ndim != 2 or not np.issubdtype(seg.dtype, np.integer):
+        raise ValueError(f"segmentation must be a 2-D integer array, got {seg.shape} {seg.dtype}")
+    boxes = np.zeros((num_objects, 4), dtype=np.float32)
+    areas = np.zeros(num_objects, dtype=np.int64)
+    for i in range(num_objects):
+        rows, cols = np.nonzero(seg == i)
+        if len(rows) < max(min_area, 1):
+            continue
+        boxes[i] = (cols.min(), rows.min(), cols.max() + 1, rows.max() + 1)
+        areas[i] = len(rows)
+    return boxes, areas

@@ -1,0 +1,231 @@
+"""jaxhand.camera: intrinsics, projection, MuJoCo pose conversion, rendered depth to world points, and the
+object position from a box. References: float64 NumPy pinhole maths written here and MuJoCo's renderer."""
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxhand import camera as C
+from jaxhand import scene as S
+from jaxhand.objects import ObjectSpec, object_half_extents, object_rest_z, sample_object
+
+
+def _render_model(xml, height, width, cam="c"):
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    with mujoco.Renderer(m, height, width) as r:
+        r.update_scene(d, cam)
+        r.enable_depth_rendering()
+        depth = r.render().copy()
+        r.enable_segmentation_rendering()
+        r.update_scene(d, cam)
+        seg = r.render().copy()
+    return m, d, depth, seg
+
+
+def test_kinect_intrinsics_against_pinhole_reference():
+    k = C.kinect_v2_intrinsics()
+    f_ref = 212.0 / math.tan(math.radians(30.0))
+    assert (k.height, k.width) == (424, 512)
+    assert k.fx == pytest.approx(f_ref) and k.fy == pytest.approx(f_ref)
+    assert (k.cx, k.cy) == (256.0, 212.0)
+    assert math.degrees(k.fovy) == pytest.approx(60.0)
+    assert math.degrees(k.fovx) == pytest.approx(math.degrees(2 * math.atan(256 / f_ref)))
+    assert abs(math.degrees(k.fovx) - 70.6) < 1.0  # the datasheet's horizontal FOV, within a degree
+    np.testing.assert_allclose(k.K, [[f_ref, 0, 256], [0, f_ref, 212], [0, 0, 1]])
+    small = C.kinect_v2_intrinsics(96, 128)
+    assert math.degrees(small.fovy) == pytest.approx(60.0)
+    assert C.Intrinsics.from_dict(k.to_dict()) == k
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.5, 4.0), st.floats(-200, 700), st.floats(-100, 500))
+def test_unproject_project_roundtrip(z, u, v):
+    k = C.kinect_v2_intrinsics()
+    p = C.unproject(np.array([u, v]), np.float64(z), k)
+    # Reference: x = (u - cx) z / fx, y = (v - cy) z / fy.
+    np.testing.assert_allclose(p, [(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], rtol=1e-12, atol=1e-12)
+    uv, zz = C.project(p, k)
+    np.testing.assert_allclose(uv, [u, v], atol=1e-9)
+    assert zz == pytest.approx(z)
+
+
+def test_projection_works_under_jax_jit():
+    import jax
+    import jax.numpy as jnp
+
+    k = C.kinect_v2_intrinsics(96, 128)
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(0, 128, (7, 2))
+    z = rng.uniform(0.5, 2.0, 7)
+    f = jax.jit(lambda a, b: C.project(C.unproject(a, b, k), k))
+    uv2, z2 = f(jnp.asarray(uv, jnp.float32), jnp.asarray(z, jnp.float32))
+    assert isinstance(uv2, jax.Array)
+    np.testing.assert_allclose(np.asarray(uv2), uv, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(z2), z, rtol=1e-6)
+
+
+def test_pose_conversion_against_mujoco_render():
+    """A small sphere at a known world point renders where the pinhole model + pose_from_mujoco put it."""
+    H, W = 240, 320
+    eye, target = np.array([0.4, -0.7, 1.3]), np.array([0.05, 0.02, 0.75])
+    T = C.look_at(eye, target)
+    ball = np.array([0.12, 0.08, 0.8])
+    xml = f"""<mujoco><visual><global offwidth="{W}" offheight="{H}"/></visual><worldbody>
+      <light pos="0 0 3"/>
+      <camera name="c" pos="{' '.join(map(str, eye))}" xyaxes="{' '.join(map(str, C.mujoco_xyaxes(T)))}" fovy="60"/>
+      <geom name="ball" type="sphere" size="0.02" pos="{' '.join(map(str, ball))}"/>
+    </worldbody></mujoco>"""
+    m, d, depth, seg = _render_model(xml, H, W)
+    T_mj = C.pose_from_mujoco(d.cam_xpos[0], d.cam_xmat[0])
+    np.testing.assert_allclose(T_mj, T, atol=1e-6)
+    # OpenCV axes: z looks at the target, y points down in the world.
+    assert np.dot(T_mj[:3, 2], (target - eye) / np.linalg.norm(target - eye)) == pytest.approx(1.0)
+    assert T_mj[2, 1] < 0
+    k = C.Intrinsics.from_fovy(math.radians(60), H, W)
+    uv, z = C.project(C.transform_points(C.invert_pose(T_mj), ball), k)
+    rows, cols = np.nonzero(seg[..., 0] == m.geom("ball").id)
+    assert len(rows) > 30
+    centroid = np.array([cols.mean() + 0.5, rows.mean() + 0.5])
+    np.testing.assert_allclose(centroid, uv, atol=0.5)
+
+
+def test_rendered_depth_is_z_depth():
+    """Looking straight down at the floor from 1 m: every pixel reads 1 m (the ray length would reach
+    1/cos of the corner angle, 1.28 m)."""
+    H, W = 60, 80
+    xml = f"""<mujoco><visual><global offwidth="{W}" offheight="{H}"/><map znear="0.01" zfar="20"/></visual>
+      <statistic extent="1"/><worldbody><light pos="0 0 3"/>
+      <geom type="plane" size="5 5 0.1"/><camera name="c" pos="0 0 1" xyaxes="1 0 0 0 1 0" fovy="60"/>
+    </worldbody></mujoco>"""
+    _, _, depth, _ = _render_model(xml, H, W)
+    np.testing.assert_allclose(depth, 1.0, atol=1e-3)
+    k = C.Intrinsics.from_fovy(math.radians(60), H, W)
+    corner_ray = np.linalg.norm(C.unproject(np.array([0.5, 0.5]), 1.0, k))
+    assert corner_ray > 1.2
+
+
+@pytest.fixture(scope="module")
+def kinect_scene():
+    """Objects apart from one another on a table, one Kinect-resolution frame."""
+    rng = np.random.default_rng(5)
+    cfg = S.default_config()
+    tz = cfg.table_height
+    kinds_xy = [("cube", (-0.16, 0.06)), ("cup", (0.0, 0.10)), ("bottle", (0.17, 0.12)), ("ball", (-0.12, -0.10)),
+                ("bowl", (0.05, -0.08)), ("can", (0.2, -0.06))]
+    objs = []
+    for i, (k, (x, y)) in enumerate(kinds_xy):
+        spec = sample_object(k, rng)
+        objs.append(S.PlacedObject(f"obj{i}", spec, (x, y, object_rest_z(spec, tz)), float(rng.uniform(-np.pi, np.pi))))
+    T = C.look_at((0.05, -0.55, tz + 0.55), (0.02, 0.02, tz))
+    scene = S.make_scene(objs, T, cfg)
+    return scene, S.render(scene)
+
+
+def test_unprojected_cube_pixels_lie_on_its_surface(kinect_scene):
+    scene, out = kinect_scene
+    cube = scene.objects[0]
+    e = object_half_extents(cube.spec)[0]
+    pts, valid = C.depth_to_points(out.depth, out.intrinsics, out.T_world_cam)
+    mask = (out.segmentation == 0) & valid
+    assert mask.sum() > 500
+    # Cube frame (float64 reference): translate, then undo the yaw.
+    c, s = math.cos(cube.yaw), math.sin(cube.yaw)
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    local = (pts[mask] - np.asarray(cube.pos)) @ R
+    # Every point is on the surface: its largest coordinate magnitude is the half edge.
+    np.testing.assert_allclose(np.abs(local).max(axis=1), e, atol=2e-3)
+    top = local[local[:, 2] > e - 1e-3]
+    assert len(top) > 100
+    np.testing.assert_allclose(top[:, 2], e, atol=1.5e-3)
+    # The whole top face is seen: its points span the square to within a few millimetres.
+    np.testing.assert_allclose(top[:, :2].max(axis=0), [e, e], atol=4e-3)
+    np.testing.assert_allclose(top[:, :2].min(axis=0), [-e, -e], atol=4e-3)
+    # Hence the cube's centre from its top face's points to within millimetres.
+    centre = np.r_[0.5 * (top[:, :2].max(0) + top[:, :2].min(0)), top[:, 2].mean() - e]
+    assert np.linalg.norm(centre) < 3e-3
+
+
+def test_object_position_from_box_all_kinds(kinect_scene):
+    scene, out = kinect_scene
+    boxes, areas = S.visible_boxes(out.segmentation, len(scene.objects), 50)
+    assert (areas > 0).all()
+    for i, o in enumerate(scene.objects):
+        b = boxes[i]
+        w, h = b[2] - b[0], b[3] - b[1]
+        # A loose box: background table, floor and other objects leak in.
+        loose = b + np.array([-0.1 * w, -0.1 * h, 0.1 * w, 0.1 * h])
+        p = C.object_position_from_box(loose, out.depth, out.intrinsics, out.T_world_cam, table_z=scene.table_z)
+        assert np.linalg.norm(p - np.asarray(o.pos)) < 5e-3, (o.spec.kind, p, o.pos)
+
+def test_support_plane_from_depth(kinect_scene):
+    scene, out = kinect_scene
+    z = C.estimate_support_z(out.depth, out.intrinsics, out.T_world_cam)
+    assert abs(z - scene.table_z) < 2e-3
+    # With the floor filling most of the view it is still the table that is found (the highest plane).
+    floor_heavy = S.render(S.make_scene(scene.objects[:1], C.look_at((0.0, -1.0, 1.5), (0.0, -0.3, 0.45)), scene.config))
+    pts, valid = C.depth_to_points(floor_heavy.depth, floor_heavy.intrinsics, floor_heavy.T_world_cam)
+    zs = pts[..., 2][valid]
+    assert (np.abs(zs) < 5e-3).mean() > 2 * (np.abs(zs - scene.table_z) < 5e-3).mean()
+    assert abs(C.estimate_support_z(floor_heavy.depth, floor_heavy.intrinsics, floor_heavy.T_world_cam)
+               - scene.table_z) < 2e-3
+
+
+def test_object_position_with_touching_and_occluding_neighbours():
+    """A short cube touching a taller bottle, and a can partly hidden behind a ball."""
+    cfg = S.default_config()
+    tz = cfg.table_height
+    cube = ObjectSpec("cube", (0.05,))
+    bottle = ObjectSpec("bottle", (0.032, 0.2, 0.014, 0.04, 0.04))
+    can = ObjectSpec("can", (0.03, 0.11))
+    ball = ObjectSpec("ball", (0.035,))
+    objs = [S.PlacedObject("cube", cube, (-0.1, 0.0, object_rest_z(cube, tz)), 0.0),
+            S.PlacedObject("bottle", bottle, (-0.1 + 0.025 + 0.032 + 0.001, 0.0, object_rest_z(bottle, tz)), 0.0),
+            S.PlacedObject("can", can, (0.12, 0.12, object_rest_z(can, tz)), 0.0),
+            S.PlacedObject("ball", ball, (0.10, 0.02, object_rest_z(ball, tz)), 0.0)]
+    T = C.look_at((0.0, -0.6, tz + 0.5), (0.0, 0.03, tz))
+    scene = S.make_scene(objs, T, cfg)
+    out = S.render(scene)
+    boxes, areas = S.visible_boxes(out.segmentation, len(objs), 50)
+    # The ball hides part of the can.
+    full_can = S.render(S.make_scene([objs[2]], T, cfg))
+    assert areas[2] < 0.9 * (full_can.segmentation == 0).sum()
+    for i, o in enumerate(objs):
+        p = C.object_position_from_box(boxes[i], out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
+        assert np.linalg.norm(p - np.asarray(o.pos)) < 6e-3, (o.name, p, o.pos)
+
+
+def test_bad_inputs_raise():
+    k = C.kinect_v2_intrinsics(48, 64)
+    depth = np.ones((48, 64), np.float32)
+    T = np.eye(4)
+    with pytest.raises(ValueError, match="fovy"):
+        C.Intrinsics.from_fovy(0.0, 10, 10)
+    with pytest.raises(ValueError, match="focal"):
+        C.Intrinsics(-1, 1, 0, 0, 10, 10)
+    with pytest.raises(ValueError, match="height"):
+        C.Intrinsics(1, 1, 0, 0, 0, 10)
+    with pytest.raises(ValueError, match="box"):
+        C.object_position_from_box([0, 0, 10], depth, k, T)
+    with pytest.raises(ValueError, match="x1 > x0"):
+        C.object_position_from_box([10, 0, 5, 10], depth, k, T)
+    with pytest.raises(ValueError, match="finite"):
+        C.object_position_from_box([0, 0, np.nan, 10], depth, k, T)
+    with pytest.raises(ValueError, match="outside"):
+        C.object_position_from_box([100, 100, 120, 120], depth, k, T)
+    with pytest.raises(ValueError, match="does not match"):
+        C.object_position_from_box([0, 0, 10, 10], np.ones((10, 10), np.float32), k, T)
+    with pytest.raises(TypeError, match="float"):
+        C.object_position_from_box([0, 0, 10, 10], np.ones((48, 64), np.int32), k, T)
+    with pytest.raises(ValueError, match="usable"):
+        C.object_position_from_box([0, 0, 10, 10], np.zeros((48, 64), np.float32), k, T)
+    with pytest.raises(ValueError, match="T_world_cam"):
+        C.object_position_from_box([0, 0, 10, 10], depth, k, np.eye(3))
+    with pytest.raises(ValueError, match="cam_xmat"):
+        C.pose_from_mujoco(np.zeros(3), np.zeros(4))
+    with pytest.raises(ValueError, match="coincide"):
+        C.look_at((0, 0, 1), (0, 0, 1))
