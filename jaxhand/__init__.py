@@ -6,6 +6,12 @@ a transform ``T_a_b`` maps points in frame b to frame a.
 
 __all__: list[str] = []
 
+# D-H kinematics and the paper's hand (helper B)
+from jaxhand.dh import DHChain, dh_matrix  # noqa: E402
+from jaxhand.hand import FKResult, HandModel, TwoHandRig, paper_hand, two_hand_rig  # noqa: E402
+
+__all__ += ["DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig", "paper_hand", "two_hand_rig"]
+
 # objects / scene / camera / dataset (helper G)
 from jaxhand.objects import CLASSES, ObjectSpec, sample_object  # noqa: E402
 
