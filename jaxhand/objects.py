@@ -286,7 +286,7 @@ def _revolve_surface(profile: list[tuple[float, float]], n: int = _VIS_SIDES):
 
 
 def _fmt(a) -> str:
-    return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
 
 
 def _wall(kind_params: dict[str, float], thickness: float):

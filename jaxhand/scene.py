@@ -19,6 +19,7 @@ import numpy as np
 from jaxhand import camera as cam
 from jaxhand.objects import (
     CLASSES,
+    N_SIDES,
     ObjectSpec,
     object_asset_xml,
     object_body_xml,
@@ -209,18 +210,21 @@ def _support(obj: PlacedObject, direction: np.ndarray) -> float:
     ang = math.atan2(direction[1], direction[0]) - obj.yaw
     if s.kind == "cube":
         return float(e[0] * (abs(math.cos(ang)) + abs(math.sin(ang))))
-    r = float(e[0])
+    # Revolved shapes collide as N-gon hulls circumscribing their circle: up to r / cos(pi / N) out.
+    r = float(e[0]) if s.kind == "ball" else float(e[0]) / math.cos(math.pi / N_SIDES)
     if s.kind == "cup" and math.cos(ang) > math.cos(math.radians(70)):
         return float(object_half_extents(s, visual=True)[0])  # handle side
     return r
 
 
 def _radius(spec: ObjectSpec) -> float:
-    """Circumscribed footprint radius (metres), including a cup's handle."""
+    """Circumscribed footprint radius (metres) of collision and visual geometry (a cup's handle)."""
     e = object_half_extents(spec, visual=True)
     if spec.kind == "cube":
         return float(math.hypot(e[0], e[1]))
-    return float(max(e[0], e[1]))
+    if spec.kind == "ball":
+        return float(e[0])
+    return float(max(e[0], e[1] / math.cos(math.pi / N_SIDES)))
 
 
 def _u(rng, lo_hi):
@@ -378,7 +382,7 @@ def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearan
 
 
 def _f(a) -> str:
-    return " ".join(f"{float(x):.6g}" for x in np.ravel(a))
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
 
 
 def _arm_xml(cfg: SceneConfig) -> str:
