@@ -4,5 +4,11 @@ Knows nothing of robots. Conventions: boxes ``[N, 4]`` float32 xyxy in pixels (n
 fixed shapes with validity masks or counts, outputs padded with -1 (indices) and 0 (values).
 """
 from jaxdet import ops  # noqa: F401
+from jaxdet.config import ModelConfig, default_config, get_preset, presets  # noqa: F401
+from jaxdet.models.faster_rcnn import FasterRCNN, build  # noqa: F401
+from jaxdet.checkpoint import load_model, save_model  # noqa: F401
+from jaxdet.detector import Detector  # noqa: F401
+from jaxdet.visualize import draw_detections  # noqa: F401
 
-__all__ = ["ops"]
+__all__ = ["ops", "ModelConfig", "default_config", "get_preset", "presets", "FasterRCNN", "build",
+           "load_model", "save_model", "Detector", "draw_detections"]

@@ -1,0 +1,116 @@
+"""VGG16 trunk (Simonyan & Zisserman 2015) in flax.nnx, laid out like torchvision's ``vgg16().features``.
+
+The 13 3x3 convolutions keep torchvision's order and names (conv1_1 ... conv5_3 = ``features.0`` ...
+``features.28``) so ImageNet weights map 1:1 (jaxdet.weights). Pools: 2x2 max, stride 2, floor mode, after
+conv1_2, conv2_2, conv3_3 (pool1-3) and conv4_3 (pool4); pool5 is not applied: Faster R-CNN reads conv5_3
+at stride 16. Parameter count at width 1, no norm: 14,714,688 (torchvision's ``features``).
+"""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from jaxdet.config import VGG16_LAYERS, ModelConfig
+
+_CHANNELS = {1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
+
+
+def compute_dtype(cfg: ModelConfig):
+    return jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+
+
+def max_pool_2x2(x: jax.Array) -> jax.Array:
+    """2x2 max pool, stride 2, floor mode (torchvision's MaxPool2d(2, 2)); NHWC."""
+    return nnx.max_pool(x, window_shape=(2, 2), strides=(2, 2), padding="VALID")
+
+
+def _groups(channels: int, want: int) -> int:
+    return math.gcd(channels, want)
+
+
+class ConvBlock(nnx.Module):
+    """3x3 conv (pad 1) -> optional BatchNorm/GroupNorm -> ReLU."""
+
+    def __init__(self, cin: int, cout: int, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        dt = compute_dtype(cfg)
+        # He init as torchvision's VGG (kaiming_normal_, fan_out); matters only when training from scratch.
+        self.conv = nnx.Conv(cin, cout, (3, 3), padding=((1, 1), (1, 1)), dtype=dt, param_dtype=jnp.float32,
+                             kernel_init=nnx.initializers.variance_scaling(2.0, "fan_out", "normal"),
+                             rngs=rngs)
+        if cfg.norm == "batch":
+            # torch's momentum 0.1 is flax's 0.9; statistics in float32.
+            self.norm = nnx.BatchNorm(cout, momentum=0.9, epsilon=1e-5, dtype=jnp.float32, rngs=rngs)
+        elif cfg.norm == "group":
+            self.norm = nnx.GroupNorm(cout, num_groups=_groups(cout, cfg.group_norm_groups), epsilon=1e-5,
+                                      dtype=jnp.float32, rngs=rngs)
+        else:
+            self.norm = None
+        self.dtype = dt
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = self.conv(x)
+        if self.norm is not None:
+            y = self.norm(y).astype(self.dtype)
+        return jax.nn.relu(y)
+
+
+class VGG16(nnx.Module):
+    """VGG16 trunk. ``stages``: how many of the 5 stages to build (4 for conv4_3-only detectors).
+
+    ``__call__(images [B,H,W,3] float, normalized) -> dict``: every built layer's output by name
+    (``"conv1_1"`` ... ``"conv5_3"``, NHWC, compute dtype), with ``"conv4_3"`` / ``"conv5_3"`` always naming
+    the last conv of stage 4 / 5 (even when that conv was dropped, see ModelConfig.drop_convs), plus
+    ``"pool4"`` (stride 16). Strides: stage s is at 2**(s-1) (floor division for odd sizes).
+    Raises ValueError if images are not rank-4 with 3 channels.
+    """
+
+    def __init__(self, cfg: ModelConfig, *, stages: int = 5, rngs: nnx.Rngs):
+        self.stages = stages
+        self.layer_names = tuple(n for n in VGG16_LAYERS if int(n[4]) <= stages and n not in cfg.drop_convs)
+        cin = 3
+        self.layers = nnx.Dict()
+        for name in self.layer_names:
+            cout = cfg.channels(_CHANNELS[int(name[4])])
+            self.layers[name] = ConvBlock(cin, cout, cfg, rngs=rngs)
+            cin = cout
+        self.out_channels = cin
+        self.dtype = compute_dtype(cfg)
+
+    def __call__(self, images: jax.Array, *, upto: str | None = None) -> dict[str, jax.Array]:
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"VGG16 expects images [B,H,W,3] NHWC, got shape {images.shape}")
+        x = images.astype(self.dtype)
+        out: dict[str, jax.Array] = {}
+        stage = 1
+        for name in self.layer_names:
+            s = int(name[4])
+            while stage < s:  # pool between stages
+                if stage >= 3:
+                    out[f"conv{stage}_3"] = x
+                x = max_pool_2x2(x)
+                out[f"pool{stage}"] = x
+                stage += 1
+            x = self.layers[name](x)
+            out[name] = x
+            if upto is not None and name == upto:
+                return out
+        out[f"conv{stage}_3"] = x
+        if stage == 4:
+            out["pool4"] = max_pool_2x2(x)
+        return out
+
+
+def vgg16_param_count(width: float = 1.0, stages: int = 5, drop: tuple[str, ...] = ()) -> int:
+    """Arithmetic parameter count of the trunk without norm layers (14,714,688 at width 1)."""
+    cfg = ModelConfig(width=width)
+    total, cin = 0, 3
+    for name in VGG16_LAYERS:
+        if int(name[4]) > stages or name in drop:
+            continue
+        cout = cfg.channels(_CHANNELS[int(name[4])])
+        total += 9 * cin * cout + cout
+        cin = cout
+    return total
