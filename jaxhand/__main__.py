@@ -1,0 +1,6 @@
+"""``python -m jaxhand``: see :mod:`jaxhand.cli`."""
+import sys
+
+from jaxhand.cli import main
+
+sys.exit(main())

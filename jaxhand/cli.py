@@ -1,0 +1,90 @@
+"""``python -m jaxhand`` / ``jaxhand``: command line of the hand and simulation package.
+
+Subcommands live in :data:`COMMANDS` (name -> (add_arguments, run, help)), added with :func:`register`, so
+further ones (``demo``, ``grasp``) are one function pair each. Heavy imports happen inside ``run``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Callable
+
+COMMANDS: dict[str, tuple[Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int], str]] = {}
+
+
+def register(name: str, help: str, add_arguments: Callable[[argparse.ArgumentParser], None],
+             run: Callable[[argparse.Namespace], int]) -> None:
+    """Adds subcommand ``name``: ``add_arguments(parser)`` declares its flags, ``run(args)`` returns the
+    exit code. Raises ValueError if the name is taken."""
+    if name in COMMANDS:
+        raise ValueError(f"subcommand {name!r} is already registered")
+    COMMANDS[name] = (add_arguments, run, help)
+
+
+def _render_dataset_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--n", type=int, required=True, help="number of images")
+    p.add_argument("--seed", type=int, default=0, help="base seed (scene i uses (seed, i))")
+    p.add_argument("--height", type=int, default=424, help="image height in pixels (Kinect v2 depth: 424)")
+    p.add_argument("--width", type=int, default=512, help="image width in pixels (Kinect v2 depth: 512)")
+    p.add_argument("--workers", type=int, default=max(1, min(4, os.cpu_count() or 1)),
+                   help="rendering processes")
+    p.add_argument("--splits", type=float, nargs=3, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
+                   help="split fractions")
+    p.add_argument("--min-area", type=int, default=30, help="fewest visible pixels to annotate an object")
+    p.add_argument("--depth-format", choices=("png16", "npy"), default="png16",
+                   help="png16: uint16 millimetres; npy: float32 metres")
+    p.add_argument("--objects", type=int, nargs=2, default=None, metavar=("MIN", "MAX"),
+                   help="objects per scene (default 2 6)")
+    p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _render_dataset_run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import dataclasses
+
+    from jaxhand import dataset, scene
+
+    sc = scene.default_config()
+    if args.objects is not None:
+        sc = dataclasses.replace(sc, num_objects=tuple(args.objects))
+    if args.no_shadows:
+        sc = dataclasses.replace(sc, shadows=False)
+    cfg = dataset.DatasetConfig(n=args.n, seed=args.seed, height=args.height, width=args.width,
+                                split_fractions=tuple(args.splits), min_area=args.min_area,
+                                depth_format=args.depth_format, scene=sc)
+    summary = dataset.render_dataset(args.out, cfg, workers=args.workers, progress=not args.quiet)
+    print(json.dumps(summary))
+    return 0
+
+
+register("render-dataset", "render a synthetic tabletop detection dataset (COCO annotations, depth, cameras)",
+         _render_dataset_args, _render_dataset_run)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="jaxhand", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (add_args, _, help_) in COMMANDS.items():
+        add_args(sub.add_parser(name, help=help_, description=help_))
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parses ``argv`` (``sys.argv[1:]`` if None), runs the subcommand, returns its exit code. Bad
+    arguments exit with code 2 (argparse); a ValueError from the command prints ``error: ...`` and
+    returns 2."""
+    args = build_parser().parse_args(argv)
+    _, run, _ = COMMANDS[args.command]
+    try:
+        return int(run(args) or 0)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
