@@ -16,3 +16,8 @@ __all__ += ["DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig", "pape
 from jaxhand.objects import CLASSES, ObjectSpec, sample_object  # noqa: E402
 
 __all__ += ["CLASSES", "ObjectSpec", "sample_object"]
+
+# the hand as MJCF (helper D)
+from jaxhand.mjcf import hand_xml, mounted_hand_xml  # noqa: E402
+
+__all__ += ["hand_xml", "mounted_hand_xml"]
