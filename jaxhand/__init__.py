@@ -14,8 +14,11 @@ __all__ += ["DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig", "pape
 
 # objects / scene / camera / dataset (helper G)
 from jaxhand.objects import CLASSES, ObjectSpec, sample_object  # noqa: E402
+from jaxhand.camera import Intrinsics, kinect_v2_intrinsics, object_position_from_box  # noqa: E402
+from jaxhand.scene import SceneConfig, sample_scene  # noqa: E402
 
-__all__ += ["CLASSES", "ObjectSpec", "sample_object"]
+__all__ += ["CLASSES", "ObjectSpec", "sample_object", "Intrinsics", "kinect_v2_intrinsics",
+            "object_position_from_box", "SceneConfig", "sample_scene"]
 
 # the hand as MJCF (helper D)
 from jaxhand.mjcf import hand_xml, mounted_hand_xml  # noqa: E402
