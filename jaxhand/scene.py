@@ -439,7 +439,7 @@ def scene_xml(scene: Scene) -> str:
     actuators = f"<actuator>{_arm_actuators()}</actuator>" if scene.hand_xml is not None else ""
     return f"""<mujoco model="tabletop">
 <compiler angle="radian"/>
-<option timestep="0.002"/>
+<option timestep="0.002" integrator="implicitfast"/>
 <statistic extent="{extent}" center="0 0 {tz:.6g}"/>
 <visual>
   <global offwidth="{max(W, 640)}" offheight="{max(H, 480)}"/>

@@ -165,3 +165,20 @@ def test_config_validation():
     with pytest.raises(ValueError, match="unique"):
         sc = S.sample_scene(np.random.default_rng(0), S.small_config())
         S.make_scene([sc.objects[0], sc.objects[0]], sc.camera_pose)
+
+
+def test_paper_hand_in_scene_compiles_and_mjx_accepts_it():
+    from mujoco import mjx
+
+    from jaxhand import mjcf, paper_hand
+
+    hand = paper_hand()
+    sc = S.sample_scene(np.random.default_rng(7), S.small_config(), hand_xml=mjcf.hand_xml(hand),
+                        arm_qpos=(0.0, 0.45, -0.2, 0.0, 0.9, 0.0))
+    m = S.build_model(sc)
+    for n in hand.joint_names:
+        assert m.joint(S.HAND_PREFIX + n).id >= 0
+    mjx.put_model(m)  # every colliding pair (hand, objects, table, floor) is one MJX implements
+    with S.SceneRenderer(sc, m) as r:
+        out = r.render()
+    assert (out.segmentation == S.SEG_HAND).sum() > 10
