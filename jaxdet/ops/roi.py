@@ -46,7 +46,7 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     ``round(x1)..round(x2)`` inclusive (at least one cell); bin ``p`` covers
     ``[floor(p * bin), ceil((p + 1) * bin))`` cells from the RoI start, clipped to the map; empty bins give 0.
     The gradient flows to the first maximal cell of each bin in row-major order (torchvision's argmax).
-    Cost O(R * ph * H * W * C) compares (each bin is a masked max over the map, done separably).
+    Cost: a range-max table of the map (O(N * H * W * C * log W)), then O(R * ph * pw * H * C).
 
     Args:
       features: ``[N, H, W, C]`` float, finite.
@@ -70,7 +70,7 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     bidx = jnp.clip(jnp.asarray(box_batch_index, jnp.int32), 0, n - 1)
     scale = jnp.asarray(spatial_scale, jnp.float32)
 
-    def bins(start, end, pooled, size):
+    def bins(start, end, pooled, size, masks=True):
         start = _round_half_away(start * scale).astype(jnp.int32)
         end = _round_half_away(end * scale).astype(jnp.int32)
         length = jnp.maximum(end - start + 1, 1).astype(jnp.float32)
@@ -80,25 +80,49 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
         hi = jnp.ceil((p + 1) * bin_size).astype(jnp.int32) + start
         lo = jnp.clip(lo, 0, size)
         hi = jnp.clip(hi, 0, size)
+        if not masks:
+            return (lo, hi), hi <= lo
         cells = jnp.arange(size)
         return (cells[None, :] >= lo[:, None]) & (cells[None, :] < hi[:, None]), hi <= lo
 
+    # Range-max table along W (sparse table): level k holds, for every start w, the max of [w, w + 2^k) and
+    # its first argmax, so any column range is two overlapping lookups; ties prefer the left lookup, which
+    # keeps the row-major first maximum. Rows are then a masked max over H. Cost per RoI: O(ph * pw * H * C)
+    # instead of O(ph * H * W * C).
+    levels = max(1, w).bit_length() - 1
+    fs = lax.stop_gradient(features)
+    neg = jnp.array(-jnp.inf, fs.dtype)
+    tv = [fs]
+    ta = [jnp.broadcast_to(jnp.arange(w, dtype=jnp.int32)[None, None, :, None], fs.shape)]
+    for k in range(1, levels + 1):
+        step = 1 << (k - 1)
+        rv = jnp.concatenate([tv[-1][:, :, step:], jnp.full((n, h, step, c), neg, fs.dtype)], axis=2)
+        ra = jnp.concatenate([ta[-1][:, :, step:], jnp.zeros((n, h, step, c), jnp.int32)], axis=2)
+        right = rv > tv[-1]
+        tv.append(jnp.where(right, rv, tv[-1]))
+        ta.append(jnp.where(right, ra, ta[-1]))
+    tv = jnp.stack(tv)  # [L + 1, N, H, W, C]
+    ta = jnp.stack(ta)
+
     def argmax_one(box, b):
         rows, empty_r = bins(box[1], box[3], ph, h)  # [ph, H]
-        cols, empty_c = bins(box[0], box[2], pw, w)  # [pw, W]
-        f = lax.stop_gradient(features[b])  # [H, W, C]
-        neg = jnp.array(-jnp.inf, f.dtype)
-        # Row-major first maximum: per row the first best column, then the first best row.
-        masked = jnp.where(cols[None, :, :, None], f[:, None, :, :], neg)  # [H, pw, W, C]
-        best_w = jnp.argmax(masked, axis=2)  # [H, pw, C]
-        row_max = jnp.max(masked, axis=2)
-        masked2 = jnp.where(rows[:, :, None, None], row_max[None], neg)  # [ph, H, pw, C]
-        best_h = jnp.argmax(masked2, axis=1)  # [ph, pw, C]
+        (ws, we), empty_c = bins(box[0], box[2], pw, w, masks=False)  # [pw]
+        length = jnp.maximum(we - ws, 1)
+        k = jnp.sum(length[:, None] >= (1 << jnp.arange(levels + 1))[None, :], axis=1) - 1
+        right_start = jnp.maximum(we - (1 << k), 0)
+        hh = jnp.arange(h)[:, None]
+        lv, la = tv[k[None, :], b, hh, ws[None, :]], ta[k[None, :], b, hh, ws[None, :]]  # [H, pw, C]
+        rv, ra = tv[k[None, :], b, hh, right_start[None, :]], ta[k[None, :], b, hh, right_start[None, :]]
+        right = rv > lv
+        row_max = jnp.where(right, rv, lv)
+        best_w = jnp.where(right, ra, la)
+        masked = jnp.where(rows[:, :, None, None], row_max[None], neg)  # [ph, H, pw, C]
+        best_h = jnp.argmax(masked, axis=1)  # [ph, pw, C]: first row holding the maximum
         best_w = jnp.take_along_axis(best_w[None], best_h[:, None], axis=1)[:, 0]  # [ph, pw, C]
         empty = empty_r[:, None] | empty_c[None, :]
         return best_h, best_w, empty
 
-    chunk = max(1, min(r, 64))
+    chunk = max(1, min(r, 128))
     best_h, best_w, empty = lax.map(lambda a: argmax_one(*a), (boxes, bidx), batch_size=chunk)
     ci = jnp.arange(c)
     vals = features[bidx[:, None, None, None], best_h, best_w, ci[None, None, None, :]]
