@@ -79,6 +79,16 @@ def save_model(path, model, class_names, extra: dict[str, Any] | None = None) ->
     return path
 
 
+def _materialize(leaf):
+    """Concrete value for a non-weight leaf of an abstract model: PRNG keys from seed 0, zeros otherwise."""
+    if isinstance(leaf, jax.ShapeDtypeStruct):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            key = jax.random.key(0)
+            return jax.random.split(key, leaf.shape) if leaf.shape else key
+        return jax.numpy.zeros(leaf.shape, leaf.dtype)
+    return leaf
+
+
 def read_meta(path) -> dict[str, Any]:
     """meta.json of a model directory. Raises FileNotFoundError / ValueError for a missing or foreign one."""
     p = Path(path) / "meta.json"
@@ -107,14 +117,16 @@ def load_model(path, **config_overrides: Any):
     cfg = ModelConfig.from_dict(meta["config"])
     if config_overrides:
         cfg = cfg.replace(**config_overrides)
-    model = FasterRCNN(cfg, int(meta["num_classes"]), rngs=nnx.Rngs(0))
-    state = nnx.state(model, _WEIGHTS)
-    target = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype), state.to_pure_dict())
+    # Build abstractly (no random init: the weights come from disk), then materialise the rest (RNG streams).
+    abstract = nnx.eval_shape(lambda: FasterRCNN(cfg, int(meta["num_classes"]), rngs=nnx.Rngs(0)))
+    graphdef, state, rest = nnx.split(abstract, _WEIGHTS, ...)
+    target = state.to_pure_dict()
     try:
         restored = _checkpointer().restore(path / "params", target)
     except Exception as e:  # orbax raises assorted types for a tree / shape mismatch
         raise ValueError(f"{path}: stored weights do not match the model built from meta.json: {e}") from e
     nnx.replace_by_pure_dict(state, restored)
-    nnx.update(model, state)
+    rest = jax.tree.map(_materialize, rest)
+    model = nnx.merge(graphdef, state, rest)
     model.eval()
     return model, meta

@@ -286,7 +286,7 @@ def test_every_preset_runs_under_jit(variant):
         assert np.all(out["boxes"][i, n:] == 0)
     assert np.all(np.isfinite(out["boxes"])) and np.all(np.isfinite(out["scores"]))
     stride = m.feature_stride
-    fmap = m.features(jnp.asarray(IMAGES))
+    fmap = jax.eval_shape(m.features, jnp.asarray(IMAGES))
     assert fmap.shape == (2, 64 // stride, 96 // stride, m.feature_channels)
     if m.config.dtype == "bfloat16":
         assert fmap.dtype == jnp.bfloat16
@@ -297,43 +297,54 @@ def test_stages_shapes_masks_and_gradients():
     m, _, _ = get_model("tiny")
     m.eval()
     x = jnp.asarray(IMAGES)
-    feats = m.backbone(x)
+    feats = jax.eval_shape(m.backbone, x)
     assert feats["conv4_3"].shape == (2, 8, 12, m.config.channels(512))
     assert feats["conv5_3"].shape == (2, 4, 6, m.config.channels(512))
     assert feats["conv1_2"].shape == (2, 64, 96, m.config.channels(64))
-    fmap = m.features(x)
-    obj, dl = m.rpn(fmap)
-    a = m.anchors(fmap.shape[1:3])
-    assert obj.shape == (2, 4 * 6 * 9) and dl.shape == (2, 4 * 6 * 9, 4) and a.shape == (4 * 6 * 9, 4)
-    props, valid = m.propose(obj, dl, a, HW, training=True)
     p = m.config.rpn_post_nms_top_n_train
+
+    @nnx.jit
+    def stages(model, x, hw):
+        fmap = model.features(x)
+        obj, dl = model.rpn(fmap)
+        props, valid = model.propose(obj, dl, model.anchors(fmap.shape[1:3]), hw, training=True)
+        logits, deltas = model.head(fmap, props)
+        return obj, dl, props, valid, logits, deltas
+
+    obj, dl, props, valid, logits, deltas = stages(m, x, jnp.asarray(HW))
+    assert obj.shape == (2, 4 * 6 * 9) and dl.shape == (2, 4 * 6 * 9, 4)
+    assert m.anchors((4, 6)).shape == (4 * 6 * 9, 4)
     assert props.shape == (2, p, 4) and valid.dtype == jnp.bool_
+    assert logits.shape == (2, p, 4) and deltas.shape == (2, p, 4, 4)
     props, valid = np.asarray(props), np.asarray(valid)
     for i in range(2):  # proposals of the padded image stay in its valid region
         v = props[i][valid[i]]
         assert len(v) > 0 and v[:, 2].max() <= HW[i, 1] and v[:, 3].max() <= HW[i, 0]
-    logits, deltas = m.head(fmap, jnp.asarray(props))
-    assert logits.shape == (2, p, 4) and deltas.shape == (2, p, 4, 4)
 
-    # train mode: dropout active (two calls differ), gradients reach the trunk through head and RPN
+    # train mode: gradients reach the trunk through head and RPN; dropout active (two calls differ)
+    @nnx.jit
+    def grads(model, x, props):
+        def loss(model):
+            f = model.features(x)
+            o, d = model.rpn(f)
+            lg, dd = model.head(f, props)
+            return jnp.mean(o ** 2) + jnp.mean(d ** 2) + jnp.mean(lg ** 2) + jnp.mean(dd ** 2)
+
+        return nnx.grad(loss)(model)
+
+    @nnx.jit
+    def two_head_calls(model):
+        ones = jnp.ones((3, 7, 7, model.feature_channels))
+        return model.box_head(ones)[0], model.box_head(ones)[0]
+
     m.train()
-
-    def loss(model):
-        f = model.features(x)
-        o, d = model.rpn(f)
-        lg, dd = model.head(f, jnp.asarray(props))
-        return jnp.mean(o ** 2) + jnp.mean(d ** 2) + jnp.mean(lg ** 2) + jnp.mean(dd ** 2)
-
-    grads = nnx.grad(loss)(m)
-    g = np.asarray(grads.backbone.layers["conv1_1"].conv.kernel[...])
+    g = np.asarray(grads(m, x, jnp.asarray(props)).backbone.layers["conv1_1"].conv.kernel[...])
     assert np.all(np.isfinite(g)) and np.any(g != 0)
-    h1 = np.asarray(m.box_head(jnp.ones((3, 7, 7, m.feature_channels)))[0])
-    h2 = np.asarray(m.box_head(jnp.ones((3, 7, 7, m.feature_channels)))[0])
-    assert not np.allclose(h1, h2)
+    h1, h2 = two_head_calls(m)
+    assert not np.allclose(np.asarray(h1), np.asarray(h2))
     m.eval()
-    e1 = np.asarray(m.box_head(jnp.ones((3, 7, 7, m.feature_channels)))[0])
-    e2 = np.asarray(m.box_head(jnp.ones((3, 7, 7, m.feature_channels)))[0])
-    np.testing.assert_array_equal(e1, e2)
+    e1, e2 = two_head_calls(m)
+    np.testing.assert_array_equal(np.asarray(e1), np.asarray(e2))
 
 
 def test_bad_shapes_raise():
