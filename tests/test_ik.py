@@ -1,0 +1,190 @@
+"""jaxhand.ik: batched multi-seed LM fingertip IK (targets from FK of random in-limit poses)."""
+import numpy as np
+import jax
+import jax.numpy as jnp
+import pytest
+
+from jaxhand import ik
+from jaxhand.hand import paper_hand
+
+B, S, IT = 64, 8, 30
+
+
+def eq1(theta, d, a, alpha):
+    ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
+    return np.array([[ct, -st * ca, st * sa, a * ct], [st, ct * ca, -ct * sa, a * st], [0, sa, ca, d],
+                     [0, 0, 0, 1.0]])
+
+
+def ref_tips(hand, q):
+    """float64 NumPy fingertips from the D-H tables (eq. (1))."""
+    f64 = lambda x: np.asarray(x, np.float64)
+    w, F = hand.wrist, hand.fingers
+    out = np.zeros((len(q), 5, 3))
+    for b in range(len(q)):
+        palm = f64(hand.mount) @ f64(w.base) @ eq1(q[b, 0], 0, 0, 0) @ f64(w.tool)
+        for f in range(5):
+            T = palm @ f64(F.base)[f]
+            for k in range(4):
+                T = T @ eq1(q[b, 1 + 4 * f + k], f64(F.d)[f, k], f64(F.a)[f, k], f64(F.alpha)[f, k])
+            out[b, f] = (T @ f64(F.tool)[f])[:3, 3]
+    return out
+
+
+def ref_tips_fast(hand, q):
+    """Vectorized float64 fingertips (same D-H product as ref_tips, batched over poses)."""
+    f64 = lambda x: np.asarray(x, np.float64)
+
+    def dh(th, d, a, al):
+        ct, st, ca, sa = np.cos(th), np.sin(th), np.cos(al), np.sin(al)
+        z, o = np.zeros_like(ct), np.ones_like(ct)
+        return np.stack([np.stack([ct, -st * ca, st * sa, a * ct + z], -1), np.stack([st, ct * ca, -ct * sa, a * st], -1),
+                         np.stack([z, sa + z, ca + z, d + z], -1), np.stack([z, z, z, o], -1)], -2)
+
+    w, F = hand.wrist, hand.fingers
+    palm = f64(hand.mount) @ f64(w.base) @ dh(q[:, 0], 0.0, 0.0, 0.0) @ f64(w.tool)
+    out = []
+    for f in range(5):
+        T = palm @ f64(F.base)[f]
+        for k in range(4):
+            T = T @ dh(q[:, 1 + 4 * f + k], f64(F.d)[f, k], f64(F.a)[f, k], f64(F.alpha)[f, k])
+        out.append((T @ f64(F.tool)[f])[:, :3, 3])
+    return np.stack(out, 1)
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return paper_hand("right")
+
+
+def rand_q(hand, rng, n, wrist=0.0):
+    lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
+    q = lo + (hi - lo) * rng.random((n, 21))
+    if wrist is not None:
+        q[:, 0] = wrist
+    return q
+
+
+def check_limits(hand, q):
+    q = np.asarray(q)
+    assert np.all(np.isfinite(q))
+    assert np.all(q >= np.asarray(hand.lower)) and np.all(q <= np.asarray(hand.upper))
+
+
+def test_halton_radical_inverse():
+    h = ik.halton(6, 3)
+    np.testing.assert_allclose(h[:, 0], [1 / 2, 1 / 4, 3 / 4, 1 / 8, 5 / 8, 3 / 8])
+    np.testing.assert_allclose(h[:, 1], [1 / 3, 2 / 3, 1 / 9, 4 / 9, 7 / 9, 2 / 9])
+    np.testing.assert_allclose(h[:, 2], [1 / 5, 2 / 5, 3 / 5, 4 / 5, 1 / 25, 6 / 25])
+    with pytest.raises(ValueError):
+        ik.halton(3, 40)
+
+
+def test_reachable_targets_solved(hand):
+    rng = np.random.default_rng(0)
+    q = rand_q(hand, rng, B)
+    targets = ref_tips(hand, q)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(0), num_seeds=S, max_iters=IT)
+    assert res.q.shape == (B, 21) and res.error.shape == (B,) and res.success.shape == (B,)
+    check_limits(hand, res.q)
+    assert np.mean(np.asarray(res.success)) >= 0.99
+    # The reported error is the true largest fingertip distance (float64 reference FK of the returned q).
+    err = np.linalg.norm(ref_tips(hand, np.asarray(res.q, np.float64)) - targets, axis=-1).max(-1)
+    np.testing.assert_allclose(np.asarray(res.error), err, atol=2e-6)
+    assert np.all(np.asarray(res.success) == (err < 1e-3))
+    assert np.all(np.asarray(res.q)[:, 0] == 0)
+    assert np.all(np.asarray(res.iterations) <= IT) and np.all(np.asarray(res.iterations) >= 0)
+
+
+def test_unreachable_targets_closest_pose_no_nan(hand):
+    rng = np.random.default_rng(1)
+    targets = ref_tips(hand, rand_q(hand, rng, B))
+    targets[:8] += np.array([0.5, 0.0, 0.0])            # 50 cm beyond the hand: unreachable
+    targets[8:16, 1] = np.array([0.0, 0.0, -0.3])        # index tip 30 cm behind the hand
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(1), num_seeds=S, max_iters=IT)
+    check_limits(hand, res.q)
+    assert not np.any(np.asarray(res.success[:16]))
+    assert np.all(np.isfinite(np.asarray(res.error)))
+    # Closest pose: no better than the best of 20k random in-limit poses (brute force, NumPy reference FK).
+    fe = np.asarray(res.finger_error)
+    cloud = ref_tips_fast(hand, rand_q(hand, rng, 20000))                   # [N, 5, 3]
+    for b in range(16):
+        brute = np.linalg.norm(cloud - targets[b][None], axis=-1).min(0)     # [5]
+        assert np.all(fe[b] <= brute + 1e-5), (b, fe[b], brute)
+    assert np.mean(np.asarray(res.success[16:])) >= 0.95
+
+
+def test_finger_subset_wrist_target_and_batch_equals_single(hand):
+    rng = np.random.default_rng(2)
+    q = rand_q(hand, rng, B, wrist=0.4)
+    targets = ref_tips(hand, q)
+    targets[:, 2:] = np.nan                               # middle..little not asked for
+    key = jax.random.key(2)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), key, fingers=["thumb", "index"], wrist_target=0.4,
+                   num_seeds=S, max_iters=IT)
+    check_limits(hand, res.q)
+    assert np.mean(np.asarray(res.success)) >= 0.99
+    np.testing.assert_allclose(np.asarray(res.q)[:, 0], 0.4, atol=1e-7)
+    assert np.all(np.asarray(res.q)[:, 9:] == 0.0)        # unselected fingers at the (clipped) zero pose
+    assert np.all(np.asarray(res.finger_error)[:, 2:] == 0)
+    # Mask given as a bool array gives the same answer.
+    m = np.array([True, True, False, False, False])
+    res2 = ik.solve(hand, jnp.asarray(targets, jnp.float32), key, fingers=m, wrist_target=0.4, num_seeds=S,
+                    max_iters=IT)
+    np.testing.assert_allclose(np.asarray(res2.q), np.asarray(res.q), atol=0)
+    # Each target alone equals its row of the batch (same key): rows padded into a batch of B copies.
+    for b in (0, 5):
+        one = np.repeat(targets[b:b + 1], B, axis=0)
+        r1 = ik.solve(hand, jnp.asarray(one, jnp.float32), key, fingers=m, wrist_target=0.4, num_seeds=S,
+                      max_iters=IT)
+        np.testing.assert_allclose(np.asarray(r1.q)[0], np.asarray(res.q)[b], atol=1e-6)
+        assert float(r1.error[0]) == pytest.approx(float(res.error[b]), abs=1e-7)
+
+
+def test_generic_dh_path_matches_closed_form(hand):
+    rng = np.random.default_rng(3)
+    targets = jnp.asarray(ref_tips(hand, rand_q(hand, rng, B)), jnp.float32)
+    a = ik.solve(hand, targets, jax.random.key(3), num_seeds=S, max_iters=IT)
+    b = ik.solve(hand, targets, jax.random.key(3), num_seeds=S, max_iters=IT, use_closed_form=False)
+    assert np.mean(np.asarray(b.success)) >= 0.99
+    np.testing.assert_allclose(np.asarray(a.error), np.asarray(b.error), atol=2e-4)
+
+
+def test_free_wrist(hand):
+    rng = np.random.default_rng(4)
+    q = rand_q(hand, rng, 16, wrist=None)
+    targets = ref_tips(hand, q)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(4), free_wrist=True, num_seeds=32,
+                   max_iters=60)
+    check_limits(hand, res.q)
+    err = np.linalg.norm(ref_tips(hand, np.asarray(res.q, np.float64)) - targets, axis=-1).max(-1)
+    np.testing.assert_allclose(np.asarray(res.error), err, atol=2e-6)
+    assert np.mean(np.asarray(res.success)) >= 0.9
+    # With the wrist held at 0 these targets (made with random wrists) are mostly out of reach.
+    fixed = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(4), num_seeds=S, max_iters=IT)
+    assert np.mean(np.asarray(fixed.error)) > np.mean(np.asarray(res.error))
+
+
+def test_under_jit(hand):
+    rng = np.random.default_rng(5)
+    targets = jnp.asarray(ref_tips(hand, rand_q(hand, rng, B)), jnp.float32)
+    f = jax.jit(lambda t, k: ik.solve(hand, t, k, num_seeds=S, max_iters=IT))
+    res = f(targets, jax.random.key(5))
+    ref = ik.solve(hand, targets, jax.random.key(5), num_seeds=S, max_iters=IT)
+    np.testing.assert_allclose(np.asarray(res.q), np.asarray(ref.q), atol=1e-6)
+
+
+def test_bad_input(hand):
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match=r"\[B, 5, 3\]"):
+        ik.solve(hand, jnp.zeros((4, 4, 3)), key)
+    t = np.zeros((2, 5, 3), np.float32)
+    t[1, 3, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ik.solve(hand, t, key)
+    with pytest.raises(TypeError, match="float"):
+        ik.solve(hand, np.zeros((2, 5, 3), np.int32), key)
+    with pytest.raises(ValueError, match="finger"):
+        ik.solve(hand, jnp.zeros((2, 5, 3)), key, fingers=["pinky"])
+    with pytest.raises(ValueError, match="mask"):
+        ik.solve(hand, jnp.zeros((2, 5, 3)), key, fingers=np.ones(4, bool))
