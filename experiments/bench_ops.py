@@ -3,7 +3,8 @@
 Prints one JSON object per line (also written to $OUT/bench_ops.jsonl when $OUT is set):
 nms and soft_nms at 2000 and 6000 boxes (one image and a batch of 8), roi_align forward and forward+backward
 for 8 x 300 RoIs on a 38 x 63 x 512 map, roi_pool forward. Times are medians in milliseconds per call.
-Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--roi-only]   (--quick: small CPU smoke run)
+Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--roi-only] [--n=2000,6000]
+(--quick: small CPU smoke run; --n: box counts for nms / soft_nms)
 """
 from __future__ import annotations
 
@@ -27,6 +28,19 @@ def emit(**kw):
     line = json.dumps(kw, sort_keys=False)
     print(line, flush=True)
     LINES.append(line)
+    if os.environ.get("OUT"):  # written as we go, so a run cut short still leaves its numbers
+        with open(os.path.join(os.environ["OUT"], "bench_ops.jsonl"), "a") as fh:
+            fh.write(line + "\n")
+
+
+def section(fn):
+    """Run one benchmark section; report a failure as a JSON line and carry on with the next."""
+    try:
+        fn()
+    except Exception as e:  # a crash in one op must not hide the other numbers
+        import traceback
+        emit(kind="error", section=fn.__name__, error=f"{type(e).__name__}: {e}",
+             trace=traceback.format_exc()[-2000:])
 
 
 def median_ms(fn, reps):
@@ -153,136 +167,143 @@ def main():
             tsync()
         return median_ms(one, reps)
 
-    sizes = () if "--roi-only" in sys.argv else (2000,) if QUICK else (2000, 6000)
+    sizes = (2000,) if QUICK else (2000, 6000)
+    for arg in sys.argv[1:]:
+        if arg.startswith("--n="):
+            sizes = tuple(int(v) for v in arg[4:].split(",") if v)
+    if "--roi-only" in sys.argv:
+        sizes = ()
     batch = 8
     thr = 0.7
 
     # ---------------- NMS ----------------
-    for n in sizes:
-        cases = [make_boxes(rng, n) for _ in range(batch)]
-        b1, s1 = cases[0]
-        bb = np.stack([c[0] for c in cases])
-        sb = np.stack([c[1] for c in cases])
-        want = np_nms(b1, s1, thr)
-        t_np = median_ms(lambda: np_nms(b1, s1, thr), 3)
-        emit(kind="nms", impl="numpy", n=n, batch=1, ms=t_np, kept=int(len(want)))
-        for method in ("fixpoint", "fixpoint_bool", "greedy"):
-            for max_out in (n, 300):
-                if method != "greedy" and max_out != n:
-                    continue
-                f1 = jax.jit(lambda b, s: ops.nms(b, s, thr, max_out, method=method))
-                fb = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, thr, max_out, method=method)))
-                idx, num = f1(b1, s1)
-                agree = bool(np.array_equal(np.asarray(idx)[:int(num)], want[:max_out]))
-                t1 = time_jax(f1, b1, s1)
-                t8 = time_jax(fb, bb, sb)
-                emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=1, ms=t1,
-                     matches_numpy=agree)
-                emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=batch,
-                     ms=t8, ms_per_image=t8 / batch)
-        if tv is not None:
-            tb, ts = torch.as_tensor(b1, device=tdev), torch.as_tensor(s1, device=tdev)
-            tkeep = tv.nms(tb, ts, thr).cpu().numpy()
-            emit(kind="nms", impl="torchvision", device=tdev, n=n, batch=1,
-                 ms=time_torch(lambda: tv.nms(tb, ts, thr)), kept=int(len(tkeep)),
-                 same_as_numpy=bool(np.array_equal(tkeep, want)))
-            tbb = torch.as_tensor(bb.reshape(-1, 4), device=tdev)
-            tsb = torch.as_tensor(sb.reshape(-1), device=tdev)
-            tid = torch.arange(batch, device=tdev).repeat_interleave(n)
-            emit(kind="nms", impl="torchvision-batched_nms(image id)", device=tdev, n=n, batch=batch,
-                 ms=time_torch(lambda: tv.batched_nms(tbb, tsb, tid, thr)))
-            tl = [(torch.as_tensor(c[0], device=tdev), torch.as_tensor(c[1], device=tdev)) for c in cases]
-            t_loop = time_torch(lambda: [tv.nms(x, y, thr) for x, y in tl])
-            emit(kind="nms", impl="torchvision-loop", device=tdev, n=n, batch=batch, ms=t_loop,
-                 ms_per_image=t_loop / batch)
+    def bench_nms():
+        for n in sizes:
+            cases = [make_boxes(rng, n) for _ in range(batch)]
+            b1, s1 = cases[0]
+            bb = np.stack([c[0] for c in cases])
+            sb = np.stack([c[1] for c in cases])
+            want = np_nms(b1, s1, thr)
+            t_np = median_ms(lambda: np_nms(b1, s1, thr), 3)
+            emit(kind="nms", impl="numpy", n=n, batch=1, ms=t_np, kept=int(len(want)))
+            for method in ("fixpoint", "fixpoint_bool", "greedy"):
+                for max_out in (n, 300):
+                    if method != "greedy" and max_out != n:
+                        continue
+                    f1 = jax.jit(lambda b, s: ops.nms(b, s, thr, max_out, method=method))
+                    fb = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, thr, max_out, method=method)))
+                    idx, num = f1(b1, s1)
+                    agree = bool(np.array_equal(np.asarray(idx)[:int(num)], want[:max_out]))
+                    t1 = time_jax(f1, b1, s1)
+                    t8 = time_jax(fb, bb, sb)
+                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=1, ms=t1,
+                         matches_numpy=agree)
+                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=batch,
+                         ms=t8, ms_per_image=t8 / batch)
+            if tv is not None:
+                tb, ts = torch.as_tensor(b1, device=tdev), torch.as_tensor(s1, device=tdev)
+                tkeep = tv.nms(tb, ts, thr).cpu().numpy()
+                emit(kind="nms", impl="torchvision", device=tdev, n=n, batch=1,
+                     ms=time_torch(lambda: tv.nms(tb, ts, thr)), kept=int(len(tkeep)),
+                     same_as_numpy=bool(np.array_equal(tkeep, want)))
+                tbb = torch.as_tensor(bb.reshape(-1, 4), device=tdev)
+                tsb = torch.as_tensor(sb.reshape(-1), device=tdev)
+                tid = torch.arange(batch, device=tdev).repeat_interleave(n)
+                emit(kind="nms", impl="torchvision-batched_nms(image id)", device=tdev, n=n, batch=batch,
+                     ms=time_torch(lambda: tv.batched_nms(tbb, tsb, tid, thr)))
+                tl = [(torch.as_tensor(c[0], device=tdev), torch.as_tensor(c[1], device=tdev)) for c in cases]
+                t_loop = time_torch(lambda: [tv.nms(x, y, thr) for x, y in tl])
+                emit(kind="nms", impl="torchvision-loop", device=tdev, n=n, batch=batch, ms=t_loop,
+                     ms_per_image=t_loop / batch)
+    section(bench_nms)
 
     # ---------------- soft-NMS ----------------
-    max_out = 300
-    for n in sizes:
-        cases = [make_boxes(rng, n) for _ in range(batch)]
-        b1, s1 = cases[0]
-        bb = np.stack([c[0] for c in cases])
-        sb = np.stack([c[1] for c in cases])
-        want = np_soft_nms(b1, s1, 0.3, 0.001, max_out)
-        t_np = median_ms(lambda: np_soft_nms(b1, s1, 0.3, 0.001, max_out), 3)
-        emit(kind="soft_nms", impl="numpy-linear", n=n, max_output=max_out, batch=1, ms=t_np)
-        for method in ("linear", "gaussian"):
-            for unroll in ((1, 4, 8) if method == "linear" else (4,)):
-                kw = dict(method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.001, max_output=max_out,
-                          unroll=unroll)
-                f1 = jax.jit(lambda b, s: ops.soft_nms(b, s, **kw))
-                fb = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, **kw)))
-                extra = {}
-                if method == "linear":
-                    idx = np.asarray(f1(b1, s1)[0])
-                    extra["matches_numpy_first"] = int(np.argmin(np.append(idx[:len(want)] == want, False)))
-                t1 = time_jax(f1, b1, s1)
-                t8 = time_jax(fb, bb, sb)
-                emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
-                     max_output=max_out, batch=1, ms=t1, speedup_vs_numpy=t_np / t1, **extra)
-                emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
-                     max_output=max_out, batch=batch, ms=t8, ms_per_image=t8 / batch,
-                     speedup_vs_numpy_per_image=t_np / (t8 / batch), target_ms_per_image=1.0)
+    def bench_soft_nms():
+        max_out = 300
+        for n in sizes:
+            cases = [make_boxes(rng, n) for _ in range(batch)]
+            b1, s1 = cases[0]
+            bb = np.stack([c[0] for c in cases])
+            sb = np.stack([c[1] for c in cases])
+            want = np_soft_nms(b1, s1, 0.3, 0.001, max_out)
+            t_np = median_ms(lambda: np_soft_nms(b1, s1, 0.3, 0.001, max_out), 3)
+            emit(kind="soft_nms", impl="numpy-linear", n=n, max_output=max_out, batch=1, ms=t_np)
+            for method in ("linear", "gaussian"):
+                for unroll in ((1, 4, 8) if method == "linear" else (4,)):
+                    kw = dict(method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.001, max_output=max_out,
+                              unroll=unroll)
+                    f1 = jax.jit(lambda b, s: ops.soft_nms(b, s, **kw))
+                    fb = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, **kw)))
+                    extra = {}
+                    if method == "linear":
+                        idx = np.asarray(f1(b1, s1)[0])
+                        extra["matches_numpy_first"] = int(np.argmin(np.append(idx[:len(want)] == want, False)))
+                    t1 = time_jax(f1, b1, s1)
+                    t8 = time_jax(fb, bb, sb)
+                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
+                         max_output=max_out, batch=1, ms=t1, speedup_vs_numpy=t_np / t1, **extra)
+                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
+                         max_output=max_out, batch=batch, ms=t8, ms_per_image=t8 / batch,
+                         speedup_vs_numpy_per_image=t_np / (t8 / batch), target_ms_per_image=1.0)
+    section(bench_soft_nms)
 
     # ---------------- RoI ops ----------------
-    nimg, r_per, (fh, fw, c), out, scale = batch, 300, (38, 63, 512), 7, 1.0 / 16
-    if QUICK:
-        nimg, r_per, c = 2, 20, 16
-    feat = rng.normal(size=(nimg, fh, fw, c)).astype(np.float32)
-    rois = np.concatenate([make_boxes(rng, r_per)[0] for _ in range(nimg)])
-    bidx = np.repeat(np.arange(nimg, dtype=np.int32), r_per)
-    gout = rng.normal(size=(len(rois), out, out, c)).astype(np.float32)
-    for aligned in (False, True):
-        fwd = jax.jit(lambda f, b, i: ops.roi_align(f, b, i, out, scale, 2, aligned))
-        loss = lambda f, b, i, g: jnp.sum(ops.roi_align(f, b, i, out, scale, 2, aligned) * g)
-        fb = jax.jit(jax.value_and_grad(loss))
-        y = np.asarray(fwd(feat, rois, bidx))
-        emit(kind="roi_align", impl="jax", backend=backend, aligned=aligned, rois=len(rois), map=[fh, fw, c],
-             pass_="fwd", ms=time_jax(fwd, feat, rois, bidx))
-        emit(kind="roi_align", impl="jax", backend=backend, aligned=aligned, rois=len(rois), map=[fh, fw, c],
-             pass_="fwd+bwd", ms=time_jax(fb, feat, rois, bidx, gout))
+    def bench_roi():
+        nimg, r_per, (fh, fw, c), out, scale = batch, 300, (38, 63, 512), 7, 1.0 / 16
+        if QUICK:
+            nimg, r_per, c = 2, 20, 16
+        feat = rng.normal(size=(nimg, fh, fw, c)).astype(np.float32)
+        rois = np.concatenate([make_boxes(rng, r_per)[0] for _ in range(nimg)])
+        bidx = np.repeat(np.arange(nimg, dtype=np.int32), r_per)
+        gout = rng.normal(size=(len(rois), out, out, c)).astype(np.float32)
+        for aligned in (False, True):
+            fwd = jax.jit(lambda f, b, i: ops.roi_align(f, b, i, out, scale, 2, aligned))
+            loss = lambda f, b, i, g: jnp.sum(ops.roi_align(f, b, i, out, scale, 2, aligned) * g)
+            fb = jax.jit(jax.value_and_grad(loss))
+            y = np.asarray(fwd(feat, rois, bidx))
+            emit(kind="roi_align", impl="jax", backend=backend, aligned=aligned, rois=len(rois), map=[fh, fw, c],
+                 pass_="fwd", ms=time_jax(fwd, feat, rois, bidx))
+            emit(kind="roi_align", impl="jax", backend=backend, aligned=aligned, rois=len(rois), map=[fh, fw, c],
+                 pass_="fwd+bwd", ms=time_jax(fb, feat, rois, bidx, gout))
+            if tv is not None:
+                tf = torch.as_tensor(feat, device=tdev).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
+                trois = torch.as_tensor(np.concatenate([bidx[:, None].astype(np.float32), rois], 1), device=tdev)
+                tg = torch.as_tensor(gout, device=tdev).permute(0, 3, 1, 2).contiguous()
+                ty = tv.roi_align(tf, trois, out, scale, 2, aligned)
+                diff = float(np.abs(ty.detach().permute(0, 2, 3, 1).cpu().numpy() - y).max())
+
+                def tfb():
+                    tf.grad = None
+                    tv.roi_align(tf, trois, out, scale, 2, aligned).backward(tg)
+                g_jax = np.asarray(fb(feat, rois, bidx, gout)[1])
+                tfb()
+                gdiff = float(np.abs(tf.grad.permute(0, 2, 3, 1).cpu().numpy() - g_jax).max())
+                with torch.no_grad():
+                    t_f = time_torch(lambda: tv.roi_align(tf, trois, out, scale, 2, aligned))
+                emit(kind="roi_align", impl="torchvision", device=tdev, aligned=aligned, rois=len(rois), pass_="fwd",
+                     ms=t_f, max_abs_diff_vs_jax=diff)
+                emit(kind="roi_align", impl="torchvision", device=tdev, aligned=aligned, rois=len(rois),
+                     pass_="fwd+bwd", ms=time_torch(tfb), max_abs_grad_diff_vs_jax=gdiff)
+        sel = slice(0, r_per)
+        t_np = median_ms(lambda: np_roi_align(feat, rois[sel], bidx[sel], out, out, scale, 2), 1)
+        emit(kind="roi_align", impl="numpy", aligned=False, rois=r_per, pass_="fwd", ms=t_np,
+             note=f"{r_per} RoIs (one image), not {len(rois)}")
+
+        pool = jax.jit(lambda f, b, i: ops.roi_pool(f, b, i, out, scale))
+        ploss = jax.jit(jax.value_and_grad(lambda f, b, i, g: jnp.sum(ops.roi_pool(f, b, i, out, scale) * g)))
+        yp = np.asarray(pool(feat, rois, bidx))
+        emit(kind="roi_pool", impl="jax", backend=backend, rois=len(rois), pass_="fwd", ms=time_jax(pool, feat, rois,
+                                                                                                      bidx, reps=10))
+        emit(kind="roi_pool", impl="jax", backend=backend, rois=len(rois), pass_="fwd+bwd",
+             ms=time_jax(ploss, feat, rois, bidx, gout, reps=10))
         if tv is not None:
-            tf = torch.as_tensor(feat, device=tdev).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
+            tf = torch.as_tensor(feat, device=tdev).permute(0, 3, 1, 2).contiguous()
             trois = torch.as_tensor(np.concatenate([bidx[:, None].astype(np.float32), rois], 1), device=tdev)
-            tg = torch.as_tensor(gout, device=tdev).permute(0, 3, 1, 2).contiguous()
-            ty = tv.roi_align(tf, trois, out, scale, 2, aligned)
-            diff = float(np.abs(ty.detach().permute(0, 2, 3, 1).cpu().numpy() - y).max())
-
-            def tfb():
-                tf.grad = None
-                tv.roi_align(tf, trois, out, scale, 2, aligned).backward(tg)
-            g_jax = np.asarray(fb(feat, rois, bidx, gout)[1])
-            tfb()
-            gdiff = float(np.abs(tf.grad.permute(0, 2, 3, 1).cpu().numpy() - g_jax).max())
-            with torch.no_grad():
-                t_f = time_torch(lambda: tv.roi_align(tf, trois, out, scale, 2, aligned))
-            emit(kind="roi_align", impl="torchvision", device=tdev, aligned=aligned, rois=len(rois), pass_="fwd",
-                 ms=t_f, max_abs_diff_vs_jax=diff)
-            emit(kind="roi_align", impl="torchvision", device=tdev, aligned=aligned, rois=len(rois),
-                 pass_="fwd+bwd", ms=time_torch(tfb), max_abs_grad_diff_vs_jax=gdiff)
-    sel = slice(0, r_per)
-    t_np = median_ms(lambda: np_roi_align(feat, rois[sel], bidx[sel], out, out, scale, 2), 1)
-    emit(kind="roi_align", impl="numpy", aligned=False, rois=r_per, pass_="fwd", ms=t_np,
-         note=f"{r_per} RoIs (one image), not {len(rois)}")
-
-    pool = jax.jit(lambda f, b, i: ops.roi_pool(f, b, i, out, scale))
-    ploss = jax.jit(jax.value_and_grad(lambda f, b, i, g: jnp.sum(ops.roi_pool(f, b, i, out, scale) * g)))
-    yp = np.asarray(pool(feat, rois, bidx))
-    emit(kind="roi_pool", impl="jax", backend=backend, rois=len(rois), pass_="fwd", ms=time_jax(pool, feat, rois,
-                                                                                                  bidx, reps=10))
-    emit(kind="roi_pool", impl="jax", backend=backend, rois=len(rois), pass_="fwd+bwd",
-         ms=time_jax(ploss, feat, rois, bidx, gout, reps=10))
-    if tv is not None:
-        tf = torch.as_tensor(feat, device=tdev).permute(0, 3, 1, 2).contiguous()
-        trois = torch.as_tensor(np.concatenate([bidx[:, None].astype(np.float32), rois], 1), device=tdev)
-        ty = tv.roi_pool(tf, trois, out, scale)
-        diff = float(np.abs(ty.permute(0, 2, 3, 1).cpu().numpy() - yp).max())
-        emit(kind="roi_pool", impl="torchvision", device=tdev, rois=len(rois), pass_="fwd",
-             ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale)), max_abs_diff_vs_jax=diff)
-
-    if os.environ.get("OUT"):
-        with open(os.path.join(os.environ["OUT"], "bench_ops.jsonl"), "w") as fh_:
-            fh_.write("\n".join(LINES) + "\n")
+            ty = tv.roi_pool(tf, trois, out, scale)
+            diff = float(np.abs(ty.permute(0, 2, 3, 1).cpu().numpy() - yp).max())
+            emit(kind="roi_pool", impl="torchvision", device=tdev, rois=len(rois), pass_="fwd",
+                 ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale)), max_abs_diff_vs_jax=diff)
+    section(bench_roi)
 
 
 if __name__ == "__main__":
