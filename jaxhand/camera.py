@@ -328,11 +328,11 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         min_points: fewest usable pixels.
 
     Accuracy (40 default scenes at 424 x 512, ground-truth visible boxes padded 5%, 165 objects): median
-    error 0.7-2.0 mm per kind, 79% within 5 mm, 87% within 10 mm, 93% within 20 mm; the misses are heavily
-    occluded objects, whose visible surface no longer shows the top all around the axis.
-
-    Returns:
-      BoxEstimate.
+    error 0.6-1.9 mm per kind; objects at least 90% visible (136): median 0.9 mm, 83% within 5 mm, 90%
+    within 10 mm, 96% within 20 mm; 60-90% visible (16): median 2.5 mm, 94% within 20 mm; under 60%
+    visible (13): median 6.8 mm, 69% within 20 mm. The misses are objects whose visible surface is split
+    by an occluder in front (the occluder's region then matches the box better) or merged with a taller
+    touching neighbour whose top also sits over the box centre.
 
     Raises:
       ValueError: bad box / depth / pose, a box outside the image, or fewer than ``min_points`` usable

@@ -59,7 +59,7 @@ class CameraConfig:
     height: int = cam.KINECT_V2_DEPTH_HW[0]
     width: int = cam.KINECT_V2_DEPTH_HW[1]
     fovy_deg: float = cam.KINECT_V2_DEPTH_FOV_DEG[1]
-    distance: tuple[float, float] = (0.55, 0.9)
+    distance: tuple[float, float] = (0.5, 0.8)
     elevation_deg: tuple[float, float] = (35.0, 70.0)
     azimuth_deg: tuple[float, float] = (-35.0, 35.0)
     target_jitter: float = 0.05
