@@ -10,6 +10,8 @@ __all__: list[str] = []
 from jaxhand.dh import DHChain, dh_matrix  # noqa: E402
 from jaxhand.hand import FKResult, HandModel, TwoHandRig, paper_hand, two_hand_rig  # noqa: E402
 
+from jaxhand import ik, urdf  # noqa: E402,F401  (submodules: jaxhand.ik.solve, jaxhand.urdf.hand_urdf)
+
 __all__ += ["DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig", "paper_hand", "two_hand_rig"]
 
 # objects / scene / camera / dataset (helper G)
