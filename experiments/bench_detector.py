@@ -1,0 +1,453 @@
+"""Detector speed: jaxdet's vgg16_c4c5_2fc against torchvision's FasterRCNN configured the same way, one run.
+
+Measures images/s of inference (batch 1 and 8) and of a training step (batch 2 and 8) at 600 x 1000 (both
+frameworks pad to 608 x 1024: torchvision's size_divisible=32, jaxdet's shape bucket), float32 and bfloat16,
+plus the FLOPs of the whole detector (convs and matmuls, counted analytically; XLA's own count beside it)
+and the share of the card's bf16 peak that inference reaches.
+
+torchvision (the reference a user would pick): FasterRCNN with vgg16().features[:-1] (conv5_3, stride 16),
+AnchorGenerator((128,256,512) x (0.5,1,2)), RoIPool 7x7 (torchvision.ops.roi_pool, max), a 4096-4096 head with
+dropout 0.5, the same proposal settings (pre-NMS 12000/6000, NMS 0.7, post-NMS 2000/1000), 256 anchors and
+128 RoIs sampled per image, score threshold 0.001, 100 detections; hard NMS 0.5 (torchvision has no
+soft-NMS). bf16 = torch.autocast; fp32 = TF32 allowed for convs and matmuls (cudnn's default, matmul turned
+on to match XLA's default on GPU). jaxdet keeps its own defaults (conv4_3+conv5_3 fusion, per-class linear
+soft-NMS over the best 2000 (box, class) candidates).
+
+Both detectors are untrained (random weights). So that post-processing sees a realistic load, the class
+predictor of both is set to a fixed, input-independent distribution: background and 3 classes at 0.25 each,
+the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 threshold (3000 per image).
+
+Usage:
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
+  (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; JSON lines on stdout
+  and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+
+import numpy as np
+
+ARGS = dict(a.lstrip("-").split("=", 1) if "=" in a else (a.lstrip("-"), "1") for a in sys.argv[1:])
+TINY = "tiny" in ARGS
+PART = ARGS.get("part", "all")
+BUDGET = float(ARGS.get("budget-s", 380))
+T_START = float(ARGS.get("t0", time.time()))
+K = 3 if TINY else 80
+H, W = (96, 128) if TINY else (600, 1000)
+HP, WP = (96, 128) if TINY else (608, 1024)  # padded size both frameworks compute on
+INFER_BATCHES = (1, 2) if TINY else (8, 1)
+TRAIN_BATCHES = (2,) if TINY else (8, 2)
+DTYPES = ("bfloat16", "float32")
+G, NGT = 16, 6  # padded / valid ground-truth boxes per image in the train step
+PEAK_BF16 = {"H100": 989.4e12, "H200": 989.4e12, "H100 PCIe": 756.0e12, "A100": 312e12}
+
+
+def emit(**kw):
+    line = json.dumps(kw)
+    print(line, flush=True)
+    if os.environ.get("OUT"):
+        with open(os.path.join(os.environ["OUT"], "bench_detector.jsonl"), "a") as fh:
+            fh.write(line + "\n")
+
+
+def left() -> float:
+    return BUDGET - (time.time() - T_START)
+
+
+def guarded(name, fn, need_s):
+    if left() < need_s:
+        emit(kind="skipped", what=name, reason=f"budget: {left():.0f} s left, needs ~{need_s} s")
+        return None
+    try:
+        return fn()
+    except Exception as e:  # one failure must not hide the other numbers
+        emit(kind="error", what=name, error=f"{type(e).__name__}: {e}", trace=traceback.format_exc()[-1500:])
+        return None
+
+
+def class_bias(k):
+    b = np.full(k + 1, -10.0, np.float32)
+    b[:4] = 0.0  # background + 3 classes at 0.25 each
+    return b
+
+
+def synthetic_gt(b, seed=0):
+    rng = np.random.default_rng(seed)
+    big = 0.3 * min(H, W)
+    xy = rng.uniform(0, [W - big, H - big], size=(b, G, 2))
+    wh = rng.uniform(big / 10, big, size=(b, G, 2))
+    boxes = np.concatenate([xy, xy + wh], -1).astype(np.float32)
+    mask = np.zeros((b, G), bool)
+    mask[:, :NGT] = True
+    labels = rng.integers(0, K, size=(b, G)).astype(np.int32)
+    return boxes, labels, mask
+
+
+def detector_flops(cfg, hp, wp, rois_per_image, k) -> float:
+    """2 x multiply-adds of every conv and fc of one image's inference (trunk, fusion, RPN, head) at the
+    padded size hp x wp; NMS, RoI pooling and elementwise work are not counted."""
+    c = cfg.channels
+    ch = [(3, c(64)), (c(64), c(64)), (c(64), c(128)), (c(128), c(128)), (c(128), c(256)), (c(256), c(256)),
+          (c(256), c(256)), (c(256), c(512)), (c(512), c(512)), (c(512), c(512)), (c(512), c(512)),
+          (c(512), c(512)), (c(512), c(512))]
+    stage = [1, 1, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5, 5]
+    f = 0.0
+    for (ci, co), s in zip(ch, stage):
+        h, w = hp // 2 ** (s - 1), wp // 2 ** (s - 1)
+        f += 2 * 9 * ci * co * h * w
+    h16, w16 = hp // 16, wp // 16
+    cf = c(cfg.fusion_channels) if cfg.features == "c4c5" else c(512)
+    if cfg.features == "c4c5":
+        f += 2 * 2 * c(512) * cf * h16 * w16
+    a = cfg.num_anchors
+    f += 2 * 9 * cf * cf * h16 * w16 + 2 * cf * 5 * a * h16 * w16  # RPN
+    d, s2 = cfg.head_dim, cfg.roi_size ** 2
+    head = 2 * (s2 * cf * d + d * d + d * (k + 1) * 5)
+    return f + rois_per_image * head
+
+
+def card_name():
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                             text=True, timeout=20).stdout.strip()
+        return out or "none"
+    except Exception:
+        return "none"
+
+
+def peak_for(name):
+    for key in ("H100 PCIe", "H200", "H100", "A100"):
+        if key in name:
+            return PEAK_BF16[key]
+    return None
+
+
+def timeit(fn, reps):
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+# ----------------------------------------------------------------------------------------------- jaxdet
+def run_jax():
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    import jaxdet
+
+    dev = jax.devices()[0]
+    card = card_name()
+    emit(kind="env", part="jax", jax=jax.__version__, devices=str(jax.devices()), device_kind=dev.device_kind,
+         card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
+    preset = "tiny" if TINY else "vgg16_c4c5_2fc"
+    base = jaxdet.get_preset(preset)
+    make = lambda cfg: jaxdet.build(cfg, K, rngs=nnx.Rngs(0))  # noqa: E731
+    t0 = time.time()
+    graphdef32, state = nnx.split(nnx.eval_shape(lambda: make(base)))
+    state = jax.jit(lambda: nnx.split(make(base))[1])()
+    # fixed class distribution (see module docstring)
+    model = nnx.merge(graphdef32, state)
+    model.box_head.cls.kernel[...] = jnp.zeros_like(model.box_head.cls.kernel[...])
+    model.box_head.cls.bias[...] = jnp.asarray(class_bias(K))
+    state = nnx.split(model)[1]
+    emit(kind="init", seconds=round(time.time() - t0, 2), params=int(sum(x.size for x in jax.tree.leaves(
+        nnx.state(model, nnx.Param)))))
+    peak = peak_for(card) or peak_for(dev.device_kind)
+    rng = np.random.default_rng(0)
+
+    def infer(dtype, b):
+        cfg = base.replace(dtype=dtype)
+        gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
+
+        def fwd(st, x, hw):
+            m = nnx.merge(gd, st)
+            m.eval()
+            return m.detect_batch(x, hw)
+
+        fn = jax.jit(fwd)
+        x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32))
+        hw = jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32))
+        t0 = time.time()
+        compiled = fn.lower(state, x, hw).compile()
+        ct = time.time() - t0
+        try:
+            ca = compiled.cost_analysis()
+            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+            xla_flops = float(ca.get("flops", 0.0)) / b
+        except Exception:
+            xla_flops = None
+        jax.block_until_ready(compiled(state, x, hw))
+        jax.block_until_ready(compiled(state, x, hw))
+        reps = 3 if TINY else (10 if b >= 8 else 30)
+        t = timeit(lambda: jax.block_until_ready(compiled(state, x, hw)), reps)
+        out = compiled(state, x, hw)
+        flops = detector_flops(cfg, HP, WP, cfg.rpn_post_nms_top_n_test, K)
+        ips = b / t
+        rec = dict(kind="result", impl="jaxdet", mode="inference", dtype=dtype, batch=b, img_per_s=round(ips, 2),
+                   ms_per_batch=round(t * 1e3, 3), compile_s=round(ct, 1), gflop_per_img=round(flops / 1e9, 1),
+                   xla_gflop_per_img=None if xla_flops is None else round(xla_flops / 1e9, 1),
+                   tflop_per_s=round(flops * ips / 1e12, 1),
+                   mean_dets=float(np.mean(np.asarray(out["num"]))))
+        if peak:
+            rec["bf16_roofline_fraction"] = round(flops * ips / peak, 3)
+        emit(**rec)
+
+    def train(dtype, b):
+        cfg = base.replace(dtype=dtype)
+        model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
+        model.train()
+        gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+        which = "jaxdet.train.make_train_step"
+        try:
+            import dataclasses
+
+            from jaxdet import train as jtrain
+            from jaxdet import train_config as tcm
+            tc = dataclasses.replace(tcm.default_config(preset), model=cfg, batch_size=b)
+            tx = tcm.make_optimizer(tc, 1000)[0]
+            step_fn = jtrain.make_train_step(gd, rng_state, tc, tx, 0)
+        except Exception as e:  # E's step not available: the same step from E's targets + losses
+            which = f"bench fallback ({type(e).__name__}: {e})"[:200]
+            step_fn, tx = fallback_step(gd, rng_state, cfg)
+        opt_state = tx.init(params)
+        boxes, labels, mask = synthetic_gt(b)
+        batch = {"images": jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32)),
+                 "image_hw": jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32)),
+                 "gt_boxes": jnp.asarray(boxes), "gt_labels": jnp.asarray(labels), "gt_mask": jnp.asarray(mask)}
+        fn = jax.jit(step_fn, donate_argnums=(0, 1, 2))
+        lr = jnp.float32(1e-3)
+        t0 = time.time()
+        compiled = fn.lower(params, other, opt_state, batch, jnp.int32(0), lr).compile()
+        ct = time.time() - t0
+        carry = [params, other, opt_state]
+
+        def step(i):
+            p, o, s, m = compiled(carry[0], carry[1], carry[2], batch, jnp.int32(i), lr)
+            carry[:] = [p, o, s]
+            return m
+
+        jax.block_until_ready(step(0))
+        jax.block_until_ready(step(1))
+        reps = 2 if TINY else (5 if b >= 8 else 10)
+        counter = iter(range(2, 1000))
+        t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
+        m = jax.device_get(step(99))
+        emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
+             ms_per_step=round(t * 1e3, 2), compile_s=round(ct, 1), train_step=which,
+             loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
+
+    # priority order: the batch-8 numbers first; each guarded by the remaining budget
+    need_inf, need_train = (5, 5) if TINY else (60, 100)
+    for b in INFER_BATCHES[:1]:
+        for dt in DTYPES:
+            guarded(f"jax infer {dt} b{b}", lambda: infer(dt, b), need_inf)
+    for b in TRAIN_BATCHES[:1]:
+        for dt in DTYPES:
+            guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+    for b in INFER_BATCHES[1:]:
+        for dt in DTYPES:
+            guarded(f"jax infer {dt} b{b}", lambda: infer(dt, b), need_inf)
+    for b in TRAIN_BATCHES[1:]:
+        for dt in DTYPES:
+            guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+
+
+def fallback_step(graphdef, rng_state, cfg):
+    """SGD-momentum step from jaxdet.targets + jaxdet.losses (used only if jaxdet.train is unavailable)."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+    from flax import nnx
+
+    from jaxdet import losses, targets
+
+    tcfg = targets.default_config()
+    tx = optax.chain(optax.add_decayed_weights(1e-4), optax.trace(decay=0.9))
+    base = jax.random.key(0)
+
+    def step_fn(params, other, opt_state, batch, step, lr):
+        k_rpn, k_roi = jax.random.split(jax.random.fold_in(base, step))
+
+        def loss_fn(params, other):
+            model = nnx.merge(graphdef, params, rng_state, other)
+            fmap = model.features(batch["images"])
+            obj, dl = model.rpn(fmap)
+            hf, wf = fmap.shape[1:3]
+            anchors = model.anchors((hf, wf))
+            at = targets.batched_anchor_targets(k_rpn, anchors, batch["gt_boxes"], batch["gt_mask"],
+                                                batch["image_hw"], tcfg)
+            rpn = losses.rpn_loss(obj, dl, at.labels, at.box_targets, num_locations=hf * wf)
+            props, pv = model.propose(obj, dl, anchors, batch["image_hw"], training=True)
+            rt = targets.batched_roi_targets(k_roi, props, pv, batch["gt_boxes"], batch["gt_labels"],
+                                             batch["gt_mask"], tcfg)
+            lg, bd = model.head(fmap, rt.rois)
+            head = losses.head_loss(lg, bd, rt.labels, rt.box_targets, rt.valid)
+            return sum({**rpn, **head}.values())
+
+        loss, grads = jax.value_and_grad(loss_fn)(params, other)
+        d, opt_state = tx.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, u: p - lr * u, params, d)
+        return params, other, opt_state, {"loss": loss}
+
+    return step_fn, tx
+
+
+# ------------------------------------------------------------------------------------------ torchvision
+def run_torch():
+    try:
+        import torch
+        import torchvision
+        from torch import nn
+        from torchvision.models.detection import FasterRCNN
+        from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
+        from torchvision.models.detection.rpn import AnchorGenerator
+        from torchvision.ops import roi_pool
+    except ImportError as e:
+        emit(kind="skipped", what="torchvision", reason=str(e))
+        return
+    if not torch.cuda.is_available() and not TINY:
+        emit(kind="skipped", what="torchvision", reason="no CUDA")
+        return
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    torch.backends.cudnn.benchmark = True
+    emit(kind="env", part="torch", torch=torch.__version__, torchvision=torchvision.__version__,
+         card=torch.cuda.get_device_name(0) if dev.type == "cuda" else "cpu")
+
+    class Backbone(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.body = torchvision.models.vgg16().features[:-1]  # through conv5_3 + ReLU, stride 16
+            self.out_channels = 512
+
+        def forward(self, x):
+            return self.body(x)
+
+    class Pool(nn.Module):
+        def forward(self, features, proposals, image_shapes):
+            return roi_pool(features["0"], proposals, (7, 7), 1.0 / 16)
+
+    head = nn.Sequential(nn.Flatten(), nn.Linear(512 * 49, 4096), nn.ReLU(True), nn.Dropout(0.5),
+                         nn.Linear(4096, 4096), nn.ReLU(True), nn.Dropout(0.5))
+    model = FasterRCNN(
+        Backbone(), num_classes=None, min_size=H, max_size=W,  # None: the predictor below sets K+1
+        rpn_anchor_generator=AnchorGenerator(((128, 256, 512),), ((0.5, 1.0, 2.0),)),
+        box_roi_pool=Pool(), box_head=head, box_predictor=FastRCNNPredictor(4096, K + 1),
+        rpn_pre_nms_top_n_train=12000, rpn_pre_nms_top_n_test=6000, rpn_post_nms_top_n_train=2000,
+        rpn_post_nms_top_n_test=1000, rpn_nms_thresh=0.7, rpn_batch_size_per_image=256,
+        box_batch_size_per_image=128, box_score_thresh=0.001, box_nms_thresh=0.5, box_detections_per_img=100,
+    ).to(dev)
+    with torch.no_grad():
+        model.roi_heads.box_predictor.cls_score.weight.zero_()
+        model.roi_heads.box_predictor.cls_score.bias.copy_(torch.from_numpy(class_bias(K)))
+    opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=1e-4)
+    g = torch.Generator().manual_seed(0)
+
+    def sync():
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+
+    def infer(dtype, b):
+        model.eval()
+        imgs = [torch.rand(3, H, W, generator=g).to(dev) for _ in range(b)]
+
+        def run():
+            with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+                out = model(imgs)
+            sync()
+            return out
+
+        run()
+        run()
+        reps = 2 if TINY else (10 if b >= 8 else 30)
+        t = timeit(run, reps)
+        dets = float(np.mean([len(o["scores"]) for o in run()]))
+        emit(kind="result", impl="torchvision", mode="inference", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
+             ms_per_batch=round(t * 1e3, 3), mean_dets=dets)
+
+    def train(dtype, b):
+        model.train()
+        boxes, labels, mask = synthetic_gt(b)
+        imgs = [torch.rand(3, H, W, generator=g).to(dev) for _ in range(b)]
+        tg = [{"boxes": torch.from_numpy(boxes[i][mask[i]]).to(dev),
+               "labels": torch.from_numpy(labels[i][mask[i]].astype(np.int64) + 1).to(dev)} for i in range(b)]
+        loss_box = []
+
+        def step():
+            opt.zero_grad(set_to_none=True)
+            with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+                ld = model(imgs, tg)
+            loss = sum(ld.values())
+            loss.backward()
+            opt.step()
+            sync()
+            loss_box[:] = [float(loss)]
+
+        step()
+        step()
+        reps = 2 if TINY else (5 if b >= 8 else 10)
+        t = timeit(step, reps)
+        emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
+             ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
+
+    for b in INFER_BATCHES:
+        for dt in DTYPES:
+            guarded(f"torch infer {dt} b{b}", lambda: infer(dt, b), 10)
+    for b in TRAIN_BATCHES:
+        for dt in DTYPES:
+            guarded(f"torch train {dt} b{b}", lambda: train(dt, b), 15)
+
+
+# -------------------------------------------------------------------------------------------- driver
+def summarize(lines):
+    res = [json.loads(x) for x in lines if x.startswith("{") and '"kind": "result"' in x]
+    by = {(r["impl"], r["mode"], r["dtype"], r["batch"]): r for r in res}
+    for (impl, mode, dt, b), r in sorted(by.items()):
+        if impl != "jaxdet":
+            continue
+        ref = by.get(("torchvision", mode, dt, b))
+        if ref:
+            emit(kind="ratio", mode=mode, dtype=dt, batch=b, jaxdet=r["img_per_s"], torchvision=ref["img_per_s"],
+                 speedup=round(r["img_per_s"] / ref["img_per_s"], 2))
+
+
+def main():
+    if PART == "jax":
+        return run_jax()
+    if PART == "torch":
+        return run_torch()
+    lines = []
+    # torchvision first (no compiles: fast), then jaxdet; separate processes so neither holds the other's
+    # GPU memory and each framework's allocator starts clean.
+    for part, share in (("torch", 0.3), ("jax", 1.0)):
+        budget = max(10.0, left() * share) if part == "torch" else left()
+        cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
+               f"--t0={time.time():.3f}"] + (["--tiny"] if TINY else [])
+        try:
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
+            out, err = p.stdout, p.stderr
+        except subprocess.TimeoutExpired as e:
+            out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+            err = "timeout"
+        sys.stdout.write(out)
+        sys.stdout.flush()
+        if err.strip():
+            tail = "\n".join(err.strip().splitlines()[-8:])
+            print(json.dumps({"kind": "stderr", "part": part, "tail": tail[-1500:]}), flush=True)
+        lines += out.splitlines()
+    summarize(lines)
+
+
+if __name__ == "__main__":
+    main()
