@@ -1,0 +1,189 @@
+"""``python -m jaxdet {train,eval,detect}``: train on COCO/VOC, evaluate a model, detect objects in images.
+
+    python -m jaxdet train --preset vgg16_c4c5_2fc --train ANN.json --val ANN.json --images-root DIR \\
+        --workdir runs/x [--set steps=20000 lr=0.002 ...]
+    python -m jaxdet train --voc VOCdevkit/VOC2007 --workdir runs/voc [--voc-val-split test]
+    python -m jaxdet eval --checkpoint runs/x/model --val ANN.json --images-root DIR --out report.json \\
+        [--proposals 2000 1800 1000 300] [--voc-metric]
+    python -m jaxdet detect --checkpoint runs/x/model IMAGE... --out DIR
+
+Errors in the input (missing files, bad annotations, bad --set values) print ``error: ...`` and exit with
+status 2; a diverged training run (NaN/inf loss) exits with status 3 after naming the step.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+__all__ = ["main", "build_parser"]
+
+
+def _model_dir(path: str) -> str:
+    """Accept a model directory or a training workdir holding ``model/``."""
+    if os.path.isfile(os.path.join(path, "meta.json")):
+        return path
+    if os.path.isfile(os.path.join(path, "model", "meta.json")):
+        return os.path.join(path, "model")
+    raise FileNotFoundError(f"{path}: no jaxdet model here (expected meta.json, or model/meta.json in a workdir)")
+
+
+def _load_detector(path, **kwargs):
+    """Detector.load with the throw-away initial weights drawn by the rbg PRNG: they are replaced by the stored
+    ones at once, and rbg's initializers compile several times faster than threefry's on CPU."""
+    import jax
+
+    from jaxdet.detector import Detector
+
+    with jax.default_prng_impl("unsafe_rbg"):
+        return Detector.load(path, **kwargs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m jaxdet", description="Faster R-CNN (VGG16, conv4_3+conv5_3 "
+                                 "fusion, soft-NMS) in JAX: train, evaluate, detect.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a detector (resumes when WORKDIR has checkpoints)")
+    t.add_argument("--preset", default="vgg16_c4c5_2fc", help="model preset (jaxdet.presets())")
+    t.add_argument("--train", help="COCO-format training annotations (json)")
+    t.add_argument("--val", help="COCO-format validation annotations, evaluated at the end")
+    t.add_argument("--images-root", help="directory the training images' file_name is relative to")
+    t.add_argument("--val-images-root", help="same for --val (default: --images-root)")
+    t.add_argument("--voc", help="PASCAL VOC directory (Annotations/, JPEGImages/, ImageSets/Main/) instead of COCO")
+    t.add_argument("--voc-split", default="trainval")
+    t.add_argument("--voc-val-split", help="VOC split evaluated at the end (e.g. test)")
+    t.add_argument("--workdir", required=True)
+    t.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="override any TrainConfig / ModelConfig / TargetConfig field (steps, epochs, batch_size, lr, "
+                        "width, norm, min_size, max_size, dtype, checkpoint_every, ...)")
+
+    e = sub.add_parser("eval", help="COCO metrics (+ VOC mAP) of a trained model")
+    e.add_argument("--checkpoint", required=True, help="model directory (WORKDIR/model) or a workdir")
+    e.add_argument("--val", help="COCO-format annotations")
+    e.add_argument("--images-root")
+    e.add_argument("--voc", help="PASCAL VOC directory instead of --val")
+    e.add_argument("--voc-split", default="test")
+    e.add_argument("--out", required=True, help="report json (a .md summary and a per-class AP .png go next to it)")
+    e.add_argument("--proposals", type=int, nargs="+", default=[],
+                   help="test-time proposal counts to sweep (the seed's Table 3: 2000 1800 1000 300)")
+    e.add_argument("--voc-metric", action="store_true", help="also VOC mAP (2007 11-point and area)")
+    e.add_argument("--batch-size", type=int, default=4)
+
+    d = sub.add_parser("detect", help="detect objects in images; writes JSON and drawn images")
+    d.add_argument("--checkpoint", required=True, help="model directory (WORKDIR/model) or a workdir")
+    d.add_argument("images", nargs="+", help="image files")
+    d.add_argument("--out", required=True, help="output directory")
+    d.add_argument("--score-threshold", type=float, default=0.3, help="drawn and written above this score")
+    return ap
+
+
+def _cmd_train(a) -> int:
+    from jaxdet.data.coco import load_coco
+    from jaxdet.data.voc import load_voc
+    from jaxdet.train import train
+    from jaxdet.train_config import apply_overrides, default_config
+
+    cfg = apply_overrides(default_config(a.preset), a.overrides)
+    val_ds = val_gt = None
+    if a.voc:
+        train_ds = load_voc(a.voc, a.voc_split)
+        if a.voc_val_split:
+            val_ds = load_voc(a.voc, a.voc_val_split)
+    else:
+        if not a.train or not a.images_root:
+            raise ValueError("train needs --train ANN.json and --images-root DIR (or --voc DIR)")
+        train_ds = load_coco(a.train, a.images_root)
+        if a.val:
+            val_ds = load_coco(a.val, a.val_images_root or a.images_root, class_names=train_ds.class_names)
+            val_gt = a.val
+    print(f"training {cfg.preset} on {len(train_ds)} images, {train_ds.num_classes} classes; workdir {a.workdir}",
+          flush=True)
+    res = train(cfg, train_ds, a.workdir, val_ds=val_ds, val_gt=val_gt, log=lambda m: print(m, flush=True))
+    summary = {k: res[k] for k in ("start_step", "step", "total_steps", "img_per_s", "data_share", "compile_s",
+                                   "model_dir", "devices")}
+    summary["last"] = res["last"]
+    if res.get("eval"):
+        summary["eval"] = res["eval"]["coco"]
+    with open(os.path.join(a.workdir, "train_summary.json"), "w") as f:
+        json.dump(summary, f, indent=1)
+    print(json.dumps({k: summary[k] for k in ("step", "total_steps", "img_per_s", "data_share")}), flush=True)
+    return 0
+
+
+def _cmd_eval(a) -> int:
+    from jaxdet.checkpoint import read_meta
+    from jaxdet.data.coco import load_coco
+    from jaxdet.data.voc import load_voc
+    from jaxdet.evaluate import evaluate_detector, write_report
+
+    path = _model_dir(a.checkpoint)
+    names = tuple(read_meta(path)["class_names"])
+    if a.voc:
+        ds, gt, voc = load_voc(a.voc, a.voc_split, class_names=names), None, True
+    else:
+        if not a.val or not a.images_root:
+            raise ValueError("eval needs --val ANN.json and --images-root DIR (or --voc DIR)")
+        ds, gt, voc = load_coco(a.val, a.images_root, class_names=names), a.val, a.voc_metric
+    counts = list(a.proposals) or [None]
+    dets = {}
+    for n in counts:
+        over = {"rpn_post_nms_top_n_test": int(n)} if n else None
+        dets[n] = _load_detector(path, config_overrides=over, batch_size=a.batch_size)
+    report = evaluate_detector(lambda imgs, n: dets[n].detect(list(imgs)), ds, proposals=a.proposals, voc=voc,
+                               gt=gt, batch_size=8, progress=True)
+    report["model"] = path
+    paths = write_report(report, a.out)
+    print(json.dumps({"coco": report["coco"], **paths}), flush=True)
+    return 0
+
+
+def _cmd_detect(a) -> int:
+    import cv2
+    import numpy as np
+
+    from jaxdet.data.loader import load_image
+    from jaxdet.visualize import draw_detections
+
+    det = _load_detector(_model_dir(a.checkpoint), score_threshold=a.score_threshold)
+    os.makedirs(a.out, exist_ok=True)
+    images = [load_image(p) for p in a.images]  # all read first: a missing file fails before any work
+    outs = det.detect(images)
+    index = []
+    used = set()
+    for p, im, o in zip(a.images, images, outs):
+        stem = os.path.splitext(os.path.basename(p))[0]
+        base, k = stem, 1
+        while base in used:  # same file name from different folders
+            base, k = f"{stem}_{k}", k + 1
+        used.add(base)
+        rec = {"image": os.path.abspath(p), "width": int(im.shape[1]), "height": int(im.shape[0]),
+               "detections": [{"box": [float(v) for v in b], "score": float(s), "label": int(lab), "class_name": n}
+                              for b, s, lab, n in zip(o["boxes"], o["scores"], o["labels"], o["class_names"])]}
+        with open(os.path.join(a.out, base + ".json"), "w") as f:
+            json.dump(rec, f, indent=1)
+        drawn = draw_detections(im, o["boxes"], o["scores"], o["labels"], det.class_names)
+        cv2.imwrite(os.path.join(a.out, base + ".jpg"), cv2.cvtColor(np.asarray(drawn), cv2.COLOR_RGB2BGR))
+        index.append({"image": rec["image"], "json": base + ".json", "drawn": base + ".jpg",
+                      "num_detections": len(rec["detections"])})
+    with open(os.path.join(a.out, "detections.json"), "w") as f:
+        json.dump(index, f, indent=1)
+    print(json.dumps({"out": a.out, "images": len(index),
+                      "detections": sum(i["num_detections"] for i in index)}), flush=True)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0 ok, 2 bad input, 3 training diverged)."""
+    a = build_parser().parse_args(argv)
+    from jaxdet.train import TrainingDiverged
+
+    try:
+        return {"train": _cmd_train, "eval": _cmd_eval, "detect": _cmd_detect}[a.command](a)
+    except TrainingDiverged as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        return 3
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        return 2

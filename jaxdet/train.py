@@ -1,0 +1,449 @@
+"""Training loop: one jitted, data-parallel train step, resumable orbax checkpoints, progress and logs.
+
+``train(cfg, train_ds, workdir)`` trains a jaxdet Faster R-CNN with the seed's recipe (jaxdet.train_config):
+
+* Step: backbone -> RPN -> anchor targets -> RPN loss (eq. (2)); proposals (gradients stopped) -> RoI
+  sampling -> head -> head loss; SGD update. Approximate joint training, as Faster R-CNN's end-to-end mode.
+  Static shapes throughout: one compile per shape bucket.
+* Devices: a ``jax.sharding.Mesh`` over every local device with one axis ``"batch"``; batches are sharded on
+  it, parameters and optimizer state replicated. The same code runs on one CPU, one GPU or several devices
+  (``batch_size`` must be a multiple of the device count).
+* Randomness: the step's PRNG key is ``fold_in(key(seed), step)`` (anchor/RoI sampling, dropout), data order
+  and flips are a function of ``(seed, epoch)``, so a resumed run repeats an uninterrupted one exactly.
+* Checkpoints: ``WORKDIR/checkpoints`` (orbax ``CheckpointManager``; each step is written to a temporary
+  directory and renamed, so it is atomic) every ``checkpoint_every`` steps and at the end, keeping the last
+  ``keep_checkpoints``. Rerunning on the same workdir prints ``resuming from step N`` and continues with the
+  same data order and optimizer state.
+* Monitoring: a tqdm bar (loss terms, img/s, ETA), ``WORKDIR/train_log.jsonl`` (one JSON object per
+  ``log_every`` steps with losses, lr, img/s and the input pipeline's share of step time). A NaN/inf loss or
+  gradient stops training with :class:`TrainingDiverged` naming the step; no checkpoint is written after it,
+  so the last good one stays.
+* Export: at the end the model goes to ``WORKDIR/model`` through :func:`jaxdet.checkpoint.save_model`; with a
+  validation set it is evaluated (``WORKDIR/eval.json`` + markdown + per-class AP chart).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import warnings
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from jaxdet import losses, targets
+from jaxdet.data.coco import DetectionDataset
+from jaxdet.data.loader import TrainLoader
+from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer
+
+__all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh"]
+
+_RUN_ONLY = {"steps", "epochs", "checkpoint_every", "keep_checkpoints", "log_every", "progress",
+             "max_steps_this_run", "loader_threads", "prefetch", "imagenet_weights"}
+_BATCH_KEYS = ("images", "image_hw", "gt_boxes", "gt_labels", "gt_mask")
+
+
+class TrainingDiverged(RuntimeError):
+    """A non-finite loss or gradient; ``step`` (1-based) is the step that produced it, ``last_checkpoint`` the
+    step of the newest checkpoint left on disk (None if none)."""
+
+    def __init__(self, msg, step, last_checkpoint):
+        super().__init__(msg)
+        self.step = step
+        self.last_checkpoint = last_checkpoint
+
+
+def make_mesh(devices=None) -> Mesh:
+    """A 1-D mesh with axis ``"batch"`` over ``devices`` (default: every local device)."""
+    devs = list(devices) if devices is not None else jax.local_devices()
+    return Mesh(np.array(devs), ("batch",))
+
+
+def _reseed(rng_state, key):
+    """Replace every RNG key in an nnx RngState tree by ``fold_in(key, i)`` and every count by 0."""
+    leaves, treedef = jax.tree.flatten(rng_state)
+    out = []
+    for i, leaf in enumerate(leaves):
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            out.append(jax.random.fold_in(key, i))
+        else:
+            out.append(jnp.zeros_like(leaf))
+    return jax.tree.unflatten(treedef, out)
+
+
+def make_train_step(graphdef, rng_state, cfg: TrainConfig, tx, seed: int) -> Callable:
+    """The pure train step ``(params, other, opt_state, batch, step, lr) -> (params, other, opt_state, metrics)``.
+
+    ``params`` / ``other`` are the nnx.Param and remaining (e.g. BatchNorm statistics) states of the model
+    split as ``nnx.split(model, nnx.Param, nnx.RngState, ...)``; ``batch`` the arrays of
+    :class:`jaxdet.data.loader.TrainLoader` (images, image_hw, gt_boxes, gt_labels, gt_mask); ``step`` an
+    int32 scalar (0-based index of the update), ``lr`` the float32 learning rate of this step (the schedule is
+    evaluated on the host, so one compiled step serves every schedule). ``tx`` is the direction
+    transformation of :func:`jaxdet.train_config.make_optimizer`. Metrics: float32 scalars ``loss`` (total), ``rpn_cls``,
+    ``rpn_reg``, ``head_cls``, ``head_reg``, ``grad_norm``, ``lr``, ``rpn_pos`` and ``roi_fg`` (mean sampled
+    positives per image).
+    """
+    tcfg = cfg.targets
+    base_key = jax.random.key(seed)
+
+    def step_fn(params, other, opt_state, batch, step, lr):
+        key = jax.random.fold_in(base_key, step)
+        k_drop, k_rpn, k_roi = jax.random.split(key, 3)
+
+        def loss_fn(params, other):
+            # nnx Variables may only be mutated (BatchNorm statistics) at the trace level that created them:
+            # rebuild the state's Variables here, inside the grad trace.
+            params, other = jax.tree.map(lambda x: x, (params, other))
+            model = nnx.merge(graphdef, params, _reseed(rng_state, k_drop), other)
+            images = batch["images"]
+            fmap = model.features(images)
+            obj, deltas = model.rpn(fmap)
+            hf, wf = fmap.shape[1], fmap.shape[2]
+            anchors = model.anchors((hf, wf))
+            at = targets.batched_anchor_targets(k_rpn, anchors, batch["gt_boxes"], batch["gt_mask"],
+                                                batch["image_hw"], tcfg)
+            rpn = losses.rpn_loss(obj, deltas, at.labels, at.box_targets, num_locations=hf * wf,
+                                  n_cls=tcfg.rpn_batch, lam=cfg.rpn_lambda, beta=cfg.smooth_l1_beta)
+            props, pvalid = model.propose(obj, deltas, anchors, batch["image_hw"], training=True)
+            rt = targets.batched_roi_targets(k_roi, props, pvalid, batch["gt_boxes"], batch["gt_labels"],
+                                             batch["gt_mask"], tcfg)
+            cls_logits, box_deltas = model.head(fmap, rt.rois)
+            head = losses.head_loss(cls_logits, box_deltas, rt.labels, rt.box_targets, rt.valid,
+                                    beta=cfg.smooth_l1_beta, lam=cfg.head_lambda)
+            terms = {**rpn, **head}
+            total = sum(terms.values())
+            new_other = nnx.split(model, nnx.Param, nnx.RngState, ...)[3]
+            stats = {"rpn_pos": jnp.mean(jnp.sum(at.labels == 1, axis=1).astype(jnp.float32)),
+                     "roi_fg": jnp.mean(jnp.sum(rt.labels > 0, axis=1).astype(jnp.float32))}
+            return total, (terms, stats, new_other)
+
+        (total, (terms, stats, new_other)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, other)
+        import optax
+
+        direction, opt_state = tx.update(grads, opt_state, params)
+        params = jax.tree.map(lambda p, d: p - (lr * d).astype(p.dtype), params, direction)
+        metrics = {"loss": total, **terms, **stats, "grad_norm": optax.global_norm(grads), "lr": lr}
+        return params, new_other, opt_state, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), metrics)
+
+    return step_fn
+
+
+_STEP_CACHE: dict = {}
+_INIT_CACHE: dict = {}
+
+
+def _step_key(cfg: TrainConfig, num_classes, mesh):
+    c = config_to_dict(cfg)
+    keep = {k: c[k] for k in ("rpn_lambda", "head_lambda", "smooth_l1_beta", "momentum", "weight_decay",
+                              "grad_clip_norm", "seed", "prng_impl", "model", "targets")}
+    return json.dumps(keep, sort_keys=True), int(num_classes), tuple(str(d) for d in mesh.devices.flat)
+
+
+def init_model(mcfg, num_classes: int, seed: int):
+    """Build a FasterRCNN with its parameters initialised by one jitted call (instead of one compile per
+    initializer shape, which costs minutes on a small CPU); cached per (config, K, seed, PRNG impl) in-process.
+    Returns a fresh model each call."""
+    from jaxdet.models.faster_rcnn import build
+
+    key = (json.dumps(mcfg.to_dict(), sort_keys=True), int(num_classes), int(seed),
+           str(jax.random.key_impl(jax.random.key(0))))
+    if key not in _INIT_CACHE:
+        make = lambda: build(mcfg, num_classes, rngs=nnx.Rngs(seed))  # noqa: E731
+        graphdef, _ = nnx.split(nnx.eval_shape(make))
+        _INIT_CACHE[key] = (graphdef, jax.jit(lambda: nnx.split(make())[1])())
+    graphdef, state = _INIT_CACHE[key]
+    # Fresh buffers: the train step donates its inputs, the cache must survive that.
+    return nnx.merge(graphdef, jax.tree.map(jnp.copy, state))
+
+
+# -- checkpoints -------------------------------------------------------------------------------------
+
+def _leaf_paths(tree) -> list[str]:
+    return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+class _Checkpoints:
+    """Train state as a flat dict of arrays in an orbax CheckpointManager, with the tree's leaf paths in a JSON
+    item so a checkpoint from another model or optimizer is refused with a clear message."""
+
+    def __init__(self, directory, keep):
+        import orbax.checkpoint as ocp
+
+        self.ocp = ocp
+        self.mngr = ocp.CheckpointManager(
+            os.path.abspath(directory),
+            options=ocp.CheckpointManagerOptions(max_to_keep=int(keep), create=True),
+            item_names=("state", "meta"),
+        )
+
+    def latest_step(self):
+        return self.mngr.latest_step()
+
+    def save(self, step, tree, meta):
+        leaves = jax.tree.leaves(tree)
+        flat = {f"l{i:05d}": x for i, x in enumerate(leaves)}
+        meta = dict(meta, leaf_paths=_leaf_paths(tree), step=int(step))
+        self.mngr.save(int(step), args=self.ocp.args.Composite(
+            state=self.ocp.args.StandardSave(flat), meta=self.ocp.args.JsonSave(meta)), force=True)
+
+    def restore(self, step, template, sharding):
+        meta = self.mngr.restore(step, args=self.ocp.args.Composite(meta=self.ocp.args.JsonRestore()))["meta"]
+        want = _leaf_paths(template)
+        if meta.get("leaf_paths") != want:
+            raise ValueError(
+                f"checkpoint step {step} in {self.mngr.directory} holds a different model/optimizer state "
+                f"({len(meta.get('leaf_paths', []))} arrays vs {len(want)} expected); use a new --workdir or the "
+                f"same preset/config as the run that wrote it")
+        leaves, treedef = jax.tree.flatten(template)
+        abstract = {f"l{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for i, x in enumerate(leaves)}
+        got = self.mngr.restore(step, args=self.ocp.args.Composite(
+            state=self.ocp.args.StandardRestore(abstract)))["state"]
+        return jax.tree.unflatten(treedef, [got[f"l{i:05d}"] for i in range(len(leaves))]), meta
+
+    def wait(self):
+        self.mngr.wait_until_finished()
+
+    def close(self):
+        self.mngr.wait_until_finished()
+        self.mngr.close()
+
+
+# -- the loop ----------------------------------------------------------------------------------------
+
+def _fmt_metrics(m):
+    return {k: float(v) for k, v in m.items()}
+
+
+def _check_resume_config(workdir, cfg, log):
+    path = os.path.join(workdir, "train_config.json")
+    now = config_to_dict(cfg)
+    if os.path.isfile(path):
+        with open(path) as f:
+            old = json.load(f)
+        diff = sorted(k for k in set(old) | set(now) if k not in _RUN_ONLY and old.get(k) != now.get(k))
+        if diff:
+            warnings.warn(f"{workdir}: config differs from the run that started here in {diff}; the resumed "
+                          f"run will not repeat it exactly", stacklevel=3)
+    with open(path + ".tmp", "w") as f:
+        json.dump(now, f, indent=1)
+    os.replace(path + ".tmp", path)
+
+
+def train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds: DetectionDataset | None = None,
+          val_gt=None, log: Callable[[str], None] = print, devices=None) -> dict[str, Any]:
+    """Train (or resume training) a detector; see the module docstring and :func:`_train`."""
+    import contextlib
+
+    ctx = jax.default_prng_impl(cfg.prng_impl) if cfg.prng_impl else contextlib.nullcontext()
+    with ctx:
+        return _train(cfg, train_ds, workdir, val_ds=val_ds, val_gt=val_gt, log=log, devices=devices)
+
+
+def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds: DetectionDataset | None = None,
+           val_gt=None, log: Callable[[str], None] = print, devices=None) -> dict[str, Any]:
+    """Train (or resume training) a detector; see the module docstring.
+
+    Args:
+      cfg: TrainConfig (model, targets and recipe).
+      train_ds: training set (its class names become the model's).
+      workdir: run directory (created); holds checkpoints/, train_log.jsonl, train_config.json, model/.
+      val_ds, val_gt: optional validation set (and COCO ground truth, e.g. its json path) evaluated at the end.
+      log: where messages go (``resuming from step N``, summaries).
+      devices: devices of the mesh (default: all local devices).
+
+    Returns:
+      dict: ``start_step``, ``step`` (steps done when the run ended), ``total_steps``, ``last`` (metrics of
+      the last step), ``img_per_s`` and ``data_share`` (steady state: steps that compiled are left out),
+      ``compile_s``, ``model_dir`` (the export), ``eval`` (report or None), ``model`` (the trained
+      FasterRCNN, in train mode).
+
+    Raises:
+      TrainingDiverged: non-finite loss or gradient (the message names the step and the checkpoint kept).
+      ValueError: batch size not a multiple of the device count, an empty dataset, a checkpoint from a
+        different configuration.
+    """
+    import optax  # noqa: F401  (imported here so `import jaxdet` stays light)
+    from tqdm import tqdm
+
+    from jaxdet.checkpoint import save_model
+
+    devices = list(devices) if devices is not None else jax.local_devices()
+    ndev = len(devices)
+    if cfg.batch_size % ndev:
+        raise ValueError(f"batch_size={cfg.batch_size} is not a multiple of the {ndev} devices of the mesh; "
+                         f"use --set batch_size={ndev * max(1, cfg.batch_size // ndev)} or fewer devices")
+    mesh = make_mesh(devices)
+    repl = NamedSharding(mesh, P())
+    data_sh = NamedSharding(mesh, P("batch"))
+    os.makedirs(workdir, exist_ok=True)
+    _check_resume_config(workdir, cfg, log)
+    mcfg = cfg.model
+    loader = TrainLoader(train_ds, batch_size=cfg.batch_size, min_size=mcfg.min_size, max_size=mcfg.max_size,
+                         buckets=mcfg.shape_buckets, max_gt=cfg.max_gt, flip=cfg.flip, seed=cfg.seed,
+                         threads=cfg.loader_threads, prefetch=cfg.prefetch)
+    tx, schedule, total = make_optimizer(cfg, loader.steps_per_epoch)
+
+    model = init_model(mcfg, train_ds.num_classes, cfg.seed)
+    model.train()
+    ckpt = _Checkpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
+    start = ckpt.latest_step() or 0
+    if start == 0 and cfg.imagenet_weights:
+        from jaxdet.weights import load_imagenet_vgg16
+
+        info = load_imagenet_vgg16(model, cfg.imagenet_weights)
+        log(f"loaded ImageNet weights from {cfg.imagenet_weights}: {len(info['loaded'])} layers, "
+            f"head {info.get('head', [])}")
+    graphdef, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+    opt_state = tx.init(params)
+    state = (params, other, opt_state)
+    if start:
+        state, meta = ckpt.restore(start, state, repl)
+        log(f"resuming from step {start} (of {total}) in {workdir}")
+    else:
+        state = jax.device_put(state, repl)
+
+    skey = _step_key(cfg, train_ds.num_classes, mesh)
+    if skey not in _STEP_CACHE:
+        step_fn = make_train_step(graphdef, rng_state, cfg, tx, cfg.seed)
+        _STEP_CACHE[skey] = jax.jit(step_fn, in_shardings=(repl, repl, repl, data_sh, repl, repl),
+                                    out_shardings=(repl, repl, repl, repl), donate_argnums=(0, 1, 2))
+    jstep = _STEP_CACHE[skey]
+
+    end = total if not cfg.max_steps_this_run else min(total, start + cfg.max_steps_this_run)
+    log_path = os.path.join(workdir, "train_log.jsonl")
+    bar = tqdm(total=total, initial=start, desc="train", unit="step", disable=not cfg.progress,
+               dynamic_ncols=True)
+    seen_shapes: set = set()
+    timing = {"steady_s": 0.0, "steady_steps": 0, "steady_wait": 0.0, "compile_s": 0.0}
+    window = {"t": time.perf_counter(), "steps": 0, "wait": 0.0, "busy": 0.0, "busy_steps": 0}
+    last_metrics: dict[str, float] = {}
+    pending = None  # (step index, metrics on device, compiled?, wait seconds, t dispatch)
+    t_prev = time.perf_counter()
+
+    def handle(p):
+        nonlocal t_prev, last_metrics
+        s, m, compiled, wait = p
+        m = _fmt_metrics(jax.device_get(m))
+        now = time.perf_counter()
+        dt = now - t_prev
+        t_prev = now
+        if not (math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"])):
+            ckpt.wait()
+            keep = ckpt.latest_step()
+            bad = "loss" if not math.isfinite(m["loss"]) else "gradient norm"
+            raise TrainingDiverged(
+                f"non-finite {bad} ({m['loss'] if bad == 'loss' else m['grad_norm']}) at step {s + 1}; training "
+                f"stopped. The last good checkpoint is "
+                f"{'step ' + str(keep) if keep else 'none (no checkpoint was written yet)'} in {workdir}/checkpoints; "
+                f"lower lr (--set lr=...), add warm-up (--set warmup_steps=...) or clip gradients "
+                f"(--set grad_clip_norm=10) and rerun to resume from it.", s + 1, keep)
+        if compiled:
+            timing["compile_s"] += dt
+        else:
+            timing["steady_s"] += dt
+            timing["steady_steps"] += 1
+            timing["steady_wait"] += wait
+        last_metrics = m
+        window["steps"] += 1
+        window["wait"] += wait
+        if not compiled:
+            window["busy"] += dt
+            window["busy_steps"] += 1
+        bar.update(1)
+        if window["steps"] and ((s + 1) % cfg.log_every == 0 or s + 1 == end):
+            # Steady state only: steps that compiled a new shape bucket would swamp the rate.
+            busy = window["busy"]
+            rec = {"step": s + 1, "epoch": (s + 1) / loader.steps_per_epoch, "time": time.time(), **m,
+                   "img_per_s": window["busy_steps"] * cfg.batch_size / busy if busy > 0 else None,
+                   "data_share": window["wait"] / max(now - window["t"], 1e-9),
+                   "compiled_steps": window["steps"] - window["busy_steps"]}
+            with open(log_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg")}
+                            | {"img/s": f"{rec['img_per_s'] or 0:.1f}"}, refresh=False)
+            window.update(t=now, steps=0, wait=0.0, busy=0.0, busy_steps=0)
+
+    def save(step):
+        ckpt.save(step, state, {"total_steps": total, "steps_per_epoch": loader.steps_per_epoch,
+                                "class_names": list(train_ds.class_names)})
+
+    step = start
+    it = loader.iterate(start_step=start, num_steps=end - start)
+    try:
+        if True:  # explicit NamedShardings everywhere: no ambient mesh needed
+            for batch in it:
+                w0 = loader.wait_seconds
+                shape = batch["images"].shape
+                compiled = shape not in seen_shapes
+                seen_shapes.add(shape)
+                arrays = jax.device_put({k: batch[k] for k in _BATCH_KEYS}, data_sh)
+                lr = jnp.float32(schedule(step))
+                p, o, s_opt, metrics = jstep(*state, arrays, jnp.int32(step), lr)
+                state = (p, o, s_opt)
+                if pending is not None:
+                    handle(pending)
+                pending = (step, metrics, compiled, loader.wait_seconds - w0)
+                step += 1
+                if step % cfg.checkpoint_every == 0 or step == end:
+                    handle(pending)
+                    pending = None
+                    save(step)
+        if pending is not None:
+            handle(pending)
+            pending = None
+    except KeyboardInterrupt:
+        # Keep what the interrupted steps earned, if they were sound.
+        try:
+            if pending is not None:
+                handle(pending)
+            save(step)
+            ckpt.wait()
+            log(f"interrupted: checkpoint written at step {step}")
+        finally:
+            raise
+    finally:
+        it.close()
+        bar.close()
+        ckpt.wait()
+    ckpt.close()
+
+    params, other, _ = state
+    nnx.update(model, params, other)
+    result = {"start_step": start, "step": step, "total_steps": total, "last": last_metrics,
+              "img_per_s": timing["steady_steps"] * cfg.batch_size / timing["steady_s"] if timing["steady_s"] else None,
+              "data_share": timing["steady_wait"] / timing["steady_s"] if timing["steady_s"] else None,
+              "compile_s": timing["compile_s"], "devices": [str(d) for d in mesh.devices.flat],
+              "model_dir": None, "eval": None, "model": model}
+    model_dir = os.path.join(workdir, "model")
+    save_model(model_dir, model, train_ds.class_names,
+               extra={"step": step, "total_steps": total, "train_config": config_to_dict(cfg)})
+    result["model_dir"] = model_dir
+    log(f"step {step}/{total}: loss {last_metrics.get('loss', float('nan')):.4f}; "
+        f"{result['img_per_s'] or 0:.1f} img/s, input pipeline {100 * (result['data_share'] or 0):.1f}% of step "
+        f"time; model exported to {model_dir}")
+    if val_ds is not None and step == total:
+        result["eval"] = evaluate_model(model, train_ds.class_names, val_ds, gt=val_gt,
+                                        out_json=os.path.join(workdir, "eval.json"))
+        log(f"validation AP {result['eval']['coco']['AP']:.4f}, AP50 {result['eval']['coco']['AP50']:.4f}")
+    return result
+
+
+def evaluate_model(model, class_names, ds: DetectionDataset, *, gt=None, out_json: str | None = None,
+                   batch_size: int = 2, voc: bool = False) -> dict:
+    """Evaluate an in-memory model on ``ds`` through :class:`jaxdet.Detector` (its default proposal count);
+    writes the report files when ``out_json`` is given. Returns the report dict."""
+    from jaxdet.detector import Detector
+    from jaxdet.evaluate import evaluate_detector, write_report
+
+    model.eval()
+    det = Detector(model, class_names, batch_size=batch_size)
+    report = evaluate_detector(lambda imgs, n: det.detect(list(imgs)), ds, voc=voc, gt=gt, batch_size=8)
+    model.train()
+    if out_json:
+        write_report(report, out_json)
+    return report

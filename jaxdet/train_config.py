@@ -1,0 +1,280 @@
+"""Training configuration: the seed's recipe as :func:`default_config`, and ``--set key=value`` overrides.
+
+The recipe (Xiao et al. 2020, "training" paragraph; Ren et al. 2015): SGD with momentum 0.9, weight decay
+1e-4, 2 images per batch, 11 epochs at learning rate 1e-3 divided by 10 at epochs 7 and 10, dropout 0.5 in
+the head (a model field), 256 anchors and 128 RoIs per image (target fields). Warm-up is optional (off).
+
+A :class:`TrainConfig` holds the detector's :class:`jaxdet.config.ModelConfig` (``model``) and the target
+assignment's :class:`jaxdet.targets.TargetConfig` (``targets``). :func:`apply_overrides` resolves each
+``key=value`` by field name across the three (``lr``, ``width``, ``rpn_batch`` ...); a dotted name
+(``model.width``) selects one explicitly. Values are parsed by the field's current type: bools accept
+true/false/1/0, tuples accept JSON (``[[96,128],[128,96]]``) or comma lists (``7,10``).
+
+Schedules are given in epochs. When ``steps`` is set (> 0) training runs that many steps and the epoch
+milestones scale to it (milestone e -> round(e / epochs * steps)); otherwise
+``steps = ceil(epochs * steps_per_epoch)``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from jaxdet.config import ModelConfig, get_preset
+from jaxdet.targets import TargetConfig
+
+__all__ = ["TrainConfig", "default_config", "apply_overrides", "schedule_steps", "make_optimizer",
+           "config_to_dict", "config_from_dict"]
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run needs besides the data paths.
+
+    Optimisation
+      batch_size: images per step over all devices (a multiple of the local device count).
+      epochs: length in epochs (float allowed); steps: total steps (0 = from epochs).
+      lr, lr_decay_epochs, lr_decay_factor: piecewise-constant schedule, milestones in epochs.
+      momentum, weight_decay: SGD; decay applies to conv/linear kernels only (rank >= 2), not to biases
+        or normalization scales (as Caffe's decay_mult 0 on biases).
+      warmup_steps, warmup_factor: linear ramp from lr * warmup_factor over the first steps (0 = off).
+      grad_clip_norm: global-norm clip (0 = off).
+    Losses
+      rpn_lambda: lambda of eq. (2) (10 with N_reg = the number of anchor locations); head_lambda: weight
+      of the head's box term; smooth_l1_beta: eq. (5)'s transition (1).
+    Data
+      flip: random horizontal flips (p = 0.5); max_gt: ground-truth boxes kept per image (padded with a
+      mask; more are dropped with a warning); seed: data order, flips, sampling, init; loader_threads,
+      prefetch: background decoding threads and batches queued ahead.
+    Run
+      checkpoint_every: steps between orbax checkpoints (also one at the end); keep_checkpoints: how many
+      to keep; log_every: steps between JSON-lines log records; progress: tqdm bar; imagenet_weights:
+      optional torchvision VGG16 weights file for the backbone (jaxdet.weights); max_steps_this_run: stop
+      after this many steps in this process (0 = run to the end; for tests and time-boxed jobs);
+      prng_impl: JAX PRNG implementation for init, sampling and dropout ("" = JAX's default threefry;
+      "rbg" / "unsafe_rbg" compile several times faster on CPU and run faster on accelerators).
+    Nested
+      preset: the model preset name ``model`` started from; model: ModelConfig; targets: TargetConfig.
+    """
+
+    batch_size: int = 2
+    epochs: float = 11.0
+    steps: int = 0
+    lr: float = 1e-3
+    lr_decay_epochs: tuple[float, ...] = (7.0, 10.0)
+    lr_decay_factor: float = 0.1
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    warmup_steps: int = 0
+    warmup_factor: float = 1e-3
+    grad_clip_norm: float = 0.0
+    rpn_lambda: float = 10.0
+    head_lambda: float = 1.0
+    smooth_l1_beta: float = 1.0
+    flip: bool = True
+    max_gt: int = 100
+    seed: int = 0
+    loader_threads: int = 4
+    prefetch: int = 4
+    checkpoint_every: int = 1000
+    keep_checkpoints: int = 3
+    log_every: int = 20
+    progress: bool = True
+    imagenet_weights: str = ""
+    max_steps_this_run: int = 0
+    prng_impl: str = ""
+    preset: str = "vgg16_c4c5_2fc"
+    model: ModelConfig = field(default_factory=lambda: get_preset("vgg16_c4c5_2fc"))
+    targets: TargetConfig = field(default_factory=TargetConfig)
+
+    def __post_init__(self):
+        self.lr_decay_epochs = tuple(float(e) for e in self.lr_decay_epochs)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field."""
+        pos_int = ("batch_size", "max_gt", "checkpoint_every", "keep_checkpoints", "log_every", "loader_threads",
+                   "prefetch")
+        for n in pos_int:
+            if int(getattr(self, n)) < 1:
+                raise ValueError(f"TrainConfig.{n}={getattr(self, n)!r} must be >= 1")
+        for n in ("steps", "warmup_steps", "max_steps_this_run"):
+            if int(getattr(self, n)) < 0:
+                raise ValueError(f"TrainConfig.{n}={getattr(self, n)!r} must be >= 0")
+        if not self.epochs > 0:
+            raise ValueError(f"TrainConfig.epochs={self.epochs!r} must be > 0")
+        if not self.lr > 0:
+            raise ValueError(f"TrainConfig.lr={self.lr!r} must be > 0")
+        for n in ("weight_decay", "grad_clip_norm", "momentum"):
+            if getattr(self, n) < 0:
+                raise ValueError(f"TrainConfig.{n}={getattr(self, n)!r} must be >= 0")
+        if not 0 < self.lr_decay_factor <= 1:
+            raise ValueError(f"TrainConfig.lr_decay_factor={self.lr_decay_factor!r} must be in (0, 1]")
+        if list(self.lr_decay_epochs) != sorted(self.lr_decay_epochs):
+            raise ValueError(f"TrainConfig.lr_decay_epochs={self.lr_decay_epochs!r} must be increasing")
+        if self.prng_impl not in ("", "threefry2x32", "rbg", "unsafe_rbg"):
+            raise ValueError(f"TrainConfig.prng_impl={self.prng_impl!r}; expected '', 'threefry2x32', 'rbg' or "
+                             f"'unsafe_rbg'")
+        if not isinstance(self.model, ModelConfig):
+            raise TypeError(f"TrainConfig.model must be a ModelConfig, got {type(self.model).__name__}")
+        if not isinstance(self.targets, TargetConfig):
+            raise TypeError(f"TrainConfig.targets must be a TargetConfig, got {type(self.targets).__name__}")
+
+
+def default_config(preset: str = "vgg16_c4c5_2fc") -> TrainConfig:
+    """The seed's training recipe for the given model preset (default: the paper's conv4_3+conv5_3 2fc)."""
+    return TrainConfig(preset=preset, model=get_preset(preset))
+
+
+def schedule_steps(cfg: TrainConfig, steps_per_epoch: int) -> tuple[int, tuple[int, ...]]:
+    """(total steps, lr milestones in steps) for a dataset of ``steps_per_epoch`` batches.
+
+    Raises ValueError if steps_per_epoch < 1.
+    """
+    if steps_per_epoch < 1:
+        raise ValueError(f"steps_per_epoch must be >= 1, got {steps_per_epoch}")
+    if cfg.steps > 0:
+        total = int(cfg.steps)
+        miles = tuple(int(round(e / cfg.epochs * total)) for e in cfg.lr_decay_epochs)
+    else:
+        total = int(math.ceil(cfg.epochs * steps_per_epoch))
+        miles = tuple(int(round(e * steps_per_epoch)) for e in cfg.lr_decay_epochs)
+    return total, tuple(m for m in miles if 0 < m < total)
+
+
+def make_optimizer(cfg: TrainConfig, steps_per_epoch: int):
+    """The recipe's optimizer: (direction transformation, learning-rate schedule, total steps).
+
+    The transformation is optional global-norm clip -> weight decay on kernels (rank >= 2) -> momentum trace,
+    i.e. ``optax.sgd`` without its final learning-rate scaling; the update is ``-schedule(step) * direction``.
+    Keeping the schedule (an optax schedule: piecewise constant, optionally warmed up) outside lets one
+    compiled train step serve any schedule or run length.
+    """
+    import jax
+    import optax
+
+    total, miles = schedule_steps(cfg, steps_per_epoch)
+    sched = optax.piecewise_constant_schedule(cfg.lr, {m: cfg.lr_decay_factor for m in miles})
+    if cfg.warmup_steps > 0:
+        warm = optax.linear_schedule(cfg.lr * cfg.warmup_factor, cfg.lr, cfg.warmup_steps)
+        base = sched
+        # Milestones stay absolute (optax.join_schedules would shift the second schedule's step count).
+        sched = lambda step: jax.numpy.where(step < cfg.warmup_steps, warm(step), base(step))  # noqa: E731
+    parts = []
+    if cfg.grad_clip_norm > 0:
+        parts.append(optax.clip_by_global_norm(cfg.grad_clip_norm))
+    if cfg.weight_decay > 0:
+        parts.append(optax.add_decayed_weights(cfg.weight_decay, mask=lambda p: jax.tree.map(lambda x: x.ndim >= 2, p)))
+    if cfg.momentum > 0:
+        parts.append(optax.trace(decay=cfg.momentum, nesterov=False))
+    return optax.chain(*parts), sched, total
+
+
+# -- overrides ---------------------------------------------------------------------------------------
+
+def _parse(value: str, current: Any, name: str):
+    v = value.strip()
+    try:
+        if isinstance(current, bool):
+            if v.lower() in ("1", "true", "yes", "on"):
+                return True
+            if v.lower() in ("0", "false", "no", "off"):
+                return False
+            raise ValueError("expected true/false")
+        if isinstance(current, int):
+            f = float(v)
+            if f != int(f):
+                raise ValueError("expected an integer")
+            return int(f)
+        if isinstance(current, float):
+            return float(v)
+        if isinstance(current, tuple):
+            if v.startswith("["):
+                parsed = json.loads(v)
+            elif v == "":
+                parsed = []
+            else:
+                parsed = [json.loads(p) if p.strip()[:1].isdigit() or p.strip()[:1] in "-." else p.strip()
+                          for p in v.split(",")]
+            return tuple(tuple(p) if isinstance(p, list) else p for p in parsed)
+        return v
+    except (ValueError, json.JSONDecodeError) as e:
+        raise ValueError(f"--set {name}={value!r}: cannot parse as {type(current).__name__} ({e})") from None
+
+
+def _owners(cfg: TrainConfig):
+    top = {f.name for f in fields(TrainConfig)} - {"model", "targets"}
+    return {"train": top, "model": {f.name for f in fields(ModelConfig)},
+            "targets": {f.name for f in fields(TargetConfig)}}
+
+
+def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> TrainConfig:
+    """A new TrainConfig with ``key=value`` overrides resolved by field name (see the module docstring).
+
+    ``preset=NAME`` (applied first) restarts ``model`` from that preset. Raises ValueError for a malformed
+    item, an unknown or ambiguous name, an unparsable value or a value the configs reject.
+    """
+    items = []
+    if isinstance(overrides, dict):
+        items = [(k, v) for k, v in overrides.items()]
+    else:
+        for s in overrides:
+            if "=" not in s:
+                raise ValueError(f"--set expects KEY=VALUE, got {s!r}")
+            k, v = s.split("=", 1)
+            items.append((k.strip(), v))
+    owners = _owners(cfg)
+    top, model_kw, target_kw = {}, {}, {}
+    for k, v in items:
+        if k == "preset":
+            cfg = dataclasses.replace(cfg, preset=str(v), model=get_preset(str(v)))
+    for k, v in items:
+        if k == "preset":
+            continue
+        if "." in k:
+            scope, name = k.split(".", 1)
+            if scope not in owners or name not in owners[scope]:
+                raise ValueError(f"unknown config field {k!r}; scopes: train, model, targets")
+            hits = [scope]
+        else:
+            name = k
+            hits = [s for s, names in owners.items() if name in names]
+        if not hits:
+            known = sorted(set().union(*owners.values()))
+            raise ValueError(f"unknown config field {k!r}; known fields: {known}")
+        if len(hits) > 1:
+            raise ValueError(f"config field {k!r} is ambiguous ({hits}); write e.g. {hits[0]}.{name}")
+        scope = hits[0]
+        holder = cfg if scope == "train" else getattr(cfg, scope)
+        current = getattr(holder, name)
+        val = _parse(v, current, k) if isinstance(v, str) else v
+        {"train": top, "model": model_kw, "targets": target_kw}[scope][name] = val
+    model = cfg.model.replace(**model_kw) if model_kw else cfg.model
+    targets = dataclasses.replace(cfg.targets, **target_kw) if target_kw else cfg.targets
+    return dataclasses.replace(cfg, model=model, targets=targets, **top)
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    """JSON-serialisable dict of a TrainConfig (nested model/targets dicts)."""
+    d = {f.name: getattr(cfg, f.name) for f in fields(cfg) if f.name not in ("model", "targets")}
+    d["lr_decay_epochs"] = list(d["lr_decay_epochs"])
+    d["model"] = cfg.model.to_dict()
+    d["targets"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg.targets).items()}
+    return d
+
+
+def config_from_dict(d: dict) -> TrainConfig:
+    """Inverse of :func:`config_to_dict`. Raises ValueError on unknown fields."""
+    d = dict(d)
+    model = ModelConfig.from_dict(d.pop("model"))
+    tk = {f.name for f in fields(TargetConfig)}
+    t = d.pop("targets")
+    if set(t) - tk:
+        raise ValueError(f"unknown TargetConfig fields {sorted(set(t) - tk)}")
+    targets = TargetConfig(**t)
+    known = {f.name for f in fields(TrainConfig)}
+    if set(d) - known:
+        raise ValueError(f"unknown TrainConfig fields {sorted(set(d) - known)}")
+    return TrainConfig(model=model, targets=targets, **d)

@@ -1,0 +1,229 @@
+"""Training: a tiny detector learns simple shapes; resume repeats an uninterrupted run; divergence stops cleanly;
+the train config's recipe, schedule and --set overrides; the loader's determinism."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from jaxdet.data.coco import load_coco
+from jaxdet.data.loader import TrainLoader
+from jaxdet.train import TrainingDiverged, train
+from jaxdet.train_config import apply_overrides, default_config, make_optimizer, schedule_steps
+
+S = 64
+CLASSES = ("rectangle", "disc")
+# One model/target configuration for every training test in this file (and test_cli.py), so the jitted
+# train step compiles once per process; steps, lr, checkpointing are run-time values.
+TINY = ["batch_size=4", f"min_size={S}", f"max_size={S}", f"buckets=[[{S},{S}]]", "fusion_stride=8",
+        "width=0.125", "norm=batch", "anchor_sizes=16,32,64", "roi_batch=64", "prng_impl=unsafe_rbg",
+        "progress=false", "log_every=1000"]
+
+
+def make_shapes(root, n, seed):
+    """COCO-format set of big filled rectangles and discs on a noisy background (independent of experiments/)."""
+    rng = np.random.default_rng(seed)
+    os.makedirs(os.path.join(root, "images"), exist_ok=True)
+    images, anns = [], []
+    for i in range(n):
+        img = cv2.GaussianBlur(rng.integers(60, 120, (S, S, 3)).astype(np.uint8), (5, 5), 0)
+        for _ in range(int(rng.integers(1, 3))):
+            k = int(rng.integers(0, 2))
+            s = int(rng.uniform(0.2, 0.45) * S)
+            x, y = int(rng.integers(0, S - s)), int(rng.integers(0, S - s))
+            color = tuple(int(c) for c in rng.integers(150, 256, 3))
+            if k == 0:
+                cv2.rectangle(img, (x, y), (x + s - 1, y + s - 1), color, -1)
+            else:
+                cv2.circle(img, (x + s // 2, y + s // 2), s // 2, color, -1)
+            anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": k + 1, "bbox": [x, y, s, s],
+                         "area": s * s, "iscrowd": 0})
+        cv2.imwrite(os.path.join(root, "images", f"{i}.png"), img)
+        images.append({"id": i + 1, "file_name": f"{i}.png", "width": S, "height": S})
+    path = os.path.join(root, "ann.json")
+    with open(path, "w") as f:
+        json.dump({"info": {}, "images": images, "annotations": anns,
+                   "categories": [{"id": 1, "name": CLASSES[0]}, {"id": 2, "name": CLASSES[1]}]}, f)
+    return path, os.path.join(root, "images")
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("shapes")
+    tr = make_shapes(str(root / "train"), 64, 0)
+    va = make_shapes(str(root / "val"), 16, 1)
+    return load_coco(*tr), load_coco(*va), tr, va
+
+
+def tiny_cfg(*extra):
+    return apply_overrides(default_config("tiny"), TINY + list(extra))
+
+
+def test_tiny_detector_learns_shapes(shapes, tmp_path):
+    train_ds, val_ds, _, (val_ann, _) = shapes
+    cfg = tiny_cfg("steps=300", "lr=0.02", "warmup_steps=30", "checkpoint_every=300")
+    res = train(cfg, train_ds, str(tmp_path / "run"), val_ds=val_ds, val_gt=val_ann, log=lambda m: None)
+    assert res["step"] == 300 and os.path.isfile(os.path.join(res["model_dir"], "meta.json"))
+    ap50 = res["eval"]["coco"]["AP50"]
+    # An untrained or broken detector scores ~0 here; this one reaches about 0.7.
+    assert ap50 > 0.45, res["eval"]["coco"]
+    assert os.path.isfile(tmp_path / "run" / "eval.json")
+    log = [json.loads(ln) for ln in open(tmp_path / "run" / "train_log.jsonl")]
+    assert log[-1]["step"] == 300 and 0 <= log[-1]["data_share"] <= 1
+
+
+def _params(res):
+    from flax import nnx
+
+    return [np.asarray(x) for x in jax.tree.leaves(nnx.state(res["model"], nnx.Any(nnx.Param, nnx.BatchStat)))]
+
+
+def test_resume_equals_uninterrupted(shapes, tmp_path):
+    train_ds = shapes[0]
+    cfg = tiny_cfg("steps=12", "lr=0.01", "checkpoint_every=5", "keep_checkpoints=2")
+    ref = train(cfg, train_ds, str(tmp_path / "a"), log=lambda m: None)
+    msgs = []
+    first = train(apply_overrides(cfg, ["max_steps_this_run=7"]), train_ds, str(tmp_path / "b"), log=msgs.append)
+    assert first["step"] == 7
+    ck = tmp_path / "b" / "checkpoints"
+    assert sorted(int(p) for p in os.listdir(ck) if p.isdigit()) == [5, 7]  # every 5 + at the stop, keep 2
+    # a killed process loses the steps after its last checkpoint: resume from 5, not 7
+    import shutil
+
+    shutil.rmtree(ck / "7")
+    second = train(cfg, train_ds, str(tmp_path / "b"), log=msgs.append)
+    assert any(m.startswith("resuming from step 5") for m in msgs), msgs
+    assert second["start_step"] == 5 and second["step"] == 12
+    for a, b in zip(_params(ref), _params(second)):
+        np.testing.assert_array_equal(a, b)
+    assert ref["last"]["loss"] == second["last"]["loss"]
+
+
+def test_divergence_stops_and_keeps_last_good_checkpoint(shapes, tmp_path):
+    cfg = tiny_cfg("steps=40", "lr=1e6", "checkpoint_every=1", "keep_checkpoints=50")
+    with pytest.raises(TrainingDiverged) as ei:
+        train(cfg, shapes[0], str(tmp_path / "nan"), log=lambda m: None)
+    e = ei.value
+    assert f"at step {e.step}" in str(e) and "last good checkpoint" in str(e)
+    ck = tmp_path / "nan" / "checkpoints"
+    steps = sorted(int(p) for p in os.listdir(ck) if p.isdigit())
+    assert e.last_checkpoint == e.step - 1 and steps[-1] == e.step - 1  # nothing written at or after the bad step
+    assert not os.path.exists(tmp_path / "nan" / "model")
+
+
+def test_recipe_schedule_and_overrides():
+    cfg = default_config()
+    assert (cfg.lr, cfg.momentum, cfg.weight_decay, cfg.batch_size, cfg.epochs) == (1e-3, 0.9, 1e-4, 2, 11.0)
+    assert cfg.lr_decay_epochs == (7.0, 10.0) and cfg.model.head_dropout == 0.5
+    assert cfg.targets.rpn_batch == 256 and cfg.targets.roi_batch == 128
+    total, miles = schedule_steps(cfg, 100)
+    assert total == 1100 and miles == (700, 1000)
+    c2 = apply_overrides(cfg, ["steps=2200", "lr=0.01", "width=0.5", "norm=group", "min_size=300", "max_size=500",
+                               "dtype=bfloat16", "checkpoint_every=50", "epochs=11", "batch_size=8",
+                               "roi_bg_iou_lo=0", "model.head_dim=1024", "buckets=[[320,512],[512,320]]"])
+    assert schedule_steps(c2, 100) == (2200, (1400, 2000))  # epoch milestones scale to steps
+    assert (c2.model.width, c2.model.norm, c2.model.min_size, c2.model.dtype, c2.model.head_dim) == \
+        (0.5, "group", 300, "bfloat16", 1024)
+    assert c2.targets.roi_bg_iou_lo == 0.0 and c2.checkpoint_every == 50 and c2.batch_size == 8
+    assert c2.model.buckets == ((320, 512), (512, 320))
+    tx, sched, total = make_optimizer(apply_overrides(c2, ["warmup_steps=100"]), 100)
+    np.testing.assert_allclose([float(sched(s)) for s in (0, 50, 100, 1399, 1400, 2000)],
+                               [1e-5, 0.01 * (1e-3 + 0.5 * (1 - 1e-3)), 0.01, 0.01, 0.001, 0.0001], rtol=1e-4)
+    with pytest.raises(ValueError, match="unknown config field 'nope'"):
+        apply_overrides(cfg, ["nope=1"])
+    with pytest.raises(ValueError, match="cannot parse as int"):
+        apply_overrides(cfg, ["steps=abc"])
+    with pytest.raises(ValueError, match="norm"):
+        apply_overrides(cfg, ["norm=layer"])
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        apply_overrides(cfg, ["steps"])
+
+
+def test_weight_decay_momentum_update_matches_sgd_formula():
+    import jax.numpy as jnp
+
+    cfg = apply_overrides(default_config(), ["lr=0.1"])
+    tx, sched, _ = make_optimizer(cfg, 10)
+    params = {"w": jnp.ones((2, 2)), "b": jnp.ones((2,))}
+    grads = {"w": jnp.full((2, 2), 0.5), "b": jnp.full((2,), 0.5)}
+    st = tx.init(params)
+    v_w = v_b = 0.0
+    w = b = 1.0
+    for _ in range(3):
+        d, st = tx.update(grads, st, params)
+        params = jax.tree.map(lambda p, x: p - 0.1 * x, params, d)
+        v_w = 0.9 * v_w + (0.5 + 1e-4 * w)   # kernels decay
+        v_b = 0.9 * v_b + 0.5                # biases do not
+        w, b = w - 0.1 * v_w, b - 0.1 * v_b
+    np.testing.assert_allclose(np.asarray(params["w"]), w, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(params["b"]), b, rtol=1e-6)
+
+
+def test_loader_deterministic_resumable_and_padded(shapes):
+    ds = shapes[0]
+    mk = lambda seed: TrainLoader(ds, batch_size=4, min_size=S, max_size=S, buckets=((S, S),), max_gt=3,  # noqa: E731
+                                  seed=seed, threads=2, prefetch=2)
+    a = mk(0)
+    assert a.steps_per_epoch == 16
+    it = a.iterate(start_step=0, num_steps=20)
+    seq = list(it)
+    assert [b["step"] for b in seq] == list(range(20))
+    epoch0 = np.concatenate([b["indices"] for b in seq[:16]])
+    assert sorted(epoch0.tolist()) == list(range(64))  # every image once per epoch
+    later = list(mk(0).iterate(start_step=13, num_steps=5))
+    for x, y in zip(seq[13:18], later):
+        for k in ("images", "gt_boxes", "gt_mask", "indices", "flips"):
+            np.testing.assert_array_equal(x[k], y[k])
+    assert not np.array_equal(np.concatenate([b["indices"] for b in list(mk(1).iterate(0, 16))]), epoch0)
+    b = seq[0]
+    assert b["images"].shape == (4, S, S, 3) and b["images"].dtype == np.float32
+    assert b["gt_boxes"].shape == (4, 3, 4) and b["gt_mask"].dtype == bool
+    # boxes follow the flips: recompute one image's boxes from its record
+    for j in range(4):
+        rec = ds.records[b["indices"][j]]
+        want = rec.boxes.copy()
+        if b["flips"][j]:
+            want[:, [0, 2]] = S - rec.boxes[:, [2, 0]]
+        n = len(want)
+        np.testing.assert_allclose(b["gt_boxes"][j, :n], want, atol=1e-4)
+        assert b["gt_mask"][j].sum() == n and not b["gt_mask"][j, n:].any()
+    assert 0 < np.mean(np.concatenate([x["flips"] for x in seq])) < 1
+
+
+def test_batch_size_must_divide_devices(shapes, tmp_path):
+    cfg = tiny_cfg("batch_size=3", "steps=1")
+    devs = [jax.devices()[0], jax.devices()[0]]  # a 2-device mesh description; checked before any work
+    with pytest.raises(ValueError, match="multiple of the 2 devices"):
+        train(cfg, shapes[0], str(tmp_path / "x"), devices=devs, log=lambda m: None)
+
+
+def test_two_device_mesh_matches_one_device(shapes, tmp_path):
+    """The same run on a 2-device CPU mesh (batch sharded, params replicated) gives the same losses."""
+    tr_ann, tr_img = shapes[2]
+    script = textwrap.dedent(f"""
+        import json, sys
+        import jax
+        assert len(jax.devices()) == 2, jax.devices()
+        from jaxdet.data.coco import load_coco
+        from jaxdet.train import train
+        from jaxdet.train_config import apply_overrides, default_config
+        cfg = apply_overrides(default_config("tiny"), {TINY!r} + ["steps=3", "lr=0.01", "log_every=1"])
+        r = train(cfg, load_coco({tr_ann!r}, {tr_img!r}), sys.argv[1], log=lambda m: None)
+        print(json.dumps({{"devices": r["devices"], "loss": r["last"]["loss"]}}))
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "two")], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    two = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(two["devices"]) == 2
+    one = train(tiny_cfg("steps=3", "lr=0.01", "log_every=1"), shapes[0], str(tmp_path / "one"), log=lambda m: None)
+    np.testing.assert_allclose(two["loss"], one["last"]["loss"], rtol=2e-3)
+    log2 = [json.loads(ln)["loss"] for ln in open(tmp_path / "two" / "train_log.jsonl")]
+    log1 = [json.loads(ln)["loss"] for ln in open(tmp_path / "one" / "train_log.jsonl")]
+    np.testing.assert_allclose(log2, log1, rtol=2e-3)
