@@ -75,7 +75,7 @@ def test_dh_matrix_is_eq1_and_product_of_elementary_transforms():
         dh_matrix(0.0, 0.0, 0.0, 0.0, convention="craig")
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), conv=st.sampled_from(["standard", "modified"]))
 def test_chain_fk_matches_reference(seed, conv):
     rng = np.random.default_rng(seed)

@@ -1,0 +1,264 @@
+"""Benchmark: hand FK (all 21 joint frames) and batched fingertip IK, JAX vs pytorch_kinematics on the URDF export.
+
+Prints one JSON line per measurement and writes them all to $OUT/bench_kinematics.json (if $OUT is set).
+
+    PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_kinematics.py [--quick] [--budget-s 250]
+
+JAX: ``hand.fk(q).frames`` ``[N, 21, 4, 4]`` and ``jaxhand.ik.solve`` (wrist held at 0, five fingertip targets per
+solve, num_seeds=8, max_iters=30, tol=1 mm) on targets made by FK of random in-limit poses. Reference:
+pytorch_kinematics 0.10.0 on ``jaxhand.urdf.hand_urdf(hand)``: ``Chain.forward_kinematics`` (all links) and
+``PseudoInverseIK`` per finger (palm -> fingertip serial chain, 10 retries x 30 iterations, pos tol 1 mm,
+rotation tolerance set to 1e3 rad so only position decides convergence, early stop when any retry converged,
+regularization 1e-6: its default 1e-9 makes the 6x6 J J^T of a 4-joint finger singular in float32),
+on goal poses from FK of random in-limit finger poses. One five-fingertip solve = 5 such finger solves, so
+``pk_hand_solves_per_s = pk_finger_solves_per_s / 5`` is the number compared with ours.
+Sizes: CPU 1k and 64k; GPU 1k, 64k, 1M (pk IK at most 64k).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import types
+
+import numpy as np
+
+T0 = time.time()
+RESULTS = []
+
+
+def emit(**kw):
+    kw["t_elapsed_s"] = round(time.time() - T0, 1)
+    line = json.dumps(kw)
+    print(line, flush=True)
+    RESULTS.append(kw)
+    out = os.environ.get("OUT")
+    if out:
+        with open(os.path.join(out, "bench_kinematics.json"), "w") as f:
+            json.dump(RESULTS, f, indent=1)
+
+
+def card_name():
+    try:
+        return subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
+                              text=True, timeout=20).stdout.strip()
+    except Exception:
+        return "none"
+
+
+def timeit(fn, sync, reps=5, min_time=0.5):
+    t = time.perf_counter()
+    fn()
+    sync()
+    if time.perf_counter() - t > 3.0:      # slow (CPU) case: one more timed call is enough
+        reps = 1
+    times = []
+    t_start = time.perf_counter()
+    while len(times) < reps and (len(times) < min(2, reps) or time.perf_counter() - t_start < min_time * 4):
+        t = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def rand_q(lo, hi, n, rng, wrist=0.0):
+    q = lo + (hi - lo) * rng.random((n, 21))
+    if wrist is not None:
+        q[:, 0] = wrist
+    return q.astype(np.float32)
+
+
+def bench_jax(platform, sizes, ik_sizes, budget):
+    import jax
+    import jax.numpy as jnp
+    from jaxhand import ik
+    from jaxhand.hand import paper_hand
+
+    dev = jax.devices(platform)[0]
+    hand = jax.device_put(paper_hand("right"), dev)
+    lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
+    rng = np.random.default_rng(0)
+    fk = jax.jit(lambda h, q: h.fk(q).frames)
+    tips = jax.jit(lambda h, q: h.fingertips(q))
+    solve = jax.jit(lambda h, t, k: ik.solve(h, t, k, num_seeds=8, max_iters=30, tol=1e-3))
+    sync0 = lambda: None
+    for n in sizes:
+        if time.time() - T0 > budget:
+            emit(kind="skipped", what="jax fk", platform=platform, batch=n, reason="time budget")
+            continue
+        q = jax.device_put(jnp.asarray(rand_q(lo, hi, n, rng, wrist=None)), dev)
+        out = {}
+        tc = time.perf_counter()
+        jax.block_until_ready(fk(hand, q))
+        compile_s = time.perf_counter() - tc
+        t = timeit(lambda: out.__setitem__("x", fk(hand, q)), lambda: jax.block_until_ready(out["x"]))
+        tt = timeit(lambda: out.__setitem__("y", tips(hand, q)), lambda: jax.block_until_ready(out["y"]))
+        emit(kind="fk", impl="jax", platform=platform, device=str(dev), batch=n, seconds=t,
+             hands_per_s=n / t, fingertips_only_hands_per_s=n / tt, first_call_s=round(compile_s, 2),
+             gbytes_per_s_written=n * 21 * 16 * 4 / t / 1e9)
+        del q, out
+    for n in ik_sizes:
+        if time.time() - T0 > budget:
+            emit(kind="skipped", what="jax ik", platform=platform, batch=n, reason="time budget")
+            continue
+        q = rand_q(lo, hi, n, rng)
+        targets = jax.device_put(tips(hand, jax.device_put(jnp.asarray(q), dev)), dev)
+        key = jax.device_put(jax.random.key(0), dev)
+        tc = time.perf_counter()
+        res = solve(hand, targets, key)
+        jax.block_until_ready(res.q)
+        compile_s = time.perf_counter() - tc
+        box = {}
+        t = timeit(lambda: box.__setitem__("r", solve(hand, targets, key)),
+                   lambda: jax.block_until_ready(box["r"].q), reps=3)
+        res = box["r"]
+        qn = np.asarray(res.q)
+        within = bool(np.all(qn >= lo - 0) and np.all(qn <= hi))
+        emit(kind="ik", impl="jax", platform=platform, device=str(dev), batch=n, seconds=t,
+             solves_per_s=n / t, success_rate=float(np.mean(np.asarray(res.success))),
+             median_error_m=float(np.median(np.asarray(res.error))), max_error_m=float(np.max(np.asarray(res.error))),
+             mean_iterations=float(np.mean(np.asarray(res.iterations))), limits_respected=within,
+             any_nan=bool(np.isnan(qn).any()), first_call_s=round(compile_s, 2), num_seeds=8, max_iters=30,
+             tol_m=1e-3)
+        del targets, res, box
+
+
+def bench_pk(device_name, sizes, ik_sizes, budget):
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        # pytorch_kinematics.ik imports pyplot only for its debug plots; a stub keeps the import working.
+        mpl = types.ModuleType("matplotlib")
+        mpl.pyplot = types.ModuleType("matplotlib.pyplot")
+        mpl.cm = types.ModuleType("matplotlib.cm")
+        sys.modules.update({"matplotlib": mpl, "matplotlib.pyplot": mpl.pyplot, "matplotlib.cm": mpl.cm})
+    import torch
+    import pytorch_kinematics as pk
+    from jaxhand.hand import paper_hand
+    from jaxhand.urdf import hand_urdf
+
+    hand = paper_hand("right")
+    urdf = hand_urdf(hand)
+    dev = torch.device(device_name)
+    chain = pk.build_chain_from_urdf(urdf.encode()).to(dtype=torch.float32, device=dev)
+    names = chain.get_joint_parameter_names()
+    perm = [hand.joint_names.index(nm) for nm in names]
+    lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
+    rng = np.random.default_rng(1)
+    sync = (lambda: torch.cuda.synchronize()) if dev.type == "cuda" else (lambda: None)
+    # Correctness cross-check: pk's fingertips equal ours.
+    q = rand_q(lo, hi, 64, rng, wrist=None)
+    with torch.no_grad():
+        fr = chain.forward_kinematics(torch.tensor(q[:, perm], device=dev))
+    ours = np.asarray(hand.fingertips(q))
+    theirs = np.stack([fr[f"{f}_tip"].get_matrix()[:, :3, 3].cpu().numpy() for f in hand.finger_names], 1)
+    emit(kind="check", impl="pytorch_kinematics", device=device_name, max_fingertip_diff_m=float(np.abs(ours - theirs).max()))
+    for n in sizes:
+        if time.time() - T0 > budget:
+            emit(kind="skipped", what="pk fk", device=device_name, batch=n, reason="time budget")
+            continue
+        th = torch.tensor(rand_q(lo, hi, n, rng, wrist=None)[:, perm], device=dev)
+        box = {}
+
+        def run():
+            with torch.no_grad():
+                box["f"] = chain.forward_kinematics(th)
+        try:
+            t = timeit(run, sync, reps=3)
+            emit(kind="fk", impl="pytorch_kinematics", device=device_name, batch=n, seconds=t, hands_per_s=n / t,
+                 links=len(box["f"]))
+        except RuntimeError as e:       # out of memory at 1M on small cards
+            emit(kind="fk", impl="pytorch_kinematics", device=device_name, batch=n, error=str(e)[:200])
+        box.clear()
+        del th
+        if dev.type == "cuda":
+            torch.cuda.empty_cache()
+    warmed = False
+    for n in ik_sizes:
+        if time.time() - T0 > budget:
+            emit(kind="skipped", what="pk ik", device=device_name, batch=n, reason="time budget")
+            continue
+        if not warmed:      # CUDA context / cuBLAS / allocator warm-up, not timed
+            serial = pk.SerialChain(chain, "index_tip", "palm")
+            jl = torch.tensor(np.stack(serial.get_joint_limits(), 1), device=dev, dtype=torch.float32)
+            with torch.no_grad():
+                g = serial.forward_kinematics(torch.tensor(rand_q(lo, hi, 64, rng)[:, 5:9], device=dev))
+            pk.PseudoInverseIK(serial, max_iterations=30, num_retries=10, joint_limits=jl, pos_tolerance=1e-3,
+                               rot_tolerance=1e3, early_stopping_any_converged=True, regularlization=1e-6).solve(g)
+            sync()
+            warmed = True
+        total_t, succ, iters = 0.0, [], []
+        for f, fname in enumerate(hand.finger_names):
+            serial = pk.SerialChain(chain, f"{fname}_tip", "palm")
+            jl = torch.tensor(np.stack(serial.get_joint_limits(), 1), device=dev, dtype=torch.float32)
+            qf = rand_q(lo, hi, n, rng)[:, 1 + 4 * f: 5 + 4 * f]
+            with torch.no_grad():
+                goal = serial.forward_kinematics(torch.tensor(qf, device=dev))
+            solver = pk.PseudoInverseIK(serial, max_iterations=30, num_retries=10, joint_limits=jl,
+                                        pos_tolerance=1e-3, rot_tolerance=1e3, early_stopping_any_converged=True,
+                                        early_stopping_no_improvement="all", regularlization=1e-6)
+            sync()
+            t = time.perf_counter()
+            sol = solver.solve(goal)
+            sync()
+            total_t += time.perf_counter() - t
+            # Best retry's position error (a converged retry if any).
+            err = sol.err_pos.min(dim=1).values.cpu().numpy()
+            succ.append(err < 1e-3)
+            iters.append(int(sol.iterations))
+        s = np.stack(succ, 1)
+        emit(kind="ik", impl="pytorch_kinematics", device=device_name, batch=n, seconds_all_5_fingers=total_t,
+             finger_solves_per_s=5 * n / total_t, hand_solves_per_s=n / total_t,
+             finger_success_rate=float(s.mean()), hand_success_rate=float(s.all(1).mean()), iterations=iters,
+             retries=10, max_iterations=30, pos_tol_m=1e-3)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
+    ap.add_argument("--budget-s", type=float, default=250.0)
+    ap.add_argument("--skip-pk", action="store_true")
+    args = ap.parse_args()
+    import jax
+    gpu = [d for d in jax.devices() if d.platform == "gpu"]
+    emit(kind="env", jax=jax.__version__, devices=[str(d) for d in jax.devices()], card=card_name(),
+         device_kind=gpu[0].device_kind if gpu else "cpu", date="2026-12-13")
+    if args.quick:
+        cpu_sizes, cpu_ik, gpu_sizes, gpu_ik, pk_ik = [1000], [256], [1000], [1000], [256]
+    else:
+        cpu_sizes, cpu_ik = [1000, 65536], [1000, 65536]
+        gpu_sizes, gpu_ik, pk_ik = [1000, 65536, 1 << 20], [1000, 65536, 1 << 20], [1000, 65536]
+    if gpu:
+        bench_jax("gpu", gpu_sizes, gpu_ik, args.budget_s * 0.45)
+        if not args.skip_pk:
+            bench_pk("cuda", gpu_sizes, pk_ik, args.budget_s * 0.7)
+    bench_jax("cpu", cpu_sizes, cpu_ik, args.budget_s * 0.85)
+    if not args.skip_pk:
+        bench_pk("cpu", cpu_sizes[:1] + ([16384] if not args.quick else []), [1000] if not args.quick else [64],
+                 args.budget_s)
+    # Ratios on the same device.
+    by = {}
+    for r in RESULTS:
+        if r.get("kind") in ("fk", "ik") and "batch" in r:
+            dev = "gpu" if r.get("platform") == "gpu" or r.get("device") == "cuda" else "cpu"
+            by[(r["kind"], r["impl"], dev, r["batch"])] = r
+    for (kind, impl, dev, n), r in list(by.items()):
+        if impl != "jax":
+            continue
+        ref = by.get((kind, "pytorch_kinematics", dev, n))
+        if ref is None:
+            continue
+        if kind == "fk" and "hands_per_s" in ref:
+            emit(kind="ratio", what="fk", device=dev, batch=n, ours_over_pk=r["hands_per_s"] / ref["hands_per_s"])
+        if kind == "ik":
+            emit(kind="ratio", what="ik five-fingertip solves/s", device=dev, batch=n,
+                 ours_over_pk=r["solves_per_s"] / ref["hand_solves_per_s"])
+    emit(kind="done", total_s=round(time.time() - T0, 1))
+
+
+if __name__ == "__main__":
+    main()
