@@ -1,0 +1,144 @@
+"""From a detection box and a depth image to a graspable object model: 3D position, yaw and size.
+
+The detector gives a class and a box; :func:`jaxhand.camera.estimate_from_box` gives the object's centre, the
+height of its top and the extent of its top band. This module turns those into an
+:class:`jaxhand.objects.ObjectSpec` of the detected class with sizes measured from the depth (what the grasp
+planner and the physics validation need), plus a yaw for boxes, whose grasp axes follow their faces.
+
+Sizes per class (metres, ``h = top_z - table_z`` is the measured height, ``r`` the mean half extent of the top
+band in world x and y):
+  cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
+  bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
+  radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck).
+Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened by 30%, so a
+noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
+
+Yaw (cubes only): the orientation of the minimum-area rectangle around the top band's points in world xy,
+folded into [-pi/4, pi/4) (a cube is symmetric under quarter turns). Other classes are treated as round: yaw 0.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+
+from jaxhand import camera as cam
+from jaxhand import objects as obj
+
+__all__ = ["LocalizedObject", "localize", "spec_from_measurements"]
+
+_TYPICAL = {  # typical sizes for what a top view cannot see, and mid-range masses (kg)
+    "bottle_radius": 0.0325,
+    "mass": {"cube": 0.15, "cup": 0.2, "bowl": 0.25, "bottle": 0.4, "ball": 0.12, "can": 0.25},
+}
+_RANGES = {  # (lo, hi) of each measured size, metres: objects.sample_object's ranges widened by 30%
+    "cube_edge": (0.04, 0.07), "ball_radius": (0.03, 0.045), "can_radius": (0.026, 0.034),
+    "can_height": (0.09, 0.125), "cup_radius": (0.035, 0.045), "cup_height": (0.07, 0.10),
+    "bowl_radius": (0.06, 0.075), "bowl_height": (0.05, 0.07), "bottle_height": (0.18, 0.22),
+    "bottle_neck": (0.012, 0.016),
+}
+
+
+def _clip(name: str, value: float) -> float:
+    lo, hi = _RANGES[name]
+    pad = 0.3 * (hi - lo) + 0.15 * lo
+    v = float(value) if math.isfinite(value) else 0.5 * (lo + hi)
+    return float(np.clip(v, lo - pad, hi + pad))
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalizedObject:
+    """A detected object placed in the world.
+
+    Attributes:
+      kind: class name (one of :data:`jaxhand.objects.CLASSES`).
+      position: [3] float64 world position of the body origin (centre of its bounding box), metres.
+      yaw: radians about world +z.
+      spec: ObjectSpec with the measured sizes.
+      top_z: world z of its top (metres). num_points: depth pixels that supported the estimate.
+    """
+
+    kind: str
+    position: np.ndarray
+    yaw: float
+    spec: obj.ObjectSpec
+    top_z: float
+    num_points: int
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "position": [float(v) for v in self.position], "yaw": float(self.yaw),
+                "size": dict(self.spec.params), "top_z": float(self.top_z), "num_points": int(self.num_points)}
+
+
+def spec_from_measurements(kind: str, height: float, half_xy: float) -> obj.ObjectSpec:
+    """ObjectSpec of ``kind`` from a measured height and top half extent (metres); see the module docstring.
+
+    Raises: ValueError for a kind outside :data:`jaxhand.objects.CLASSES`."""
+    if kind not in obj.CLASSES:
+        raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
+    h, r = float(height), float(half_xy)
+    if kind == "cube":
+        size = (_clip("cube_edge", h),)
+    elif kind == "ball":
+        size = (_clip("ball_radius", 0.5 * h),)
+    elif kind == "can":
+        size = (_clip("can_radius", r), _clip("can_height", h))
+    elif kind in ("cup", "bowl"):
+        rt = _clip(f"{kind}_radius", r)
+        size = ((0.8 if kind == "cup" else 0.5) * rt, rt, _clip(f"{kind}_height", h))
+    else:  # bottle
+        height_b = _clip("bottle_height", h)
+        neck = _clip("bottle_neck", r)
+        radius = max(_TYPICAL["bottle_radius"], neck + 0.01)
+        size = (radius, height_b, neck, 0.2 * height_b, 0.2 * height_b)
+    return obj.ObjectSpec(kind=kind, size=size, mass=_TYPICAL["mass"][kind])
+
+
+def _cube_yaw(box, depth, intr, T_world_cam, position, top_z, half) -> float:
+    """Yaw of a cube's top face from the min-area rectangle of its top-face points (world xy)."""
+    x0, y0, x1, y1 = (int(v) for v in (math.floor(box[0]), math.floor(box[1]), math.ceil(box[2]), math.ceil(box[3])))
+    x0, y0 = max(x0, 0), max(y0, 0)
+    x1, y1 = min(x1, intr.width), min(y1, intr.height)
+    sub = np.zeros_like(depth)
+    sub[y0:y1, x0:x1] = depth[y0:y1, x0:x1]
+    pts, valid = cam.depth_to_points(sub, intr, T_world_cam)
+    pts = pts[valid]
+    r = 1.6 * max(float(np.max(half)), 0.01)
+    near = (np.abs(pts[:, 2] - top_z) < 0.006) & (np.linalg.norm(pts[:, :2] - position[:2], axis=1) < r)
+    if near.sum() < 8:
+        return 0.0
+    (_, _), (_, _), angle = cv2.minAreaRect(pts[near, :2].astype(np.float32))
+    yaw = math.radians(angle)
+    return float((yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4)
+
+
+def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_z: float | None = None) -> LocalizedObject:
+    """Localizes a detected object of class ``kind`` inside ``box`` (xyxy pixels) of a z-depth image.
+
+    Args:
+      kind: detected class name. box: [4] xyxy pixels. depth: [H, W] float32 metres (0 = no reading).
+      intr: intrinsics of the depth image. T_world_cam: [4, 4] camera pose (OpenCV axes, world z up).
+      table_z: the supporting plane's height (metres); estimated from the depth image when None.
+
+    Returns: :class:`LocalizedObject`.
+
+    Raises: ValueError (unknown class, bad box or depth, too few depth readings in the box), as
+    :func:`jaxhand.camera.estimate_from_box`.
+    """
+    if kind not in obj.CLASSES:
+        raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
+    if table_z is None:
+        table_z = cam.estimate_support_z(depth, intr, T_world_cam)
+    est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z)
+    height = float(est.top_z - table_z)
+    half = np.asarray(est.half_extents_xy, np.float64)
+    spec = spec_from_measurements(kind, height, float(np.mean(half)))
+    yaw = _cube_yaw(np.asarray(box, np.float64), np.asarray(depth, np.float32), intr, T_world_cam,
+                    np.asarray(est.position), float(est.top_z), half) if kind == "cube" else 0.0
+    # The body origin is the centre of the collision bounding box: on the table, half the modelled height up.
+    position = np.array(est.position, np.float64)
+    position[2] = float(table_z) + obj.object_half_height(spec)
+    return LocalizedObject(kind=kind, position=position, yaw=yaw, spec=spec, top_z=float(est.top_z),
+                           num_points=int(est.num_points))

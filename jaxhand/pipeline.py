@@ -1,0 +1,357 @@
+"""The seed's Figure 1 system as one call: RGB-D frame in, a validated grasp of the detected object out.
+
+Stages (each timed; ``PipelineResult.timings`` in seconds):
+  detect     ``jaxdet.Detector.detect`` on the RGB image (boxes in frame pixels, classes, scores);
+  localize   per detection, its 3D position, yaw and size from the depth image (:mod:`jaxhand.localize`);
+  plan       grasp candidates around the target (top and side approaches, pinch and power pre-shapes), with
+             pre-shape and closing joint targets from one batched IK call (:func:`jaxhand.grasp.plan_grasps`);
+  validate   every IK-feasible candidate simulated at once, on MJX (``jit(vmap(scan(mjx.step)))``) or MuJoCo's
+             C engine (``mujoco.rollout``), on the object model built from perception
+             (:class:`jaxhand.sim.GraspValidator`);
+  execute    the best validated grasp run again on the object as the simulator really has it (ground truth,
+             when known: localization and size errors then show) or on the perceived object, with frames
+             rendered for the report.
+
+Compiles: the detector once per image shape bucket, the IK once per candidate count, MJX once per object
+model (a new object spec is a new MuJoCo model). On a CPU, ``physics="c"`` avoids the MJX compile.
+
+Bad input never crashes or returns NaN silently: shape, dtype and depth mismatches raise ``ValueError`` at the
+entry; "nothing detected", "target class absent", "object out of reach" (no IK-feasible candidate) and "no
+candidate held the object" come back as ``PipelineResult.status`` with a message.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable, Optional, Sequence
+
+import jax
+import numpy as np
+
+from jaxhand import camera as cam
+from jaxhand import grasp as _grasp
+from jaxhand import localize as _loc
+from jaxhand import objects as _obj
+from jaxhand import sim as _sim
+
+__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp"]
+
+STATUS_OK = "ok"
+STATUS_NOTHING = "nothing_detected"
+STATUS_NO_TARGET = "target_absent"
+STATUS_UNREACHABLE = "out_of_reach"
+STATUS_NO_GRASP = "no_valid_grasp"
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Pipeline settings.
+
+    Attributes:
+      target: class to grasp (one of :data:`jaxhand.objects.CLASSES`); None: the highest-scoring detection of a
+        graspable class.
+      score_threshold: detections below it are ignored.
+      side: "right" or "left" hand.
+      physics: "mjx" or "c" (validation engine).
+      max_candidates: at most this many IK-feasible candidates are validated (fixed batch: the MJX compile
+        is reused across calls; the batch is padded by repeating candidates).
+      reach: hand workspace (metres): the target's horizontal distance from the hand's home
+        ``home_xy`` must not exceed it, else the object is out of reach.
+      home_xy: the hand mount's home position in the world xy (metres).
+      grasp: :class:`jaxhand.grasp.GraspConfig` (its ``table_z`` is set from the frame).
+      validation: :class:`jaxhand.sim.ValidationConfig` (its ``table_z`` is set from the frame).
+      frames: number of execution frames rendered (0: none). frame_size: (H, W) of those renders.
+      seed: PRNG seed of the IK seeds.
+    """
+
+    target: Optional[str] = None
+    score_threshold: float = 0.5
+    side: str = "right"
+    physics: str = "mjx"
+    max_candidates: int = 32
+    reach: float = 0.6
+    home_xy: tuple[float, float] = (0.0, -0.35)
+    grasp: _grasp.GraspConfig = dataclasses.field(default_factory=_grasp.default_config)
+    validation: _sim.ValidationConfig = dataclasses.field(default_factory=_sim.default_config)
+    frames: int = 6
+    frame_size: tuple[int, int] = (360, 480)
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.target is not None and self.target not in _obj.CLASSES:
+            raise ValueError(f"unknown target class {self.target!r}; expected one of {_obj.CLASSES}")
+        if self.side not in ("right", "left"):
+            raise ValueError(f"side must be 'right' or 'left', got {self.side!r}")
+        if self.physics not in ("mjx", "c"):
+            raise ValueError(f"physics must be 'mjx' or 'c', got {self.physics!r}")
+        if int(self.max_candidates) < 1:
+            raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
+        if not (0.0 <= self.score_threshold <= 1.0):
+            raise ValueError(f"score_threshold must be in [0, 1], got {self.score_threshold}")
+
+
+def default_config(**overrides) -> PipelineConfig:
+    """The documented defaults, with fields replaced by ``overrides``."""
+    return dataclasses.replace(PipelineConfig(), **overrides)
+
+
+@dataclasses.dataclass
+class PipelineResult:
+    """What the pipeline saw and did (everything JSON-serialisable through :meth:`to_dict`).
+
+    Attributes:
+      status: "ok", "nothing_detected", "target_absent", "out_of_reach" or "no_valid_grasp"; message: why.
+      detections: list of dicts (box xyxy pixels, score, label, class_name, and when localized: position,
+        yaw, size).
+      target: index into ``detections`` of the object grasped (None if none was chosen).
+      candidates: list of dicts, one per planned candidate (approach, preshape, ik_error, feasible, and the
+        validation verdict fields when validated).
+      grasp: the chosen candidate (dict with its wrist pose, joint targets and verdict) or None.
+      execution: verdict of the executed grasp (dict) or None; frames: rendered RGB frames [h, w, 3] uint8.
+      timings: seconds per stage.
+    """
+
+    status: str
+    message: str
+    detections: list
+    target: Optional[int] = None
+    candidates: list = dataclasses.field(default_factory=list)
+    grasp: Optional[dict] = None
+    execution: Optional[dict] = None
+    frames: list = dataclasses.field(default_factory=list)
+    timings: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status == STATUS_OK and bool(self.execution and self.execution.get("success"))
+
+    def to_dict(self) -> dict:
+        return {"status": self.status, "message": self.message, "success": self.success,
+                "detections": self.detections, "target": self.target, "candidates": self.candidates,
+                "grasp": self.grasp, "execution": self.execution, "timings": self.timings}
+
+
+def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validates an RGB-D frame at the pipeline's entry.
+
+    Args:
+      rgb: [H, W, 3] uint8. depth: [H, W] float (metres, z-depth; 0 or NaN = no reading) or None.
+      intr: intrinsics of both images (registered). T_world_cam: [4, 4] camera pose, OpenCV axes.
+
+    Returns: (rgb, depth float32 with non-finite readings set to 0, T float64).
+
+    Raises:
+      TypeError: rgb not uint8. ValueError: wrong rank or channels, empty image, missing depth, depth or
+        intrinsics of another size than the image, depth with no valid reading, bad pose.
+    """
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        raise TypeError(f"rgb must be uint8, got dtype {rgb.dtype}")
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"rgb must have shape [H, W, 3], got {rgb.shape}")
+    if rgb.shape[0] == 0 or rgb.shape[1] == 0:
+        raise ValueError(f"rgb is empty: shape {rgb.shape}")
+    if depth is None:
+        raise ValueError("depth is missing: the pipeline needs a registered depth image to localize objects")
+    depth = np.asarray(depth)
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise TypeError(f"depth must be float metres, got dtype {depth.dtype} (convert millimetres first)")
+    if depth.shape != rgb.shape[:2]:
+        raise ValueError(f"depth shape {depth.shape} does not match the rgb image {rgb.shape[:2]}")
+    if (intr.height, intr.width) != rgb.shape[:2]:
+        raise ValueError(f"intrinsics are for {intr.height}x{intr.width}, the image is {rgb.shape[0]}x{rgb.shape[1]}")
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    if not np.any(depth > 0):
+        raise ValueError("depth has no valid reading (all zero or non-finite)")
+    T = np.asarray(T_world_cam, np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_world_cam must be a finite [4, 4] matrix, got shape {T.shape}")
+    return rgb, depth, T
+
+
+def _hand(side: str):
+    from jaxhand.hand import paper_hand
+
+    return paper_hand(side)
+
+
+def _pad_to(cands: _sim.GraspCandidates, n: int) -> _sim.GraspCandidates:
+    idx = np.arange(n) % cands.batch_size
+    return cands[idx]
+
+
+class _Clock:
+    def __init__(self, progress: Optional[Callable[[str], None]]):
+        self.timings: dict[str, float] = {}
+        self.progress = progress
+
+    def stage(self, name: str, fn, *args, **kwargs):
+        if self.progress:
+            self.progress(name)
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        out = jax.block_until_ready(out) if isinstance(out, jax.Array) else out
+        self.timings[name] = round(time.perf_counter() - t0, 4)
+        return out
+
+
+def _validator(hand, spec, pos, yaw, vcfg) -> _sim.GraspValidator:
+    quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+    return _sim.GraspValidator(hand, spec, pos, quat, vcfg)
+
+
+def _verdict(res: _sim.ValidationResult, i: int) -> dict:
+    d = res.numpy()
+    return {k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in d.items()}
+
+
+def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: PipelineConfig | None = None, *,
+        detections: Optional[dict] = None, table_z: Optional[float] = None, ground_truth=None,
+        progress: Optional[Callable[[str], None]] = None) -> PipelineResult:
+    """Runs the pipeline on one RGB-D frame (module docstring).
+
+    Args:
+      rgb, depth, intr, T_world_cam: the frame (see :func:`check_frame`).
+      detector: a ``jaxdet.Detector`` whose class names are object classes; or None with ``detections``.
+      config: :class:`PipelineConfig`.
+      detections: precomputed detections (dict with ``boxes [n, 4]``, ``scores [n]``, ``class_names [n]``),
+        e.g. from another detector; used instead of ``detector``.
+      table_z: the table height (metres); estimated from the depth when None.
+      ground_truth: optional callable ``(LocalizedObject) -> (ObjectSpec, pos [3], yaw) | None`` giving the
+        simulator's true object for the execution stage; None executes on the perceived object.
+      progress: optional callable receiving each stage name as it starts.
+
+    Returns: :class:`PipelineResult`.
+
+    Raises: TypeError / ValueError for bad frames or arguments (see :func:`check_frame`).
+    """
+    cfg = default_config() if config is None else config
+    rgb, depth, T = check_frame(rgb, depth, intr, T_world_cam)
+    if detector is None and detections is None:
+        raise ValueError("pass a detector or precomputed detections")
+    clock = _Clock(progress)
+    det = clock.stage("detect", detector.detect, rgb) if detections is None else detections
+    boxes = np.asarray(det["boxes"], np.float32).reshape(-1, 4)
+    scores = np.asarray(det["scores"], np.float32).reshape(-1)
+    names = list(det["class_names"])
+    dets = [{"box": [float(v) for v in b], "score": float(s), "class_name": n}
+            for b, s, n in zip(boxes, scores, names)]
+    keep = [i for i, d in enumerate(dets) if d["score"] >= cfg.score_threshold and d["class_name"] in _obj.CLASSES]
+    result = PipelineResult(status=STATUS_OK, message="", detections=dets, timings=clock.timings)
+    if not keep:
+        result.status, result.message = STATUS_NOTHING, (
+            f"no object of a graspable class {_obj.CLASSES} scored >= {cfg.score_threshold}")
+        return result
+
+    def localize_all():
+        tz = cam.estimate_support_z(depth, intr, T) if table_z is None else float(table_z)
+        out = {}
+        for i in keep:
+            try:
+                out[i] = _loc.localize(dets[i]["class_name"], boxes[i], depth, intr, T, table_z=tz)
+            except ValueError as e:  # too few depth readings in this box: the object cannot be placed
+                dets[i]["localization_error"] = str(e)
+        return tz, out
+
+    tz, located = clock.stage("localize", localize_all)
+    for i, lo in located.items():
+        dets[i].update(lo.to_dict())
+    pool = [i for i in located if cfg.target is None or dets[i]["class_name"] == cfg.target]
+    if not pool:
+        seen = sorted({dets[i]["class_name"] for i in keep})
+        result.status, result.message = STATUS_NO_TARGET, (
+            f"target class {cfg.target!r} not among the localized detections {seen}")
+        return result
+    target = max(pool, key=lambda i: dets[i]["score"])
+    result.target = target
+    lo = located[target]
+    home = np.asarray(cfg.home_xy, np.float64)
+    dist = float(np.linalg.norm(lo.position[:2] - home))
+    if dist > cfg.reach:
+        result.status, result.message = STATUS_UNREACHABLE, (
+            f"the {lo.kind} is {dist:.2f} m from the hand's home, beyond its reach of {cfg.reach:.2f} m")
+        return result
+
+    hand = _hand(cfg.side)
+    gcfg = dataclasses.replace(cfg.grasp, table_z=tz)
+    vcfg = dataclasses.replace(cfg.validation, table_z=tz)
+    key = jax.random.PRNGKey(cfg.seed)
+    plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
+    result.candidates = [{"approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
+                          "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j])}
+                         for j in range(len(plan.feasible))]
+    feas = np.flatnonzero(plan.feasible)
+    if feas.size == 0:
+        result.status, result.message = STATUS_UNREACHABLE, (
+            f"no grasp candidate of the {lo.kind} is reachable: best IK error "
+            f"{float(np.min(plan.ik_error)) * 1000:.1f} mm over {len(plan.feasible)} candidates")
+        return result
+    feas = feas[np.argsort(plan.ik_error[feas], kind="stable")][: cfg.max_candidates]
+    cands = _pad_to(plan.candidates[feas], cfg.max_candidates)
+
+    def validate():
+        v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg)
+        return v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
+
+    res = clock.stage("validate", validate)
+    n = len(feas)
+    verdicts = [_verdict(res, k) for k in range(n)]
+    for k, j in enumerate(feas):
+        result.candidates[j].update({"validated": True, **verdicts[k]})
+    ok = [k for k in range(n) if verdicts[k]["success"]]
+    if not ok:
+        result.status, result.message = STATUS_NO_GRASP, (
+            f"none of the {n} reachable candidates held the {lo.kind} in simulation")
+        return result
+    # Best: held most firmly under the disturbance, then smallest IK error.
+    best = min(ok, key=lambda k: (verdicts[k]["displacement"], float(plan.ik_error[feas[k]])))
+    j = int(feas[best])
+    c1 = plan.candidates[np.array([j])]
+    result.grasp = {"candidate": j, "approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
+                    "ik_error": float(plan.ik_error[j]),
+                    "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
+                    "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
+                    "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
+                    "validation": verdicts[best], "hand": cfg.side}
+
+    truth = ground_truth(lo) if ground_truth is not None else None
+    spec, pos, yaw = truth if truth is not None else (lo.spec, lo.position, lo.yaw)
+    ex = clock.stage("execute", execute_grasp, hand, spec, pos, yaw, c1, vcfg, frames=cfg.frames,
+                     frame_size=cfg.frame_size)
+    result.execution = {"on": "ground_truth" if truth is not None else "perceived", **ex["verdict"]}
+    result.frames = ex["frames"]
+    return result
+
+
+def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.ValidationConfig, *,
+                  frames: int = 6, frame_size=(360, 480)) -> dict:
+    """Runs one candidate on MuJoCo's C engine on the given object and renders ``frames`` RGB frames evenly
+    over the schedule (first and last included).
+
+    Returns: dict ``verdict`` (the validation fields of that run) and ``frames`` (list of uint8 [h, w, 3]).
+    """
+    import mujoco
+
+    v = _validator(hand, spec, pos, yaw, vcfg)
+    verdict = _verdict(v.validate_c(cand, nthread=1), 0)
+    out = []
+    if frames > 0:
+        m = v.model_c
+        d = mujoco.MjData(m)
+        ctrl = np.asarray(v.controls(cand), np.float64)[0]
+        d.qpos[:] = np.asarray(v.initial_qpos(cand), np.float64)[0]
+        mujoco.mj_forward(m, d)
+        at = set(np.linspace(0, v.T - 1, frames).round().astype(int).tolist())
+        h, w = frame_size
+        cam_ = mujoco.MjvCamera()
+        cam_.lookat[:] = np.asarray(pos, np.float64) + np.array([0.0, 0.0, 0.05])
+        cam_.distance, cam_.azimuth, cam_.elevation = 0.55, 135.0, -25.0
+        with mujoco.Renderer(m, h, w) as r:
+            for t in range(v.T):
+                if t in at:
+                    r.update_scene(d, cam_)
+                    out.append(r.render().copy())
+                d.ctrl[:] = ctrl[t]
+                mujoco.mj_step(m, d)
+    return {"verdict": verdict, "frames": out}
