@@ -61,13 +61,13 @@ def read_state_dict(path) -> dict[str, np.ndarray]:
     raise ValueError(f"{path}: unknown weights format {suffix!r}; expected .pth, .pt, .npz or .safetensors")
 
 
-def _assign(param, value: np.ndarray, key: str, shape_errors: list[str]) -> bool:
-    target = tuple(param[...].shape)
-    if tuple(value.shape) != target:
-        shape_errors.append(f"{key}: file {tuple(value.shape)} vs model {target}")
-        return False
-    param[...] = jnp.asarray(value, param[...].dtype)
-    return True
+def _shape(param) -> tuple[int, ...]:
+    return tuple(param.get_value().shape)
+
+
+def _assign(param, value: np.ndarray) -> None:
+    # set_value (not param[...] = v) so an abstract model from nnx.eval_shape can be filled too
+    param.set_value(jnp.asarray(value, param.get_value().dtype))
 
 
 def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any]:
@@ -77,6 +77,8 @@ def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any
     ``.box_head``). The file's kind must match the model's norm: a vgg16_bn file needs norm="batch", a plain
     one norm="none"/"group" (GroupNorm layers keep their init). Convs removed by ``drop_convs`` or not built
     (a conv4_3-only model) are skipped and listed.
+    The model may be abstract (``nnx.eval_shape``): a plain VGG16 trunk is then filled completely, with no
+    random initialisation spent on it.
     Returns {"loaded": [model layer names], "skipped": [file keys not used], "head": [fc layers loaded]}.
     Raises ValueError naming missing keys, unexpected keys, or every shape mismatch (e.g. width != 1).
     """
@@ -113,7 +115,6 @@ def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any
     if missing:
         raise ValueError(f"{path}: missing keys {missing[:20]}{' ...' if len(missing) > 20 else ''}")
 
-    shape_errors: list[str] = []
     updates: list[tuple[Any, np.ndarray, str]] = []
     loaded, skipped = set(), []
     for key, (layer, mod, pname) in expected.items():
@@ -135,8 +136,7 @@ def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any
             w = sd["classifier.0.weight"].astype(np.float32)  # [4096, C*s*s], (c, h, w) order
             c = model.feature_channels
             s = int(round((w.shape[1] / max(c, 1)) ** 0.5))
-            if s * s * c == w.shape[1] and w.shape[1] == fc6.kernel[...].shape[0] \
-                    and w.shape[0] == fc6.kernel[...].shape[1]:
+            if s * s * c == w.shape[1] and (w.shape[1], w.shape[0]) == _shape(fc6.kernel):
                 w = w.reshape(w.shape[0], c, s, s).transpose(2, 3, 1, 0).reshape(s * s * c, w.shape[0])
                 updates += [(fc6.kernel, w, "classifier.0.weight"),
                             (fc6.bias, sd["classifier.0.bias"].astype(np.float32), "classifier.0.bias")]
@@ -144,7 +144,7 @@ def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any
             else:
                 skipped += ["classifier.0.weight", "classifier.0.bias"]
         if fc7 is not None and "classifier.3.weight" in sd and \
-                sd["classifier.3.weight"].T.shape == tuple(fc7.kernel[...].shape):
+                sd["classifier.3.weight"].T.shape == _shape(fc7.kernel):
             updates += [(fc7.kernel, sd["classifier.3.weight"].astype(np.float32).T, "classifier.3.weight"),
                         (fc7.bias, sd["classifier.3.bias"].astype(np.float32), "classifier.3.bias")]
             head_loaded.append("fc7")
@@ -155,12 +155,11 @@ def load_imagenet_vgg16(model, path, *, load_head: bool = True) -> dict[str, Any
         skipped += sorted(k for k in sd if k in head_keys and k.split(".")[1] in ("0", "3") and k not in skipped)
 
     # Check every shape before writing anything, so a failed import leaves the model untouched.
-    for param, value, key in updates:
-        if tuple(value.shape) != tuple(param[...].shape):
-            shape_errors.append(f"{key}: file {tuple(value.shape)} vs model {tuple(param[...].shape)}")
+    shape_errors = [f"{key}: file {tuple(value.shape)} vs model {_shape(param)}"
+                    for param, value, key in updates if tuple(value.shape) != _shape(param)]
     if shape_errors:
         raise ValueError(f"{path}: shape mismatch (is the model's width 1?): " + "; ".join(shape_errors[:13]))
-    for param, value, key in updates:
-        _assign(param, value, key, shape_errors)
+    for param, value, _ in updates:
+        _assign(param, value)
     return {"loaded": [n for n in VGG16_LAYERS if n in loaded], "skipped": sorted(set(skipped)),
             "head": head_loaded}

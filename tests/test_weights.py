@@ -1,5 +1,6 @@
 """ImageNet VGG16 import: a plain torch.nn VGG16 with random weights -> state dict file -> jaxdet backbone,
 conv5_3 compared on the same image; key/shape errors named."""
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -48,6 +49,15 @@ def torch_conv5_3(features, x_nhwc, bn):
     return y.permute(0, 2, 3, 1).numpy().astype(np.float64)
 
 
+def abstract_vgg(**kw):
+    """No random init: every parameter comes from the file."""
+    return nnx.eval_shape(lambda: VGG16(ModelConfig(**kw), rngs=nnx.Rngs(0)))
+
+
+def conv5_3(model, x):
+    return np.asarray(jax.jit(lambda m, x: m(x)["conv5_3"])(model, jnp.asarray(x)), np.float64)
+
+
 def rel_err(a, b):
     return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
 
@@ -64,13 +74,13 @@ def torch_plain(tmp_path_factory):
 
 def test_pth_import_matches_torch_conv5_3(torch_plain):
     feats, path, _ = torch_plain
-    model = VGG16(ModelConfig(), rngs=nnx.Rngs(1))
+    model = abstract_vgg()
     report = load_imagenet_vgg16(model, path)
     assert report["loaded"] == [n for n in ("conv1_1", "conv1_2", "conv2_1", "conv2_2", "conv3_1", "conv3_2",
                                             "conv3_3", "conv4_1", "conv4_2", "conv4_3", "conv5_1", "conv5_2",
                                             "conv5_3")]
     x = np.random.default_rng(0).normal(size=(1, 32, 32, 3)).astype(np.float32)
-    got = np.asarray(model(jnp.asarray(x))["conv5_3"], np.float64)
+    got = conv5_3(model, x)
     want = torch_conv5_3(feats, x, bn=False)
     assert got.shape == want.shape == (1, 2, 2, 512)
     assert rel_err(got, want) < 1e-4
@@ -80,10 +90,10 @@ def test_npz_import_without_torch_path(torch_plain, tmp_path):
     feats, _, sd = torch_plain
     npz = tmp_path / "vgg16.npz"
     np.savez(npz, **{k: v.numpy() for k, v in sd.items()})
-    model = VGG16(ModelConfig(), rngs=nnx.Rngs(2))
+    model = abstract_vgg()
     load_imagenet_vgg16(model, npz)
     x = np.random.default_rng(1).normal(size=(1, 32, 32, 3)).astype(np.float32)
-    assert rel_err(np.asarray(model(jnp.asarray(x))["conv5_3"], np.float64), torch_conv5_3(feats, x, False)) < 1e-4
+    assert rel_err(conv5_3(model, x), torch_conv5_3(feats, x, False)) < 1e-4
 
 
 def test_vgg16_bn_import_and_full_file_initialises_fc6_fc7(tmp_path):
@@ -100,14 +110,13 @@ def test_vgg16_bn_import_and_full_file_initialises_fc6_fc7(tmp_path):
     path = tmp_path / "vgg16_bn.pth"
     torch.save(tm.state_dict(), path)
     cfg = ModelConfig(width=width, norm="batch", features="c5", head_dim=fc)
-    model = FasterRCNN(cfg, 3, rngs=nnx.Rngs(0))
+    model = FasterRCNN(cfg, 3, rngs=nnx.Rngs(jax.random.key(0, impl="unsafe_rbg")))
     report = load_imagenet_vgg16(model, path)
     assert report["head"] == ["fc6", "fc7"]
     assert "classifier.6.weight" in report["skipped"]
     model.eval()
     x = np.random.default_rng(2).normal(size=(1, 32, 32, 3)).astype(np.float32)
-    got = np.asarray(model.backbone(jnp.asarray(x))["conv5_3"], np.float64)
-    assert rel_err(got, torch_conv5_3(tm.features, x, bn=True)) < 1e-4
+    assert rel_err(conv5_3(model.backbone, x), torch_conv5_3(tm.features, x, bn=True)) < 1e-4
     # fc6 on a pooled NHWC map == torch Linear on the NCHW flatten
     pooled = np.random.default_rng(3).normal(size=(2, 7, 7, cfg.channels(512))).astype(np.float32)
     got6 = np.asarray(model.box_head.fc6(jnp.asarray(pooled.reshape(2, -1))), np.float64)
@@ -122,8 +131,7 @@ def test_vgg16_bn_import_and_full_file_initialises_fc6_fc7(tmp_path):
 
 def test_errors_name_missing_unexpected_and_shapes(torch_plain, tmp_path):
     _, _, sd = torch_plain
-    model = VGG16(ModelConfig(), rngs=nnx.Rngs(0))
-    before = np.asarray(model.layers["conv1_1"].conv.kernel[...]).copy()
+    model = abstract_vgg()
 
     missing = dict(sd)
     del missing["features.28.bias"]
@@ -139,17 +147,16 @@ def test_errors_name_missing_unexpected_and_shapes(torch_plain, tmp_path):
     with pytest.raises(ValueError, match=r"unexpected keys \['features.99.weight'\]"):
         load_imagenet_vgg16(model, p)
 
-    small = VGG16(ModelConfig(width=0.5), rngs=nnx.Rngs(0))
+    small = abstract_vgg(width=0.5)
     with pytest.raises(ValueError, match=r"features.0.weight: file \(3, 3, 3, 64\) vs model \(3, 3, 3, 32\)"):
         load_imagenet_vgg16(small, _save(tmp_path / "ok.pth", sd))
     with pytest.raises(ValueError, match="norm='batch'"):
-        load_imagenet_vgg16(VGG16(ModelConfig(norm="batch", width=1 / 16), rngs=nnx.Rngs(0)),
-                            tmp_path / "ok.pth")
+        load_imagenet_vgg16(abstract_vgg(norm="batch", width=1 / 16), tmp_path / "ok.pth")
     with pytest.raises(ValueError, match="unknown weights format"):
         (tmp_path / "w.bin").write_bytes(b"")
         load_imagenet_vgg16(model, tmp_path / "w.bin")
-    # failed imports leave the model untouched
-    np.testing.assert_array_equal(np.asarray(model.layers["conv1_1"].conv.kernel[...]), before)
+    # failed imports leave the model untouched (still abstract: nothing was written)
+    assert all(isinstance(v, jax.ShapeDtypeStruct) for v in jax.tree.leaves(nnx.state(model)))
 
 
 def _save(path, sd):
@@ -159,7 +166,7 @@ def _save(path, sd):
 
 def test_dropped_conv_is_skipped(torch_plain):
     feats, path, _ = torch_plain
-    model = VGG16(ModelConfig(drop_convs=("conv5_3",)), rngs=nnx.Rngs(0))
+    model = abstract_vgg(drop_convs=("conv5_3",))
     report = load_imagenet_vgg16(model, path)
     assert "conv5_3" not in report["loaded"]
     assert {"features.28.weight", "features.28.bias"} <= set(report["skipped"])
@@ -167,4 +174,4 @@ def test_dropped_conv_is_skipped(torch_plain):
     x = np.random.default_rng(5).normal(size=(1, 32, 32, 3)).astype(np.float32)
     with torch.no_grad():
         want = feats[:28](torch.from_numpy(x).permute(0, 3, 1, 2)).permute(0, 2, 3, 1).numpy()
-    assert rel_err(np.asarray(model(jnp.asarray(x))["conv5_3"], np.float64), want.astype(np.float64)) < 1e-4
+    assert rel_err(conv5_3(model, x), want.astype(np.float64)) < 1e-4
