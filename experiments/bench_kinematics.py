@@ -83,6 +83,7 @@ def bench_jax(platform, sizes, ik_sizes, budget):
     lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
     rng = np.random.default_rng(0)
     fk = jax.jit(lambda h, q: h.fk(q).frames)
+    fk_staged = jax.jit(lambda h, q: h.fk(q, method="staged").frames)
     tips = jax.jit(lambda h, q: h.fingertips(q))
     solve = jax.jit(lambda h, t, k: ik.solve(h, t, k, num_seeds=8, max_iters=30, tol=1e-3))
     sync0 = lambda: None
@@ -97,9 +98,10 @@ def bench_jax(platform, sizes, ik_sizes, budget):
         compile_s = time.perf_counter() - tc
         t = timeit(lambda: out.__setitem__("x", fk(hand, q)), lambda: jax.block_until_ready(out["x"]))
         tt = timeit(lambda: out.__setitem__("y", tips(hand, q)), lambda: jax.block_until_ready(out["y"]))
+        ts = timeit(lambda: out.__setitem__("z", fk_staged(hand, q)), lambda: jax.block_until_ready(out["z"]))
         emit(kind="fk", impl="jax", platform=platform, device=str(dev), batch=n, seconds=t,
-             hands_per_s=n / t, fingertips_only_hands_per_s=n / tt, first_call_s=round(compile_s, 2),
-             gbytes_per_s_written=n * 21 * 16 * 4 / t / 1e9)
+             hands_per_s=n / t, staged_hands_per_s=n / ts, fingertips_only_hands_per_s=n / tt,
+             first_call_s=round(compile_s, 2), gbytes_per_s_written=n * 21 * 16 * 4 / t / 1e9)
         del q, out
     for n in ik_sizes:
         if time.time() - T0 > budget:

@@ -43,8 +43,11 @@ _JOINT_ALIASES = {"revolute": "revolute", "r": "revolute", "prismatic": "prismat
 # 3x4 affine blocks as tuples of 12 arrays (row-major R00 R01 R02 t0 R10 ... t2): structure of arrays so that
 # every product is elementwise and fuses.
 def _link_entries(theta, d, a, alpha, convention):
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    ca, sa = jnp.cos(alpha), jnp.sin(alpha)
+    return _link_entries_cs(jnp.cos(theta), jnp.sin(theta), d, a, jnp.cos(alpha), jnp.sin(alpha), convention)
+
+
+def _link_entries_cs(ct, st, d, a, ca, sa, convention):
+    """Link 12-tuple from cos/sin of theta and alpha."""
     zero = jnp.zeros_like(ct * ca)
     if convention == "standard":
         # eq. (1) of the seed paper.

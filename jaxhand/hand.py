@@ -67,7 +67,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dh import DHChain, _compose, _entries_from_matrix, _matrix_from_entries, _stack_entries
+from .dh import DHChain, _compose, _entries_from_matrix, _link_entries_cs, _matrix_from_entries, _stack_entries
 
 __all__ = ["HandModel", "FKResult", "paper_hand", "TwoHandRig", "two_hand_rig", "FINGER_NAMES",
            "KNUCKLE_NAMES", "TABLE2_DEG", "HAND_LENGTH", "SEGMENT_RATIOS"]
@@ -275,16 +275,23 @@ class HandModel:
         ff = self.fingers._frame_entries(qf, parent=tuple(e[..., None] for e in palm))
         return wf, palm, ff
 
-    def fk(self, q) -> FKResult:
+    def fk(self, q, method: str = "unrolled") -> FKResult:
         """Forward kinematics of every joint frame and the fingertips (fingers vectorized as one chain).
 
         Args:
           q: ``[..., 21]`` joint angles, radians (layout in the module docstring). Not clipped to the limits.
+          method: ``"unrolled"`` (the four finger links written out; XLA fuses the whole FK) or ``"staged"``
+            (a ``lax.scan`` over the four finger links with sin/cos computed once up front: bounded recomputation
+            inside fusions at the price of materializing each level). Same result; speed differs by backend.
         Returns:
           ``FKResult`` (``.frames [..., 21, 4, 4]``, ``.fingertips [..., 5, 3]``, ``.tips``, ``.palm``).
         Raises:
-          ValueError: ``q`` does not end in 21.
+          ValueError: ``q`` does not end in 21, or unknown method.
         """
+        if method == "staged":
+            return self._fk_staged(q)
+        if method != "unrolled":
+            raise ValueError(f"method must be 'unrolled' or 'staged', got {method!r}")
         wf, palm, ff = self._entries(q)
         lead = jnp.broadcast_shapes(*(e.shape for E in ff for e in E))[:-1]
         fingers = _stack_entries(ff[1:])                                   # 12 x [..., 5, 4]
@@ -296,6 +303,37 @@ class HandModel:
         frames = _matrix_from_entries(ents)                                # [..., 21, 4, 4]
         tips = _matrix_from_entries(_compose(ff[-1], _entries_from_matrix(self.fingers.tool)))
         return FKResult(frames=frames, fingertips=tips[..., :3, 3], tips=tips,
+                        palm=jnp.broadcast_to(_matrix_from_entries(palm), lead + (4, 4)))
+
+    def _fk_staged(self, q) -> FKResult:
+        q = self.check_q(q)
+        lead = q.shape[:-1]
+        F = self.fingers
+        mount = _entries_from_matrix(self.mount)
+        wf = self.wrist._frame_entries(q[..., 0:1], parent=mount)
+        palm = _compose(wf[1], _entries_from_matrix(self.wrist.tool))
+        base = _compose(tuple(e[..., None] for e in palm), _entries_from_matrix(F.base))
+        base = tuple(jnp.broadcast_to(e, lead + (5,)) for e in base)
+        thetas, ds = F._link_params(q[..., 1:].reshape(lead + (5, 4)))
+        xs = dict(ct=jnp.stack([jnp.cos(t) for t in thetas]), st=jnp.stack([jnp.sin(t) for t in thetas]),
+                  d=jnp.stack([jnp.broadcast_to(x, lead + (5,)) for x in ds]),
+                  a=jnp.moveaxis(F.a, -1, 0), ca=jnp.moveaxis(jnp.cos(F.alpha), -1, 0),
+                  sa=jnp.moveaxis(jnp.sin(F.alpha), -1, 0))
+        conv = F.convention
+
+        def level(carry, x):
+            A = _link_entries_cs(x["ct"], x["st"], x["d"], x["a"], x["ca"], x["sa"], conv)
+            new = tuple(jnp.broadcast_to(e, lead + (5,)) for e in _compose(carry, A))
+            return new, new
+
+        last, ys = jax.lax.scan(level, base, xs)                           # ys: 12 x [4, ..., 5]
+        ents = []
+        for e in range(12):
+            w = jnp.broadcast_to(wf[1][e], lead)[..., None]
+            f = jnp.moveaxis(ys[e], 0, -1).reshape(lead + (20,))
+            ents.append(jnp.concatenate([w, f], axis=-1))
+        tips = _matrix_from_entries(_compose(last, _entries_from_matrix(F.tool)))
+        return FKResult(frames=_matrix_from_entries(ents), fingertips=tips[..., :3, 3], tips=tips,
                         palm=jnp.broadcast_to(_matrix_from_entries(palm), lead + (4, 4)))
 
     def fingertips(self, q):
