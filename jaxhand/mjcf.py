@@ -14,10 +14,12 @@ into their parent as sites ``thumb_tip`` .. ``little_tip`` at the tree's tip tra
 
 Collision geometry (all MJX-supported types): a capsule along every link from its joint to the next joint (or
 the fingertip), radius from :class:`MJCFConfig`; zero-length links (the abduction link between the base and the
-first knuckle, the wrist link) get no geom and a small explicit inertia; the palm is one box spanning the wrist
-to the knuckles (MCP joints) and the palm breadth. Link masses follow from the geoms at ``density``.
-MJX collides capsule-capsule, capsule-box, capsule-mesh, box-box, box-mesh and sphere-anything; no cylinders
-are used (MJX has no cylinder-box pair).
+first knuckle, the wrist link) get no geom and a small explicit inertia; the palm is ``palm_capsules`` (3)
+overlapping capsules along the distal axis filling the box from the wrist to the knuckles (MCP joints) across
+the palm breadth (a visual-only box of that size is drawn). Link masses follow from the geoms at ``density``.
+So the hand is capsules only: MJX collides capsule-capsule, capsule-box, capsule-mesh, capsule-plane (all one
+small function each) and needs neither box-box nor GJK/EPA mesh functions; no cylinders are used (MJX has no
+cylinder-box pair).
 
 Contact exclusions between neighbouring links: every geom-bearing body is excluded against its nearest
 geom-bearing ancestor (parent links, the palm against each first phalanx across the zero-length abduction link,
@@ -53,7 +55,7 @@ import numpy as np
 
 __all__ = ["MJCFConfig", "default_config", "HandMJCF", "hand_parts", "hand_xml", "mounted_hand_xml",
            "GEAR_JOINT", "NUM_GEARS", "MOUNT_JOINTS", "FINGERTIP_SITES", "mount_qpos", "mount_pose",
-           "palm_frame", "gear_ctrl"]
+           "palm_frame", "gear_ctrl", "palm_points"]
 
 NUM_GEARS = 22
 GEAR_JOINT = np.array([0, 0] + list(range(1, 21)), dtype=np.int32)
@@ -71,7 +73,12 @@ class MJCFConfig:
       finger_radius: capsule radii (m) of the (first, second, third) phalanx links of index..little; 8.5 mm
         proximal keeps a 2 mm gap between neighbouring fingers at their 19 mm knuckle spacing.
       thumb_radius: capsule radii (m) of the thumb's (metacarpal, proximal, distal) links.
-      palm_half_thickness: half thickness (m) of the palm box along the palm normal (z of the palm frame).
+      palm_half_thickness: half thickness (m) of the palm along the palm normal (z of the palm frame); also
+        the radius of the palm capsules.
+      palm_capsules: number of collision capsules along the distal axis that make the palm (spread evenly
+        across its breadth, overlapping); a visual-only box of the same size is drawn. Capsules instead of one
+        box: MJX then needs no box-box / box-mesh collision function (the heaviest to compile and run) and
+        the palm shares the finger capsules' capsule-object function.
       palm_volar_offset: z (m, palm frame) of the palm box's centre; the knuckle axes lie at z = 0.
       palm_margin: extra half breadth (m) of the palm box beyond the outer knuckles.
       density: kg/m^3 of the link and palm geoms (their masses follow from the shapes).
@@ -94,7 +101,8 @@ class MJCFConfig:
 
     finger_radius: tuple[float, float, float] = (0.0085, 0.0078, 0.007)
     thumb_radius: tuple[float, float, float] = (0.0105, 0.0095, 0.0085)
-    palm_half_thickness: float = 0.0115
+    palm_half_thickness: float = 0.0125
+    palm_capsules: int = 3
     palm_volar_offset: float = -0.0015
     palm_margin: float = 0.0085
     density: float = 1000.0
@@ -124,6 +132,8 @@ class MJCFConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {v}")
+        if not isinstance(self.palm_capsules, int) or self.palm_capsules < 1:
+            raise ValueError(f"palm_capsules must be a positive int, got {self.palm_capsules!r}")
         if self.condim not in (1, 3, 4, 6):
             raise ValueError(f"condim must be 1, 3, 4 or 6, got {self.condim}")
         for name in ("armature", "damping", "mount_kp", "mount_damping", "mount_armature", "mount_force"):
@@ -230,6 +240,26 @@ def _palm_box(tree, cfg: MJCFConfig):
     return centre, half
 
 
+def _palm_capsules(tree, cfg: MJCFConfig):
+    """Palm collision capsules [(p0 [3], p1 [3], radius)] in the palm frame, along the distal axis, spread
+    across the palm box's breadth and overlapping."""
+    centre, half = _palm_box(tree, cfg)
+    r = cfg.palm_half_thickness
+    n = cfg.palm_capsules
+    x0, x1 = centre[0] - half[0] + r, centre[0] + half[0] - r
+    span = max(half[1] - r, 0.0)
+    ys = [centre[1]] if n == 1 else list(np.linspace(centre[1] - span, centre[1] + span, n))
+    return [(np.array([x0, y, centre[2]]), np.array([x1, y, centre[2]]), r) for y in ys]
+
+
+def palm_points(hand, config: MJCFConfig | None = None):
+    """Palm collision capsule end points ``[2 * palm_capsules, 3]`` (palm frame, float64) and their radius:
+    the lowest point of the palm over any orientation is among ``points - radius`` along the down axis."""
+    cfg = default_config() if config is None else config
+    caps = _palm_capsules(hand.body_tree(), cfg)
+    return np.concatenate([[p0, p1] for p0, p1, _ in caps]), float(cfg.palm_half_thickness)
+
+
 def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", mount: bool = False,
                self_collision: bool = True, contype: int = 1, conaffinity: int = 1,
                gravcomp: bool | None = None) -> HandMJCF:
@@ -297,9 +327,13 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
         base_name = name[len(P):]
         if base_name == "palm":
             centre, half = _palm_box(tree, cfg)
-            gname = f"{P}palm_col"
-            geoms.append(f'{pad}  <geom name="{gname}" type="box" pos="{_fmt(centre)}" size="{_fmt(half)}" {col}/>')
-            geom_names.insert(0, gname)
+            for i, (p0, p1, r) in enumerate(_palm_capsules(tree, cfg)):
+                gname = f"{P}palm_col{i}"
+                geoms.append(f'{pad}  <geom name="{gname}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
+                             f'size="{r:.10g}" {col}/>')
+                geom_names.insert(i, gname)
+            geoms.append(f'{pad}  <geom name="{P}palm_vis" type="box" pos="{_fmt(centre)}" size="{_fmt(half)}" '
+                         f'contype="0" conaffinity="0" group="1" mass="0" rgba="{_fmt(cfg.rgba)}"/>')
             sites[f"{P}palm"] = f'{pad}  <site name="{P}palm" pos="{_fmt(centre + [0, 0, half[2]])}" size="0.004"/>'
             lines.append(sites[f"{P}palm"])
         elif base_name.split("_link")[0] in _FINGERS and "_link" in base_name:

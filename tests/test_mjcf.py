@@ -118,8 +118,10 @@ def test_geoms_supported_and_no_self_contact_at_rest():
     from mujoco.mjx._src import collision_driver
 
     hand, m = _model("right")
-    types = set(m.geom_type.tolist())
-    assert types <= {int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_BOX)}
+    colliding = (m.geom_contype | m.geom_conaffinity) > 0
+    # capsules only: no box-box / GJK mesh functions for MJX to compile and run
+    assert set(m.geom_type[colliding].tolist()) == {int(mujoco.mjtGeom.mjGEOM_CAPSULE)}
+    assert set(m.geom_type[~colliding].tolist()) <= {int(mujoco.mjtGeom.mjGEOM_BOX)}   # the visual palm
     pairs = list(collision_driver.geom_pairs(m))
     assert pairs, "self collision pairs expected in the standalone model"
     for g1, g2, _ in pairs:
