@@ -79,12 +79,15 @@ class IKResult:
     success:      ``[B]`` bool, ``error < tol``.
     iterations:   ``[B]`` int32 LM iterations until every selected finger of that target converged (or max).
     finger_error: ``[B, 5]`` per-finger distance (0 for fingers not selected).
+    direction_error: ``[B, 5]`` angle (radians) between each fingertip's x axis (pointing direction) and the
+                  requested ``tip_directions`` (0 when none were given or for unselected fingers).
     """
     q: jax.Array
     error: jax.Array
     success: jax.Array
     iterations: jax.Array
     finger_error: jax.Array
+    direction_error: jax.Array
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -147,7 +150,8 @@ def _finger_local(qs, P, bshape):
     tool = tuple(e[:, None] for e in _entries_from_matrix(P["tool"]))
     tip = _compose(cur, tool)
     p = (tip[3], tip[7], tip[11])
-    cols = []
+    xa = (tip[0], tip[4], tip[8])
+    cols, xcols = [], []
     for i in range(4):
         F = frames[i] if conv == "standard" else frames[i + 1]
         if F is None:      # D-H frame 0 is the identity here
@@ -157,10 +161,13 @@ def _finger_local(qs, P, bshape):
         if jt[i] == "revolute":
             v = (p[0] - o[0], p[1] - o[1], p[2] - o[2])
             c = (z[1] * v[2] - z[2] * v[1], z[2] * v[0] - z[0] * v[2], z[0] * v[1] - z[1] * v[0])
+            xc = (z[1] * xa[2] - z[2] * xa[1], z[2] * xa[0] - z[0] * xa[2], z[0] * xa[1] - z[1] * xa[0])
         else:
-            c = z
+            c, xc = z, (0.0, 0.0, 0.0)
         cols.append(tuple(jnp.broadcast_to(x, bshape) for x in c))
-    return tuple(jnp.broadcast_to(x, bshape) for x in p), cols
+        xcols.append(tuple(jnp.broadcast_to(x, bshape) for x in xc))
+    bc = lambda t: tuple(jnp.broadcast_to(x, bshape) for x in t)
+    return bc(p), cols, bc(xa), xcols
 
 
 def _is_planar(F) -> bool:
@@ -201,8 +208,11 @@ def _finger_local_planar(qs, P, bshape):
     cols = [(-u * s1, u * c1, jnp.zeros_like(u))]
     for uk, vk in ((u, v), (u3, v3), (u4, v4)):
         cols.append((-vk * c1, -vk * s1, sg * uk))
+    # Fingertip x axis (pointing direction) and its derivatives.
+    xa = (c1 * c4, s1 * c4, sg * s4)
+    xcols = [(-s1 * c4, c1 * c4, jnp.zeros_like(c4))] + [(-c1 * s4, -s1 * s4, sg * c4)] * 3
     bc = lambda t: tuple(jnp.broadcast_to(x, bshape) for x in t)
-    return bc(p), [bc(c) for c in cols]
+    return bc(p), [bc(c) for c in cols], bc(xa), [bc(c) for c in xcols]
 
 
 def _invert_apply(E, p):
@@ -220,7 +230,7 @@ def _finger_base_entries(hand: HandModel, w):
 
 
 # ------------------------------------------------------------------------------------------------------------
-def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, planar):
+def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, planar, dirs=None, dir_weight=0.0):
     B = targets.shape[0]
     S = num_seeds
     dt = targets.dtype
@@ -228,6 +238,11 @@ def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, pl
     base, _ = _finger_base_entries(hand, w)
     tl = _invert_apply(base, (targets[..., 0], targets[..., 1], targets[..., 2]))    # [B, 5] in finger frame 0
     tl = tuple(x[..., None] for x in tl)                                              # [B, 5, 1]
+    if dirs is not None:       # rotate target directions into finger frame 0 (R^T d)
+        dl = tuple(base[j] * dirs[..., 0] + base[4 + j] * dirs[..., 1] + base[8 + j] * dirs[..., 2]
+                   for j in range(3))
+        dl = tuple(x[..., None] for x in dl)
+        wgt2 = dir_weight * dir_weight
     lo, hi = hand.fingers.lower, hand.fingers.upper                                   # [5, 4]
     u = (jnp.asarray(halton(S, 4), dt)[None] + shift[:, None, :]) % 1.0               # [5, S, 4]
     seeds = lo[:, None, :] + (hi - lo)[:, None, :] * u
@@ -240,11 +255,15 @@ def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, pl
     local = _finger_local_planar if planar else _finger_local
 
     def residual(qs):
-        p, cols = local(qs, P, shape)
+        p, cols, xa, xcols = local(qs, P, shape)
         r = tuple(p[k] - tl[k] for k in range(3))
-        return r, cols, r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        cost = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        if dirs is None:
+            return r, cols, cost, None
+        rd = tuple(xa[k] - dl[k] for k in range(3))
+        return r, cols, cost + wgt2 * (rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2]), (rd, xcols)
 
-    r0, _, c0 = residual(q0)
+    r0, _, c0, _ = residual(q0)
 
     def cond(state):
         it, _, _, _, frozen, _ = state
@@ -252,18 +271,24 @@ def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, pl
 
     def body(state):
         it, qs, cost, lam, frozen, iters = state
-        r, cols, _ = residual(qs)
+        r, cols, _, extra = residual(qs)
         A = {}
         for i in range(4):
             for j in range(i + 1):
                 A[(i, j)] = sum(cols[i][k] * cols[j][k] for k in range(3))
         g = [sum(cols[i][k] * r[k] for k in range(3)) for i in range(4)]
+        if extra is not None:
+            rd, xc = extra
+            for i in range(4):
+                for j in range(i + 1):
+                    A[(i, j)] = A[(i, j)] + wgt2 * sum(xc[i][k] * xc[j][k] for k in range(3))
+                g[i] = g[i] + wgt2 * sum(xc[i][k] * rd[k] for k in range(3))
         Ad = dict(A)
         for i in range(4):
             Ad[(i, i)] = A[(i, i)] * (1.0 + lam) + lam * 1e-6
         dq = _chol_solve(Ad, [-x for x in g], 4)
         qn = tuple(jnp.clip(qs[i] + dq[i], loi[i], hii[i]) for i in range(4))
-        _, _, cn = residual(qn)
+        _, _, cn, _ = residual(qn)
         live = jnp.logical_not(frozen)[..., None]
         acc = jnp.logical_and(cn < cost, live)
         qs = tuple(jnp.where(acc, qn[i], qs[i]) for i in range(4))
@@ -278,7 +303,9 @@ def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, pl
     _, qs, cost, _, _, iters = jax.lax.while_loop(cond, body, state)
     best = jnp.argmin(cost, axis=-1)                                                  # [B, 5]
     qf = jnp.stack([jnp.take_along_axis(qs[i], best[..., None], -1)[..., 0] for i in range(4)], -1)
-    err = jnp.sqrt(jnp.take_along_axis(cost, best[..., None], -1)[..., 0])
+    # Position error of the kept seed, recomputed (the cost also holds the direction term when used).
+    pb, _, _, _ = local(tuple(qf[..., None, i] for i in range(4)), P, (B, 5, 1))
+    err = jnp.sqrt(sum((pb[k] - tl[k]) ** 2 for k in range(3)))[..., 0]
     # Fingers not asked for rest at the limit-clipped zero pose (open hand).
     rest = jnp.clip(jnp.zeros_like(lo), lo, hi)
     qf = jnp.where(mask[..., None], qf, rest)
@@ -310,7 +337,7 @@ def _lm_free_wrist(hand, targets, mask, w0, shift, num_seeds, max_iters, tol, pl
         # Finger FK in frame 0, then into the parent frame through the wrist-dependent finger base.
         base, wf = _finger_base_entries(hand, qw.reshape(-1))
         base = tuple(e.reshape(B, S, 5).swapaxes(1, 2) for e in base)                # [B, 5, S]
-        p, cols = (_finger_local_planar if planar else _finger_local)(qf, P, shape)
+        p, cols, _, _ = (_finger_local_planar if planar else _finger_local)(qf, P, shape)
         pw = tuple(base[4 * k] * p[0] + base[4 * k + 1] * p[1] + base[4 * k + 2] * p[2] + base[4 * k + 3]
                    for k in range(3))
         colsw = [tuple(base[4 * k] * c[0] + base[4 * k + 1] * c[1] + base[4 * k + 2] * c[2] for k in range(3))
@@ -387,7 +414,7 @@ def _lm_free_wrist(hand, targets, mask, w0, shift, num_seeds, max_iters, tol, pl
 
 
 @functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar"))
-def _solve_jit(hand, targets, key, mask, wrist, tol, num_seeds, max_iters, free_wrist, planar):
+def _solve_jit(hand, targets, key, mask, wrist, tol, dirs, dir_weight, num_seeds, max_iters, free_wrist, planar):
     dt = targets.dtype
     if free_wrist:
         shift = jax.random.uniform(key, (21,), dt)
@@ -395,12 +422,18 @@ def _solve_jit(hand, targets, key, mask, wrist, tol, num_seeds, max_iters, free_
     else:
         shift = jax.random.uniform(key, (5, 4), dt)
         w = jnp.clip(wrist, hand.wrist.lower[0], hand.wrist.upper[0])
-        qf, err, iters = _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, planar)
+        qf, err, iters = _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, planar,
+                                         dirs, dir_weight)
         q = jnp.concatenate([w[:, None], qf.reshape(-1, 20)], -1)
     # Belt and braces against float rounding at the box edges.
     q = jnp.clip(q, hand.lower, hand.upper)
     e = jnp.max(err, axis=-1)
-    return IKResult(q=q, error=e, success=e < tol, iterations=iters, finger_error=err)
+    if dirs is None:
+        derr = jnp.zeros_like(err)
+    else:
+        xa = hand.fk(q).tips[..., :3, 0]
+        derr = jnp.where(mask, jnp.arccos(jnp.clip(jnp.sum(xa * dirs, -1), -1.0, 1.0)), 0.0)
+    return IKResult(q=q, error=e, success=e < tol, iterations=iters, finger_error=err, direction_error=derr)
 
 
 def _finger_mask(fingers, B):
@@ -428,7 +461,7 @@ def _finger_mask(fingers, B):
 
 def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool = False,
           num_seeds: int = default_num_seeds, max_iters: int = 30, tol: float = 1e-3,
-          use_closed_form: bool = True) -> IKResult:
+          tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True) -> IKResult:
     """Fingertip IK for a batch of targets (module docstring: algorithm and why it is fast).
 
     Args:
@@ -443,6 +476,12 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
       num_seeds: seeds per (target, finger) (per target with ``free_wrist``); static.
       max_iters: LM iteration cap; static.
       tol: success threshold on the largest fingertip distance, metres.
+      tip_directions: optional ``[B, 5, 3]`` unit vectors: desired fingertip orientation, as the direction of the
+        tip frame's x axis (the distal segment's pointing direction), same frame as the targets. A soft
+        objective: ``|p - t|^2 + direction_weight^2 |x_tip - d|^2`` (a 4-joint finger cannot meet 3 position
+        and 2 direction constraints at once in general); success is still judged on position. Fixed wrist only.
+      direction_weight: metres per unit of direction error (default 0.01: 1 rad of pointing error weighs like
+        1 cm of position error).
       use_closed_form: use the closed-form finger FK/Jacobian when the fingers have the paper hand's structure
         (abduction then planar 3R; checked statically); False forces the generic D-H path (same answer).
     Returns:
@@ -462,7 +501,7 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     t = t.astype(hand.wrist.d.dtype)
     B = t.shape[0]
     mask = _finger_mask(fingers, B)
-    if not isinstance(t, jax.core.Tracer):
+    if not isinstance(t, jax.core.Tracer) and not isinstance(mask, jax.core.Tracer):
         sel = np.asarray(mask)[..., None] & np.ones((1, 1, 3), bool)
         if not np.all(np.isfinite(np.asarray(t)[sel])):
             raise ValueError("fingertip_targets contain NaN or inf for a selected finger")
@@ -470,8 +509,22 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     t = jnp.where(mask[..., None], t, 0.0)
     if num_seeds < 1 or max_iters < 1 or not tol > 0:
         raise ValueError(f"need num_seeds >= 1, max_iters >= 1, tol > 0; got {num_seeds}, {max_iters}, {tol}")
+    dirs = None
+    if tip_directions is not None:
+        if free_wrist:
+            raise ValueError("tip_directions is supported with the wrist held (free_wrist=False)")
+        dirs = jnp.asarray(tip_directions, t.dtype)
+        if dirs.shape != t.shape:
+            raise ValueError(f"tip_directions must have shape {tuple(t.shape)}, got {tuple(dirs.shape)}")
+        if not isinstance(dirs, jax.core.Tracer) and not isinstance(mask, jax.core.Tracer):
+            dsel = np.asarray(mask)[..., None] & np.ones((1, 1, 3), bool)
+            if not np.all(np.isfinite(np.asarray(dirs)[dsel])):
+                raise ValueError("tip_directions contain NaN or inf for a selected finger")
+        dirs = jnp.where(mask[..., None], dirs, jnp.array([1.0, 0.0, 0.0], t.dtype))
+        dirs = dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
     w = jnp.zeros((B,), t.dtype) if wrist_target is None else jnp.broadcast_to(
         jnp.asarray(wrist_target, t.dtype), (B,))
-    return _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), num_seeds=int(num_seeds),
+    return _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
+                      num_seeds=int(num_seeds),
                       max_iters=int(max_iters), free_wrist=bool(free_wrist),
                       planar=bool(_is_planar(hand.fingers)) if use_closed_form else False)

@@ -150,6 +150,42 @@ def test_generic_dh_path_matches_closed_form(hand):
     np.testing.assert_allclose(np.asarray(a.error), np.asarray(b.error), atol=2e-4)
 
 
+def test_tip_directions(hand):
+    rng = np.random.default_rng(6)
+    q = rand_q(hand, rng, B)
+    out = hand.fk(jnp.asarray(q, jnp.float32))
+    targets, dirs = out.fingertips, out.tips[..., :3, 0]
+    res = ik.solve(hand, targets, jax.random.key(6), tip_directions=dirs, num_seeds=S, max_iters=IT)
+    check_limits(hand, res.q)
+    assert np.mean(np.asarray(res.success)) >= 0.99
+    # The reported angle is the true one, and consistent position + direction targets are met.
+    xa = np.asarray(ref_tips_frames_x(hand, np.asarray(res.q, np.float64)))
+    ang = np.arccos(np.clip((xa * np.asarray(dirs)).sum(-1), -1, 1))
+    np.testing.assert_allclose(np.asarray(res.direction_error), ang, atol=2e-3)
+    assert np.median(ang) < 0.02
+    plain = ik.solve(hand, targets, jax.random.key(6), num_seeds=S, max_iters=IT)
+    assert np.all(np.asarray(plain.direction_error) == 0)
+    xp = np.asarray(ref_tips_frames_x(hand, np.asarray(plain.q, np.float64)))
+    assert np.mean(np.arccos(np.clip((xp * np.asarray(dirs)).sum(-1), -1, 1))) > np.mean(ang) + 0.05
+    with pytest.raises(ValueError, match="free_wrist"):
+        ik.solve(hand, targets, jax.random.key(6), tip_directions=dirs, free_wrist=True)
+
+
+def ref_tips_frames_x(hand, q):
+    """x axis of every fingertip frame, float64 NumPy (eq. (1) products)."""
+    f64 = lambda x: np.asarray(x, np.float64)
+    w, F = hand.wrist, hand.fingers
+    out = np.zeros((len(q), 5, 3))
+    for b in range(len(q)):
+        palm = f64(hand.mount) @ f64(w.base) @ eq1(q[b, 0], 0, 0, 0) @ f64(w.tool)
+        for f in range(5):
+            T = palm @ f64(F.base)[f]
+            for k in range(4):
+                T = T @ eq1(q[b, 1 + 4 * f + k], f64(F.d)[f, k], f64(F.a)[f, k], f64(F.alpha)[f, k])
+            out[b, f] = (T @ f64(F.tool)[f])[:3, 0]
+    return out
+
+
 def test_free_wrist(hand):
     rng = np.random.default_rng(4)
     q = rand_q(hand, rng, 16, wrist=None)
