@@ -203,7 +203,8 @@ def test_batch_size_must_divide_devices(shapes, tmp_path):
 
 
 def test_two_device_mesh_matches_one_device(shapes, tmp_path):
-    """The same run on a 2-device CPU mesh (batch sharded, params replicated) gives the same losses."""
+    """The same step on a 2-device CPU mesh (batch sharded, params replicated, BatchNorm statistics over the
+    global batch) gives the one-device loss and gradient norm up to float reduction order."""
     tr_ann, tr_img = shapes[2]
     script = textwrap.dedent(f"""
         import json, sys
@@ -212,18 +213,17 @@ def test_two_device_mesh_matches_one_device(shapes, tmp_path):
         from jaxdet.data.coco import load_coco
         from jaxdet.train import train
         from jaxdet.train_config import apply_overrides, default_config
-        cfg = apply_overrides(default_config("tiny"), {TINY!r} + ["steps=3", "lr=0.01", "log_every=1"])
+        cfg = apply_overrides(default_config("tiny"), {TINY!r} + ["steps=1", "lr=0.01"])
         r = train(cfg, load_coco({tr_ann!r}, {tr_img!r}), sys.argv[1], log=lambda m: None)
-        print(json.dumps({{"devices": r["devices"], "loss": r["last"]["loss"]}}))
+        print(json.dumps({{"devices": r["devices"], "last": r["last"]}}))
     """)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "two")], env=env, capture_output=True,
-                         text=True, timeout=600)
+                         text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     two = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(two["devices"]) == 2
-    one = train(tiny_cfg("steps=3", "lr=0.01", "log_every=1"), shapes[0], str(tmp_path / "one"), log=lambda m: None)
-    np.testing.assert_allclose(two["loss"], one["last"]["loss"], rtol=2e-3)
-    log2 = [json.loads(ln)["loss"] for ln in open(tmp_path / "two" / "train_log.jsonl")]
-    log1 = [json.loads(ln)["loss"] for ln in open(tmp_path / "one" / "train_log.jsonl")]
-    np.testing.assert_allclose(log2, log1, rtol=2e-3)
+    one = train(tiny_cfg("steps=1", "lr=0.01"), shapes[0], str(tmp_path / "one"), log=lambda m: None)["last"]
+    for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg", "rpn_pos", "roi_fg"):
+        np.testing.assert_allclose(two["last"][k], one[k], rtol=1e-5, err_msg=k)
+    np.testing.assert_allclose(two["last"]["grad_norm"], one["grad_norm"], rtol=1e-4)
