@@ -9,6 +9,12 @@ from jaxdet.models.faster_rcnn import FasterRCNN, build  # noqa: F401
 from jaxdet.checkpoint import load_model, save_model  # noqa: F401
 from jaxdet.detector import Detector  # noqa: F401
 from jaxdet.visualize import draw_detections  # noqa: F401
+from jaxdet import evaluate, losses, targets  # noqa: F401,E402
+from jaxdet.data.coco import load_coco  # noqa: F401,E402
+from jaxdet.data.voc import load_voc  # noqa: F401,E402
+from jaxdet.train import TrainingDiverged, train  # noqa: F401,E402
+from jaxdet.train_config import TrainConfig  # noqa: F401,E402
 
 __all__ = ["ops", "ModelConfig", "default_config", "get_preset", "presets", "FasterRCNN", "build",
            "load_model", "save_model", "Detector", "draw_detections"]
+__all__ += ["evaluate", "losses", "targets", "load_coco", "load_voc", "TrainConfig", "train", "TrainingDiverged"]
