@@ -12,7 +12,8 @@ from jaxdet.visualize import draw_detections  # noqa: F401
 from jaxdet import evaluate, losses, targets  # noqa: F401,E402
 from jaxdet.data.coco import load_coco  # noqa: F401,E402
 from jaxdet.data.voc import load_voc  # noqa: F401,E402
-from jaxdet.train import TrainingDiverged, train  # noqa: F401,E402
+from jaxdet import train  # noqa: F401,E402  (the module: jaxdet.train.train(cfg, dataset, workdir))
+from jaxdet.train import TrainingDiverged  # noqa: F401,E402
 from jaxdet.train_config import TrainConfig  # noqa: F401,E402
 
 __all__ = ["ops", "ModelConfig", "default_config", "get_preset", "presets", "FasterRCNN", "build",
