@@ -84,6 +84,7 @@ def bench_jax(platform, sizes, ik_sizes, budget):
     rng = np.random.default_rng(0)
     fk = jax.jit(lambda h, q: h.fk(q).frames)
     fk_staged = jax.jit(lambda h, q: h.fk(q, method="staged").frames)
+    fk_cs = jax.jit(lambda h, q: h.fk(q, method="cs").frames)
     tips = jax.jit(lambda h, q: h.fingertips(q))
     solve = jax.jit(lambda h, t, k: ik.solve(h, t, k, num_seeds=8, max_iters=30, tol=1e-3))
     sync0 = lambda: None
@@ -99,8 +100,10 @@ def bench_jax(platform, sizes, ik_sizes, budget):
         t = timeit(lambda: out.__setitem__("x", fk(hand, q)), lambda: jax.block_until_ready(out["x"]))
         tt = timeit(lambda: out.__setitem__("y", tips(hand, q)), lambda: jax.block_until_ready(out["y"]))
         ts = timeit(lambda: out.__setitem__("z", fk_staged(hand, q)), lambda: jax.block_until_ready(out["z"]))
+        tcs = timeit(lambda: out.__setitem__("w", fk_cs(hand, q)), lambda: jax.block_until_ready(out["w"]))
         emit(kind="fk", impl="jax", platform=platform, device=str(dev), batch=n, seconds=t,
-             hands_per_s=n / t, staged_hands_per_s=n / ts, fingertips_only_hands_per_s=n / tt,
+             hands_per_s=n / t, staged_hands_per_s=n / ts, cs_hands_per_s=n / tcs,
+             fingertips_only_hands_per_s=n / tt,
              first_call_s=round(compile_s, 2), gbytes_per_s_written=n * 21 * 16 * 4 / t / 1e9)
         del q, out
     for n in ik_sizes:
@@ -138,6 +141,9 @@ def bench_pk(device_name, sizes, ik_sizes, budget):
         mpl.pyplot = types.ModuleType("matplotlib.pyplot")
         mpl.cm = types.ModuleType("matplotlib.cm")
         sys.modules.update({"matplotlib": mpl, "matplotlib.pyplot": mpl.pyplot, "matplotlib.cm": mpl.cm})
+    # pytorch_kinematics/__init__ tries its MJCF loader, which imports mujoco, whose GL setup can fail with an
+    # AttributeError on a headless box; it only catches ImportError, so make `import mujoco` raise that here.
+    sys.modules.setdefault("mujoco", None)
     import torch
     import pytorch_kinematics as pk
     from jaxhand.hand import paper_hand
@@ -224,6 +230,7 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--budget-s", type=float, default=250.0)
     ap.add_argument("--skip-pk", action="store_true")
+    ap.add_argument("--skip-jax-ik-gpu", action="store_true")
     args = ap.parse_args()
     import jax
     gpu = [d for d in jax.devices() if d.platform == "gpu"]

@@ -282,7 +282,9 @@ class HandModel:
           q: ``[..., 21]`` joint angles, radians (layout in the module docstring). Not clipped to the limits.
           method: ``"unrolled"`` (the four finger links written out; XLA fuses the whole FK) or ``"staged"``
             (a ``lax.scan`` over the four finger links with sin/cos computed once up front: bounded recomputation
-            inside fusions at the price of materializing each level). Same result; speed differs by backend.
+            inside fusions at the price of materializing each level) or ``"cs"`` (all 21 cos/sin computed once
+            and materialized through an exact identity matmul, which XLA cannot fuse into its consumers, then the
+            unrolled products). Same result; speed differs by backend (BENCHMARKS.md).
         Returns:
           ``FKResult`` (``.frames [..., 21, 4, 4]``, ``.fingertips [..., 5, 3]``, ``.tips``, ``.palm``).
         Raises:
@@ -290,8 +292,10 @@ class HandModel:
         """
         if method == "staged":
             return self._fk_staged(q)
+        if method == "cs":
+            return self._fk_cs(q)
         if method != "unrolled":
-            raise ValueError(f"method must be 'unrolled' or 'staged', got {method!r}")
+            raise ValueError(f"method must be 'unrolled', 'staged' or 'cs', got {method!r}")
         wf, palm, ff = self._entries(q)
         lead = jnp.broadcast_shapes(*(e.shape for E in ff for e in E))[:-1]
         fingers = _stack_entries(ff[1:])                                   # 12 x [..., 5, 4]
@@ -303,6 +307,42 @@ class HandModel:
         frames = _matrix_from_entries(ents)                                # [..., 21, 4, 4]
         tips = _matrix_from_entries(_compose(ff[-1], _entries_from_matrix(self.fingers.tool)))
         return FKResult(frames=frames, fingertips=tips[..., :3, 3], tips=tips,
+                        palm=jnp.broadcast_to(_matrix_from_entries(palm), lead + (4, 4)))
+
+    def _fk_cs(self, q) -> FKResult:
+        q = self.check_q(q)
+        if any(t != "revolute" for t in self.wrist.joint_types + self.fingers.joint_types):
+            return self.fk(q)
+        lead = q.shape[:-1]
+        W, F = self.wrist, self.fingers
+        theta = q + jnp.concatenate([W.offset, F.offset.reshape(-1)])
+        cs = jnp.concatenate([jnp.cos(theta), jnp.sin(theta)], axis=-1)               # [..., 42]
+        # XLA would otherwise re-evaluate every cos/sin inside each of the 336 output entries' fusions; a dot
+        # is never fused into its consumers, and x @ I is exact in float32 at HIGHEST precision.
+        cs = jnp.matmul(cs, jnp.eye(42, dtype=cs.dtype), precision=jax.lax.Precision.HIGHEST)
+        c, s_ = cs[..., :21], cs[..., 21:]
+        mount = _entries_from_matrix(self.mount)
+        Aw = _link_entries_cs(c[..., 0], s_[..., 0], W.d[0], W.a[0], jnp.cos(W.alpha[0]), jnp.sin(W.alpha[0]),
+                              W.convention)
+        wf1 = _compose(_compose(mount, _entries_from_matrix(W.base)), Aw)
+        palm = _compose(wf1, _entries_from_matrix(W.tool))
+        cur = _compose(tuple(e[..., None] for e in palm), _entries_from_matrix(F.base))
+        cf = c[..., 1:].reshape(lead + (5, 4))
+        sf = s_[..., 1:].reshape(lead + (5, 4))
+        ff = []
+        for k in range(4):
+            A = _link_entries_cs(cf[..., k], sf[..., k], F.d[:, k], F.a[:, k], jnp.cos(F.alpha[:, k]),
+                                 jnp.sin(F.alpha[:, k]), F.convention)
+            cur = _compose(cur, A)
+            ff.append(cur)
+        fingers = _stack_entries(ff)
+        ents = []
+        for e in range(12):
+            w = jnp.broadcast_to(wf1[e], lead)[..., None]
+            f = jnp.broadcast_to(fingers[e], lead + (5, 4)).reshape(lead + (20,))
+            ents.append(jnp.concatenate([w, f], axis=-1))
+        tips = _matrix_from_entries(_compose(cur, _entries_from_matrix(F.tool)))
+        return FKResult(frames=_matrix_from_entries(ents), fingertips=tips[..., :3, 3], tips=tips,
                         palm=jnp.broadcast_to(_matrix_from_entries(palm), lead + (4, 4)))
 
     def _fk_staged(self, q) -> FKResult:

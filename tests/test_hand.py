@@ -202,9 +202,10 @@ def test_jit_matches_eager(hand):
     out = jax.jit(lambda h, x: h.fk(x))(hand, q)
     ref = hand.fk(q)
     np.testing.assert_allclose(np.asarray(out.frames), np.asarray(ref.frames), atol=1e-6)
-    staged = jax.jit(lambda h, x: h.fk(x, method="staged"))(hand, q)
-    for a, b in zip(jax.tree.leaves(staged), jax.tree.leaves(ref)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    for method in ("staged", "cs"):
+        other = jax.jit(lambda h, x: h.fk(x, method=method))(hand, q)
+        for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(ref)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
     with pytest.raises(ValueError, match="method"):
         hand.fk(q, method="fast")
     vm = jax.vmap(hand.fingertips)(q)
