@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxdet import losses, targets
 from jaxdet.data.coco import DetectionDataset
-from jaxdet.data.loader import TrainLoader
+from jaxdet.data.loader import TrainLoader, normalize_on_device
 from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer
 
 __all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh"]
@@ -81,7 +81,8 @@ def make_train_step(graphdef, rng_state, cfg: TrainConfig, tx, seed: int) -> Cal
 
     ``params`` / ``other`` are the nnx.Param and remaining (e.g. BatchNorm statistics) states of the model
     split as ``nnx.split(model, nnx.Param, nnx.RngState, ...)``; ``batch`` the arrays of
-    :class:`jaxdet.data.loader.TrainLoader` (images, image_hw, gt_boxes, gt_labels, gt_mask); ``step`` an
+    :class:`jaxdet.data.loader.TrainLoader` (uint8 images, normalized here; image_hw, gt_boxes, gt_labels,
+    gt_mask); ``step`` an
     int32 scalar (0-based index of the update), ``lr`` the float32 learning rate of this step (the schedule is
     evaluated on the host, so one compiled step serves every schedule). ``tx`` is the direction
     transformation of :func:`jaxdet.train_config.make_optimizer`. Metrics: float32 scalars ``loss`` (total), ``rpn_cls``,
@@ -100,7 +101,7 @@ def make_train_step(graphdef, rng_state, cfg: TrainConfig, tx, seed: int) -> Cal
             # rebuild the state's Variables here, inside the grad trace.
             params, other = jax.tree.map(lambda x: x, (params, other))
             model = nnx.merge(graphdef, params, _reseed(rng_state, k_drop), other)
-            images = batch["images"]
+            images = normalize_on_device(batch["images"], batch["image_hw"])
             fmap = model.features(images)
             obj, deltas = model.rpn(fmap)
             hf, wf = fmap.shape[1], fmap.shape[2]
@@ -376,8 +377,9 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
     it = loader.iterate(start_step=start, num_steps=end - start)
     try:
         if True:  # explicit NamedShardings everywhere: no ambient mesh needed
+            w0 = loader.wait_seconds
             for batch in it:
-                w0 = loader.wait_seconds
+                wait = loader.wait_seconds - w0  # time the loop blocked for this batch
                 shape = batch["images"].shape
                 compiled = shape not in seen_shapes
                 seen_shapes.add(shape)
@@ -387,12 +389,13 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
                 state = (p, o, s_opt)
                 if pending is not None:
                     handle(pending)
-                pending = (step, metrics, compiled, loader.wait_seconds - w0)
+                pending = (step, metrics, compiled, wait)
                 step += 1
                 if step % cfg.checkpoint_every == 0 or step == end:
                     handle(pending)
                     pending = None
                     save(step)
+                w0 = loader.wait_seconds
         if pending is not None:
             handle(pending)
             pending = None

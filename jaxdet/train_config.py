@@ -76,7 +76,7 @@ class TrainConfig:
     flip: bool = True
     max_gt: int = 100
     seed: int = 0
-    loader_threads: int = 4
+    loader_threads: int = 8
     prefetch: int = 4
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3

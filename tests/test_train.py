@@ -181,7 +181,7 @@ def test_loader_deterministic_resumable_and_padded(shapes):
             np.testing.assert_array_equal(x[k], y[k])
     assert not np.array_equal(np.concatenate([b["indices"] for b in list(mk(1).iterate(0, 16))]), epoch0)
     b = seq[0]
-    assert b["images"].shape == (4, S, S, 3) and b["images"].dtype == np.float32
+    assert b["images"].shape == (4, S, S, 3) and b["images"].dtype == np.uint8
     assert b["gt_boxes"].shape == (4, 3, 4) and b["gt_mask"].dtype == bool
     # boxes follow the flips: recompute one image's boxes from its record
     for j in range(4):
@@ -227,3 +227,18 @@ def test_two_device_mesh_matches_one_device(shapes, tmp_path):
     for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg", "rpn_pos", "roi_fg"):
         np.testing.assert_allclose(two["last"][k], one[k], rtol=1e-5, err_msg=k)
     np.testing.assert_allclose(two["last"]["grad_norm"], one["grad_norm"], rtol=1e-4)
+
+
+def test_uint8_path_normalized_on_device_equals_resize_to_bucket():
+    from jaxdet.data import transforms
+    from jaxdet.data.loader import normalize_on_device, resize_pad_uint8
+
+    rng = np.random.default_rng(0)
+    buckets = ((96, 128), (128, 96), (96, 96))
+    ims = [rng.integers(0, 256, (45, 70, 3), dtype=np.uint8), rng.integers(0, 256, (80, 50, 3), dtype=np.uint8)]
+    for im in ims:
+        want, scale, hw = transforms.resize_to_bucket(im, 96, 128, buckets)
+        got, scale2, hw2 = resize_pad_uint8(im, 96, 128, buckets)
+        assert got.dtype == np.uint8 and got.shape == want.shape[:2] + (3,) and (scale, hw) == (scale2, hw2)
+        norm = np.asarray(jax.jit(normalize_on_device)(got[None], np.float32([hw])))[0]
+        np.testing.assert_allclose(norm, want, atol=1e-5)

@@ -9,6 +9,9 @@ static shape (one compile per bucket). Per epoch: permute the images, split each
 (a bucket's last, incomplete batch is filled with that bucket's first images of the epoch, so every image
 is seen at least once per epoch and the epoch length is constant), shuffle the batch order.
 
+Images leave the host as uint8 (resized and padded exactly as ``resize_to_bucket``) and are normalized on the
+accelerator (:func:`normalize_on_device`): a quarter of the bytes and no float work on the host.
+
 Decoding runs on a pool of threads (OpenCV releases the GIL) feeding a bounded queue from a background
 thread; :attr:`TrainLoader.wait_seconds` accumulates the time the consumer waited, for the train loop's
 "input pipeline share" of step time.
@@ -27,7 +30,7 @@ import numpy as np
 from jaxdet.data import transforms
 from jaxdet.data.coco import DetectionDataset, ImageRecord
 
-__all__ = ["TrainLoader", "load_image", "prepare_example"]
+__all__ = ["TrainLoader", "load_image", "prepare_example", "resize_pad_uint8", "normalize_on_device"]
 
 
 def load_image(path: str) -> np.ndarray:
@@ -38,9 +41,41 @@ def load_image(path: str) -> np.ndarray:
     return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 
+def resize_pad_uint8(image: np.ndarray, min_size: int, max_size: int, buckets) -> tuple[np.ndarray, float, tuple[int, int]]:
+    """:func:`jaxdet.data.transforms.resize_to_bucket` without the normalization: the same scale, OpenCV
+    resize and bucket, padded with zeros, still uint8. ``normalize_on_device`` of the result equals
+    ``resize_to_bucket``'s output (normalizing on the accelerator moves 4x fewer bytes and frees the host).
+
+    Returns (uint8 [Hb, Wb, 3], scale, (h, w) valid size).
+    """
+    image = transforms.check_image(image)
+    h, w = image.shape[:2]
+    scale = transforms.resize_scale(h, w, min_size, max_size)
+    nh, nw = transforms.resized_hw(h, w, scale)
+    bh, bw = transforms.choose_bucket((nh, nw), buckets)
+    resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR) if (nh, nw) != (h, w) else image
+    out = np.zeros((bh, bw, 3), np.uint8)
+    out[:nh, :nw] = resized
+    return out, scale, (nh, nw)
+
+
+def normalize_on_device(images, image_hw):
+    """uint8 [B, Hb, Wb, 3] padded images -> float32 normalized as :func:`jaxdet.data.transforms.normalize`,
+    with the padding (outside each ``image_hw`` [B, 2]) set to 0 as ``resize_to_bucket`` pads. Jit-able."""
+    import jax.numpy as jnp
+
+    x = images.astype(jnp.float32) * jnp.float32(1 / 255)
+    x = (x - jnp.asarray(transforms.IMAGENET_MEAN)) / jnp.asarray(transforms.IMAGENET_STD)
+    hw = jnp.asarray(image_hw, jnp.float32)
+    ys = jnp.arange(images.shape[1], dtype=jnp.float32)[None, :, None]
+    xs = jnp.arange(images.shape[2], dtype=jnp.float32)[None, None, :]
+    inside = (ys < hw[:, 0, None, None]) & (xs < hw[:, 1, None, None])
+    return jnp.where(inside[..., None], x, 0.0)
+
+
 def prepare_example(rec: ImageRecord, image: np.ndarray, flip: bool, *, min_size: int, max_size: int,
                     buckets, max_gt: int) -> dict:
-    """One training example: resized + padded image and padded ground truth.
+    """One training example: resized + padded uint8 image and padded ground truth.
 
     Args:
       rec: its record (boxes in original pixels). image: uint8 RGB [H, W, 3] as decoded.
@@ -49,8 +84,9 @@ def prepare_example(rec: ImageRecord, image: np.ndarray, flip: bool, *, min_size
       max_gt: ground-truth slots; extra boxes are dropped (counted in ``dropped``).
 
     Returns:
-      dict image float32 [Hb, Wb, 3] normalized, image_hw float32 [2], gt_boxes float32 [max_gt, 4]
-      (resized pixels), gt_labels int32 [max_gt], gt_mask bool [max_gt], dropped int.
+      dict image uint8 [Hb, Wb, 3] (normalize with :func:`normalize_on_device`), image_hw float32 [2],
+      gt_boxes float32 [max_gt, 4] (resized pixels), gt_labels int32 [max_gt], gt_mask bool [max_gt],
+      dropped int.
     """
     h, w = image.shape[:2]
     boxes = np.asarray(rec.boxes, np.float32).reshape(-1, 4)
@@ -60,7 +96,7 @@ def prepare_example(rec: ImageRecord, image: np.ndarray, flip: bool, *, min_size
     if flip:
         image = transforms.hflip_image(image)
         boxes = transforms.hflip_boxes(boxes, w)
-    padded, scale, (nh, nw) = transforms.resize_to_bucket(image, min_size, max_size, buckets)
+    padded, scale, (nh, nw) = resize_pad_uint8(image, min_size, max_size, buckets)
     boxes = transforms.scale_boxes(boxes, scale)
     n = min(len(boxes), max_gt)
     gb = np.zeros((max_gt, 4), np.float32)
@@ -85,7 +121,8 @@ class TrainLoader:
       seed: order and flips.
       threads: decoding threads; prefetch: batches queued ahead.
 
-    Batches are dicts of NumPy arrays with a leading batch axis: ``images`` float32 [B, Hb, Wb, 3],
+    Batches are dicts of NumPy arrays with a leading batch axis: ``images`` uint8 [B, Hb, Wb, 3] (padded with
+    0; :func:`normalize_on_device` inside the train step),
     ``image_hw`` float32 [B, 2], ``gt_boxes`` float32 [B, G, 4], ``gt_labels`` int32 [B, G], ``gt_mask``
     bool [B, G], ``indices`` int64 [B] (record indices), ``flips`` bool [B], ``step`` int.
 
