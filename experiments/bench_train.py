@@ -59,7 +59,10 @@ def main():
 
     sets = [f"steps={a.steps}", f"batch_size={a.batch_size}", "checkpoint_every=1000000", "log_every=10",
             "progress=false", "loader_threads=8", "prefetch=6", "warmup_steps=50", "grad_clip_norm=10", *a.extra]
-    workdir = "/tmp/jaxdet_bench_run"
+    workdir = f"/tmp/jaxdet_bench_run_{os.getpid()}"  # fresh: an old workdir would make the command resume
+    import shutil
+
+    shutil.rmtree(workdir, ignore_errors=True)
     from jaxdet.data import transforms as TR
 
     mc = apply_overrides(default_config(a.preset), sets).model

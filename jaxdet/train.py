@@ -426,9 +426,12 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
     save_model(model_dir, model, train_ds.class_names,
                extra={"step": step, "total_steps": total, "train_config": config_to_dict(cfg)})
     result["model_dir"] = model_dir
-    log(f"step {step}/{total}: loss {last_metrics.get('loss', float('nan')):.4f}; "
-        f"{result['img_per_s'] or 0:.1f} img/s, input pipeline {100 * (result['data_share'] or 0):.1f}% of step "
-        f"time; model exported to {model_dir}")
+    if step == start:
+        log(f"nothing to train: the checkpoint is at step {step} of {total}; model exported to {model_dir}")
+    else:
+        log(f"step {step}/{total}: loss {last_metrics.get('loss', float('nan')):.4f}; "
+            f"{result['img_per_s'] or 0:.1f} img/s, input pipeline {100 * (result['data_share'] or 0):.1f}% of "
+            f"step time; model exported to {model_dir}")
     if val_ds is not None and step == total:
         result["eval"] = evaluate_model(model, train_ds.class_names, val_ds, gt=val_gt,
                                         out_json=os.path.join(workdir, "eval.json"))
