@@ -19,7 +19,8 @@ the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 thr
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
-  (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; JSON lines on stdout
+  (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
+  inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); JSON lines on stdout
   and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
@@ -36,6 +37,7 @@ import numpy as np
 ARGS = dict(a.lstrip("-").split("=", 1) if "=" in a else (a.lstrip("-"), "1") for a in sys.argv[1:])
 TINY = "tiny" in ARGS
 PART = ARGS.get("part", "all")
+PLAN = ARGS.get("plan", "full")  # full: the whole matrix; final: batch-8 ratios, stage costs, variants
 BUDGET = float(ARGS.get("budget-s", 380))
 T_START = float(ARGS.get("t0", time.time()))
 K = 3 if TINY else 80
@@ -165,8 +167,8 @@ def run_jax():
     peak = peak_for(card) or peak_for(dev.device_kind)
     rng = np.random.default_rng(0)
 
-    def infer(dtype, b):
-        cfg = base.replace(dtype=dtype)
+    def infer(dtype, b, tag="default", **over):
+        cfg = base.replace(dtype=dtype, **over)
         gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
 
         def fwd(st, x, hw):
@@ -180,12 +182,6 @@ def run_jax():
         t0 = time.time()
         compiled = fn.lower(state, x, hw).compile()
         ct = time.time() - t0
-        try:
-            ca = compiled.cost_analysis()
-            ca = ca[0] if isinstance(ca, (list, tuple)) else ca
-            xla_flops = float(ca.get("flops", 0.0)) / b
-        except Exception:
-            xla_flops = None
         jax.block_until_ready(compiled(state, x, hw))
         jax.block_until_ready(compiled(state, x, hw))
         reps = 3 if TINY else (10 if b >= 8 else 30)
@@ -193,10 +189,9 @@ def run_jax():
         out = compiled(state, x, hw)
         flops = detector_flops(cfg, HP, WP, cfg.rpn_post_nms_top_n_test, K)
         ips = b / t
-        rec = dict(kind="result", impl="jaxdet", mode="inference", dtype=dtype, batch=b, img_per_s=round(ips, 2),
-                   ms_per_batch=round(t * 1e3, 3), compile_s=round(ct, 1), gflop_per_img=round(flops / 1e9, 1),
-                   xla_gflop_per_img=None if xla_flops is None else round(xla_flops / 1e9, 1),
-                   tflop_per_s=round(flops * ips / 1e12, 1),
+        rec = dict(kind="result", impl="jaxdet", mode="inference", dtype=dtype, batch=b, variant=tag,
+                   img_per_s=round(ips, 2), ms_per_batch=round(t * 1e3, 3), compile_s=round(ct, 1),
+                   gflop_per_img=round(flops / 1e9, 1), tflop_per_s=round(flops * ips / 1e12, 1),
                    mean_dets=float(np.mean(np.asarray(out["num"]))))
         if peak:
             rec["bf16_roofline_fraction"] = round(flops * ips / peak, 3)
@@ -246,20 +241,72 @@ def run_jax():
              ms_per_step=round(t * 1e3, 2), compile_s=round(ct, 1), train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
 
-    # priority order: the batch-8 numbers first; each guarded by the remaining budget
-    need_inf, need_train = (5, 5) if TINY else (60, 100)
-    for b in INFER_BATCHES[:1]:
+    def stages(dtype, b):
+        """Cumulative prefixes of detect_batch, each jitted alone: their differences are the stage costs."""
+        from jaxdet.models.heads import roi_features
+
+        cfg = base.replace(dtype=dtype)
+        gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
+        x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32))
+        hw = jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32))
+
+        def upto(n):
+            def f(st, x, hw):
+                m = nnx.merge(gd, st)
+                m.eval()
+                fmap = m.features(x)
+                if n == 0:
+                    return fmap
+                obj, dl = m.rpn(fmap)
+                props, valid = m.propose(obj, dl, m.anchors(fmap.shape[1:3]), hw, training=False)
+                if n == 1:
+                    return props, valid
+                pooled = roi_features(m.config, fmap, props)
+                if n == 2:
+                    return pooled
+                lg, dd = m.box_head(pooled)
+                if n == 3:
+                    return lg, dd
+                return m.detect_batch(x, hw)
+            return jax.jit(f)
+
+        names = ["backbone+fusion", "+rpn+proposals(nms)", "+roi_pool", "+box_head", "+postprocess(soft-nms)"]
+        prev = 0.0
+        for n, name in enumerate(names):
+            if left() < 12:
+                emit(kind="skipped", what=f"stage {name}", reason="budget")
+                return
+            fn = jax.jit(upto(n)).lower(state, x, hw).compile()
+            jax.block_until_ready(fn(state, x, hw))
+            t = timeit(lambda: jax.block_until_ready(fn(state, x, hw)), 3 if TINY else 10)
+            emit(kind="stage", impl="jaxdet", dtype=dtype, batch=b, upto=name, ms_cumulative=round(t * 1e3, 3),
+                 ms_stage=round((t - prev) * 1e3, 3))
+            prev = t
+
+    need_inf, need_train = (5, 5) if TINY else (14, 60)
+    b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
         for dt in DTYPES:
-            guarded(f"jax infer {dt} b{b}", lambda: infer(dt, b), need_inf)
-    for b in TRAIN_BATCHES[:1]:
+            guarded(f"jax infer {dt} b{b0}", lambda: infer(dt, b0), need_inf)
+        guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
+        for tag, over in (("rpn_post_nms_top_n_test=300", dict(rpn_post_nms_top_n_test=300)),
+                          ("roi_op=align", dict(roi_op="align")), ("nms=hard", dict(nms="hard"))):
+            guarded(f"jax infer bf16 b{b0} {tag}", lambda: infer("bfloat16", b0, tag, **over), need_inf)
         for dt in DTYPES:
-            guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+            guarded(f"jax train {dt} b{t0}", lambda: train(dt, t0), need_train)
+        return
+    # full plan, priority order: the batch-8 numbers first; each guarded by the remaining budget
+    for dt in DTYPES:
+        guarded(f"jax infer {dt} b{b0}", lambda: infer(dt, b0), need_inf)
+    for dt in DTYPES:
+        guarded(f"jax train {dt} b{t0}", lambda: train(dt, t0), need_train)
     for b in INFER_BATCHES[1:]:
         for dt in DTYPES:
             guarded(f"jax infer {dt} b{b}", lambda: infer(dt, b), need_inf)
     for b in TRAIN_BATCHES[1:]:
         for dt in DTYPES:
             guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+    guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
 
 
 def fallback_step(graphdef, rng_state, cfg):
@@ -311,7 +358,7 @@ def run_torch():
         from torchvision.models.detection import FasterRCNN
         from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
         from torchvision.models.detection.rpn import AnchorGenerator
-        from torchvision.ops import roi_pool
+        from torchvision.ops import MultiScaleRoIAlign, roi_pool
     except ImportError as e:
         emit(kind="skipped", what="torchvision", reason=str(e))
         return
@@ -334,7 +381,10 @@ def run_torch():
         def forward(self, x):
             return self.body(x)
 
-    class Pool(nn.Module):
+    class Pool(MultiScaleRoIAlign):  # FasterRCNN insists on this type; forward is RoIPool 7x7 (max)
+        def __init__(self):
+            super().__init__(["0"], 7, 2)
+
         def forward(self, features, proposals, image_shapes):
             return roi_pool(features["0"], proposals, (7, 7), 1.0 / 16)
 
@@ -358,7 +408,7 @@ def run_torch():
         if dev.type == "cuda":
             torch.cuda.synchronize()
 
-    def infer(dtype, b):
+    def infer(dtype, b, tag="default"):
         model.eval()
         imgs = [torch.rand(3, H, W, generator=g).to(dev) for _ in range(b)]
 
@@ -373,8 +423,8 @@ def run_torch():
         reps = 2 if TINY else (10 if b >= 8 else 30)
         t = timeit(run, reps)
         dets = float(np.mean([len(o["scores"]) for o in run()]))
-        emit(kind="result", impl="torchvision", mode="inference", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
-             ms_per_batch=round(t * 1e3, 3), mean_dets=dets)
+        emit(kind="result", impl="torchvision", mode="inference", dtype=dtype, batch=b, variant=tag,
+             img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3), mean_dets=dets)
 
     def train(dtype, b):
         model.train()
@@ -401,25 +451,39 @@ def run_torch():
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
              ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
 
-    for b in INFER_BATCHES:
+    def infer_post(dtype, b, post):
+        model.rpn._post_nms_top_n["testing"] = post
+        try:
+            infer(dtype, b, tag=f"rpn_post_nms_top_n_test={post}")
+        finally:
+            model.rpn._post_nms_top_n["testing"] = 1000
+
+    b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    for dt in DTYPES:
+        guarded(f"torch infer {dt} b{b0}", lambda: infer(dt, b0), 8)
+    for dt in DTYPES:
+        guarded(f"torch train {dt} b{t0}", lambda: train(dt, t0), 10)
+    for dt in DTYPES:
+        guarded(f"torch infer {dt} b{b0} post300", lambda: infer_post(dt, b0, 300), 8)
+    for b in INFER_BATCHES[1:]:
         for dt in DTYPES:
-            guarded(f"torch infer {dt} b{b}", lambda: infer(dt, b), 10)
-    for b in TRAIN_BATCHES:
+            guarded(f"torch infer {dt} b{b}", lambda: infer(dt, b), 8)
+    for b in TRAIN_BATCHES[1:]:
         for dt in DTYPES:
-            guarded(f"torch train {dt} b{b}", lambda: train(dt, b), 15)
+            guarded(f"torch train {dt} b{b}", lambda: train(dt, b), 10)
 
 
 # -------------------------------------------------------------------------------------------- driver
 def summarize(lines):
     res = [json.loads(x) for x in lines if x.startswith("{") and '"kind": "result"' in x]
-    by = {(r["impl"], r["mode"], r["dtype"], r["batch"]): r for r in res}
-    for (impl, mode, dt, b), r in sorted(by.items()):
+    by = {(r["impl"], r["mode"], r["dtype"], r["batch"], r.get("variant", "default")): r for r in res}
+    for (impl, mode, dt, b, v), r in sorted(by.items()):
         if impl != "jaxdet":
             continue
-        ref = by.get(("torchvision", mode, dt, b))
+        ref = by.get(("torchvision", mode, dt, b, v))
         if ref:
-            emit(kind="ratio", mode=mode, dtype=dt, batch=b, jaxdet=r["img_per_s"], torchvision=ref["img_per_s"],
-                 speedup=round(r["img_per_s"] / ref["img_per_s"], 2))
+            emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],
+                 torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2))
 
 
 def main():
@@ -430,10 +494,10 @@ def main():
     lines = []
     # torchvision first (no compiles: fast), then jaxdet; separate processes so neither holds the other's
     # GPU memory and each framework's allocator starts clean.
-    for part, share in (("torch", 0.3), ("jax", 1.0)):
+    for part, share in (("torch", 0.4), ("jax", 1.0)):
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
-               f"--t0={time.time():.3f}"] + (["--tiny"] if TINY else [])
+               f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else [])
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
             out, err = p.stdout, p.stderr
