@@ -423,7 +423,8 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
     else:
         root_name = root["name"]
 
-    body_names = tuple(([root_name] if mount else []) + [b["name"] for b in tree if b["name"] not in sites])
+    folded = set(site_names)          # fingertip bodies of the tree became sites
+    body_names = tuple(([root_name] if mount else []) + [b["name"] for b in tree if b["name"] not in folded])
     return HandMJCF(body="\n".join(body_lines), actuator="\n".join(gear_lines), contact="\n".join(excludes),
                     joint_names=tuple(joint_names), mount_joint_names=mount_names, actuator_names=tuple(act_names),
                     site_names=site_names, geom_names=tuple(geom_names), body_names=body_names, root=root_name,

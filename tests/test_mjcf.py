@@ -201,3 +201,6 @@ def test_bad_inputs():
     parts = mjcf.hand_parts(hand, prefix="r_", mount=True)
     assert parts.site_names[0] == "r_thumb_tip" and parts.root == "r_mount"
     assert parts.joint_names[0] == "r_wrist" and len(parts.actuator_names) == 28
+    # every body of the model is named (fingertips are sites, not bodies)
+    m = mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand, prefix="r_"))
+    assert set(mjcf.hand_parts(hand, prefix="r_").body_names) == {m.body(i).name for i in range(1, m.nbody)}

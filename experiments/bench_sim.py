@@ -1,0 +1,149 @@
+"""Grasp validations per second: MJX (jit(vmap(scan(mjx.step))) on the default JAX device) vs MuJoCo's C
+engine (mujoco.rollout on all CPU cores), same candidates, same model, same 300 steps, with verdict agreement.
+
+Candidates: the planner's (jaxhand.grasp) top and side grasps of a 5 cm, 100 g cube (and optionally a cup),
+tiled to the batch size and jittered (wrist position sigma 1 cm, yaw sigma 0.15 rad, closing targets sigma
+0.1 rad; fixed seed) so the batch holds both successes and failures near the decision boundary.
+
+Prints one JSON line per (object, config, batch size) and a final summary line; --out writes them as JSON.
+
+  python experiments/bench_sim.py                       # sizes 1024 4096 16384, configs default
+  python experiments/bench_sim.py --configs default,fast --sizes 4096,16384
+  JAX_PLATFORMS=cpu python experiments/bench_sim.py --quick     # CPU smoke test (tiny batch)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from jaxhand import grasp, objects, sim  # noqa: E402
+from jaxhand import hand as H  # noqa: E402
+
+
+def card_name() -> str:
+    d = jax.devices()[0]
+    name = getattr(d, "device_kind", str(d))
+    if d.platform == "gpu":
+        try:
+            out = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
+                                 capture_output=True, text=True, timeout=20).stdout.strip()
+            name = out.splitlines()[0] if out else name
+        except Exception:  # noqa: BLE001 - best effort description
+            pass
+    return name
+
+
+def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
+    """``n`` candidates: ``base`` tiled, wrist position / yaw / closing targets perturbed (fixed seed)."""
+    rng = np.random.default_rng(seed)
+    idx = np.arange(n) % base.batch_size
+    c = base[idx]
+    pos = np.asarray(c.wrist_pos, np.float64) + rng.normal(0, 0.01, (n, 3))
+    yaw = rng.normal(0, 0.15, n)
+    qz = np.stack([np.cos(yaw / 2), np.zeros(n), np.zeros(n), np.sin(yaw / 2)], 1)    # about world z
+    q = np.asarray(c.wrist_quat, np.float64)
+    w1, x1, y1, z1 = qz.T
+    w2, x2, y2, z2 = q.T
+    quat = np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], 1)
+    # the object sits at the origin: rotating the wrist about world z through the object keeps the grasp
+    cz, sz = np.cos(yaw), np.sin(yaw)
+    pos = np.stack([cz * pos[:, 0] - sz * pos[:, 1], sz * pos[:, 0] + cz * pos[:, 1], pos[:, 2]], 1)
+    app = np.asarray(c.approach, np.float64)
+    app = np.stack([cz * app[:, 0] - sz * app[:, 1], sz * app[:, 0] + cz * app[:, 1], app[:, 2]], 1)
+    qc = np.asarray(c.q_close, np.float64) + rng.normal(0, 0.1, (n, 21))
+    return sim.GraspCandidates(wrist_pos=jnp.asarray(pos, jnp.float32), wrist_quat=jnp.asarray(quat, jnp.float32),
+                               approach=jnp.asarray(app, jnp.float32), q_pre=c.q_pre,
+                               q_close=jnp.asarray(qc, jnp.float32))
+
+
+def make_object(kind: str):
+    if kind == "cube":
+        return objects.ObjectSpec("cube", (0.05,), mass=0.1, friction=(0.8, 0.01, 1e-4))
+    return objects.sample_object(kind, np.random.default_rng(0))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1024,4096,16384")
+    ap.add_argument("--configs", default="default", help="comma list of: default, fast")
+    ap.add_argument("--objects", default="cube", help="comma list of object kinds")
+    ap.add_argument("--threads", type=int, default=0, help="C engine threads (0: all CPUs)")
+    ap.add_argument("--repeat", type=int, default=2, help="timed MJX runs after the compiling one")
+    ap.add_argument("--no-c", action="store_true", help="skip the C engine")
+    ap.add_argument("--c-max", type=int, default=1 << 30, help="largest batch run on the C engine")
+    ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
+    ap.add_argument("--out", default="")
+    args = ap.parse_args(argv)
+    sizes = [16] if args.quick else [int(s) for s in args.sizes.split(",")]
+    threads = args.threads or os.cpu_count() or 1
+    env = dict(bench="sim", jax=jax.__version__, backend=jax.default_backend(), devices=str(jax.devices()),
+               card=card_name(), cpu_count=os.cpu_count(), c_threads=threads, python=platform.python_version())
+    import mujoco
+
+    env["mujoco"] = mujoco.__version__
+    print(json.dumps(env), flush=True)
+    rows = [env]
+    hand = H.paper_hand()
+    presets = {"default": sim.default_config(), "fast": sim.fast_config()}
+    for kind in args.objects.split(","):
+        spec = make_object(kind)
+        pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
+        t0 = time.perf_counter()
+        plan = grasp.plan_grasps(hand, spec, pos)
+        t_plan = time.perf_counter() - t0
+        for cname in args.configs.split(","):
+            cfg = presets[cname]
+            v = sim.GraspValidator(hand, spec, object_pos=pos, config=cfg)
+            for n in sizes:
+                cands = jitter(plan.candidates, n, seed=n)
+                row = dict(object=kind, config=cname, batch=n, steps=cfg.total_steps, iterations=cfg.iterations,
+                           ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
+                           max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
+                           planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))
+                t0 = time.perf_counter()
+                _, res_m = jax.block_until_ready(v.run_mjx(cands))
+                row["mjx_compile_and_first_s"] = round(time.perf_counter() - t0, 2)
+                times = []
+                for _ in range(max(args.repeat, 1)):
+                    t0 = time.perf_counter()
+                    _, res_m = jax.block_until_ready(v.run_mjx(cands))
+                    times.append(time.perf_counter() - t0)
+                t_m = min(times)
+                row.update(mjx_s=round(t_m, 4), mjx_grasps_per_s=round(n / t_m, 1),
+                           mjx_env_steps_per_s=round(n * cfg.total_steps / t_m),
+                           mjx_success=float(np.mean(np.asarray(res_m.success))),
+                           mjx_unstable=float(np.mean(np.asarray(res_m.unstable))))
+                if not args.no_c and n <= args.c_max:
+                    v.validate_c(cands[np.arange(min(n, 64))], nthread=threads)     # warm the CPU jit
+                    res_c = v.validate_c(cands, nthread=threads)
+                    tc = v.last_c_timing
+                    row.update(c_s=round(tc["total"], 3), c_rollout_s=round(tc["rollout"], 3),
+                               c_grasps_per_s=round(n / tc["total"], 1),
+                               c_rollout_grasps_per_s=round(n / tc["rollout"], 1),
+                               c_env_steps_per_s=round(n * cfg.total_steps / tc["rollout"]),
+                               c_success=float(np.mean(np.asarray(res_c.success))),
+                               agreement=round(sim.agreement(res_m, res_c), 4),
+                               ratio_mjx_over_c=round(tc["total"] / t_m, 2),
+                               ratio_mjx_over_c_rollout_only=round(tc["rollout"] / t_m, 2))
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+                if args.out:
+                    with open(args.out, "w") as f:
+                        json.dump(rows, f, indent=1)
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,341 @@
+"""Grasp candidates for an object of known class, position and size: top and side approaches (the paper's
+Figure 9: the hand moves to the top of the detected cube and grasps it), two pre-shapes, wrist poses around
+the object, and finger pre-shape / closing targets from fingertip targets solved by ``jaxhand.ik.solve``.
+
+Grasp frame. Every candidate is an opposition grasp along a grasp axis ``g`` (unit, horizontal, from the thumb's
+contact to the fingers' contacts) through a grasp centre ``c`` on the object, approached along ``a`` (unit, the
+direction the hand moves; the palm faces it): ``a = -z`` (world) for a top approach, horizontal toward the
+object's axis for a side approach (then ``g`` is horizontal and perpendicular to ``a``). The hand base frame is
+``R = [g, a x g, a]`` (distal along the grasp axis, palm normal along the approach), so the thumb and the
+fingers close toward each other along the hand's distal axis, as in a human top grasp of a block.
+
+Pre-shapes:
+  ``pinch``: thumb against index + middle (tripod); ring and little stay extended.
+  ``power``: thumb against all four fingers, their tips spread across the object's face.
+
+Fingertip targets (hand frame): the thumb at ``c - (w_t/2 - squeeze) g``, each finger at
+``c + (w_f/2 - squeeze) g + lateral offset`` for the closing targets (``squeeze`` inside the surface, so the
+position servos press), and ``open_offset`` outside the surface for the pre-shape; ``w_t/2``, ``w_f/2`` are the
+object's surface distances from the axis along -g / +g at that lateral offset and height (box faces, circle
+chords, sphere chords). The hand placement relative to the grasp centre (distal, lateral, palm stand-off) is
+chosen per candidate from a small grid by the IK error of both target sets plus penalties for hand points below
+the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
+
+Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
+(top across the rim / neck, side across the body), bowl (top across the rim). Positions are the object body
+origin (centre of its collision bounding box) in the world; ``yaw`` its rotation about +z.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import mjcf as _mjcf
+from .sim import GraspCandidates
+
+__all__ = ["GraspConfig", "default_config", "PRESHAPES", "plan_grasps", "grasp_frames", "GraspPlan",
+           "rotation_quat"]
+
+PRESHAPES = ("pinch", "power")
+_USED = {"pinch": (True, True, True, False, False), "power": (True, True, True, True, True)}
+# lateral offsets (m, hand y) of the finger contacts about the grasp centre, index..little
+_LATERAL = {"pinch": (-0.011, 0.011, 0.0, 0.0), "power": (-0.027, -0.009, 0.009, 0.027)}
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspConfig:
+    """Candidate generation parameters (metres, radians).
+
+    Attributes:
+      squeeze: closing targets lie this far inside the contact surface (sets the grip through the servos).
+      open_offset: pre-shape fingertip targets lie this far outside the surface.
+      table_clearance: hand joint points must stay this far above the table (plus their capsule radius).
+      top, side: generate top / side approaches.
+      preshapes: subset of :data:`PRESHAPES`.
+      yaw_samples: grasp-axis directions for round objects (top) and approach azimuths (side).
+      top_depth: how far below the object's top the top-approach contacts lie (fraction of its height,
+        clipped to ``top_depth_max``).
+      top_depth_max: m.
+      side_height: contact height of side approaches as a fraction of the object height above its bottom.
+      distal_grid, lateral_grid, standoff_grid: placement grid: distal / lateral position of the grasp centre
+        in the hand frame and the palm's stand-off (gap to the object along the approach).
+      ik_tol, ik_iters, ik_seeds: ``jaxhand.ik.solve`` settings.
+      max_ik_error: candidates whose best placement misses a target by more are marked infeasible.
+      table_z: m.
+    """
+
+    squeeze: float = 0.012
+    open_offset: float = 0.025
+    table_clearance: float = 0.006
+    top: bool = True
+    side: bool = True
+    preshapes: tuple = PRESHAPES
+    yaw_samples: int = 8
+    top_depth: float = 0.5
+    top_depth_max: float = 0.035
+    side_height: float = 0.55
+    distal_grid: tuple = (0.055, 0.07, 0.085, 0.10)
+    lateral_grid: tuple = (-0.02, 0.0, 0.02)
+    standoff_grid: tuple = (0.01, 0.03, 0.05)
+    ik_tol: float = 1e-3
+    ik_iters: int = 30
+    ik_seeds: int = 8
+    max_ik_error: float = 0.004
+    table_z: float = 0.0
+
+    def __post_init__(self):
+        for name in ("squeeze", "open_offset", "table_clearance", "top_depth_max", "ik_tol", "max_ik_error"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not set(self.preshapes) <= set(PRESHAPES) or not self.preshapes:
+            raise ValueError(f"preshapes must be a non-empty subset of {PRESHAPES}, got {self.preshapes!r}")
+        if not (self.top or self.side):
+            raise ValueError("enable top and/or side approaches")
+        if self.yaw_samples < 1 or self.ik_iters < 1 or self.ik_seeds < 1:
+            raise ValueError("yaw_samples, ik_iters and ik_seeds must be >= 1")
+        for name in ("distal_grid", "lateral_grid", "standoff_grid"):
+            if len(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must not be empty")
+
+
+def default_config() -> GraspConfig:
+    """The documented defaults of :class:`GraspConfig`."""
+    return GraspConfig()
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspFrames:
+    """Grasp frames of N candidates (NumPy float64 / object arrays): centre [N, 3], axis [N, 3], approach
+    [N, 3], half widths of the thumb / finger side at the finger lateral offsets ``half_t [N]``,
+    ``half_f [N, 4]`` (metres; NaN where that finger misses the object), ``extent [N]`` (object extent from
+    the centre toward the palm along -approach), ``preshape [N]`` (str), ``approach_kind [N]`` ("top"/"side")."""
+
+    centre: np.ndarray
+    axis: np.ndarray
+    approach: np.ndarray
+    half_t: np.ndarray
+    half_f: np.ndarray
+    extent: np.ndarray
+    preshape: np.ndarray
+    approach_kind: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspPlan:
+    """Planned candidates.
+
+    Attributes:
+      candidates: :class:`jaxhand.sim.GraspCandidates` ``[N]``.
+      feasible: ``[N]`` bool, IK reached both target sets within ``max_ik_error`` and the hand clears the table.
+      ik_error: ``[N]`` metres, the larger of the pre-shape / closing IK errors of the chosen placement.
+      preshape, approach_kind: ``[N]`` str arrays.
+      fingertip_targets: ``[N, 5, 3]`` closing fingertip targets in the world (NaN for unused fingers).
+    """
+
+    candidates: GraspCandidates
+    feasible: np.ndarray
+    ik_error: np.ndarray
+    preshape: np.ndarray
+    approach_kind: np.ndarray
+    fingertip_targets: np.ndarray
+
+    def select(self, mask) -> "GraspPlan":
+        """The plan restricted to ``mask`` (bool [N]) or integer indices."""
+        idx = np.flatnonzero(mask) if np.asarray(mask).dtype == bool else np.asarray(mask)
+        return GraspPlan(self.candidates[idx], self.feasible[idx], self.ik_error[idx], self.preshape[idx],
+                         self.approach_kind[idx], self.fingertip_targets[idx])
+
+
+def rotation_quat(R) -> np.ndarray:
+    """``[..., 3, 3]`` rotation matrices -> ``[..., 4]`` unit quaternions (w, x, y, z), float64 NumPy."""
+    R = np.asarray(R, np.float64)
+    flat = R.reshape(-1, 3, 3)
+    return np.stack([_mjcf._quat(r) for r in flat]).reshape(R.shape[:-2] + (4,))
+
+
+def _half_width(spec, z_local, lateral):
+    """Distance from the object's vertical axis to its collision surface at body height ``z_local`` along a
+    horizontal direction, for a chord at ``lateral`` offset; NaN where the chord misses. Boxes: along a face
+    normal (yaw-aligned axes only)."""
+    p = spec.params
+    lateral = np.asarray(lateral, np.float64)
+    if spec.kind == "cube":
+        e = p["edge"] / 2
+        return np.where(np.abs(lateral) < e - 0.004, e, np.nan)
+    if spec.kind == "ball":
+        r2 = p["radius"] ** 2 - z_local ** 2 - lateral ** 2
+        return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
+    h = spec.size[2] if spec.kind in ("cup", "bowl") else p["height"]
+    if spec.kind in ("cup", "bowl"):
+        rb, rt = p["radius_bottom"], p["radius_top"]
+        r = rb + (rt - rb) * (z_local + h / 2) / h
+    elif spec.kind == "can":
+        r = p["radius"]
+    else:  # bottle: body below the shoulder, neck above
+        top = h / 2
+        r = np.where(z_local > top - p["neck_length"], p["neck_radius"], p["radius"])
+    r2 = r ** 2 - lateral ** 2
+    return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
+
+
+def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None) -> GraspFrames:
+    """Grasp frames (module docstring) for an upright object at ``pos`` (world, body origin) with ``yaw``.
+
+    Raises:
+      ValueError: non-finite pose.
+    """
+    cfg = default_config() if config is None else config
+    pos = np.asarray(pos, np.float64)
+    if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not math.isfinite(yaw):
+        raise ValueError(f"pos must be 3 finite numbers and yaw finite, got {pos!r}, {yaw!r}")
+    half_h = float(_mjcf_half_height(spec))
+    height = 2 * half_h
+    rows = []
+    kind = spec.kind
+    if kind == "cube":
+        top_yaws = yaw + np.arange(4) * (np.pi / 2)
+        side_az = yaw + np.arange(4) * (np.pi / 2)
+    else:
+        top_yaws = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
+        side_az = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
+    ez = np.array([0.0, 0.0, 1.0])
+    if cfg.top:
+        if kind == "bottle":
+            depth = 0.5 * spec.params["neck_length"]
+        else:
+            depth = min(cfg.top_depth * height, cfg.top_depth_max)
+        z_local = half_h - depth
+        for th in top_yaws:
+            g = np.array([math.cos(th), math.sin(th), 0.0])
+            for ps in cfg.preshapes:
+                rows.append((pos + z_local * ez, g, -ez, z_local, depth, ps, "top"))
+    if cfg.side and kind in ("cube", "cup", "can", "bottle"):
+        z_local = -half_h + cfg.side_height * height
+        if kind == "bottle":   # the body, below the shoulder
+            z_local = min(z_local, half_h - spec.params["neck_length"] - spec.params["shoulder_length"] - 0.02)
+        for th in side_az:
+            a = np.array([math.cos(th), math.sin(th), 0.0])       # toward the object axis
+            for sgn in (1.0, -1.0):
+                g = sgn * np.cross(ez, a)
+                for ps in cfg.preshapes:
+                    ext = float(_half_width(spec, z_local, 0.0))
+                    rows.append((pos + z_local * ez, g, a, z_local, ext, ps, "side"))
+    centre = np.stack([r[0] for r in rows])
+    axis = np.stack([r[1] for r in rows])
+    approach = np.stack([r[2] for r in rows])
+    half_t = np.array([float(_half_width(spec, r[3], 0.0)) for r in rows])
+    half_f = np.stack([_half_width(spec, r[3], np.asarray(_LATERAL[r[5]])) for r in rows])
+    return GraspFrames(centre=centre, axis=axis, approach=approach, half_t=half_t, half_f=half_f,
+                       extent=np.array([r[4] for r in rows]), preshape=np.array([r[5] for r in rows]),
+                       approach_kind=np.array([r[6] for r in rows]))
+
+
+def _mjcf_half_height(spec):
+    from .objects import object_half_height
+
+    return object_half_height(spec)
+
+
+def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = None, *,
+                key=None) -> GraspPlan:
+    """Grasp candidates with IK-solved pre-shape and closing targets (module docstring).
+
+    Args:
+      hand: ``HandModel`` (``paper_hand(side)``, identity mount).
+      spec: ``jaxhand.objects.ObjectSpec``.
+      pos: ``[3]`` object body origin in the world (metres); yaw: radians about +z.
+      config: :class:`GraspConfig`. key: PRNG key for the IK seeds (default ``PRNGKey(0)``).
+
+    Returns:
+      :class:`GraspPlan` with ``N`` candidates (all of them; ``feasible`` marks the usable ones).
+
+    Raises:
+      ValueError: bad pose or config.
+    """
+    from . import ik as _ik
+
+    cfg = default_config() if config is None else config
+    key = jax.random.PRNGKey(0) if key is None else key
+    fr = grasp_frames(spec, pos, yaw, cfg)
+    N = fr.centre.shape[0]
+    palm = _mjcf.palm_frame(hand)
+    face_z = float(palm["centre"][2])                      # palm's volar face (hand z) at q = 0
+    grid = np.array([(d, l, s) for d in cfg.distal_grid for l in cfg.lateral_grid for s in cfg.standoff_grid])
+    G = grid.shape[0]
+    R = np.stack([fr.axis, np.cross(fr.approach, fr.axis), fr.approach], axis=-1)      # [N, 3, 3] world<-hand
+    used = np.array([_USED[p] for p in fr.preshape])                                   # [N, 5]
+    lat = np.array([_LATERAL[p] for p in fr.preshape])                                 # [N, 4]
+    half_f = np.where(used[:, 1:], fr.half_f, 0.0)
+    used = used & np.concatenate([np.ones((N, 1), bool), np.isfinite(half_f)], 1)
+    half_f = np.nan_to_num(half_f)
+    half_t = np.nan_to_num(fr.half_t)
+    # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
+    c_h = np.zeros((N, G, 3))
+    c_h[..., 0] = grid[None, :, 0]
+    c_h[..., 1] = grid[None, :, 1]
+    c_h[..., 2] = face_z + fr.extent[:, None] + grid[None, :, 2]
+
+    def targets(offset):
+        t = np.zeros((N, G, 5, 3))
+        t[..., 0, :] = c_h
+        t[..., 0, 0] -= (half_t[:, None] + offset)
+        for f in range(4):
+            t[..., f + 1, :] = c_h
+            t[..., f + 1, 0] += half_f[:, None, f] + offset
+            t[..., f + 1, 1] += lat[:, None, f]
+        return t
+
+    t_close, t_pre = targets(-cfg.squeeze), targets(cfg.open_offset)
+    mask = np.repeat(used[:, None, :], G, 1).reshape(N * G, 5)
+    k1, k2 = jax.random.split(key)
+    sol_c = _ik.solve(hand, jnp.asarray(t_close.reshape(N * G, 5, 3), jnp.float32), k1, fingers=mask,
+                      num_seeds=cfg.ik_seeds, max_iters=cfg.ik_iters, tol=cfg.ik_tol)
+    sol_p = _ik.solve(hand, jnp.asarray(t_pre.reshape(N * G, 5, 3), jnp.float32), k2, fingers=mask,
+                      num_seeds=cfg.ik_seeds, max_iters=cfg.ik_iters, tol=cfg.ik_tol)
+    qc = np.asarray(sol_c.q, np.float64).reshape(N, G, 21)
+    qp = np.asarray(sol_p.q, np.float64).reshape(N, G, 21)
+    err = np.maximum(np.asarray(sol_c.error), np.asarray(sol_p.error)).reshape(N, G)
+    # wrist base position in the world for each placement: centre - R c_h
+    p_base = fr.centre[:, None, :] - np.einsum("nij,ngj->ngi", R, c_h)
+    # lowest hand point (joint points minus radius, palm box) at the pre-shape and closing pose
+    low = np.minimum(_lowest(hand, qc, R, p_base), _lowest(hand, qp, R, p_base))
+    table_violation = np.maximum(cfg.table_z + cfg.table_clearance - low, 0.0)
+    score = err + 10.0 * table_violation
+    best = np.argmin(score, axis=1)
+    ar = np.arange(N)
+    q_close, q_pre = qc[ar, best], qp[ar, best]
+    feasible = (err[ar, best] <= cfg.max_ik_error) & (table_violation[ar, best] <= 1e-9) & used[:, 0]
+    wrist_pos = p_base[ar, best]
+    tips_world = np.einsum("nij,nfj->nfi", R, t_close[ar, best]) + wrist_pos[:, None, :]
+    tips_world = np.where(used[..., None], tips_world, np.nan)
+    cands = GraspCandidates(
+        wrist_pos=jnp.asarray(wrist_pos, jnp.float32),
+        wrist_quat=jnp.asarray(rotation_quat(R), jnp.float32),
+        approach=jnp.asarray(fr.approach, jnp.float32),
+        q_pre=jnp.asarray(q_pre, jnp.float32),
+        q_close=jnp.asarray(q_close, jnp.float32))
+    return GraspPlan(candidates=cands, feasible=feasible, ik_error=err[ar, best], preshape=fr.preshape,
+                     approach_kind=fr.approach_kind, fingertip_targets=tips_world)
+
+
+def _lowest(hand, q, R, p_base):
+    """[N, G] lowest world z of the hand's finger and palm capsule end points (minus their radii)."""
+    cfg = _mjcf.default_config()
+    fk = hand.fk(jnp.asarray(q, jnp.float32))
+    pts = np.asarray(fk.frames, np.float64)[..., 1:, :3, 3]                      # [N, G, 20, 3]
+    radii = []
+    for f in range(5):
+        r1, r2, r3 = cfg.thumb_radius if f == 0 else cfg.finger_radius
+        radii.append([r1, max(r1, r2), max(r2, r3), r3])
+    radii = np.asarray(radii).reshape(-1)
+    z = np.einsum("nj,ngkj->ngk", R[:, 2, :], pts) + p_base[..., None, 2] - radii
+    pts_palm, r_palm = _mjcf.palm_points(hand, cfg)
+    palm = np.asarray(fk.palm, np.float64)
+    pc = np.einsum("ngij,kj->ngki", palm[..., :3, :3], pts_palm) + palm[..., None, :3, 3]
+    zc = np.einsum("nj,ngkj->ngk", R[:, 2, :], pc) + p_base[..., None, 2] - r_palm
+    return np.minimum(z.min(-1), zc.min(-1))

@@ -1,0 +1,656 @@
+"""Batched grasp validation of the D-H hand on one object: MJX (``jit(vmap(scan(mjx.step)))``) and MuJoCo's C
+engine (``mujoco.rollout``, multi-threaded) on the same candidates, controls and steps.
+
+The validation model (:func:`validation_xml`) is the hand on its actuated arm mount (``jaxhand.mjcf``), ONE
+object (``jaxhand.objects.object_body_xml``) resting on a table plane at ``z = table_z``, and three force
+motors on the object's free joint (world x, y, z) that apply the disturbance. Contacts are pruned through
+contype/conaffinity to hand-object and object-table pairs only (hand geoms: contype 1, conaffinity 0; object:
+contype 2, conaffinity 1|4; table: contype 4, conaffinity 0); MJX pays for every candidate pair every step,
+MuJoCo C only for the pairs its broad phase finds, so pruning is what lets MJX win.
+
+Per candidate (:class:`GraspCandidates`: wrist pose = hand base frame pose in the world, approach direction,
+pre-shape ``q_pre`` and closing targets ``q_close``), the controls follow one schedule computed in-graph from the
+step index (:meth:`GraspValidator.controls`), identically for both engines:
+
+  approach  ``approach_steps``: the mount moves from ``wrist_pos - approach_distance * approach`` to
+            ``wrist_pos`` (smoothstep), fingers held at ``q_pre``;
+  close     ``close_steps``: finger targets go from ``q_pre`` to ``q_close`` (smoothstep);
+  lift      ``lift_steps``: the mount rises ``lift_height`` along world +z (smoothstep);
+  hold      ``hold_steps``: nothing changes;
+  disturb   6 x ``disturb_steps``: a force of ``disturb_accel * object mass`` newtons on the object along
+            +x, -x, +y, -y, +z, -z (world), one direction after the other (the DexGraspNet / BODex test of
+            holding against gravity in six directions, here on top of real gravity).
+
+Verdict (:meth:`GraspValidator.evaluate`, the same JAX code for both engines) from the state at three
+checkpoints: ``close`` (after approach + close), ``hold`` (after the hold, before the disturbance) and ``end``
+(after ``T - 1`` steps, ``T`` the total): with ``p`` the object position and ``rel = R_hand^T (p - p_hand)`` the
+object in the hand base frame,
+
+  lifted       ``p_z(end) - p_z(initial) >= min_lift``;
+  held         ``|rel(end) - rel(hold)| <= max_displacement`` (the disturbance did not move it in the hand);
+  penetration  max over checkpoints of the deepest hand-object contact ``<= max_penetration``;
+  table        the lowest point of the hand (finger and palm capsule end caps, from the D-H FK of the
+               recorded joint values) at ``close`` and ``hold`` is no deeper than ``max_table_penetration``
+               below the table (hand-table contacts are pruned, so this is checked instead of simulated);
+  stable       every recorded value finite, every ``|qvel|`` over the whole run ``<= max_speed``, and (C
+               engine) no automatic reset by MuJoCo's instability check; candidates with non-finite inputs
+               are simulated from a safe placeholder and reported ``invalid``;
+
+``success = lifted & held & penetration & table & stable & ~invalid``. Nothing raises for a bad or unstable
+candidate; shape / type errors of the inputs raise at the boundary.
+
+Checkpoint ``i`` means "the state after ``i`` steps": MJX reads the qpos before scan iteration ``i`` and the
+contacts that iteration's ``mjx.step`` computes at that state; the C engine reads rollout state row ``i - 1``
+and the contact sensor of row ``i`` (computed during step ``i + 1`` at the same state).
+
+Penetration: MJX reads ``Data``'s contact array (hand-object pairs); the C model carries one extra
+``<contact subtree1=mount body2=object data="found dist" reduce="mindist">`` sensor (MJX has no subtree contact
+sensor, so only the C variant of the XML has it; sensors do not change the dynamics).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from . import mjcf as _mjcf
+
+__all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "ValidationResult",
+           "GraspValidator", "validation_xml", "agreement"]
+
+_DIRS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32)
+HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
+OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1 | 4
+TABLE_CONTYPE, TABLE_CONAFFINITY = 4, 0
+
+
+@dataclasses.dataclass(frozen=True)
+class ValidationConfig:
+    """Schedule, success thresholds and solver options of the validation (defaults documented inline).
+
+    Attributes:
+      timestep: s, simulation step (5 ms; implicit-in-velocity integration keeps the stiff servos stable).
+      approach_steps, close_steps, lift_steps, hold_steps: steps per phase (0.15 s, 0.3 s, 0.3 s, 0.15 s).
+      disturb_steps: steps per disturbance direction (6 directions; 0.1 s each). Total 300 steps = 1.5 s.
+      approach_distance: m, the mount starts this far back along the approach direction.
+      lift_height: m, commanded rise of the mount.
+      min_lift: m, the object must end at least this much higher than it started (half the lift: the grasp
+        may slip a little, but the object must come off the table with the hand).
+      max_displacement: m, bound on the object's displacement in the hand frame over the disturbance
+        (DexGraspNet's 2 cm).
+      max_penetration: m, bound on the deepest hand-object contact at the checkpoints (soft contacts under a
+        servo's stall torque sink a few millimetres; 1 cm means the fingers went through the object).
+      max_table_penetration: m, how far below the table the hand may reach (hand-table contact is pruned).
+      disturb_accel: m/s^2, disturbance force per kg of object (half of gravity, on top of gravity).
+      max_speed: bound on every |qvel| (m/s, rad/s) over the run; above it the run counts as unstable.
+      iterations, ls_iterations: constraint solver (Newton) iterations and line-search iterations: few,
+        MJX runs the maximum over the whole batch every step.
+      cone: "pyramidal" (MJX-friendly) or "elliptic" friction cones.
+      object_condim: contact dimensionality of the object geoms (3: sliding friction only, fewer rows).
+      max_contact_points, max_geom_pairs: MJX-only numerics (None: off): keep only the deepest contacts /
+        the nearest candidate pairs per collision function. They change MJX's dynamics slightly, not C's.
+      table_z: m, height of the table plane.
+    """
+
+    timestep: float = 0.005
+    approach_steps: int = 30
+    close_steps: int = 60
+    lift_steps: int = 60
+    hold_steps: int = 30
+    disturb_steps: int = 20
+    approach_distance: float = 0.05
+    lift_height: float = 0.10
+    min_lift: float = 0.05
+    max_displacement: float = 0.02
+    max_penetration: float = 0.01
+    max_table_penetration: float = 0.005
+    disturb_accel: float = 0.5 * 9.81
+    max_speed: float = 50.0
+    iterations: int = 4
+    ls_iterations: int = 6
+    cone: str = "pyramidal"
+    object_condim: int = 3
+    max_contact_points: Optional[int] = None
+    max_geom_pairs: Optional[int] = None
+    table_z: float = 0.0
+
+    def __post_init__(self):
+        for name in ("approach_steps", "close_steps", "lift_steps", "hold_steps", "disturb_steps",
+                     "iterations", "ls_iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive int, got {v!r}")
+        for name in ("timestep", "min_lift", "max_displacement", "max_penetration", "max_speed"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        for name in ("approach_distance", "lift_height", "max_table_penetration", "disturb_accel"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.cone not in ("pyramidal", "elliptic"):
+            raise ValueError(f"cone must be 'pyramidal' or 'elliptic', got {self.cone!r}")
+        if self.object_condim not in (1, 3, 4, 6):
+            raise ValueError(f"object_condim must be 1, 3, 4 or 6, got {self.object_condim}")
+        for name in ("max_contact_points", "max_geom_pairs"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, (int, np.integer)) or v < 1):
+                raise ValueError(f"{name} must be None or a positive int, got {v!r}")
+
+    @property
+    def total_steps(self) -> int:
+        """Steps of the whole schedule."""
+        return (self.approach_steps + self.close_steps + self.lift_steps + self.hold_steps
+                + 6 * self.disturb_steps)
+
+    @property
+    def checkpoints(self) -> tuple:
+        """(close, hold, end) step counts at which the state is recorded."""
+        c = self.approach_steps + self.close_steps
+        h = c + self.lift_steps + self.hold_steps
+        return (c, h, self.total_steps - 1)
+
+
+def default_config() -> ValidationConfig:
+    """Documented defaults (300 steps of 5 ms, Newton 4 / line search 6, pyramidal cones)."""
+    return ValidationConfig()
+
+
+def fast_config() -> ValidationConfig:
+    """Fewer solver iterations and MJX contact culling for throughput (check agreement against C)."""
+    return ValidationConfig(iterations=2, ls_iterations=4, max_contact_points=24, max_geom_pairs=12)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class GraspCandidates:
+    """B grasp candidates (float32 arrays; world frame; metres, radians).
+
+    Attributes:
+      wrist_pos: ``[B, 3]`` hand base frame origin at the grasp (end of approach).
+      wrist_quat: ``[B, 4]`` hand base orientation (w, x, y, z), normalized on use.
+      approach: ``[B, 3]`` direction the hand moves during the approach (normalized on use; e.g. the palm
+        normal in the world for a palm-first approach).
+      q_pre: ``[B, 21]`` pre-shape joint targets (``hand.joint_names`` order), held during the approach.
+      q_close: ``[B, 21]`` closing joint targets (reached by the end of the close phase unless blocked by
+        the object; beyond-contact targets set the squeeze through the servos' gain and torque limit).
+    """
+
+    wrist_pos: jax.Array
+    wrist_quat: jax.Array
+    approach: jax.Array
+    q_pre: jax.Array
+    q_close: jax.Array
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.wrist_pos.shape[0])
+
+    def __getitem__(self, idx) -> "GraspCandidates":
+        return jax.tree.map(lambda x: x[idx], self)
+
+    @staticmethod
+    def concatenate(parts) -> "GraspCandidates":
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
+
+    def checked(self) -> "GraspCandidates":
+        """Shapes and dtypes validated, arrays as float32.
+
+        Raises:
+          ValueError: a field is not ``[B, k]`` with the documented k, or the batch sizes differ.
+          TypeError: a non-numeric field.
+        """
+        want = dict(wrist_pos=3, wrist_quat=4, approach=3, q_pre=21, q_close=21)
+        out = {}
+        B = None
+        for name, k in want.items():
+            x = getattr(self, name)
+            x = jnp.asarray(x) if not isinstance(x, jax.Array) else x
+            if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
+                raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
+            if x.ndim != 2 or x.shape[1] != k:
+                raise ValueError(f"{name} must have shape [B, {k}], got {tuple(x.shape)}")
+            if B is None:
+                B = x.shape[0]
+            elif x.shape[0] != B:
+                raise ValueError(f"{name} has batch size {x.shape[0]}, expected {B}")
+            out[name] = x.astype(jnp.float32)
+        if B == 0:
+            raise ValueError("need at least one candidate")
+        return GraspCandidates(**out)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ValidationResult:
+    """Per-candidate verdicts ``[B]`` (see the module docstring for the criteria).
+
+    Boolean: success, lifted, held, penetration_ok, table_ok, unstable, invalid.
+    Float32 metres: lift (object rise at the end), displacement (in the hand over the disturbance),
+    penetration (deepest hand-object contact at the checkpoints), table_penetration (deepest hand point below
+    the table at close / hold). Non-finite measures of unstable runs are reported as NaN.
+    """
+
+    success: jax.Array
+    lifted: jax.Array
+    held: jax.Array
+    penetration_ok: jax.Array
+    table_ok: jax.Array
+    unstable: jax.Array
+    invalid: jax.Array
+    lift: jax.Array
+    displacement: jax.Array
+    penetration: jax.Array
+    table_penetration: jax.Array
+
+    def numpy(self) -> dict:
+        """All fields as NumPy arrays in a dict."""
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+
+def agreement(a: ValidationResult, b: ValidationResult) -> float:
+    """Fraction of candidates whose success verdicts agree (e.g. MJX vs MuJoCo C)."""
+    sa, sb = np.asarray(a.success), np.asarray(b.success)
+    if sa.shape != sb.shape:
+        raise ValueError(f"results cover different batches: {sa.shape} vs {sb.shape}")
+    return float(np.mean(sa == sb))
+
+
+# ------------------------------------------------------------------------------------------------------------
+def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
+                   mjcf_config=None, *, engine: str = "mjx") -> str:
+    """MJCF of the validation scene: hand on its mount + one object + table plane (+ disturbance motors).
+
+    Args:
+      hand: ``HandModel`` with identity ``mount`` (``paper_hand(side)``).
+      spec: ``jaxhand.objects.ObjectSpec``.
+      object_pos: ``[3]`` object body position (world, metres); e.g. ``(x, y, table_z + object_half_height)``.
+      object_quat: optional ``[4]`` (w, x, y, z).
+      config: :class:`ValidationConfig`. mjcf_config: ``jaxhand.mjcf.MJCFConfig``.
+      engine: ``"mjx"`` or ``"c"`` (the C variant adds the hand-object contact sensor).
+
+    Returns:
+      str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21), object free joint (7); ctrl: mount
+      (6), gears (22), object force (3).
+
+    Raises:
+      ValueError: unknown engine, a hand with a non-identity mount, bad object pose (via objects).
+    """
+    from . import objects as _objects
+
+    cfg = default_config() if config is None else config
+    if engine not in ("mjx", "c"):
+        raise ValueError(f"engine must be 'mjx' or 'c', got {engine!r}")
+    if not np.allclose(np.asarray(hand.mount, np.float64), np.eye(4), atol=1e-9):
+        raise ValueError("the validation model needs a hand with identity mount (paper_hand(side))")
+    parts = _mjcf.hand_parts(hand, mjcf_config, mount=True, self_collision=False, contype=HAND_CONTYPE,
+                             conaffinity=HAND_CONAFFINITY)
+    obj = _objects.object_body_xml(spec, "object", object_pos, object_quat, contype=OBJECT_CONTYPE,
+                                   conaffinity=OBJECT_CONAFFINITY, condim=cfg.object_condim)
+    fmax = max(4.0 * cfg.disturb_accel * spec.mass, 1e-3)
+    numerics = []
+    if cfg.max_contact_points is not None:
+        numerics.append(f'<numeric name="max_contact_points" data="{int(cfg.max_contact_points)}"/>')
+    if cfg.max_geom_pairs is not None:
+        numerics.append(f'<numeric name="max_geom_pairs" data="{int(cfg.max_geom_pairs)}"/>')
+    custom = f"<custom>\n{chr(10).join(numerics)}\n</custom>\n" if numerics else ""
+    sensor = ""
+    if engine == "c":
+        sensor = (f'<sensor>\n<contact name="hand_object" subtree1="{parts.root}" body2="object" '
+                  'data="found dist" reduce="mindist" num="1"/>\n</sensor>\n')
+    motors = "\n".join(
+        f'<motor name="disturb_{ax}" joint="object_free" gear="{_mjcf._fmt(g)}" '
+        f'ctrlrange="{-fmax:.6g} {fmax:.6g}"/>'
+        for ax, g in zip("xyz", np.eye(3, 6)))
+    return (
+        '<mujoco model="grasp_validation">\n'
+        '<compiler angle="radian" autolimits="true"/>\n'
+        f'<option timestep="{cfg.timestep:.10g}" integrator="implicitfast" solver="Newton" '
+        f'iterations="{cfg.iterations}" ls_iterations="{cfg.ls_iterations}" cone="{cfg.cone}"/>\n'
+        f"{custom}"
+        f"<asset>\n{_objects.object_asset_xml(spec, 'object')}\n</asset>\n"
+        "<worldbody>\n"
+        '<light pos="0 0 1.5" dir="0 0 -1"/>\n'
+        f'<geom name="table" type="plane" size="2 2 0.05" pos="0 0 {cfg.table_z:.10g}" '
+        f'contype="{TABLE_CONTYPE}" conaffinity="{TABLE_CONAFFINITY}" rgba="0.6 0.5 0.4 1"/>\n'
+        f"{parts.body}\n{obj}\n</worldbody>\n"
+        f"<actuator>\n{parts.actuator}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
+
+
+def _smooth(x):
+    x = jnp.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class GraspValidator:
+    """Validation of grasp candidates on one object, in MJX and in MuJoCo C.
+
+    Args:
+      hand: ``HandModel`` (identity mount).
+      spec: ``ObjectSpec`` of the object.
+      object_pos: ``[3]`` object position (world); default: resting upright on the table at the origin.
+      object_quat: optional ``[4]`` (w, x, y, z).
+      config: :class:`ValidationConfig`; mjcf_config: ``MJCFConfig`` of the hand.
+
+    Attributes:
+      config, hand, spec; ``xml`` / ``xml_c`` (MJX / C variants), ``model`` / ``model_c`` (MjModel),
+      ``mjx_model`` (created on first MJX use), ``T`` (steps), ``nu``; index slices ``q_mount`` (0:6),
+      ``q_hand`` (6:27), ``q_object`` (27:34) into qpos.
+
+    Raises:
+      ValueError: as :func:`validation_xml`.
+    """
+
+    def __init__(self, hand, spec, object_pos=None, object_quat=None, config: ValidationConfig | None = None,
+                 mjcf_config=None):
+        from . import objects as _objects
+
+        self.config = default_config() if config is None else config
+        if not isinstance(self.config, ValidationConfig):
+            raise TypeError(f"config must be a ValidationConfig, got {type(self.config).__name__}")
+        self.hand, self.spec = hand, spec
+        self.mjcf_config = _mjcf.default_config() if mjcf_config is None else mjcf_config
+        if object_pos is None:
+            object_pos = (0.0, 0.0, _objects.object_rest_z(spec, self.config.table_z))
+        self.object_pos = np.asarray(object_pos, np.float64)
+        self.xml = validation_xml(hand, spec, object_pos, object_quat, self.config, self.mjcf_config, engine="mjx")
+        self.xml_c = validation_xml(hand, spec, object_pos, object_quat, self.config, self.mjcf_config, engine="c")
+        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        self.model_c = mujoco.MjModel.from_xml_string(self.xml_c)
+        m = self.model
+        self.q_mount, self.q_hand, self.q_object = slice(0, 6), slice(6, 27), slice(27, 34)
+        names = [m.joint(i).name for i in range(m.njnt)]
+        if names[:6] != list(_mjcf.MOUNT_JOINTS) or names[6:27] != list(hand.joint_names) or \
+                m.jnt_qposadr[m.joint("object_free").id] != 27 or m.nq != 34:
+            raise RuntimeError("unexpected qpos layout of the validation model")
+        self.T = self.config.total_steps
+        self.nu = m.nu
+        self.object_body = m.body("object").id
+        self.object_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] == self.object_body
+                                      and m.geom_contype[g] | m.geom_conaffinity[g]], np.int32)
+        hand_bodies = {m.body(n).id for n in _mjcf.hand_parts(hand, self.mjcf_config, mount=True).body_names}
+        self.hand_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies
+                                    and m.geom_contype[g] | m.geom_conaffinity[g]], np.int32)
+        self.object_mass = float(m.body_subtreemass[self.object_body])
+        self.force = float(self.config.disturb_accel * self.object_mass)
+        self.object_z0 = float(m.qpos0[29])
+        self._sensor_adr = int(self.model_c.sensor_adr[self.model_c.sensor("hand_object").id])
+        # table check: per finger (MCP/CMC, PIP/MCP, DIP/IP, tip) capsule radii; palm box in the palm frame
+        c = self.mjcf_config
+        radii = []
+        for f in range(5):
+            r1, r2, r3 = c.thumb_radius if f == 0 else c.finger_radius
+            radii.append([r1, max(r1, r2), max(r2, r3), r3])
+        self._tip_radii = jnp.asarray(np.array(radii, np.float32).reshape(-1))
+        pts, r_palm = _mjcf.palm_points(hand, c)
+        self._palm_points = jnp.asarray(pts, jnp.float32)
+        self._palm_radius = float(r_palm)
+        self._lo = np.asarray(hand.lower, np.float32)
+        self._hi = np.asarray(hand.upper, np.float32)
+        self._mjx_model = None
+        self._mjx_fn = None
+        self._cin_fn = None
+        self._eval_fn = None
+        self.last_c_timing = None
+
+    # -- schedule ----------------------------------------------------------------------------------------
+    def _sanitize(self, c: GraspCandidates):
+        """(candidates with non-finite rows replaced by a placeholder, invalid [B] bool)."""
+        bad = jnp.zeros(c.wrist_pos.shape[0], bool)
+        for x in (c.wrist_pos, c.wrist_quat, c.approach, c.q_pre, c.q_close):
+            bad = bad | ~jnp.all(jnp.isfinite(x), axis=-1)
+        bad = bad | (jnp.linalg.norm(c.wrist_quat, axis=-1) < 1e-6) | (jnp.linalg.norm(c.approach, axis=-1) < 1e-6)
+        safe = GraspCandidates(
+            wrist_pos=jnp.asarray([0.0, 0.0, 0.5], jnp.float32) + jnp.zeros_like(c.wrist_pos),
+            wrist_quat=jnp.asarray([1.0, 0, 0, 0], jnp.float32) + jnp.zeros_like(c.wrist_quat),
+            approach=jnp.asarray([0.0, 0, -1], jnp.float32) + jnp.zeros_like(c.approach),
+            q_pre=jnp.zeros_like(c.q_pre), q_close=jnp.zeros_like(c.q_close))
+        pick = lambda s, x: jnp.where(bad[:, None], s, x)
+        return jax.tree.map(pick, safe, c), bad
+
+    def _start(self, c1: GraspCandidates):
+        """Per candidate (no batch dim): start and grasp mount targets, hinge angles, unit approach."""
+        a = c1.approach / jnp.linalg.norm(c1.approach)
+        m6 = _mjcf.mount_qpos(c1.wrist_pos, c1.wrist_quat)
+        p0 = c1.wrist_pos - self.config.approach_distance * a
+        return p0, c1.wrist_pos, m6[3:]
+
+    def _ctrl_at(self, c1: GraspCandidates, t):
+        """Controls ``[nu]`` at step index ``t`` (float scalar) for one candidate."""
+        cfg = self.config
+        lo, hi = jnp.asarray(self._lo), jnp.asarray(self._hi)
+        p0, pw, ang = self._start(c1)
+        ta, tc, tl, th = cfg.approach_steps, cfg.close_steps, cfg.lift_steps, cfg.hold_steps
+        s_app = _smooth((t + 1.0) / ta)
+        s_cl = _smooth((t + 1.0 - ta) / tc)
+        s_lift = _smooth((t + 1.0 - ta - tc) / tl)
+        pos = p0 + (pw - p0) * s_app + jnp.asarray([0.0, 0.0, cfg.lift_height], jnp.float32) * s_lift
+        q = jnp.clip(c1.q_pre + (c1.q_close - c1.q_pre) * s_cl, lo, hi)
+        td = t - (ta + tc + tl + th)
+        j = jnp.floor(td / cfg.disturb_steps).astype(jnp.int32)
+        on = (td >= 0) & (j < 6)
+        f = jnp.where(on, self.force, 0.0) * jnp.asarray(_DIRS)[jnp.clip(j, 0, 5)]
+        return jnp.concatenate([pos, ang, _mjcf.gear_ctrl(q), f]).astype(jnp.float32)
+
+    def controls(self, cands: GraspCandidates):
+        """``[B, T, nu]`` float32 controls of the whole schedule (the C engine's input; MJX computes the same
+        values step by step in-graph). Non-finite candidates get the placeholder's controls."""
+        return self._c_inputs(cands.checked())[0]
+
+    def initial_qpos(self, cands: GraspCandidates):
+        """``[B, nq]`` float32 initial joint values (mount at the approach start, fingers at ``q_pre``)."""
+        return self._c_inputs(cands.checked())[1]
+
+    def _qpos0_one(self, c1):
+        p0, _, ang = self._start(c1)
+        lo, hi = jnp.asarray(self._lo), jnp.asarray(self._hi)
+        q0 = jnp.asarray(self.model.qpos0, jnp.float32)
+        return q0.at[0:3].set(p0).at[3:6].set(ang).at[6:27].set(jnp.clip(c1.q_pre, lo, hi))
+
+    # -- MJX ---------------------------------------------------------------------------------------------
+    @property
+    def mjx_model(self):
+        if self._mjx_model is None:
+            from mujoco import mjx
+
+            self._mjx_model = mjx.put_model(self.model)
+        return self._mjx_model
+
+    def _rollout_one(self, mx, c1):
+        from mujoco import mjx
+
+        ck = jnp.asarray(self.config.checkpoints, jnp.int32)
+        obj_g = jnp.asarray(self.object_geoms)
+        hand_g = jnp.asarray(self.hand_geoms)
+        d = mjx.make_data(mx)
+        d = d.replace(qpos=self._qpos0_one(c1).astype(d.qpos.dtype))
+        nq = d.qpos.shape[0]
+
+        def body(carry, i):
+            d, rec_q, rec_p, vmax = carry
+            t = i.astype(jnp.float32)
+            qpre = d.qpos
+            d = d.replace(ctrl=self._ctrl_at(c1, t).astype(d.ctrl.dtype))
+            d = mjx.step(mx, d)
+            con = d._impl.contact
+            ho = ((jnp.isin(con.geom1, obj_g) & jnp.isin(con.geom2, hand_g))
+                  | (jnp.isin(con.geom2, obj_g) & jnp.isin(con.geom1, hand_g)))
+            pen = jnp.max(jnp.where(ho, -con.dist, 0.0), initial=0.0)
+            hit = i == ck                                           # [K]
+            rec_q = jnp.where(hit[:, None], qpre[None, :], rec_q)
+            rec_p = jnp.where(hit, pen, rec_p)
+            v = jnp.max(jnp.abs(d.qvel))
+            vmax = jnp.where(jnp.isfinite(v), jnp.maximum(vmax, v), jnp.inf)
+            return (d, rec_q, rec_p, vmax), None
+
+        K = len(self.config.checkpoints)
+        init = (d, jnp.zeros((K, nq), d.qpos.dtype), jnp.zeros((K,), d.qpos.dtype), jnp.zeros((), d.qpos.dtype))
+        (d, rec_q, rec_p, vmax), _ = jax.lax.scan(body, init, jnp.arange(self.T, dtype=jnp.int32))
+        return rec_q, rec_p, vmax
+
+    def _mjx_run(self, mx, c):
+        c, invalid = self._sanitize(c)
+        rec_q, rec_p, vmax = jax.vmap(self._rollout_one, in_axes=(None, 0))(mx, c)
+        records = dict(qpos=rec_q, penetration=rec_p, max_speed=vmax,
+                       reset=jnp.zeros(rec_p.shape[0], bool), invalid=invalid)
+        return records, self.evaluate(records)
+
+    def run_mjx(self, cands: GraspCandidates):
+        """Simulate in MJX (one jit(vmap(scan)) per batch size, compiled once and cached).
+
+        Returns:
+          ``(records, ValidationResult)``; records: ``qpos [B, 3, 34]`` at the checkpoints, ``penetration
+          [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``.
+        Raises:
+          ValueError / TypeError: bad candidate shapes or types.
+        """
+        c = cands.checked()
+        if self._mjx_fn is None:
+            self._mjx_fn = jax.jit(self._mjx_run)
+        return self._mjx_fn(self.mjx_model, c)
+
+    def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
+        """MJX verdicts ``[B]`` (see :meth:`run_mjx`)."""
+        return self.run_mjx(cands)[1]
+
+    # -- MuJoCo C ----------------------------------------------------------------------------------------
+    def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
+        """Simulate on MuJoCo's C engine through ``mujoco.rollout`` with ``nthread`` threads (default: all
+        CPUs), ``chunk`` candidates per rollout call (bounds the state buffers: chunk x T x nstate float64).
+
+        Returns:
+          ``(records, ValidationResult)`` as :meth:`run_mjx` (``reset`` flags MuJoCo's automatic reset).
+        Raises:
+          ValueError / TypeError: bad candidate shapes or types, chunk < 1.
+        """
+        import os
+        import time
+
+        from mujoco import rollout
+
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        t_start = time.perf_counter()
+        cpu = jax.devices("cpu")[0]
+        with jax.default_device(cpu):
+            c = jax.device_put(cands.checked(), cpu)
+            _, invalid = self._sanitize(c)
+        m = self.model_c
+        nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        B, T, K = c.batch_size, self.T, len(self.config.checkpoints)
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        nstate = mujoco.mj_stateSize(m, spec)
+        d0 = mujoco.MjData(m)
+        st0 = np.zeros(nstate)
+        mujoco.mj_getState(m, d0, st0, spec)
+        ck = np.asarray(self.config.checkpoints)
+        out_q = np.zeros((B, K, m.nq))
+        out_p = np.zeros((B, K))
+        vmax = np.zeros(B)
+        reset = np.zeros(B, bool)
+        datas = [mujoco.MjData(m) for _ in range(max(nthread, 1))]
+        n = min(chunk, B)
+        state = np.empty((n, T, nstate))
+        sens = np.empty((n, T, m.nsensordata))
+        nq, nv = m.nq, m.nv
+        expect = (np.arange(1, T + 1) * m.opt.timestep)[None]
+        t_prep = t_sim = 0.0
+        with rollout.Rollout(nthread=nthread) as r:
+            for b0 in range(0, B, n):
+                t0 = time.perf_counter()
+                b1 = min(B, b0 + n)
+                k = b1 - b0
+                # pad the last chunk to n rows so the control function compiles once
+                idx = np.minimum(np.arange(b0, b0 + n), B - 1)
+                with jax.default_device(cpu):
+                    ctrl, qpos0 = self._c_inputs(c[idx])
+                ctrl = np.asarray(ctrl, np.float64)[:k]
+                init = np.tile(st0, (k, 1))
+                init[:, 1:1 + nq] = np.asarray(qpos0, np.float64)[:k]
+                st, se = state[:k], sens[:k]
+                t1 = time.perf_counter()
+                r.rollout(m, datas, init, ctrl, state=st, sensordata=se)
+                t2 = time.perf_counter()
+                out_q[b0:b1] = st[:, ck - 1, 1:1 + nq]
+                found = se[:, ck, self._sensor_adr] > 0
+                out_p[b0:b1] = np.where(found, np.maximum(-se[:, ck, self._sensor_adr + 1], 0.0), 0.0)
+                vel = np.abs(st[:, :, 1 + nq:1 + nq + nv])
+                vmax[b0:b1] = np.where(np.isfinite(vel).all(axis=(1, 2)), vel.max(axis=(1, 2)), np.inf)
+                reset[b0:b1] = np.any(np.abs(st[:, :, 0] - expect) > 0.5 * m.opt.timestep, axis=1)
+                t_prep += (t1 - t0) + (time.perf_counter() - t2)
+                t_sim += t2 - t1
+        records = dict(qpos=out_q.astype(np.float32), penetration=out_p.astype(np.float32),
+                       max_speed=vmax.astype(np.float32), reset=reset, invalid=np.asarray(invalid))
+        with jax.default_device(cpu):
+            if self._eval_fn is None:
+                self._eval_fn = jax.jit(self.evaluate)
+            res = self._eval_fn(jax.device_put(records, cpu))
+            res = jax.block_until_ready(res)
+        self.last_c_timing = dict(total=time.perf_counter() - t_start, rollout=t_sim, io=t_prep)
+        return records, res
+
+    def _c_inputs(self, c: GraspCandidates):
+        if self._cin_fn is None:
+            def f(c):
+                c, _ = self._sanitize(c)
+                t = jnp.arange(self.T, dtype=jnp.float32)
+                ctrl = jax.vmap(lambda c1: jax.vmap(lambda tt: self._ctrl_at(c1, tt))(t))(c)
+                return ctrl, jax.vmap(self._qpos0_one)(c)
+            self._cin_fn = jax.jit(f)
+        return self._cin_fn(c)
+
+    def validate_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
+        """MuJoCo C verdicts ``[B]`` (see :meth:`run_c`)."""
+        return self.run_c(cands, nthread=nthread, chunk=chunk)[1]
+
+    # -- verdict -----------------------------------------------------------------------------------------
+    def hand_lowest_z(self, qpos):
+        """``[...]`` lowest z (world) of the hand's capsules (fingers and palm) from joint values ``qpos [..., 34]``
+        (or ``[..., 27]``: mount + hand), by the D-H FK of ``jaxhand.hand``."""
+        qpos = jnp.asarray(qpos)
+        p, R = _mjcf.mount_pose(qpos[..., 0:6])
+        fk = self.hand.fk(qpos[..., 6:27])
+        pts = fk.frames[..., 1:, :3, 3]                                       # [..., 20, 3] MCP, PIP, DIP, tip
+        z = jnp.einsum("...j,...kj->...k", R[..., 2, :], pts) + p[..., None, 2] - self._tip_radii
+        pc = jnp.einsum("...ij,kj->...ki", fk.palm[..., :3, :3], self._palm_points) + fk.palm[..., None, :3, 3]
+        zc = jnp.einsum("...j,...kj->...k", R[..., 2, :], pc) + p[..., None, 2] - self._palm_radius
+        return jnp.minimum(jnp.min(z, -1), jnp.min(zc, -1))
+
+    def evaluate(self, records) -> ValidationResult:
+        """Verdicts from checkpoint records (see the module docstring). JAX; jit-able.
+
+        Args:
+          records: dict with ``qpos [B, 3, 34]``, ``penetration [B, 3]``, ``max_speed [B]``, ``reset [B]``,
+            ``invalid [B]`` (as returned by :meth:`run_mjx` / :meth:`run_c`).
+        """
+        cfg = self.config
+        q = jnp.asarray(records["qpos"], jnp.float32)
+        pen_ck = jnp.asarray(records["penetration"], jnp.float32)
+        p_obj = q[..., 27:30]
+        p_h, R_h = _mjcf.mount_pose(q[..., 0:6])
+        rel = jnp.einsum("...ji,...j->...i", R_h, p_obj - p_h)
+        lift = p_obj[:, 2, 2] - self.object_z0
+        disp = jnp.linalg.norm(rel[:, 2] - rel[:, 1], axis=-1)
+        pen = jnp.max(pen_ck, axis=-1)
+        low = self.hand_lowest_z(q[:, :2])                                  # close, hold
+        table_pen = jnp.max(cfg.table_z - low, axis=-1)
+        finite = (jnp.all(jnp.isfinite(q), axis=(1, 2)) & jnp.all(jnp.isfinite(pen_ck), axis=1)
+                  & jnp.isfinite(table_pen))
+        stable = finite & (jnp.asarray(records["max_speed"]) <= cfg.max_speed) & ~jnp.asarray(records["reset"])
+        invalid = jnp.asarray(records["invalid"])
+        lifted = stable & (lift >= cfg.min_lift)
+        held = stable & (disp <= cfg.max_displacement)
+        pen_ok = stable & (pen <= cfg.max_penetration)
+        table_ok = stable & (table_pen <= cfg.max_table_penetration)
+        success = lifted & held & pen_ok & table_ok & ~invalid
+        nan = jnp.float32(jnp.nan)
+        clean = lambda x: jnp.where(stable, x, nan).astype(jnp.float32)
+        return ValidationResult(success=success, lifted=lifted, held=held, penetration_ok=pen_ok,
+                                table_ok=table_ok, unstable=~stable | invalid, invalid=invalid, lift=clean(lift),
+                                displacement=clean(disp), penetration=clean(pen),
+                                table_penetration=clean(table_pen))

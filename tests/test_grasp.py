@@ -1,0 +1,135 @@
+"""jaxhand.grasp: candidates around an object. References: MuJoCo's kinematics of the mounted hand (float64)
+for where the fingertips really are, the object geometry written here, and the MuJoCo C engine (no MJX
+compile in this file) for whether planned grasps hold."""
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+from jaxhand import grasp, objects, sim
+from jaxhand import hand as H
+from jaxhand import mjcf
+
+_CACHE = {}
+
+
+def _cube_plan():
+    if "cube" not in _CACHE:
+        hand = H.paper_hand()
+        spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)
+        pos = np.array([0.02, -0.01, objects.object_rest_z(spec)])
+        _CACHE["cube"] = (hand, spec, pos, grasp.plan_grasps(hand, spec, pos, yaw=0.3))
+    return _CACHE["cube"]
+
+
+def _mounted_tips(hand, cands):
+    """World fingertip sites from MuJoCo kinematics of the mounted hand at the closing / pre-shape targets."""
+    m = mujoco.MjModel.from_xml_string(mjcf.mounted_hand_xml(hand))
+    d = mujoco.MjData(m)
+    q6 = np.asarray(mjcf.mount_qpos(cands.wrist_pos, cands.wrist_quat), np.float64)
+    out = {}
+    for name in ("q_close", "q_pre"):
+        q = np.asarray(getattr(cands, name), np.float64)
+        tips = []
+        for i in range(q.shape[0]):
+            d.qpos[:6], d.qpos[6:] = q6[i], q[i]
+            mujoco.mj_kinematics(m, d)
+            tips.append(np.stack([d.site(s).xpos.copy() for s in mjcf.FINGERTIP_SITES]))
+        out[name] = np.stack(tips)
+    return out
+
+
+def test_cube_plan_geometry():
+    hand, spec, pos, plan = _cube_plan()
+    c = plan.candidates
+    N = c.batch_size
+    assert N == 4 * 2 + 4 * 2 * 2          # top: 4 face axes x 2 pre-shapes; side: 4 sides x 2 rolls x 2
+    top = plan.approach_kind == "top"
+    assert plan.feasible[top].all(), plan.ik_error[top]
+    R = np.zeros((N, 9))
+    for i in range(N):
+        mujoco.mju_quat2Mat(R[i], np.asarray(c.wrist_quat[i], np.float64))
+    R = R.reshape(N, 3, 3)
+    # palm normal (hand z) along the approach; top approach straight down
+    np.testing.assert_allclose(R[:, :, 2], np.asarray(c.approach), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(c.approach)[top], np.tile([0, 0, -1.0], (top.sum(), 1)), atol=1e-6)
+    # distal (hand x) along a cube face normal: the yaw of the cube plus a multiple of 90 degrees
+    ang = np.arctan2(R[top, 1, 0], R[top, 0, 0]) - 0.3
+    np.testing.assert_allclose(np.cos(4 * ang), 1.0, atol=1e-5)
+    # joint limits
+    for name in ("q_pre", "q_close"):
+        q = np.asarray(getattr(c, name))
+        assert (q >= np.asarray(hand.lower) - 1e-6).all() and (q <= np.asarray(hand.upper) + 1e-6).all()
+    # fingertips where the plan says (MuJoCo kinematics), for the feasible candidates
+    tips = _mounted_tips(hand, c)
+    f = plan.feasible
+    used = np.isfinite(plan.fingertip_targets[..., 0])
+    err = np.linalg.norm(tips["q_close"] - np.nan_to_num(plan.fingertip_targets), axis=-1)
+    assert (err[f][used[f]] <= grasp.default_config().max_ik_error + 1e-4).all()
+    # closing tips squeeze into the cube, pre-shape tips are outside it (cube frame: yaw 0.3 about z)
+    cz, sz = np.cos(0.3), np.sin(0.3)
+    Rc = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    half = 0.025
+    for name, inside in (("q_close", True), ("q_pre", False)):
+        loc = (tips[name] - pos) @ Rc              # [N, 5, 3] in the cube frame
+        ax_dist = np.abs(loc[..., :2]).max(-1)
+        sel = f[:, None] & used
+        if inside:
+            assert (ax_dist[sel] < half).all()
+        else:
+            assert (ax_dist[sel] > half).all()
+
+
+def test_feasible_plans_clear_the_table():
+    hand, spec, pos, plan = _cube_plan()
+    v = sim.GraspValidator(hand, spec, object_pos=pos)
+    c = plan.candidates
+    q6 = np.asarray(mjcf.mount_qpos(c.wrist_pos, c.wrist_quat))
+    for name in ("q_pre", "q_close"):
+        q = np.concatenate([q6, np.asarray(getattr(c, name)), np.zeros((c.batch_size, 7))], 1)
+        low = np.asarray(v.hand_lowest_z(q))
+        assert (low[plan.feasible] >= grasp.default_config().table_clearance - 1e-4).all()
+
+
+@pytest.mark.parametrize("kind", ["cube", "cup"])
+def test_planned_grasps_hold_in_mujoco_c(kind):
+    hand = H.paper_hand()
+    if kind == "cube":
+        hand, spec, pos, plan = _cube_plan()
+    else:
+        spec = objects.sample_object(kind, np.random.default_rng(0))
+        pos = np.array([0.0, 0.05, objects.object_rest_z(spec)])
+        plan = grasp.plan_grasps(hand, spec, pos)
+    v = sim.GraspValidator(hand, spec, object_pos=pos)
+    res = v.validate_c(plan.candidates, nthread=2).numpy()
+    # the planner's output holds the object for some candidates, and nothing unstable comes out
+    assert res["success"].any(), kind
+    assert not res["unstable"].any()
+    if kind == "cube":
+        top = plan.approach_kind == "top"
+        assert res["success"][top].all()          # top grasps of the cube: the paper's Figure 9 case
+
+
+def test_grasp_frames_and_config():
+    spec = objects.ObjectSpec("cup", (0.03, 0.04, 0.08), mass=0.2)
+    fr = grasp.grasp_frames(spec, (0.0, 0.0, 0.04), config=grasp.GraspConfig(yaw_samples=6))
+    top = fr.approach_kind == "top"
+    assert top.sum() == 6 * 2 and (~top).sum() == 6 * 2 * 2
+    np.testing.assert_allclose(np.linalg.norm(fr.axis, axis=1), 1.0)
+    np.testing.assert_allclose((fr.axis * fr.approach).sum(1), 0.0, atol=1e-12)
+    assert np.allclose(fr.approach[~top, 2], 0.0) and np.allclose(fr.axis[:, 2], 0.0)
+    # cup walls: the half width at the contact height follows the linear taper (radius 3 cm at the bottom)
+    z_local = fr.centre[0, 2] - 0.04
+    r_ref = 0.03 + 0.01 * (z_local + 0.04) / 0.08
+    np.testing.assert_allclose(fr.half_t[top], r_ref, rtol=1e-9)
+    with pytest.raises(ValueError, match="preshapes"):
+        grasp.GraspConfig(preshapes=("fist",))
+    with pytest.raises(ValueError, match="pos"):
+        grasp.grasp_frames(spec, (0.0, np.nan, 0.0))
+    p = _cube_plan()[3]
+    sub = p.select(p.feasible)
+    assert sub.candidates.batch_size == int(p.feasible.sum())
+    q = grasp.rotation_quat(np.eye(3))
+    np.testing.assert_allclose(q, [1, 0, 0, 0])
+    assert isinstance(dataclasses.asdict(grasp.default_config()), dict)

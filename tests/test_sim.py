@@ -1,0 +1,242 @@
+"""jaxhand.sim: batched grasp validation in MJX and MuJoCo C (mujoco.rollout).
+
+One MJX compile for the whole file (module-level cache): a batch with a known-good top-down grasp of a 5 cm
+cube (tripod pinch and power pre-shapes from jaxhand.grasp), the same grasp 25 cm away from the cube (an
+empty-handed lift), one with NaN in its closing targets, and one driven 6 cm too deep (through the table).
+The C engine runs the same batch. References: NumPy re-implementations of the schedule and criteria written
+here from the module's documented definitions, and MuJoCo's own geometry for the hand's lowest point.
+"""
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from jaxhand import grasp, objects, sim
+from jaxhand import hand as H
+from jaxhand import mjcf
+
+_CACHE = {}
+
+
+def _setup():
+    if "v" not in _CACHE:
+        hand = H.paper_hand()
+        spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)
+        pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
+        plan = grasp.plan_grasps(hand, spec, pos, config=grasp.GraspConfig(side=False))
+        i_pinch = int(np.flatnonzero((plan.preshape == "pinch") & plan.feasible)[0])
+        i_power = int(np.flatnonzero((plan.preshape == "power") & plan.feasible)[0])
+        good = plan.candidates[np.array([i_pinch, i_power])]
+        one = plan.candidates[np.array([i_power])]
+        empty = dataclasses.replace(one, wrist_pos=one.wrist_pos + jnp.array([0.25, 0.0, 0.0]))
+        nan = dataclasses.replace(one, q_close=one.q_close.at[0, 7].set(jnp.nan))
+        deep = dataclasses.replace(one, wrist_pos=one.wrist_pos - jnp.array([0.0, 0.0, 0.06]))
+        batch = sim.GraspCandidates.concatenate([good, empty, nan, deep])
+        _CACHE.update(hand=hand, spec=spec, v=sim.GraspValidator(hand, spec), batch=batch)
+    return _CACHE
+
+
+def _results():
+    c = _setup()
+    if "mjx" not in _CACHE:
+        rec_m, res_m = c["v"].run_mjx(c["batch"])
+        _CACHE["mjx"] = (jax.tree.map(np.asarray, rec_m), res_m.numpy())
+        rec_c, res_c = c["v"].run_c(c["batch"], nthread=2, chunk=3)   # chunk 3: two rollout calls, padding
+        _CACHE["c"] = (jax.tree.map(np.asarray, rec_c), res_c.numpy())
+    return _CACHE["mjx"], _CACHE["c"]
+
+
+GOOD, EMPTY, NAN, DEEP = [0, 1], 2, 3, 4
+
+
+@pytest.mark.parametrize("engine", ["mjx", "c"])
+def test_known_good_grasp_succeeds_and_empty_lift_fails(engine):
+    (_, m), (_, c) = _results()
+    r = m if engine == "mjx" else c
+    cfg = _CACHE["v"].config
+    assert r["success"][GOOD].all(), {k: v[GOOD] for k, v in r.items()}
+    assert (r["lift"][GOOD] >= cfg.min_lift).all() and (r["displacement"][GOOD] <= cfg.max_displacement).all()
+    assert not r["success"][EMPTY] and not r["lifted"][EMPTY] and abs(r["lift"][EMPTY]) < 0.005
+    assert not r["unstable"][EMPTY]
+    # NaN candidate: flagged, never a crash
+    assert r["invalid"][NAN] and r["unstable"][NAN] and not r["success"][NAN]
+    assert not r["invalid"][[0, 1, 2, 4]].any()
+    # driven through the table: a failure
+    assert not r["success"][DEEP]
+
+
+def test_mjx_and_c_agree():
+    (rec_m, m), (rec_c, c) = _results()
+    assert sim.agreement(sim.ValidationResult(**m), sim.ValidationResult(**c)) == 1.0
+    # measures agree where the physics is well conditioned (the deep candidate crashes chaotically into the
+    # cube and table: both engines fail it, with different numbers)
+    ok = np.zeros(len(m["success"]), bool)
+    ok[GOOD + [EMPTY]] = True
+    np.testing.assert_allclose(m["lift"][ok], c["lift"][ok], atol=5e-3)
+    np.testing.assert_allclose(m["displacement"][ok], c["displacement"][ok], atol=5e-3)
+    np.testing.assert_allclose(m["penetration"][ok], c["penetration"][ok], atol=2e-3)
+    np.testing.assert_allclose(rec_m["qpos"][ok, 0, :27], rec_c["qpos"][ok, 0, :27], atol=5e-3)
+    assert not rec_c["reset"].any()
+
+
+def test_schedule_matches_reference():
+    c = _setup()
+    v, batch = c["v"], c["batch"]
+    cfg = v.config
+    ctrl = np.asarray(v.controls(batch), np.float64)          # [B, T, 31]
+    q0 = np.asarray(v.initial_qpos(batch), np.float64)
+    assert ctrl.shape == (5, cfg.total_steps, 31) and cfg.total_steps == 300
+    b = 1
+    wp = np.asarray(batch.wrist_pos[b], np.float64)
+    a = np.asarray(batch.approach[b], np.float64)
+    a /= np.linalg.norm(a)
+    start = wp - cfg.approach_distance * a
+    np.testing.assert_allclose(q0[b, :3], start, atol=1e-6)
+    ta, tc, tl, th, td = cfg.approach_steps, cfg.close_steps, cfg.lift_steps, cfg.hold_steps, cfg.disturb_steps
+    s = lambda x: np.clip(x, 0, 1) ** 2 * (3 - 2 * np.clip(x, 0, 1))
+    for t in (0, ta // 2, ta - 1, ta + tc - 1, ta + tc + tl // 2, ta + tc + tl - 1, 299):
+        pos = start + (wp - start) * s((t + 1) / ta) + np.array([0, 0, cfg.lift_height]) * s((t + 1 - ta - tc) / tl)
+        np.testing.assert_allclose(ctrl[b, t, :3], pos, atol=1e-5)
+        qt = np.asarray(batch.q_pre[b]) + (np.asarray(batch.q_close[b]) - np.asarray(batch.q_pre[b])) * s(
+            (t + 1 - ta) / tc)
+        qt = np.clip(qt, np.asarray(c["hand"].lower), np.asarray(c["hand"].upper))
+        np.testing.assert_allclose(ctrl[b, t, 6:28], qt[mjcf.GEAR_JOINT], atol=1e-5)
+    # hinge targets: the candidate's orientation, constant
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(batch.wrist_quat[b], np.float64))
+    _, R2 = mjcf.mount_pose(ctrl[b, 0, :6])
+    np.testing.assert_allclose(np.asarray(R2), R.reshape(3, 3), atol=1e-5)
+    assert np.ptp(ctrl[b, :, 3:6], axis=0).max() < 1e-6
+    # disturbance: 0 before, then +x -x +y -y +z -z at disturb_accel * mass newtons
+    t0 = ta + tc + tl + th
+    assert np.all(ctrl[b, :t0, 28:] == 0)
+    f = cfg.disturb_accel * 0.1
+    dirs = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+    for j, dvec in enumerate(dirs):
+        want = np.broadcast_to(f * np.array(dvec, np.float64), (td, 3))
+        np.testing.assert_allclose(ctrl[b, t0 + j * td: t0 + (j + 1) * td, 28:], want, atol=1e-6)
+    # the motors act on the object's free joint along world x, y, z
+    m = v.model
+    for k, ax in enumerate("xyz"):
+        act = m.actuator(f"disturb_{ax}")
+        assert m.actuator_trnid[act.id, 0] == m.joint("object_free").id
+        np.testing.assert_allclose(m.actuator_gear[act.id], np.eye(6)[k])
+
+
+def test_contact_pruning_and_models():
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver
+
+    hand = H.paper_hand()
+    rng = np.random.default_rng(1)
+    for kind in ("cube", "cup", "bowl", "bottle"):
+        spec = objects.sample_object(kind, rng)
+        v = sim.GraspValidator(hand, spec)
+        m = v.model
+        obj = {m.body("object").id}
+        pairs = list(collision_driver.geom_pairs(m))
+        assert pairs
+        for g1, g2, _ in pairs:
+            b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+            # every pair involves the object; the other side is the hand or the table (world body)
+            assert (b1 in obj) != (b2 in obj), (m.geom(g1).name, m.geom(g2).name)
+            assert collision_driver.has_collision_fn(m.geom_type[g1], m.geom_type[g2])
+        n_expected = len(v.hand_geoms) * len(v.object_geoms) + len(v.object_geoms)
+        assert len(pairs) == n_expected
+        mjx.put_model(m)
+        assert v.model_c.nsensor == 1 and m.nsensor == 0
+        assert m.nq == 34 and m.nu == 31 and m.opt.timestep == v.config.timestep
+        np.testing.assert_allclose(v.object_mass, spec.mass, rtol=1e-5)   # MJCF prints 6 digits
+
+
+def test_hand_lowest_point_matches_mujoco_geometry():
+    c = _setup()
+    v = c["v"]
+    m = v.model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(2)
+    hand = c["hand"]
+    for _ in range(5):
+        q = np.zeros(34)
+        q[:3] = rng.normal(size=3) * 0.1
+        q[3:6] = rng.uniform(-np.pi, np.pi, 3)
+        q[6:27] = rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper))
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        low = np.inf
+        for g in v.hand_geoms:
+            assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE
+            axis_z = d.geom_xmat[g].reshape(3, 3)[2, 2]
+            r, half = m.geom_size[g, 0], m.geom_size[g, 1]
+            low = min(low, d.geom_xpos[g, 2] - abs(axis_z) * half - r)
+        assert abs(float(v.hand_lowest_z(jnp.asarray(q, jnp.float32))) - low) < 2e-5
+
+
+def _records(B=6):
+    """Synthetic checkpoint records: object lifted 8 cm with the hand and held still."""
+    v = _setup()["v"]
+    q = np.tile(np.asarray(v.model.qpos0, np.float32), (B, 3, 1))
+    q[:, :, 0:3] = [0.0, 0.0, 0.3]
+    q[:, 1:, 2] += 0.08
+    q[:, 1:, 29] += 0.08
+    return dict(qpos=q, penetration=np.zeros((B, 3), np.float32), max_speed=np.ones(B, np.float32),
+                reset=np.zeros(B, bool), invalid=np.zeros(B, bool))
+
+
+def test_evaluate_thresholds():
+    v = _setup()["v"]
+    cfg = v.config
+    rec = _records()
+    rec["qpos"][1, 2, 29] = v.object_z0 + cfg.min_lift - 0.004          # not lifted enough at the end
+    rec["qpos"][2, 2, 27] += cfg.max_displacement + 0.003                 # slipped in the hand
+    rec["penetration"][3, 1] = cfg.max_penetration + 0.002                # fingers inside the object
+    rec["max_speed"][4] = cfg.max_speed * 2                               # unstable
+    rec["qpos"][5, 0, 2] = cfg.table_z + 0.005                            # hand lowered into the table
+    ev = _CACHE.setdefault("evaluate", jax.jit(v.evaluate))
+    res = ev(rec).numpy()
+    np.testing.assert_array_equal(res["success"], [True, False, False, False, False, False])
+    np.testing.assert_array_equal(res["lifted"][:4], [True, False, True, True])
+    assert not res["held"][2] and res["held"][0]
+    assert not res["penetration_ok"][3] and res["penetration_ok"][2]
+    assert res["unstable"][4] and math.isnan(res["lift"][4])
+    assert not res["table_ok"][5] and res["table_ok"][0]
+    # reference values from the definitions
+    low0 = float(v.hand_lowest_z(jnp.asarray(rec["qpos"][0, 0])))
+    np.testing.assert_allclose(res["table_penetration"][0], cfg.table_z - low0, atol=1e-6)
+    np.testing.assert_allclose(res["lift"][0], 0.08, atol=1e-6)
+    np.testing.assert_allclose(res["displacement"][2], cfg.max_displacement + 0.003, atol=1e-6)
+    # a rotated hand: the displacement is measured in the hand frame
+    rec2 = _records()        # same batch shape: the jitted evaluate is reused
+    rec2["qpos"][0, 1:, 3] = 0.7                       # yaw the mount at hold and end ...
+    rec2["qpos"][0, 2, 3] = 0.7 + 0.1                  # ... and 0.1 rad more at the end
+    p_h = rec2["qpos"][0, :, :3].astype(np.float64)
+    p_o = rec2["qpos"][0, :, 27:30].astype(np.float64)
+    rel = []
+    for k in (1, 2):
+        yaw = rec2["qpos"][0, k, 3]
+        Rz = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        rel.append(Rz.T @ (p_o[k] - p_h[k]))
+    res2 = ev(rec2).numpy()
+    np.testing.assert_allclose(res2["displacement"][0], np.linalg.norm(rel[1] - rel[0]), atol=1e-6)
+
+
+def test_bad_inputs():
+    c = _setup()
+    v = c["v"]
+    good = c["batch"][np.array([0])]
+    with pytest.raises(ValueError, match="q_close"):
+        v.validate_c(dataclasses.replace(good, q_close=jnp.zeros((1, 20))))
+    with pytest.raises(ValueError, match="batch size"):
+        v.validate_c(dataclasses.replace(good, wrist_pos=jnp.zeros((2, 3))))
+    with pytest.raises(ValueError, match="cone"):
+        sim.ValidationConfig(cone="round")
+    with pytest.raises(ValueError, match="identity mount"):
+        sim.validation_xml(H.two_hand_rig().right, c["spec"], (0, 0, 0.025))
+    with pytest.raises(ValueError, match="engine"):
+        sim.validation_xml(c["hand"], c["spec"], (0, 0, 0.025), engine="gpu")
+    with pytest.raises(TypeError, match="ValidationConfig"):
+        sim.GraspValidator(c["hand"], c["spec"], config=object())
