@@ -26,3 +26,9 @@ __all__ += ["CLASSES", "ObjectSpec", "sample_object", "Intrinsics", "kinect_v2_i
 from jaxhand.mjcf import hand_xml, mounted_hand_xml  # noqa: E402
 
 __all__ += ["hand_xml", "mounted_hand_xml"]
+
+# batched grasp validation (MJX + MuJoCo C) and grasp candidates (helper D)
+from jaxhand.sim import GraspCandidates, GraspValidator, ValidationConfig, ValidationResult  # noqa: E402
+from jaxhand.grasp import plan_grasps  # noqa: E402
+
+__all__ += ["GraspCandidates", "GraspValidator", "ValidationConfig", "ValidationResult", "plan_grasps"]
