@@ -125,6 +125,7 @@ def main(argv=None):
                            mjx_env_steps_per_s=round(n * cfg.total_steps / t_m),
                            mjx_success=float(np.mean(np.asarray(res_m.success))),
                            mjx_unstable=float(np.mean(np.asarray(res_m.unstable))))
+                print(json.dumps(dict(row, partial="mjx only so far")), flush=True)
                 if not args.no_c and n <= args.c_max:
                     v.validate_c(cands[np.arange(min(n, 64))], nthread=threads)     # warm the CPU jit
                     res_c = v.validate_c(cands, nthread=threads)
