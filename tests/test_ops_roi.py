@@ -126,6 +126,19 @@ def test_roi_pool_reference(scale):
     np.testing.assert_allclose(got, ref_roi_pool(feat, boxes, bidx, PH, PW, scale), atol=1e-6)
 
 
+def test_roi_pool_bin_edges_at_exact_multiples():
+    # Ramps make each bin's max reveal its last (or first) column; widths 1..40 hit every p * L / 7 that is an
+    # integer, where a reciprocal-multiply instead of a true division moves ceil() by one.
+    w = 63
+    ramp = np.arange(w, dtype=np.float32)
+    feat = np.stack([np.broadcast_to(ramp, (4, w)), np.broadcast_to(-ramp, (4, w))], -1)[None]
+    widths = np.arange(1, 41)
+    boxes = np.stack([np.full(40, 20.0), np.zeros(40), 20.0 + widths - 1, np.full(40, 3.0)], 1).astype(np.float32)
+    bidx = np.zeros(40, np.int32)
+    got = jax.jit(lambda f, b, i: ops.roi_pool(f, b, i, (2, 7), 1.0))(feat, boxes, bidx)
+    np.testing.assert_array_equal(got, ref_roi_pool(feat, boxes, bidx, 2, 7, 1.0))
+
+
 def fd_grad(fn, feat, gout, eps):
     """Central differences of sum(gout * fn(feat)) for every feature entry, in float64.
 

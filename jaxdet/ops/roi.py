@@ -7,8 +7,11 @@ are stopped.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes
@@ -34,6 +37,23 @@ def _check_roi_inputs(features, boxes, box_batch_index):
         raise TypeError(f"box_batch_index must be integers, got dtype {jnp.result_type(box_batch_index)}")
 
 
+def _runtime_f32(v):
+    """A float32 constant XLA cannot fold: x / c would become x * (1 / c), which is off by an ulp and moves
+    floor/ceil bin edges at exact multiples (e.g. ceil(7 * (3 / 7)) = 4). torchvision divides exactly."""
+    return lax.optimization_barrier(jnp.asarray(v, jnp.float32))
+
+
+@functools.lru_cache(maxsize=64)
+def _bin_edge_table(pooled: int, lmax: int):
+    """torchvision's float32 roi_pool bin edges for RoI lengths 0..lmax: ([lmax + 1, pooled] lo, hi) int32."""
+    length = np.arange(lmax + 1, dtype=np.float32)
+    bin_size = (length / np.float32(pooled)).astype(np.float32)
+    p = np.arange(pooled, dtype=np.float32)
+    lo = np.floor((p[None, :] * bin_size[:, None]).astype(np.float32)).astype(np.int32)
+    hi = np.ceil(((p[None, :] + np.float32(1)) * bin_size[:, None]).astype(np.float32)).astype(np.int32)
+    return lo, hi
+
+
 def _round_half_away(x):
     """C's round(): halves go away from zero (jnp.round goes to even)."""
     return jnp.sign(x) * jnp.floor(jnp.abs(x) + 0.5)
@@ -46,6 +66,8 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     ``round(x1)..round(x2)`` inclusive (at least one cell); bin ``p`` covers
     ``[floor(p * bin), ceil((p + 1) * bin))`` cells from the RoI start, clipped to the map; empty bins give 0.
     The gradient flows to the first maximal cell of each bin in row-major order (torchvision's argmax).
+    Bin edges are exact (float32 as torchvision) for RoIs up to max(4 * size, 1024) cells long; longer ones
+    may move an edge by one cell where the float32 product is an exact integer.
     Cost: a range-max table of the map (O(N * H * W * C * log W)), then O(R * ph * pw * H * C).
 
     Args:
@@ -73,11 +95,18 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     def bins(start, end, pooled, size, masks=True):
         start = _round_half_away(start * scale).astype(jnp.int32)
         end = _round_half_away(end * scale).astype(jnp.int32)
-        length = jnp.maximum(end - start + 1, 1).astype(jnp.float32)
-        bin_size = length / pooled
+        length_i = jnp.maximum(end - start + 1, 1)
+        # Bin edges floor(p * fl(L / P)) and ceil((p + 1) * fl(L / P)) in float32 as torchvision. XLA may
+        # turn the division into an approximate reciprocal multiply, which moves edges by one cell at exact
+        # multiples, so for L up to a bound the edges come from a table computed here with IEEE NumPy math.
+        lmax = max(4 * size, 1024)
+        t_lo, t_hi = _bin_edge_table(pooled, lmax)
+        bin_size = length_i.astype(jnp.float32) / _runtime_f32(pooled)
         p = jnp.arange(pooled, dtype=jnp.float32)
-        lo = jnp.floor(p * bin_size).astype(jnp.int32) + start
-        hi = jnp.ceil((p + 1) * bin_size).astype(jnp.int32) + start
+        li = jnp.minimum(length_i, lmax)
+        lo = jnp.where(length_i <= lmax, jnp.asarray(t_lo)[li], jnp.floor(p * bin_size).astype(jnp.int32)) + start
+        hi = jnp.where(length_i <= lmax, jnp.asarray(t_hi)[li], jnp.ceil((p + 1) * bin_size).astype(jnp.int32))
+        hi = hi + start
         lo = jnp.clip(lo, 0, size)
         hi = jnp.clip(hi, 0, size)
         if not masks:
@@ -134,7 +163,7 @@ def _axis_samples(start, bin_size, pooled: int, grid: int, size: int):
     k = jnp.arange(pooled * grid)
     p = (k // grid).astype(jnp.float32)
     i = (k % grid).astype(jnp.float32)
-    coord = start + p * bin_size + (i + 0.5) * bin_size / grid
+    coord = start + p * bin_size + (i + 0.5) * bin_size / _runtime_f32(grid)
     inside = (coord >= -1.0) & (coord <= size)
     coord = jnp.maximum(coord, 0.0)
     low = jnp.floor(coord).astype(jnp.int32)
@@ -192,8 +221,8 @@ def roi_align(features, boxes, box_batch_index, output_size, spatial_scale: floa
     if not aligned:
         rw, rh = jnp.maximum(rw, 1.0), jnp.maximum(rh, 1.0)
     sample = jax.vmap(_axis_samples, in_axes=(0, 0, None, None, None))
-    yl, yh, wyl, wyh = sample(y1, rh / ph, ph, g, h)  # [R, ph * g]
-    xl, xh, wxl, wxh = sample(x1, rw / pw, pw, g, w)  # [R, pw * g]
+    yl, yh, wyl, wyh = sample(y1, rh / _runtime_f32(ph), ph, g, h)  # [R, ph * g]
+    xl, xh, wxl, wxh = sample(x1, rw / _runtime_f32(pw), pw, g, w)  # [R, pw * g]
 
     b = bidx[:, None, None]
 

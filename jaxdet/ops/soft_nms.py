@@ -73,7 +73,7 @@ def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, 
 
 
 def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=0.5, score_threshold=0.001,
-             max_output: int, valid=None, unroll: int = 4):
+             max_output: int, valid=None, unroll: int = 8):
     """Soft-NMS: decay the scores of boxes overlapping each selected box instead of dropping them.
 
     Repeatedly select the live box M with the highest current score, then rescale every other live box i:
@@ -90,7 +90,8 @@ def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=
       score_threshold: drop level (may be traced).
       max_output: static int, number of selections.
       valid: optional ``[N]`` bool mask for padded inputs.
-      unroll: static selections per loop iteration (a speed knob; results do not depend on it).
+      unroll: static selections per loop iteration (a speed knob; results do not depend on it; 8 was
+        fastest on an H100, see BENCHMARKS.md).
     Returns:
       ``(indices int32[max_output], scores float32[max_output], num_valid int32[])`` in selection order,
       each with its rescored score at selection; padded with -1 and 0.
@@ -103,7 +104,7 @@ def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=
 
 
 def batched_soft_nms(boxes, scores, classes, *, method: str = "linear", iou_threshold=0.3, sigma=0.5,
-                     score_threshold=0.001, max_output: int, valid=None, unroll: int = 4):
+                     score_threshold=0.001, max_output: int, valid=None, unroll: int = 8):
     """Class-aware :func:`soft_nms`: a selected box rescales only boxes of its own class.
 
     Selections over all classes still come in descending current-score order, so this equals running
