@@ -191,7 +191,7 @@ def bench_pk(device_name, sizes, ik_sizes, budget):
             emit(kind="skipped", what="pk ik", device=device_name, batch=n, reason="time budget")
             continue
         if not warmed:      # CUDA context / cuBLAS / allocator warm-up, not timed
-            serial = pk.SerialChain(chain, "index_tip", "palm")
+            serial = pk.SerialChain(chain, "index_tip", "palm", dtype=torch.float32, device=dev)
             jl = torch.tensor(np.stack(serial.get_joint_limits(), 1), device=dev, dtype=torch.float32)
             with torch.no_grad():
                 g = serial.forward_kinematics(torch.tensor(rand_q(lo, hi, 64, rng)[:, 5:9], device=dev))
@@ -201,7 +201,7 @@ def bench_pk(device_name, sizes, ik_sizes, budget):
             warmed = True
         total_t, succ, iters = 0.0, [], []
         for f, fname in enumerate(hand.finger_names):
-            serial = pk.SerialChain(chain, f"{fname}_tip", "palm")
+            serial = pk.SerialChain(chain, f"{fname}_tip", "palm", dtype=torch.float32, device=dev)
             jl = torch.tensor(np.stack(serial.get_joint_limits(), 1), device=dev, dtype=torch.float32)
             qf = rand_q(lo, hi, n, rng)[:, 1 + 4 * f: 5 + 4 * f]
             with torch.no_grad():
@@ -230,7 +230,8 @@ def main():
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--budget-s", type=float, default=250.0)
     ap.add_argument("--skip-pk", action="store_true")
-    ap.add_argument("--skip-jax-ik-gpu", action="store_true")
+    ap.add_argument("--skip-jax-gpu", action="store_true", help="reuse JAX GPU numbers of an earlier run")
+    ap.add_argument("--skip-pk-gpu-fk", action="store_true")
     args = ap.parse_args()
     import jax
     gpu = [d for d in jax.devices() if d.platform == "gpu"]
@@ -242,9 +243,10 @@ def main():
         cpu_sizes, cpu_ik = [1000, 65536], [1000, 65536]
         gpu_sizes, gpu_ik, pk_ik = [1000, 65536, 1 << 20], [1000, 65536, 1 << 20], [1000, 65536]
     if gpu:
-        bench_jax("gpu", gpu_sizes, gpu_ik, args.budget_s * 0.45)
+        if not args.skip_jax_gpu:
+            bench_jax("gpu", gpu_sizes, gpu_ik, args.budget_s * 0.45)
         if not args.skip_pk:
-            bench_pk("cuda", gpu_sizes, pk_ik, args.budget_s * 0.7)
+            bench_pk("cuda", [] if args.skip_pk_gpu_fk else gpu_sizes, pk_ik, args.budget_s * 0.7)
     bench_jax("cpu", cpu_sizes, cpu_ik, args.budget_s * 0.85)
     if not args.skip_pk:
         bench_pk("cpu", cpu_sizes[:1] + ([16384] if not args.quick else []), [1000] if not args.quick else [64],

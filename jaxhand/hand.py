@@ -275,14 +275,15 @@ class HandModel:
         ff = self.fingers._frame_entries(qf, parent=tuple(e[..., None] for e in palm))
         return wf, palm, ff
 
-    def fk(self, q, method: str = "unrolled") -> FKResult:
+    def fk(self, q, method: str = "staged") -> FKResult:
         """Forward kinematics of every joint frame and the fingertips (fingers vectorized as one chain).
 
         Args:
           q: ``[..., 21]`` joint angles, radians (layout in the module docstring). Not clipped to the limits.
-          method: ``"unrolled"`` (the four finger links written out; XLA fuses the whole FK) or ``"staged"``
-            (a ``lax.scan`` over the four finger links with sin/cos computed once up front: bounded recomputation
-            inside fusions at the price of materializing each level) or ``"cs"`` (all 21 cos/sin computed once
+          method: ``"staged"`` (default: a ``lax.scan`` over the four finger links with sin/cos computed once
+            up front, so no fusion re-evaluates them; each level is materialized; fastest measured on H100 and
+            CPU), ``"unrolled"`` (the four finger links written out; XLA fuses the whole FK but then recomputes
+            the transcendental chain inside every output entry) or ``"cs"`` (all 21 cos/sin computed once
             and materialized through an exact identity matmul, which XLA cannot fuse into its consumers, then the
             unrolled products). Same result; speed differs by backend (BENCHMARKS.md).
         Returns:
@@ -290,11 +291,11 @@ class HandModel:
         Raises:
           ValueError: ``q`` does not end in 21, or unknown method.
         """
-        if method == "staged":
+        if method == "staged" and all(t == "revolute" for t in self.fingers.joint_types):
             return self._fk_staged(q)
         if method == "cs":
             return self._fk_cs(q)
-        if method != "unrolled":
+        if method not in ("unrolled", "staged"):
             raise ValueError(f"method must be 'unrolled', 'staged' or 'cs', got {method!r}")
         wf, palm, ff = self._entries(q)
         lead = jnp.broadcast_shapes(*(e.shape for E in ff for e in E))[:-1]

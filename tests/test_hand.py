@@ -202,7 +202,7 @@ def test_jit_matches_eager(hand):
     out = jax.jit(lambda h, x: h.fk(x))(hand, q)
     ref = hand.fk(q)
     np.testing.assert_allclose(np.asarray(out.frames), np.asarray(ref.frames), atol=1e-6)
-    for method in ("staged", "cs"):
+    for method in ("unrolled", "cs"):
         other = jax.jit(lambda h, x: h.fk(x, method=method))(hand, q)
         for a, b in zip(jax.tree.leaves(other), jax.tree.leaves(ref)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
