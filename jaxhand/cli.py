@@ -65,6 +65,67 @@ register("render-dataset", "render a synthetic tabletop detection dataset (COCO 
          _render_dataset_args, _render_dataset_run)
 
 
+def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
+    from jaxhand.objects import CLASSES
+
+    p.add_argument("--out", default="out", help="output directory (pictures, report.json, report.md)")
+    p.add_argument("--checkpoint", default=None, help="detector directory (default: the shipped detector)")
+    p.add_argument("--target", default=target_default, choices=CLASSES,
+                   help="class to grasp (default: %(default)s; none = best-scoring graspable detection)")
+    p.add_argument("--physics", choices=("mjx", "c"), default="mjx",
+                   help="validation engine: MJX (batched on the accelerator) or MuJoCo C (mujoco.rollout)")
+    p.add_argument("--candidates", type=int, default=32, help="grasp candidates validated at once")
+    p.add_argument("--seeds", type=int, default=8, help="IK seeds per grasp placement")
+    p.add_argument("--hand", choices=("right", "left"), default="right", help="which hand grasps")
+    p.add_argument("--score-threshold", type=float, default=0.5, help="ignore detections below this score")
+    p.add_argument("--frames", type=int, default=6, help="frames of the executed grasp to render (0: none)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the IK seeds")
+    p.add_argument("--quiet", action="store_true", help="no stage progress")
+
+
+def _pipeline_config(args: argparse.Namespace):
+    import dataclasses
+
+    from jaxhand import grasp, pipeline
+
+    return pipeline.default_config(
+        target=args.target, physics=args.physics, max_candidates=args.candidates, side=args.hand,
+        score_threshold=args.score_threshold, frames=args.frames, seed=args.seed,
+        grasp=dataclasses.replace(grasp.default_config(), ik_seeds=args.seeds))
+
+
+def _demo_run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from jaxhand import demo
+
+    rep = demo.run_demo(args.out, checkpoint=args.checkpoint, config=_pipeline_config(args), quiet=args.quiet)
+    return 0 if rep["status"] == "ok" else 1
+
+
+def _grasp_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rgb", required=True, help="colour image (PNG/JPEG)")
+    p.add_argument("--depth", required=True, help="registered depth: .npy float metres or 16-bit PNG millimetres")
+    p.add_argument("--camera", required=True, help="camera JSON: intrinsics, T_world_cam (OpenCV axes), table_z")
+    _pipeline_args(p, None)
+
+
+def _grasp_run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from jaxhand import demo
+
+    rep = demo.run_on_files(args.rgb, args.depth, args.camera, args.out, checkpoint=args.checkpoint,
+                            config=_pipeline_config(args), quiet=args.quiet)
+    if rep["status"] != "ok":
+        print(f"{rep['status']}: {rep['message']}", file=sys.stderr)
+    return 0 if rep["status"] == "ok" else 1
+
+
+register("demo", "the whole pipeline on the embedded default scene with the shipped detector (writes out/)",
+         lambda p: _pipeline_args(p, "cube"), _demo_run)
+register("grasp", "detect, localize, plan and validate a grasp on your own RGB-D frame",
+         _grasp_args, _grasp_run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxhand", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
