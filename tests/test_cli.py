@@ -19,9 +19,9 @@ def data(tmp_path_factory):
 
 
 def _train_args(tr, va, workdir, *sets):
-    return ["train", "--preset", "tiny", "--train", tr[0], "--images-root", tr[1], "--val", va[0],
-            "--val-images-root", va[1], "--workdir", workdir, "--set", *TINY, "lr=0.01", "checkpoint_every=2",
-            *sets]
+    # No --val here: evaluation at the end of training is covered by test_train (it costs a compile).
+    return ["train", "--preset", "tiny", "--train", tr[0], "--images-root", tr[1], "--workdir", workdir,
+            "--set", *TINY, "lr=0.01", "checkpoint_every=2", *sets]
 
 
 def test_train_resume_eval_detect(data, capsys):
@@ -33,7 +33,7 @@ def test_train_resume_eval_detect(data, capsys):
     out = capsys.readouterr().out
     assert "resuming from step 4" in out
     summary = json.load(open(os.path.join(wd, "train_summary.json")))
-    assert summary["step"] == 6 and set(summary["eval"]) >= {"AP", "AP50", "ARL"}
+    assert summary["step"] == 6 and summary["total_steps"] == 6 and summary["start_step"] == 4
     assert os.path.isfile(os.path.join(wd, "model", "meta.json"))
 
     rep = str(root / "eval" / "report.json")

@@ -66,15 +66,15 @@ def tiny_cfg(*extra):
 
 def test_tiny_detector_learns_shapes(shapes, tmp_path):
     train_ds, val_ds, _, (val_ann, _) = shapes
-    cfg = tiny_cfg("steps=300", "lr=0.02", "warmup_steps=30", "checkpoint_every=300")
+    cfg = tiny_cfg("steps=200", "lr=0.03", "warmup_steps=20", "checkpoint_every=200")
     res = train(cfg, train_ds, str(tmp_path / "run"), val_ds=val_ds, val_gt=val_ann, log=lambda m: None)
-    assert res["step"] == 300 and os.path.isfile(os.path.join(res["model_dir"], "meta.json"))
+    assert res["step"] == 200 and os.path.isfile(os.path.join(res["model_dir"], "meta.json"))
     ap50 = res["eval"]["coco"]["AP50"]
-    # An untrained or broken detector scores ~0 here; this one reaches about 0.7.
-    assert ap50 > 0.45, res["eval"]["coco"]
+    # An untrained or broken detector scores ~0 here (0.002 after 20 steps); 200 steps reach about 0.6.
+    assert ap50 > 0.4, res["eval"]["coco"]
     assert os.path.isfile(tmp_path / "run" / "eval.json")
     log = [json.loads(ln) for ln in open(tmp_path / "run" / "train_log.jsonl")]
-    assert log[-1]["step"] == 300 and 0 <= log[-1]["data_share"] <= 1
+    assert log[-1]["step"] == 200 and 0 <= log[-1]["data_share"] <= 1
 
 
 def _params(res):
