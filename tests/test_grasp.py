@@ -100,7 +100,8 @@ def test_planned_grasps_hold_in_mujoco_c(kind):
     else:
         spec = objects.sample_object(kind, np.random.default_rng(0))
         pos = np.array([0.0, 0.05, objects.object_rest_z(spec)])
-        plan = grasp.plan_grasps(hand, spec, pos)
+        # 4 directions: 24 candidates like the cube's plan, so the IK compiled for it is reused
+        plan = grasp.plan_grasps(hand, spec, pos, config=grasp.GraspConfig(yaw_samples=4))
     v = sim.GraspValidator(hand, spec, object_pos=pos)
     res = v.validate_c(plan.candidates, nthread=2).numpy()
     # the planner's output holds the object for some candidates, and nothing unstable comes out

@@ -2,6 +2,7 @@
 Table 2 of the seed paper, and MuJoCo's own kinematics (always float64)."""
 import math
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -69,7 +70,8 @@ def test_fingertip_sites_match_dh_fk(u, side):
     ref = _ref_fingertips(hand, q)
     np.testing.assert_array_less(np.abs(sites - ref), 1e-6)
     # and against jaxhand's own (float32) FK
-    np.testing.assert_allclose(sites, np.asarray(hand.fk(q).fingertips, np.float64), atol=2e-6)
+    fk = _MODELS.setdefault(("fk", side), jax.jit(lambda q: hand.fk(q).fingertips))
+    np.testing.assert_allclose(sites, np.asarray(fk(q), np.float64), atol=2e-6)
 
 
 def test_joint_axes_match_dh():
