@@ -127,7 +127,7 @@ def main(argv=None):
                            mjx_unstable=float(np.mean(np.asarray(res_m.unstable))))
                 print(json.dumps(dict(row, partial="mjx only so far")), flush=True)
                 if not args.no_c and n <= args.c_max:
-                    v.validate_c(cands[np.arange(min(n, 64))], nthread=threads)     # warm the CPU jit
+                    v.warm_c(n)          # compile the C path's JAX helpers outside the timed run
                     res_c = v.validate_c(cands, nthread=threads)
                     tc = v.last_c_timing
                     row.update(c_s=round(tc["total"], 3), c_rollout_s=round(tc["rollout"], 3),

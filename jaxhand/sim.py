@@ -325,6 +325,14 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         f"<actuator>\n{parts.actuator}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
 
 
+def _cpu_device():
+    """The host CPU device (the C path's JAX helpers run there), or the default device if JAX hides it."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return jax.devices()[0]
+
+
 def _smooth(x):
     x = jnp.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -539,10 +547,10 @@ class GraspValidator:
         if chunk < 1:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         t_start = time.perf_counter()
-        cpu = jax.devices("cpu")[0]
+        cpu = _cpu_device()
         with jax.default_device(cpu):
             c = jax.device_put(cands.checked(), cpu)
-            _, invalid = self._sanitize(c)
+        invalid = np.zeros(c.batch_size, bool)
         m = self.model_c
         nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         B, T, K = c.batch_size, self.T, len(self.config.checkpoints)
@@ -571,7 +579,8 @@ class GraspValidator:
                 # pad the last chunk to n rows so the control function compiles once
                 idx = np.minimum(np.arange(b0, b0 + n), B - 1)
                 with jax.default_device(cpu):
-                    ctrl, qpos0 = self._c_inputs(c[idx])
+                    ctrl, qpos0, bad = self._c_inputs(c[idx])
+                invalid[b0:b1] = np.asarray(bad)[:k]
                 ctrl = np.asarray(ctrl, np.float64)[:k]
                 init = np.tile(st0, (k, 1))
                 init[:, 1:1 + nq] = np.asarray(qpos0, np.float64)[:k]
@@ -588,7 +597,7 @@ class GraspValidator:
                 t_prep += (t1 - t0) + (time.perf_counter() - t2)
                 t_sim += t2 - t1
         records = dict(qpos=out_q.astype(np.float32), penetration=out_p.astype(np.float32),
-                       max_speed=vmax.astype(np.float32), reset=reset, invalid=np.asarray(invalid))
+                       max_speed=vmax.astype(np.float32), reset=reset, invalid=invalid)
         with jax.default_device(cpu):
             if self._eval_fn is None:
                 self._eval_fn = jax.jit(self.evaluate)
@@ -600,12 +609,32 @@ class GraspValidator:
     def _c_inputs(self, c: GraspCandidates):
         if self._cin_fn is None:
             def f(c):
-                c, _ = self._sanitize(c)
+                c, bad = self._sanitize(c)
                 t = jnp.arange(self.T, dtype=jnp.float32)
                 ctrl = jax.vmap(lambda c1: jax.vmap(lambda tt: self._ctrl_at(c1, tt))(t))(c)
-                return ctrl, jax.vmap(self._qpos0_one)(c)
+                return ctrl, jax.vmap(self._qpos0_one)(c), bad
             self._cin_fn = jax.jit(f)
         return self._cin_fn(c)
+
+    def warm_c(self, batch_size: int, chunk: int = 1024) -> None:
+        """Compile the C path's JAX helpers (controls per chunk, verdicts per batch) for these sizes, so that
+        a following :meth:`run_c` of ``batch_size`` candidates times only the engine (benchmarks)."""
+        if batch_size < 1 or chunk < 1:
+            raise ValueError(f"batch_size and chunk must be >= 1, got {batch_size}, {chunk}")
+        n = min(chunk, batch_size)
+        cpu = _cpu_device()
+        z = lambda *s: np.zeros(s, np.float32)
+        dummy = GraspCandidates(wrist_pos=z(n, 3), wrist_quat=z(n, 4) + np.array([1, 0, 0, 0], np.float32),
+                                approach=z(n, 3) + np.array([0, 0, -1], np.float32), q_pre=z(n, 21),
+                                q_close=z(n, 21))
+        K = len(self.config.checkpoints)
+        rec = dict(qpos=z(batch_size, K, self.model.nq), penetration=z(batch_size, K), max_speed=z(batch_size),
+                   reset=np.zeros(batch_size, bool), invalid=np.zeros(batch_size, bool))
+        with jax.default_device(cpu):
+            jax.block_until_ready(self._c_inputs(jax.device_put(dummy, cpu)))
+            if self._eval_fn is None:
+                self._eval_fn = jax.jit(self.evaluate)
+            jax.block_until_ready(self._eval_fn(jax.device_put(rec, cpu)))
 
     def validate_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
         """MuJoCo C verdicts ``[B]`` (see :meth:`run_c`)."""
