@@ -32,3 +32,10 @@ from jaxhand.sim import GraspCandidates, GraspValidator, ValidationConfig, Valid
 from jaxhand.grasp import plan_grasps  # noqa: E402
 
 __all__ += ["GraspCandidates", "GraspValidator", "ValidationConfig", "ValidationResult", "plan_grasps"]
+
+# perception -> grasp: localization, the end-to-end pipeline, reports, the demo
+from jaxhand.localize import LocalizedObject, localize  # noqa: E402
+from jaxhand.pipeline import PipelineConfig, PipelineResult  # noqa: E402
+from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
+
+__all__ += ["LocalizedObject", "localize", "PipelineConfig", "PipelineResult", "pipeline"]

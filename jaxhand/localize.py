@@ -10,8 +10,8 @@ band in world x and y):
   cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
   bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
   radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck).
-Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened by 30%, so a
-noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
+Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened on each side
+by 30% of its span plus 15% of its lower end, so a noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
 
 Yaw (cubes only): the orientation of the minimum-area rectangle around the top band's points in world xy,
 folded into [-pi/4, pi/4) (a cube is symmetric under quarter turns). Other classes are treated as round: yaw 0.
@@ -33,7 +33,7 @@ _TYPICAL = {  # typical sizes for what a top view cannot see, and mid-range mass
     "bottle_radius": 0.0325,
     "mass": {"cube": 0.15, "cup": 0.2, "bowl": 0.25, "bottle": 0.4, "ball": 0.12, "can": 0.25},
 }
-_RANGES = {  # (lo, hi) of each measured size, metres: objects.sample_object's ranges widened by 30%
+_RANGES = {  # (lo, hi) of each measured size (metres): objects.sample_object's ranges; _clip widens them
     "cube_edge": (0.04, 0.07), "ball_radius": (0.03, 0.045), "can_radius": (0.026, 0.034),
     "can_height": (0.09, 0.125), "cup_radius": (0.035, 0.045), "cup_height": (0.07, 0.10),
     "bowl_radius": (0.06, 0.075), "bowl_height": (0.05, 0.07), "bottle_height": (0.18, 0.22),

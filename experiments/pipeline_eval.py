@@ -1,0 +1,171 @@
+"""Evaluates the whole pipeline on seeded scenes never used in training (issue 7's "Measure").
+
+For scene i (``jaxhand.scene.sample_scene(np.random.default_rng([SEED, i]))``, seed 777 by default; the shipped
+detector was trained on seed 2026) the script renders the RGB-D frame, runs the shipped detector, and then the
+pipeline for one target: the scene's classes among cube, cup, bowl, bottle taken in turn (scene i targets the
+(i mod 4)-th of them that the scene holds), with the chosen grasp executed on the true object.
+
+Reported (``experiments/results/pipeline.md`` and ``.json``):
+  detection AP50 (pycocotools, visible-pixel boxes as ground truth) of the target classes over all scenes;
+  3D localization error of every detected target-class object (IoU >= 0.5 with its ground truth, same class):
+    median and 95th percentile, millimetres;
+  IK success: share of runs with at least one IK-feasible candidate, and share of feasible candidates;
+  executed-grasp success per class (a run whose target was not detected, or had no valid grasp, counts as a
+    failure of that class).
+
+usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--out experiments/results]
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+TARGETS = ("cube", "cup", "bowl", "bottle")
+
+
+def _iou(a, b):
+    x0, y0 = np.maximum(a[0], b[0]), np.maximum(a[1], b[1])
+    x1, y1 = np.minimum(a[2], b[2]), np.minimum(a[3], b[3])
+    inter = max(x1 - x0, 0.0) * max(y1 - y0, 0.0)
+    ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / ua if ua > 0 else 0.0
+
+
+def main(argv=None) -> int:
+    import jax
+    from tqdm import tqdm
+
+    from jaxdet.evaluate import coco_metrics
+    from jaxhand import demo, localize, pipeline
+    from jaxhand import scene as sc
+    from jaxhand.objects import CLASSES
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=777)
+    ap.add_argument("--physics", choices=("mjx", "c"), default="c")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--candidates", type=int, default=16)
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    args = ap.parse_args(argv)
+
+    det = demo._detector(args.checkpoint)
+    cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates)
+    images, anns, results = [], [], []
+    loc_err, runs = [], []
+    t_start = time.perf_counter()
+    for i in tqdm(range(args.scenes), desc="scenes"):
+        s = sc.sample_scene(np.random.default_rng([args.seed, i]))
+        f = sc.render(s)
+        gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
+        images.append({"id": i + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{i}.png"})
+        for k, o in enumerate(s.objects):
+            if areas[k] >= 30 and o.spec.kind in TARGETS:
+                x0, y0, x1, y1 = (float(v) for v in gt_boxes[k])
+                anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": CLASSES.index(o.spec.kind) + 1,
+                             "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float(areas[k]), "iscrowd": 0})
+        out = det.detect(f.rgb)
+        for b, sco, name in zip(out["boxes"], out["scores"], out["class_names"]):
+            if name in TARGETS:
+                results.append({"image_id": i + 1, "category_id": CLASSES.index(name) + 1,
+                                "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])],
+                                "score": float(sco)})
+        # localization error of every detected target-class object
+        tz = s.table_z
+        for k, o in enumerate(s.objects):
+            if o.spec.kind not in TARGETS or areas[k] < 30:
+                continue
+            cand = [j for j in range(len(out["scores"])) if out["class_names"][j] == o.spec.kind
+                    and out["scores"][j] >= cfg0.score_threshold and _iou(out["boxes"][j], gt_boxes[k]) >= 0.5]
+            if not cand:
+                continue
+            j = max(cand, key=lambda j: out["scores"][j])
+            try:
+                lo = localize.localize(o.spec.kind, out["boxes"][j], f.depth, f.intrinsics, f.T_world_cam, table_z=tz)
+            except ValueError:
+                continue
+            loc_err.append(1000 * float(np.linalg.norm(lo.position - np.asarray(o.pos))))
+        present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
+        if not present:
+            continue
+        target = present[i % len(present)]
+
+        def truth(lo, objs=s.objects):
+            same = [o for o in objs if o.spec.kind == lo.kind]
+            o = min(same, key=lambda o: np.linalg.norm(np.asarray(o.pos) - lo.position))
+            return o.spec, np.asarray(o.pos, np.float64), float(o.yaw)
+
+        cfg = dataclasses.replace(cfg0, target=target, seed=i)
+        r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=tz, ground_truth=truth,
+                         detections=out)
+        n_feas = sum(c["feasible"] for c in r.candidates)
+        runs.append({"scene": i, "target": target, "status": r.status, "success": r.success,
+                     "candidates": len(r.candidates), "feasible": n_feas,
+                     "validated_ok": sum(bool(c.get("success")) for c in r.candidates),
+                     "timings": r.timings})
+    wall = time.perf_counter() - t_start
+    gt = {"images": images, "annotations": anns,
+          "categories": [{"id": CLASSES.index(c) + 1, "name": c} for c in CLASSES]}
+    m = coco_metrics(gt, results)
+    per_class = {}
+    for c in TARGETS:
+        rs = [r for r in runs if r["target"] == c]
+        per_class[c] = {"runs": len(rs), "success": float(np.mean([r["success"] for r in rs])) if rs else float("nan")}
+    planned = [r for r in runs if r["candidates"] > 0]
+    summary = {
+        "scenes": args.scenes, "seed": args.seed, "physics": args.physics,
+        "hardware": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__} "
+                    f"on {jax.devices()[0].platform}",
+        "wall_s": round(wall, 1),
+        "detection_ap50_targets": m["coco"]["AP50"], "detection_ap_targets": m["coco"]["AP"],
+        "per_class_ap50": {c: m["per_class_ap50"].get(c) for c in TARGETS},
+        "localization_error_mm": {"n": len(loc_err), "median": float(np.median(loc_err)) if loc_err else None,
+                                  "p95": float(np.percentile(loc_err, 95)) if loc_err else None},
+        "ik": {"runs_with_feasible": float(np.mean([r["feasible"] > 0 for r in planned])) if planned else None,
+               "feasible_share": float(sum(r["feasible"] for r in planned) / max(1, sum(r["candidates"] for r in planned)))},
+        "executed_success": per_class,
+        "status_counts": {s: sum(r["status"] == s for r in runs) for s in sorted({r["status"] for r in runs})},
+        "runs": runs,
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "pipeline.json").write_text(json.dumps(summary, indent=1))
+    le = summary["localization_error_mm"]
+    lines = [
+        "# Pipeline evaluation", "",
+        f"`python experiments/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics}` "
+        f"on {summary['hardware']}; {wall / 60:.1f} min wall. Scenes drawn with seed {args.seed} (the shipped "
+        "detector was trained on seed 2026 scenes); grasps executed on the true objects (MuJoCo C).", "",
+        "| metric | value | target |", "|---|---|---|",
+        f"| detection AP50, target classes (pycocotools) | {summary['detection_ap50_targets']:.3f} | |",
+        f"| 3D localization error, median (n = {le['n']}) | {le['median']:.1f} mm | <= 10 mm |" if le["n"] else
+        "| 3D localization error | no detections | <= 10 mm |",
+        f"| 3D localization error, 95th percentile | {le['p95']:.1f} mm | |" if le["n"] else None,
+        f"| runs with an IK-feasible grasp candidate | {summary['ik']['runs_with_feasible']:.1%} | |"
+        if summary["ik"]["runs_with_feasible"] is not None else None,
+        f"| IK-feasible share of all planned candidates | {summary['ik']['feasible_share']:.1%} | |",
+    ]
+    for c in TARGETS:
+        pc = per_class[c]
+        lines.append(f"| executed-grasp success, {c} ({pc['runs']} runs) | {pc['success']:.0%} | >= 90% |")
+    lines += ["", "Per-class AP50: " + ", ".join(f"{c} {v:.3f}" for c, v in summary["per_class_ap50"].items()
+                                                 if v is not None), "",
+              "Run outcomes: " + ", ".join(f"{k} {v}" for k, v in summary["status_counts"].items()), ""]
+    (out / "pipeline.md").write_text("\n".join(l for l in lines if l is not None) + "\n")
+    print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

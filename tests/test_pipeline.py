@@ -1,0 +1,128 @@
+"""End-to-end pipeline: the default scene through detection (the shipped detector), localization, planning,
+validation and execution; every bad input of issue 7; the report's files and fields."""
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from jaxhand import demo, pipeline, report  # noqa: E402
+from jaxhand import scene as sc  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def frame():
+    s = demo.default_scene()
+    f = sc.render(s)
+    boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects))
+    dets = {"boxes": boxes, "scores": np.linspace(0.99, 0.9, len(boxes)).astype(np.float32),
+            "class_names": [o.spec.kind for o in s.objects]}
+    return s, f, dets
+
+
+def _fast_cfg(**kw):
+    return pipeline.default_config(physics="c", frames=2, frame_size=(60, 80), max_candidates=8, **kw)
+
+
+def test_ground_truth_boxes_to_held_cube(frame):
+    """Perfect boxes: the cube is localized within a centimetre and a grasp holds it when executed on the
+    true cube (MuJoCo C)."""
+    s, f, dets = frame
+    cube = next(o for o in s.objects if o.spec.kind == "cube")
+    truth = lambda lo: (cube.spec, np.asarray(cube.pos), cube.yaw)  # noqa: E731
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, config=_fast_cfg(target="cube"),
+                     detections=dets, ground_truth=truth)
+    assert r.status == "ok", r.message
+    d = r.detections[r.target]
+    assert d["class_name"] == "cube"
+    assert np.linalg.norm(np.asarray(d["position"]) - np.asarray(cube.pos)) < 0.01
+    assert r.execution["on"] == "ground_truth" and r.execution["success"]
+    assert r.grasp["validation"]["success"]
+    assert len(r.frames) == 2 and r.frames[0].shape == (60, 80, 3) and r.frames[0].dtype == np.uint8
+    assert set(r.timings) == {"localize", "plan", "validate", "execute"}
+    assert all(np.isfinite(v) for v in r.timings.values())
+
+
+def test_shipped_detector_finds_the_scene_objects(frame):
+    """The committed detector on the default scene: every object class is found with a box overlapping its
+    visible box (IoU > 0.5) among the confident detections."""
+    from jaxdet.ops import box_iou
+
+    s, f, dets = frame
+    det = demo._detector(None)
+    out = det.detect(f.rgb)
+    keep = out["scores"] >= 0.5
+    iou = np.asarray(box_iou(np.asarray(dets["boxes"]), out["boxes"][keep]))
+    names = np.asarray(out["class_names"])[keep]
+    for i, o in enumerate(s.objects):
+        hit = (iou[i] > 0.5) & (names == o.spec.kind)
+        assert hit.any(), f"{o.spec.kind} not detected: {list(zip(names, iou[i].round(2)))}"
+
+
+@pytest.mark.parametrize("bad", ["dtype", "channels", "empty", "no_depth", "depth_shape", "depth_int", "depth_nan",
+                                 "intrinsics", "pose"])
+def test_bad_frames_raise_clear_errors(frame, bad):
+    s, f, dets = frame
+    rgb, depth, intr, T = f.rgb, f.depth, f.intrinsics, f.T_world_cam
+    kw = dict(config=_fast_cfg(), detections=dets)
+    expect, msg = ValueError, None
+    if bad == "dtype":
+        rgb, expect, msg = rgb.astype(np.float32), TypeError, "uint8"
+    elif bad == "channels":
+        rgb, msg = rgb[..., :2], "shape"
+    elif bad == "empty":
+        rgb, msg = rgb[:0], "empty"
+    elif bad == "no_depth":
+        depth, msg = None, "depth is missing"
+    elif bad == "depth_shape":
+        depth, msg = depth[:-1], "does not match"
+    elif bad == "depth_int":
+        depth, expect, msg = (depth * 1000).astype(np.uint16), TypeError, "float metres"
+    elif bad == "depth_nan":
+        depth, msg = np.full_like(depth, np.nan), "no valid reading"
+    elif bad == "intrinsics":
+        intr, msg = sc.cam.Intrinsics.from_fovy(1.0, 100, 100), "intrinsics"
+    elif bad == "pose":
+        T, msg = np.full((4, 4), np.nan), "T_world_cam"
+    with pytest.raises(expect, match=msg):
+        pipeline.run(rgb, depth, intr, T, **kw)
+
+
+def test_nothing_detected_and_target_absent(frame):
+    s, f, dets = frame
+    none = {"boxes": np.zeros((0, 4)), "scores": np.zeros(0), "class_names": []}
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, config=_fast_cfg(), detections=none)
+    assert r.status == "nothing_detected" and not r.success and r.target is None
+    low = dict(dets, scores=np.full(len(dets["scores"]), 0.1, np.float32))
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, config=_fast_cfg(), detections=low)
+    assert r.status == "nothing_detected"
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, config=_fast_cfg(target="ball"), detections=dets)
+    assert r.status == "target_absent" and "ball" in r.message
+
+
+def test_object_out_of_reach(frame):
+    s, f, dets = frame
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
+                     config=_fast_cfg(target="bowl", home_xy=(2.0, 2.0)))
+    assert r.status == "out_of_reach" and "reach" in r.message and r.grasp is None
+
+
+def test_unknown_target_class_rejected():
+    with pytest.raises(ValueError, match="unknown target class"):
+        pipeline.default_config(target="giraffe")
+
+
+def test_report_files_and_fields(frame, tmp_path):
+    s, f, dets = frame
+    r = pipeline.PipelineResult(status="out_of_reach", message="far", detections=[
+        {"box": [1.0, 2.0, 30.0, 40.0], "score": 0.9, "class_name": "cup", "position": [0.1, 0.2, 0.8]}],
+        target=0, timings={"detect": 0.1})
+    files = report.write_report(r, tmp_path, f.rgb)
+    assert set(files) == {"detections.png", "report.json", "report.md"}
+    rep = json.loads((tmp_path / "report.json").read_text())
+    for key in ("detections", "grasp", "timings", "status", "message", "success", "candidates", "execution"):
+        assert key in rep
+    assert rep["success"] is False and rep["grasp"] is None
+    assert "far" in (tmp_path / "report.md").read_text()
