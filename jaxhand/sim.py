@@ -34,7 +34,7 @@ object in the hand base frame,
                below the table (hand-table contacts are pruned, so this is checked instead of simulated);
   stable       every recorded value finite, every ``|qvel|`` over the whole run ``<= max_speed``, and (C
                engine) no automatic reset by MuJoCo's instability check; candidates with non-finite inputs
-               are simulated from a safe placeholder and reported ``invalid``;
+               are simulated from a safe stand-in state and reported ``invalid``;
 
 ``success = lifted & held & penetration & table & stable & ~invalid``. Nothing raises for a bad or unstable
 candidate; shape / type errors of the inputs raise at the boundary.
@@ -411,7 +411,7 @@ class GraspValidator:
 
     # -- schedule ----------------------------------------------------------------------------------------
     def _sanitize(self, c: GraspCandidates):
-        """(candidates with non-finite rows replaced by a placeholder, invalid [B] bool)."""
+        """(candidates with non-finite rows replaced by a safe stand-in, invalid [B] bool)."""
         bad = jnp.zeros(c.wrist_pos.shape[0], bool)
         for x in (c.wrist_pos, c.wrist_quat, c.approach, c.q_pre, c.q_close):
             bad = bad | ~jnp.all(jnp.isfinite(x), axis=-1)
@@ -450,7 +450,7 @@ class GraspValidator:
 
     def controls(self, cands: GraspCandidates):
         """``[B, T, nu]`` float32 controls of the whole schedule (the C engine's input; MJX computes the same
-        values step by step in-graph). Non-finite candidates get the placeholder's controls."""
+        values step by step in-graph). Non-finite candidates get the stand-in's controls."""
         return self._c_inputs(cands.checked())[0]
 
     def initial_qpos(self, cands: GraspCandidates):
