@@ -34,8 +34,8 @@ from jaxhand.grasp import plan_grasps  # noqa: E402
 __all__ += ["GraspCandidates", "GraspValidator", "ValidationConfig", "ValidationResult", "plan_grasps"]
 
 # perception -> grasp: localization, the end-to-end pipeline, reports, the demo
-from jaxhand.localize import LocalizedObject, localize  # noqa: E402
+from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)
 from jaxhand.pipeline import PipelineConfig, PipelineResult  # noqa: E402
 from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
 
-__all__ += ["LocalizedObject", "localize", "PipelineConfig", "PipelineResult", "pipeline"]
+__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "pipeline"]
