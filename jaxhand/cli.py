@@ -77,7 +77,7 @@ def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
     p.add_argument("--candidates", type=int, default=32, help="grasp candidates validated at once")
     p.add_argument("--seeds", type=int, default=8, help="IK seeds per grasp placement")
     p.add_argument("--hand", choices=("right", "left"), default="right", help="which hand grasps")
-    p.add_argument("--score-threshold", type=float, default=0.5, help="ignore detections below this score")
+    p.add_argument("--score-threshold", type=float, default=0.3, help="ignore detections below this score")
     p.add_argument("--frames", type=int, default=6, help="frames of the executed grasp to render (0: none)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the IK seeds")
     p.add_argument("--quiet", action="store_true", help="no stage progress")

@@ -51,7 +51,8 @@ class PipelineConfig:
     Attributes:
       target: class to grasp (one of :data:`jaxhand.objects.CLASSES`); None: the highest-scoring detection of a
         graspable class.
-      score_threshold: detections below it are ignored.
+      score_threshold: detections below it are ignored (0.3: soft-NMS lowers the scores of overlapping boxes,
+        and a target-driven search takes the best box of its class).
       side: "right" or "left" hand.
       physics: "mjx" or "c" (validation engine).
       max_candidates: at most this many IK-feasible candidates are validated (fixed batch: the MJX compile
@@ -66,7 +67,7 @@ class PipelineConfig:
     """
 
     target: Optional[str] = None
-    score_threshold: float = 0.5
+    score_threshold: float = 0.3
     side: str = "right"
     physics: str = "mjx"
     max_candidates: int = 32

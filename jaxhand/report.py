@@ -48,13 +48,18 @@ def _md(report: dict, pictures: dict) -> str:
         lines += ["![detections](detections.png)", ""]
     lines += ["## Detections", "", "| # | class | score | box (px) | position (m) | localization error (mm) |",
               "|---|---|---|---|---|---|"]
-    for i, d in enumerate(report["detections"]):
+    shown = [i for i, d in enumerate(report["detections"]) if "position" in d or i == report["target"]][:20]
+    for i in shown:
+        d = report["detections"][i]
         pos = d.get("position")
         err = d.get("localization_error_mm")
         lines.append(f"| {i}{' (target)' if i == report['target'] else ''} | {d['class_name']} | {d['score']:.3f} | "
                      + ", ".join(f"{v:.0f}" for v in d["box"]) + " | "
                      + (", ".join(f"{v:.3f}" for v in pos) if pos else "-") + " | "
                      + (f"{err:.1f}" if err is not None else "-") + " |")
+    rest = len(report["detections"]) - len(shown)
+    if rest:
+        lines += ["", f"({rest} more detections below the score threshold or not localized are in report.json.)"]
     cands = report["candidates"]
     if cands:
         n_val = sum(1 for c in cands if c.get("validated"))
