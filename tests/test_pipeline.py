@@ -47,13 +47,13 @@ def test_ground_truth_boxes_to_held_cube(frame):
 
 def test_shipped_detector_finds_the_scene_objects(frame):
     """The committed detector on the default scene: every object class is found with a box overlapping its
-    visible box (IoU > 0.5) among the confident detections."""
+    visible box (IoU > 0.5) among the detections the pipeline considers (score >= its default threshold)."""
     from jaxdet.ops import box_iou
 
     s, f, dets = frame
     det = demo._detector(None)
     out = det.detect(f.rgb)
-    keep = out["scores"] >= 0.5
+    keep = out["scores"] >= pipeline.default_config().score_threshold
     iou = np.asarray(box_iou(np.asarray(dets["boxes"]), out["boxes"][keep]))
     names = np.asarray(out["class_names"])[keep]
     for i, o in enumerate(s.objects):
