@@ -16,19 +16,24 @@ def eq1(theta, d, a, alpha):
                      [0, 0, 0, 1.0]])
 
 
-def ref_tips(hand, q):
-    """float64 NumPy fingertips from the D-H tables (eq. (1))."""
+def ref_tip_frames(hand, q):
+    """float64 NumPy fingertip frames [B, 5, 4, 4] from the D-H tables (eq. (1))."""
     f64 = lambda x: np.asarray(x, np.float64)
     w, F = hand.wrist, hand.fingers
-    out = np.zeros((len(q), 5, 3))
+    out = np.zeros((len(q), 5, 4, 4))
     for b in range(len(q)):
         palm = f64(hand.mount) @ f64(w.base) @ eq1(q[b, 0], 0, 0, 0) @ f64(w.tool)
         for f in range(5):
             T = palm @ f64(F.base)[f]
             for k in range(4):
                 T = T @ eq1(q[b, 1 + 4 * f + k], f64(F.d)[f, k], f64(F.a)[f, k], f64(F.alpha)[f, k])
-            out[b, f] = (T @ f64(F.tool)[f])[:3, 3]
+            out[b, f] = T @ f64(F.tool)[f]
     return out
+
+
+def ref_tips(hand, q):
+    """float64 NumPy fingertips from the D-H tables (eq. (1))."""
+    return ref_tip_frames(hand, q)[..., :3, 3]
 
 
 def ref_tips_fast(hand, q):
@@ -173,17 +178,7 @@ def test_tip_directions(hand):
 
 def ref_tips_frames_x(hand, q):
     """x axis of every fingertip frame, float64 NumPy (eq. (1) products)."""
-    f64 = lambda x: np.asarray(x, np.float64)
-    w, F = hand.wrist, hand.fingers
-    out = np.zeros((len(q), 5, 3))
-    for b in range(len(q)):
-        palm = f64(hand.mount) @ f64(w.base) @ eq1(q[b, 0], 0, 0, 0) @ f64(w.tool)
-        for f in range(5):
-            T = palm @ f64(F.base)[f]
-            for k in range(4):
-                T = T @ eq1(q[b, 1 + 4 * f + k], f64(F.d)[f, k], f64(F.a)[f, k], f64(F.alpha)[f, k])
-            out[b, f] = (T @ f64(F.tool)[f])[:3, 0]
-    return out
+    return ref_tip_frames(hand, q)[..., :3, 0]
 
 
 def test_free_wrist(hand):
