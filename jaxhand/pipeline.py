@@ -202,9 +202,10 @@ def _validator(hand, spec, pos, yaw, vcfg) -> _sim.GraspValidator:
     return _sim.GraspValidator(hand, spec, pos, quat, vcfg)
 
 
-def _verdict(res: _sim.ValidationResult, i: int) -> dict:
+def _verdicts(res: _sim.ValidationResult, n: int) -> list[dict]:
+    """The first ``n`` verdicts as plain dicts (one device-to-host copy)."""
     d = res.numpy()
-    return {k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in d.items()}
+    return [{k: (bool(v[i]) if v.dtype == bool else float(v[i])) for k, v in d.items()} for i in range(n)]
 
 
 def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: PipelineConfig | None = None, *,
@@ -297,7 +298,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
 
     res = clock.stage("validate", validate)
     n = len(feas)
-    verdicts = [_verdict(res, k) for k in range(n)]
+    verdicts = _verdicts(res, n)
     for k, j in enumerate(feas):
         result.candidates[j].update({"validated": True, **verdicts[k]})
     ok = [k for k in range(n) if verdicts[k]["success"]]
@@ -335,7 +336,7 @@ def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.V
     import mujoco
 
     v = _validator(hand, spec, pos, yaw, vcfg)
-    verdict = _verdict(v.validate_c(cand, nthread=1), 0)
+    verdict = _verdicts(v.validate_c(cand, nthread=1), 1)[0]
     out = []
     if frames > 0:
         m = v.model_c
