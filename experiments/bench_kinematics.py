@@ -165,7 +165,7 @@ def bench_fk_variants(sizes, budget):
     hand = jax.device_put(paper_hand("right"), dev)
     lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
     rng = np.random.default_rng(2)
-    configs = [(128, 4), (64, 4), (64, 2), (128, 2), (256, 4), (512, 4), (256, 8)]
+    configs = [(128, 4), (64, 4), (64, 2), (32, 2), (128, 2), (256, 4), (32, 1)]
     staged = jax.jit(lambda h, q: h.fk(q, method="staged").frames)
     maxdiff = jax.jit(lambda a, b: jnp.max(jnp.abs(a - b)))
     for n in sizes:
@@ -316,7 +316,7 @@ def main():
         pk_ik = ints(args.pk_ik_sizes)
     if gpu:
         if args.fk_variants:
-            bench_fk_variants(gpu_sizes[-1:], args.budget_s * 0.2)
+            bench_fk_variants(gpu_sizes[-1:], args.budget_s * 0.25)
         if not args.skip_jax_gpu:
             bench_jax("gpu", gpu_sizes, gpu_ik, args.budget_s * 0.5, tuple(args.fk_methods.split(",")))
         if not args.skip_pk:

@@ -9,11 +9,13 @@ Prints one JSON line per (object, config, batch size) and a final summary line; 
 
   python experiments/bench_sim.py                       # sizes 1024 4096 16384, configs default
   python experiments/bench_sim.py --configs default,fast --sizes 4096,16384
+  python experiments/bench_sim.py --configs 'default,it2:iterations=2;ls_iterations=4' --sizes 4096
   JAX_PLATFORMS=cpu python experiments/bench_sim.py --quick     # CPU smoke test (tiny batch)
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -77,7 +79,8 @@ def make_object(kind: str):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", default="1024,4096,16384")
-    ap.add_argument("--configs", default="default", help="comma list of: default, fast")
+    ap.add_argument("--configs", default="default",
+                    help="comma list of presets (default, fast) or NAME:key=value;key=value variants of default")
     ap.add_argument("--objects", default="cube", help="comma list of object kinds")
     ap.add_argument("--threads", type=int, default=0, help="C engine threads (0: all CPUs)")
     ap.add_argument("--repeat", type=int, default=2, help="timed MJX runs after the compiling one")
@@ -97,14 +100,25 @@ def main(argv=None):
     rows = [env]
     hand = H.paper_hand()
     presets = {"default": sim.default_config(), "fast": sim.fast_config()}
+
+    def config_of(entry: str):
+        """A preset by name, or ``NAME:key=value;...`` overrides of the default (ints, floats, None)."""
+        if ":" not in entry:
+            return entry, presets[entry]
+        name, sets = entry.split(":", 1)
+        kw = {}
+        for item in filter(None, sets.split(";")):
+            k, v = item.split("=", 1)
+            kw[k] = None if v == "None" else (int(v) if v.lstrip("-").isdigit() else float(v))
+        return name, dataclasses.replace(sim.default_config(), **kw)
     for kind in args.objects.split(","):
         spec = make_object(kind)
         pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
         t0 = time.perf_counter()
         plan = grasp.plan_grasps(hand, spec, pos)
         t_plan = time.perf_counter() - t0
-        for cname in args.configs.split(","):
-            cfg = presets[cname]
+        for centry in args.configs.split(","):
+            cname, cfg = config_of(centry)
             v = sim.GraspValidator(hand, spec, object_pos=pos, config=cfg)
             for n in sizes:
                 cands = jitter(plan.candidates, n, seed=n)
