@@ -291,3 +291,109 @@ def test_roi_pool_ties_gradient_and_per_image_form():
     np.testing.assert_allclose(got.reshape(-1, PH, PW, C), ref_roi_pool(feat, flat, fb, PH, PW, 1.0), atol=1e-6)
     old = jax.jit(lambda x: ops.roi_pool(x, boxes, bidx, (PH, PW), 1.0, method="table1d"))(feat)
     np.testing.assert_allclose(old, ref_roi_pool(feat, boxes, bidx, PH, PW, 1.0), atol=1e-6)
+
+
+def ref_max_bin(extent, pooled):
+    """Brute force: the longest bin (cells) over every RoI with integer corners in [0, extent] along one axis,
+    by the reference's float32 edges (the map taken large enough that nothing is clipped)."""
+    best = 0
+    for s in range(extent + 1):
+        for e in range(s, extent + 1):
+            box = np.array([[s, s, e, e]], np.float32)
+            for *_, hs, he, ws, we in ref_pool_bins(box, [0], pooled, 1, 10 * extent + 10, 10, 1.0):
+                best = max(best, he - hs)
+    return best
+
+
+@pytest.mark.parametrize("extent,pooled", [(7, 3), (12, 7), (39, 7), (65, 7), (6, 2)])
+def test_roi_pool_max_bin_bound(extent, pooled):
+    got = ops.roi_pool_max_bin((extent, 3), (pooled, 2))
+    assert got[0] == ref_max_bin(extent, pooled) and got[1] == ref_max_bin(3, 2)
+
+
+@functools.lru_cache(maxsize=None)
+def pool_capped_fn(method, max_bin, fallback, out=(PH, PW)):
+    """jit of (features, boxes, bidx, gout) -> (pooled, feature gradient of sum(gout * pooled))."""
+    from jaxdet.ops import roi as roi_mod
+
+    def fn(f, b, i, g):
+        y, vjp = jax.vjp(lambda x: roi_mod._roi_pool(x, b, i, out, 1.0, method=method, max_bin=max_bin,
+                                                      fallback=fallback), f)
+        return y, vjp(g)[0]
+    return jax.jit(fn)
+
+
+# max_bin (3, 5) on the 7 x 9 map: table2d keeps 2 x 3 levels (windows up to 2 rows x 4 cols), exact for bins up
+# to 4 x 8 cells; rowexact keeps heights 1..3 exactly and widths up to 4 (exact up to 3 x 8).
+CAP = (3, 5)
+COVER = {"table2d": (4, 8), "rowexact": (3, 8)}
+
+
+@pytest.mark.parametrize("method", ["table2d", "rowexact"])
+def test_roi_pool_capped_exact_at_the_cap(method):
+    # Random RoIs whose every bin fits what the capped table covers: the capped path alone (no fallback
+    # test) is exact, values and gradient (ties included: small-integer values).
+    rng = np.random.default_rng()
+    ch, cw = COVER[method]
+    feat = rng.integers(0, 3, size=(N, H, W, C)).astype(np.float32)
+    # RoI lengths up to PH * (cover - 1) rows keep every bin within the cover (bins <= ceil(L / P) + 1).
+    lh = rng.integers(1, PH * (ch - 1) + 1, 40)
+    lw = rng.integers(1, PW * (cw - 1) + 1, 40)
+    y0, x0 = rng.integers(-2, H, 40), rng.integers(-2, W, 40)
+    boxes = np.stack([x0, y0, x0 + lw - 1, y0 + lh - 1], 1).astype(np.float32)
+    bidx = rng.integers(0, N, 40).astype(np.int32)
+    spans = [(he - hs, we - ws) for *_, hs, he, ws, we in ref_pool_bins(boxes, bidx, PH, PW, H, W, 1.0)]
+    assert max(s[0] for s in spans) <= ch and max(s[1] for s in spans) <= cw
+    assert max(s[0] for s in spans) == ch or max(s[1] for s in spans) == cw  # some bin at the cover's edge
+    gout = rng.normal(size=(len(boxes), PH, PW, C)).astype(np.float32)
+    want_g = np.zeros((N, H, W, C))
+    for r, n, p, q, hs, he, ws, we in ref_pool_bins(boxes, bidx, PH, PW, H, W, 1.0):
+        for ch_ in range(C):
+            win = feat[n, hs:he, ws:we, ch_]
+            i, j = np.unravel_index(np.argmax(win), win.shape)
+            want_g[n, hs + i, ws + j, ch_] += gout[r, p, q, ch_]
+    # (the public call adds only the test that picks this path or the full table, both exact)
+    y, g = pool_capped_fn(method, CAP, False)(feat, boxes, bidx, gout)
+    np.testing.assert_array_equal(y, ref_roi_pool(feat, boxes, bidx, PH, PW, 1.0))
+    np.testing.assert_allclose(g, want_g, atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["table2d", "rowexact"])
+def test_roi_pool_capped_longer_bins_fall_back(method):
+    # One 1 x 1 bin per RoI, one cell longer than the capped table covers (rows, then columns), a spike in
+    # the cell its windows miss; plus RoIs larger than the map. The capped path alone gets them wrong (so the
+    # test can fail); the public call notices and answers from the full table, values and gradient.
+    ch, cw = COVER[method]
+    feat = -np.ones((1, H, W, 1), np.float32)
+    spike_r, spike_c = (ch + 1) // 2 if method == "table2d" else ch, cw // 2
+    feat[0, spike_r, 0, 0] = 5.0
+    feat[0, 0, spike_c, 0] = 7.0
+    boxes = np.array([[0, 0, 0, ch], [0, 0, cw, 0], [-20, -20, 40, 40]], np.float32)  # ch + 1 rows, cw + 1 cols
+    bidx = np.zeros(3, np.int32)
+    want = ref_roi_pool(feat, boxes, bidx, 1, 1, 1.0)
+    assert want[:2].ravel().tolist() == [5.0, 7.0]
+    ones = np.ones((3, 1, 1, 1), np.float32)
+    unsafe, _ = pool_capped_fn(method, CAP, False, (1, 1))(feat, boxes, bidx, ones)
+    assert np.all(np.asarray(unsafe)[:2].ravel() < 0)  # both spikes missed by the capped windows
+    y, g = pool_capped_fn(method, CAP, True, (1, 1))(feat, boxes, bidx, ones)
+    np.testing.assert_array_equal(y, want)
+    g = np.asarray(g)
+    assert g[0, 0, spike_c, 0] == 2.0 and g[0, spike_r, 0, 0] == 1.0 and g.sum() == 3.0
+    # the issue-sized map: RoIs larger than the map with the detector's bound, against the reference
+    rng = np.random.default_rng()
+    big = rng.normal(size=(1, 38, 64, 2)).astype(np.float32)
+    rb = np.array([[-100, -50, 1500, 900], [0, 0, 1024, 608], [500, 200, 520, 230]], np.float32)
+    got = jax.jit(lambda f, b: ops.roi_pool(f, b, np.zeros(3, np.int32), 7, 1 / 16, method=method,
+                                            max_bin=ops.roi_pool_max_bin((39, 65), 7)))(big, rb)
+    np.testing.assert_array_equal(got, ref_roi_pool(big, rb, np.zeros(3, np.int32), 7, 7, 1 / 16))
+
+
+def test_roi_pool_max_bin_bad_values():
+    f, b, i = np.zeros((1, 4, 4, 1), np.float32), np.zeros((1, 4), np.float32), np.zeros(1, np.int32)
+    for bad in (0, (3,), (2, 0), 2.5, (True, 3)):
+        with pytest.raises(ValueError, match="max_bin"):
+            ops.roi_pool(f, b, i, 2, max_bin=bad)
+    with pytest.raises(ValueError, match="rowexact"):
+        ops.roi_pool(f, b, i, 2, method="rowexact")
+    with pytest.raises(ValueError, match="extent_hw"):
+        ops.roi_pool_max_bin((-1, 3), 7)

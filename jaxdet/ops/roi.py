@@ -33,7 +33,7 @@ from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes
 
-POOL_METHODS = ("table2d", "table1d")
+POOL_METHODS = ("table2d", "rowexact", "table1d")
 ALIGN_METHODS = ("auto", "gather_dense", "gather", "dense")  # (+ "gather_autodiff" inside, for benchmarks)
 
 
@@ -147,37 +147,114 @@ def _sparse_table_2d(fs, lh: int, lw: int, with_arg: bool):
     return tv, ta
 
 
-def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale):
+def _levels_for(cap: int, size: int) -> int:
+    """Table levels (windows 2^0 .. 2^(levels - 1)) that answer every bin of at most ``cap`` cells with 2
+    overlapping windows per axis (2 windows of 2^k cover up to 2^(k + 1) cells); never more than the full
+    table for ``size`` (bit_length(size) levels, whose top window already covers any clipped bin)."""
+    return max(1, min((max(cap, 1) - 1).bit_length(), size.bit_length()))
+
+
+def _pool_rowexact_max(feat, hs, lenh, ws, lenw, bidx, lh: int, lw: int, with_arg: bool):
+    """``method="rowexact"``: level (a, b) of the table holds the max of [h, h + a + 1) x [w, w + 2^b), i.e.
+    every bin height 1..lh exactly and power-of-two widths, so a bin needs 2 lookups (left / right window)
+    instead of 4, for lh instead of bit_length(lh - 1) row levels. Needs every bin height <= lh."""
+    n, h, w, c = feat.shape
+    arg = (jnp.broadcast_to(jnp.arange(h * w, dtype=jnp.int32).reshape(1, h, w, 1), feat.shape)
+           if with_arg else None)
+
+    def shifted(v, a, s, axis):
+        sv = jnp.roll(v, -s, axis=axis)
+        if not with_arg:
+            return jnp.maximum(v, sv), None
+        return _pick(v, a, sv, jnp.roll(a, -s, axis=axis))
+
+    row = [(feat, arg)]
+    for b in range(1, lw):
+        row.append(shifted(*row[-1], 1 << (b - 1), 2))
+    levels = [row]
+    for a in range(1, lh):  # height a + 1 = height a, and the single row a below it
+        levels.append([(jnp.maximum(v, jnp.roll(v0, -a, axis=1)), None) if not with_arg else
+                       _pick(v, i, jnp.roll(v0, -a, axis=1), jnp.roll(i0, -a, axis=1))
+                       for (v, i), (v0, i0) in zip(levels[-1], row)])
+    tv = jnp.stack([v for r_ in levels for v, _ in r_]).reshape(lh * lw * n * h * w, c)
+    ta = jnp.stack([i for r_ in levels for _, i in r_]).reshape(lh * lw * n * h * w, c) if with_arg else None
+    kw = _level(lenw, lw)
+    w1 = jnp.maximum(ws + lenw - (1 << kw), 0)
+    base = (((jnp.minimum(lenh, lh) - 1)[:, :, None] * lw + kw[:, None, :]) * n + bidx[:, None, None]) * (h * w)
+    q = [base + (hs * w)[:, :, None] + cols[:, None, :] for cols in (ws, w1)]
+    return _lookup(tv, ta, q)
+
+
+def _lookup(tv, ta, q):
+    """Max (and first row-major argmax) of table rows ``tv[q[k]]`` over the overlapping windows k."""
+    if ta is None:
+        return functools.reduce(jnp.maximum, [tv[qk] for qk in q]), None
+    v, a = tv[q[0]], ta[q[0]]
+    for qk in q[1:]:
+        v, a = _pick(v, a, tv[qk], ta[qk])
+    return v, a
+
+
+def _pool_table2d_max(feat, hs, lenh, ws, lenw, bidx, lh: int, lw: int, with_arg: bool):
+    """Per-bin max (and argmax) from a 2D sparse table of lh x lw levels: 4 overlapping windows per bin.
+    Exact for bins of at most 2^lh rows and 2^lw columns (any bin when lh, lw are the full table's)."""
+    n, h, w, c = feat.shape
+    tv, ta = _sparse_table_2d(feat, lh, lw, with_arg)
+    kh, kw = _level(lenh, lh), _level(lenw, lw)
+    h1, w1 = jnp.maximum(hs + lenh - (1 << kh), 0), jnp.maximum(ws + lenw - (1 << kw), 0)
+    base = ((kh[:, :, None] * lw + kw[:, None, :]) * n + bidx[:, None, None]) * (h * w)  # [R, ph, pw]
+    # The 4 corners' windows cover the bin exactly (they overlap, which a max does not mind).
+    q = [base + (rows * w)[:, :, None] + cols[:, None, :] for rows in (hs, h1) for cols in (ws, w1)]
+    return _lookup(tv, ta, q)
+
+
+def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, structure="table2d", fallback=True):
+    """max_bin: None (full table) or static (rows, cols): the capped structure answers bins up to that size;
+    a call with a longer bin takes the full table instead (lax.cond; fallback=False skips that test and is
+    wrong for such bins: benchmarks only)."""
     n, h, w, c = features.shape
-    r = boxes.shape[0]
-    lh, lw = h.bit_length(), w.bit_length()  # levels 2^0 .. 2^floor(log2(size))
     hs, he = _pool_bins(boxes[:, 1], boxes[:, 3], scale, ph, h)  # [R, ph]
     ws, we = _pool_bins(boxes[:, 0], boxes[:, 2], scale, pw, w)  # [R, pw]
     empty = (he <= hs)[:, :, None] | (we <= ws)[:, None, :]  # [R, ph, pw]
     # Empty bins get a valid 1-cell query (masked afterwards) so every lookup stays inside the tables.
     hs, ws = jnp.minimum(hs, h - 1), jnp.minimum(ws, w - 1)
     lenh, lenw = jnp.maximum(he - hs, 1), jnp.maximum(we - ws, 1)
-    kh, kw = _level(lenh, lh), _level(lenw, lw)
-    h1, w1 = jnp.maximum(hs + lenh - (1 << kh), 0), jnp.maximum(ws + lenw - (1 << kw), 0)
-    base = ((kh[:, :, None] * lw + kw[:, None, :]) * n + bidx[:, None, None]) * (h * w)  # [R, ph, pw]
-    # The 4 corners' windows cover the bin exactly (they overlap, which a max does not mind).
-    q = jnp.stack([base + (rows * w)[:, :, None] + cols[:, None, :]
-                   for rows in (hs, h1) for cols in (ws, w1)], axis=-1)  # [R, ph, pw, 4]
-    zero = jnp.zeros((), features.dtype)
+    full = (h.bit_length(), w.bit_length())  # levels 2^0 .. 2^floor(log2(size)): any bin
+    if max_bin is None:
+        capped, fits_h, fits_w = None, None, None
+    elif structure == "rowexact":
+        capped = (min(max_bin[0], h), _levels_for(max_bin[1], w))
+        fits_h, fits_w = capped[0], 1 << capped[1]
+    else:
+        capped = (_levels_for(max_bin[0], h), _levels_for(max_bin[1], w))
+        fits_h, fits_w = 1 << capped[0], 1 << capped[1]
+    if capped is not None and fits_h >= h and fits_w >= w:  # the cap is no smaller than the map: no test
+        fallback = False
+    capped_fn = _pool_rowexact_max if structure == "rowexact" else _pool_table2d_max
+    bins = (hs, lenh, ws, lenw, bidx)
+    # Exactness test on the bins actually used (empty bins count as 1 cell): one scalar per call.
+    over = (jnp.any(lenh > fits_h) | jnp.any(lenw > fits_w)) if capped is not None and fallback else jnp.bool_(0)
+    zero = np.zeros((), features.dtype)  # a constant, not a tracer: the custom VJP rules close over it
     hw = h * w
 
+    def maxes(feat, bins, over, with_arg):
+        if capped is None:
+            return _pool_table2d_max(feat, *bins, *full, with_arg)
+        fast = lambda f, b: capped_fn(f, *b, *capped, with_arg)  # noqa: E731
+        if not fallback:
+            return fast(feat, bins)
+        # Bins longer than the cap would need more windows than the capped table offers: such a call runs
+        # the full table (exact for every bin) instead of returning a wrong max.
+        return lax.cond(over, lambda f, b: _pool_table2d_max(f, *b, *full, with_arg), fast, feat, bins)
+
     @jax.custom_vjp
-    def pool(feat, q, empty, bidx):
-        tv, _ = _sparse_table_2d(feat, lh, lw, with_arg=False)
-        v = functools.reduce(jnp.maximum, [tv[q[..., k]] for k in range(4)])
+    def pool(feat, bins, empty, over):
+        v, _ = maxes(feat, bins, over, False)
         return jnp.where(empty[..., None], zero, v)
 
-    def pool_fwd(feat, q, empty, bidx):
-        tv, ta = _sparse_table_2d(feat, lh, lw, with_arg=True)
-        v, a = tv[q[..., 0]], ta[q[..., 0]]
-        for k in range(1, 4):
-            v, a = _pick(v, a, tv[q[..., k]], ta[q[..., k]])
-        flat = (bidx[:, None, None, None] * hw + a) * c + jnp.arange(c, dtype=jnp.int32)  # [R, ph, pw, C]
+    def pool_fwd(feat, bins, empty, over):
+        v, a = maxes(feat, bins, over, True)
+        flat = (bins[4][:, None, None, None] * hw + a) * c + jnp.arange(c, dtype=jnp.int32)  # [R, ph, pw, C]
         return jnp.where(empty[..., None], zero, v), (flat, empty)
 
     def pool_bwd(res, g):
@@ -187,7 +264,7 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale):
         return df.reshape(n, h, w, c).astype(features.dtype), None, None, None
 
     pool.defvjp(pool_fwd, pool_bwd)
-    return pool(features, q, empty, bidx)
+    return pool(features, bins, empty, over)
 
 
 def _roi_pool_table1d(features, boxes, bidx, ph, pw, scale):
@@ -238,8 +315,37 @@ def _roi_pool_table1d(features, boxes, bidx, ph, pw, scale):
     return jnp.where(empty[..., None], jnp.zeros((), features.dtype), vals)
 
 
+def roi_pool_max_bin(extent_hw, output_size) -> tuple[int, int]:
+    """The longest roi_pool bin, in cells (rows, cols), of any RoI whose scaled and rounded corners lie in
+    ``[0, extent_h] x [0, extent_w]`` cells: the ``max_bin`` to pass to :func:`roi_pool` for such RoIs.
+
+    A RoI of at most ``L = extent + 1`` cells gets bins of ``ceil((p + 1) * L / P) - floor(p * L / P)``
+    cells (at most ``ceil(L / P) + 1``; computed here with torchvision's float32 edges); clipping to the map
+    only shrinks them. For RoIs clipped to an image of ``(H_img, W_img)`` pixels pass
+    ``extent_hw = (H_img * spatial_scale, W_img * spatial_scale)`` rounded up, e.g. the map's size + 1 when
+    the map is the floor of the image over the stride.
+
+    Args:
+      extent_hw: (h, w) non-negative numbers, in feature cells.
+      output_size: int or (ph, pw).
+    Returns:
+      (max rows, max cols) of a bin, ints >= 1.
+    """
+    ph, pw = _output_size(output_size)
+    if (not isinstance(extent_hw, (tuple, list)) or len(extent_hw) != 2
+            or any(not np.isfinite(v) or v < 0 for v in extent_hw)):
+        raise ValueError(f"extent_hw must be (h, w) of finite numbers >= 0, got {extent_hw!r}")
+
+    def one(extent, pooled):
+        lmax = int(np.floor(float(extent) + 0.5)) + 1  # round(corner) <= round(extent): length <= that + 1
+        lo, hi = _bin_edge_table(pooled, lmax)
+        return max(1, int((hi - lo)[1:].max()))
+
+    return one(extent_hw[0], ph), one(extent_hw[1], pw)
+
+
 def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float = 1.0, *,
-             method: str = "table2d"):
+             method: str = "table2d", max_bin=None):
     """Max-pool each RoI into an ``output_size`` grid, as ``torchvision.ops.roi_pool``.
 
     Box corners are scaled by ``spatial_scale`` and rounded half away from zero; the RoI spans
@@ -254,6 +360,17 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     the same size too, and the backward pass is a scatter-add of ``R * ph * pw * C`` values (as torchvision's
     atomicAdd). ``method="table1d"`` is the previous O(R * ph * pw * H * C) form, kept for benchmarks.
 
+    ``max_bin=(rows, cols)`` (static; an int means both) caps the table at the levels that bins of at most
+    that size need: ``bit_length(rows - 1) x bit_length(cols - 1)`` levels (3 x 4 for (7, 11), the bound of
+    RoIs inside a 38 x 64 map at 7 x 7: see :func:`roi_pool_max_bin`) instead of 6 x 7. The result is the
+    same for any RoIs: the call tests (one scalar on the device) whether some bin is longer than the capped
+    table covers (2^levels cells per axis, i.e. up to 8 x 16 for (7, 11)) and then takes the full table for
+    the whole call (``lax.cond``; under ``vmap`` XLA evaluates both branches, so vmapped calls pay for
+    both). The cap is a speed promise, never a change of the answer.
+    ``method="rowexact"`` (needs ``max_bin``) stores every bin height 1..rows exactly and power-of-two widths
+    (``rows x bit_length(cols - 1)`` levels, 7 x 4 for (7, 11)) and reads 2 windows per bin instead of 4;
+    longer bins fall back to the full table as above.
+
     Args:
       features: ``[N, H, W, C]`` float, finite.
       boxes: ``[R, 4]`` float xyxy in input-image pixels, or ``[N, R, 4]`` per image with
@@ -261,29 +378,53 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
       box_batch_index: ``[R]`` int, the image of each RoI (out-of-range values are clamped), or None.
       output_size: int or ``(ph, pw)`` static.
       spatial_scale: feature cells per image pixel, e.g. 1/16.
-      method: "table2d" (default) or "table1d".
+      method: "table2d" (default), "rowexact" or "table1d".
+      max_bin: None (full table), a static int >= 1 or (rows, cols) of ints >= 1.
     Returns:
       ``[R, ph, pw, C]`` (``[N, R, ph, pw, C]`` per image) in the dtype of features.
     Raises:
-      ValueError / TypeError: wrong ranks or shapes, non-integer box_batch_index, bad output_size or method.
+      ValueError / TypeError: wrong ranks or shapes, non-integer box_batch_index, bad output_size, method or
+      max_bin.
     """
+    return _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale, method=method, max_bin=max_bin)
+
+
+def _check_max_bin(max_bin):
+    if max_bin is None:
+        return None
+    if isinstance(max_bin, int) and not isinstance(max_bin, bool):
+        max_bin = (max_bin, max_bin)
+    if (not isinstance(max_bin, (tuple, list)) or len(max_bin) != 2
+            or any(not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1 for v in max_bin)):
+        raise ValueError(f"max_bin must be None, a static int >= 1 or (rows, cols) of ints >= 1, got {max_bin!r}")
+    return int(max_bin[0]), int(max_bin[1])
+
+
+def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="table2d",
+              max_bin=None, fallback=True):
+    """roi_pool with the benchmark-only knob ``fallback=False`` (no exactness test: wrong for longer bins)."""
     per_image = _check_roi_inputs(features, boxes, box_batch_index)
     ph, pw = _output_size(output_size)
     if method not in POOL_METHODS:
         raise ValueError(f"method must be one of {POOL_METHODS}, got {method!r}")
+    max_bin = _check_max_bin(max_bin)
+    if method == "rowexact" and max_bin is None:
+        raise ValueError("method='rowexact' needs max_bin (it stores every bin height up to max_bin[0])")
     features = jnp.asarray(features)
     n, h, w, c = features.shape
     if per_image:
         nr = jnp.shape(boxes)[1]
-        out = roi_pool(features, *_flatten_per_image(boxes), (ph, pw), spatial_scale, method=method)
+        out = _roi_pool(features, *_flatten_per_image(boxes), (ph, pw), spatial_scale, method=method,
+                        max_bin=max_bin, fallback=fallback)
         return out.reshape(n, nr, ph, pw, c)
     if jnp.shape(boxes)[0] == 0:
         return jnp.zeros((0, ph, pw, c), features.dtype)
     boxes = lax.stop_gradient(jnp.asarray(boxes, jnp.float32))
     bidx = jnp.clip(jnp.asarray(box_batch_index, jnp.int32), 0, n - 1)
     scale = jnp.asarray(spatial_scale, jnp.float32)
-    impl = _roi_pool_table2d if method == "table2d" else _roi_pool_table1d
-    return impl(features, boxes, bidx, ph, pw, scale)
+    if method == "table1d":
+        return _roi_pool_table1d(features, boxes, bidx, ph, pw, scale)
+    return _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin, method, fallback)
 
 
 # ------------------------------------------------------------------------------------------------ RoIAlign
