@@ -37,7 +37,11 @@ def roi_features(cfg: ModelConfig, fmap: jax.Array, rois: jax.Array) -> jax.Arra
     # Per-image RoIs ([B, R, 4], no batch index): roi_align's separable-matmul backward then runs on each
     # image's map alone instead of over all B maps' rows.
     if cfg.roi_op == "pool":
-        pooled = ops.roi_pool(fmap, boxes, None, size, scale)
+        # Proposals are clipped to the image, which is at most the map's size (+1 cell where the backbone
+        # floors) times the stride: that bounds every bin (7 x 11 cells on a 38 x 64 map), so the range-max
+        # table needs 3 x 4 levels instead of 6 x 7. Any longer bin still gets the exact max (roi_pool's fallback).
+        max_bin = ops.roi_pool_max_bin((fmap.shape[1] + 1, fmap.shape[2] + 1), size)
+        pooled = ops.roi_pool(fmap, boxes, None, size, scale, max_bin=max_bin)
     else:
         pooled = ops.roi_align(fmap, boxes, None, size, scale, cfg.roi_sampling_ratio, cfg.roi_aligned)
     return pooled.reshape(b * r, *pooled.shape[2:])
