@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from jaxdet import ops
 
 N = 40
-METHODS = ("fixpoint", "fixpoint_bool", "greedy")
+METHODS = ("rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
 
 
 @functools.lru_cache(maxsize=None)
@@ -111,6 +111,27 @@ def test_truncation_and_no_boxes():
     assert np.all(np.asarray(idx) == -1) and int(num) == 0
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_long_suppression_chain_and_score_ties(method):
+    # A chain where box k suppresses box k + 1 only: the greedy answer keeps every other box, and the fixed
+    # point needs ~N sweeps (several loop iterations of the unrolled methods).
+    f = jitted(method)
+    x = np.arange(N, dtype=np.float32) * 2.0
+    chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)  # IoU(k, k+1) = 2/3
+    s = np.linspace(1.0, 0.5, N).astype(np.float32)
+    check(f(chain, s, 0.6, np.ones(N, bool)), list(range(0, N, 2)))
+    # the same chain ranked by index through equal scores; -0.0 ties with 0.0 and -inf with -inf by index
+    for val in (0.0, -np.inf):
+        ties = np.full(N, val, np.float32)
+        ties[1::2] = -0.0 if val == 0.0 else ties[1::2]
+        check(f(chain, ties, 0.6, np.ones(N, bool)), list(range(0, N, 2)))
+    # ranks from a few distinct scores, out of index order
+    rng = np.random.default_rng()
+    b, _ = rand_case(rng)
+    sr = rng.integers(0, 4, N).astype(np.float32)
+    check(f(b, sr, 0.3, np.ones(N, bool)), ref_nms(b, sr, 0.3))
+
+
 def test_vmap_over_batch():
     rng = np.random.default_rng()
     cases = [rand_case(rng) for _ in range(3)]
@@ -126,7 +147,7 @@ def test_vmap_over_batch():
 def test_property_score_ordered_subset_without_overlaps(seed, thr):
     rng = np.random.default_rng(seed)
     b, s = rand_case(rng)
-    idx, num = jitted("fixpoint")(b, s, np.float32(thr), np.ones(N, bool))
+    idx, num = jitted("rank")(b, s, np.float32(thr), np.ones(N, bool))  # the default
     kept = np.asarray(idx)[:int(num)]
     assert len(set(kept.tolist())) == len(kept) and np.all((kept >= 0) & (kept < N))
     assert np.all(np.diff(s[kept]) <= 0)

@@ -1,13 +1,23 @@
 """Hard non-maximum suppression (torchvision semantics) as static-shape, jit- and vmap-able JAX.
 
-Algorithm (default ``method="fixpoint"``): sort by score, build the strictly-upper-triangular suppression matrix
-``S[j, i] = IoU(j, i) > T`` over the sorted boxes once (one fused O(N^2) kernel, 36 MB of bools at N = 6000),
-then iterate ``keep <- valid & ~any_j(S[j, :] & keep[j])`` to its fixed point. The greedy answer is the unique
-fixed point (entry i depends only on entries before it), and after n sweeps the first n entries are final, so
-the loop is exact; it stops as soon as a sweep changes nothing, which takes a handful of sweeps on detector
-output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain) rather than N.
-``method="greedy"`` is the textbook loop: up to max_output steps, each taking the best live box and computing
-its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
+Algorithm: build the suppression matrix ``S[j, i] = (j ranks above i) & IoU(j, i) > T`` once (one fused
+O(N^2) kernel, bit-packed 32 suppressors per word: 4.5 MB at N = 6000), then iterate
+``keep <- valid & ~any_j(S[j, :] & keep[j])`` from ``keep = valid`` to its fixed point. The greedy answer is
+the unique fixed point (entry i depends only on boxes ranking above it), and after n sweeps the n top-ranked
+entries are final, so the loop is exact; it stops as soon as a sweep changes nothing, which takes a handful of
+sweeps on detector output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain:
+6-9 on RPN-like proposals at 2000-6000 boxes) rather than N.
+
+* ``method="rank"`` (default): no sort at all: "j ranks above i" (higher score, ties to the lower index) is a
+  comparison inside the matrix kernel, 8 sweeps run per loop iteration (a GPU loop iteration costs a
+  condition round trip, a sweep over the packed matrix little), and each kept box's output slot is the count
+  of kept boxes ranking above it (one fused N x N reduction), written by one scatter.
+* ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration,
+  ``nonzero`` compaction.
+* ``method="fixpoint"``: the previous default: sorted, one sweep per loop iteration. ``"fixpoint_bool"``: the
+  same with an unpacked bool matrix.
+* ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
+  its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
 from __future__ import annotations
 
@@ -17,7 +27,12 @@ from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes, _iou_pairs
 
-_METHODS = ("fixpoint", "fixpoint_bool", "greedy")
+_METHODS = ("rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
+# Sweeps per device-loop iteration of the "rank" / "fixpoint_unrolled" methods: RPN-like proposals converge in
+# 6-7 sweeps at 2000 boxes and 8-9 at 6000 (bench_ops' boxes), so one or two loop iterations instead of 7-10,
+# each of which costs a loop-condition round trip on a GPU; an extra sweep over a packed 2000 x 2000 matrix
+# reads 0.5 MB.
+SWEEPS_PER_ITER = 8
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -62,10 +77,14 @@ def _pack_rows(x):
     return jnp.sum(x << shifts, axis=1, dtype=jnp.uint32)
 
 
-def _fixpoint_keep(b, ok, iou_threshold, same, packed=True):
+def _fixpoint_keep(b, ok, iou_threshold, same, packed=True, before=None, sweeps=1):
+    """keep [N] bool: the greedy NMS answer as the fixed point of the sweep. ``before[j, i]``: box j ranks
+    above box i (default: j < i, boxes already sorted). ``sweeps`` sweeps run per loop iteration; the loop
+    stops after an iteration whose last sweep changed nothing (extra sweeps past the fixed point are no-ops)."""
     n = b.shape[0]
-    tri = lax.broadcasted_iota(jnp.int32, (n, n), 0) < lax.broadcasted_iota(jnp.int32, (n, n), 1)
-    sup = (_iou_pairs(b[:, None, :], b[None, :, :]) > iou_threshold) & tri & ok[:, None]
+    if before is None:
+        before = lax.broadcasted_iota(jnp.int32, (n, n), 0) < lax.broadcasted_iota(jnp.int32, (n, n), 1)
+    sup = (_iou_pairs(b[:, None, :], b[None, :, :]) > iou_threshold) & before & ok[:, None]
     if same is not None:
         sup = sup & same
     if packed:
@@ -83,6 +102,8 @@ def _fixpoint_keep(b, ok, iou_threshold, same, packed=True):
 
     def body(c):
         keep, _ = c
+        for _ in range(sweeps - 1):
+            keep = ok & ~suppressed(keep)
         new = ok & ~suppressed(keep)
         return new, jnp.any(new != keep)
 
@@ -111,6 +132,27 @@ def _greedy_keep(b, ok, iou_threshold, cls, max_output):
     return keep
 
 
+def _rank_nms(boxes, scores, ok, classes, iou_threshold, max_output):
+    """``method="rank"``: no sort. The order "j ranks above i" (higher score, ties to the lower index, valid
+    boxes only) is a comparison folded into the suppression matrix's kernel; after the fixed point, a kept
+    box's output slot is the number of kept boxes ranking above it (one fused N x N count) and one scatter
+    writes the indices. Same answer as sorting first: the fixed point only depends on the order relation."""
+    n = boxes.shape[0]
+    sj, si = scores[:, None], scores[None, :]
+    idx = lax.iota(jnp.int32, n)
+    # Valid scores are never NaN, so == / > are a strict total order together with the index tie-break
+    # (-0.0 == 0.0, as the sort's canonicalisation; -inf ties to the lower index, as the sort).
+    before = ok[:, None] & ((sj > si) | ((sj == si) & (idx[:, None] < idx[None, :])))
+    same = None if classes is None else jnp.asarray(classes)[:, None] == jnp.asarray(classes)[None, :]
+    keep = _fixpoint_keep(boxes.astype(jnp.float32), ok, iou_threshold, same, packed=True, before=before,
+                          sweeps=SWEEPS_PER_ITER)
+    rank = jnp.sum(before & keep[:, None], axis=0, dtype=jnp.int32)  # kept boxes ranking above each box
+    slot = jnp.where(keep & (rank < max_output), rank, max_output)
+    out = jnp.full((max_output,), -1, jnp.int32).at[slot].set(idx, mode="drop")
+    num = jnp.minimum(jnp.sum(keep, dtype=jnp.int32), max_output)
+    return out, num
+
+
 def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
@@ -120,13 +162,16 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     if n == 0 or max_output == 0:
         return _empty(max_output)
     ok = _valid_mask(scores, valid)
+    if method == "rank":
+        return _rank_nms(boxes, scores.astype(jnp.float32), ok, classes, iou_threshold, max_output)
     order = _sort_desc(scores, ok)
     b = boxes[order].astype(jnp.float32)
     ok_s = ok[order]
     cls = None if classes is None else jnp.asarray(classes)[order]
     if method.startswith("fixpoint"):
         same = None if cls is None else cls[:, None] == cls[None, :]
-        keep = _fixpoint_keep(b, ok_s, iou_threshold, same, packed=method == "fixpoint")
+        keep = _fixpoint_keep(b, ok_s, iou_threshold, same, packed=method != "fixpoint_bool",
+                              sweeps=SWEEPS_PER_ITER if method == "fixpoint_unrolled" else 1)
     else:
         keep = _greedy_keep(b, ok_s, iou_threshold, cls, max_output)
     (pos,) = jnp.nonzero(keep, size=max_output, fill_value=n)
@@ -135,7 +180,7 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     return out, num
 
 
-def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "fixpoint"):
+def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "rank"):
     """Greedy hard NMS with torchvision's semantics.
 
     A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold``.
@@ -149,8 +194,10 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
       iou_threshold: float (may be traced).
       max_output: static int, size of the output.
       valid: optional ``[N]`` bool mask for padded inputs.
-      method: "fixpoint" (default; bit-packed suppression matrix), "fixpoint_bool" (unpacked) or "greedy";
-        all return the same answer (see module docstring).
+      method: "rank" (default: no sort, 8 sweeps per loop iteration, slots by counting; see
+        :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8 sweeps per loop iteration), "fixpoint" (sorted, one
+        sweep per iteration, bit-packed matrix; the default before "rank"), "fixpoint_bool" (unpacked) or
+        "greedy"; all return the same answer (see module docstring).
     Returns:
       ``(indices int32[max_output], num_valid int32[])``: indices into boxes of the kept boxes in descending
       score order, padded with -1; num_valid = min(number kept, max_output).
@@ -162,7 +209,7 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
 
 
 def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid=None,
-                method: str = "fixpoint"):
+                method: str = "rank"):
     """Class-aware NMS: boxes only suppress boxes of the same class, as torchvision's ``batched_nms``.
 
     torchvision gets there by offsetting each class's boxes by ``class * (max_coordinate + 1)``; this
