@@ -13,8 +13,8 @@ Reported (``experiments/results/pipeline.md`` and ``.json``):
   executed-grasp success per class (a run whose target was not detected, or had no valid grasp, counts as a
     failure of that class).
 
-usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 4]
-       [--out experiments/results]
+usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
+       [--rollouts 256] [--only 3,5,17] [--out experiments/results]
 """
 from __future__ import annotations
 
@@ -60,6 +60,9 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=64)
     ap.add_argument("--hypotheses", type=int, default=6, help="object hypotheses per validation (1: perceived only)")
     ap.add_argument("--rollouts", type=int, default=256, help="at most this many candidates x hypotheses per validation")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
+                         "covers those scenes only)")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
     ap.add_argument("--from-partial", default=None,
                     help="write the report from a pipeline_partial.json of an interrupted run (its scenes only)")
@@ -77,7 +80,8 @@ def main(argv=None) -> int:
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()
-    for i in tqdm(range(args.scenes), desc="scenes"):
+    scene_ids = range(args.scenes) if args.only is None else [int(v) for v in args.only.split(",") if v.strip()]
+    for n_done, i in enumerate(tqdm(scene_ids, desc="scenes")):
         s = sc.sample_scene(np.random.default_rng([args.seed, i]))
         f = sc.render(s)
         gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
@@ -135,7 +139,7 @@ def main(argv=None) -> int:
                      "timings": r.timings})
         # after every scene: the state so far, so an interrupted run can still be reported (--from-partial)
         (out_dir / "pipeline_partial.json").write_text(json.dumps(
-            {"scenes_done": i + 1, "images": images, "anns": anns, "results": results, "loc_err": loc_err,
+            {"scenes_done": n_done + 1, "images": images, "anns": anns, "results": results, "loc_err": loc_err,
              "runs": runs, "wall_s": time.perf_counter() - t_start}))
     wall = time.perf_counter() - t_start
     return _report(args, images, anns, results, loc_err, runs, wall, out_dir)
@@ -174,7 +178,8 @@ def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
     lines = [
         "# Pipeline evaluation", "",
         f"`python experiments/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics} "
-        f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}` "
+        f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}"
+        + (f" --only {args.only}" if getattr(args, "only", None) else "") + "` "
         f"on {summary['hardware']}; {wall / 60:.1f} min wall. Scenes drawn with seed {args.seed} (the shipped "
         "detector was trained on seed 2026 scenes); grasps executed on the true objects among the "
         "scene's other true objects (MuJoCo C).", "",

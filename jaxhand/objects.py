@@ -320,6 +320,65 @@ def _bowl_outer(p: dict[str, float], k: int = 5) -> list[tuple[float, float]]:
     return [(rb + (rt - rb) * math.sin(0.5 * math.pi * si), -h / 2 + h * si) for si in s]
 
 
+BOWL_WALL = 0.005
+"""Wall thickness (metres, horizontal) of the bowl's collision model: at least the visual shell's 2.4-4 mm, so
+that a fingertip pressed a few millimetres into the wall from either side cannot be pushed through it (the
+contact normal of a thin convex part flips once a capsule's centre passes its mid-plane)."""
+
+BOWL_BANDS = 3
+"""Height bands of the bowl's collision wall (the rounded profile as a polyline of BOWL_BANDS segments)."""
+
+
+def bowl_collision_profile(p: dict[str, float]) -> np.ndarray:
+    """Outer profile ``[BOWL_BANDS + 1, 2]`` (radius, z) of the bowl's collision wall (metres, body frame),
+    base to rim: points of :func:`_bowl_outer`'s rounded curve; the wall's inner surface lies
+    :data:`BOWL_WALL` further in (horizontally), the base disc is :data:`BOWL_WALL` thick."""
+    return np.asarray(_bowl_outer(p, BOWL_BANDS + 1), np.float64)
+
+
+def _bowl_num_parts() -> int:
+    return 1 + N_SIDES * BOWL_BANDS
+
+
+def _bowl_collision_parts(p: dict[str, float]) -> list[np.ndarray]:
+    """Vertices of the bowl's convex collision parts (body frame, metres): a base disc (an N_SIDES-gon prism,
+    BOWL_WALL thick) and, per height band and polygon side, one wall segment: the prism between the outer
+    polygon (circumscribing the profile's circle, as the other revolved hulls) and the polygon BOWL_WALL
+    further in, at the band's two heights. The segments tile a hollow wall, so a thumb can press on the
+    inside while the fingers press on the outside (a rim pinch); MJX collides convex meshes with the hand's
+    capsules and the table plane."""
+    prof = bowl_collision_profile(p)
+    rb, z0 = prof[0]
+    t = min(BOWL_WALL, 0.5 * rb)
+    parts = [_hull_vertices([(rb, z0), (rb, z0 + t)])]
+    n = N_SIDES
+    for (r0, za), (r1, zb) in zip(prof[:-1], prof[1:]):
+        outer0, outer1 = _ring(r0, za, n), _ring(r1, zb, n)
+        inner0, inner1 = _ring(r0 - t, za, n), _ring(r1 - t, zb, n)
+        for j in range(n):
+            k = (j + 1) % n
+            parts.append(np.stack([outer0[j], outer0[k], outer1[j], outer1[k],
+                                   inner0[j], inner0[k], inner1[j], inner1[k]]))
+    return parts
+
+
+def _bowl_part_volumes(p: dict[str, float]) -> np.ndarray:
+    """Volumes (m^3) of :func:`_bowl_collision_parts`, in order: the base prism, then each wall segment as
+    1 / N_SIDES of the difference of the outer and inner polygon frusta of its band (exact: both ends of a
+    band are similar regular polygons), so the mass splits as a uniform-density hollow bowl's."""
+    prof = bowl_collision_profile(p)
+    rb, _ = prof[0]
+    t = min(BOWL_WALL, 0.5 * rb)
+    n = N_SIDES
+    area = lambda r: n * r * r * math.tan(math.pi / n)      # polygon circumscribing a circle of radius r
+    frustum = lambda ra, rb_, h: h / 3.0 * (area(ra) + area(rb_) + math.sqrt(area(ra) * area(rb_)))
+    vols = [area(rb) * t]
+    for (r0, za), (r1, zb) in zip(prof[:-1], prof[1:]):
+        v = (frustum(r0, r1, zb - za) - frustum(r0 - t, r1 - t, zb - za)) / n
+        vols.extend([v] * n)
+    return np.asarray(vols)
+
+
 def _cup_handle_reach(spec: ObjectSpec) -> float:
     return 0.45 * spec.params["height"]
 
@@ -362,7 +421,8 @@ def _meshes(spec: ObjectSpec, name: str) -> list[str]:
         vis_mesh(f"{name}_shell", _wall(p, thickness=min(0.004, 0.1 * p["radius_bottom"])))
     elif spec.kind == "bowl":
         outer = _bowl_outer(p)
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices(outer))}"/>')
+        for i, verts in enumerate(_bowl_collision_parts(p)):
+            out.append(f'<mesh name="{name}_part{i}" vertex="{_fmt(verts)}"/>')
         th = min(0.004, 0.1 * p["radius_bottom"])
         inner = [(max(r - th, 1e-4), z + th * (1.0 - i / (len(outer) - 1))) for i, (r, z) in enumerate(outer)]
         inner[-1] = (outer[-1][0] - th, outer[-1][1])
@@ -484,7 +544,7 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
             geoms.append(f'<geom name="{name}_vis{k + 1}" type="capsule" size="{tube:.6g}" '
                          f'fromto="{_fmt([x1, 0, z1, x2, 0, z2])}" {vis}/>')
     elif spec.kind == "bowl":
-        cols.append(f'type="mesh" mesh="{name}_hull"')
+        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_bowl_num_parts()))
         geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
     elif spec.kind == "bottle":
         r, h, rn, ln = p["radius"], p["height"], p["neck_radius"], p["neck_length"]
@@ -500,6 +560,9 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
                      f'rgba="{_fmt(spec.rgba2)}"/>')
     if spec.kind == "bottle":
         masses = _bottle_mass_split(spec)
+    elif spec.kind == "bowl":
+        vol = _bowl_part_volumes(p)
+        masses = list(spec.mass * vol / vol.sum())
     else:
         masses = [spec.mass]
     col_xml = [f'<geom name="{name}_col{i}" {c} mass="{m:.6g}" {col}/>' for i, (c, m) in enumerate(zip(cols, masses))]

@@ -175,14 +175,18 @@ def test_half_width_matches_the_collision_hull(kind):
     from scipy.spatial import ConvexHull
 
     m = mujoco.MjModel.from_xml_string(objects.object_mjcf(spec, pos=(0, 0, 0), floor=False))
-    g = m.geom("object_col0").id
-    mid = m.geom_dataid[g]
-    v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]].astype(np.float64)
-    # mesh vertices are stored in the mesh frame; the geom's pose maps them to the body
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, m.geom_quat[g])
-    v = v @ R.reshape(3, 3).T + m.geom_pos[g]
-    eq = ConvexHull(v).equations                            # n . x + b <= 0 inside
+    vs = []
+    # every collision part (the bowl's wall is tiled by many); the outer surface is their union's hull
+    for g in range(m.ngeom):
+        if not m.geom(g).name.startswith("object_col"):
+            continue
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]].astype(np.float64)
+        # mesh vertices are stored in the mesh frame; the geom's pose maps them to the body
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[g])
+        vs.append(v @ R.reshape(3, 3).T + m.geom_pos[g])
+    eq = ConvexHull(np.concatenate(vs)).equations           # n . x + b <= 0 inside
     hh = objects.object_half_height(spec)
     for z in np.linspace(-0.8 * hh, 0.8 * hh, 5):
         # the hull's extent along +x at height z: the largest t with n0 t + n2 z + b <= 0 for every face
@@ -192,15 +196,75 @@ def test_half_width_matches_the_collision_hull(kind):
         np.testing.assert_allclose(grasp._half_width(spec, z, 0.0), r_ref, atol=2e-4)
 
 
+def test_bowl_rim_pinch_geometry_and_hold():
+    """A bowl's top grasps are rim pinches: the thumb's closing target lies inside the hollow wall's inner
+    surface (it presses outward), the fingers' outside its outer surface and lower (they press inward
+    under the rim); the MuJoCo C validation of the plan holds the bowl with some candidate."""
+    hand = H.paper_hand()
+    spec = objects.ObjectSpec("bowl", (0.032, 0.068, 0.06), mass=0.3)
+    pos = np.array([0.03, 0.0, objects.object_rest_z(spec)])
+    # 12 azimuths x 2 pre-shapes: 24 candidates, the cube plan's IK compile is reused
+    cfg = grasp.GraspConfig(yaw_samples=12, side=False)
+    plan = grasp.plan_grasps(hand, spec, pos, config=cfg)
+    assert plan.feasible.shape == (24,) and np.all(plan.approach_kind == "top")
+    prof = objects.bowl_collision_profile(spec.params)
+    # the closing targets: squeeze beyond the contact surface (thumb outward, fingers inward)
+    tips = plan.fingertip_targets
+    r = np.linalg.norm(tips[..., :2] - pos[:2], axis=-1)
+    z = tips[..., 2] - pos[2]
+    r_out = np.interp(z, prof[:, 1], prof[:, 0])
+    wall = objects.BOWL_WALL
+    np.testing.assert_allclose(r[:, 0], r_out[:, 0] - wall + cfg.squeeze, atol=1e-6)
+    fingers = np.isfinite(r[:, 1:])
+    lat = np.broadcast_to(np.array([grasp._LATERAL[p] for p in plan.preshape]), fingers.shape)
+    # finger targets: (outer radius along the axis at the lateral offset) - squeeze, measured in the plane
+    ax = np.sqrt(np.maximum(r[:, 1:] ** 2 - lat ** 2, 0))
+    ref = np.sqrt(r_out[:, 1:] ** 2 - lat ** 2) - cfg.squeeze
+    np.testing.assert_allclose(ax[fingers], ref[fingers], atol=1e-6)
+    assert np.all(z[:, 1:][fingers] < z[:, :1].repeat(4, 1)[fingers] - 0.01)     # fingers lower than the thumb
+    res = sim.GraspValidator(hand, spec, object_pos=pos).validate_c(plan.candidates[::3], nthread=2).numpy()
+    assert res["success"].any() and not res["unstable"].any(), res
+
+
+def test_bowl_collision_model_is_hollow():
+    """The bowl's collision parts leave the cavity free (a fingertip fits inside the rim) and carry the mass
+    of a uniform-density shell (their volumes: the convex hulls of their vertices)."""
+    from scipy.spatial import ConvexHull
+
+    import re
+
+    spec = objects.ObjectSpec("bowl", (0.03, 0.07, 0.06), mass=0.25)
+    xml = objects.object_mjcf(spec, pos=(0, 0, 0), floor=False)
+    m = mujoco.MjModel.from_xml_string(xml)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    cols = [g for g in range(m.ngeom) if m.geom(g).name.startswith("object_col")]
+    assert len(cols) == 1 + objects.N_SIDES * objects.BOWL_BANDS
+    probe = np.array([[0.0, 0.0, 0.0], [0.045, 0.0, 0.02], [0.0, -0.05, 0.025]])   # inside the cavity
+    vols = []
+    for g in cols:
+        mid = m.geom_dataid[g]
+        v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]].astype(np.float64)
+        v = v @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+        hull = ConvexHull(v)
+        vols.append(hull.volume)
+        inside = np.all(probe @ hull.equations[:, :3].T + hull.equations[:, 3] <= 1e-9, axis=1)
+        assert not inside.any(), m.geom(g).name
+    masses = np.array([float(x) for x in re.findall(r'name="object_col\d+"[^>]* mass="([^"]+)"', xml)])
+    assert masses.shape == (len(cols),)
+    np.testing.assert_allclose(m.body_mass[m.body("object").id], spec.mass, rtol=1e-5)
+    np.testing.assert_allclose(masses / masses.sum(), np.array(vols) / np.sum(vols), rtol=1e-4)
+
+
 def test_wide_objects_get_a_narrower_preshape():
-    """A bowl across its rim leaves no room for the widest pre-shape opening within the hand's span: the
-    planner falls back to a narrower one (still outside the surface), a cube keeps the widest."""
+    """A wide cup across its rim (9 cm) leaves no room for the widest pre-shape opening within the hand's
+    span: the planner falls back to a narrower one (still outside the surface), a cube keeps the widest."""
     hand, _, _, plan = _cube_plan()
     cfg = grasp.default_config()
     assert cfg.open_offsets[0] == cfg.open_offset and cfg.open_offsets[-1] == cfg.open_min
     top = plan.approach_kind == "top"
     assert np.all(plan.open_offset[top & plan.feasible] == cfg.open_offset)
-    spec = objects.ObjectSpec("bowl", (0.03, 0.065, 0.06), mass=0.2)
+    spec = objects.ObjectSpec("cup", (0.036, 0.045, 0.1), mass=0.2)
     pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
     bp = grasp.plan_grasps(hand, spec, pos, config=grasp.GraspConfig(yaw_samples=12, side=False))
     assert bp.open_offset.shape == (24,) and np.all(bp.open_offset < cfg.open_offset)
