@@ -1,14 +1,29 @@
-"""Benchmark of jaxdet.ops against a NumPy reference and (where importable) torchvision.ops, in one run.
+"""Benchmark of jaxdet.ops against NumPy references and (where importable) torchvision.ops, in one run.
 
-Prints one JSON object per line (also written to $OUT/bench_ops.jsonl when $OUT is set):
-nms and soft_nms at 2000 and 6000 boxes (one image and a batch of 8); roi_align and roi_pool forward and
-forward+backward on issue 2's workload (8 x 300 RoIs on 8 x 38 x 63 x 512, float32) and on the detector's
-(8 x 1000 RoIs on 8 x 38 x 64 x 512, bfloat16), the previous implementation beside the current one and
-torchvision (float32, on the same values) in the same process, with the max differences to torchvision.
-Times are medians in milliseconds per call.
-Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--roi-only] [--roi-variants] [--n=2000,6000]
-(--quick: small CPU smoke run; --n: box counts for nms / soft_nms; --roi-variants: also the RoI op variants
-that lost, for comparison)
+Prints one JSON object per line (also appended to $OUT/bench_ops.jsonl when $OUT is set). Sections, in this
+order (the RoI pool first: it is the open lever):
+* roi_pool: forward and forward+backward on issue 2's workload (8 x 300 RoIs on 8 x 38 x 63 x 512, float32)
+  and the detector's (8 x 1000 RoIs on 8 x 38 x 64 x 512, bfloat16): the previous default (full 2D sparse
+  table), the table capped by ``max_bin`` (what the detector's head now passes), the same without the
+  exactness test (what the lax.cond costs), ``method="rowexact"``, and torchvision (float32, same values)
+  in the same process, with max differences to torchvision.
+* nms at 2000 and 6000 boxes, one image and vmap over 8: methods rank (default), fixpoint_unrolled, fixpoint
+  (previous default); torchvision nms / batched_nms / a loop; NumPy greedy.
+* soft_nms (linear, T = 0.3, score threshold 0.001, 300 selections) at 2000 and 6000 boxes: ours at unroll
+  1 / 4 / 8 and gaussian; two NumPy references: the same algorithm stopping after 300 selections, and the
+  classic full O(N^2) linear soft-NMS of Bodla et al. (walks over all N boxes, rescoring the rest each step,
+  no early stop), with ratios of ours (per image, batched over 8) to both.
+* roi_align: previous / default flat / default per image (more variants with --roi-variants).
+Times are medians in milliseconds per call (after two warm-up calls).
+
+Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--budget-s=S] [--only=roi_pool,nms,...]
+  [--n=2000,6000] [--roi-variants] [--channels=C]
+  --quick: small CPU smoke run (tiny maps, 2000 boxes, few repetitions).
+  --budget-s: stop starting new measurements after S seconds (a "skipped" line names each one left out).
+  --only: comma-separated sections among roi_pool, nms, soft_nms, roi_align (default: all, in that order).
+  --roi-only: the old flag, = --only=roi_pool,roi_align.
+  --roi-variants: also the losing variants (roi_align dense forms, roi_pool table1d, nms fixpoint_bool/greedy).
+  --channels: override the RoI maps' channel count (CPU proxies).
 """
 from __future__ import annotations
 
@@ -26,6 +41,32 @@ from jaxdet import ops
 
 QUICK = "--quick" in sys.argv
 LINES = []
+T_START = time.perf_counter()
+
+
+def flag(name, default=None):
+    for arg in sys.argv[1:]:
+        if arg.startswith(f"--{name}="):
+            return arg.split("=", 1)[1]
+    return default
+
+
+BUDGET_S = float(flag("budget-s", "inf"))
+SECTIONS = ("roi_pool", "nms", "soft_nms", "roi_align")
+ONLY = tuple(v for v in flag("only", ",".join(SECTIONS)).split(",") if v)
+if "--roi-only" in sys.argv:
+    ONLY = ("roi_pool", "roi_align")
+VARIANTS = "--roi-variants" in sys.argv
+REPS = 5 if QUICK else 30
+
+
+def over_budget(what):
+    """True (and a "skipped" line) once the run has used its --budget-s: measurements already started finish."""
+    used = time.perf_counter() - T_START
+    if used <= BUDGET_S:
+        return False
+    emit(kind="skipped", what=what, elapsed_s=round(used, 1), budget_s=BUDGET_S)
+    return True
 
 
 def emit(**kw):
@@ -56,7 +97,8 @@ def median_ms(fn, reps):
     return float(np.median(ts))
 
 
-def time_jax(f, *args, reps=30):
+def time_jax(f, *args, reps=None):
+    reps = reps or REPS
     jax.block_until_ready(f(*args))
     jax.block_until_ready(f(*args))
     return median_ms(lambda: jax.block_until_ready(f(*args)), reps)
@@ -112,6 +154,23 @@ def np_soft_nms(boxes, scores, t, thr, max_output):
     return out
 
 
+def np_soft_nms_full(boxes, scores, t, thr):
+    """The classic O(N^2) linear soft-NMS (Bodla et al. 2017's reference loop, NumPy, float64): for each of the
+    N positions, move the best remaining box there and rescale every box after it by (1 - IoU) where
+    IoU >= t (the seed's eq. (8); Bodla's code uses >); no early stop. Returns the selected indices in order,
+    those whose score at selection is >= thr (scores only fall, so they form a prefix)."""
+    b = boxes.astype(np.float64).copy()
+    s = scores.astype(np.float64).copy()
+    idx = np.arange(len(s))
+    n = len(s)
+    for i in range(n):
+        m = i + int(np.argmax(s[i:]))
+        b[[i, m]], s[[i, m]], idx[[i, m]] = b[[m, i]], s[[m, i]], idx[[m, i]]
+        o = np_iou_one(b[i], b[i + 1:])
+        s[i + 1:] *= np.where(o >= t, 1.0 - o, 1.0)
+    return idx[s >= thr].tolist()
+
+
 def np_roi_align(feat, boxes, bidx, ph, pw, scale, g):
     """Vectorised NumPy RoIAlign (aligned=False), torchvision's sampling."""
     n, h, w, c = feat.shape
@@ -154,34 +213,134 @@ def main():
         tv_info = dict(torch=torch.__version__, torchvision=torchvision.__version__, torch_device=tdev,
                        torch_card=torch.cuda.get_device_name(0) if tdev == "cuda" else platform.processor())
     except Exception as e:  # torchvision is optional here
-        tv, tdev, tv_info = None, None, dict(torchvision=f"unavailable: {type(e).__name__}: {e}")
+        torch, tv, tdev, tv_info = None, None, None, dict(torchvision=f"unavailable: {type(e).__name__}: {e}")
     emit(kind="env", backend=backend, devices=devs, card=card, jax=jax.__version__, python=platform.python_version(),
-         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), quick=QUICK, **tv_info)
+         date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), quick=QUICK, budget_s=BUDGET_S, sections=ONLY,
+         argv=sys.argv[1:], **tv_info)
 
     def tsync():
         if tdev == "cuda":
             torch.cuda.synchronize()
 
-    def time_torch(fn, reps=30):
+    def time_torch(fn, reps=None):
         fn(), fn()
         tsync()
 
         def one():
             fn()
             tsync()
-        return median_ms(one, reps)
+        return median_ms(one, reps or REPS)
 
-    sizes = (2000,) if QUICK else (2000, 6000)
-    for arg in sys.argv[1:]:
-        if arg.startswith("--n="):
-            sizes = tuple(int(v) for v in arg[4:].split(",") if v)
-    if "--roi-only" in sys.argv:
-        sizes = ()
+    sizes = tuple(int(v) for v in flag("n", "2000" if QUICK else "2000,6000").split(",") if v)
     batch = 8
     thr = 0.7
 
+    # ---------------- RoI workloads (shared by roi_pool and roi_align) ----------------
+    out, scale = 7, 1.0 / 16
+    # "issue": issue 2's workload (8 x 300 RoIs, 8 x 38 x 63 x 512, float32). "detector": what the detector
+    # pools at inference (8 x 1000 RoIs on its 608 x 1024 bucket's stride-16 map, bfloat16).
+    workloads = [("issue", 8, 300, (38, 63, 512), "float32", False),
+                 ("detector", 8, 1000, (38, 64, 512), "bfloat16", True)]
+    if QUICK:
+        workloads = [("issue", 2, 20, (38, 63, 16), "float32", False),
+                     ("detector", 2, 30, (38, 64, 16), "bfloat16", True)]
+    if flag("channels"):
+        workloads = [(w, n, r, (fh, fw, int(flag("channels"))), d, a) for w, n, r, (fh, fw, _), d, a in workloads]
+    roi_data = {}
+
+    def roi_workload(wl, nimg, r_per, fh, fw, c, dtname):
+        """Features, RoIs (RPN-like boxes clipped to the 608 x 1024 image), gradient seed, torch copies."""
+        if wl in roi_data:
+            return roi_data[wl]
+        wrng = np.random.default_rng(1 if wl == "issue" else 2)
+        dt = jnp.dtype(dtname)
+        feat = jnp.asarray(wrng.normal(size=(nimg, fh, fw, c)).astype(np.float32)).astype(dt)
+        feat32 = np.asarray(feat.astype(jnp.float32))  # the references see the same (rounded) values
+        rois_pi = np.stack([make_boxes(wrng, r_per)[0] for _ in range(nimg)])  # [N, R, 4]
+        rois = rois_pi.reshape(-1, 4)
+        bidx = np.repeat(np.arange(nimg, dtype=np.int32), r_per)
+        gout = jnp.asarray(wrng.normal(size=(len(rois), out, out, c)).astype(np.float32)).astype(dt)
+        d = dict(feat=feat, feat32=feat32, rois_pi=rois_pi, rois=rois, bidx=bidx, gout=gout, torch=None)
+        if tv is not None:
+            d["torch"] = dict(
+                rois=torch.as_tensor(np.concatenate([bidx[:, None].astype(np.float32), rois], 1), device=tdev),
+                gout=torch.as_tensor(np.asarray(gout.astype(jnp.float32)), device=tdev).permute(0, 3, 1, 2)
+                .contiguous())
+        roi_data[wl] = d
+        return d
+
+    def torch_feat(d):
+        return torch.as_tensor(d["feat32"], device=tdev).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
+
+    def time_jax_pair(kind, name, fn, d, rec, ref_y, ref_g, reps=20):
+        """fwd and fwd+bwd of fn (features -> [R, ph, pw, C]) with differences to torchvision's outputs."""
+        if over_budget(f"{kind}: {name} ({rec['workload']})"):
+            return
+        feat, gf = d["feat"], d["gout"].astype(jnp.float32)
+        fwd = jax.jit(fn)
+        fb = jax.jit(jax.value_and_grad(lambda f, g: jnp.sum(fn(f).astype(jnp.float32) * g)))
+        rec = dict(kind=kind, impl=f"jax: {name}", **rec)
+        if ref_y is not None:
+            rec["max_abs_diff_vs_torchvision"] = float(np.abs(np.asarray(
+                fwd(feat).astype(jnp.float32)).reshape(ref_y.shape) - ref_y).max())
+            rec["max_abs_grad_diff_vs_torchvision"] = float(np.abs(np.asarray(
+                fb(feat, gf)[1].astype(jnp.float32)) - ref_g).max())
+        emit(pass_="fwd", ms=time_jax(fwd, feat, reps=reps), **rec)
+        emit(pass_="fwd+bwd", ms=time_jax(fb, feat, gf, reps=reps), **rec)
+
+    # ---------------- roi_pool ----------------
+    def bench_roi_pool():
+        from jaxdet.ops import roi as roi_mod
+
+        for wl, nimg, r_per, (fh, fw, c), dtname, aligned in workloads:
+            d = roi_workload(wl, nimg, r_per, fh, fw, c, dtname)
+            rois, bidx = d["rois"], d["bidx"]
+            common = dict(workload=wl, backend=backend, rois=len(rois), map=[nimg, fh, fw, c], dtype=dtname)
+            # The detector head's bound: RoIs clipped to an image of at most (map + 1 cell) x stride.
+            max_bin = ops.roi_pool_max_bin((fh + 1, fw + 1), out)
+            ref_y = ref_g = None
+            if tv is not None:
+                tf, trois, tg = torch_feat(d), d["torch"]["rois"], d["torch"]["gout"]
+                ty = tv.roi_pool(tf, trois, out, scale)
+                ty.backward(tg)
+                ref_y = ty.detach().permute(0, 2, 3, 1).cpu().numpy()
+                ref_g = tf.grad.permute(0, 2, 3, 1).cpu().numpy()
+
+                def tpb():
+                    tf.grad = None
+                    tv.roi_pool(tf, trois, out, scale).backward(tg)
+                with torch.no_grad():
+                    emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd",
+                         ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale), 20), **common)
+                emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd+bwd",
+                     ms=time_torch(tpb, 20), **common)
+            pv = [("previous default: full 2D table (table2d, max_bin=None)", dict(method="table2d")),
+                  (f"table2d max_bin={max_bin} (detector head's bound; default path of the head)",
+                   dict(method="table2d", max_bin=max_bin)),
+                  (f"table2d max_bin={max_bin}, no fallback test (benchmark only)",
+                   dict(method="table2d", max_bin=max_bin, fallback=False)),
+                  (f"rowexact max_bin={max_bin}", dict(method="rowexact", max_bin=max_bin)),
+                  (f"rowexact max_bin={max_bin}, no fallback test (benchmark only)",
+                   dict(method="rowexact", max_bin=max_bin, fallback=False)),
+                  (f"table2d max_bin={max_bin}, per image [N,R,4] (as the head calls it)",
+                   dict(method="table2d", max_bin=max_bin, per_image=True))]
+            if VARIANTS:
+                pv.append(("table1d (before the 2D table)", dict(method="table1d")))
+            for name, kw in pv:
+                def one_pool(name=name, kw=dict(kw)):
+                    if kw.pop("per_image", False):
+                        rois_pi = d["rois_pi"]
+                        fn = lambda f: roi_mod._roi_pool(f, rois_pi, None, out, scale, **kw).reshape(  # noqa
+                            -1, out, out, c)
+                    else:
+                        fn = lambda f: roi_mod._roi_pool(f, rois, bidx, out, scale, **kw)  # noqa: E731
+                    time_jax_pair("roi_pool", name, fn, d, dict(common, **{k: str(v) for k, v in kw.items()}),
+                                  ref_y, ref_g, reps=10 if kw.get("method") == "table1d" else 20)
+                section(one_pool)
+
     # ---------------- NMS ----------------
     def bench_nms():
+        methods = ("rank", "fixpoint_unrolled", "fixpoint") + (("fixpoint_bool", "greedy") if VARIANTS else ())
         for n in sizes:
             cases = [make_boxes(rng, n) for _ in range(batch)]
             b1, s1 = cases[0]
@@ -190,25 +349,12 @@ def main():
             want = np_nms(b1, s1, thr)
             t_np = median_ms(lambda: np_nms(b1, s1, thr), 3)
             emit(kind="nms", impl="numpy", n=n, batch=1, ms=t_np, kept=int(len(want)))
-            for method in ("fixpoint", "fixpoint_bool", "greedy"):
-                for max_out in (n, 300):
-                    if method != "greedy" and max_out != n:
-                        continue
-                    f1 = jax.jit(lambda b, s: ops.nms(b, s, thr, max_out, method=method))
-                    fb = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, thr, max_out, method=method)))
-                    idx, num = f1(b1, s1)
-                    agree = bool(np.array_equal(np.asarray(idx)[:int(num)], want[:max_out]))
-                    t1 = time_jax(f1, b1, s1)
-                    t8 = time_jax(fb, bb, sb)
-                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=1, ms=t1,
-                         matches_numpy=agree)
-                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=batch,
-                         ms=t8, ms_per_image=t8 / batch)
+            t_tv = None
             if tv is not None:
                 tb, ts = torch.as_tensor(b1, device=tdev), torch.as_tensor(s1, device=tdev)
                 tkeep = tv.nms(tb, ts, thr).cpu().numpy()
-                emit(kind="nms", impl="torchvision", device=tdev, n=n, batch=1,
-                     ms=time_torch(lambda: tv.nms(tb, ts, thr)), kept=int(len(tkeep)),
+                t_tv = time_torch(lambda: tv.nms(tb, ts, thr))
+                emit(kind="nms", impl="torchvision", device=tdev, n=n, batch=1, ms=t_tv, kept=int(len(tkeep)),
                      same_as_numpy=bool(np.array_equal(tkeep, want)))
                 tbb = torch.as_tensor(bb.reshape(-1, 4), device=tdev)
                 tsb = torch.as_tensor(sb.reshape(-1), device=tdev)
@@ -219,7 +365,21 @@ def main():
                 t_loop = time_torch(lambda: [tv.nms(x, y, thr) for x, y in tl])
                 emit(kind="nms", impl="torchvision-loop", device=tdev, n=n, batch=batch, ms=t_loop,
                      ms_per_image=t_loop / batch)
-    section(bench_nms)
+            for method in methods:
+                for max_out in ((n, 300) if method == "greedy" else (n,)):
+                    if over_budget(f"nms {method} n={n} max_output={max_out}"):
+                        continue
+                    f1 = jax.jit(lambda b, s, m=method, k=max_out: ops.nms(b, s, thr, k, method=m))
+                    fb = jax.jit(jax.vmap(lambda b, s, m=method, k=max_out: ops.nms(b, s, thr, k, method=m)))
+                    idx, num = f1(b1, s1)
+                    agree = bool(np.array_equal(np.asarray(idx)[:int(num)], want[:max_out]))
+                    t1 = time_jax(f1, b1, s1)
+                    t8 = time_jax(fb, bb, sb)
+                    extra = {} if t_tv is None else dict(torchvision_ms=t_tv, ratio_tv_over_jax=t_tv / t1)
+                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=1, ms=t1,
+                         matches_numpy=agree, **extra)
+                    emit(kind="nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=batch,
+                         ms=t8, ms_per_image=t8 / batch)
 
     # ---------------- soft-NMS ----------------
     def bench_soft_nms():
@@ -231,48 +391,47 @@ def main():
             sb = np.stack([c[1] for c in cases])
             want = np_soft_nms(b1, s1, 0.3, 0.001, max_out)
             t_np = median_ms(lambda: np_soft_nms(b1, s1, 0.3, 0.001, max_out), 3)
-            emit(kind="soft_nms", impl="numpy-linear", n=n, max_output=max_out, batch=1, ms=t_np)
+            emit(kind="soft_nms", impl="numpy-linear (stops after 300 selections)", n=n, max_output=max_out,
+                 batch=1, ms=t_np)
+            t_full = None
+            if not over_budget(f"soft_nms numpy full n={n}"):
+                full = np_soft_nms_full(b1, s1, 0.3, 0.001)
+                t_full = median_ms(lambda: np_soft_nms_full(b1, s1, 0.3, 0.001), 1 if n > 3000 or QUICK else 3)
+                emit(kind="soft_nms", impl="numpy-linear full O(N^2) (Bodla et al., all N steps)", n=n, batch=1,
+                     ms=t_full, selected=len(full), first_300_equal_to_stopping_reference=full[:max_out] == want)
             for method in ("linear", "gaussian"):
                 for unroll in ((1, 4, 8) if method == "linear" else (4,)):
+                    if over_budget(f"soft_nms {method} unroll={unroll} n={n}"):
+                        continue
                     kw = dict(method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.001, max_output=max_out,
                               unroll=unroll)
-                    f1 = jax.jit(lambda b, s: ops.soft_nms(b, s, **kw))
-                    fb = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, **kw)))
+                    f1 = jax.jit(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw))
+                    fb = jax.jit(jax.vmap(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw)))
                     extra = {}
                     if method == "linear":
                         idx = np.asarray(f1(b1, s1)[0])
                         extra["matches_numpy_first"] = int(np.argmin(np.append(idx[:len(want)] == want, False)))
                     t1 = time_jax(f1, b1, s1)
                     t8 = time_jax(fb, bb, sb)
+                    per = t8 / batch
                     emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
                          max_output=max_out, batch=1, ms=t1, speedup_vs_numpy=t_np / t1, **extra)
+                    ratios = dict(speedup_vs_numpy_per_image=t_np / per)
+                    if t_full is not None:
+                        ratios["speedup_vs_numpy_full_per_image"] = t_full / per
                     emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
-                         max_output=max_out, batch=batch, ms=t8, ms_per_image=t8 / batch,
-                         speedup_vs_numpy_per_image=t_np / (t8 / batch), target_ms_per_image=1.0)
-    section(bench_soft_nms)
+                         max_output=max_out, batch=batch, ms=t8, ms_per_image=per, target_ms_per_image=1.0,
+                         numpy_stop300_ms=t_np, numpy_full_ms=t_full, **ratios)
 
-    # ---------------- RoI ops ----------------
-    def bench_roi():
+    # ---------------- roi_align ----------------
+    def bench_roi_align():
         from jaxdet.ops import roi as roi_mod
 
-        out, scale = 7, 1.0 / 16
-        # "issue": issue 2's workload (8 x 300 RoIs, 8 x 38 x 63 x 512, float32). "detector": what the detector
-        # pools at inference (8 x 1000 RoIs on its 608 x 1024 bucket's stride-16 map, bfloat16).
-        workloads = [("issue", 8, 300, (38, 63, 512), "float32", False),
-                     ("detector", 8, 1000, (38, 64, 512), "bfloat16", True)]
-        if QUICK:
-            workloads = [("issue", 2, 20, (38, 63, 16), "float32", False),
-                         ("detector", 2, 30, (38, 64, 16), "bfloat16", True)]
-        variants = "--roi-variants" in sys.argv
         for wl, nimg, r_per, (fh, fw, c), dtname, aligned in workloads:
-            dt = jnp.dtype(dtname)
-            feat = jnp.asarray(rng.normal(size=(nimg, fh, fw, c)).astype(np.float32)).astype(dt)
-            feat32 = np.asarray(feat.astype(jnp.float32))  # the references see the same (rounded) values
-            rois_pi = np.stack([make_boxes(rng, r_per)[0] for _ in range(nimg)])  # [N, R, 4]
-            rois = rois_pi.reshape(-1, 4)
-            bidx = np.repeat(np.arange(nimg, dtype=np.int32), r_per)
-            gout = jnp.asarray(rng.normal(size=(len(rois), out, out, c)).astype(np.float32)).astype(dt)
-            common = dict(workload=wl, backend=backend, rois=len(rois), map=[nimg, fh, fw, c], dtype=dtname)
+            d = roi_workload(wl, nimg, r_per, fh, fw, c, dtname)
+            rois, bidx, rois_pi, feat32 = d["rois"], d["bidx"], d["rois_pi"], d["feat32"]
+            common = dict(workload=wl, backend=backend, rois=len(rois), map=[nimg, fh, fw, c], dtype=dtname,
+                          aligned=aligned)
 
             def flat(**kw):
                 return lambda f: roi_mod._roi_align_flat(f, jnp.asarray(rois), jnp.asarray(bidx), out, out,
@@ -287,27 +446,24 @@ def main():
             public_flat = lambda f: ops.roi_align(f, rois, bidx, out, scale, 2, aligned)  # noqa: E731
             public_pi = lambda f: ops.roi_align(f, rois_pi, None, out, scale, 2, aligned).reshape(  # noqa: E731
                 -1, out, out, c)
-            # (name, fn, fwd+bwd too)
-            av = [("previous (4 corner gathers, autodiff scatter) flat",
-                   flat(method="gather_autodiff", gather="old"), True),
-                  ("roi_align default, flat [R,4] + batch index", public_flat, True),
-                  ("roi_align default, per image [N,R,4]", public_pi, True)]
-            if variants:
-                av += [("gather fused fwd, autodiff scatter bwd, flat", flat(method="gather_autodiff"), True),
-                       ("dense one-hot images, flat", flat(method="dense"), True),
-                       ("gather_dense, old gather fwd, per image", per_image(method="gather_dense", gather="old"),
-                        True),
-                       ("dense order h, per image", per_image(method="dense", order="h"), True),
-                       ("dense order w, per image", per_image(method="dense", order="w"), True),
-                       ("gather_dense bwd order w, per image", per_image(method="gather_dense", order="w"), True),
+            av = []
+            if wl == "issue" or VARIANTS:  # on bf16 maps its autodiff scatter took 390 ms a call (H200)
+                av.append(("previous (4 corner gathers, autodiff scatter) flat",
+                           flat(method="gather_autodiff", gather="old")))
+            av += [("roi_align default, flat [R,4] + batch index", public_flat),
+                  ("roi_align default, per image [N,R,4]", public_pi)]
+            if VARIANTS:
+                av += [("gather fused fwd, autodiff scatter bwd, flat", flat(method="gather_autodiff")),
+                       ("dense one-hot images, flat", flat(method="dense")),
+                       ("gather_dense, old gather fwd, per image", per_image(method="gather_dense", gather="old")),
+                       ("dense order h, per image", per_image(method="dense", order="h")),
+                       ("dense order w, per image", per_image(method="dense", order="w")),
+                       ("gather_dense bwd order w, per image", per_image(method="gather_dense", order="w")),
                        ("dense order h precision DEFAULT (tf32), per image",
-                        per_image(method="dense", order="h", precision=jax.lax.Precision.DEFAULT), True)]
+                        per_image(method="dense", order="h", precision=jax.lax.Precision.DEFAULT))]
             ref_y = ref_g = None
             if tv is not None:
-                tf = torch.as_tensor(feat32, device=tdev).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
-                trois = torch.as_tensor(np.concatenate([bidx[:, None].astype(np.float32), rois], 1), device=tdev)
-                tg = torch.as_tensor(np.asarray(gout.astype(jnp.float32)), device=tdev).permute(0, 3, 1, 2)
-                tg = tg.contiguous()
+                tf, trois, tg = torch_feat(d), d["torch"]["rois"], d["torch"]["gout"]
                 ty = tv.roi_align(tf, trois, out, scale, 2, aligned)
                 ty.backward(tg)
                 ref_y = ty.detach().permute(0, 2, 3, 1).cpu().numpy()
@@ -318,76 +474,35 @@ def main():
                     tv.roi_align(tf, trois, out, scale, 2, aligned).backward(tg)
                 with torch.no_grad():
                     t_f = time_torch(lambda: tv.roi_align(tf, trois, out, scale, 2, aligned), 20)
-                emit(kind="roi_align", impl="torchvision", device=tdev, torch_dtype="float32", aligned=aligned,
-                     pass_="fwd", ms=t_f, **common)
-                emit(kind="roi_align", impl="torchvision", device=tdev, torch_dtype="float32", aligned=aligned,
-                     pass_="fwd+bwd", ms=time_torch(tfb, 20), **common)
+                emit(kind="roi_align", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd",
+                     ms=t_f, **common)
+                emit(kind="roi_align", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd+bwd",
+                     ms=time_torch(tfb, 20), **common)
                 if dtname != "float32" and tdev == "cuda":
                     try:
                         th = tf.detach().half()
                         with torch.no_grad():
                             emit(kind="roi_align", impl="torchvision", device=tdev, torch_dtype="float16",
-                                 aligned=aligned, pass_="fwd", **common,
+                                 pass_="fwd", **common,
                                  ms=time_torch(lambda: tv.roi_align(th, trois.half(), out, scale, 2, aligned), 20))
                     except Exception as e:
                         emit(kind="roi_align", impl="torchvision", torch_dtype="float16", error=str(e)[:200])
-            for name, fn, with_bwd in av:
-                def one_align():
-                    fwd = jax.jit(fn)
-                    fb = jax.jit(jax.value_and_grad(lambda f, g: jnp.sum(fn(f).astype(jnp.float32) * g)))
-                    rec = dict(kind="roi_align", impl=f"jax: {name}", aligned=aligned, **common)
-                    if ref_y is not None:
-                        rec["max_abs_diff_vs_torchvision"] = float(np.abs(np.asarray(
-                            fwd(feat).astype(jnp.float32)) - ref_y).max())
-                    emit(pass_="fwd", ms=time_jax(fwd, feat, reps=20), **rec)
-                    if with_bwd:
-                        gf = gout.astype(jnp.float32)
-                        if ref_g is not None:
-                            rec["max_abs_grad_diff_vs_torchvision"] = float(np.abs(np.asarray(
-                                fb(feat, gf)[1].astype(jnp.float32)) - ref_g).max())
-                        emit(pass_="fwd+bwd", ms=time_jax(fb, feat, gf, reps=20), **rec)
-                section(one_align)
-
-            # ---- roi_pool ----
-            pv = [("previous (1D table + masked row max, autodiff)", "table1d"), ("roi_pool default", "table2d")]
-            ref_y = ref_g = None
-            if tv is not None:
-                tf = torch.as_tensor(feat32, device=tdev).permute(0, 3, 1, 2).contiguous().requires_grad_(True)
-                ty = tv.roi_pool(tf, trois, out, scale)
-                ty.backward(tg)
-                ref_y = ty.detach().permute(0, 2, 3, 1).cpu().numpy()
-                ref_g = tf.grad.permute(0, 2, 3, 1).cpu().numpy()
-
-                def tpb():
-                    tf.grad = None
-                    tv.roi_pool(tf, trois, out, scale).backward(tg)
-                with torch.no_grad():
-                    emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd",
-                         ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale), 20), **common)
-                emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd+bwd",
-                     ms=time_torch(tpb, 20), **common)
-            for name, method in pv:
-                def one_pool():
-                    fn = lambda f: ops.roi_pool(f, rois, bidx, out, scale, method=method)  # noqa: E731
-                    fwd = jax.jit(fn)
-                    fb = jax.jit(jax.value_and_grad(lambda f, g: jnp.sum(fn(f).astype(jnp.float32) * g)))
-                    rec = dict(kind="roi_pool", impl=f"jax: {name}", method=method, **common)
-                    gf = gout.astype(jnp.float32)
-                    if ref_y is not None:
-                        rec["max_abs_diff_vs_torchvision"] = float(np.abs(np.asarray(
-                            fwd(feat).astype(jnp.float32)) - ref_y).max())
-                        rec["max_abs_grad_diff_vs_torchvision"] = float(np.abs(np.asarray(
-                            fb(feat, gf)[1].astype(jnp.float32)) - ref_g).max())
-                    reps = 10 if method == "table1d" else 20
-                    emit(pass_="fwd", ms=time_jax(fwd, feat, reps=reps), **rec)
-                    emit(pass_="fwd+bwd", ms=time_jax(fb, feat, gf, reps=reps), **rec)
-                section(one_pool)
-            if wl == "issue":
+            for name, fn in av:
+                section(lambda name=name, fn=fn: time_jax_pair("roi_align", name, fn, d, common, ref_y, ref_g))
+            if wl == "issue" and not over_budget("roi_align numpy"):
                 sel = slice(0, r_per)
                 t_np = median_ms(lambda: np_roi_align(feat32, rois[sel], bidx[sel], out, out, scale, 2), 1)
                 emit(kind="roi_align", impl="numpy", aligned=False, rois=r_per, pass_="fwd", ms=t_np,
                      note=f"{r_per} RoIs (one image), not {len(rois)}")
-    section(bench_roi)
+
+    benches = dict(roi_pool=bench_roi_pool, nms=bench_nms, soft_nms=bench_soft_nms, roi_align=bench_roi_align)
+    for name in ONLY:
+        if name not in benches:
+            raise SystemExit(f"--only: unknown section {name!r}; choose from {SECTIONS}")
+    for name in SECTIONS:
+        if name in ONLY:
+            section(benches[name])
+    emit(kind="done", elapsed_s=round(time.perf_counter() - T_START, 1))
 
 
 if __name__ == "__main__":
