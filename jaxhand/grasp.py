@@ -22,7 +22,7 @@ chosen per candidate from a small grid by the IK error of both target sets plus 
 the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
 
 Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
-(top across the rim / neck, side across the body), bowl (top across the rim). Positions are the object body
+(top across the rim / neck, side across the body), bowl (top: a rim pinch, thumb inside the wall and fingers outside). Positions are the object body
 origin (centre of its collision bounding box) in the world; ``yaw`` its rotation about +z.
 """
 from __future__ import annotations
@@ -65,8 +65,12 @@ class GraspConfig:
       top_depth: how far below the object's top the top-approach contacts lie (fraction of its height,
         clipped to ``top_depth_max``).
       top_depth_max: m.
-      bowl_depth: the bowl's top-approach contacts lie this fraction of its height below the rim.
+      rim_thumb_depth, rim_finger_depth: a bowl's top approach is a rim pinch (thumb inside the wall, fingers
+        outside): the thumb's / fingers' contacts lie this far below the rim (m; clipped to 0.4 / 0.75 of the
+        bowl's height).
       side_height: contact height of side approaches as a fraction of the object height above its bottom.
+      bottle_side_height: the same for bottles (clipped to 2 cm below the shoulder): near the body's centre
+        of mass, so a grip that slips turns the bottle less and a brushing approach tips it less.
       distal_grid, lateral_grid, standoff_grid: placement grid: distal / lateral position of the grasp centre
         in the hand frame and the palm's stand-off (gap to the object along the approach).
       ik_tol, ik_iters, ik_seeds: ``jaxhand.ik.solve`` settings.
@@ -86,8 +90,10 @@ class GraspConfig:
     yaw_samples: int = 8
     top_depth: float = 0.5
     top_depth_max: float = 0.035
-    bowl_depth: float = 0.25
+    rim_thumb_depth: float = 0.012
+    rim_finger_depth: float = 0.03
     side_height: float = 0.55
+    bottle_side_height: float = 0.4
     distal_grid: tuple = (0.055, 0.07, 0.085, 0.10)
     lateral_grid: tuple = (-0.02, 0.0, 0.02)
     standoff_grid: tuple = (0.01, 0.03, 0.05)
@@ -134,7 +140,9 @@ class GraspFrames:
     """Grasp frames of N candidates (NumPy float64 / object arrays): centre [N, 3], axis [N, 3], approach
     [N, 3], half widths of the thumb / finger side at the finger lateral offsets ``half_t [N]``,
     ``half_f [N, 4]`` (metres; NaN where that finger misses the object), ``extent [N]`` (object extent from
-    the centre toward the palm along -approach), ``preshape [N]`` (str), ``approach_kind [N]`` ("top"/"side")."""
+    the centre toward the palm along -approach), ``preshape [N]`` (str), ``approach_kind [N]`` ("top"/"side"),
+    ``finger_drop [N]`` (metres the finger contacts lie deeper along the approach than the thumb's; 0 except
+    a bowl's rim pinch)."""
 
     centre: np.ndarray
     axis: np.ndarray
@@ -144,6 +152,7 @@ class GraspFrames:
     extent: np.ndarray
     preshape: np.ndarray
     approach_kind: np.ndarray
+    finger_drop: np.ndarray | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,10 +213,10 @@ def _half_width(spec, z_local, lateral):
     if spec.kind == "cup":
         rb, rt = p["radius_bottom"], p["radius_top"]
         r = rb + (rt - rb) * (z_local + h / 2) / h
-    elif spec.kind == "bowl":   # the collision hull's rounded profile (jaxhand.objects), piecewise linear
-        from .objects import _bowl_outer
+    elif spec.kind == "bowl":   # the collision wall's outer profile (jaxhand.objects), piecewise linear
+        from .objects import bowl_collision_profile
 
-        prof = np.asarray(_bowl_outer(p))
+        prof = bowl_collision_profile(p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
     elif spec.kind == "can":
         r = p["radius"]
@@ -239,13 +248,11 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
         top_yaws = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
         side_az = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
     ez = np.array([0.0, 0.0, 1.0])
-    if cfg.top:
+    if cfg.top and kind == "bowl":
+        rows.extend(_rim_rows(spec, pos, top_yaws, cfg))
+    elif cfg.top:
         if kind == "bottle":
             depth = 0.5 * spec.params["neck_length"]
-        elif kind == "bowl":
-            # Near the rim: the bowl's collision hull is solid, so the thumb's links that cross over the
-            # rim from the palm (above the bowl's middle) must stay above it; the wall is steepest there.
-            depth = min(cfg.bowl_depth * height, cfg.top_depth_max)
         else:
             depth = min(cfg.top_depth * height, cfg.top_depth_max)
         z_local = half_h - depth
@@ -255,8 +262,9 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
                 rows.append((pos + z_local * ez, g, -ez, z_local, depth, ps, "top"))
     if cfg.side and kind in ("cube", "cup", "can", "bottle"):
         z_local = -half_h + cfg.side_height * height
-        if kind == "bottle":   # the body, below the shoulder
-            z_local = min(z_local, half_h - spec.params["neck_length"] - spec.params["shoulder_length"] - 0.02)
+        if kind == "bottle":   # the body, below the shoulder, near its centre of mass
+            z_local = min(-half_h + cfg.bottle_side_height * height,
+                          half_h - spec.params["neck_length"] - spec.params["shoulder_length"] - 0.02)
         for th in side_az:
             a = np.array([math.cos(th), math.sin(th), 0.0])       # toward the object axis
             for sgn in (1.0, -1.0):
@@ -267,11 +275,50 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
     centre = np.stack([r[0] for r in rows])
     axis = np.stack([r[1] for r in rows])
     approach = np.stack([r[2] for r in rows])
-    half_t = np.array([float(_half_width(spec, r[3], 0.0)) for r in rows])
-    half_f = np.stack([_half_width(spec, r[3], np.asarray(_LATERAL[r[5]])) for r in rows])
+    # rim rows carry their own contact distances (thumb inside the wall, fingers outside and lower)
+    half_t = np.array([r[7]["half_t"] if len(r) > 7 else float(_half_width(spec, r[3], 0.0)) for r in rows])
+    half_f = np.stack([r[7]["half_f"] if len(r) > 7 else _half_width(spec, r[3], np.asarray(_LATERAL[r[5]]))
+                       for r in rows])
+    drop = np.array([r[7]["drop"] if len(r) > 7 else 0.0 for r in rows])
     return GraspFrames(centre=centre, axis=axis, approach=approach, half_t=half_t, half_f=half_f,
                        extent=np.array([r[4] for r in rows]), preshape=np.array([r[5] for r in rows]),
-                       approach_kind=np.array([r[6] for r in rows]))
+                       approach_kind=np.array([r[6] for r in rows]), finger_drop=drop)
+
+
+def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
+    """Rim pinches of a bowl (top approach): per azimuth, the grasp axis points radially out, the thumb
+    presses on the inside of the wall ``rim_thumb_depth`` below the rim and the fingers on the outside
+    ``rim_finger_depth`` below it. The bowl hangs inward of the grip, and its weight turns it about the
+    rim's tangent; the thumb high inside and the fingers low outside make the opposing couple (normal force
+    times their height difference), as in a human's one-handed bowl pick-up.
+
+    The grasp centre lies in the wall at the thumb's height; ``half_t`` is the distance to the inner surface
+    (along -axis), ``half_f`` to the outer surface at each finger's lateral offset and the fingers' height
+    (along +axis; the wall narrows downward, so it may be negative), ``drop`` how much deeper along the
+    approach the fingers' contacts lie."""
+    from .objects import BOWL_WALL, bowl_collision_profile, object_half_height
+
+    p = spec.params
+    prof = bowl_collision_profile(p)
+    R = lambda z: float(np.interp(z, prof[:, 1], prof[:, 0]))     # outer radius at body height z
+    t = min(BOWL_WALL, 0.5 * p["radius_bottom"])
+    half_h = object_half_height(spec)
+    h = 2 * half_h
+    d_t = min(cfg.rim_thumb_depth, 0.4 * h)
+    d_f = min(cfg.rim_finger_depth, 0.75 * h)
+    z_t, z_f = half_h - d_t, half_h - d_f
+    r_c = R(z_t) - 0.5 * t                                         # mid-wall at the thumb's height
+    ez = np.array([0.0, 0.0, 1.0])
+    rows = []
+    for th in azimuths:
+        g = np.array([math.cos(th), math.sin(th), 0.0])
+        for ps in cfg.preshapes:
+            lat = np.asarray(_LATERAL[ps], np.float64)
+            r_f = R(z_f)
+            half_f = np.where(np.abs(lat) < r_f - 0.004, np.sqrt(np.maximum(r_f ** 2 - lat ** 2, 0.0)) - r_c, np.nan)
+            extra = {"half_t": r_c - (R(z_t) - t), "half_f": half_f, "drop": d_f - d_t}
+            rows.append((pos + z_t * ez + r_c * g, g, -ez, z_t, d_t, ps, "top", extra))
+    return rows
 
 
 def _mjcf_half_height(spec):
@@ -313,6 +360,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     used = used & np.concatenate([np.ones((N, 1), bool), np.isfinite(half_f)], 1)
     half_f = np.nan_to_num(half_f)
     half_t = np.nan_to_num(fr.half_t)
+    drop = np.zeros(N) if fr.finger_drop is None else np.asarray(fr.finger_drop, np.float64)
     # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
     c_h = np.zeros((N, G, 3))
     c_h[..., 0] = grid[None, :, 0]
@@ -327,6 +375,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
             t[..., f + 1, :] = c_h
             t[..., f + 1, 0] += half_f[:, None, f] + offset
             t[..., f + 1, 1] += lat[:, None, f]
+            t[..., f + 1, 2] += drop[:, None]
         return t
 
     # One IK call for the closing targets and every pre-shape opening (widest first): the pre-shape only has
