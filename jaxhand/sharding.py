@@ -108,9 +108,8 @@ def _sharded_run_fn(validator, mesh: Mesh, axis: str):
     per_mesh = _VALIDATE_CACHE.setdefault(validator, {})
     key = (tuple(d.id for d in mesh.devices.flat), mesh.axis_names, axis)
     if key not in per_mesh:
-        # The MJX model is created lazily on first use: create it here, outside any trace. Created inside the
-        # shard_map trace it would carry that mesh's manual axis types and fail under the next mesh.
-        validator.mjx_model  # noqa: B018
+        # run_mjx's first use may build the validator's MJX model inside this shard_map trace: mjx_model builds
+        # it under jax.ensure_compile_time_eval (concrete, uncommitted arrays, not tied to this mesh).
         # run_mjx on the local block: its checks run on the block's (static) shapes, its jit inlines here and
         # the MJX model (captured, uncommitted) is replicated onto every device of the mesh.
         body = jax.shard_map(validator.run_mjx, mesh=mesh, in_specs=P(axis), out_specs=P(axis),
