@@ -9,7 +9,8 @@ Stages (each timed; ``PipelineResult.timings`` in seconds):
              one batch: :class:`jaxhand.sim.RobustValidator`), on MJX (``jit(vmap(scan(mjx.step)))``) or
              MuJoCo's C engine (``mujoco.rollout``): the perceived object and objects of the same class
              consistent with the perception (:func:`jaxhand.localize.hypotheses`); the grasp that held on
-             the most hypotheses is chosen;
+             the most hypotheses, then with the largest worst-case margin to the success bounds over them,
+             is chosen (:func:`margin_choice`);
   execute    the best validated grasp run again on the object as the simulator really has it (ground truth,
              when known: localization and size errors then show) or on the perceived object, with frames
              rendered for the report.
@@ -47,7 +48,7 @@ from jaxhand import sim as _sim
 
 __all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
            "STATUS_OK", "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK",
-           "STATUS_NO_GRASP"]
+           "STATUS_NO_GRASP", "verdict_margins", "margin_choice"]
 
 STATUS_OK = "ok"
 STATUS_NOTHING = "nothing_detected"
@@ -86,7 +87,7 @@ class PipelineConfig:
       hypotheses: K, object hypotheses every candidate is validated on (:func:`jaxhand.localize.hypotheses`:
         the perceived object, then the class's unseen parameters and the measured ones within the
         localization error; 1 = the perceived object only). The chosen grasp is the one that held on the
-        most hypotheses (ties: smaller IK error). MuJoCo C varies sizes too; MJX varies mass, friction and
+        most hypotheses (ties: the larger worst-case margin, then the smaller IK error; :func:`margin_choice`). MuJoCo C varies sizes too; MJX varies mass, friction and
         position on the perceived geometry (one compiled model). None: 6 on MuJoCo C, 1 on MJX (on a CPU the
         MJX batch of candidates x hypotheses would take the demo past its time budget; pass K to use it).
       max_rollouts: bound on candidates x hypotheses per validation call: at most
@@ -380,9 +381,12 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     verdicts = [{k: (bool(v[0, i]) if v.dtype == bool else float(v[0, i])) for k, v in d.items()} for i in range(n)]
     held = succ.mean(axis=0)
     for k, j in enumerate(order):
-        result.candidates[j].update({"validated": True, **verdicts[k], "hypotheses_held": float(held[k])})
-    # Best: held on the most object hypotheses, then the smallest IK error (sim.robust_choice).
-    best = _sim.robust_choice(succ, plan.ik_error[order], disp)
+        result.candidates[j].update({"validated": True, **verdicts[k], "hypotheses_held": float(held[k]),
+                                     "worst_margin": float(np.min(verdict_margins(d, vcfg)[:, k]))})
+    # Best: held on the most object hypotheses, then the largest worst-case margin to the success bounds
+    # over the hypotheses, then the smaller IK error (margin_choice).
+    margin = verdict_margins(d, vcfg)[:, :n]
+    best = margin_choice(succ, margin, plan.ik_error[order])
     if best < 0:
         result.status, result.message = STATUS_NO_GRASP, (
             f"none of the {n} validated candidates held the {lo.kind} in simulation "
@@ -410,6 +414,67 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                         "obstacles": len(ex_obs), **ex["verdict"]}
     result.frames = ex["frames"]
     return result
+
+
+def verdict_margins(verdicts: dict, vcfg: _sim.ValidationConfig) -> np.ndarray:
+    """How far each simulated grasp stayed inside the validation's success bounds (:mod:`jaxhand.sim`),
+    as the smallest of its normalized margins:
+
+      lift          ``(lift - min_lift) / (lift_height - min_lift)``;
+      displacement  ``(max_displacement - displacement) / max_displacement``;
+      penetration   ``(max_penetration - penetration) / max_penetration``;
+      table         ``(max_table_penetration - table_penetration) / max_table_penetration`` (or / 5 mm if
+                    that bound is 0);
+
+    each clipped to [-1, 1]; an unstable or invalid run gets -1. Positive means every bound held with that
+    fraction of room; the verdict's ``success`` is exactly ``margin >= 0`` up to the bounds' equality cases.
+
+    Args:
+      verdicts: dict of arrays ``[...]`` with the fields of :class:`jaxhand.sim.ValidationResult`
+        (``lift``, ``displacement``, ``penetration``, ``table_penetration`` in metres, ``unstable``,
+        ``invalid`` bool), e.g. ``ValidationResult.numpy()``.
+      vcfg: the :class:`jaxhand.sim.ValidationConfig` the verdicts were made with.
+
+    Returns: float64 array of the fields' shape.
+    """
+    f = lambda k: np.asarray(verdicts[k], np.float64)
+    span_lift = max(vcfg.lift_height - vcfg.min_lift, 1e-6)
+    tab = vcfg.max_table_penetration if vcfg.max_table_penetration > 0 else 0.005
+    terms = np.stack([(f("lift") - vcfg.min_lift) / span_lift,
+                      (vcfg.max_displacement - f("displacement")) / vcfg.max_displacement,
+                      (vcfg.max_penetration - f("penetration")) / vcfg.max_penetration,
+                      (vcfg.max_table_penetration - f("table_penetration")) / tab])
+    m = np.min(np.clip(np.nan_to_num(terms, nan=-1.0), -1.0, 1.0), axis=0)
+    bad = np.asarray(verdicts["unstable"], bool) | np.asarray(verdicts["invalid"], bool)
+    return np.where(bad, -1.0, m)
+
+
+def margin_choice(success, margin, ik_error) -> int:
+    """Index of the grasp to execute from verdicts on K object hypotheses: the most hypotheses held, then
+    the largest worst-case margin over all K hypotheses (:func:`verdict_margins`; a grasp that held the
+    perceived object with 1 mm of penetration to spare loses to one with 5 mm), then the smaller IK error.
+
+    Why the margin: the executed object differs from every hypothesis (its friction, mass and exact shape
+    are unseen), and grasps at a bound's edge on the hypotheses pass or fail on the true object by chance
+    (experiments/results/pipeline.md: cups pressed to 10.2 mm against the 10 mm penetration bound).
+
+    Args:
+      success: ``[K, B]`` bool. margin: ``[K, B]`` float. ik_error: ``[B]`` metres.
+
+    Returns: candidate index, or -1 when no candidate held on any hypothesis.
+    Raises: ValueError for mismatched shapes.
+    """
+    s = np.asarray(success, bool)
+    m = np.asarray(margin, np.float64)
+    e = np.asarray(ik_error, np.float64)
+    if s.ndim != 2 or m.shape != s.shape or e.shape != (s.shape[1],):
+        raise ValueError(f"success and margin must be [K, B] and ik_error [B], got {s.shape}, {m.shape}, {e.shape}")
+    count = s.sum(axis=0)
+    if not np.any(count > 0):
+        return -1
+    worst = m.min(axis=0)
+    order = np.lexsort((e, -worst, -count))          # last key is primary
+    return int(order[0])
 
 
 def _yaw_quat(yaw: float) -> tuple:

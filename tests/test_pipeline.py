@@ -250,3 +250,38 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
                                                               if c.get("validated")]))
     with pytest.raises(ValueError, match="hypotheses"):
         pipeline.default_config(hypotheses=0)
+
+
+def test_verdict_margins_and_margin_choice():
+    """The margin of each verdict to the validation's bounds (written out here per field), its sign against
+    the verdict's success, and the choice: most hypotheses held, then the largest worst-case margin, then
+    the smaller IK error."""
+    from jaxhand import sim
+
+    vcfg = sim.default_config()
+    # 3 candidates x 2 hypotheses; candidate 0 holds both at the penetration bound's edge (9.5 mm), 1 holds
+    # both with room, 2 holds one
+    lift = np.array([[0.09, 0.09, 0.09], [0.09, 0.08, 0.02]])
+    disp = np.array([[0.001, 0.004, 0.001], [0.002, 0.006, 0.001]])
+    pen = np.array([[0.0095, 0.004, 0.003], [0.009, 0.005, 0.003]])
+    tab = np.full((2, 3), -0.01)
+    unstable = np.zeros((2, 3), bool)
+    v = {"lift": lift, "displacement": disp, "penetration": pen, "table_penetration": tab, "unstable": unstable,
+         "invalid": np.zeros((2, 3), bool)}
+    m = pipeline.verdict_margins(v, vcfg)
+    ref = np.minimum.reduce([(lift - 0.05) / 0.05, (0.02 - disp) / 0.02, (0.01 - pen) / 0.01,
+                             np.clip((0.005 - tab) / 0.005, -1, 1)])
+    np.testing.assert_allclose(m, ref, rtol=1e-12)
+    success = (lift >= 0.05) & (disp <= 0.02) & (pen <= 0.01) & (tab <= 0.005)
+    assert np.array_equal(m >= 0, success)
+    assert pipeline.margin_choice(success, m, np.array([0.001, 0.003, 0.0])) == 1
+    # equal margins: the smaller IK error; more hypotheses held beats any margin
+    assert pipeline.margin_choice(success, np.zeros((2, 3)), np.array([0.002, 0.003, 0.0])) == 0
+    assert pipeline.margin_choice(success & [[True, False, True], [True, False, True]], m,
+                                  np.zeros(3)) == 0
+    # unstable runs get -1 whatever their numbers say
+    v["unstable"] = np.array([[False, True, False], [False, False, False]])
+    assert pipeline.verdict_margins(v, vcfg)[0, 1] == -1.0
+    assert pipeline.margin_choice(np.zeros((2, 3), bool), m, np.zeros(3)) == -1
+    with pytest.raises(ValueError, match="margin"):
+        pipeline.margin_choice(success, m[:, :2], np.zeros(3))
