@@ -10,6 +10,8 @@ import pytest
 from jaxdet.cli import main
 from test_train import TINY, make_shapes
 
+pytestmark = pytest.mark.xdist_group("tiny_detector")    # with test_train.py: one compile of the TINY step
+
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):

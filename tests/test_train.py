@@ -25,6 +25,14 @@ TINY = ["batch_size=4", f"min_size={S}", f"max_size={S}", f"buckets=[[{S},{S}]]"
         "progress=false", "log_every=1000"]
 
 
+# Every in-process training test here and in test_cli.py shares the TINY train step: one worker runs them all
+# (conftest: loadgroup), so it compiles once per test session, not once per worker.
+pytestmark = pytest.mark.xdist_group("tiny_detector")
+# Cheaper XLA CPU compiles for the subprocesses (their one step runs in well under a second either way); the
+# in-process reference steps keep the default options: equal up to float rounding (rtol 1e-5 below).
+CHEAP_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
 def make_shapes(root, n, seed):
     """COCO-format set of big filled rectangles and discs on a noisy background (independent of experiments/)."""
     rng = np.random.default_rng(seed)
@@ -62,6 +70,13 @@ def shapes(tmp_path_factory):
 
 def tiny_cfg(*extra):
     return apply_overrides(default_config("tiny"), TINY + list(extra))
+
+
+@pytest.fixture(scope="module")
+def one_step(shapes, tmp_path_factory):
+    """The one-process, one-device reference: metrics of one step (lr 0.01) on the first global batch."""
+    return train(tiny_cfg("steps=1", "lr=0.01"), shapes[0], str(tmp_path_factory.mktemp("one")),
+                 log=lambda m: None)["last"]
 
 
 def test_tiny_detector_learns_shapes(shapes, tmp_path):
@@ -202,7 +217,7 @@ def test_batch_size_must_divide_devices(shapes, tmp_path):
         train(cfg, shapes[0], str(tmp_path / "x"), devices=devs, log=lambda m: None)
 
 
-def test_two_device_mesh_matches_one_device(shapes, tmp_path):
+def test_two_device_mesh_matches_one_device(shapes, one_step, tmp_path):
     """The same step on a 2-device CPU mesh (batch sharded, params replicated, BatchNorm statistics over the
     global batch) gives the one-device loss and gradient norm up to float reduction order."""
     tr_ann, tr_img = shapes[2]
@@ -217,13 +232,14 @@ def test_two_device_mesh_matches_one_device(shapes, tmp_path):
         r = train(cfg, load_coco({tr_ann!r}, {tr_img!r}), sys.argv[1], log=lambda m: None)
         print(json.dumps({{"devices": r["devices"], "last": r["last"]}}))
     """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2 " + CHEAP_XLA_FLAGS,
+               JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", script, str(tmp_path / "two")], env=env, capture_output=True,
                          text=True, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     two = json.loads(out.stdout.strip().splitlines()[-1])
     assert len(two["devices"]) == 2
-    one = train(tiny_cfg("steps=1", "lr=0.01"), shapes[0], str(tmp_path / "one"), log=lambda m: None)["last"]
+    one = one_step
     for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg", "rpn_pos", "roi_fg"):
         np.testing.assert_allclose(two["last"][k], one[k], rtol=1e-5, err_msg=k)
     np.testing.assert_allclose(two["last"]["grad_norm"], one["grad_norm"], rtol=1e-4)
@@ -301,7 +317,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def test_two_processes_match_one_device(shapes, tmp_path):
+def test_two_processes_match_one_device(shapes, one_step, tmp_path):
     """`python -m jaxdet train --coordinator ... --num-processes 2 --process-id i` in two CPU processes (one
     device each, jax.distributed on localhost, gloo collectives): each loads half of the global batch of 4,
     and the step equals the one-process, one-device step on the same global batch. Process 0 alone writes the
@@ -310,8 +326,7 @@ def test_two_processes_match_one_device(shapes, tmp_path):
     work = str(tmp_path / "dist")
     port = _free_port()
     # cheaper XLA CPU compiles in the two processes (two compiles share the 2-core CI machine)
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=CHEAP_XLA_FLAGS)
     for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
         env.pop(k, None)
     cmd = lambda i: [sys.executable, "-m", "jaxdet", "train", "--preset", "tiny", "--train", tr_ann,  # noqa: E731
@@ -337,7 +352,7 @@ def test_two_processes_match_one_device(shapes, tmp_path):
     assert len(open(os.path.join(work, "train_log.jsonl")).read().splitlines()) == 1
     assert os.listdir(os.path.join(work, "checkpoints")) == ["1"]
     assert os.path.isfile(os.path.join(work, "model", "meta.json"))
-    one = train(tiny_cfg("steps=1", "lr=0.01"), shapes[0], str(tmp_path / "one"), log=lambda m: None)["last"]
+    one = one_step
     for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg", "rpn_pos", "roi_fg"):
         np.testing.assert_allclose(summary["last"][k], one[k], rtol=1e-5, err_msg=k)
     np.testing.assert_allclose(summary["last"]["grad_norm"], one["grad_norm"], rtol=1e-4)
