@@ -1,5 +1,80 @@
-"""Shared test setup: CPU only, float32 JAX (references are float64 NumPy written in the tests)."""
+"""Shared test setup: CPU only, float32 JAX (references are float64 NumPy written in the tests).
+
+Also shared here (the suite must stay well inside CI's 15 minutes on 2 cores, where compiles dominate):
+  * ``-n N`` without ``--dist`` schedules by ``xdist_group`` (``loadgroup``): tests that share one expensive
+    compiled function (the MJX validation of the test cube, the tiny detector's train step) are marked with a
+    group and run on one worker, so the compile happens once, not once per worker that drew one of them.
+    Unmarked tests are still spread one by one.
+  * ``cheap_compiles()``: XLA CPU compiles at optimization level 0 for the MJX rollouts (about half the compile
+    time of the default level; the 300-step runs take a few seconds longer, far less than the compile saves).
+  * ``cube_validation`` / ``cube_mjx``: the test cube's grasp plan, validator, candidate batch and its MJX run,
+    shared by tests/test_sim.py and tests/test_sharding.py (one grasp plan, one MJX compile per session).
+"""
+import contextlib
+import dataclasses
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest  # noqa: E402
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    # runs before xdist's own hook, which turns an unset --dist into "load" whenever -n is given
+    if getattr(config.option, "numprocesses", None) and getattr(config.option, "dist", None) == "no" \
+            and not getattr(config.option, "distload", False):
+        config.option.dist = "loadgroup"
+
+
+@contextlib.contextmanager
+def cheap_compiles():
+    """XLA compiles inside the block skip most optimizations (``jax_disable_most_optimizations``: backend
+    optimization level 0, no expensive LLVM passes); the flag is restored afterwards."""
+    import jax
+
+    old = jax.config.values["jax_disable_most_optimizations"]
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", old)
+
+
+@pytest.fixture(scope="session")
+def cube_validation():
+    """The test cube (5 cm, 100 g) resting at the origin, its top-down grasp plan (jaxhand.grasp), a
+    default-config GraspValidator, and a 5-row candidate batch: a known-good pinch and power grasp (rows 0, 1),
+    the power grasp 25 cm away from the cube (2: an empty-handed lift), with NaN in its closing targets (3), and
+    driven 6 cm too deep (4: through the table)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from jaxhand import grasp, objects, sim
+    from jaxhand import hand as H
+
+    hand = H.paper_hand()
+    spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)
+    pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
+    plan = grasp.plan_grasps(hand, spec, pos, config=grasp.GraspConfig(side=False))
+    i_pinch = int(np.flatnonzero((plan.preshape == "pinch") & plan.feasible)[0])
+    i_power = int(np.flatnonzero((plan.preshape == "power") & plan.feasible)[0])
+    good = plan.candidates[np.array([i_pinch, i_power])]
+    one = plan.candidates[np.array([i_power])]
+    empty = dataclasses.replace(one, wrist_pos=one.wrist_pos + jnp.array([0.25, 0.0, 0.0]))
+    nan = dataclasses.replace(one, q_close=one.q_close.at[0, 7].set(jnp.nan))
+    deep = dataclasses.replace(one, wrist_pos=one.wrist_pos - jnp.array([0.0, 0.0, 0.06]))
+    batch = sim.GraspCandidates.concatenate([good, empty, nan, deep])
+    return dict(hand=hand, spec=spec, pos=pos, v=sim.GraspValidator(hand, spec), batch=batch)
+
+
+@pytest.fixture(scope="session")
+def cube_mjx(cube_validation):
+    """``(records, verdicts)`` of ``validator.run_mjx(batch)`` as NumPy dicts (one compile, cheap_compiles)."""
+    import jax
+    import numpy as np
+
+    with cheap_compiles():
+        rec, res = cube_validation["v"].run_mjx(cube_validation["batch"])
+        return jax.tree.map(np.asarray, rec), res.numpy()

@@ -1,9 +1,10 @@
 """jaxhand.sim: batched grasp validation in MJX and MuJoCo C (mujoco.rollout).
 
-One MJX compile for the whole file (module-level cache): a batch with a known-good top-down grasp of a 5 cm
-cube (tripod pinch and power pre-shapes from jaxhand.grasp), the same grasp 25 cm away from the cube (an
+One MJX compile of GraspValidator.run_mjx for the whole file (the session fixture ``cube_mjx`` in
+conftest.py, shared with tests/test_sharding.py): a batch with a known-good top-down grasp of a 5 cm cube
+(tripod pinch and power pre-shapes from jaxhand.grasp), the same grasp 25 cm away from the cube (an
 empty-handed lift), one with NaN in its closing targets, and one driven 6 cm too deep (through the table).
-The C engine runs the same batch. References: NumPy re-implementations of the schedule and criteria written
+The C engine runs the same batch; a second MJX compile is RobustValidator's. References: NumPy re-implementations of the schedule and criteria written
 here from the module's documented definitions, and MuJoCo's own geometry for the hand's lowest point.
 """
 import dataclasses
@@ -15,49 +16,41 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import grasp, objects, sim
+from jaxhand import objects, sim
 from jaxhand import hand as H
 from jaxhand import mjcf
 
-_CACHE = {}
+from conftest import cheap_compiles
+
+# One worker runs this file and tests/test_sharding.py (conftest: loadgroup), so the session fixtures
+# cube_validation (the grasp plan) and cube_mjx (the MJX compile) are built once for both.
+pytestmark = pytest.mark.xdist_group("cube_validation")
 
 
-def _setup():
-    if "v" not in _CACHE:
-        hand = H.paper_hand()
-        spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)
-        pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
-        plan = grasp.plan_grasps(hand, spec, pos, config=grasp.GraspConfig(side=False))
-        i_pinch = int(np.flatnonzero((plan.preshape == "pinch") & plan.feasible)[0])
-        i_power = int(np.flatnonzero((plan.preshape == "power") & plan.feasible)[0])
-        good = plan.candidates[np.array([i_pinch, i_power])]
-        one = plan.candidates[np.array([i_power])]
-        empty = dataclasses.replace(one, wrist_pos=one.wrist_pos + jnp.array([0.25, 0.0, 0.0]))
-        nan = dataclasses.replace(one, q_close=one.q_close.at[0, 7].set(jnp.nan))
-        deep = dataclasses.replace(one, wrist_pos=one.wrist_pos - jnp.array([0.0, 0.0, 0.06]))
-        batch = sim.GraspCandidates.concatenate([good, empty, nan, deep])
-        _CACHE.update(hand=hand, spec=spec, v=sim.GraspValidator(hand, spec), batch=batch)
-    return _CACHE
+@pytest.fixture(scope="module", autouse=True)
+def _cheap_compiles(cube_validation):
+    """Every compile of this file at XLA optimization level 0 (the MJX rollouts, and the many small evaluate /
+    control-schedule functions, compiled per validator and batch size): compiles dominate here, and the
+    compiled code runs a few seconds in all. The grasp plan (cube_validation: its IK runs long) is built first,
+    with the default options."""
+    with cheap_compiles():
+        yield
 
 
-def _results():
-    c = _setup()
-    if "mjx" not in _CACHE:
-        rec_m, res_m = c["v"].run_mjx(c["batch"])
-        _CACHE["mjx"] = (jax.tree.map(np.asarray, rec_m), res_m.numpy())
-        rec_c, res_c = c["v"].run_c(c["batch"], nthread=2, chunk=3)   # chunk 3: two rollout calls, padding
-        _CACHE["c"] = (jax.tree.map(np.asarray, rec_c), res_c.numpy())
-    return _CACHE["mjx"], _CACHE["c"]
+@pytest.fixture(scope="module")
+def cube_c(cube_validation):
+    """``(records, verdicts)`` of the C engine on the same batch (chunk 3: two rollout calls, padding)."""
+    rec, res = cube_validation["v"].run_c(cube_validation["batch"], nthread=2, chunk=3)
+    return jax.tree.map(np.asarray, rec), res.numpy()
 
 
 GOOD, EMPTY, NAN, DEEP = [0, 1], 2, 3, 4
 
 
 @pytest.mark.parametrize("engine", ["mjx", "c"])
-def test_known_good_grasp_succeeds_and_empty_lift_fails(engine):
-    (_, m), (_, c) = _results()
-    r = m if engine == "mjx" else c
-    cfg = _CACHE["v"].config
+def test_known_good_grasp_succeeds_and_empty_lift_fails(engine, request, cube_validation):
+    _, r = request.getfixturevalue("cube_mjx" if engine == "mjx" else "cube_c")
+    cfg = cube_validation["v"].config
     assert r["success"][GOOD].all(), {k: v[GOOD] for k, v in r.items()}
     assert (r["lift"][GOOD] >= cfg.min_lift).all() and (r["displacement"][GOOD] <= cfg.max_displacement).all()
     assert not r["success"][EMPTY] and not r["lifted"][EMPTY] and abs(r["lift"][EMPTY]) < 0.005
@@ -69,8 +62,8 @@ def test_known_good_grasp_succeeds_and_empty_lift_fails(engine):
     assert not r["success"][DEEP]
 
 
-def test_mjx_and_c_agree():
-    (rec_m, m), (rec_c, c) = _results()
+def test_mjx_and_c_agree(cube_mjx, cube_c):
+    (rec_m, m), (rec_c, c) = cube_mjx, cube_c
     assert sim.agreement(sim.ValidationResult(**m), sim.ValidationResult(**c)) == 1.0
     # measures agree where the physics is well conditioned (the deep candidate crashes chaotically into the
     # cube and table: both engines fail it, with different numbers)
@@ -83,8 +76,8 @@ def test_mjx_and_c_agree():
     assert not rec_c["reset"].any()
 
 
-def test_schedule_matches_reference():
-    c = _setup()
+def test_schedule_matches_reference(cube_validation):
+    c = cube_validation
     v, batch = c["v"], c["batch"]
     cfg = v.config
     ctrl = np.asarray(v.controls(batch), np.float64)          # [B, T, 31]
@@ -153,18 +146,20 @@ def test_contact_pruning_and_models():
         np.testing.assert_allclose(v.object_mass, spec.mass, rtol=1e-5)   # MJCF prints 6 digits
 
 
-def test_hand_lowest_point_matches_mujoco_geometry():
-    c = _setup()
+def test_hand_lowest_point_matches_mujoco_geometry(cube_validation):
+    c = cube_validation
     v = c["v"]
     m = v.model
     d = mujoco.MjData(m)
     rng = np.random.default_rng(2)
     hand = c["hand"]
-    for _ in range(5):
-        q = np.zeros(34)
-        q[:3] = rng.normal(size=3) * 0.1
-        q[3:6] = rng.uniform(-np.pi, np.pi, 3)
-        q[6:27] = rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper))
+    qs = np.zeros((5, 34))
+    qs[:, :3] = rng.normal(size=(5, 3)) * 0.1
+    qs[:, 3:6] = rng.uniform(-np.pi, np.pi, (5, 3))
+    qs[:, 6:27] = rng.uniform(np.asarray(hand.lower), np.asarray(hand.upper), (5, 21))
+    got = np.asarray(jax.jit(v.hand_lowest_z)(jnp.asarray(qs, jnp.float32)))     # one batched call: [5]
+    assert got.shape == (5,)
+    for q, z in zip(qs, got):
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
         low = np.inf
@@ -173,12 +168,11 @@ def test_hand_lowest_point_matches_mujoco_geometry():
             axis_z = d.geom_xmat[g].reshape(3, 3)[2, 2]
             r, half = m.geom_size[g, 0], m.geom_size[g, 1]
             low = min(low, d.geom_xpos[g, 2] - abs(axis_z) * half - r)
-        assert abs(float(v.hand_lowest_z(jnp.asarray(q, jnp.float32))) - low) < 2e-5
+        assert abs(float(z) - low) < 2e-5
 
 
-def _records(B=6):
+def _records(v, B=6):
     """Synthetic checkpoint records: object lifted 8 cm with the hand and held still."""
-    v = _setup()["v"]
     q = np.tile(np.asarray(v.model.qpos0, np.float32), (B, 3, 1))
     q[:, :, 0:3] = [0.0, 0.0, 0.3]
     q[:, 1:, 2] += 0.08
@@ -187,16 +181,16 @@ def _records(B=6):
                 reset=np.zeros(B, bool), invalid=np.zeros(B, bool))
 
 
-def test_evaluate_thresholds():
-    v = _setup()["v"]
+def test_evaluate_thresholds(cube_validation):
+    v = cube_validation["v"]
     cfg = v.config
-    rec = _records()
+    rec = _records(v)
     rec["qpos"][1, 2, 29] = v.object_z0 + cfg.min_lift - 0.004          # not lifted enough at the end
     rec["qpos"][2, 2, 27] += cfg.max_displacement + 0.003                 # slipped in the hand
     rec["penetration"][3, 1] = cfg.max_penetration + 0.002                # fingers inside the object
     rec["max_speed"][4] = cfg.max_speed * 2                               # unstable
     rec["qpos"][5, 0, 2] = cfg.table_z + 0.005                            # hand lowered into the table
-    ev = _CACHE.setdefault("evaluate", jax.jit(v.evaluate))
+    ev = jax.jit(v.evaluate)
     res = ev(rec).numpy()
     np.testing.assert_array_equal(res["success"], [True, False, False, False, False, False])
     np.testing.assert_array_equal(res["lifted"][:4], [True, False, True, True])
@@ -210,7 +204,7 @@ def test_evaluate_thresholds():
     np.testing.assert_allclose(res["lift"][0], 0.08, atol=1e-6)
     np.testing.assert_allclose(res["displacement"][2], cfg.max_displacement + 0.003, atol=1e-6)
     # a rotated hand: the displacement is measured in the hand frame
-    rec2 = _records()        # same batch shape: the jitted evaluate is reused
+    rec2 = _records(v)       # same batch shape: the jitted evaluate is reused
     rec2["qpos"][0, 1:, 3] = 0.7                       # yaw the mount at hold and end ...
     rec2["qpos"][0, 2, 3] = 0.7 + 0.1                  # ... and 0.1 rad more at the end
     p_h = rec2["qpos"][0, :, :3].astype(np.float64)
@@ -224,8 +218,8 @@ def test_evaluate_thresholds():
     np.testing.assert_allclose(res2["displacement"][0], np.linalg.norm(rel[1] - rel[0]), atol=1e-6)
 
 
-def test_bad_inputs():
-    c = _setup()
+def test_bad_inputs(cube_validation):
+    c = cube_validation
     v = c["v"]
     good = c["batch"][np.array([0])]
     with pytest.raises(ValueError, match="q_close"):
@@ -242,9 +236,9 @@ def test_bad_inputs():
         sim.GraspValidator(c["hand"], c["spec"], config=object())
 
 
-def test_mjx_model_built_inside_a_trace_is_concrete():
+def test_mjx_model_built_inside_a_trace_is_concrete(cube_validation):
     """A first use of ``mjx_model`` inside ``jit`` must not cache that trace's tracers."""
-    c = _setup()
+    c = cube_validation
     v = sim.GraspValidator(c["hand"], c["spec"])
     out = jax.jit(lambda x: v.mjx_model.body_mass.sum() + x)(1.0)
     leaves = jax.tree.leaves(v.mjx_model)
@@ -252,23 +246,22 @@ def test_mjx_model_built_inside_a_trace_is_concrete():
     np.testing.assert_allclose(float(out), 1.0 + float(np.sum(v.model.body_mass)), rtol=1e-6)
 
 
-def _robust_setup():
+@pytest.fixture(scope="module")
+def robust_setup(cube_validation):
     """Two hypotheses of the test cube: nominal, and a heavy (2.5 kg) slippery (0.2) 5.6 cm one 3 mm off."""
-    c = _setup()
-    if "rv" not in _CACHE:
-        spec = c["spec"]
-        heavy = dataclasses.replace(spec, size=(0.056,), mass=2.5, friction=(0.2, 0.005, 1e-4))
-        hyps = [(spec, (0.0, 0.0, objects.object_rest_z(spec)), None),
-                (heavy, (0.003, -0.002, objects.object_rest_z(heavy)), None)]
-        batch = c["batch"][np.array([0, 1, 2])]                           # good pinch, good power, empty
-        _CACHE.update(rv=sim.RobustValidator(c["hand"], hyps), rbatch=batch, hyps=hyps)
-    return _CACHE
+    c = cube_validation
+    spec = c["spec"]
+    heavy = dataclasses.replace(spec, size=(0.056,), mass=2.5, friction=(0.2, 0.005, 1e-4))
+    hyps = [(spec, (0.0, 0.0, objects.object_rest_z(spec)), None),
+            (heavy, (0.003, -0.002, objects.object_rest_z(heavy)), None)]
+    batch = c["batch"][np.array([0, 1, 2])]                           # good pinch, good power, empty
+    return dict(c, rv=sim.RobustValidator(c["hand"], hyps), rbatch=batch, hyps=hyps)
 
 
-def test_robust_validator_c_rows_equal_per_hypothesis_validation():
+def test_robust_validator_c_rows_equal_per_hypothesis_validation(robust_setup):
     """Candidates x hypotheses in one rollout call: each hypothesis's rows equal a separate GraspValidator on
     that object (its own size, pose, mass and friction; the disturbance scales with its mass)."""
-    r = _robust_setup()
+    r = robust_setup
     rv, batch = r["rv"], r["rbatch"]
     rec, res = rv.run_c(batch, nthread=2)
     res = res.numpy()
@@ -282,8 +275,8 @@ def test_robust_validator_c_rows_equal_per_hypothesis_validation():
     assert res["success"][0, :2].all() and not res["success"][:, 2].any()
 
 
-def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes():
-    r = _robust_setup()
+def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup):
+    r = robust_setup
     with pytest.raises(ValueError, match="one object kind"):
         sim.RobustValidator(r["hand"], [(r["spec"], None), (objects.ObjectSpec("ball", (0.03,)), None)])
     with pytest.raises(ValueError, match="at least one"):
@@ -314,10 +307,10 @@ def test_robust_choice_prefers_the_candidate_that_holds_across_hypotheses():
         sim.robust_choice(np.ones(3, bool), np.zeros(3))
 
 
-def test_robust_validator_mjx_matches_c_on_shared_geometry():
+def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation):
     """MJX rows: hypotheses that share the geometry (mass, friction and pose differ) in one compiled model;
     verdicts as the C engine's per-hypothesis models."""
-    c = _setup()
+    c = cube_validation
     spec = c["spec"]
     other = dataclasses.replace(spec, mass=0.3, friction=(0.6, 0.01, 1e-4))
     hyps = [(spec, None, None), (other, (0.002, -0.002, objects.object_rest_z(other)), None)]
