@@ -29,17 +29,17 @@ __all__ += ["hand_xml", "mounted_hand_xml"]
 
 # batched grasp validation (MJX + MuJoCo C) and grasp candidates (helper D)
 from jaxhand.sim import (GraspCandidates, GraspValidator, RobustValidator, ValidationConfig,  # noqa: E402
-                         ValidationResult, robust_choice)
+                         ValidationResult)
 from jaxhand.grasp import plan_grasps  # noqa: E402
 # over the devices of a mesh (jax.sharding)
 from jaxhand.sharding import solve_sharded, validate_sharded  # noqa: E402
 
 __all__ += ["GraspCandidates", "GraspValidator", "RobustValidator", "ValidationConfig", "ValidationResult",
-            "robust_choice", "plan_grasps", "solve_sharded", "validate_sharded"]
+            "plan_grasps", "solve_sharded", "validate_sharded"]
 
 # perception -> grasp: localization, the end-to-end pipeline, reports, the demo
 from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)
-from jaxhand.pipeline import PipelineConfig, PipelineResult  # noqa: E402
+from jaxhand.pipeline import PipelineConfig, PipelineResult, margin_choice, verdict_margins  # noqa: E402
 from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
 
-__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "pipeline"]
+__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "margin_choice", "verdict_margins", "pipeline"]

@@ -61,7 +61,7 @@ import numpy as np
 from . import mjcf as _mjcf
 
 __all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "ValidationResult",
-           "GraspValidator", "RobustValidator", "robust_choice", "validation_xml", "agreement"]
+           "GraspValidator", "RobustValidator", "validation_xml", "agreement"]
 
 _DIRS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32)
 HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
@@ -908,31 +908,3 @@ class RobustValidator:
     def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
         """MJX verdicts ``[K, B]`` (see :meth:`run_mjx`)."""
         return self.run_mjx(cands)[1]
-
-
-def robust_choice(success, ik_error, displacement=None) -> int:
-    """Index of the candidate that held on the most hypotheses; ties by holding on hypothesis 0 (the nominal
-    one), then by the smaller IK error, then (if given) the smaller mean displacement over the hypotheses
-    where it held.
-
-    Args:
-      success: ``[K, B]`` bool verdicts (hypotheses x candidates). ik_error: ``[B]`` metres.
-      displacement: optional ``[K, B]`` metres.
-
-    Returns: the candidate index, or -1 when no candidate held on any hypothesis.
-    Raises: ValueError for mismatched shapes.
-    """
-    s = np.asarray(success, bool)
-    e = np.asarray(ik_error, np.float64)
-    if s.ndim != 2 or e.shape != (s.shape[1],):
-        raise ValueError(f"success must be [K, B] and ik_error [B], got {s.shape} and {e.shape}")
-    frac = s.mean(axis=0)
-    if not np.any(frac > 0):
-        return -1
-    d = np.zeros_like(e)
-    if displacement is not None:
-        dd = np.where(s, np.nan_to_num(np.asarray(displacement, np.float64), nan=1.0), 0.0)
-        d = dd.sum(0) / np.maximum(s.sum(0), 1)
-    # lexsort: last key is primary
-    order = np.lexsort((d, e, ~s[0], -frac))
-    return int(order[0])

@@ -285,28 +285,6 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
         r["rv"]._mjx_rows()                                  # the heavy hypothesis is bigger
 
 
-def test_robust_choice_prefers_the_candidate_that_holds_across_hypotheses():
-    # candidate 0: holds on the nominal object only, smallest IK error; 1: holds on 3 of 4; 2: on 3 of 4
-    # but not the nominal; 3: never
-    s = np.array([[1, 1, 0, 0],
-                  [0, 1, 1, 0],
-                  [0, 1, 1, 0],
-                  [0, 0, 1, 0]], bool)
-    e = np.array([0.0, 0.004, 0.001, 0.0])
-    assert sim.robust_choice(s, e) == 1
-    s2 = s.copy()
-    s2[0, 2] = True                                          # 2 now holds everywhere
-    assert sim.robust_choice(s2, e) == 2
-    # equal support and nominal verdict: the smaller IK error, then the smaller displacement
-    s3 = np.ones((2, 3), bool)
-    assert sim.robust_choice(s3, np.array([0.003, 0.001, 0.002])) == 1
-    d = np.array([[0.01, 0.005, 0.0], [0.01, 0.005, 0.0]])
-    assert sim.robust_choice(s3, np.zeros(3), d) == 2
-    assert sim.robust_choice(np.zeros((2, 3), bool), np.zeros(3)) == -1
-    with pytest.raises(ValueError, match=r"\[K, B\]"):
-        sim.robust_choice(np.ones(3, bool), np.zeros(3))
-
-
 def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation):
     """MJX rows: hypotheses that share the geometry (mass, friction and pose differ) in one compiled model;
     verdicts as the C engine's per-hypothesis models."""
