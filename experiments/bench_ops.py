@@ -7,8 +7,8 @@ order (the RoI pool first: it is the open lever):
   table), the table capped by ``max_bin`` (what the detector's head now passes), the same without the
   exactness test (what the lax.cond costs), ``method="rowexact"``, and torchvision (float32, same values)
   in the same process, with max differences to torchvision.
-* nms at 2000 and 6000 boxes, one image and vmap over 8: methods rank (default), fixpoint_unrolled, fixpoint
-  (previous default); torchvision nms / batched_nms / a loop; NumPy greedy.
+* nms at 2000 and 6000 boxes, one image and vmap over 8: methods rank, fixpoint_unrolled, fixpoint (default)
+  torchvision nms / batched_nms / a loop; NumPy greedy.
 * soft_nms (linear, T = 0.3, score threshold 0.001, 300 selections) at 2000 and 6000 boxes: ours at unroll
   1 / 4 / 8 and gaussian; two NumPy references: the same algorithm stopping after 300 selections, and the
   classic full O(N^2) linear soft-NMS of Bodla et al. (walks over all N boxes, rescoring the rest each step,

@@ -147,7 +147,7 @@ def test_vmap_over_batch():
 def test_property_score_ordered_subset_without_overlaps(seed, thr):
     rng = np.random.default_rng(seed)
     b, s = rand_case(rng)
-    idx, num = jitted("rank")(b, s, np.float32(thr), np.ones(N, bool))  # the default
+    idx, num = jitted("fixpoint")(b, s, np.float32(thr), np.ones(N, bool))  # the default
     kept = np.asarray(idx)[:int(num)]
     assert len(set(kept.tolist())) == len(kept) and np.all((kept >= 0) & (kept < N))
     assert np.all(np.diff(s[kept]) <= 0)

@@ -8,14 +8,19 @@ entries are final, so the loop is exact; it stops as soon as a sweep changes not
 sweeps on detector output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain:
 6-9 on RPN-like proposals at 2000-6000 boxes) rather than N.
 
-* ``method="rank"`` (default): no sort at all: "j ranks above i" (higher score, ties to the lower index) is a
+* ``method="fixpoint"`` (default): sort by score, one sweep per loop iteration over the bit-packed matrix,
+  ``nonzero`` compaction. The only method timed on a GPU so far (BENCHMARKS.md); on this project's 2-core CPU it
+  is also the fastest under ``vmap`` over 8 images (what the RPN does).
+* ``method="rank"``: no sort at all: "j ranks above i" (higher score, ties to the lower index) is a
   comparison inside the matrix kernel, 8 sweeps run per loop iteration (a GPU loop iteration costs a
   condition round trip, a sweep over the packed matrix little), and each kept box's output slot is the count
   of kept boxes ranking above it (one fused N x N reduction), written by one scatter.
 * ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration,
   ``nonzero`` compaction.
-* ``method="fixpoint"``: the previous default: sorted, one sweep per loop iteration. ``"fixpoint_bool"``: the
-  same with an unpacked bool matrix.
+  Written to cut the fixed per-call cost on a GPU (fewer loop round trips, no sort); not yet timed there, and
+  slower on CPU (its N^2 rank comparisons), so not the default until a GPU run says so
+  (``experiments/bench_ops.py`` times all three side by side).
+* ``method="fixpoint_bool"``: ``fixpoint`` with an unpacked bool matrix.
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
@@ -180,7 +185,7 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     return out, num
 
 
-def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "rank"):
+def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "fixpoint"):
     """Greedy hard NMS with torchvision's semantics.
 
     A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold``.
@@ -194,10 +199,10 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
       iou_threshold: float (may be traced).
       max_output: static int, size of the output.
       valid: optional ``[N]`` bool mask for padded inputs.
-      method: "rank" (default: no sort, 8 sweeps per loop iteration, slots by counting; see
-        :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8 sweeps per loop iteration), "fixpoint" (sorted, one
-        sweep per iteration, bit-packed matrix; the default before "rank"), "fixpoint_bool" (unpacked) or
-        "greedy"; all return the same answer (see module docstring).
+      method: "fixpoint" (default: sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
+        sweeps per loop iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8
+        sweeps per loop iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see
+        module docstring).
     Returns:
       ``(indices int32[max_output], num_valid int32[])``: indices into boxes of the kept boxes in descending
       score order, padded with -1; num_valid = min(number kept, max_output).
@@ -209,7 +214,7 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
 
 
 def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid=None,
-                method: str = "rank"):
+                method: str = "fixpoint"):
     """Class-aware NMS: boxes only suppress boxes of the same class, as torchvision's ``batched_nms``.
 
     torchvision gets there by offsetting each class's boxes by ``class * (max_coordinate + 1)``; this
