@@ -9,7 +9,8 @@ Sizes per class (metres, ``h = top_z - table_z`` is the measured height, ``r`` t
 band in world x and y):
   cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
   bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
-  radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck).
+  radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck). A bottle's
+  box is first widened by ``BOTTLE_BOX_PAD`` (10%) on each side: detector boxes often cut the cap's far edge.
 Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened on each side
 by 30% of its span plus 15% of its lower end, so a noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
 
@@ -118,6 +119,25 @@ def _cube_yaw(box, depth, intr, T_world_cam, position, top_z, half) -> float:
     return float((yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4)
 
 
+# Bottle boxes are widened by this fraction of their width / height on each side before localization. Why: the
+# shipped detector's bottle boxes often end a few pixels below the far edge of the cap (the cap is a thin,
+# small part at the top of a tall box); the cap's top band then loses its far half and its midrange sits up
+# to 8 mm toward the camera (seed-777 scenes 46, 55, 80, 89, 95: 5.5-8.4 mm; padded by 10%: 0.5-1.9 mm), far
+# beyond the hypotheses' +-3 mm, and side grasps validated there miss the true bottle.
+# (estimate_from_box's documented accuracy is for boxes padded 5%.)
+BOTTLE_BOX_PAD = 0.1
+
+
+def _pad_box(box, frac: float, intr: cam.Intrinsics) -> np.ndarray:
+    """``box`` [4] xyxy pixels widened by ``frac`` of its width / height on each side, clipped to the image."""
+    b = np.asarray(box, np.float64).reshape(-1)
+    if b.shape != (4,) or not np.all(np.isfinite(b)):
+        return b   # estimate_from_box gives the clear error
+    w, h = b[2] - b[0], b[3] - b[1]
+    return np.array([max(b[0] - frac * w, 0.0), max(b[1] - frac * h, 0.0),
+                     min(b[2] + frac * w, float(intr.width)), min(b[3] + frac * h, float(intr.height))])
+
+
 def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_z: float | None = None) -> LocalizedObject:
     """Localizes a detected object of class ``kind`` inside ``box`` (xyxy pixels) of a z-depth image.
 
@@ -135,6 +155,8 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
         raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
     if table_z is None:
         table_z = cam.estimate_support_z(depth, intr, T_world_cam)
+    if kind == "bottle":
+        box = _pad_box(box, BOTTLE_BOX_PAD, intr)
     est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)

@@ -285,3 +285,30 @@ def test_verdict_margins_and_margin_choice():
     assert pipeline.margin_choice(np.zeros((2, 3), bool), m, np.zeros(3)) == -1
     with pytest.raises(ValueError, match="margin"):
         pipeline.margin_choice(success, m[:, :2], np.zeros(3))
+
+
+def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):
+    """localize pads a bottle's box (BOTTLE_BOX_PAD) before localizing: a detector box that ends just short of
+    the cap's far edge (seen on the shipped detector's boxes) otherwise leaves half of the cap's top band
+    outside and moves the centre toward the camera by several millimetres."""
+    from jaxhand import localize
+
+    s, f, dets = frame
+    k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bottle")
+    b = np.asarray(dets["boxes"][k], np.float64).copy()
+    truth = np.asarray(s.objects[k].pos)
+    # the top edge moved 4% of the box height down, into the cap (unpadded: 6.2 mm off; padded: 1.4 mm)
+    b[1] += 0.04 * (b[3] - b[1])
+
+    def err():
+        lo = localize.localize("bottle", b, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+        return float(np.linalg.norm(lo.position[:2] - truth[:2]))
+
+    padded = err()
+    monkeypatch.setattr(localize, "BOTTLE_BOX_PAD", 0.0)
+    unpadded = err()
+    assert padded < 0.003, padded
+    assert unpadded > padded + 0.002, (padded, unpadded)
+    with pytest.raises(ValueError):   # a box outside the image still gets the clear error
+        localize.localize("bottle", [1e4, 1e4, 1e4 + 5, 1e4 + 5], f.depth, f.intrinsics, f.T_world_cam,
+                          table_z=s.table_z)
