@@ -123,28 +123,48 @@ def _pick(va, ia, vb, ib):
     return jnp.where(take_b, vb, va), jnp.where(take_b, ib, ia)
 
 
+def _max_pair(va, ia, vb, ib):
+    """Elementwise max of two tables; with argmax tables (``ia`` not None) by :func:`_pick`'s tie rule."""
+    if ia is None:
+        return jnp.maximum(va, vb), None
+    return _pick(va, ia, vb, ib)
+
+
+def _shift(x, s: int, axis: int):
+    """``x`` moved ``s`` cells toward lower indices along ``axis`` (wrapping); None stays None."""
+    return None if x is None else jnp.roll(x, -s, axis=axis)
+
+
+def _width_levels(fs, lw: int, with_arg: bool) -> list:
+    """``[(value, argmax)]`` for b < lw: the max of fs [N, H, W, C] over [w, w + 2^b) at each (h, w) (and its
+    flat index h * W + w, or None without with_arg). Entries whose window leaves the map hold wrapped junk."""
+    n, h, w, c = fs.shape
+    arg = jnp.broadcast_to(jnp.arange(h * w, dtype=jnp.int32).reshape(1, h, w, 1), fs.shape) if with_arg else None
+    row = [(fs, arg)]
+    for b in range(1, lw):
+        v, i = row[-1]
+        s = 1 << (b - 1)
+        row.append(_max_pair(v, i, _shift(v, s, 2), _shift(i, s, 2)))
+    return row
+
+
+def _flatten_levels(levels: list, c: int):
+    """Level grid ``[[(value, argmax)]]`` -> ``[levels * N * H * W, C]`` value and argmax (or None) tables."""
+    flat = [t for r_ in levels for t in r_]
+    tv = jnp.stack([v for v, _ in flat]).reshape(-1, c)
+    ta = None if flat[0][1] is None else jnp.stack([i for _, i in flat]).reshape(-1, c)
+    return tv, ta
+
+
 def _sparse_table_2d(fs, lh: int, lw: int, with_arg: bool):
     """Range-max tables of fs [N, H, W, C]: level (a, b) holds the max of [h, h + 2^a) x [w, w + 2^b) at (h, w)
     (and, with_arg, its first row-major argmax as the flat index h * W + w). Entries whose window would leave
     the map hold wrapped-around junk; queries never read them. Returns [lh * lw * N * H * W, C] arrays."""
-    n, h, w, c = fs.shape
-    arg = jnp.broadcast_to(jnp.arange(h * w, dtype=jnp.int32).reshape(1, h, w, 1), fs.shape) if with_arg else None
-
-    def step(v, a, s, axis):
-        sv = jnp.roll(v, -s, axis=axis)
-        if not with_arg:
-            return jnp.maximum(v, sv), None
-        return _pick(v, a, sv, jnp.roll(a, -s, axis=axis))
-
-    row = [(fs, arg)]
-    for b in range(1, lw):
-        row.append(step(*row[-1], 1 << (b - 1), 2))
-    levels = [row]
+    levels = [_width_levels(fs, lw, with_arg)]
     for a in range(1, lh):
-        levels.append([step(v, i, 1 << (a - 1), 1) for v, i in levels[-1]])
-    tv = jnp.stack([v for r_ in levels for v, _ in r_]).reshape(lh * lw * n * h * w, c)
-    ta = jnp.stack([i for r_ in levels for _, i in r_]).reshape(lh * lw * n * h * w, c) if with_arg else None
-    return tv, ta
+        s = 1 << (a - 1)
+        levels.append([_max_pair(v, i, _shift(v, s, 1), _shift(i, s, 1)) for v, i in levels[-1]])
+    return _flatten_levels(levels, fs.shape[-1])
 
 
 def _levels_for(cap: int, size: int) -> int:
@@ -159,25 +179,12 @@ def _pool_rowexact_max(feat, hs, lenh, ws, lenw, bidx, lh: int, lw: int, with_ar
     every bin height 1..lh exactly and power-of-two widths, so a bin needs 2 lookups (left / right window)
     instead of 4, for lh instead of bit_length(lh - 1) row levels. Needs every bin height <= lh."""
     n, h, w, c = feat.shape
-    arg = (jnp.broadcast_to(jnp.arange(h * w, dtype=jnp.int32).reshape(1, h, w, 1), feat.shape)
-           if with_arg else None)
-
-    def shifted(v, a, s, axis):
-        sv = jnp.roll(v, -s, axis=axis)
-        if not with_arg:
-            return jnp.maximum(v, sv), None
-        return _pick(v, a, sv, jnp.roll(a, -s, axis=axis))
-
-    row = [(feat, arg)]
-    for b in range(1, lw):
-        row.append(shifted(*row[-1], 1 << (b - 1), 2))
+    row = _width_levels(feat, lw, with_arg)
     levels = [row]
     for a in range(1, lh):  # height a + 1 = height a, and the single row a below it
-        levels.append([(jnp.maximum(v, jnp.roll(v0, -a, axis=1)), None) if not with_arg else
-                       _pick(v, i, jnp.roll(v0, -a, axis=1), jnp.roll(i0, -a, axis=1))
+        levels.append([_max_pair(v, i, _shift(v0, a, 1), _shift(i0, a, 1))
                        for (v, i), (v0, i0) in zip(levels[-1], row)])
-    tv = jnp.stack([v for r_ in levels for v, _ in r_]).reshape(lh * lw * n * h * w, c)
-    ta = jnp.stack([i for r_ in levels for _, i in r_]).reshape(lh * lw * n * h * w, c) if with_arg else None
+    tv, ta = _flatten_levels(levels, c)
     kw = _level(lenw, lw)
     w1 = jnp.maximum(ws + lenw - (1 << kw), 0)
     base = (((jnp.minimum(lenh, lh) - 1)[:, :, None] * lw + kw[:, None, :]) * n + bidx[:, None, None]) * (h * w)
