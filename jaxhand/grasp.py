@@ -308,16 +308,18 @@ def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
     d_f = min(cfg.rim_finger_depth, 0.75 * h)
     z_t, z_f = half_h - d_t, half_h - d_f
     r_c = R(z_t) - 0.5 * t                                         # mid-wall at the thumb's height
+    r_f = R(z_f)                                                   # outer radius at the fingers' height
     ez = np.array([0.0, 0.0, 1.0])
+    extras = {}
+    for ps in cfg.preshapes:   # the contact distances depend on the pre-shape only, not on the azimuth
+        lat = np.asarray(_LATERAL[ps], np.float64)
+        half_f = np.where(np.abs(lat) < r_f - 0.004, np.sqrt(np.maximum(r_f ** 2 - lat ** 2, 0.0)) - r_c, np.nan)
+        extras[ps] = {"half_t": r_c - (R(z_t) - t), "half_f": half_f, "drop": d_f - d_t}
     rows = []
     for th in azimuths:
         g = np.array([math.cos(th), math.sin(th), 0.0])
         for ps in cfg.preshapes:
-            lat = np.asarray(_LATERAL[ps], np.float64)
-            r_f = R(z_f)
-            half_f = np.where(np.abs(lat) < r_f - 0.004, np.sqrt(np.maximum(r_f ** 2 - lat ** 2, 0.0)) - r_c, np.nan)
-            extra = {"half_t": r_c - (R(z_t) - t), "half_f": half_f, "drop": d_f - d_t}
-            rows.append((pos + z_t * ez + r_c * g, g, -ez, z_t, d_t, ps, "top", extra))
+            rows.append((pos + z_t * ez + r_c * g, g, -ez, z_t, d_t, ps, "top", extras[ps]))
     return rows
 
 

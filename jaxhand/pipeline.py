@@ -377,15 +377,16 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
 
     res = clock.stage("validate", validate)
     d = res.numpy()                                             # [K, B] each, one device-to-host copy
-    succ, disp = d["success"][:, :n], d["displacement"][:, :n]
+    succ = d["success"][:, :n]
+    margin = verdict_margins(d, vcfg)[:, :n]                    # [K, n]
     verdicts = [{k: (bool(v[0, i]) if v.dtype == bool else float(v[0, i])) for k, v in d.items()} for i in range(n)]
     held = succ.mean(axis=0)
+    worst = margin.min(axis=0)
     for k, j in enumerate(order):
         result.candidates[j].update({"validated": True, **verdicts[k], "hypotheses_held": float(held[k]),
-                                     "worst_margin": float(np.min(verdict_margins(d, vcfg)[:, k]))})
+                                     "worst_margin": float(worst[k])})
     # Best: held on the most object hypotheses, then the largest worst-case margin to the success bounds
     # over the hypotheses, then the smaller IK error (margin_choice).
-    margin = verdict_margins(d, vcfg)[:, :n]
     best = margin_choice(succ, margin, plan.ik_error[order])
     if best < 0:
         result.status, result.message = STATUS_NO_GRASP, (
