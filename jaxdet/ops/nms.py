@@ -15,11 +15,11 @@ sweeps on detector output (the length of the longest "suppressed-by-a-box-that-i
   comparison inside the matrix kernel, 8 sweeps run per loop iteration (a GPU loop iteration costs a
   condition round trip, a sweep over the packed matrix little), and each kept box's output slot is the count
   of kept boxes ranking above it (one fused N x N reduction), written by one scatter.
-* ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration,
-  ``nonzero`` compaction.
   Written to cut the fixed per-call cost on a GPU (fewer loop round trips, no sort); not yet timed there, and
   slower on CPU (its N^2 rank comparisons), so not the default until a GPU run says so
   (``experiments/bench_ops.py`` times all three side by side).
+* ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration,
+  ``nonzero`` compaction (separates the unrolling's effect from dropping the sort).
 * ``method="fixpoint_bool"``: ``fixpoint`` with an unpacked bool matrix.
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
