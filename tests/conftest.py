@@ -7,6 +7,9 @@ Also shared here (the suite must stay well inside CI's 15 minutes on 2 cores, wh
     Unmarked tests are still spread one by one.
   * ``cheap_compiles()``: XLA CPU compiles at optimization level 0 for the MJX rollouts (about half the compile
     time of the default level; the 300-step runs take a few seconds longer, far less than the compile saves).
+  * Reproducible randomness: NumPy generators in the tests take fixed seeds, and hypothesis runs the
+    ``repro`` profile (derandomized: the same examples on every run, so CI cannot fail by luck of the draw).
+    ``pytest --hypothesis-profile=explore`` draws fresh examples when hunting for new failures.
   * ``cube_validation`` / ``cube_mjx``: the test cube's grasp plan, validator, candidate batch and its MJX run,
     shared by tests/test_sim.py and tests/test_sharding.py (one grasp plan, one MJX compile per session).
 """
@@ -18,6 +21,11 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+settings.register_profile("repro", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile("repro")
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -53,7 +53,7 @@ def ref_decode(d, ex, w):
 
 
 def test_area_and_iou_random():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(74201)
     a, b = rand_boxes(rng, 7), rand_boxes(rng, 5)
     np.testing.assert_allclose(ops.box_area(a.astype(np.float32)), ref_area(a), rtol=1e-5)
     np.testing.assert_allclose(ops.box_iou(a.astype(np.float32), b.astype(np.float32)), ref_iou(a, b),
@@ -82,7 +82,7 @@ def test_clip_boxes_jit_vmap():
 
 @pytest.mark.parametrize("weights", [(1.0, 1.0, 1.0, 1.0), (10.0, 10.0, 5.0, 5.0)])
 def test_encode_decode_reference(weights):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(74202)
     gt, ex = rand_boxes(rng, 9), rand_boxes(rng, 9)
     enc = ops.encode_boxes(gt.astype(np.float32), ex.astype(np.float32), weights)
     np.testing.assert_allclose(enc, ref_encode(gt, ex, weights), rtol=2e-4, atol=2e-4)
@@ -94,7 +94,7 @@ def test_encode_decode_reference(weights):
 
 
 def test_decode_broadcast_per_class():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(74203)
     ex = rand_boxes(rng, 3).astype(np.float32)
     d = rng.normal(size=(3, 4, 4)).astype(np.float32)
     got = jax.jit(ops.decode_boxes, static_argnums=2)(d, ex[:, None, :], (10.0, 10.0, 5.0, 5.0))

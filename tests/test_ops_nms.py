@@ -55,7 +55,7 @@ def check(got, want, max_output=N):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_random_against_reference(method):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61901)
     for thr in (0.3, 0.5, 0.7):
         b, s = rand_case(rng)
         check(jitted(method)(b, s, thr, np.ones(N, bool)), ref_nms(b, s, thr))
@@ -63,7 +63,7 @@ def test_random_against_reference(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_batched_against_reference(method):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61902)
     b, s = rand_case(rng)
     c = rng.integers(0, 3, N).astype(np.int32)
     check(jitted(method, True)(b, s, c, 0.4, np.ones(N, bool)), ref_nms(b, s, 0.4, classes=c))
@@ -71,7 +71,7 @@ def test_batched_against_reference(method):
 
 @pytest.mark.parametrize("method", METHODS)
 def test_edge_cases(method):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61903)
     f = jitted(method)
     b, s = rand_case(rng)
     # identical boxes, equal scores: only the lowest index survives
@@ -100,7 +100,7 @@ def test_edge_cases(method):
 
 
 def test_truncation_and_no_boxes():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61904)
     b, s = rand_case(rng)
     want = ref_nms(b, s, 0.7)
     for method in METHODS:
@@ -126,14 +126,14 @@ def test_long_suppression_chain_and_score_ties(method):
         ties[1::2] = -0.0 if val == 0.0 else ties[1::2]
         check(f(chain, ties, 0.6, np.ones(N, bool)), list(range(0, N, 2)))
     # ranks from a few distinct scores, out of index order
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61905)
     b, _ = rand_case(rng)
     sr = rng.integers(0, 4, N).astype(np.float32)
     check(f(b, sr, 0.3, np.ones(N, bool)), ref_nms(b, sr, 0.3))
 
 
 def test_vmap_over_batch():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(61906)
     cases = [rand_case(rng) for _ in range(3)]
     b = jnp.stack([c[0] for c in cases])
     s = jnp.stack([c[1] for c in cases])

@@ -112,7 +112,7 @@ def pool_fn(scale):
 
 @pytest.mark.parametrize("scale,g,aligned", [(1.0, 2, False), (0.5, 2, True), (0.25, 1, False), (1.0, 3, True)])
 def test_roi_align_reference(scale, g, aligned):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76001)
     feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
     boxes, bidx = make_boxes(rng, scale)
     got = align_fn(scale, g, aligned)(feat, boxes, bidx)
@@ -122,7 +122,7 @@ def test_roi_align_reference(scale, g, aligned):
 
 @pytest.mark.parametrize("scale", [1.0, 0.5, 0.25])
 def test_roi_pool_reference(scale):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76002)
     feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
     boxes, bidx = make_boxes(rng, scale)
     # Half-cell corners exercise round-half-away-from-zero.
@@ -161,7 +161,7 @@ def fd_grad(fn, feat, gout, eps):
 
 
 def test_roi_align_gradient_matches_finite_differences():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76003)
     feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
     boxes, bidx = make_boxes(rng, 0.5)
     boxes, bidx = boxes[[0, 1, 2, 7, 10]], bidx[[0, 1, 2, 7, 10]]
@@ -176,7 +176,7 @@ def test_roi_align_gradient_matches_finite_differences():
 
 
 def test_roi_pool_gradient_goes_to_argmax():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76004)
     feat = rng.permutation(N * H * W * C).reshape(N, H, W, C).astype(np.float32) / 10  # no ties
     boxes, bidx = make_boxes(rng, 1.0)
     gout = rng.normal(size=(len(boxes), PH, PW, C))
@@ -195,7 +195,7 @@ def test_roi_pool_ties_pick_first_in_row_major_order():
 
 
 def test_vmap_no_boxes_and_bf16():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76005)
     feat = rng.normal(size=(3, 1, H, W, C)).astype(np.float32)
     boxes = np.stack([make_boxes(rng, 1.0)[0] for _ in range(3)])
     zeros = np.zeros(boxes.shape[:2], np.int32)
@@ -243,7 +243,7 @@ def test_roi_align_methods_and_per_image_form_agree():
     # columns-first dense order) and the per-image [N, R, 4] form against the reference and each other.
     from jaxdet.ops import roi as roi_mod
 
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76006)
     feat = rng.normal(size=(N, H, W, C)).astype(np.float32)
     boxes, _ = make_boxes(rng, 0.5)
     per_image = np.stack([boxes, boxes[::-1]])  # [N, R, 4]
@@ -272,7 +272,7 @@ def test_roi_align_methods_and_per_image_form_agree():
 def test_roi_pool_ties_gradient_and_per_image_form():
     # Values from a tiny set make many ties inside every bin; the gradient must go to the first maximum in
     # row-major order (torchvision's argmax), whichever of the table's 4 overlapping windows holds it.
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76007)
     feat = rng.integers(0, 3, size=(N, H, W, C)).astype(np.float32)
     boxes, bidx = make_boxes(rng, 1.0)
     gout = rng.normal(size=(len(boxes), PH, PW, C)).astype(np.float32)
@@ -333,7 +333,7 @@ COVER = {"table2d": (4, 8), "rowexact": (3, 8)}
 def test_roi_pool_capped_exact_at_the_cap(method):
     # Random RoIs whose every bin fits what the capped table covers: the capped path alone (no fallback
     # test) is exact, values and gradient (ties included: small-integer values).
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76008)
     ch, cw = COVER[method]
     feat = rng.integers(0, 3, size=(N, H, W, C)).astype(np.float32)
     # RoI lengths up to PH * (cover - 1) rows keep every bin within the cover (bins <= ceil(L / P) + 1).
@@ -380,7 +380,7 @@ def test_roi_pool_capped_longer_bins_fall_back(method):
     g = np.asarray(g)
     assert g[0, 0, spike_c, 0] == 2.0 and g[0, spike_r, 0, 0] == 1.0 and g.sum() == 3.0
     # the issue-sized map: RoIs larger than the map with the detector's bound, against the reference
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(76009)
     big = rng.normal(size=(1, 38, 64, 2)).astype(np.float32)
     rb = np.array([[-100, -50, 1500, 900], [0, 0, 1024, 608], [500, 200, 520, 230]], np.float32)
     got = jax.jit(lambda f, b: ops.roi_pool(f, b, np.zeros(3, np.int32), 7, 1 / 16, method=method,

@@ -70,7 +70,7 @@ def check(got, want, max_output=K):
 
 @pytest.mark.parametrize("method", ["linear", "gaussian"])
 def test_random_against_reference(method):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(73401)
     for _ in range(2):
         b, s = rand_case(rng)
         check(jitted(method)(b, s, np.ones(N, bool)), ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, K))
@@ -78,7 +78,7 @@ def test_random_against_reference(method):
 
 @pytest.mark.parametrize("method", ["linear", "gaussian"])
 def test_batched_against_reference(method):
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(73402)
     b, s = rand_case(rng)
     c = rng.integers(0, 3, N).astype(np.int32)
     check(jitted(method, True)(b, s, c, np.ones(N, bool)),
@@ -86,7 +86,7 @@ def test_batched_against_reference(method):
 
 
 def test_unroll_does_not_change_results():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(73403)
     b, s = rand_case(rng)
     want = ref_soft_nms(b, s, "linear", 0.3, 0.5, 0.05, K)
     for u in (1, 3):
@@ -94,7 +94,7 @@ def test_unroll_does_not_change_results():
 
 
 def test_edge_cases():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(73404)
     f = jitted("linear")
     b, s = rand_case(rng)
     ones = np.ones(N, bool)
@@ -127,7 +127,7 @@ def test_edge_cases():
 
 
 def test_vmap_over_batch():
-    rng = np.random.default_rng()
+    rng = np.random.default_rng(73405)
     cases = [rand_case(rng) for _ in range(3)]
     fn = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, method="gaussian", score_threshold=0.05,
                                                     max_output=K)))
