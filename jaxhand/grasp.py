@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -152,7 +153,7 @@ class GraspFrames:
     extent: np.ndarray
     preshape: np.ndarray
     approach_kind: np.ndarray
-    finger_drop: np.ndarray | None = None
+    finger_drop: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -259,7 +260,7 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
         for th in top_yaws:
             g = np.array([math.cos(th), math.sin(th), 0.0])
             for ps in cfg.preshapes:
-                rows.append((pos + z_local * ez, g, -ez, z_local, depth, ps, "top"))
+                rows.append(_Row(pos + z_local * ez, g, -ez, z_local, depth, ps, "top"))
     if cfg.side and kind in ("cube", "cup", "can", "bottle"):
         z_local = -half_h + cfg.side_height * height
         if kind == "bottle":   # the body, below the shoulder, near its centre of mass
@@ -271,18 +272,35 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
                 g = sgn * np.cross(ez, a)
                 for ps in cfg.preshapes:
                     ext = float(_half_width(spec, z_local, 0.0))
-                    rows.append((pos + z_local * ez, g, a, z_local, ext, ps, "side"))
-    centre = np.stack([r[0] for r in rows])
-    axis = np.stack([r[1] for r in rows])
-    approach = np.stack([r[2] for r in rows])
+                    rows.append(_Row(pos + z_local * ez, g, a, z_local, ext, ps, "side"))
+    centre = np.stack([r.centre for r in rows])
+    axis = np.stack([r.axis for r in rows])
+    approach = np.stack([r.approach for r in rows])
     # rim rows carry their own contact distances (thumb inside the wall, fingers outside and lower)
-    half_t = np.array([r[7]["half_t"] if len(r) > 7 else float(_half_width(spec, r[3], 0.0)) for r in rows])
-    half_f = np.stack([r[7]["half_f"] if len(r) > 7 else _half_width(spec, r[3], np.asarray(_LATERAL[r[5]]))
+    half_t = np.array([r.half_t if r.half_t is not None else float(_half_width(spec, r.z_local, 0.0))
                        for r in rows])
-    drop = np.array([r[7]["drop"] if len(r) > 7 else 0.0 for r in rows])
+    half_f = np.stack([r.half_f if r.half_f is not None
+                       else _half_width(spec, r.z_local, np.asarray(_LATERAL[r.preshape])) for r in rows])
     return GraspFrames(centre=centre, axis=axis, approach=approach, half_t=half_t, half_f=half_f,
-                       extent=np.array([r[4] for r in rows]), preshape=np.array([r[5] for r in rows]),
-                       approach_kind=np.array([r[6] for r in rows]), finger_drop=drop)
+                       extent=np.array([r.extent for r in rows]), preshape=np.array([r.preshape for r in rows]),
+                       approach_kind=np.array([r.kind for r in rows]),
+                       finger_drop=np.array([r.drop for r in rows]))
+
+
+class _Row(NamedTuple):
+    """One candidate's frame while :func:`grasp_frames` collects them; ``half_t`` / ``half_f`` None: the
+    contact distances follow from the object's surface at ``z_local`` (every row but a bowl's rim pinch)."""
+
+    centre: np.ndarray
+    axis: np.ndarray
+    approach: np.ndarray
+    z_local: float
+    extent: float
+    preshape: str
+    kind: str
+    half_t: float | None = None
+    half_f: np.ndarray | None = None
+    drop: float = 0.0
 
 
 def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
@@ -319,7 +337,7 @@ def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
     for th in azimuths:
         g = np.array([math.cos(th), math.sin(th), 0.0])
         for ps in cfg.preshapes:
-            rows.append((pos + z_t * ez + r_c * g, g, -ez, z_t, d_t, ps, "top", extras[ps]))
+            rows.append(_Row(pos + z_t * ez + r_c * g, g, -ez, z_t, d_t, ps, "top", **extras[ps]))
     return rows
 
 
@@ -362,7 +380,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     used = used & np.concatenate([np.ones((N, 1), bool), np.isfinite(half_f)], 1)
     half_f = np.nan_to_num(half_f)
     half_t = np.nan_to_num(fr.half_t)
-    drop = np.zeros(N) if fr.finger_drop is None else np.asarray(fr.finger_drop, np.float64)
+    drop = np.asarray(fr.finger_drop, np.float64)
     # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
     c_h = np.zeros((N, G, 3))
     c_h[..., 0] = grid[None, :, 0]
