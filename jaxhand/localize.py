@@ -10,7 +10,7 @@ band in world x and y):
   cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
   bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
   radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck). A bottle's
-  box is first widened by ``BOTTLE_BOX_PAD`` (10%) on each side: detector boxes often cut the cap's far edge.
+  box is first widened by ``BOTTLE_BOX_PAD`` (15%) on each side: detector boxes often cut the cap's far edge.
 Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened on each side
 by 30% of its span plus 15% of its lower end, so a noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
 
@@ -124,8 +124,11 @@ def _cube_yaw(box, depth, intr, T_world_cam, position, top_z, half) -> float:
 # small part at the top of a tall box); the cap's top band then loses its far half and its midrange sits up
 # to 8 mm toward the camera (seed-777 scenes 46, 55, 80, 89, 95: 5.5-8.4 mm; padded by 10%: 0.5-1.9 mm), far
 # beyond the hypotheses' +-3 mm, and side grasps validated there miss the true bottle.
-# (estimate_from_box's documented accuracy is for boxes padded 5%.)
-BOTTLE_BOX_PAD = 0.1
+# (estimate_from_box's documented accuracy is for boxes padded 5%.) 15% rather than 10%: over the shipped
+# detector's 229 bottle boxes on the seed-777 and seed-4242 scenes, the horizontal error's 90th percentile is
+# 9.0 / 7.2 / 6.9 / 4.5 mm padded by 0 / 5 / 10 / 15% (median 1.9 / 1.2 / 1.0 / 1.0 mm). Padding the other
+# classes' boxes makes their errors worse (cube 90th percentile 11.9 mm unpadded, 29.2 mm at 10%).
+BOTTLE_BOX_PAD = 0.15
 
 
 def _pad_box(box, frac: float, intr: cam.Intrinsics) -> np.ndarray:

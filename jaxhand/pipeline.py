@@ -28,7 +28,9 @@ class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes bo
 fits, a detection of another class that fits the target and not its own label is taken.
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
-fails there); the execution stage runs on the true scene objects when ``ground_truth`` gives them.
+fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
+same check as the target's); the execution stage runs on the true scene objects when ``ground_truth`` gives
+them.
 """
 from __future__ import annotations
 
@@ -44,6 +46,7 @@ from jaxhand import camera as cam
 from jaxhand import grasp as _grasp
 from jaxhand import localize as _loc
 from jaxhand import objects as _obj
+from jaxhand import occupancy as _occ
 from jaxhand import sim as _sim
 
 __all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
@@ -77,6 +80,9 @@ class PipelineConfig:
       obstacles: put the other localized objects into the validation model; None (default): on for
         ``physics="c"`` (its broad phase skips far pairs), off for MJX (which pays for every hand-obstacle pair
         of every candidate at every step, and compiles a bigger model).
+      occupancy: also put the depth readings around the target that no modelled object explains into the
+        validation model, as static boxes (:func:`jaxhand.occupancy.unexplained_boxes`: missed, mislabelled
+        or misplaced neighbours); None (default): as ``obstacles``.
       reach: hand workspace (metres): the target's horizontal distance from the hand's home
         ``home_xy`` must not exceed it, else the object is out of reach.
       home_xy: the hand mount's home position in the world xy (metres).
@@ -103,6 +109,7 @@ class PipelineConfig:
     max_candidates: int = 32
     near_ik_error: float = 0.02
     obstacles: Optional[bool] = None
+    occupancy: Optional[bool] = None
     reach: float = 0.6
     home_xy: tuple[float, float] = (0.0, -0.35)
     grasp: _grasp.GraspConfig = dataclasses.field(default_factory=_grasp.default_config)
@@ -150,6 +157,8 @@ class PipelineResult:
       grasp: the chosen candidate (dict with its wrist pose, joint targets and verdict) or None.
       execution: verdict of the executed grasp (dict) or None; frames: rendered RGB frames [h, w, 3] uint8.
       timings: seconds per stage.
+      occupancy: the static boxes of unexplained depth put into the validation (rows ``[cx, cy, cz, hx, hy,
+        hz]``, metres; :mod:`jaxhand.occupancy`).
     """
 
     status: str
@@ -161,6 +170,7 @@ class PipelineResult:
     execution: Optional[dict] = None
     frames: list = dataclasses.field(default_factory=list)
     timings: dict = dataclasses.field(default_factory=dict)
+    occupancy: list = dataclasses.field(default_factory=list)
 
     @property
     def success(self) -> bool:
@@ -169,7 +179,8 @@ class PipelineResult:
     def to_dict(self) -> dict:
         return {"status": self.status, "message": self.message, "success": self.success,
                 "detections": self.detections, "target": self.target, "candidates": self.candidates,
-                "grasp": self.grasp, "execution": self.execution, "timings": self.timings}
+                "grasp": self.grasp, "execution": self.execution, "timings": self.timings,
+                "occupancy": self.occupancy}
 
 
 def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -236,8 +247,14 @@ class _Clock:
         return out
 
 
-def _validator(hand, spec, pos, yaw, vcfg, obstacles=()) -> _sim.GraspValidator:
-    return _sim.GraspValidator(hand, spec, pos, _yaw_quat(yaw), vcfg, obstacles=obstacles)
+def _validator(hand, spec, pos, yaw, vcfg, obstacles=(), static_boxes=()) -> _sim.GraspValidator:
+    return _sim.GraspValidator(hand, spec, pos, _yaw_quat(yaw), vcfg, obstacles=obstacles, static_boxes=static_boxes)
+
+
+def _footprint(spec, pos) -> tuple:
+    """``(xy, r, top_z)`` of an object's vertical bounding cylinder, visual parts (a cup's handle) included."""
+    e = _obj.object_half_extents(spec, visual=True)
+    return (np.asarray(pos, np.float64)[:2], float(np.hypot(e[0], e[1])), float(pos[2] + e[2]))
 
 
 def _verdicts(res: _sim.ValidationResult, n: int) -> list[dict]:
@@ -319,6 +336,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                     relabel[i] = lo_t
             for i, lo_t in relabel.items():
                 located[i] = lo_t
+                fits[i] = True
                 dets[i]["relabelled_as"] = cfg.target
             pool = list(relabel) or named
     if not pool:
@@ -363,16 +381,29 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     # that a new object does not recompile anyway, so it simulates only the real candidates.
     cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
     use_obs = (cfg.physics == "c") if cfg.obstacles is None else bool(cfg.obstacles)
-    obstacles = _perceived_obstacles(located, target, dets) if use_obs else []
+
+    def relabel_as(i, kind):
+        try:
+            return _loc.relabel(kind, boxes[i], depth, intr, T, table_z=tz)
+        except ValueError:
+            return None
+
+    obstacles = _perceived_obstacles(located, target, dets, fits, relabel_as) if use_obs else []
+    use_occ = use_obs if cfg.occupancy is None else bool(cfg.occupancy)
+    static = np.zeros((0, 6))
+    if use_occ:
+        keep_out = [_footprint(lo.spec, lo.position)] + [_footprint(sp, p) for sp, p, _ in obstacles]
+        static = _occ.unexplained_boxes(depth, intr, T, tz, lo.position[:2], keep_out)
+    result.occupancy = static.tolist()
     hyps = _loc.hypotheses(lo, K, np.random.default_rng([int(cfg.seed), 7]), vary_size=cfg.physics == "c")
 
     def validate():
         if K == 1:   # the perceived object only: the plain validator, verdicts as [1, B]
-            v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles)
+            v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
             r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
             return jax.tree.map(lambda x: x[None], r)
         v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps], vcfg,
-                                 obstacles=obstacles)
+                                 obstacles=obstacles, static_boxes=static)
         return v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
 
     res = clock.stage("validate", validate)
@@ -399,6 +430,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                     "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
                     "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
                     "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
+                    "approach_dir": np.asarray(c1.approach[0]).tolist(),
                     "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
                     "validation": verdicts[best], "hypotheses": K, "hypotheses_held": float(held[best]),
                     "hand": cfg.side}
@@ -482,26 +514,47 @@ def _yaw_quat(yaw: float) -> tuple:
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
 
-def _perceived_obstacles(located: dict, target: int, dets: list) -> list:
-    """The other localized objects as validation obstacles ``(spec, pos, quat)``, one per physical object:
-    detections whose centres lie within the larger of the two objects' radii of the target or of an obstacle
-    already kept (soft-NMS leaves overlapping boxes of different classes on one object) are dropped; higher
-    scores are kept first."""
-    from jaxhand.objects import object_half_extents
+def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, relabel=None) -> list:
+    """The other localized objects as validation obstacles ``(spec, pos, quat)``, one per physical object.
+
+    Detections are taken in score order; one whose centre lies within the larger of the two objects' radii of
+    the target or of an object already found is another box on that object (soft-NMS leaves overlapping boxes
+    of different classes on one object) and joins it. Each object is then modelled with its highest-scoring
+    label whose measured geometry fits that class (``fits``: :func:`jaxhand.localize.plausible`), as the
+    target is: a wrong neighbour shape (a bowl modelled as a cup, a cube as a ball) lets grasps pass in the
+    validation that hit the real neighbour. If no label of the object fits, ``relabel(i, kind)`` (a
+    :class:`jaxhand.localize.LocalizedObject` of detection ``i`` as ``kind``, or None) is tried for the other
+    classes in :data:`jaxhand.objects.CLASSES` order and the first that fits is used; else the top label."""
+    from jaxhand.objects import CLASSES, object_half_extents
 
     def radius(lo):
         return float(np.max(object_half_extents(lo.spec)[:2]))
 
-    kept = [located[target]]
-    out = []
+    leads, groups = [located[target]], [None]       # group None: boxes on the target itself
     for i in sorted(located, key=lambda i: -dets[i]["score"]):
         if i == target:
             continue
         lo = located[i]
-        if any(np.linalg.norm(lo.position[:2] - k.position[:2]) < max(radius(lo), radius(k)) for k in kept):
+        near = [k for k, ld in enumerate(leads)
+                if np.linalg.norm(lo.position[:2] - ld.position[:2]) < max(radius(lo), radius(ld))]
+        if near:
+            if groups[near[0]] is not None:
+                groups[near[0]].append(i)
             continue
-        kept.append(lo)
-        out.append((lo.spec, lo.position, _yaw_quat(lo.yaw)))
+        leads.append(lo)
+        groups.append([i])
+    out = []
+    for g in groups[1:]:
+        pick = next((located[i] for i in g if fits.get(i, True)), None)
+        if pick is None and relabel is not None:
+            tried = {located[i].kind for i in g}
+            for kind in CLASSES:
+                lo_k = None if kind in tried else relabel(g[0], kind)
+                if lo_k is not None and _loc.plausible(lo_k):
+                    pick = lo_k
+                    break
+        pick = located[g[0]] if pick is None else pick
+        out.append((pick.spec, pick.position, _yaw_quat(pick.yaw)))
     return out
 
 

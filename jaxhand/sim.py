@@ -267,7 +267,7 @@ def agreement(a: ValidationResult, b: ValidationResult) -> float:
 
 # ------------------------------------------------------------------------------------------------------------
 def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
-                   mjcf_config=None, *, engine: str = "mjx", obstacles=()) -> str:
+                   mjcf_config=None, *, engine: str = "mjx", obstacles=(), static_boxes=()) -> str:
     """MJCF of the validation scene: hand on its mount + one object + table plane (+ disturbance motors).
 
     Args:
@@ -280,6 +280,8 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
       obstacles: other objects on the table, a sequence of ``(ObjectSpec, pos [3], quat [4] | None)``: free
         bodies ``obstacle{i}`` that collide with the hand, the object and the table (contype 8, conaffinity
         1|2|4; not with each other), so a grasp that knocks into a neighbour shows.
+      static_boxes: ``[M, 6]`` (centre xyz, half sizes xyz; world, metres): fixed boxes ``static{i}`` with the
+        obstacles' collision bits, e.g. the unexplained depth of :func:`jaxhand.occupancy.unexplained_boxes`.
 
     Returns:
       str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21), object free joint (7), then 7 per
@@ -305,6 +307,12 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         obs_assets.append(_objects.object_asset_xml(ospec, f"obstacle{i}"))
         obs_xml.append(_objects.object_body_xml(ospec, f"obstacle{i}", opos, oquat, contype=OBSTACLE_CONTYPE,
                                                 conaffinity=OBSTACLE_CONAFFINITY, condim=cfg.object_condim))
+    sb = np.asarray(static_boxes, np.float64).reshape(-1, 6)
+    if not np.all(np.isfinite(sb)) or np.any(sb[:, 3:] <= 0):
+        raise ValueError("static_boxes must be finite [M, 6] rows (centre, positive half sizes)")
+    obs_xml.extend(f'<geom name="static{i}" type="box" pos="{_mjcf._fmt(b[:3])}" size="{_mjcf._fmt(b[3:])}" '
+                   f'contype="{OBSTACLE_CONTYPE}" conaffinity="{OBSTACLE_CONAFFINITY}" rgba="0.5 0.5 0.55 0.6"/>'
+                   for i, b in enumerate(sb))
     fmax = max(4.0 * cfg.disturb_accel * spec.mass, 1e-3)
     numerics = []
     if cfg.max_contact_points is not None:
@@ -370,7 +378,7 @@ class GraspValidator:
       object_quat: optional ``[4]`` (w, x, y, z).
       config: :class:`ValidationConfig`; mjcf_config: ``MJCFConfig`` of the hand.
       obstacles: other objects on the table (see :func:`validation_xml`); their free joints follow the
-        object's in qpos. Default none.
+        object's in qpos. Default none. static_boxes: fixed boxes ``[M, 6]`` (see :func:`validation_xml`).
 
     Attributes:
       config, hand, spec; ``xml`` / ``xml_c`` (MJX / C variants), ``model`` / ``model_c`` (MjModel),
@@ -382,7 +390,7 @@ class GraspValidator:
     """
 
     def __init__(self, hand, spec, object_pos=None, object_quat=None, config: ValidationConfig | None = None,
-                 mjcf_config=None, obstacles=()):
+                 mjcf_config=None, obstacles=(), static_boxes=()):
         from . import objects as _objects
 
         self.config = default_config() if config is None else config
@@ -394,10 +402,11 @@ class GraspValidator:
             object_pos = (0.0, 0.0, _objects.object_rest_z(spec, self.config.table_z))
         self.object_pos = np.asarray(object_pos, np.float64)
         self.obstacles = tuple(obstacles)
+        self.static_boxes = np.asarray(static_boxes, np.float64).reshape(-1, 6)
         self.xml = validation_xml(hand, spec, object_pos, object_quat, self.config, self.mjcf_config, engine="mjx",
-                                  obstacles=self.obstacles)
+                                  obstacles=self.obstacles, static_boxes=self.static_boxes)
         self.xml_c = validation_xml(hand, spec, object_pos, object_quat, self.config, self.mjcf_config, engine="c",
-                                    obstacles=self.obstacles)
+                                    obstacles=self.obstacles, static_boxes=self.static_boxes)
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.model_c = mujoco.MjModel.from_xml_string(self.xml_c)
         m = self.model
@@ -739,7 +748,8 @@ class RobustValidator:
       hand: ``HandModel`` (identity mount).
       hypotheses: K >= 1 tuples ``(ObjectSpec, pos [3], quat [4] | None)`` of one object (same kind; e.g.
         :func:`jaxhand.localize.hypotheses`); hypothesis 0 is the nominal one.
-      config, mjcf_config, obstacles: as :class:`GraspValidator` (the same obstacles for every hypothesis).
+      config, mjcf_config, obstacles, static_boxes: as :class:`GraspValidator` (the same for every
+        hypothesis).
 
     Engines:
       C (:meth:`run_c`): one ``mujoco.rollout`` call over ``K * B`` rows, row ``k * B + b`` on hypothesis
@@ -755,14 +765,15 @@ class RobustValidator:
     """
 
     def __init__(self, hand, hypotheses, config: ValidationConfig | None = None, mjcf_config=None,
-                 obstacles=()):
+                 obstacles=(), static_boxes=()):
         hyps = [tuple(h) + (None,) * (3 - len(h)) for h in hypotheses]
         if not hyps:
             raise ValueError("need at least one object hypothesis")
         kinds = {h[0].kind for h in hyps}
         if len(kinds) != 1:
             raise ValueError(f"hypotheses must be of one object kind, got {sorted(kinds)}")
-        self.validators = [GraspValidator(hand, s, p, q, config, mjcf_config, obstacles) for s, p, q in hyps]
+        self.validators = [GraspValidator(hand, s, p, q, config, mjcf_config, obstacles, static_boxes)
+                           for s, p, q in hyps]
         self.K = len(self.validators)
         v0 = self.validators[0]
         self.config, self.T = v0.config, v0.T

@@ -1,0 +1,145 @@
+"""Why did an executed grasp fail? Re-runs chosen scenes of ``pipeline_eval.py`` and executes the chosen grasp
+again on variants of the object that mix perceived and true properties (MuJoCo C, one rollout each).
+
+    python experiments/diagnose_runs.py --seed 777 --only 11,40,52 [--out experiments/results]
+
+Per scene it prints (and writes ``diagnosis.json``): the target's localization error (position, yaw, sizes),
+then the chosen candidate's verdict (lift, displacement, penetration, success) on
+  truth            the true object at its true pose among the true neighbours (what the evaluation executed);
+  truth alone      the same without neighbours;
+  truth @ percept  the true object (geometry, mass, friction) at the perceived position and yaw, true neighbours;
+  geom @ truth     the perceived geometry with the true mass and friction at the true pose, true neighbours;
+  physics @ percept the perceived geometry and pose with the true mass and friction, true neighbours;
+  percept          the perceived object at the perceived pose among the true neighbours.
+A variant that flips the verdict against ``truth`` names what the validation got wrong: the pose, the
+geometry, the mass and friction, or the neighbours. ``--sweep N`` also runs the chosen grasp on N poses of the
+true object around its true pose (the hypotheses' spread: +-3 mm, a cube's yaw +-0.05 rad, a round object's
+yaw over one side of its collision polygon), true neighbours, and prints the share that held: how fragile the
+grasp is to what perception cannot pin down.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxhand import demo, pipeline, scene as sc  # noqa: E402
+from jaxhand import sim as _sim  # noqa: E402
+from jaxhand.objects import CLASSES  # noqa: E402,F401
+
+TARGETS = ("cube", "cup", "bowl", "bottle")
+
+
+def _yaw_err(kind, a, b):
+    period = np.pi / 2 if kind == "cube" else 2 * np.pi
+    d = (a - b + period / 2) % period - period / 2
+    return float(d)
+
+
+def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0) -> dict:
+    s = sc.sample_scene(np.random.default_rng([seed, i]))
+    f = sc.render(s)
+    present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
+    target = present[i % len(present)]
+    seen = {}
+
+    def truth(lo, objs=s.objects):
+        same = [o for o in objs if o.spec.kind == lo.kind]
+        if not same:
+            return None
+        o = min(same, key=lambda o: np.linalg.norm(np.asarray(o.pos) - lo.position))
+        others = [(p.spec, np.asarray(p.pos, np.float64), float(p.yaw)) for p in objs if p is not o]
+        seen.update(lo=lo, obj=o, others=others)
+        return o.spec, np.asarray(o.pos, np.float64), float(o.yaw), others
+
+    cfg = dataclasses.replace(cfg0, target=target, seed=i)
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=s.table_z, ground_truth=truth)
+    out = {"scene": i, "target": target, "status": r.status, "success": bool(r.success)}
+    if r.grasp is None or "lo" not in seen:
+        return out
+    lo, o, others = seen["lo"], seen["obj"], seen["others"]
+    g = r.grasp
+    out.update(chosen=f"{g['approach']} {g['preshape']}", hypotheses_held=g["hypotheses_held"],
+               pos_err_mm=(1000 * (lo.position - np.asarray(o.pos))).round(1).tolist(),
+               yaw_err=round(_yaw_err(lo.kind, lo.yaw, o.yaw), 3),
+               perceived_size={k: round(v, 4) for k, v in lo.spec.params.items()},
+               true_size={k: round(v, 4) for k, v in o.spec.params.items()},
+               true_mass=o.spec.mass, true_friction=list(o.spec.friction),
+               perceived_mass=lo.spec.mass, perceived_friction=list(lo.spec.friction))
+    c1 = _sim.GraspCandidates(*(np.asarray(g[k], np.float32)[None] for k in
+                                ("wrist_pos", "wrist_quat", "approach_dir", "q_pre", "q_close")))
+    hand = pipeline._hand(cfg.side)
+    vcfg = dataclasses.replace(cfg.validation, table_z=s.table_z)
+    quat = lambda yaw: pipeline._yaw_quat(yaw)
+    obs_true = [(sp, p, quat(y)) for sp, p, y in others]
+    phys = dict(mass=o.spec.mass, friction=o.spec.friction)
+    variants = {
+        "truth": (o.spec, o.pos, o.yaw, obs_true),
+        "truth alone": (o.spec, o.pos, o.yaw, []),
+        "truth @ percept": (o.spec, lo.position, lo.yaw, obs_true),
+        "geom @ truth": (dataclasses.replace(lo.spec, **phys), o.pos, o.yaw, obs_true),
+        "physics @ percept": (dataclasses.replace(lo.spec, **phys), lo.position, lo.yaw, obs_true),
+        "percept": (lo.spec, lo.position, lo.yaw, obs_true),
+    }
+    res = {}
+    for name, (spec, pos, yaw, obs) in variants.items():
+        v = pipeline.execute_grasp(hand, spec, np.asarray(pos, np.float64), float(yaw), c1, vcfg, frames=0,
+                                   obstacles=obs)["verdict"]
+        res[name] = {k: (round(float(v[k]), 4) if not isinstance(v[k], bool) else v[k])
+                     for k in ("success", "lift", "displacement", "max_penetration") if k in v}
+    out["variants"] = res
+    if sweep > 0:
+        import math
+
+        from jaxhand import objects as _obj
+
+        rng = np.random.default_rng([seed, i, 99])
+        hyps = []
+        for _ in range(sweep):
+            p = np.asarray(o.pos, np.float64).copy()
+            p[:2] += rng.uniform(-0.003, 0.003, 2)
+            dy = rng.uniform(-0.05, 0.05) if o.spec.kind == "cube" else rng.uniform(0, 2 * math.pi / _obj.N_SIDES)
+            hyps.append((o.spec, p, quat(float(o.yaw) + dy)))
+        rv = _sim.RobustValidator(hand, hyps, vcfg, obstacles=obs_true)
+        held = np.asarray(rv.validate_c(c1).success)[:, 0]
+        out["sweep_held"] = float(held.mean())
+    out["execution"] = {k: r.execution[k] for k in ("success", "lift", "displacement") if k in r.execution}
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seed", type=int, default=777)
+    ap.add_argument("--only", required=True, help="comma-separated scene indices")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--candidates", type=int, default=64)
+    ap.add_argument("--hypotheses", type=int, default=6)
+    ap.add_argument("--rollouts", type=int, default=256)
+    ap.add_argument("--sweep", type=int, default=0, help="poses of the true object to run the chosen grasp on")
+    ap.add_argument("--out", default=None, help="folder for diagnosis.json (default: print only)")
+    args = ap.parse_args(argv)
+    det = demo._detector(args.checkpoint)
+    # pipeline_eval.py's settings, so the same grasp is chosen
+    cfg0 = pipeline.default_config(physics="c", frames=0, max_candidates=args.candidates,
+                                   hypotheses=args.hypotheses, max_rollouts=args.rollouts)
+    rows = []
+    for i in [int(v) for v in args.only.split(",") if v.strip()]:
+        d = diagnose(args.seed, i, det, cfg0, args.sweep)
+        rows.append(d)
+        print(json.dumps(d), flush=True)
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "diagnosis.json").write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
