@@ -41,5 +41,7 @@ __all__ += ["GraspCandidates", "GraspValidator", "RobustValidator", "ValidationC
 from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)
 from jaxhand.pipeline import PipelineConfig, PipelineResult, margin_choice, verdict_margins  # noqa: E402
 from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
+from jaxhand.occupancy import unexplained_boxes  # noqa: E402
 
-__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "margin_choice", "verdict_margins", "pipeline"]
+__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "margin_choice", "verdict_margins", "pipeline",
+            "unexplained_boxes"]
