@@ -14,7 +14,7 @@ Reported (``experiments/results/pipeline.md`` and ``.json``):
     failure of that class).
 
 usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
-       [--rollouts 256] [--only 3,5,17] [--out experiments/results]
+       [--rollouts 256] [--refine 8] [--only 3,5,17] [--out experiments/results]
 """
 from __future__ import annotations
 
@@ -60,6 +60,8 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=64)
     ap.add_argument("--hypotheses", type=int, default=6, help="object hypotheses per validation (1: perceived only)")
     ap.add_argument("--rollouts", type=int, default=256, help="at most this many candidates x hypotheses per validation")
+    ap.add_argument("--refine", type=int, default=None,
+                    help="best candidates validated again on fresh hypotheses (default: the pipeline's, 8 on C)")
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
 
     det = demo._detector(args.checkpoint)
     cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
-                                   hypotheses=args.hypotheses, max_rollouts=args.rollouts)
+                                   hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()
@@ -136,6 +138,8 @@ def main(argv=None) -> int:
                      "candidates": len(r.candidates), "feasible": n_feas,
                      "validated_ok": sum(bool(c.get("success")) for c in r.candidates),
                      "hypotheses_held": None if r.grasp is None else r.grasp.get("hypotheses_held"),
+                     "hypotheses": None if r.grasp is None else r.grasp.get("hypotheses"),
+                     "occupancy_boxes": len(r.occupancy),
                      "timings": r.timings})
         # after every scene: the state so far, so an interrupted run can still be reported (--from-partial)
         (out_dir / "pipeline_partial.json").write_text(json.dumps(
@@ -179,6 +183,7 @@ def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
         "# Pipeline evaluation", "",
         f"`python experiments/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics} "
         f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}"
+        + (f" --refine {args.refine}" if getattr(args, "refine", None) is not None else "")
         + (f" --only {args.only}" if getattr(args, "only", None) else "") + "` "
         f"on {summary['hardware']}; {wall / 60:.1f} min wall. Scenes drawn with seed {args.seed} (the shipped "
         "detector was trained on seed 2026 scenes); grasps executed on the true objects among the "

@@ -11,6 +11,8 @@ Stages (each timed; ``PipelineResult.timings`` in seconds):
              consistent with the perception (:func:`jaxhand.localize.hypotheses`); the grasp that held on
              the most hypotheses, then with the largest worst-case margin to the success bounds over them,
              is chosen (:func:`margin_choice`);
+  refine     the few best of them validated again on more, fresh hypotheses, and the choice made over all
+             (``PipelineConfig.refine``; on by default on MuJoCo C);
   execute    the best validated grasp run again on the object as the simulator really has it (ground truth,
              when known: localization and size errors then show) or on the perceived object, with frames
              rendered for the report.
@@ -100,6 +102,12 @@ class PipelineConfig:
         ``max(1, max_rollouts // hypotheses)`` candidates (and ``max_candidates``) are validated. None: 256
         on MuJoCo C, 64 on MJX (a compiled batch; on a CPU its cost grows with every row, and the demo must
         stay within minutes).
+      refine: M, the best candidates of the first validation that are validated again on
+        ``refine_hypotheses`` fresh hypotheses; the grasp executed is then chosen by :func:`margin_choice` over
+        all ``hypotheses + refine_hypotheses`` of them (the first validation's scores of its own winners are
+        biased upward: a fragile grasp that held 6 of 6 by luck is caught by the second look). None: 8 on
+        MuJoCo C with ``hypotheses > 1``, else 0 (off; on MJX it is a second compiled batch).
+        refine_hypotheses: K2 of that second validation.
     """
 
     target: Optional[str] = None
@@ -119,6 +127,8 @@ class PipelineConfig:
     seed: int = 0
     hypotheses: Optional[int] = None
     max_rollouts: Optional[int] = None
+    refine: Optional[int] = None
+    refine_hypotheses: int = 24
 
     def __post_init__(self):
         if self.target is not None and self.target not in _obj.CLASSES:
@@ -131,6 +141,10 @@ class PipelineConfig:
             raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
         if self.hypotheses is not None and int(self.hypotheses) < 1:
             raise ValueError(f"hypotheses must be >= 1, got {self.hypotheses}")
+        if self.refine is not None and int(self.refine) < 0:
+            raise ValueError(f"refine must be >= 0, got {self.refine}")
+        if int(self.refine_hypotheses) < 0:
+            raise ValueError(f"refine_hypotheses must be >= 0, got {self.refine_hypotheses}")
         if self.max_rollouts is not None and int(self.max_rollouts) < 1:
             raise ValueError(f"max_rollouts must be >= 1, got {self.max_rollouts}")
         if not (0.0 <= self.score_threshold <= 1.0):
@@ -424,6 +438,34 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             f"none of the {n} validated candidates held the {lo.kind} in simulation "
             f"(on any of {K} object hypotheses)")
         return result
+    K_all, held_best = K, float(held[best])
+    M_req = (8 if cfg.physics == "c" and K > 1 else 0) if cfg.refine is None else int(cfg.refine)
+    M = min(M_req, int(np.sum(succ.sum(axis=0) > 0)))
+    if M > 0 and cfg.refine_hypotheses > 0:
+        # Second look at the M best: with 42 candidates judged on 6 hypotheses, a fragile grasp reaches 6 of 6 by
+        # luck often enough to win (experiments/results/pipeline.md). Fresh draws, the same perception.
+        rank = np.lexsort((plan.ik_error[order], -worst, -succ.sum(axis=0)))[:M]
+        K2 = int(cfg.refine_hypotheses)
+        hyps2 = _loc.hypotheses(lo, K2 + 1, np.random.default_rng([int(cfg.seed), 8]),
+                                vary_size=cfg.physics == "c")[1:]
+
+        def refine():
+            c2 = plan.candidates[order[rank]]
+            c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
+            v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps2], vcfg,
+                                     obstacles=obstacles, static_boxes=static)
+            return v.validate_mjx(c2) if cfg.physics == "mjx" else v.validate_c(c2)
+
+        d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
+        succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
+        margin2 = np.concatenate([margin[:, rank], verdict_margins(d2, vcfg)], 0)
+        held2 = succ2.mean(axis=0)
+        for r, k in enumerate(rank):
+            result.candidates[order[k]].update({"refine_held": float(held2[r]),
+                                                "refine_worst_margin": float(margin2[:, r].min())})
+        b2 = margin_choice(succ2, margin2, plan.ik_error[order[rank]])
+        if b2 >= 0:
+            best, K_all, held_best = int(rank[b2]), K + K2, float(held2[b2])
     j = int(order[best])
     c1 = plan.candidates[np.array([j])]
     result.grasp = {"candidate": j, "approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
@@ -432,7 +474,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                     "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
                     "approach_dir": np.asarray(c1.approach[0]).tolist(),
                     "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
-                    "validation": verdicts[best], "hypotheses": K, "hypotheses_held": float(held[best]),
+                    "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
                     "hand": cfg.side}
 
     truth = ground_truth(lo) if ground_truth is not None else None

@@ -23,6 +23,7 @@ def frame():
 
 
 def _fast_cfg(**kw):
+    kw = {"refine": 2, "refine_hypotheses": 3, **kw}
     return pipeline.default_config(physics="c", frames=2, frame_size=(60, 80), max_candidates=8, **kw)
 
 
@@ -41,8 +42,16 @@ def test_ground_truth_boxes_to_held_cube(frame):
     assert r.execution["on"] == "ground_truth" and r.execution["success"]
     assert r.grasp["validation"]["success"]
     assert len(r.frames) == 2 and r.frames[0].shape == (60, 80, 3) and r.frames[0].dtype == np.uint8
-    assert set(r.timings) == {"localize", "plan", "validate", "execute"}
+    assert set(r.timings) == {"localize", "plan", "validate", "refine", "execute"}
     assert all(np.isfinite(v) for v in r.timings.values())
+    # the second look: the 2 best re-validated on 3 fresh hypotheses, the choice made over all 6 + 3
+    refined = [c for c in r.candidates if "refine_held" in c]
+    assert len(refined) == 2 and r.grasp["hypotheses"] == 9
+    chosen = r.candidates[r.grasp["candidate"]]
+    assert chosen in refined and r.grasp["hypotheses_held"] == chosen["refine_held"]
+    assert chosen["refine_held"] == max(c["refine_held"] for c in refined)
+    assert all(0.0 <= c["refine_held"] <= 1.0 and c["refine_held"] * 9 == round(c["refine_held"] * 9)
+               for c in refined)
 
 
 def test_shipped_detector_finds_the_scene_objects(frame):
@@ -239,10 +248,12 @@ def test_object_hypotheses_follow_the_class_and_the_measurements():
 
 
 def test_one_hypothesis_is_the_perceived_object_only(frame):
-    """hypotheses=1: the plain validator on the perceived object (MJX's default path), verdicts as [1, B]."""
+    """hypotheses=1: the plain validator on the perceived object (MJX's default path), verdicts as [1, B]; the
+    default refinement is then off."""
     s, f, dets = frame
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
-                     config=_fast_cfg(target="cube", hypotheses=1))
+                     config=_fast_cfg(target="cube", hypotheses=1, refine=None))
+    assert "refine" not in r.timings
     assert r.status == "ok", r.message
     assert r.grasp["hypotheses"] == 1 and r.grasp["hypotheses_held"] == 1.0 and r.grasp["validation"]["success"]
     held = [c["hypotheses_held"] for c in r.candidates if c.get("validated")]
