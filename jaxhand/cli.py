@@ -79,6 +79,9 @@ def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
     p.add_argument("--hypotheses", type=int, default=None,
                    help="object hypotheses every candidate is validated on (1: the perceived object only; "
                         "default: 6 with --physics c, 1 with mjx)")
+    p.add_argument("--refine", type=int, default=None,
+                   help="best candidates validated again on 24 fresh hypotheses before the choice (default: 8 "
+                        "with --physics c and more than one hypothesis, else 0)")
     p.add_argument("--hand", choices=("right", "left"), default="right", help="which hand grasps")
     p.add_argument("--score-threshold", type=float, default=0.3, help="ignore detections below this score")
     p.add_argument("--frames", type=int, default=6, help="frames of the executed grasp to render (0: none)")
@@ -94,7 +97,7 @@ def _pipeline_config(args: argparse.Namespace):
     return pipeline.default_config(
         target=args.target, physics=args.physics, max_candidates=args.candidates, side=args.hand,
         score_threshold=args.score_threshold, frames=args.frames, seed=args.seed, hypotheses=args.hypotheses,
-        grasp=dataclasses.replace(grasp.default_config(), ik_seeds=args.seeds))
+        refine=args.refine, grasp=dataclasses.replace(grasp.default_config(), ik_seeds=args.seeds))
 
 
 def _demo_run(args: argparse.Namespace) -> int:
