@@ -31,8 +31,9 @@ fits, a detection of another class that fits the target and not its own label is
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
-same check as the target's); the execution stage runs on the true scene objects when ``ground_truth`` gives
-them.
+same check as the target's), and what the depth shows around the target that no perceived object explains
+becomes static boxes (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced by perception);
+the execution stage runs on the true scene objects when ``ground_truth`` gives them.
 """
 from __future__ import annotations
 
