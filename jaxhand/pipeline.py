@@ -96,8 +96,9 @@ class PipelineConfig:
       hypotheses: K, object hypotheses every candidate is validated on (:func:`jaxhand.localize.hypotheses`:
         the perceived object, then the class's unseen parameters and the measured ones within the
         localization error; 1 = the perceived object only). The chosen grasp is the one that held on the
-        most hypotheses (ties: the larger worst-case margin, then the smaller IK error; :func:`margin_choice`). MuJoCo C varies sizes too; MJX varies mass, friction and
-        position on the perceived geometry (one compiled model). None: 6 on MuJoCo C, 1 on MJX (on a CPU the
+        most hypotheses (ties: the larger worst-case margin, then the smaller IK error; :func:`margin_choice`).
+        MuJoCo C varies sizes too; MJX varies mass, friction and position on the perceived geometry (one
+        compiled model). None: 6 on MuJoCo C, 1 on MJX (on a CPU the
         MJX batch of candidates x hypotheses would take the demo past its time budget; pass K to use it).
       max_rollouts: bound on candidates x hypotheses per validation call: at most
         ``max(1, max_rollouts // hypotheses)`` candidates (and ``max_candidates``) are validated. None: 256
@@ -484,8 +485,9 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         ex_obs = [(o[0], o[1], _yaw_quat(o[2])) for o in truth[3]] if len(truth) > 3 else []
     else:
         spec, pos, yaw, ex_obs = lo.spec, lo.position, lo.yaw, obstacles
+    ex_static = static if truth is None else ()     # the true scene has its true objects instead
     ex = clock.stage("execute", execute_grasp, hand, spec, pos, yaw, c1, vcfg, frames=cfg.frames,
-                     frame_size=cfg.frame_size, obstacles=ex_obs)
+                     frame_size=cfg.frame_size, obstacles=ex_obs, static_boxes=ex_static)
     result.execution = {"on": "ground_truth" if truth is not None else "perceived",
                         "obstacles": len(ex_obs), **ex["verdict"]}
     result.frames = ex["frames"]
@@ -602,18 +604,18 @@ def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, rel
 
 
 def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.ValidationConfig, *,
-                  frames: int = 6, frame_size=(360, 480), obstacles=()) -> dict:
+                  frames: int = 6, frame_size=(360, 480), obstacles=(), static_boxes=()) -> dict:
     """Runs one candidate once on MuJoCo's C engine on the given object (and ``obstacles``, ``(spec, pos,
-    quat)`` of the other objects on the table) and renders ``frames`` RGB frames evenly over the schedule
-    (first and last included). The verdict comes from the same run, with the validation's criteria and
-    checkpoint conventions (:meth:`jaxhand.sim.GraspValidator.run_c`), so it equals ``validate_c`` on that
-    model.
+    quat)`` of the other objects on the table; ``static_boxes``, ``[M, 6]`` fixed boxes) and renders ``frames``
+    RGB frames evenly over the schedule (first and last included). The verdict comes from the same run, with
+    the validation's criteria and checkpoint conventions (:meth:`jaxhand.sim.GraspValidator.run_c`), so it
+    equals ``validate_c`` on that model.
 
     Returns: dict ``verdict`` (the validation fields of that run) and ``frames`` (list of uint8 [h, w, 3]).
     """
     import mujoco
 
-    v = _validator(hand, spec, pos, yaw, vcfg, obstacles)
+    v = _validator(hand, spec, pos, yaw, vcfg, obstacles, static_boxes)
     m = v.model_c
     d = mujoco.MjData(m)
     ctrl = np.asarray(v.controls(cand), np.float64)[0]
