@@ -33,7 +33,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxhand import demo, pipeline, scene as sc  # noqa: E402
 from jaxhand import sim as _sim  # noqa: E402
-from jaxhand.objects import CLASSES  # noqa: E402,F401
 
 TARGETS = ("cube", "cup", "bowl", "bottle")
 
