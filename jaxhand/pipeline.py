@@ -330,6 +330,14 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         return tz, out
 
     tz, located = clock.stage("localize", localize_all)
+
+    def relabel_as(i, kind):
+        """Detection ``i`` localized as ``kind``, or None when its box has too few depth readings."""
+        try:
+            return _loc.relabel(kind, boxes[i], depth, intr, T, table_z=tz)
+        except ValueError:
+            return None
+
     for i, lo in located.items():
         dets[i].update(lo.to_dict())
     fits = {i: _loc.plausible(lo) for i, lo in located.items()}
@@ -344,11 +352,8 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             for i in located:
                 if i in named or fits[i]:
                     continue
-                try:
-                    lo_t = _loc.relabel(cfg.target, boxes[i], depth, intr, T, table_z=tz)
-                except ValueError:
-                    continue
-                if _loc.plausible(lo_t):
+                lo_t = relabel_as(i, cfg.target)
+                if lo_t is not None and _loc.plausible(lo_t):
                     relabel[i] = lo_t
             for i, lo_t in relabel.items():
                 located[i] = lo_t
@@ -398,12 +403,6 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
     use_obs = (cfg.physics == "c") if cfg.obstacles is None else bool(cfg.obstacles)
 
-    def relabel_as(i, kind):
-        try:
-            return _loc.relabel(kind, boxes[i], depth, intr, T, table_z=tz)
-        except ValueError:
-            return None
-
     obstacles = _perceived_obstacles(located, target, dets, fits, relabel_as) if use_obs else []
     use_occ = use_obs if cfg.occupancy is None else bool(cfg.occupancy)
     static = np.zeros((0, 6))
@@ -413,14 +412,18 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     result.occupancy = static.tolist()
     hyps = _loc.hypotheses(lo, K, np.random.default_rng([int(cfg.seed), 7]), vary_size=cfg.physics == "c")
 
+    def validate_on(hyps_, cands_):
+        """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles."""
+        v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
+                                 obstacles=obstacles, static_boxes=static)
+        return v.validate_mjx(cands_) if cfg.physics == "mjx" else v.validate_c(cands_)
+
     def validate():
         if K == 1:   # the perceived object only: the plain validator, verdicts as [1, B]
             v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
             r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
             return jax.tree.map(lambda x: x[None], r)
-        v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps], vcfg,
-                                 obstacles=obstacles, static_boxes=static)
-        return v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
+        return validate_on(hyps, cands)
 
     res = clock.stage("validate", validate)
     d = res.numpy()                                             # [K, B] each, one device-to-host copy
@@ -454,9 +457,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         def refine():
             c2 = plan.candidates[order[rank]]
             c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
-            v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps2], vcfg,
-                                     obstacles=obstacles, static_boxes=static)
-            return v.validate_mjx(c2) if cfg.physics == "mjx" else v.validate_c(c2)
+            return validate_on(hyps2, c2)
 
         d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
         succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
