@@ -358,7 +358,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             for i, lo_t in relabel.items():
                 located[i] = lo_t
                 fits[i] = True
-                dets[i]["relabelled_as"] = cfg.target
+                dets[i].update(lo_t.to_dict(), relabelled_as=cfg.target)
             pool = list(relabel) or named
     if not pool:
         seen = sorted({dets[i]["class_name"] for i in keep})

@@ -323,3 +323,28 @@ def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):
     with pytest.raises(ValueError):   # a box outside the image still gets the clear error
         localize.localize("bottle", [1e4, 1e4, 1e4 + 5, 1e4 + 5], f.depth, f.intrinsics, f.T_world_cam,
                           table_z=s.table_z)
+
+
+def test_target_found_under_another_label_is_relabelled(frame):
+    """The detector calls the cube a "ball" and names no cube: the target search localizes every detection
+    whose own label's geometry does not fit as the target class, and takes the one that fits (the cube). The
+    run stops at the reach check (home far away), so nothing is planned."""
+    s, f, dets = frame
+    i_cube = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
+    names = list(dets["class_names"])
+    names[i_cube] = "ball"
+    wrong = dict(dets, class_names=names)
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=wrong,
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0)))
+    assert r.status == "out_of_reach", r.message
+    assert r.target == i_cube
+    d = r.detections[i_cube]
+    assert d["class_name"] == "ball" and d["relabelled_as"] == "cube" and d["kind"] == "cube"
+    assert np.linalg.norm(np.asarray(d["position"]) - np.asarray(s.objects[i_cube].pos)) < 0.01
+    assert not any("relabelled_as" in x for j, x in enumerate(r.detections) if j != i_cube)
+    # the bowl called a "ball" fits neither a ball nor a cube: the target stays absent
+    i_bowl = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bowl")
+    only_bowl = {k: (np.asarray(v)[[i_bowl]] if k != "class_names" else ["ball"]) for k, v in dets.items()}
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=only_bowl,
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0)))
+    assert r.status == "target_absent" and r.target is None
