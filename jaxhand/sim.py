@@ -68,6 +68,9 @@ HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
 OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1 | 4
 TABLE_CONTYPE, TABLE_CONAFFINITY = 4, 0
 OBSTACLE_CONTYPE, OBSTACLE_CONAFFINITY = 8, 1 | 2 | 4
+# static boxes stop the hand only: a world-fixed box the object touched would be a wall it cannot push away, and
+# grasps that held only because the object leaned on such a wall failed on the real (movable) neighbour
+STATIC_CONTYPE, STATIC_CONAFFINITY = 16, 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -280,8 +283,10 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
       obstacles: other objects on the table, a sequence of ``(ObjectSpec, pos [3], quat [4] | None)``: free
         bodies ``obstacle{i}`` that collide with the hand, the object and the table (contype 8, conaffinity
         1|2|4; not with each other), so a grasp that knocks into a neighbour shows.
-      static_boxes: ``[M, 6]`` (centre xyz, half sizes xyz; world, metres): fixed boxes ``static{i}`` with the
-        obstacles' collision bits, e.g. the unexplained depth of :func:`jaxhand.occupancy.unexplained_boxes`.
+      static_boxes: ``[M, 6]`` (centre xyz, half sizes xyz; world, metres): fixed boxes ``static{i}`` that
+        collide with the hand only (contype 16, conaffinity 1), e.g. the unexplained depth of
+        :func:`jaxhand.occupancy.unexplained_boxes`: a hand that passes through them fails, while the object
+        cannot lean on what is in truth something movable.
 
     Returns:
       str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21), object free joint (7), then 7 per
@@ -311,7 +316,7 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
     if not np.all(np.isfinite(sb)) or np.any(sb[:, 3:] <= 0):
         raise ValueError("static_boxes must be finite [M, 6] rows (centre, positive half sizes)")
     obs_xml.extend(f'<geom name="static{i}" type="box" pos="{_mjcf._fmt(b[:3])}" size="{_mjcf._fmt(b[3:])}" '
-                   f'contype="{OBSTACLE_CONTYPE}" conaffinity="{OBSTACLE_CONAFFINITY}" rgba="0.5 0.5 0.55 0.6"/>'
+                   f'contype="{STATIC_CONTYPE}" conaffinity="{STATIC_CONAFFINITY}" rgba="0.5 0.5 0.55 0.6"/>'
                    for i, b in enumerate(sb))
     fmax = max(4.0 * cfg.disturb_accel * spec.mass, 1e-3)
     numerics = []

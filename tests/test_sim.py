@@ -39,7 +39,8 @@ def _cheap_compiles(cube_validation):
 
 def test_static_boxes_block_the_approach(cube_validation):
     """A fixed slab 3 cm above the cube (where the descending hand passes) makes the known-good grasps fail;
-    the same slab 1 m away changes no verdict; bad rows are rejected by name."""
+    the same slab 1 m away changes no verdict, and neither does a box inside the cube (static boxes stop the
+    hand, never the object); bad rows are rejected by name."""
     cv = cube_validation
     top = float(cv["pos"][2]) + 0.025
     good = cv["batch"][np.array(GOOD)]
@@ -47,14 +48,16 @@ def test_static_boxes_block_the_approach(cube_validation):
         good, nthread=2).numpy()
     near = verdict([[0.0, 0.0, top + 0.03, 0.08, 0.08, 0.005]])
     far = verdict([[1.0, 1.0, top + 0.03, 0.08, 0.08, 0.005]])
+    inside = verdict([[*np.asarray(cv["pos"], np.float64)[:3], 0.01, 0.01, 0.01]])
     free = verdict(np.zeros((0, 6)))
     assert free["success"].all() and not near["success"].any()
     for k in ("success", "lift", "displacement"):
         np.testing.assert_allclose(far[k], free[k])
+        np.testing.assert_allclose(inside[k], free[k])
     m = sim.GraspValidator(cv["hand"], cv["spec"], static_boxes=[[1.0, 1.0, 0.1, 0.01, 0.02, 0.03]]).model_c
     g = m.geom("static0")
     assert g.bodyid[0] == 0 and np.allclose(g.size, [0.01, 0.02, 0.03])
-    assert m.geom_contype[g.id] == sim.OBSTACLE_CONTYPE and m.geom_conaffinity[g.id] == sim.OBSTACLE_CONAFFINITY
+    assert m.geom_contype[g.id] == sim.STATIC_CONTYPE and m.geom_conaffinity[g.id] == sim.STATIC_CONAFFINITY
     with pytest.raises(ValueError, match="static_boxes"):
         sim.validation_xml(cv["hand"], cv["spec"], cv["pos"], static_boxes=[[0, 0, 0, 0.01, -0.01, 0.01]])
 
