@@ -298,8 +298,8 @@ def _surface_components(depth: np.ndarray, usable: np.ndarray, jump: float,
 
 def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: float | None = None,
                       min_height: float = 0.004, depth_jump: float = 0.02, depth_jump_rel: float = 0.02,
-                      top_band: float = 0.005, centre_tol: float = 0.25, trim: float = 1.0,
-                      min_points: int = 5) -> BoxEstimate:
+                      top_band: float = 0.005, centre_tol: float = 0.25, centre_test: str = "band",
+                      trim: float = 1.0, min_points: int = 5) -> BoxEstimate:
     """Estimates the 3D centre of the upright object inside a detection box from a depth image.
 
     Method (robust to background inside the box):
@@ -315,8 +315,14 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
          seen from an elevated camera all around the object's vertical axis for a box top, a cup or bowl
          rim, a bottle cap or a ball's crown, so the midpoint of its ``trim``..``100 - trim`` percentile
          range in world x and y is the axis position (exact for shapes symmetric about their axis). A band
-         whose pixels' mean column is off the box centre by more than ``centre_tol`` box widths belongs to a taller
-         touching neighbour (no depth jump separates them); it is dropped and the next lower band tried.
+         off the box centre by more than ``centre_tol`` box widths belongs to a taller touching neighbour (no
+         depth jump separates them); it is dropped and the next lower band tried. ``centre_test="band"``
+         measures the band pixels' mean column; ``"foot"`` the column where the band's axis meets the support
+         plane, which perspective does not shift: a tall object's top (a bottle's cap) sits up to a third of
+         its box width off the centre near the image's edge. On 60 scenes of seed 4242 "foot" cut the
+         shipped detector's bottle-box errors' 95th percentile from 7.4 to 2.5 mm but accepted taller
+         neighbours' rims over cups and bowls (their 95th percentile 10-14 mm -> 10-16 mm; visible-box cups
+         27 -> 44 mm), so "band" is the default and :func:`jaxhand.localize.localize` uses "foot" for bottles.
       5. Centre z: halfway between the top and the table plane when ``table_z`` is given, else halfway
          between the region's 1st and 99th percentile z.
 
@@ -324,8 +330,8 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
       box: [4] xyxy pixels. depth: [H, W] float z-depth metres (0 / non-finite = no reading).
       intr: intrinsics of the depth image. T_world_cam: [4, 4] (OpenCV camera axes; world z up).
       table_z: height of the supporting plane (metres), if known.
-      min_height, depth_jump, top_band: metres; depth_jump_rel, centre_tol: fractions; trim: percent;
-        min_points: fewest usable pixels.
+      min_height, depth_jump, top_band: metres; depth_jump_rel, centre_tol: fractions; centre_test:
+        ``"band"`` or ``"foot"`` (step 4); trim: percent; min_points: fewest usable pixels.
 
     Accuracy (40 default scenes at 424 x 512, ground-truth visible boxes padded 5%, 165 objects): median
     error 0.6-1.9 mm per kind; objects at least 90% visible (136): median 0.9 mm, 83% within 5 mm, 90%
@@ -338,6 +344,8 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
       ValueError: bad box / depth / pose, a box outside the image, or fewer than ``min_points`` usable
         pixels in the box. TypeError: depth not float.
     """
+    if centre_test not in ("band", "foot"):
+        raise ValueError(f"centre_test must be 'band' or 'foot', got {centre_test!r}")
     b = _check_box(box, intr)
     d = _check_depth(depth, intr)
     T = np.asarray(T_world_cam, dtype=np.float64)
@@ -377,6 +385,16 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
     # The top band must sit over the box centre: a taller neighbour touching the object merges into its
     # region (no depth jump where they touch) but shows up at the side of the box; skip such levels.
     box_cu, box_w = 0.5 * (b[0] + b[2]), b[2] - b[0]
+    foot_z = float(table_z) if table_z is not None else float(np.percentile(pts[:, 2], 1))
+    T_cam_world = invert_pose(T)
+
+    def column(inband):
+        if centre_test == "band":
+            return float(u[inband].mean())
+        mid = 0.5 * (np.percentile(pts[inband, :2], trim, axis=0) + np.percentile(pts[inband, :2], 100 - trim, axis=0))
+        uv, _ = project(transform_points(T_cam_world, np.array([mid[0], mid[1], foot_z])), intr)
+        return float(uv[0])
+
     remaining = np.ones(len(pts), dtype=bool)
     chosen = None
     for _ in range(8):
@@ -384,7 +402,7 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         inband = remaining & (pts[:, 2] >= level - top_band)
         if chosen is None:
             chosen = (inband, level)  # fallback: the highest band
-        if inband.sum() >= 3 and abs(u[inband].mean() - box_cu) <= centre_tol * box_w:
+        if inband.sum() >= 3 and abs(column(inband) - box_cu) <= centre_tol * box_w:
             chosen = (inband, level)
             break
         remaining &= pts[:, 2] < level - top_band

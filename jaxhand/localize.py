@@ -158,9 +158,11 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
         raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
     if table_z is None:
         table_z = cam.estimate_support_z(depth, intr, T_world_cam)
+    kw = {}
     if kind == "bottle":
         box = _pad_box(box, BOTTLE_BOX_PAD, intr)
-    est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z)
+        kw["centre_test"] = "foot"
+    est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)
     spec = spec_from_measurements(kind, height, float(np.mean(half)))

@@ -199,6 +199,31 @@ def test_object_position_with_touching_and_occluding_neighbours():
         assert np.linalg.norm(p - np.asarray(o.pos)) < 6e-3, (o.name, p, o.pos)
 
 
+def test_tall_object_near_the_image_edge_keeps_its_top():
+    """Perspective shifts a bottle's cap sideways near the image's edge (a third of its box width off the box
+    centre): the band-column test takes the cap for a taller neighbour and measures a lower top; the foot test
+    (the cap's axis where it meets the table) keeps it, and localize uses it for bottles."""
+    from jaxhand import localize as L
+
+    cfg = S.SceneConfig(camera=S.CameraConfig(height=212, width=256))
+    tz = cfg.table_height
+    bottle = ObjectSpec("bottle", (0.032, 0.21, 0.015, 0.045, 0.035))
+    T = C.look_at((0.0, -0.55, tz + 0.5), (0.0, 0.0, tz))
+    for xy in [(0.3, 0.15), (-0.25, 0.12)]:
+        o = S.PlacedObject("b", bottle, (*xy, object_rest_z(bottle, tz)), 0.0)
+        out = S.render(S.make_scene([o], T, cfg))
+        box = S.visible_boxes(out.segmentation, 1, 20)[0][0]
+        band = C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
+        foot = C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz, centre_test="foot")
+        assert band.top_z < tz + 0.21 - 0.005        # the failure the foot test exists for
+        assert abs(foot.top_z - (tz + 0.21)) < 1e-3
+        assert np.linalg.norm(foot.position - np.asarray(o.pos)) < 3e-3
+        lo = L.localize("bottle", box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
+        assert np.linalg.norm(lo.position[:2] - np.asarray(o.pos)[:2]) < 3e-3 and abs(lo.height - 0.21) < 1e-3
+    with pytest.raises(ValueError, match="centre_test"):
+        C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, centre_test="middle")
+
+
 def test_bad_inputs_raise():
     k = C.kinect_v2_intrinsics(48, 64)
     depth = np.ones((48, 64), np.float32)

@@ -1,0 +1,102 @@
+"""Localization accuracy of ``jaxhand.localize`` on rendered scenes, per class, from two kinds of boxes.
+
+For scene i of ``--seed`` (``jaxhand.scene.sample_scene(np.random.default_rng([SEED, i]))``) and every object of
+a target class (cube, cup, bowl, bottle) with at least 30 visible pixels:
+  gt   its visible-pixel box padded 5% on each side (``estimate_from_box``'s documented setting);
+  det  every box of the shipped detector of the same class that scores >= the pipeline's threshold and overlaps
+       the visible box with IoU >= 0.5 (all of them, not only the best: the pipeline may pick any).
+Each box is localized as the object's true class with the true table height. Printed and written (``--out``,
+JSON) per class and box kind: count, median / 90th / 95th percentile / max of the 3D position error and of the
+absolute height error (millimetres), and the share within 5 mm.
+
+    python experiments/localization_eval.py --seed 4242 --scenes 60 [--out experiments/results/loc.json]
+
+Use it before and after a change to ``jaxhand.camera.estimate_from_box`` or ``jaxhand.localize``; keep the
+pipeline's fresh evaluation seeds out of it.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+TARGETS = ("cube", "cup", "bowl", "bottle")
+
+
+def _iou(a, b):
+    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
+    x1, y1 = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(x1 - x0, 0.0) * max(y1 - y0, 0.0)
+    ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / ua if ua > 0 else 0.0
+
+
+def _summary(pos, height):
+    p, h = np.asarray(pos), np.abs(np.asarray(height))
+    if p.size == 0:
+        return {"n": 0}
+    q = lambda a, x: round(float(np.percentile(a, x)), 2)  # noqa: E731
+    return {"n": int(p.size), "median": q(p, 50), "p90": q(p, 90), "p95": q(p, 95), "max": round(float(p.max()), 1),
+            "within_5mm": round(float(np.mean(p <= 5.0)), 3),
+            "height_median": q(h, 50), "height_p90": q(h, 90), "height_max": round(float(h.max()), 1)}
+
+
+def main(argv=None) -> int:
+    from tqdm import tqdm
+
+    from jaxhand import demo, localize, pipeline
+    from jaxhand import scene as sc
+    from jaxhand.localize import _pad_box
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=4242)
+    ap.add_argument("--scenes", type=int, default=60)
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--out", default=None, help="JSON file for the summary and the per-box rows")
+    args = ap.parse_args(argv)
+    det = demo._detector(args.checkpoint)
+    thr = pipeline.default_config().score_threshold
+    rows = []
+    for i in tqdm(range(args.scenes), desc="scenes"):
+        s = sc.sample_scene(np.random.default_rng([args.seed, i]))
+        f = sc.render(s)
+        gt, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
+        out = det.detect(f.rgb)
+        for k, o in enumerate(s.objects):
+            if o.spec.kind not in TARGETS or areas[k] < 30:
+                continue
+            boxes = [("gt", _pad_box(gt[k], 0.05, f.intrinsics))]
+            boxes += [("det", np.asarray(b, np.float64)) for b, sco, n in
+                      zip(out["boxes"], out["scores"], out["class_names"])
+                      if n == o.spec.kind and sco >= thr and _iou(b, gt[k]) >= 0.5]
+            true_h = 2 * (float(o.pos[2]) - s.table_z)
+            for kind, b in boxes:
+                try:
+                    lo = localize.localize(o.spec.kind, b, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+                except ValueError:
+                    continue
+                rows.append({"scene": i, "object": k, "class": o.spec.kind, "box": kind,
+                             "error_mm": 1000 * float(np.linalg.norm(lo.position - np.asarray(o.pos))),
+                             "height_error_mm": 1000 * (float(lo.height) - true_h)})
+    summary = {}
+    for kind in ("gt", "det"):
+        for c in TARGETS + ("all",):
+            sel = [r for r in rows if r["box"] == kind and (c == "all" or r["class"] == c)]
+            summary[f"{kind} {c}"] = _summary([r["error_mm"] for r in sel], [r["height_error_mm"] for r in sel])
+            print(f"{kind:4s} {c:7s}", json.dumps(summary[f"{kind} {c}"]))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"seed": args.seed, "scenes": args.scenes, "summary": summary,
+                                              "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
