@@ -14,7 +14,7 @@ Reported (``experiments/results/pipeline.md`` and ``.json``):
     failure of that class).
 
 usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
-       [--rollouts 256] [--refine 8] [--only 3,5,17] [--out experiments/results]
+       [--rollouts 256] [--refine 8] [--squeeze 0.012] [--only 3,5,17] [--out experiments/results]
 """
 from __future__ import annotations
 
@@ -62,6 +62,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rollouts", type=int, default=256, help="at most this many candidates x hypotheses per validation")
     ap.add_argument("--refine", type=int, default=None,
                     help="best candidates validated again on fresh hypotheses (default: the pipeline's, 8 on C)")
+    ap.add_argument("--squeeze", type=float, default=None,
+                    help="grasp.GraspConfig.squeeze (metres the closing targets lie inside the surface; an A/B knob)")
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
@@ -79,6 +81,8 @@ def main(argv=None) -> int:
     det = demo._detector(args.checkpoint)
     cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
                                    hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
+    if args.squeeze is not None:
+        cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze))
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()

@@ -73,6 +73,11 @@ class PipelineConfig:
         graspable class.
       score_threshold: detections below it are ignored (0.3: soft-NMS lowers the scores of overlapping boxes,
         and a target-driven search takes the best box of its class).
+      target_score_threshold: when ``target`` is named and no detection at ``score_threshold`` is (or fits
+        as) that class, its detections down to this score whose depth fits the class are taken, the best
+        first (``low_score_target`` in their detection record): a score threshold decides what to list,
+        while a named class's best box that the depth confirms is the answer to "where is the cup". On seed
+        9001 scene 83 the cup's box scored 0.299 (and "can" 0.52 on the same cup). 1.0 turns it off.
       side: "right" or "left" hand.
       physics: "mjx" or "c" (validation engine).
       max_candidates: at most this many candidates are validated in one batch (fixed batch: the MJX compile
@@ -114,6 +119,7 @@ class PipelineConfig:
 
     target: Optional[str] = None
     score_threshold: float = 0.3
+    target_score_threshold: float = 0.1
     side: str = "right"
     physics: str = "mjx"
     max_candidates: int = 32
@@ -151,6 +157,8 @@ class PipelineConfig:
             raise ValueError(f"max_rollouts must be >= 1, got {self.max_rollouts}")
         if not (0.0 <= self.score_threshold <= 1.0):
             raise ValueError(f"score_threshold must be in [0, 1], got {self.score_threshold}")
+        if not (0.0 <= self.target_score_threshold <= 1.0):
+            raise ValueError(f"target_score_threshold must be in [0, 1], got {self.target_score_threshold}")
 
 
 def default_config(**overrides) -> PipelineConfig:
@@ -360,6 +368,16 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                 fits[i] = True
                 dets[i].update(lo_t.to_dict(), relabelled_as=cfg.target)
             pool = list(relabel) or named
+        if not pool:
+            # the named class below the listing threshold, confirmed by the depth
+            for i, d in enumerate(dets):
+                if d["class_name"] != cfg.target or not cfg.target_score_threshold <= d["score"] < cfg.score_threshold:
+                    continue
+                lo_t = relabel_as(i, cfg.target)
+                if lo_t is not None and _loc.plausible(lo_t):
+                    located[i], fits[i] = lo_t, True
+                    dets[i].update(lo_t.to_dict(), low_score_target=True)
+                    pool.append(i)
     if not pool:
         seen = sorted({dets[i]["class_name"] for i in keep})
         result.status, result.message = STATUS_NO_TARGET, (

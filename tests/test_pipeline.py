@@ -348,3 +348,30 @@ def test_target_found_under_another_label_is_relabelled(frame):
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=only_bowl,
                      config=_fast_cfg(target="cube", home_xy=(2.0, 2.0)))
     assert r.status == "target_absent" and r.target is None
+
+
+def test_named_target_below_the_score_threshold_is_taken_when_the_depth_fits(frame):
+    """The cube's only box scores 0.2 (below the 0.3 listing threshold): a run that names the cube takes it,
+    marked ``low_score_target``; a 0.2 "cube" box on the bowl does not fit a cube and is not taken; with
+    ``target_score_threshold=1.0`` the cube stays absent."""
+    s, f, dets = frame
+    i_cube = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
+    i_bowl = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bowl")
+    scores = np.array(dets["scores"], np.float32)
+    scores[i_cube] = 0.2
+    low = dict(dets, scores=scores)
+    cfg = _fast_cfg(target="cube", home_xy=(2.0, 2.0))
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=low, config=cfg)
+    assert r.status == "out_of_reach" and r.target == i_cube
+    assert r.detections[i_cube]["low_score_target"] and r.detections[i_cube]["kind"] == "cube"
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=low,
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), target_score_threshold=1.0))
+    assert r.status == "target_absent"
+    rest = [i for i in range(len(scores)) if i != i_cube]     # no box on the cube; a 0.2 "cube" on the bowl
+    on_bowl = {"boxes": np.asarray(dets["boxes"])[rest],
+               "scores": np.array([0.2 if i == i_bowl else 0.95 for i in rest], np.float32),
+               "class_names": ["cube" if i == i_bowl else dets["class_names"][i] for i in rest]}
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=on_bowl, config=cfg)
+    assert r.status == "target_absent" and not any(d.get("low_score_target") for d in r.detections)
+    with pytest.raises(ValueError, match="target_score_threshold"):
+        pipeline.default_config(target_score_threshold=1.5)
