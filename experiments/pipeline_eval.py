@@ -63,7 +63,8 @@ def main(argv=None) -> int:
     ap.add_argument("--refine", type=int, default=None,
                     help="best candidates validated again on fresh hypotheses (default: the pipeline's, 8 on C)")
     ap.add_argument("--squeeze", type=float, default=None,
-                    help="grasp.GraspConfig.squeeze (metres the closing targets lie inside the surface; an A/B knob)")
+                    help="grasp.GraspConfig.squeeze and bottle_squeeze (metres the closing targets lie inside the "
+                         "surface) for every class; an A/B knob")
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
@@ -82,7 +83,8 @@ def main(argv=None) -> int:
     cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
                                    hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
     if args.squeeze is not None:
-        cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze))
+        cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze,
+                                                                    bottle_squeeze=args.squeeze))
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()

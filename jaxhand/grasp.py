@@ -53,6 +53,9 @@ class GraspConfig:
 
     Attributes:
       squeeze: closing targets lie this far inside the contact surface (sets the grip through the servos).
+      bottle_squeeze: the same for bottles, the heaviest class (up to 0.8 kg, twice the others' top mass):
+        on the 21 bottle runs of seed 4242, 1.8 cm held 19 executed grasps against 17 at 1.2 cm, and more
+        of the chosen grasps held every hypothesis (the slips were heavy bottles sliding out of a pinch).
       min_squeeze: a closing fingertip that stops short of its target along the grasp axis counts as on
         target while it still ends this far inside the surface (the IK error then counts only the rest).
       open_offset: pre-shape fingertip targets lie this far outside the surface (the widest opening tried).
@@ -80,6 +83,7 @@ class GraspConfig:
     """
 
     squeeze: float = 0.012
+    bottle_squeeze: float = 0.018
     min_squeeze: float = 0.004
     open_offset: float = 0.025
     open_min: float = 0.010
@@ -105,7 +109,7 @@ class GraspConfig:
     table_z: float = 0.0
 
     def __post_init__(self):
-        for name in ("squeeze", "min_squeeze", "open_offset", "open_min", "table_clearance", "top_depth_max", "ik_tol", "max_ik_error"):
+        for name in ("squeeze", "bottle_squeeze", "min_squeeze", "open_offset", "open_min", "table_clearance", "top_depth_max", "ik_tol", "max_ik_error"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -403,7 +407,8 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     # cup's mouth) falls back to a narrower one instead of being dropped.
     opens = cfg.open_offsets
     L = len(opens)
-    t_close = targets(-cfg.squeeze)
+    squeeze = cfg.bottle_squeeze if spec.kind == "bottle" else cfg.squeeze
+    t_close = targets(-squeeze)
     t_all = np.stack([t_close] + [targets(o) for o in opens], 0)                      # [1 + L, N, G, 5, 3]
     mask = np.broadcast_to(used[None, :, None, :], (1 + L, N, G, 5)).reshape(-1, 5)
     sol = _ik.solve(hand, jnp.asarray(t_all.reshape(-1, 5, 3), jnp.float32), key, fingers=mask,
@@ -418,7 +423,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     d_c = tips_c.reshape(N, G, 5, 3) - t_close
     ax = d_c[..., 0]
     perp = np.linalg.norm(d_c[..., 1:], axis=-1)
-    slack = max(cfg.squeeze - cfg.min_squeeze, 0.0)
+    slack = max(squeeze - cfg.min_squeeze, 0.0)
     e_f = np.sqrt(perp ** 2 + np.maximum(np.abs(ax) - slack, 0.0) ** 2)
     err_c = np.max(np.where(used[:, None, :], e_f, 0.0), -1)
     # wrist base position in the world for each placement: centre - R c_h

@@ -160,7 +160,7 @@ def test_bottle_side_grasp_holds_in_mujoco_c():
     z_shoulder = pos[2] + 0.1 - 0.04 - 0.04
     assert (tips[:, 2] < z_shoulder).all()
     np.testing.assert_allclose(np.linalg.norm(tips[:, :2] - pos[:2], axis=1),
-                               0.032 - grasp.default_config().squeeze, atol=1e-6)
+                               0.032 - grasp.default_config().bottle_squeeze, atol=1e-6)
     sub = plan.select(side)
     res = sim.GraspValidator(hand, spec, object_pos=pos).validate_c(sub.candidates, nthread=2).numpy()
     assert res["success"].mean() >= 0.5, res
