@@ -31,10 +31,11 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxhand import demo, pipeline, scene as sc  # noqa: E402
-from jaxhand import sim as _sim  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-TARGETS = ("cube", "cup", "bowl", "bottle")
+from jaxhand import demo, pipeline  # noqa: E402
+from jaxhand import sim as _sim  # noqa: E402
+from pipeline_eval import scene_and_target, truth_for  # noqa: E402  (the evaluation's scenes and truth)
 
 
 def _yaw_err(kind, a, b):
@@ -44,23 +45,13 @@ def _yaw_err(kind, a, b):
 
 
 def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0) -> dict:
-    s = sc.sample_scene(np.random.default_rng([seed, i]))
-    f = sc.render(s)
-    present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
-    target = present[i % len(present)]
+    s, f, target = scene_and_target(seed, i)
+    if target is None:
+        return {"scene": i, "target": None, "status": "no target class in the scene"}
     seen = {}
-
-    def truth(lo, objs=s.objects):
-        same = [o for o in objs if o.spec.kind == lo.kind]
-        if not same:
-            return None
-        o = min(same, key=lambda o: np.linalg.norm(np.asarray(o.pos) - lo.position))
-        others = [(p.spec, np.asarray(p.pos, np.float64), float(p.yaw)) for p in objs if p is not o]
-        seen.update(lo=lo, obj=o, others=others)
-        return o.spec, np.asarray(o.pos, np.float64), float(o.yaw), others
-
     cfg = dataclasses.replace(cfg0, target=target, seed=i)
-    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=s.table_z, ground_truth=truth)
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=s.table_z,
+                     ground_truth=truth_for(s.objects, seen))
     out = {"scene": i, "target": target, "status": r.status, "success": bool(r.success)}
     if r.grasp is None or "lo" not in seen:
         return out

@@ -43,6 +43,35 @@ def _iou(a, b):
     return inter / ua if ua > 0 else 0.0
 
 
+def scene_and_target(seed: int, i: int):
+    """Scene ``i`` of ``seed``, its rendered frame, and its target class (the (i mod n)-th of the target
+    classes it holds; None when it holds none). Shared with ``diagnose_runs.py``, so both see the same runs."""
+    from jaxhand import scene as sc
+
+    s = sc.sample_scene(np.random.default_rng([seed, i]))
+    f = sc.render(s)
+    present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
+    return s, f, (present[i % len(present)] if present else None)
+
+
+def truth_for(objs, record: dict | None = None):
+    """The ``ground_truth`` callable of ``pipeline.run`` for a scene's objects: the true object of the
+    localized class nearest the perceived position, with the other objects as its neighbours (None when the
+    scene holds no object of that class: a detection relabelled as the target class). ``record`` (a dict), if
+    given, receives ``lo``, ``obj`` and ``others`` of the last call."""
+    def truth(lo):
+        same = [o for o in objs if o.spec.kind == lo.kind]
+        if not same:
+            return None
+        o = min(same, key=lambda o: np.linalg.norm(np.asarray(o.pos) - lo.position))
+        others = [(p.spec, np.asarray(p.pos, np.float64), float(p.yaw)) for p in objs if p is not o]
+        if record is not None:
+            record.update(lo=lo, obj=o, others=others)
+        return o.spec, np.asarray(o.pos, np.float64), float(o.yaw), others
+
+    return truth
+
+
 def main(argv=None) -> int:
     import jax
     from tqdm import tqdm
@@ -90,8 +119,7 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     scene_ids = range(args.scenes) if args.only is None else [int(v) for v in args.only.split(",") if v.strip()]
     for n_done, i in enumerate(tqdm(scene_ids, desc="scenes")):
-        s = sc.sample_scene(np.random.default_rng([args.seed, i]))
-        f = sc.render(s)
+        s, f, target = scene_and_target(args.seed, i)
         gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
         images.append({"id": i + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{i}.png"})
         for k, o in enumerate(s.objects):
@@ -120,22 +148,11 @@ def main(argv=None) -> int:
             except ValueError:
                 continue
             loc_err.append(1000 * float(np.linalg.norm(lo.position - np.asarray(o.pos))))
-        present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
-        if not present:
+        if target is None:
             continue
-        target = present[i % len(present)]
-
-        def truth(lo, objs=s.objects):
-            same = [o for o in objs if o.spec.kind == lo.kind]
-            if not same:   # a detection relabelled as the target class on a scene without one
-                return None
-            o = min(same, key=lambda o: np.linalg.norm(np.asarray(o.pos) - lo.position))
-            others = [(p.spec, np.asarray(p.pos, np.float64), float(p.yaw)) for p in objs if p is not o]
-            return o.spec, np.asarray(o.pos, np.float64), float(o.yaw), others
-
         cfg = dataclasses.replace(cfg0, target=target, seed=i)
-        r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=tz, ground_truth=truth,
-                         detections=out)
+        r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, det, cfg, table_z=tz,
+                         ground_truth=truth_for(s.objects), detections=out)
         n_feas = sum(c["feasible"] for c in r.candidates)
         ok_truth = bool(r.success and r.execution and r.execution["on"] == "ground_truth")
         runs.append({"scene": i, "target": target, "status": r.status, "success": ok_truth,
