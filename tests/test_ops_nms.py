@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from jaxdet import ops
 
 N = 40
-METHODS = ("rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
+METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
 
 
 @functools.lru_cache(maxsize=None)

@@ -8,18 +8,21 @@ entries are final, so the loop is exact; it stops as soon as a sweep changes not
 sweeps on detector output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain:
 6-9 on RPN-like proposals at 2000-6000 boxes) rather than N.
 
-* ``method="fixpoint"`` (default): sort by score, one sweep per loop iteration over the bit-packed matrix,
-  ``nonzero`` compaction. The only method timed on a GPU so far (BENCHMARKS.md); on this project's 2-core CPU it
-  is also the fastest under ``vmap`` over 8 images (what the RPN does).
+* ``method="auto"`` (default): ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU,
+  ``"fixpoint"`` elsewhere (``jax.lax.platform_dependent``). H100, 2026-12-13 (BENCHMARKS.md), ms at
+  2000 / 6000 boxes, one image: fixpoint_unrolled 0.337 / 0.633, fixpoint 0.460 / 0.705, rank 0.546 / 0.942,
+  torchvision 0.460 / 1.126; 8 images under vmap: 0.623 / 1.79, 0.783 / 1.96, 0.660 / 2.52 (torchvision,
+  8 calls: 3.54 / 9.00). On this project's 2-core CPU fixpoint_unrolled took 37 / 684 ms against fixpoint's
+  37 / 322 (the extra sweeps are real work there).
+* ``method="fixpoint"``: sort by score, one sweep per loop iteration over the bit-packed matrix, ``nonzero``
+  compaction; the fastest on the CPU, also under ``vmap`` over 8 images (what the RPN does).
 * ``method="rank"``: no sort at all: "j ranks above i" (higher score, ties to the lower index) is a
-  comparison inside the matrix kernel, 8 sweeps run per loop iteration (a GPU loop iteration costs a
-  condition round trip, a sweep over the packed matrix little), and each kept box's output slot is the count
-  of kept boxes ranking above it (one fused N x N reduction), written by one scatter.
-  Written to cut the fixed per-call cost on a GPU (fewer loop round trips, no sort); not yet timed there, and
-  slower on CPU (its N^2 rank comparisons), so not the default until a GPU run says so
-  (``experiments/bench_ops.py`` times all three side by side).
-* ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration,
-  ``nonzero`` compaction (separates the unrolling's effect from dropping the sort).
+  comparison inside the matrix kernel, 8 sweeps run per loop iteration, and each kept box's output slot is
+  the count of kept boxes ranking above it (one fused N x N reduction), written by one scatter. Written to
+  cut the fixed per-call cost on a GPU; the sort it avoids turned out cheap there (slower than
+  fixpoint_unrolled in every row above), and on CPU its N^2 rank comparisons cost more.
+* ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration (a GPU loop
+  iteration costs a condition round trip, a sweep over the packed matrix little), ``nonzero`` compaction.
 * ``method="fixpoint_bool"``: ``fixpoint`` with an unpacked bool matrix.
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
@@ -32,7 +35,7 @@ from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes, _iou_pairs
 
-_METHODS = ("rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
+_METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
 # Sweeps per device-loop iteration of the "rank" / "fixpoint_unrolled" methods: RPN-like proposals converge in
 # 6-7 sweeps at 2000 boxes and 8-9 at 6000 (bench_ops' boxes), so one or two loop iterations instead of 7-10,
 # each of which costs a loop-condition round trip on a GPU; an extra sweep over a packed 2000 x 2000 matrix
@@ -166,6 +169,13 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     n = boxes.shape[0]
     if n == 0 or max_output == 0:
         return _empty(max_output)
+    if method == "auto":
+        # One H100 run (BENCHMARKS.md): 8 sweeps per iteration beat 1 on the GPU at every size (2000 boxes:
+        # 0.34 vs 0.46 ms, torchvision 0.46), while on the CPU the extra sweeps cost 2x at 6000 boxes.
+        def pick(m):
+            return lambda b, s: _nms_impl(b, s, classes, iou_threshold, max_output, valid, m)
+
+        return jax.lax.platform_dependent(boxes, scores, cuda=pick("fixpoint_unrolled"), default=pick("fixpoint"))
     ok = _valid_mask(scores, valid)
     if method == "rank":
         return _rank_nms(boxes, scores.astype(jnp.float32), ok, classes, iou_threshold, max_output)
@@ -185,7 +195,7 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     return out, num
 
 
-def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "fixpoint"):
+def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "auto"):
     """Greedy hard NMS with torchvision's semantics.
 
     A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold``.
@@ -199,7 +209,8 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
       iou_threshold: float (may be traced).
       max_output: static int, size of the output.
       valid: optional ``[N]`` bool mask for padded inputs.
-      method: "fixpoint" (default: sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
+      method: "auto" (default: "fixpoint_unrolled" where the computation runs on an NVIDIA GPU, "fixpoint"
+        elsewhere), "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
         sweeps per loop iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8
         sweeps per loop iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see
         module docstring).
@@ -214,7 +225,7 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
 
 
 def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid=None,
-                method: str = "fixpoint"):
+                method: str = "auto"):
     """Class-aware NMS: boxes only suppress boxes of the same class, as torchvision's ``batched_nms``.
 
     torchvision gets there by offsetting each class's boxes by ``class * (max_coordinate + 1)``; this
