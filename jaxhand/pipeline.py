@@ -27,12 +27,14 @@ home), "no IK solution" (within reach, but no grasp candidate's fingertip target
 
 Target choice: among the detections of the target class, those whose measured height and top width fit that
 class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a ball as a cube); if none
-fits, a detection of another class that fits the target and not its own label is taken.
+fits, a detection of another class that fits the target and not its own label is taken; failing that, a
+detection of the target class scoring between ``target_score_threshold`` and ``score_threshold`` that fits.
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
 same check as the target's), and what the depth shows around the target that no perceived object explains
-becomes static boxes (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced by perception);
+becomes static boxes that stop the hand (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced
+by perception; the object does not collide with them, since a fixed box would hold up what leans on it);
 the execution stage runs on the true scene objects when ``ground_truth`` gives them.
 """
 from __future__ import annotations

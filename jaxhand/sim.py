@@ -5,7 +5,8 @@ The validation model (:func:`validation_xml`) is the hand on its actuated arm mo
 object (``jaxhand.objects.object_body_xml``) resting on a table plane at ``z = table_z``, and three force
 motors on the object's free joint (world x, y, z) that apply the disturbance. Contacts are pruned through
 contype/conaffinity to hand-object and object-table pairs only (hand geoms: contype 1, conaffinity 0; object:
-contype 2, conaffinity 1|4; table: contype 4, conaffinity 0); MJX pays for every candidate pair every step,
+contype 2, conaffinity 1|4; table: contype 4, conaffinity 0; optional neighbours collide with hand, object
+and table, optional static boxes with the hand only); MJX pays for every candidate pair every step,
 MuJoCo C only for the pairs its broad phase finds, so pruning is what lets MJX win.
 
 Per candidate (:class:`GraspCandidates`: wrist pose = hand base frame pose in the world, approach direction,
