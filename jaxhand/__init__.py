@@ -4,6 +4,13 @@ May import jaxdet; jaxdet never imports jaxhand. Angles in radians, lengths in m
 a transform ``T_a_b`` maps points in frame b to frame a.
 """
 
+import os as _os
+
+# MuJoCo picks its OpenGL backend when it is first imported (jaxhand.sim imports it): without a display the
+# default (GLFW) cannot render, so headless machines get EGL unless the user chose a backend.
+if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
+    _os.environ["MUJOCO_GL"] = "egl"
+
 __all__: list[str] = []
 
 # D-H kinematics and the paper's hand (helper B)

@@ -84,3 +84,20 @@ def test_module_entry_point_help():
     out = subprocess.run([sys.executable, "-m", "jaxdet", "--help"], capture_output=True, text=True, timeout=120,
                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert out.returncode == 0 and all(c in out.stdout for c in ("train", "eval", "detect"))
+
+
+def test_headless_import_selects_egl():
+    """Without MUJOCO_GL and without a display, importing jaxhand selects MuJoCo's EGL backend before MuJoCo
+    loads (its default, GLFW, cannot render headless: `python -m jaxhand demo` failed that way); a user's own
+    choice is kept."""
+    import subprocess
+    import sys
+
+    code = "import os, jaxhand, mujoco; print(os.environ['MUJOCO_GL'])"
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "egl"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "MUJOCO_GL": "disable"}, capture_output=True,
+                         text=True, timeout=120)
+    assert out.stdout.strip() == "disable", out.stderr
