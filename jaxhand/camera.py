@@ -385,8 +385,9 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
     # The top band must sit over the box centre: a taller neighbour touching the object merges into its
     # region (no depth jump where they touch) but shows up at the side of the box; skip such levels.
     box_cu, box_w = 0.5 * (b[0] + b[2]), b[2] - b[0]
-    foot_z = float(table_z) if table_z is not None else float(np.percentile(pts[:, 2], 1))
-    T_cam_world = invert_pose(T)
+    if centre_test == "foot":
+        foot_z = float(table_z) if table_z is not None else float(np.percentile(pts[:, 2], 1))
+        T_cam_world = invert_pose(T)
 
     def column(inband):
         if centre_test == "band":

@@ -356,30 +356,25 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     else:
         named = [i for i in located if dets[i]["class_name"] == cfg.target]
         pool = [i for i in named if fits[i]]
+
+        def as_target(idx, **mark):
+            """Detections ``idx`` localized as the target class; those that fit it replace their entries."""
+            found = {i: lo_t for i in idx if (lo_t := relabel_as(i, cfg.target)) is not None
+                     and _loc.plausible(lo_t)}
+            for i, lo_t in found.items():
+                located[i], fits[i] = lo_t, True
+                dets[i].update(lo_t.to_dict(), **mark)
+            return list(found)
+
         if not pool:
             # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball)
-            relabel = {}
-            for i in located:
-                if i in named or fits[i]:
-                    continue
-                lo_t = relabel_as(i, cfg.target)
-                if lo_t is not None and _loc.plausible(lo_t):
-                    relabel[i] = lo_t
-            for i, lo_t in relabel.items():
-                located[i] = lo_t
-                fits[i] = True
-                dets[i].update(lo_t.to_dict(), relabelled_as=cfg.target)
-            pool = list(relabel) or named
+            pool = as_target([i for i in located if i not in named and not fits[i]],
+                             relabelled_as=cfg.target) or named
         if not pool:
             # the named class below the listing threshold, confirmed by the depth
-            for i, d in enumerate(dets):
-                if d["class_name"] != cfg.target or not cfg.target_score_threshold <= d["score"] < cfg.score_threshold:
-                    continue
-                lo_t = relabel_as(i, cfg.target)
-                if lo_t is not None and _loc.plausible(lo_t):
-                    located[i], fits[i] = lo_t, True
-                    dets[i].update(lo_t.to_dict(), low_score_target=True)
-                    pool.append(i)
+            pool = as_target([i for i, d in enumerate(dets) if d["class_name"] == cfg.target
+                              and cfg.target_score_threshold <= d["score"] < cfg.score_threshold],
+                             low_score_target=True)
     if not pool:
         seen = sorted({dets[i]["class_name"] for i in keep})
         result.status, result.message = STATUS_NO_TARGET, (
