@@ -155,8 +155,10 @@ def bench_jax(platform, sizes, ik_sizes, budget, methods):
         del targets, res, box
 
 
-def bench_fk_variants(sizes, budget):
-    """Pallas kernel configurations (hands per program, warps) on the GPU, each checked against staged."""
+def bench_fk_variants(sizes, budget, rounds=1):
+    """Pallas kernel configurations (hands per program, warps) on the GPU, each checked against staged.
+    ``rounds`` > 1 times every configuration again in that many interleaved rounds (clock drift and
+    run-to-run spread then fall on all of them alike); each round is one record."""
     import jax
     import jax.numpy as jnp
     from jaxhand.hand import paper_hand, _fk_frames_pallas
@@ -165,31 +167,33 @@ def bench_fk_variants(sizes, budget):
     hand = jax.device_put(paper_hand("right"), dev)
     lo, hi = np.asarray(hand.lower, np.float64), np.asarray(hand.upper, np.float64)
     rng = np.random.default_rng(2)
-    configs = [(128, 4), (64, 4), (64, 2), (32, 2), (128, 2), (256, 4), (32, 1)]
+    configs = [(128, 4), (64, 4), (64, 2), (32, 2), (128, 2), (256, 4), (32, 1), (64, 1)]
     staged = jax.jit(lambda h, q: h.fk(q, method="staged").frames)
     maxdiff = jax.jit(lambda a, b: jnp.max(jnp.abs(a - b)))
+    fns = {c: jax.jit(lambda h, x, b=c[0], w=c[1]: _fk_frames_pallas(h, x, block=b, num_warps=w)) for c in configs}
     for n in sizes:
         q = jax.device_put(jnp.asarray(rand_q(lo, hi, n, rng, wrist=None)), dev)
         ref = jax.block_until_ready(staged(hand, q))
-        for block, warps in configs:
-            if time.time() - T0 > budget:
-                emit(kind="skipped", what="fk variant", batch=n, reason="time budget")
-                break
-            fn = jax.jit(lambda h, x, b=block, w=warps: _fk_frames_pallas(h, x, block=b, num_warps=w))
-            rec = dict(kind="fk_variant", batch=n, block=block, num_warps=warps)
-            try:
-                tc = time.perf_counter()
-                out = jax.block_until_ready(fn(hand, q))
-                rec["first_call_s"] = round(time.perf_counter() - tc, 2)
-                rec["max_abs_diff_vs_staged"] = float(maxdiff(out, ref))
-                del out
-                box = {}
-                t = timeit(lambda: box.__setitem__("x", fn(hand, q)), lambda: jax.block_until_ready(box["x"]))
-                rec.update(hands_per_s=n / t, tbytes_per_s_written=n * 1344 / t / 1e12)
-                box.clear()
-            except Exception as e:
-                rec["error"] = f"{type(e).__name__}: {str(e)[:400]}"
-            emit(**rec)
+        for r in range(int(rounds)):
+            for (block, warps), fn in fns.items():
+                if time.time() - T0 > budget:
+                    emit(kind="skipped", what="fk variant", batch=n, round=r, reason="time budget")
+                    break
+                rec = dict(kind="fk_variant", batch=n, block=block, num_warps=warps, round=r)
+                try:
+                    tc = time.perf_counter()
+                    out = jax.block_until_ready(fn(hand, q))
+                    rec["first_call_s"] = round(time.perf_counter() - tc, 2)
+                    rec["max_abs_diff_vs_staged"] = float(maxdiff(out, ref))
+                    del out
+                    box = {}
+                    t = timeit(lambda: box.__setitem__("x", fn(hand, q)), lambda: jax.block_until_ready(box["x"]),
+                               reps=10)
+                    rec.update(hands_per_s=n / t, tbytes_per_s_written=n * 1344 / t / 1e12)
+                    box.clear()
+                except Exception as e:
+                    rec["error"] = f"{type(e).__name__}: {str(e)[:400]}"
+                emit(**rec)
         del q, ref
 
 
@@ -292,6 +296,9 @@ def main():
     ap.add_argument("--skip-jax-gpu", action="store_true", help="reuse JAX GPU numbers of an earlier run")
     ap.add_argument("--skip-pk-gpu-fk", action="store_true")
     ap.add_argument("--fk-variants", action="store_true", help="also sweep the Pallas kernel's configurations")
+    ap.add_argument("--fk-variants-only", action="store_true",
+                    help="only the kernel sweep (GPU), at --gpu-sizes, --variant-rounds times")
+    ap.add_argument("--variant-rounds", type=int, default=1)
     ap.add_argument("--skip-cpu", action="store_true")
     ap.add_argument("--gpu-sizes", type=str, default=None, help="comma-separated FK batch sizes on the GPU")
     ap.add_argument("--gpu-ik-sizes", type=str, default=None)
@@ -314,9 +321,15 @@ def main():
         gpu_ik = ints(args.gpu_ik_sizes)
     if args.pk_ik_sizes is not None:
         pk_ik = ints(args.pk_ik_sizes)
+    if args.fk_variants_only:
+        if not gpu:
+            raise SystemExit("--fk-variants-only needs a GPU")
+        bench_fk_variants(gpu_sizes, args.budget_s, args.variant_rounds)
+        args.skip_jax_gpu = args.skip_pk = args.skip_cpu = True
+        gpu = []
     if gpu:
         if args.fk_variants:
-            bench_fk_variants(gpu_sizes[-1:], args.budget_s * 0.25)
+            bench_fk_variants(gpu_sizes[-1:], args.budget_s * 0.25, args.variant_rounds)
         if not args.skip_jax_gpu:
             bench_jax("gpu", gpu_sizes, gpu_ik, args.budget_s * 0.5, tuple(args.fk_methods.split(",")))
         if not args.skip_pk:

@@ -46,9 +46,10 @@ __all__ += ["GraspCandidates", "GraspValidator", "RobustValidator", "ValidationC
 
 # perception -> grasp: localization, the end-to-end pipeline, reports, the demo
 from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)
-from jaxhand.pipeline import PipelineConfig, PipelineResult, margin_choice, verdict_margins  # noqa: E402
+from jaxhand.pipeline import (PipelineConfig, PipelineResult, choose_target, margin_choice,  # noqa: E402
+                              verdict_margins)
 from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
 from jaxhand.occupancy import unexplained_boxes  # noqa: E402
 
-__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "margin_choice", "verdict_margins", "pipeline",
-            "unexplained_boxes"]
+__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "choose_target", "margin_choice", "verdict_margins",
+            "pipeline", "unexplained_boxes"]

@@ -516,11 +516,13 @@ class HandModel:
 # frames. XLA's fusions either re-evaluate the sin/cos chain inside every output entry (``unrolled``) or
 # materialize every link level (``staged``); one GPU thread per hand that keeps the frames in registers and
 # writes each one once does neither.
-# Hands per program (a power of 2: Triton tensors are) and warps: on an H200 at batch 1M, 128 hands / 4 warps
-# wrote 1.04e9 hands/s, 256 / 4 6.6e8, 512 / 4 5.1e8 (experiments/results/bench_kinematics_h200_run1.json):
-# fewer hands per program means fewer registers per thread and more programs in flight.
-PALLAS_BLOCK = 128
-PALLAS_WARPS = 4
+# Hands per program (a power of 2: Triton tensors are) and warps: at batch 1M on H100s, 32 hands / 1 warp was the
+# fastest or tied in all three samples of two machines (1.00e9, 1.19e9, 1.18e9 hands/s; 128 / 4: 7.2e8, 1.16e9,
+# 1.15e9), and tied at 4M (1.36e9 / 1.30e9 vs 1.35e9 / 1.37e9); 256 / 4 and 128 / 2 ran ~7e8
+# (experiments/results/bench_kinematics_h100_s5.json, fk_variants_h100_s6.log): fewer hands per program means
+# fewer registers per thread and more programs in flight.
+PALLAS_BLOCK = 32
+PALLAS_WARPS = 1
 _P_WRIST, _P_TOOLBASE, _P_LINKS, _P_SIZE = 12, 17, 77, 177   # layout of the kernel's parameter vector
 
 

@@ -25,10 +25,12 @@ entry; "nothing detected", "target class absent", "object out of reach" (beyond 
 home), "no IK solution" (within reach, but no grasp candidate's fingertip targets are reachable by the hand) and
 "no candidate held the object" come back as ``PipelineResult.status`` with a message.
 
-Target choice: among the detections of the target class, those whose measured height and top width fit that
-class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a ball as a cube); if none
-fits, a detection of another class that fits the target and not its own label is taken; failing that, a
-detection of the target class scoring between ``target_score_threshold`` and ``score_threshold`` that fits.
+Target choice (:func:`choose_target`): among the detections of the target class, those whose measured height
+and top width fit that class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a
+ball as a cube), and among them one inside the class's own size ranges before one inside the widened ranges
+only, then the best score; if none fits, a detection of another class that fits the target and not its own
+label is taken; failing that, a detection of the target class scoring between ``target_score_threshold`` and
+``score_threshold`` that fits; failing that, the best-scoring detection of the target class that does not fit.
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
@@ -247,6 +249,55 @@ def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarr
     return rgb, depth, T
 
 
+def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, score_threshold: float = 0.3,
+                  target_score_threshold: float = 0.1) -> tuple[Optional[int], dict]:
+    """The detection to grasp (module docstring, "Target choice").
+
+    Args:
+      dets: detection records (``class_name``, ``score``); the ones re-localized as the target are updated in
+        place (``relabelled_as`` / ``low_score_target`` marks and the new localization).
+      located: ``{index: LocalizedObject}`` of the listed detections (updated in place like ``dets``).
+      target: class name, or None for any graspable class.
+      relabel_as: ``(index, kind) -> LocalizedObject | None``, detection ``index`` localized as ``kind``.
+      score_threshold, target_score_threshold: as :class:`PipelineConfig`.
+
+    Returns: ``(index or None, fits)``; ``fits[i]``: whether detection i's geometry fits its (new) label.
+
+    Ranking within the pool: a geometry inside the class's own size ranges (:func:`jaxhand.localize.plausible`
+    with ``tol=0``) before one that only fits the widened ranges, then the score. Why: the detector gives a can
+    a high cup score when its height and width sit just outside a cup's (seed 5150 scene 89: a can boxed as
+    cup 0.69 was grasped while a true cup scored 0.59).
+    """
+    fits = {i: _loc.plausible(lo) for i, lo in located.items()}
+    if target is None:
+        pool = [i for i in located if fits[i]] or list(located)
+    else:
+        named = [i for i in located if dets[i]["class_name"] == target]
+        pool = [i for i in named if fits[i]]
+
+        def as_target(idx, **mark):
+            """Detections ``idx`` localized as the target class; those that fit it replace their entries."""
+            found = {i: lo_t for i in idx if (lo_t := relabel_as(i, target)) is not None and _loc.plausible(lo_t)}
+            for i, lo_t in found.items():
+                located[i], fits[i] = lo_t, True
+                dets[i].update(lo_t.to_dict(), **mark)
+            return list(found)
+
+        if not pool:
+            # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball)
+            pool = as_target([i for i in located if i not in named and not fits[i]], relabelled_as=target)
+        if not pool:
+            # the named class below the listing threshold, confirmed by the depth
+            pool = as_target([i for i, d in enumerate(dets) if d["class_name"] == target
+                              and target_score_threshold <= d["score"] < score_threshold], low_score_target=True)
+        if not pool:
+            pool = named      # the named class whose geometry contradicts it: the detector's word alone
+    if not pool:
+        return None, fits
+    strict = {i: _loc.plausible(located[i], tol=0.0) for i in pool}
+    return max(pool, key=lambda i: (strict[i], dets[i]["score"])), fits
+
+
 def _hand(side: str):
     from jaxhand.hand import paper_hand
 
@@ -350,37 +401,13 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
 
     for i, lo in located.items():
         dets[i].update(lo.to_dict())
-    fits = {i: _loc.plausible(lo) for i, lo in located.items()}
-    if cfg.target is None:
-        pool = [i for i in located if fits[i]] or list(located)
-    else:
-        named = [i for i in located if dets[i]["class_name"] == cfg.target]
-        pool = [i for i in named if fits[i]]
-
-        def as_target(idx, **mark):
-            """Detections ``idx`` localized as the target class; those that fit it replace their entries."""
-            found = {i: lo_t for i in idx if (lo_t := relabel_as(i, cfg.target)) is not None
-                     and _loc.plausible(lo_t)}
-            for i, lo_t in found.items():
-                located[i], fits[i] = lo_t, True
-                dets[i].update(lo_t.to_dict(), **mark)
-            return list(found)
-
-        if not pool:
-            # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball)
-            pool = as_target([i for i in located if i not in named and not fits[i]],
-                             relabelled_as=cfg.target) or named
-        if not pool:
-            # the named class below the listing threshold, confirmed by the depth
-            pool = as_target([i for i, d in enumerate(dets) if d["class_name"] == cfg.target
-                              and cfg.target_score_threshold <= d["score"] < cfg.score_threshold],
-                             low_score_target=True)
-    if not pool:
+    target, fits = choose_target(dets, located, cfg.target, relabel_as, cfg.score_threshold,
+                                 cfg.target_score_threshold)
+    if target is None:
         seen = sorted({dets[i]["class_name"] for i in keep})
         result.status, result.message = STATUS_NO_TARGET, (
             f"target class {cfg.target!r} not among the localized detections {seen}")
         return result
-    target = max(pool, key=lambda i: dets[i]["score"])
     result.target = target
     lo = located[target]
     home = np.asarray(cfg.home_xy, np.float64)

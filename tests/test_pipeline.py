@@ -375,3 +375,39 @@ def test_named_target_below_the_score_threshold_is_taken_when_the_depth_fits(fra
     assert r.status == "target_absent" and not any(d.get("low_score_target") for d in r.detections)
     with pytest.raises(ValueError, match="target_score_threshold"):
         pipeline.default_config(target_score_threshold=1.5)
+
+
+def _lo(kind, height, half_xy, x=0.0):
+    """A LocalizedObject with raw measurements ``height`` / ``half_xy`` (metres) at world ``(x, 0)``."""
+    from jaxhand import localize, objects
+
+    spec = localize.spec_from_measurements(kind, height, half_xy)
+    return localize.LocalizedObject(kind=kind, position=np.array([x, 0.0, objects.object_half_height(spec)]),
+                                    yaw=0.0, spec=spec, top_z=height, num_points=100, height=height,
+                                    half_xy=half_xy)
+
+
+def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
+    """Two "cup" boxes: one on a can (11 cm tall, 3.0 cm wide: only inside the widened cup ranges) scoring 0.7,
+    one on a cup (8.5 cm, 4.0 cm) scoring 0.5: the cup is chosen; alone, the marginal one still is. A named
+    box whose geometry contradicts its class (a 20 cm "cup") gives way to a low-score box that fits, which is
+    marked; with neither, the contradicted box is the detector's word alone."""
+    from jaxhand import localize
+
+    can_as_cup, cup = _lo("cup", 0.108, 0.031, 0.1), _lo("cup", 0.085, 0.040, 0.2)
+    assert localize.plausible(can_as_cup) and not localize.plausible(can_as_cup, tol=0.0)
+    assert localize.plausible(cup, tol=0.0)
+    dets = [{"class_name": "cup", "score": 0.7}, {"class_name": "cup", "score": 0.5}]
+    never = lambda i, kind: pytest.fail("no relabel expected")  # noqa: E731
+    assert pipeline.choose_target(dets, {0: can_as_cup, 1: cup}, "cup", never)[0] == 1
+    assert pipeline.choose_target(dets[:1], {0: can_as_cup}, "cup", never)[0] == 0
+    assert pipeline.choose_target(dets, {0: can_as_cup, 1: cup}, None, never)[0] == 1
+
+    tall = _lo("cup", 0.20, 0.03, 0.1)
+    dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "cup", "score": 0.2}]
+    relabel = lambda i, kind: {1: cup}.get(i)  # noqa: E731
+    idx, fits = pipeline.choose_target(dets, {0: tall}, "cup", relabel)
+    assert idx == 1 and fits == {0: False, 1: True} and dets[1]["low_score_target"]
+    dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "cup", "score": 0.05}]
+    assert pipeline.choose_target(dets, {0: tall}, "cup", relabel)[0] == 0
+    assert pipeline.choose_target(dets, {0: tall}, "bowl", relabel)[0] is None

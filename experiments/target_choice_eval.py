@@ -1,0 +1,126 @@
+"""How often the pipeline's target choice (``jaxhand.pipeline.choose_target``) lands on a true object of the
+target class, per class, on the scenes of ``pipeline_eval.py`` (same seeds, same target per scene).
+
+For scene i of ``--seed``: the shipped detector's boxes, the pipeline's listing (score >= its threshold, a
+graspable class), every listed box localized with the true table height, then ``choose_target`` with the
+scene's target class. The choice is **on target** when its localized position lies within ``--radius`` (3 cm)
+horizontally of a true object of that class, **wrong** when it lies farther, **none** when nothing was chosen
+(the pipeline's "target absent"). No grasp is planned or simulated: a seed of 100 scenes takes minutes, not
+the 40 of ``pipeline_eval.py``, so a change to the choice can be checked on the used seeds first.
+
+    python experiments/target_choice_eval.py --seeds 777,4242,9001,5150 --scenes 100 \\
+        [--cache /tmp/dets] [--out experiments/results/target_choice.json]
+
+``--cache DIR`` keeps each seed's detections (JSON), so a second run (or the same script in another checkout,
+to compare two versions of the choice) skips the detector.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from pipeline_eval import TARGETS, scene_and_target  # noqa: E402  (the evaluation's scenes and targets)
+
+
+def _detections(seed, n, det, cache: Path | None):
+    """Per scene: ``(scene, frame, target, detections)``; detections from ``cache`` when it has them."""
+    from tqdm import tqdm
+
+    path = None if cache is None else cache / f"detections_seed{seed}_n{n}.json"
+    stored = json.loads(path.read_text()) if path is not None and path.exists() else None
+    out, fresh = [], []
+    for i in tqdm(range(n), desc=f"seed {seed}"):
+        s, f, target = scene_and_target(seed, i)
+        if stored is not None:
+            d = stored[i]
+        else:
+            r = det.detect(f.rgb)
+            d = {"boxes": np.asarray(r["boxes"], float).tolist(), "scores": np.asarray(r["scores"], float).tolist(),
+                 "class_names": list(r["class_names"])}
+        fresh.append(d)
+        out.append((s, f, target, d))
+    if path is not None and stored is None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(fresh))
+    return out
+
+
+def evaluate(s, f, target, d, radius: float) -> dict:
+    """One scene's choice: ``{"class", "outcome", "error_mm"}`` (error: to the nearest true object of the
+    class, horizontal, millimetres; None when nothing was chosen)."""
+    from jaxhand import localize, objects, pipeline
+
+    thr = pipeline.default_config()
+    boxes = np.asarray(d["boxes"], np.float32).reshape(-1, 4)
+    dets = [{"box": b.tolist(), "score": float(sc), "class_name": nm}
+            for b, sc, nm in zip(boxes, d["scores"], d["class_names"])]
+    located = {}
+    for i, r in enumerate(dets):
+        if r["score"] >= thr.score_threshold and r["class_name"] in objects.CLASSES:
+            try:
+                located[i] = localize.localize(r["class_name"], boxes[i], f.depth, f.intrinsics, f.T_world_cam,
+                                               table_z=s.table_z)
+            except ValueError:
+                pass
+
+    def relabel_as(i, kind):
+        try:
+            return localize.relabel(kind, boxes[i], f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+        except ValueError:
+            return None
+
+    idx, _ = pipeline.choose_target(dets, located, target, relabel_as, thr.score_threshold,
+                                    thr.target_score_threshold)
+    if idx is None:
+        return {"class": target, "outcome": "none", "error_mm": None}
+    p = located[idx].position[:2]
+    err = min(float(np.linalg.norm(np.asarray(o.pos)[:2] - p)) for o in s.objects if o.spec.kind == target)
+    return {"class": target, "outcome": "on target" if err <= radius else "wrong", "error_mm": round(1000 * err, 1),
+            "score": dets[idx]["score"], "label": dets[idx]["class_name"]}
+
+
+def main(argv=None) -> int:
+    from jaxhand import demo
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="777,4242,9001,5150")
+    ap.add_argument("--scenes", type=int, default=100)
+    ap.add_argument("--radius", type=float, default=0.03, help="metres: on target within this distance")
+    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--cache", default=None, help="directory for the detections of each seed")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    det = demo._detector(args.checkpoint)
+    cache = None if args.cache is None else Path(args.cache)
+    rows = []
+    for seed in (int(x) for x in args.seeds.split(",")):
+        for i, (s, f, target, d) in enumerate(_detections(seed, args.scenes, det, cache)):
+            if target is not None:
+                rows.append({"seed": seed, "scene": i, **evaluate(s, f, target, d, args.radius)})
+    summary = {}
+    for c in TARGETS + ("all",):
+        sel = [r for r in rows if c == "all" or r["class"] == c]
+        summary[c] = {k: sum(r["outcome"] == k for r in sel) for k in ("on target", "wrong", "none")}
+        summary[c]["n"] = len(sel)
+        print(f"{c:7s}", json.dumps(summary[c]))
+    for r in rows:
+        if r["outcome"] != "on target":
+            print(json.dumps(r))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps({"seeds": args.seeds, "scenes": args.scenes, "summary": summary,
+                                              "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
