@@ -99,6 +99,9 @@ class ValidationConfig:
       object_condim: contact dimensionality of the object geoms (3: sliding friction only, fewer rows).
       max_contact_points, max_geom_pairs: MJX-only numerics (None: off): keep only the deepest contacts /
         the nearest candidate pairs per collision function. They change MJX's dynamics slightly, not C's.
+        Default 24 / 12: on an H100 at batch 16k, 1.32x MJX's throughput on a cube with the same verdict
+        agreement with C (98.2%), 1.32x on a cup with 90.4% against 90.75% unculled; 16 / 8 ran 12% faster
+        still but agreed on 88.5% of the cup candidates (``experiments/results/bench_sim_h100_s6_*.json``).
       table_z: m, height of the table plane.
     """
 
@@ -120,8 +123,8 @@ class ValidationConfig:
     ls_iterations: int = 6
     cone: str = "pyramidal"
     object_condim: int = 3
-    max_contact_points: Optional[int] = None
-    max_geom_pairs: Optional[int] = None
+    max_contact_points: Optional[int] = 24
+    max_geom_pairs: Optional[int] = 12
     table_z: float = 0.0
 
     def __post_init__(self):
@@ -162,15 +165,16 @@ class ValidationConfig:
 
 
 def default_config() -> ValidationConfig:
-    """Documented defaults (300 steps of 5 ms, Newton 4 / line search 6, pyramidal cones)."""
+    """Documented defaults (300 steps of 5 ms, Newton 4 / line search 6, pyramidal cones, MJX contacts culled
+    to 24 points / 12 pairs per collision function)."""
     return ValidationConfig()
 
 
 def fast_config() -> ValidationConfig:
-    """Fewer solver iterations (Newton 2 / line search 4) and MJX contact culling (24 contacts, 12 nearest pairs
-    per collision function) for throughput. Not the default: on a 16-candidate CPU smoke run of
-    ``experiments/bench_sim.py`` its MJX verdicts agreed with MuJoCo C on 81% of the candidates (2 of 16 went
-    unstable in MJX), against 100% for :func:`default_config`; check the agreement before relying on it."""
+    """Fewer solver iterations (Newton 2 / line search 4; contacts culled as the default) for throughput. Not the
+    default: it changes the physics in both engines (on an H100 at batch 16k, a cube's grasps held 16% in MuJoCo C
+    against 30% with Newton 4) and MJX agreed with C on 88.9% of the verdicts, with 6% of its rollouts unstable;
+    check the agreement before relying on it."""
     return ValidationConfig(iterations=2, ls_iterations=4, max_contact_points=24, max_geom_pairs=12)
 
 
