@@ -678,7 +678,14 @@ def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.V
     try:
         for t in range(v.T):
             if t in at:
-                renderer.update_scene(d, cam_)
+                src = d
+                if t == 0:
+                    # body poses exist only after a forward pass (mj_step makes them for t > 0): render a
+                    # forwarded copy, so the run itself stays bit-identical to the validation's
+                    src = mujoco.MjData(m)
+                    src.qpos[:] = d.qpos
+                    mujoco.mj_forward(m, src)
+                renderer.update_scene(src, cam_)
                 out.append(renderer.render().copy())
             d.ctrl[:] = ctrl[t]
             mujoco.mj_step(m, d)

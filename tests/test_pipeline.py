@@ -150,7 +150,7 @@ def _cube_candidates():
 
 def test_execute_grasp_runs_once_and_matches_validation():
     """execute_grasp's verdict (one run, frames rendered along) equals validate_c's on the same model, with and
-    without an obstacle (a can touching the cube) in the scene."""
+    without an obstacle (a can touching the cube) in the scene; its first frame is not black."""
     from jaxhand import objects, sim
 
     hand, spec, pos, plan = _cube_candidates()
@@ -170,6 +170,9 @@ def test_execute_grasp_runs_once_and_matches_validation():
         assert v.model_c.nq == 34 + 7 * len(obstacles)
         ref = v.validate_c(c1, nthread=1).numpy()
         assert len(ex["frames"]) == 2 and ex["frames"][0].shape == (40, 50, 3)
+        # the first frame shows the scene (before the first step no body pose exists unless forwarded)
+        first, last = (float(np.mean(f)) for f in ex["frames"])
+        assert first > 0.5 * last > 0, (first, last)
         for k, val in ex["verdict"].items():
             if isinstance(val, bool):
                 assert val == bool(ref[k][0]), k
