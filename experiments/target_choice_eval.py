@@ -82,10 +82,13 @@ def evaluate(s, f, target, d, radius: float) -> dict:
                                     thr.target_score_threshold)
     if idx is None:
         return {"class": target, "outcome": "none", "error_mm": None}
+    d_ = dets[idx]
+    path = ("relabelled" if "relabelled_as" in d_ else "low score" if d_.get("low_score_target")
+            else "fits" if localize.plausible(located[idx]) else "contradicted")
     p = located[idx].position[:2]
     err = min(float(np.linalg.norm(np.asarray(o.pos)[:2] - p)) for o in s.objects if o.spec.kind == target)
     return {"class": target, "outcome": "on target" if err <= radius else "wrong", "error_mm": round(1000 * err, 1),
-            "score": dets[idx]["score"], "label": dets[idx]["class_name"]}
+            "score": dets[idx]["score"], "label": dets[idx]["class_name"], "path": path}
 
 
 def main(argv=None) -> int:
@@ -112,6 +115,10 @@ def main(argv=None) -> int:
         summary[c] = {k: sum(r["outcome"] == k for r in sel) for k in ("on target", "wrong", "none")}
         summary[c]["n"] = len(sel)
         print(f"{c:7s}", json.dumps(summary[c]))
+    paths = sorted({r.get("path") for r in rows if r.get("path")})
+    summary["by path"] = {p: {k: sum(r.get("path") == p and r["outcome"] == k for r in rows)
+                              for k in ("on target", "wrong")} for p in paths}
+    print("by path", json.dumps(summary["by path"]))
     for r in rows:
         if r["outcome"] != "on target":
             print(json.dumps(r))

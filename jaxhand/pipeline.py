@@ -30,7 +30,9 @@ and top width fit that class (:func:`jaxhand.localize.plausible`) come first (th
 ball as a cube), and among them one inside the class's own size ranges before one inside the widened ranges
 only, then the best score; if none fits, a detection of another class that fits the target and not its own
 label is taken; failing that, a detection of the target class scoring between ``target_score_threshold`` and
-``score_threshold`` that fits; failing that, the best-scoring detection of the target class that does not fit.
+``score_threshold`` that fits; failing that, one of another class in that score band that fits the target and
+not its own label. A detection of the target class whose measured size contradicts the class is never taken
+(the run reports the target absent, naming those detections).
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
@@ -269,6 +271,14 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
     cup 0.69 was grasped while a true cup scored 0.59).
     """
     fits = {i: _loc.plausible(lo) for i, lo in located.items()}
+
+    def _fits_own(i):
+        """Whether detection ``i`` (listed or not) fits its own label; unlocalizable boxes count as fitting."""
+        if i in fits:
+            return fits[i]
+        lo = relabel_as(i, dets[i]["class_name"]) if dets[i]["class_name"] in _obj.CLASSES else None
+        return lo is None or _loc.plausible(lo)
+
     if target is None:
         pool = [i for i in located if fits[i]] or list(located)
     else:
@@ -286,12 +296,16 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
         if not pool:
             # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball)
             pool = as_target([i for i in located if i not in named and not fits[i]], relabelled_as=target)
+        low = [i for i, d in enumerate(dets) if target_score_threshold <= d["score"] < score_threshold]
         if not pool:
             # the named class below the listing threshold, confirmed by the depth
-            pool = as_target([i for i, d in enumerate(dets) if d["class_name"] == target
-                              and target_score_threshold <= d["score"] < score_threshold], low_score_target=True)
+            pool = as_target([i for i in low if dets[i]["class_name"] == target], low_score_target=True)
         if not pool:
-            pool = named      # the named class whose geometry contradicts it: the detector's word alone
+            # another label below the listing threshold whose box fits the target (and so not its own label)
+            pool = as_target([i for i in low if dets[i]["class_name"] != target and not _fits_own(i)],
+                             relabelled_as=target, low_score_target=True)
+        # A named box whose depth contradicts the class is not taken: on 479 scenes of five seeds
+        # (experiments/target_choice_eval.py) all 8 such choices lay 3.6-19 cm from any true object of the class.
     if not pool:
         return None, fits
     strict = {i: _loc.plausible(located[i], tol=0.0) for i in pool}
@@ -405,8 +419,12 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                                  cfg.target_score_threshold)
     if target is None:
         seen = sorted({dets[i]["class_name"] for i in keep})
+        named = [i for i in located if dets[i]["class_name"] == cfg.target]
         result.status, result.message = STATUS_NO_TARGET, (
-            f"target class {cfg.target!r} not among the localized detections {seen}")
+            f"target class {cfg.target!r} not among the localized detections {seen}" if not named else
+            f"no {cfg.target} found: the {len(named)} detection(s) labelled {cfg.target!r} (best score "
+            f"{max(dets[i]['score'] for i in named):.2f}) measure a size that does not fit a {cfg.target} "
+            f"(height {', '.join(f'{located[i].height * 100:.1f}' for i in named)} cm), and no other box fits one")
         return result
     result.target = target
     lo = located[target]

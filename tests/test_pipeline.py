@@ -376,6 +376,11 @@ def test_named_target_below_the_score_threshold_is_taken_when_the_depth_fits(fra
                "class_names": ["cube" if i == i_bowl else dets["class_names"][i] for i in rest]}
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=on_bowl, config=cfg)
     assert r.status == "target_absent" and not any(d.get("low_score_target") for d in r.detections)
+    # the bowl boxed as a "cube" at 0.9: its depth contradicts a cube, so the cube is reported absent, with why
+    bowl_as_cube = {"boxes": np.asarray(dets["boxes"])[[i_bowl]], "scores": np.array([0.9], np.float32),
+                    "class_names": ["cube"]}
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=bowl_as_cube, config=cfg)
+    assert r.status == "target_absent" and r.target is None and "does not fit a cube" in r.message, r.message
     with pytest.raises(ValueError, match="target_score_threshold"):
         pipeline.default_config(target_score_threshold=1.5)
 
@@ -393,8 +398,9 @@ def _lo(kind, height, half_xy, x=0.0):
 def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
     """Two "cup" boxes: one on a can (11 cm tall, 3.0 cm wide: only inside the widened cup ranges) scoring 0.7,
     one on a cup (8.5 cm, 4.0 cm) scoring 0.5: the cup is chosen; alone, the marginal one still is. A named
-    box whose geometry contradicts its class (a 20 cm "cup") gives way to a low-score box that fits, which is
-    marked; with neither, the contradicted box is the detector's word alone."""
+    box whose geometry contradicts its class (a 20 cm "cup") gives way to a low-score box that fits (of the
+    target class, else of another class whose geometry contradicts its own), which is marked; with neither, the
+    target is absent (a contradicted box is not taken when a class is named)."""
     from jaxhand import localize
 
     can_as_cup, cup = _lo("cup", 0.108, 0.031, 0.1), _lo("cup", 0.085, 0.040, 0.2)
@@ -412,5 +418,19 @@ def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
     idx, fits = pipeline.choose_target(dets, {0: tall}, "cup", relabel)
     assert idx == 1 and fits == {0: False, 1: True} and dets[1]["low_score_target"]
     dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "cup", "score": 0.05}]
-    assert pipeline.choose_target(dets, {0: tall}, "cup", relabel)[0] == 0
+    assert pipeline.choose_target(dets, {0: tall}, "cup", relabel)[0] is None
     assert pipeline.choose_target(dets, {0: tall}, "bowl", relabel)[0] is None
+    assert pipeline.choose_target(dets, {0: tall}, None, relabel)[0] == 0    # any class: the only object
+
+    # a box below the listing threshold under another label, which its geometry contradicts (a "ball" 8.5 cm
+    # tall and 4 cm wide), fitting the target: taken before the contradicted named box, and marked
+    ball_box = _lo("ball", 0.085, 0.040, 0.2)
+    assert not localize.plausible(ball_box)
+    dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "ball", "score": 0.15}]
+    views = {(1, "ball"): ball_box, (1, "cup"): cup}
+    idx, _ = pipeline.choose_target(dets, {0: tall}, "cup", lambda i, kind: views.get((i, kind)))
+    assert idx == 1 and dets[1]["relabelled_as"] == "cup" and dets[1]["low_score_target"]
+    # the same box when its geometry fits its own label is left alone
+    views[(1, "ball")] = _lo("ball", 0.07, 0.015, 0.2)
+    dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "ball", "score": 0.15}]
+    assert pipeline.choose_target(dets, {0: tall}, "cup", lambda i, kind: views.get((i, kind)))[0] is None
