@@ -57,27 +57,14 @@ def _detections(seed, n, det, cache: Path | None):
 def evaluate(s, f, target, d, radius: float) -> dict:
     """One scene's choice: ``{"class", "outcome", "error_mm"}`` (error: to the nearest true object of the
     class, horizontal, millimetres; None when nothing was chosen)."""
-    from jaxhand import localize, objects, pipeline
+    from jaxhand import localize, pipeline
 
     thr = pipeline.default_config()
     boxes = np.asarray(d["boxes"], np.float32).reshape(-1, 4)
     dets = [{"box": b.tolist(), "score": float(sc), "class_name": nm}
             for b, sc, nm in zip(boxes, d["scores"], d["class_names"])]
-    located = {}
-    for i, r in enumerate(dets):
-        if r["score"] >= thr.score_threshold and r["class_name"] in objects.CLASSES:
-            try:
-                located[i] = localize.localize(r["class_name"], boxes[i], f.depth, f.intrinsics, f.T_world_cam,
-                                               table_z=s.table_z)
-            except ValueError:
-                pass
-
-    def relabel_as(i, kind):
-        try:
-            return localize.relabel(kind, boxes[i], f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
-        except ValueError:
-            return None
-
+    located, relabel_as = pipeline.localize_detections(pipeline.listed(dets, thr.score_threshold), dets, boxes,
+                                                       f.depth, f.intrinsics, f.T_world_cam, s.table_z)
     idx, _ = pipeline.choose_target(dets, located, target, relabel_as, thr.score_threshold,
                                     thr.target_score_threshold)
     if idx is None:

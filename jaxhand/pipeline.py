@@ -251,6 +251,36 @@ def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarr
     return rgb, depth, T
 
 
+def listed(dets: list, score_threshold: float) -> list:
+    """Indices of the detections the pipeline considers: score >= ``score_threshold``, a graspable class."""
+    return [i for i, d in enumerate(dets) if d["score"] >= score_threshold and d["class_name"] in _obj.CLASSES]
+
+
+def localize_detections(indices, dets: list, boxes, depth, intr: cam.Intrinsics, T_world_cam, table_z: float):
+    """Detections ``indices`` localized as their labels, and a function localizing any box as another class.
+
+    Args: ``dets`` records (a box that cannot be placed gets ``localization_error``), ``boxes [n, 4]`` xyxy
+    pixels, the z-depth image, its intrinsics and camera pose, the table height (metres).
+
+    Returns: ``(located, relabel_as)``: ``{index: LocalizedObject}`` and ``relabel_as(index, kind)`` ->
+    ``LocalizedObject`` or None when the box has too few depth readings (what :func:`choose_target` takes).
+    """
+    located = {}
+    for i in indices:
+        try:
+            located[i] = _loc.localize(dets[i]["class_name"], boxes[i], depth, intr, T_world_cam, table_z=table_z)
+        except ValueError as e:  # too few depth readings in this box: the object cannot be placed
+            dets[i]["localization_error"] = str(e)
+
+    def relabel_as(i, kind):
+        try:
+            return _loc.relabel(kind, boxes[i], depth, intr, T_world_cam, table_z=table_z)
+        except ValueError:
+            return None
+
+    return located, relabel_as
+
+
 def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, score_threshold: float = 0.3,
                   target_score_threshold: float = 0.1) -> tuple[Optional[int], dict]:
     """The detection to grasp (module docstring, "Target choice").
@@ -387,7 +417,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     names = list(det["class_names"])
     dets = [{"box": [float(v) for v in b], "score": float(s), "class_name": n}
             for b, s, n in zip(boxes, scores, names)]
-    keep = [i for i, d in enumerate(dets) if d["score"] >= cfg.score_threshold and d["class_name"] in _obj.CLASSES]
+    keep = listed(dets, cfg.score_threshold)
     result = PipelineResult(status=STATUS_OK, message="", detections=dets, timings=clock.timings)
     if not keep:
         result.status, result.message = STATUS_NOTHING, (
@@ -396,23 +426,9 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
 
     def localize_all():
         tz = cam.estimate_support_z(depth, intr, T) if table_z is None else float(table_z)
-        out = {}
-        for i in keep:
-            try:
-                out[i] = _loc.localize(dets[i]["class_name"], boxes[i], depth, intr, T, table_z=tz)
-            except ValueError as e:  # too few depth readings in this box: the object cannot be placed
-                dets[i]["localization_error"] = str(e)
-        return tz, out
+        return (tz,) + localize_detections(keep, dets, boxes, depth, intr, T, tz)
 
-    tz, located = clock.stage("localize", localize_all)
-
-    def relabel_as(i, kind):
-        """Detection ``i`` localized as ``kind``, or None when its box has too few depth readings."""
-        try:
-            return _loc.relabel(kind, boxes[i], depth, intr, T, table_z=tz)
-        except ValueError:
-            return None
-
+    tz, located, relabel_as = clock.stage("localize", localize_all)
     for i, lo in located.items():
         dets[i].update(lo.to_dict())
     target, fits = choose_target(dets, located, cfg.target, relabel_as, cfg.score_threshold,

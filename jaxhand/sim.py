@@ -175,7 +175,7 @@ def fast_config() -> ValidationConfig:
     default: it changes the physics in both engines (on an H100 at batch 16k, a cube's grasps held 16% in MuJoCo C
     against 30% with Newton 4) and MJX agreed with C on 88.9% of the verdicts, with 6% of its rollouts unstable;
     check the agreement before relying on it."""
-    return ValidationConfig(iterations=2, ls_iterations=4, max_contact_points=24, max_geom_pairs=12)
+    return ValidationConfig(iterations=2, ls_iterations=4)
 
 
 @jax.tree_util.register_dataclass
