@@ -20,7 +20,8 @@ the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 thr
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
-  inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); JSON lines on stdout
+  inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
+  steps alone, batch 8 and 2, bf16 and fp32; JSON lines on stdout
   and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
@@ -285,6 +286,11 @@ def run_jax():
 
     need_inf, need_train = (5, 5) if TINY else (14, 60)
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    if PLAN == "train":  # training steps only (batch 8 then 2, both precisions): a device call of their own
+        for b in TRAIN_BATCHES:
+            for dt in DTYPES:
+                guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+        return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
         for dt in DTYPES:
             guarded(f"jax infer {dt} b{b0}", lambda: infer(dt, b0), need_inf)
@@ -459,6 +465,11 @@ def run_torch():
             model.rpn._post_nms_top_n["testing"] = 1000
 
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    if PLAN == "train":
+        for b in TRAIN_BATCHES:
+            for dt in DTYPES:
+                guarded(f"torch train {dt} b{b}", lambda: train(dt, b), 10)
+        return
     for dt in DTYPES:
         guarded(f"torch infer {dt} b{b0}", lambda: infer(dt, b0), 8)
     for dt in DTYPES:
