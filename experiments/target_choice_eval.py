@@ -6,7 +6,10 @@ graspable class), every listed box localized with the true table height, then ``
 scene's target class. The choice is **on target** when its localized position lies within ``--radius`` (3 cm)
 horizontally of a true object of that class, **wrong** when it lies farther, **none** when nothing was chosen
 (the pipeline's "target absent"). No grasp is planned or simulated: a seed of 100 scenes takes minutes, not
-the 40 of ``pipeline_eval.py``, so a change to the choice can be checked on the used seeds first.
+the 40 of ``pipeline_eval.py``, so a change to the choice can be checked on the used seeds first. It also
+prints the detector's COCO AP50 per target class on the same frames (pycocotools; ground truth: the visible
+boxes of the target-class objects with at least 30 pixels, as ``pipeline_eval.py`` scores them), so a new
+checkpoint (``--checkpoint``) can be judged on the pipeline's own scenes.
 
     python experiments/target_choice_eval.py --seeds 777,4242,9001,5150 --scenes 100 \\
         [--cache /tmp/dets] [--out experiments/results/target_choice.json]
@@ -54,6 +57,33 @@ def _detections(seed, n, det, cache: Path | None):
     return out
 
 
+def detection_ap50(frames) -> dict:
+    """COCO AP50 per target class and over them (``"all"``) of the detections on ``frames`` (list of
+    ``(scene, frame, target, detections)``), against the visible boxes of the target-class objects (segmentation
+    render, at least 30 pixels), as ``pipeline_eval.py`` scores them."""
+    from jaxdet.evaluate import coco_metrics
+    from jaxhand import scene as sc
+    from jaxhand.objects import CLASSES
+
+    images, anns, results = [], [], []
+    for n, (s, f, _, d) in enumerate(frames):
+        images.append({"id": n + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{n}.png"})
+        gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
+        for k, o in enumerate(s.objects):
+            if areas[k] >= 30 and o.spec.kind in TARGETS:
+                x0, y0, x1, y1 = (float(v) for v in gt_boxes[k])
+                anns.append({"id": len(anns) + 1, "image_id": n + 1, "category_id": CLASSES.index(o.spec.kind) + 1,
+                             "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float(areas[k]), "iscrowd": 0})
+        for b, sco, name in zip(d["boxes"], d["scores"], d["class_names"]):
+            if name in TARGETS:
+                results.append({"image_id": n + 1, "category_id": CLASSES.index(name) + 1,
+                                "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(sco)})
+    gt = {"images": images, "annotations": anns,
+          "categories": [{"id": CLASSES.index(c) + 1, "name": c} for c in CLASSES]}
+    m = coco_metrics(gt, results)
+    return {**{c: round(float(m["per_class_ap50"][c]), 4) for c in TARGETS}, "all": round(m["coco"]["AP50"], 4)}
+
+
 def evaluate(s, f, target, d, radius: float) -> dict:
     """One scene's choice: ``{"class", "outcome", "error_mm"}`` (error: to the nearest true object of the
     class, horizontal, millimetres; None when nothing was chosen)."""
@@ -91,9 +121,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     det = demo._detector(args.checkpoint)
     cache = None if args.cache is None else Path(args.cache)
-    rows = []
+    rows, frames = [], []
     for seed in (int(x) for x in args.seeds.split(",")):
         for i, (s, f, target, d) in enumerate(_detections(seed, args.scenes, det, cache)):
+            frames.append((s, f, target, d))
             if target is not None:
                 rows.append({"seed": seed, "scene": i, **evaluate(s, f, target, d, args.radius)})
     summary = {}
@@ -106,6 +137,8 @@ def main(argv=None) -> int:
     summary["by path"] = {p: {k: sum(r.get("path") == p and r["outcome"] == k for r in rows)
                               for k in ("on target", "wrong")} for p in paths}
     print("by path", json.dumps(summary["by path"]))
+    summary["ap50"] = detection_ap50(frames)
+    print("AP50", json.dumps(summary["ap50"]))
     for r in rows:
         if r["outcome"] != "on target":
             print(json.dumps(r))
