@@ -47,11 +47,40 @@ from jaxdet.data.coco import DetectionDataset
 from jaxdet.data.loader import TrainLoader, normalize_on_device
 from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer
 
-__all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh"]
+__all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh", "init_from_model"]
 
 _RUN_ONLY = {"steps", "epochs", "checkpoint_every", "keep_checkpoints", "log_every", "progress",
-             "max_steps_this_run", "loader_threads", "prefetch", "imagenet_weights"}
+             "max_steps_this_run", "loader_threads", "prefetch", "imagenet_weights",
+             "init_weights"}
 _BATCH_KEYS = ("images", "image_hw", "gt_boxes", "gt_labels", "gt_mask")
+
+
+def init_from_model(model, path, class_names) -> int:
+    """Copies the weights of the model exported at ``path`` (``jaxdet.checkpoint.save_model``) into ``model``
+    in place: the start of a fine-tuning run. Returns the number of arrays copied.
+
+    Raises ValueError when the class names differ (a detector of other classes needs a new head, not this) or
+    when any weight's shape differs from ``model``'s (naming the first ones), FileNotFoundError when ``path``
+    holds no exported model.
+    """
+    from jaxdet.checkpoint import _WEIGHTS, load_model
+
+    src, meta = load_model(path)
+    if list(meta["class_names"]) != list(class_names):
+        raise ValueError(f"init_weights {path}: its classes {list(meta['class_names'])} differ from the training "
+                         f"set's {list(class_names)}")
+    dst_state, src_state = nnx.state(model, _WEIGHTS), nnx.state(src, _WEIGHTS)
+    dst, new = dst_state.to_pure_dict(), src_state.to_pure_dict()
+    flat_d = dict(jax.tree_util.tree_flatten_with_path(dst)[0])
+    flat_s = dict(jax.tree_util.tree_flatten_with_path(new)[0])
+    bad = [jax.tree_util.keystr(k) for k in flat_d if k not in flat_s or flat_s[k].shape != flat_d[k].shape]
+    bad += [jax.tree_util.keystr(k) for k in flat_s if k not in flat_d]
+    if bad:
+        raise ValueError(f"init_weights {path}: its weights do not match this model's architecture "
+                         f"({len(bad)} differ, e.g. {bad[:3]}); use the same model settings as the exported one")
+    nnx.replace_by_pure_dict(dst_state, jax.tree.map(lambda d, s: jnp.asarray(s, d.dtype), dst, new))
+    nnx.update(model, dst_state)
+    return len(flat_d)
 
 
 class TrainingDiverged(RuntimeError):
@@ -326,6 +355,9 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
         info = load_imagenet_vgg16(model, cfg.imagenet_weights)
         log(f"loaded ImageNet weights from {cfg.imagenet_weights}: {len(info['loaded'])} layers, "
             f"head {info.get('head', [])}")
+    if start == 0 and cfg.init_weights:
+        n = init_from_model(model, cfg.init_weights, train_ds.class_names)
+        log(f"initialized {n} weight arrays from the model in {cfg.init_weights}")
     graphdef, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
     opt_state = tx.init(params)
     state = (params, other, opt_state)

@@ -51,7 +51,10 @@ class TrainConfig:
     Run
       checkpoint_every: steps between orbax checkpoints (also one at the end); keep_checkpoints: how many
       to keep; log_every: steps between JSON-lines log records; progress: tqdm bar; imagenet_weights:
-      optional torchvision VGG16 weights file for the backbone (jaxdet.weights); max_steps_this_run: stop
+      optional torchvision VGG16 weights file for the backbone (jaxdet.weights); init_weights: optional
+      model directory written by ``jaxdet train`` / ``jaxdet.checkpoint.save_model`` whose weights start the
+      run (fine-tuning: same architecture and class names, fresh optimizer and schedule; read at step 0
+      only, a resumed run keeps its checkpoint); max_steps_this_run: stop
       after this many steps in this process (0 = run to the end; for tests and time-boxed jobs);
       prng_impl: JAX PRNG implementation for init, sampling and dropout ("" = JAX's default threefry;
       "rbg" / "unsafe_rbg" compile several times faster on CPU and run faster on accelerators).
@@ -83,6 +86,7 @@ class TrainConfig:
     log_every: int = 20
     progress: bool = True
     imagenet_weights: str = ""
+    init_weights: str = ""
     max_steps_this_run: int = 0
     prng_impl: str = ""
     preset: str = "vgg16_c4c5_2fc"

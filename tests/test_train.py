@@ -119,6 +119,33 @@ def test_resume_equals_uninterrupted(shapes, tmp_path):
     assert ref["last"]["loss"] == second["last"]["loss"]
 
 
+def test_init_weights_starts_a_run_from_an_exported_model(shapes, tmp_path):
+    """Fine-tuning: ``init_weights`` copies every weight of an exported model (exactly) into a freshly
+    initialised one; other classes or another architecture are refused with the reason."""
+    from dataclasses import replace
+
+    from jaxdet.train import init_from_model, init_model
+
+    train_ds = shapes[0]
+    src = train(tiny_cfg("steps=3", "lr=0.01"), train_ds, str(tmp_path / "src"), log=lambda m: None)
+    cfg = tiny_cfg("steps=1", "lr=0.01", "seed=7")
+    fresh = init_model(cfg.model, train_ds.num_classes, 7)
+    n = init_from_model(fresh, src["model_dir"], train_ds.class_names)
+    a, b = _params({"model": fresh}), _params(src)
+    assert n == len(a) == len(b) and any(not np.array_equal(x, y) for x, y in
+                                         zip(a, _params({"model": init_model(cfg.model, train_ds.num_classes, 7)})))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    msgs = []
+    res = train(apply_overrides(cfg, [f"init_weights={src['model_dir']}"]), train_ds, str(tmp_path / "ft"),
+                log=msgs.append)
+    assert res["step"] == 1 and any(m.startswith(f"initialized {n} weight arrays") for m in msgs), msgs
+    with pytest.raises(ValueError, match="classes"):
+        init_from_model(init_model(cfg.model, 2, 7), src["model_dir"], ("disc", "rectangle"))
+    with pytest.raises(ValueError, match="architecture"):
+        init_from_model(init_model(replace(cfg.model, width=0.25), 2, 7), src["model_dir"], train_ds.class_names)
+
+
 def test_divergence_stops_and_keeps_last_good_checkpoint(shapes, tmp_path):
     cfg = tiny_cfg("steps=40", "lr=1e6", "checkpoint_every=1", "keep_checkpoints=50")
     with pytest.raises(TrainingDiverged) as ei:
