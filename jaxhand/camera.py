@@ -299,7 +299,7 @@ def _surface_components(depth: np.ndarray, usable: np.ndarray, jump: float,
 def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: float | None = None,
                       min_height: float = 0.004, depth_jump: float = 0.02, depth_jump_rel: float = 0.02,
                       top_band: float = 0.005, centre_tol: float = 0.25, centre_test: str = "band",
-                      trim: float = 1.0, min_points: int = 5) -> BoxEstimate:
+                      trim: float = 1.0, min_points: int = 5, accept=None) -> BoxEstimate:
     """Estimates the 3D centre of the upright object inside a detection box from a depth image.
 
     Method (robust to background inside the box):
@@ -325,13 +325,19 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
          27 -> 44 mm), so "band" is the default and :func:`jaxhand.localize.localize` uses "foot" for bottles.
       5. Centre z: halfway between the top and the table plane when ``table_z`` is given, else halfway
          between the region's 1st and 99th percentile z.
+      ``accept`` (optional) adds a test to step 4: ``accept(band [n, 3], top_z, above [m, 3]) -> bool`` gets a
+      centred band's world points, its level and the region's points above it; a rejected band is dropped
+      and lower ones tried (up to 24 levels), and when none passes the first centred band is used as
+      without ``accept``. :func:`jaxhand.localize.localize` uses it for cubes: a flat face of the class's size
+      with the higher points beside it, not over it (a taller touching neighbour merged into the region).
 
     Args:
       box: [4] xyxy pixels. depth: [H, W] float z-depth metres (0 / non-finite = no reading).
       intr: intrinsics of the depth image. T_world_cam: [4, 4] (OpenCV camera axes; world z up).
       table_z: height of the supporting plane (metres), if known.
       min_height, depth_jump, top_band: metres; depth_jump_rel, centre_tol: fractions; centre_test:
-        ``"band"`` or ``"foot"`` (step 4); trim: percent; min_points: fewest usable pixels.
+        ``"band"`` or ``"foot"`` (step 4); trim: percent; min_points: fewest usable pixels; accept: see
+        step 4.
 
     Accuracy (40 default scenes at 424 x 512, ground-truth visible boxes padded 5%, 165 objects): median
     error 0.6-1.9 mm per kind; objects at least 90% visible (136): median 0.9 mm, 83% within 5 mm, 90%
@@ -397,18 +403,21 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         return float(uv[0])
 
     remaining = np.ones(len(pts), dtype=bool)
-    chosen = None
-    for _ in range(8):
+    highest = centred = accepted = None
+    for _ in range(8 if accept is None else 24):
         level = float(np.percentile(pts[remaining, 2], 99))
         inband = remaining & (pts[:, 2] >= level - top_band)
-        if chosen is None:
-            chosen = (inband, level)  # fallback: the highest band
+        highest = highest or (inband, level)
         if inband.sum() >= 3 and abs(column(inband) - box_cu) <= centre_tol * box_w:
-            chosen = (inband, level)
-            break
+            centred = centred or (inband, level)
+            if accept is None or accept(pts[inband], level, pts[~remaining]):
+                accepted = (inband, level)
+                break
         remaining &= pts[:, 2] < level - top_band
         if remaining.sum() < min_points:
             break
+    # the first centred band that ``accept`` takes, else the first centred one, else the highest
+    chosen = accepted or centred or highest
     band, top = chosen
     band = pts[band]
     if len(band) < 3:

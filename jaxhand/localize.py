@@ -162,6 +162,8 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     if kind == "bottle":
         box = _pad_box(box, BOTTLE_BOX_PAD, intr)
         kw["centre_test"] = "foot"
+    if kind == "cube":
+        kw["accept"] = _cube_face(float(table_z))
     est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)
@@ -173,6 +175,31 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     position[2] = float(table_z) + obj.object_half_height(spec)
     return LocalizedObject(kind=kind, position=position, yaw=yaw, spec=spec, top_z=float(est.top_z),
                            num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)))
+
+
+def _cube_face(table_z: float):
+    """``accept`` test of :func:`jaxhand.camera.estimate_from_box` for a cube: the band is a top face of a
+    cube's size (its height within the class's edge range, its half extent 0.4-0.8 of it, as
+    :func:`plausible`) and whatever the region holds above it lies beside the face, not over it (a taller
+    touching neighbour merged into the cube's region, whose top would otherwise be measured as the cube's);
+    its bounding box in world x, y is square (not the thin arc of a round side's slice).
+    On seeds 7272 and 6161 of ``pipeline_eval.py`` five of the eight cube targets the pipeline missed were
+    such merges (positions 4-9 cm off, heights 1-2 cm too tall)."""
+    def accept(band, level, above):
+        h = float(level) - table_z
+        lo_, hi_ = np.percentile(band[:, :2], 1, axis=0), np.percentile(band[:, :2], 99, axis=0)
+        half = 0.5 * (hi_ - lo_)
+        r = float(np.mean(half))
+        e_lo, e_hi = _RANGES["cube_edge"]
+        pad = 0.25 * (e_hi - e_lo) + 0.003
+        # a square face has a square bounding box at any yaw; a slice of a round side (a can or cup seen
+        # below its rim) is a thin arc
+        if not (e_lo - pad <= h <= e_hi + pad and 0.4 * h <= r <= 0.8 * h and half.min() >= 0.6 * half.max()):
+            return False
+        if len(above) < 3:
+            return True
+        return float(np.linalg.norm(np.median(above[:, :2], axis=0) - 0.5 * (lo_ + hi_))) > r
+    return accept
 
 
 def plausible(lo: LocalizedObject, tol: float = 0.25) -> bool:

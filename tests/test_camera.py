@@ -254,3 +254,22 @@ def test_bad_inputs_raise():
         C.pose_from_mujoco(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match="coincide"):
         C.look_at((0, 0, 1), (0, 0, 1))
+
+
+def test_cube_touching_a_taller_neighbour_is_measured_from_its_own_face():
+    """Scene 84 of seed 6161 (``pipeline_eval.py``): a 4.4 cm cube merges with a taller touching neighbour
+    into one depth region whose top band still sits over the cube's box centre, so the plain band search
+    measures the neighbour (position ~5 cm off, 2 cm too tall). ``localize`` for a cube accepts only a
+    square face of a cube's size with the higher points beside it, and finds the cube's own top."""
+    from jaxhand import localize as L
+
+    s = S.sample_scene(np.random.default_rng([6161, 84]))
+    out = S.render(s)
+    boxes, _ = S.visible_boxes(out.segmentation, len(s.objects), 30)
+    k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
+    cube = s.objects[k]
+    plain = C.estimate_from_box(boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
+    assert np.linalg.norm(plain.position[:2] - np.asarray(cube.pos)[:2]) > 0.02     # the failure
+    lo = L.localize("cube", boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
+    assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 3e-3
+    assert abs(lo.height - cube.spec.size[0]) < 2e-3 and L.plausible(lo, tol=0)
