@@ -3,7 +3,8 @@
 # reduced-width vgg16_c4c5_2fc from scratch (GroupNorm), evaluate on the held-out test split.
 # usage: [BATCH=4] [SEED=2026] [EXTRA="key=value ..."] bash experiments/train_tabletop_detector.sh RUN_DIR [N_IMAGES]
 #        [STEPS] [WORKERS]      (EXTRA: more `jaxdet train --set` overrides; they win over the ones below)
-# The shipped model: BATCH=4 ... RUN_DIR 1200 STEPS 2 on a 2-core CPU (see jaxhand/assets/tabletop_detector/README.md).
+# The shipped model (jaxhand/assets/tabletop_detector/README.md), on one H100:
+#   SEED=2028 BATCH=8 EXTRA="min_size=320 max_size=400 anchor_sizes=24,48,96" bash ... RUN_DIR 2400 5000 16
 # The same commands with width=1 head_dim=4096 min_size=424 max_size=512 give the full-size model on a GPU.
 set -euo pipefail
 run=${1:?usage: train_tabletop_detector.sh RUN_DIR [N_IMAGES] [STEPS] [WORKERS]}
