@@ -54,6 +54,30 @@ def scene_and_target(seed: int, i: int):
     return s, f, (present[i % len(present)] if present else None)
 
 
+def target_annotations(image_id: int, s, gt_boxes, areas, first_id: int) -> list:
+    """COCO ground truth of one scene: the visible boxes (``gt_boxes [n, 4]`` xyxy, ``areas [n]`` pixels, from
+    ``scene.visible_boxes``) of its target-class objects with at least 30 pixels, ids from ``first_id``."""
+    from jaxhand.objects import CLASSES
+
+    anns = []
+    for k, o in enumerate(s.objects):
+        if areas[k] >= 30 and o.spec.kind in TARGETS:
+            x0, y0, x1, y1 = (float(v) for v in gt_boxes[k])
+            anns.append({"id": first_id + len(anns), "image_id": image_id,
+                         "category_id": CLASSES.index(o.spec.kind) + 1,
+                         "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float(areas[k]), "iscrowd": 0})
+    return anns
+
+
+def target_results(image_id: int, det: dict) -> list:
+    """COCO results of one image's detections (``boxes``, ``scores``, ``class_names``) of the target classes."""
+    from jaxhand.objects import CLASSES
+
+    return [{"image_id": image_id, "category_id": CLASSES.index(name) + 1,
+             "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])], "score": float(sco)}
+            for b, sco, name in zip(det["boxes"], det["scores"], det["class_names"]) if name in TARGETS]
+
+
 def truth_for(objs, record: dict | None = None):
     """The ``ground_truth`` callable of ``pipeline.run`` for a scene's objects: the true object of the
     localized class nearest the perceived position, with the other objects as its neighbours (None when the
@@ -79,7 +103,6 @@ def main(argv=None) -> int:
     from jaxdet.evaluate import coco_metrics
     from jaxhand import demo, localize, pipeline
     from jaxhand import scene as sc
-    from jaxhand.objects import CLASSES
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenes", type=int, default=100)
@@ -122,17 +145,9 @@ def main(argv=None) -> int:
         s, f, target = scene_and_target(args.seed, i)
         gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
         images.append({"id": i + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{i}.png"})
-        for k, o in enumerate(s.objects):
-            if areas[k] >= 30 and o.spec.kind in TARGETS:
-                x0, y0, x1, y1 = (float(v) for v in gt_boxes[k])
-                anns.append({"id": len(anns) + 1, "image_id": i + 1, "category_id": CLASSES.index(o.spec.kind) + 1,
-                             "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float(areas[k]), "iscrowd": 0})
+        anns += target_annotations(i + 1, s, gt_boxes, areas, len(anns) + 1)
         out = det.detect(f.rgb)
-        for b, sco, name in zip(out["boxes"], out["scores"], out["class_names"]):
-            if name in TARGETS:
-                results.append({"image_id": i + 1, "category_id": CLASSES.index(name) + 1,
-                                "bbox": [float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])],
-                                "score": float(sco)})
+        results += target_results(i + 1, out)
         # localization error of every detected target-class object
         tz = s.table_z
         for k, o in enumerate(s.objects):

@@ -31,7 +31,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline_eval import TARGETS, scene_and_target  # noqa: E402  (the evaluation's scenes and targets)
+from pipeline_eval import (TARGETS, scene_and_target, target_annotations,  # noqa: E402  (the evaluation's
+                           target_results)  # scenes, targets and COCO scoring)
 
 
 def _detections(seed, n, det, cache: Path | None):
@@ -69,15 +70,8 @@ def detection_ap50(frames) -> dict:
     for n, (s, f, _, d) in enumerate(frames):
         images.append({"id": n + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{n}.png"})
         gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
-        for k, o in enumerate(s.objects):
-            if areas[k] >= 30 and o.spec.kind in TARGETS:
-                x0, y0, x1, y1 = (float(v) for v in gt_boxes[k])
-                anns.append({"id": len(anns) + 1, "image_id": n + 1, "category_id": CLASSES.index(o.spec.kind) + 1,
-                             "bbox": [x0, y0, x1 - x0, y1 - y0], "area": float(areas[k]), "iscrowd": 0})
-        for b, sco, name in zip(d["boxes"], d["scores"], d["class_names"]):
-            if name in TARGETS:
-                results.append({"image_id": n + 1, "category_id": CLASSES.index(name) + 1,
-                                "bbox": [b[0], b[1], b[2] - b[0], b[3] - b[1]], "score": float(sco)})
+        anns += target_annotations(n + 1, s, gt_boxes, areas, len(anns) + 1)
+        results += target_results(n + 1, d)
     gt = {"images": images, "annotations": anns,
           "categories": [{"id": CLASSES.index(c) + 1, "name": c} for c in CLASSES]}
     m = coco_metrics(gt, results)
