@@ -177,6 +177,18 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
                            num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)))
 
 
+def _within(name: str, v: float, tol: float) -> bool:
+    """``v`` inside the range ``_RANGES[name]`` widened by ``tol`` of its span plus 3 mm on each side."""
+    lo, hi = _RANGES[name]
+    pad = tol * (hi - lo) + 0.003
+    return lo - pad <= v <= hi + pad
+
+
+def _cube_fits(h: float, r: float, tol: float = 0.25) -> bool:
+    """A cube's measurements: edge (height) ``h`` in range and a top half extent ``r`` of 0.4-0.8 of it."""
+    return _within("cube_edge", h, tol) and 0.4 * h <= r <= 0.8 * h
+
+
 def _cube_face(table_z: float):
     """``accept`` test of :func:`jaxhand.camera.estimate_from_box` for a cube: the band is a top face of a
     cube's size (its height within the class's edge range, its half extent 0.4-0.8 of it, as
@@ -190,11 +202,9 @@ def _cube_face(table_z: float):
         lo_, hi_ = np.percentile(band[:, :2], 1, axis=0), np.percentile(band[:, :2], 99, axis=0)
         half = 0.5 * (hi_ - lo_)
         r = float(np.mean(half))
-        e_lo, e_hi = _RANGES["cube_edge"]
-        pad = 0.25 * (e_hi - e_lo) + 0.003
         # a square face has a square bounding box at any yaw; a slice of a round side (a can or cup seen
         # below its rim) is a thin arc
-        if not (e_lo - pad <= h <= e_hi + pad and 0.4 * h <= r <= 0.8 * h and half.min() >= 0.6 * half.max()):
+        if not (_cube_fits(h, r) and half.min() >= 0.6 * half.max()):
             return False
         if len(above) < 3:
             return True
@@ -213,20 +223,15 @@ def plausible(lo: LocalizedObject, tol: float = 0.25) -> bool:
     if not (math.isfinite(h) and math.isfinite(r)):
         return True
 
-    def within(name, v):
-        lo_, hi = _RANGES[name]
-        pad = tol * (hi - lo_) + 0.003
-        return lo_ - pad <= v <= hi + pad
-
     k = lo.kind
     if k == "cube":
-        return within("cube_edge", h) and 0.4 * h <= r <= 0.8 * h
+        return _cube_fits(h, r, tol)
     if k == "ball":
-        return within("ball_radius", 0.5 * h) and r < 0.35 * h
+        return _within("ball_radius", 0.5 * h, tol) and r < 0.35 * h
     if k in ("cup", "bowl", "can"):
-        return within(f"{k}_height", h) and within(f"{k}_radius", r)
+        return _within(f"{k}_height", h, tol) and _within(f"{k}_radius", r, tol)
     if k == "bottle":
-        return within("bottle_height", h) and within("bottle_neck", r)
+        return _within("bottle_height", h, tol) and _within("bottle_neck", r, tol)
     return True
 
 
