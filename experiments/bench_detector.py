@@ -21,7 +21,8 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
-  steps alone, batch 8 and 2, bf16 and fp32; JSON lines on stdout
+  steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
+  RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory); JSON lines on stdout
   and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
@@ -284,8 +285,126 @@ def run_jax():
                  ms_stage=round((t - prev) * 1e3, 3))
             prev = t
 
+    def train_stages(dtype, b):
+        """Where the train step's time goes: the step's loss cut into parts, each jitted alone (value_and_grad
+        w.r.t. the params unless "fwd"), with XLA's temp-memory estimate of each. Parts:
+          trunk+rpn          the RPN loss alone (trunk, fusion, RPN, anchor targets): forward + backward
+          +head@fixed_rois   plus the box head on fixed RoIs (RoI targets sampled from fixed proposals)
+          full grad          the whole loss as the step computes it (proposals from the RPN, NMS 12000 -> 2000)
+          full step          the step itself (full grad + optimizer update + metrics)
+          propose alone      the proposal stage forward only (top-k 12000, decode, NMS 0.7, top-2000)
+          fwd loss           the whole loss, forward only
+        The differences name the costs: proposals in training = full grad - (+head@fixed_rois), optimizer =
+        full step - full grad."""
+        import dataclasses
+
+        import optax
+
+        from jaxdet import losses, targets
+        from jaxdet import train as jtrain
+        from jaxdet import train_config as tcm
+        from jaxdet.data.loader import normalize_on_device
+
+        cfg = base.replace(dtype=dtype)
+        tc = dataclasses.replace(tcm.default_config(preset), model=cfg, batch_size=b)
+        tcfg = tc.targets
+        model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
+        model.train()
+        gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+        boxes, labels, mask = synthetic_gt(b)
+        batch = {"images": jnp.asarray(rng.integers(0, 255, size=(b, HP, WP, 3)).astype(np.uint8)),
+                 "image_hw": jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32)),
+                 "gt_boxes": jnp.asarray(boxes), "gt_labels": jnp.asarray(labels), "gt_mask": jnp.asarray(mask)}
+        key = jax.random.key(0)
+
+        def loss(params, batch, fixed_props=None, parts=("rpn", "head")):
+            k_drop, k_rpn, k_roi = jax.random.split(key, 3)
+            m = nnx.merge(gd, params, jtrain._reseed(rng_state, k_drop), other)
+            fmap = m.features(normalize_on_device(batch["images"], batch["image_hw"]))
+            obj, deltas = m.rpn(fmap)
+            anchors = m.anchors(fmap.shape[1:3])
+            at = targets.batched_anchor_targets(k_rpn, anchors, batch["gt_boxes"], batch["gt_mask"],
+                                                batch["image_hw"], tcfg)
+            terms = losses.rpn_loss(obj, deltas, at.labels, at.box_targets, num_locations=fmap.shape[1] * fmap.shape[2],
+                                    n_cls=tcfg.rpn_batch, lam=tc.rpn_lambda, beta=tc.smooth_l1_beta)
+            if "head" in parts:
+                if fixed_props is None:
+                    props, pvalid = m.propose(obj, deltas, anchors, batch["image_hw"], training=True)
+                else:
+                    props, pvalid = fixed_props
+                rt = targets.batched_roi_targets(k_roi, props, pvalid, batch["gt_boxes"], batch["gt_labels"],
+                                                 batch["gt_mask"], tcfg)
+                lg, dd = m.head(fmap, rt.rois)
+                terms = {**terms, **losses.head_loss(lg, dd, rt.labels, rt.box_targets, rt.valid,
+                                                     beta=tc.smooth_l1_beta, lam=tc.head_lambda)}
+            return sum(terms.values())
+
+        def props_of(params, batch):
+            m = nnx.merge(gd, params, jtrain._reseed(rng_state, key), other)
+            fmap = m.features(normalize_on_device(batch["images"], batch["image_hw"]))
+            obj, deltas = m.rpn(fmap)
+            return fmap, obj, deltas, m.anchors(fmap.shape[1:3])
+
+        _, obj0, dl0, anc0 = jax.jit(props_of)(params, batch)
+
+        def propose_alone(obj, dl, hw):
+            m = nnx.merge(gd, params, jtrain._reseed(rng_state, key), other)
+            return m.propose(obj, dl, anc0, hw, training=True)
+
+        fixed = jax.jit(propose_alone)(obj0, dl0, batch["image_hw"])
+        tx = tcm.make_optimizer(tc, 1000)[0]
+        opt_state = tx.init(params)
+        step_fn = jtrain.make_train_step(gd, rng_state, tc, tx, 0)
+        g = lambda f: jax.value_and_grad(f)  # noqa: E731
+        parts = [
+            ("trunk+rpn", lambda: (jax.jit(g(lambda p: loss(p, batch, parts=("rpn",)))), (params,))),
+            ("+head@fixed_rois", lambda: (jax.jit(g(lambda p, fx: loss(p, batch, fx))), (params, fixed))),
+            ("full grad", lambda: (jax.jit(g(lambda p: loss(p, batch))), (params,))),
+            ("full step", lambda: (jax.jit(step_fn), (params, other, opt_state, batch, jnp.int32(0),
+                                                       jnp.float32(1e-3)))),
+            ("propose alone", lambda: (jax.jit(propose_alone), (obj0, dl0, batch["image_hw"]))),
+            ("fwd loss", lambda: (jax.jit(lambda p: loss(p, batch)), (params,))),
+        ]
+        for name, build_fn in parts:
+            if left() < 25:
+                emit(kind="skipped", what=f"train stage {name}", reason="budget")
+                return
+            fn, args = build_fn()
+            t0 = time.time()
+            compiled = fn.lower(*args).compile()
+            ct = time.time() - t0
+            try:
+                mem = compiled.memory_analysis()
+                temp_gib = round(mem.temp_size_in_bytes / 2 ** 30, 2)
+            except Exception:
+                temp_gib = None
+            jax.block_until_ready(compiled(*args))
+            t = timeit(lambda: jax.block_until_ready(compiled(*args)), 3 if TINY else 8)
+            emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=name, ms=round(t * 1e3, 3),
+                 compile_s=round(ct, 1), temp_gib=temp_gib)
+        # the proposals' NMS (12000 boxes per image under vmap) with each exact method
+        from jaxdet import ops as jops
+        nms0 = jops.nms
+        for meth in ("fixpoint", "fixpoint_unrolled", "rank"):
+            if left() < 15:
+                break
+            jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+            try:
+                fn = jax.jit(lambda o, d, hw: propose_alone(o, d, hw)).lower(obj0, dl0, batch["image_hw"]).compile()
+                out = fn(obj0, dl0, batch["image_hw"])
+                same = bool(np.array_equal(np.asarray(out[1]), np.asarray(fixed[1])))
+                t = timeit(lambda: jax.block_until_ready(fn(obj0, dl0, batch["image_hw"])), 3 if TINY else 10)
+                emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=f"propose alone nms={meth}",
+                     ms=round(t * 1e3, 3), same_valid_as_default=same)
+            finally:
+                jops.nms = nms0
+
     need_inf, need_train = (5, 5) if TINY else (14, 60)
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    if PLAN == "train-stages":  # where the batch-8 train step's time goes (bf16, then fp32)
+        for dt in DTYPES:
+            guarded(f"jax train stages {dt} b{t0}", lambda: train_stages(dt, t0), 60)
+        return
     if PLAN == "train":  # training steps only (batch 8 then 2, both precisions): a device call of their own
         for b in TRAIN_BATCHES:
             for dt in DTYPES:
@@ -465,8 +584,8 @@ def run_torch():
             model.rpn._post_nms_top_n["testing"] = 1000
 
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
-    if PLAN == "train":
-        for b in TRAIN_BATCHES:
+    if PLAN in ("train", "train-stages"):
+        for b in (TRAIN_BATCHES if PLAN == "train" else TRAIN_BATCHES[:1]):
             for dt in DTYPES:
                 guarded(f"torch train {dt} b{b}", lambda: train(dt, b), 10)
         return
