@@ -22,7 +22,9 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
-  RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory); JSON lines on stdout
+  RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
+  conv's and pool's forward + backward alone, --pool-ab times trunk+RPN and the step with the old reduce_window
+  pool and the new one instead of the full cut); JSON lines on stdout
   and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
@@ -50,6 +52,9 @@ TRAIN_BATCHES = (2,) if TINY else (8, 2)
 DTYPES = ("bfloat16", "float32")
 G, NGT = 16, 6  # padded / valid ground-truth boxes per image in the train step
 PEAK_BF16 = {"H100": 989.4e12, "H200": 989.4e12, "H100 PCIe": 756.0e12, "A100": 312e12}
+
+
+POOL_NOW = ["mask"]  # which 2x2 max pool the trunk uses in this process (bench's --pool-ab switches it)
 
 
 def emit(**kw):
@@ -285,7 +290,61 @@ def run_jax():
                  ms_stage=round((t - prev) * 1e3, 3))
             prev = t
 
-    def train_stages(dtype, b):
+    def set_pool(kind):
+        """The trunk's 2x2 max pool: "mask" (jaxdet.ops.max_pool_2x2, the default) or "lax" (reduce_window,
+        whose gradient is XLA's select_and_scatter: what the trunk used before)."""
+        from jaxdet.models import faster_rcnn, fusion, vgg
+
+        fn = jaxdet.ops.max_pool_2x2 if kind == "mask" else (
+            lambda x: nnx.max_pool(x, window_shape=(2, 2), strides=(2, 2), padding="VALID"))
+        for mod in (vgg, fusion, faster_rcnn):
+            mod.max_pool_2x2 = fn
+
+    def trunk_ops(dtype, b):
+        """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
+        dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
+        hw = [(HP, WP), (HP // 2, WP // 2), (HP // 4, WP // 4), (HP // 8, WP // 8), (HP // 16, WP // 16)]
+        convs = [(1, 3, 64), (1, 64, 64), (2, 64, 128), (2, 128, 128), (3, 128, 256), (3, 256, 256), (3, 256, 256),
+                 (4, 256, 512), (4, 512, 512), (4, 512, 512), (5, 512, 512), (5, 512, 512), (5, 512, 512)]
+
+        def conv(x, w):
+            return jax.lax.conv_general_dilated(x, w, (1, 1), ((1, 1), (1, 1)),
+                                                dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+        for n, (st, ci, co) in enumerate(convs):
+            if left() < 20:
+                return
+            h, w = hw[st - 1]
+            x = jnp.asarray(rng.normal(size=(b, h, w, ci)), dt)
+            k = jnp.asarray(rng.normal(size=(3, 3, ci, co)) * 0.05, dt)
+            g = jnp.ones((b, h, w, co), dt)
+            fwd = jax.jit(conv)
+            both = jax.jit(lambda x, k, g: jax.vjp(conv, x, k)[1](g))
+            wonly = jax.jit(lambda x, k, g: jax.vjp(lambda k_: conv(x, k_), k)[1](g))
+            rec = {}
+            for tag, fn, args in (("fwd", fwd, (x, k)), ("bwd_dx_dw", both, (x, k, g)), ("bwd_dw", wonly, (x, k, g))):
+                jax.block_until_ready(fn(*args))
+                rec[tag] = timeit(lambda: jax.block_until_ready(fn(*args)), 10) * 1e3
+            fl = 2 * 9 * ci * co * h * w * b
+            emit(kind="trunk_op", dtype=dtype, batch=b, op=f"conv{n + 1} {ci}->{co} @{h}x{w}",
+                 fwd_ms=round(rec["fwd"], 3), bwd_dx_dw_ms=round(rec["bwd_dx_dw"], 3), bwd_dw_ms=round(rec["bwd_dw"], 3),
+                 fwd_tflops=round(fl / rec["fwd"] / 1e9, 1), bwd_tflops=round(2 * fl / rec["bwd_dx_dw"] / 1e9, 1))
+        for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
+            h, w = hw[st - 1]
+            x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
+            rec = {}
+            for kind in ("lax", "mask"):
+                set_pool(kind)
+                from jaxdet.models import vgg
+                p = vgg.max_pool_2x2
+                fn = jax.jit(lambda x, _p=p: jax.vjp(_p, x)[1](jnp.ones_like(_p(x)))[0])
+                jax.block_until_ready(fn(x))
+                rec[kind] = timeit(lambda: jax.block_until_ready(fn(x)), 10) * 1e3
+            set_pool("mask")
+            emit(kind="trunk_op", dtype=dtype, batch=b, op=f"pool{st} @{h}x{w}x{ch} fwd+bwd",
+                 lax_select_and_scatter_ms=round(rec["lax"], 3), mask_ms=round(rec["mask"], 3))
+
+    def train_stages(dtype, b, only=None):
         """Where the train step's time goes: the step's loss cut into parts, each jitted alone (value_and_grad
         w.r.t. the params unless "fwd"), with XLA's temp-memory estimate of each. Parts:
           trunk+rpn          the RPN loss alone (trunk, fusion, RPN, anchor targets): forward + backward
@@ -366,6 +425,8 @@ def run_jax():
             ("fwd loss", lambda: (jax.jit(lambda p: loss(p, batch)), (params,))),
         ]
         for name, build_fn in parts:
+            if only is not None and name not in only:
+                continue
             if left() < 25:
                 emit(kind="skipped", what=f"train stage {name}", reason="budget")
                 return
@@ -381,7 +442,9 @@ def run_jax():
             jax.block_until_ready(compiled(*args))
             t = timeit(lambda: jax.block_until_ready(compiled(*args)), 3 if TINY else 8)
             emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=name, ms=round(t * 1e3, 3),
-                 compile_s=round(ct, 1), temp_gib=temp_gib)
+                 compile_s=round(ct, 1), temp_gib=temp_gib, pool=POOL_NOW[0])
+        if only is not None:
+            return
         # the proposals' NMS (12000 boxes per image under vmap) with each exact method
         from jaxdet import ops as jops
         nms0 = jops.nms
@@ -402,6 +465,18 @@ def run_jax():
     need_inf, need_train = (5, 5) if TINY else (14, 60)
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
     if PLAN == "train-stages":  # where the batch-8 train step's time goes (bf16, then fp32)
+        if "trunk-ops" in ARGS:
+            guarded(f"jax trunk ops bf16 b{t0}", lambda: trunk_ops("bfloat16", t0), 30)
+        if "pool-ab" in ARGS:   # the same parts with the old pool, then the new one, in this run
+            only = ("trunk+rpn", "full step")
+            for kind in ("lax", "mask"):
+                set_pool(kind)
+                POOL_NOW[0] = kind
+                guarded(f"jax train stages bf16 b{t0} pool={kind}", lambda: train_stages("bfloat16", t0, only), 60)
+            set_pool("mask")
+            POOL_NOW[0] = "mask"
+            guarded(f"jax train stages float32 b{t0}", lambda: train_stages("float32", t0, ("full step",)), 60)
+            return
         for dt in DTYPES:
             guarded(f"jax train stages {dt} b{t0}", lambda: train_stages(dt, t0), 60)
         return

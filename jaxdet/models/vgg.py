@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxdet import ops
 from jaxdet.config import VGG16_LAYERS, ModelConfig
 
 _CHANNELS = {1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
@@ -23,8 +24,9 @@ def compute_dtype(cfg: ModelConfig):
 
 
 def max_pool_2x2(x: jax.Array) -> jax.Array:
-    """2x2 max pool, stride 2, floor mode (torchvision's MaxPool2d(2, 2)); NHWC."""
-    return nnx.max_pool(x, window_shape=(2, 2), strides=(2, 2), padding="VALID")
+    """2x2 max pool, stride 2, floor mode (torchvision's MaxPool2d(2, 2)); NHWC. :func:`jaxdet.ops.max_pool_2x2`:
+    its backward is an elementwise mask instead of XLA's select_and_scatter."""
+    return ops.max_pool_2x2(x)
 
 
 def _groups(channels: int, want: int) -> int:

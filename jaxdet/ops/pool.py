@@ -1,0 +1,55 @@
+"""2x2 / stride-2 max pooling (VGG's pool1-pool4) with a fused, elementwise backward pass.
+
+The forward is torchvision's ``MaxPool2d(2, 2)`` (floor mode: an odd last row or column is dropped). The
+gradient of ``lax.reduce_window``'s max is XLA's ``select_and_scatter``, a generic windowed scatter that is
+slow on a GPU; for non-overlapping 2 x 2 windows the same gradient is a mask: each output's cotangent goes to
+the first maximum of its window in row-major order ((0, 0), (0, 1), (1, 0), (1, 1)), i.e. the element
+torch's ``max_pool2d`` backward (and ``select_and_scatter`` with XLA's ``>=`` select) picks, ties included.
+The mask is elementwise work XLA fuses with its neighbours. Inputs with NaN in a window give that window no
+gradient (a NaN compares unequal to every value).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def _windows(x: jax.Array) -> jax.Array:
+    """[B, H, W, C] -> [B, H // 2, 2, W // 2, 2, C] (floor mode: the odd last row / column dropped)."""
+    b, h, w, c = x.shape
+    h2, w2 = h // 2, w // 2
+    return x[:, : 2 * h2, : 2 * w2].reshape(b, h2, 2, w2, 2, c)
+
+
+@jax.custom_vjp
+def max_pool_2x2(x: jax.Array) -> jax.Array:
+    """2x2 max pool, stride 2, floor mode, NHWC: ``x [B, H, W, C] -> [B, H // 2, W // 2, C]``, any float
+    dtype (kept). Gradient: to the first maximum of each window (torch's choice). Raises ValueError unless
+    ``x`` is 4-D with H, W >= 2."""
+    if x.ndim != 4 or x.shape[1] < 2 or x.shape[2] < 2:
+        raise ValueError(f"max_pool_2x2 expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
+    return jnp.max(_windows(x), axis=(2, 4))
+
+
+def _fwd(x):
+    return max_pool_2x2(x), x
+
+
+def _bwd(x, g):
+    win = _windows(x)
+    top = jnp.max(win, axis=(2, 4))
+    taken = jnp.zeros(top.shape, bool)
+    parts = {}
+    for i in (0, 1):
+        for j in (0, 1):
+            hit = (win[:, :, i, :, j, :] == top) & ~taken
+            taken = taken | hit
+            parts[i, j] = jnp.where(hit, g, jnp.zeros_like(g))
+    dwin = jnp.stack([jnp.stack([parts[i, 0], parts[i, 1]], axis=3) for i in (0, 1)], axis=2)
+    b, h2, _, w2, _, c = dwin.shape
+    dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
+    dx = jnp.pad(dx, ((0, 0), (0, x.shape[1] - 2 * h2), (0, x.shape[2] - 2 * w2), (0, 0)))
+    return (dx.astype(x.dtype),)
+
+
+max_pool_2x2.defvjp(_fwd, _bwd)

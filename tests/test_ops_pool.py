@@ -1,0 +1,91 @@
+"""max_pool_2x2 (VGG's pools) against a float64 NumPy transcription of MaxPool2d(2, 2) and torch's backward."""
+import jax
+import jax.numpy as jnp
+import jax.test_util
+import numpy as np
+import pytest
+
+from jaxdet import ops
+
+
+def ref_pool(x):
+    """Float64 forward and the index map of each window's first maximum (row-major), floor mode, NHWC."""
+    b, h, w, c = x.shape
+    h2, w2 = h // 2, w // 2
+    y = np.zeros((b, h2, w2, c))
+    arg = np.zeros((b, h2, w2, c, 2), int)
+    for n in range(b):
+        for i in range(h2):
+            for j in range(w2):
+                for k in range(c):
+                    best, where = -np.inf, None
+                    for di in (0, 1):
+                        for dj in (0, 1):
+                            v = float(x[n, 2 * i + di, 2 * j + dj, k])
+                            if v > best:       # strict: the first maximum keeps the gradient
+                                best, where = v, (2 * i + di, 2 * j + dj)
+                    y[n, i, j, k] = best
+                    arg[n, i, j, k] = where
+    return y, arg
+
+
+def ref_grad(x, g):
+    _, arg = ref_pool(x)
+    dx = np.zeros(x.shape)
+    b, h2, w2, c = g.shape
+    for n in range(b):
+        for i in range(h2):
+            for j in range(w2):
+                for k in range(c):
+                    r, s = arg[n, i, j, k]
+                    dx[n, r, s, k] += g[n, i, j, k]
+    return dx
+
+
+_fwd = jax.jit(ops.max_pool_2x2)
+_vjp = jax.jit(lambda x, g: jax.vjp(ops.max_pool_2x2, x)[1](g)[0])
+
+
+@pytest.mark.parametrize("shape", [(2, 6, 8, 3), (1, 5, 7, 2)])   # even; odd: the last row / column dropped
+def test_forward_and_gradient_match_the_reference_with_ties(shape):
+    rng = np.random.default_rng(0)
+    x = rng.integers(-2, 3, size=shape).astype(np.float32)        # small integers: most windows have ties
+    b, h, w, c = shape
+    g = rng.normal(size=(b, h // 2, w // 2, c)).astype(np.float32)
+    y_ref, _ = ref_pool(x)
+    np.testing.assert_array_equal(np.asarray(_fwd(x)), y_ref.astype(np.float32))
+    np.testing.assert_allclose(np.asarray(_vjp(x, g)), ref_grad(x, g), rtol=0, atol=0)
+
+
+def test_gradient_matches_torch_max_pool2d_backward():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(1)
+    x = rng.integers(0, 4, size=(2, 9, 6, 4)).astype(np.float32)  # ties, an odd height
+    g = rng.normal(size=(2, 4, 3, 4)).astype(np.float32)
+    xt = torch.tensor(x.transpose(0, 3, 1, 2), requires_grad=True)
+    yt = torch.nn.functional.max_pool2d(xt, 2, 2)
+    yt.backward(torch.tensor(g.transpose(0, 3, 1, 2)))
+    y, dx = _fwd(x), _vjp(x, g)          # values route unchanged: float32 is exact here
+    np.testing.assert_array_equal(np.asarray(y), yt.detach().numpy().transpose(0, 2, 3, 1))
+    np.testing.assert_array_equal(np.asarray(dx), xt.grad.numpy().transpose(0, 2, 3, 1))
+
+
+def test_same_as_reduce_window_autodiff_without_ties_bf16_kept_and_vmapped():
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.permutation(2 * 8 * 10 * 3).reshape(2, 8, 10, 3).astype(np.float32) / 7)   # no ties
+    g = jnp.asarray(rng.normal(size=(2, 4, 5, 3)).astype(np.float32))
+    lax_pool = lambda v: jax.lax.reduce_window(v, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(_fwd(x)), np.asarray(lax_pool(x)))
+    np.testing.assert_array_equal(np.asarray(_vjp(x, g)), np.asarray(jax.vjp(lax_pool, x)[1](g)[0]))
+    jax.test_util.check_grads(ops.max_pool_2x2, (x,), order=1, modes=("rev",), eps=1e-3)
+    xb = x.astype(jnp.bfloat16)
+    assert _fwd(xb).dtype == jnp.bfloat16 and _vjp(xb, g.astype(jnp.bfloat16)).dtype == jnp.bfloat16
+    per = jax.vmap(lambda v, u: jax.vjp(ops.max_pool_2x2, v[None])[1](u[None])[0][0])(x, g)
+    np.testing.assert_array_equal(np.asarray(per), np.asarray(_vjp(x, g)))
+
+
+def test_bad_shapes_raise():
+    with pytest.raises(ValueError, match="H, W >= 2"):
+        ops.max_pool_2x2(jnp.zeros((1, 1, 4, 3)))
+    with pytest.raises(ValueError, match=r"\[B, H, W, C\]"):
+        ops.max_pool_2x2(jnp.zeros((4, 4, 3)))
