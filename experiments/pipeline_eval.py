@@ -117,6 +117,9 @@ def main(argv=None) -> int:
     ap.add_argument("--squeeze", type=float, default=None,
                     help="grasp.GraspConfig.squeeze and bottle_squeeze (metres the closing targets lie inside the "
                          "surface) for every class; an A/B knob")
+    ap.add_argument("--obstacle-margin", type=float, default=None,
+                    help="pipeline.PipelineConfig.obstacle_margin (metres the perceived neighbours grow by in the "
+                         "validation); an A/B knob, default the pipeline's")
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
@@ -134,6 +137,8 @@ def main(argv=None) -> int:
     det = demo._detector(args.checkpoint)
     cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
                                    hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
+    if args.obstacle_margin is not None:
+        cfg0 = dataclasses.replace(cfg0, obstacle_margin=args.obstacle_margin)
     if args.squeeze is not None:
         cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze,
                                                                     bottle_squeeze=args.squeeze))

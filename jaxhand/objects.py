@@ -249,6 +249,21 @@ def object_rest_z(spec: ObjectSpec, surface_z: float = 0.0) -> float:
     return float(surface_z) + object_half_height(spec)
 
 
+def inflated(spec: ObjectSpec, margin: float) -> ObjectSpec:
+    """The object grown outward by ``margin`` metres (>= 0) on every side it has: every radius + margin, a
+    cube's edge + 2 margin. Heights of cups, bowls, bottles and cans are kept (their tops are not what a
+    neighbouring grasp grazes, and they stay standing on the same surface); a cube and a ball grow upward
+    too, so their body origin rises by ``object_half_height(new) - object_half_height(spec)`` to stay on the
+    surface. A padded collision model for obstacles whose size and position perception only estimates.
+    Raises ValueError on a negative or non-finite margin."""
+    m = float(margin)
+    if not (math.isfinite(m) and m >= 0):
+        raise ValueError(f"margin must be finite and >= 0, got {margin}")
+    grow = {"edge": 2 * m, "radius": m, "radius_top": m, "radius_bottom": m, "neck_radius": m}
+    size = tuple(v + grow.get(f, 0.0) for f, v in zip(SIZE_FIELDS[spec.kind], spec.size))
+    return dataclasses.replace(spec, size=size)
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Geometry helpers
 

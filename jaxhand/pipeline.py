@@ -94,6 +94,11 @@ class PipelineConfig:
       obstacles: put the other localized objects into the validation model; None (default): on for
         ``physics="c"`` (its broad phase skips far pairs), off for MJX (which pays for every hand-obstacle pair
         of every candidate at every step, and compiles a bigger model).
+      obstacle_margin: metres the perceived neighbours grow by in the validation model
+        (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
+        neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
+        simulated fingers do (seed 8383 scenes 45 and 95: grasps that held every hypothesis among the perceived
+        neighbours and failed among the true ones). The execution stage never sees the padding.
       occupancy: also put the depth readings around the target that no modelled object explains into the
         validation model, as static boxes (:func:`jaxhand.occupancy.unexplained_boxes`: missed, mislabelled
         or misplaced neighbours); None (default): as ``obstacles``.
@@ -131,6 +136,7 @@ class PipelineConfig:
     max_candidates: int = 32
     near_ik_error: float = 0.02
     obstacles: Optional[bool] = None
+    obstacle_margin: float = 0.004
     occupancy: Optional[bool] = None
     reach: float = 0.6
     home_xy: tuple[float, float] = (0.0, -0.35)
@@ -161,6 +167,8 @@ class PipelineConfig:
             raise ValueError(f"refine_hypotheses must be >= 0, got {self.refine_hypotheses}")
         if self.max_rollouts is not None and int(self.max_rollouts) < 1:
             raise ValueError(f"max_rollouts must be >= 1, got {self.max_rollouts}")
+        if not (math.isfinite(float(self.obstacle_margin)) and 0.0 <= float(self.obstacle_margin) <= 0.05):
+            raise ValueError(f"obstacle_margin must be in [0, 0.05] m, got {self.obstacle_margin}")
         if not (0.0 <= self.score_threshold <= 1.0):
             raise ValueError(f"score_threshold must be in [0, 1], got {self.score_threshold}")
         if not (0.0 <= self.target_score_threshold <= 1.0):
@@ -486,6 +494,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         keep_out = [_footprint(lo.spec, lo.position)] + [_footprint(sp, p) for sp, p, _ in obstacles]
         static = _occ.unexplained_boxes(depth, intr, T, tz, lo.position[:2], keep_out)
     result.occupancy = static.tolist()
+    perceived_obstacles, obstacles = obstacles, _padded(obstacles, cfg.obstacle_margin)
     hyps = _loc.hypotheses(lo, K, np.random.default_rng([int(cfg.seed), 7]), vary_size=cfg.physics == "c")
 
     def validate_on(hyps_, cands_):
@@ -561,7 +570,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         spec, pos, yaw = truth[:3]
         ex_obs = [(o[0], o[1], _yaw_quat(o[2])) for o in truth[3]] if len(truth) > 3 else []
     else:
-        spec, pos, yaw, ex_obs = lo.spec, lo.position, lo.yaw, obstacles
+        spec, pos, yaw, ex_obs = lo.spec, lo.position, lo.yaw, perceived_obstacles
     ex_static = static if truth is None else ()     # the true scene has its true objects instead
     ex = clock.stage("execute", execute_grasp, hand, spec, pos, yaw, c1, vcfg, frames=cfg.frames,
                      frame_size=cfg.frame_size, obstacles=ex_obs, static_boxes=ex_static)
@@ -677,6 +686,17 @@ def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, rel
                     break
         pick = located[g[0]] if pick is None else pick
         out.append((pick.spec, pick.position, _yaw_quat(pick.yaw)))
+    return out
+
+
+def _padded(obstacles: list, margin: float) -> list:
+    """Obstacles ``(spec, pos, quat)`` grown by ``margin`` (:func:`jaxhand.objects.inflated`), each body
+    raised by what its half height grew so that it still stands on the table."""
+    out = []
+    for spec, pos, quat in obstacles:
+        big = _obj.inflated(spec, margin)
+        dz = _obj.object_half_height(big) - _obj.object_half_height(spec)
+        out.append((big, np.asarray(pos, np.float64) + np.array([0.0, 0.0, dz]), quat))
     return out
 
 

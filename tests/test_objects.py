@@ -179,3 +179,34 @@ def test_class_distribution_bounds_the_sampler():
                 assert a - 1e-12 <= v <= b + 1e-12, (k, name, v)
     with pytest.raises(ValueError, match="unknown object kind"):
         objects.class_distribution("plate")
+
+
+@pytest.mark.parametrize("kind", CLASSES)
+def test_inflated_grows_every_side_by_the_margin_and_stands_on_the_same_surface(kind):
+    from jaxhand.pipeline import _padded
+
+    s = sample_object(kind, np.random.default_rng(5))
+    m_ = 0.004
+    (big, pos, quat), = _padded([(s, np.array([0.0, 0.0, objects.object_rest_z(s)]), None)], m_)
+    assert big.kind == s.kind and big.mass == s.mass and big.friction == s.friction and quat is None
+    pts = {}
+    for name, spec, p in (("small", s, (0.0, 0.0, objects.object_rest_z(s))), ("big", big, tuple(pos))):
+        m = mujoco.MjModel.from_xml_string(objects.object_mjcf(spec, pos=p, floor=False))
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        b = m.body("object").id
+        col = [g for g in np.nonzero(m.geom_bodyid == b)[0] if m.geom_contype[g] or m.geom_conaffinity[g]]
+        pts[name] = np.concatenate([_geom_world_points(m, d, g) for g in col])
+    lo_s, hi_s = pts["small"].min(0), pts["small"].max(0)
+    lo_b, hi_b = pts["big"].min(0), pts["big"].max(0)
+    # MuJoCo's compiled collision geometry: every horizontal side out by the margin, the bottom on the surface
+    np.testing.assert_allclose(hi_b[:2] - hi_s[:2], m_, atol=2e-5)
+    np.testing.assert_allclose(lo_s[:2] - lo_b[:2], m_, atol=2e-5)
+    assert lo_b[2] == pytest.approx(0.0, abs=1e-6) and lo_s[2] == pytest.approx(0.0, abs=1e-6)
+    grow_up = 2 * m_ if kind in ("cube", "ball") else 0.0
+    assert hi_b[2] - hi_s[2] == pytest.approx(grow_up, abs=2e-5)
+    assert objects.inflated(s, 0.0) == s
+    with pytest.raises(ValueError, match="margin"):
+        objects.inflated(s, -0.001)
+    with pytest.raises(ValueError, match="margin"):
+        objects.inflated(s, float("nan"))

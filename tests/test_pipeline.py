@@ -264,6 +264,9 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
                                                               if c.get("validated")]))
     with pytest.raises(ValueError, match="hypotheses"):
         pipeline.default_config(hypotheses=0)
+    for bad in (-0.001, float("nan"), 0.2):
+        with pytest.raises(ValueError, match="obstacle_margin"):
+            pipeline.default_config(obstacle_margin=bad)
 
 
 def test_verdict_margins_and_margin_choice():
