@@ -469,6 +469,9 @@ def run_jax():
             guarded(f"jax trunk ops bf16 b{t0}", lambda: trunk_ops("bfloat16", t0), 30)
         if "pool-ab" in ARGS:   # the same parts with the old pool, then the new one, in this run
             only = ("trunk+rpn", "full step")
+            for kind in ("lax", "mask"):   # inference: only the pool's forward differs
+                set_pool(kind)
+                guarded(f"jax infer bf16 b{b0} pool={kind}", lambda: infer("bfloat16", b0, f"pool={kind}"), need_inf)
             for kind in ("lax", "mask"):
                 set_pool(kind)
                 POOL_NOW[0] = kind
