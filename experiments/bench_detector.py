@@ -705,7 +705,8 @@ def main():
     for part, share in (("torch", 0.4), ("jax", 1.0)):
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
-               f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else [])
+               f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
+               f"--{k}" for k in ("trunk-ops", "pool-ab") if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
             out, err = p.stdout, p.stderr

@@ -36,7 +36,8 @@ not its own label. A detection of the target class whose measured size contradic
 
 Neighbours: the other localized objects are obstacles in the validation model (a grasp that runs into one
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
-same check as the target's), and what the depth shows around the target that no perceived object explains
+same check as the target's) and grown by ``obstacle_margin`` (4 mm: a collision padding for their measured
+size and position), and what the depth shows around the target that no perceived object explains
 becomes static boxes that stop the hand (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced
 by perception; the object does not collide with them, since a fixed box would hold up what leans on it);
 the execution stage runs on the true scene objects when ``ground_truth`` gives them.
