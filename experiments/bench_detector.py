@@ -329,6 +329,35 @@ def run_jax():
             emit(kind="trunk_op", dtype=dtype, batch=b, op=f"conv{n + 1} {ci}->{co} @{h}x{w}",
                  fwd_ms=round(rec["fwd"], 3), bwd_dx_dw_ms=round(rec["bwd_dx_dw"], 3), bwd_dw_ms=round(rec["bwd_dw"], 3),
                  fwd_tflops=round(fl / rec["fwd"] / 1e9, 1), bwd_tflops=round(2 * fl / rec["bwd_dx_dw"] / 1e9, 1))
+        # conv1_1 (3 input channels: cuDNN's worst case) computed other ways; fwd and fwd + weight gradient
+        # (what a train step needs: the image gets no gradient)
+        x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)), dt)
+        k = jnp.asarray(rng.normal(size=(3, 3, 3, 64)) * 0.1, dt)
+
+        def padc(n):
+            return lambda x, k: conv(jnp.pad(x, ((0, 0), (0, 0), (0, 0), (0, n - 3))),
+                                     jnp.pad(k, ((0, 0), (0, 0), (0, n - 3), (0, 0))))
+
+        def im2col(x, k):
+            xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+            cols = [xp[:, i:i + x.shape[1], j:j + x.shape[2]] for i in range(3) for j in range(3)]
+            pat = jnp.concatenate(cols + [jnp.zeros_like(x[..., :1])] * 5, axis=-1)          # 27 -> 32
+            km = jnp.concatenate([k.reshape(27, -1), jnp.zeros((5, k.shape[-1]), k.dtype)], 0)
+            return jnp.einsum("bhwk,kc->bhwc", pat, km, preferred_element_type=jnp.float32).astype(x.dtype)
+
+        ref = jax.jit(conv)(x, k)
+        for tag, f in (("direct", conv), ("pad4", padc(4)), ("pad8", padc(8)), ("pad16", padc(16)),
+                       ("im2col32", im2col)):
+            if left() < 15:
+                return
+            fwd = jax.jit(f)
+            dw = jax.jit(lambda x, k, _f=f: jax.vjp(lambda k_: _f(x, k_), k)[1](jnp.ones_like(ref))[0])
+            err = float(jnp.max(jnp.abs(fwd(x, k).astype(jnp.float32) - ref.astype(jnp.float32))))
+            jax.block_until_ready(dw(x, k))
+            tf = timeit(lambda: jax.block_until_ready(fwd(x, k)), 10) * 1e3
+            tw = timeit(lambda: jax.block_until_ready(dw(x, k)), 10) * 1e3
+            emit(kind="trunk_op", dtype=dtype, batch=b, op=f"conv1_1 as {tag}", fwd_ms=round(tf, 3),
+                 fwd_plus_dw_ms=round(tw, 3), max_abs_diff_to_direct=err)
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
@@ -467,6 +496,8 @@ def run_jax():
     if PLAN == "train-stages":  # where the batch-8 train step's time goes (bf16, then fp32)
         if "trunk-ops" in ARGS:
             guarded(f"jax trunk ops bf16 b{t0}", lambda: trunk_ops("bfloat16", t0), 30)
+            if "only" in ARGS:
+                return
         if "pool-ab" in ARGS:   # the same parts with the old pool, then the new one, in this run
             only = ("trunk+rpn", "full step")
             for kind in ("lax", "mask"):   # inference: only the pool's forward differs
@@ -706,7 +737,7 @@ def main():
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
-               f"--{k}" for k in ("trunk-ops", "pool-ab") if k in ARGS]
+               f"--{k}" for k in ("trunk-ops", "pool-ab", "only") if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
             out, err = p.stdout, p.stderr
