@@ -183,12 +183,11 @@ def test_class_distribution_bounds_the_sampler():
 
 @pytest.mark.parametrize("kind", CLASSES)
 def test_inflated_grows_every_side_by_the_margin_and_stands_on_the_same_surface(kind):
-    from jaxhand.pipeline import _padded
-
     s = sample_object(kind, np.random.default_rng(5))
     m_ = 0.004
-    (big, pos, quat), = _padded([(s, np.array([0.0, 0.0, objects.object_rest_z(s)]), None)], m_)
-    assert big.kind == s.kind and big.mass == s.mass and big.friction == s.friction and quat is None
+    big = objects.inflated(s, m_)
+    pos = (0.0, 0.0, objects.object_rest_z(big))
+    assert big.kind == s.kind and big.mass == s.mass and big.friction == s.friction
     pts = {}
     for name, spec, p in (("small", s, (0.0, 0.0, objects.object_rest_z(s))), ("big", big, tuple(pos))):
         m = mujoco.MjModel.from_xml_string(objects.object_mjcf(spec, pos=p, floor=False))

@@ -267,6 +267,14 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
     for bad in (-0.001, float("nan"), 0.2):
         with pytest.raises(ValueError, match="obstacle_margin"):
             pipeline.default_config(obstacle_margin=bad)
+    # the padded validation obstacles stand on the same table as the perceived ones (objects.inflated)
+    from jaxhand import objects
+    for kind in objects.CLASSES:
+        sp = objects.sample_object(kind, np.random.default_rng(5))
+        (big, pos, quat), = pipeline._padded([(sp, np.array([0.1, 0.2, objects.object_rest_z(sp, 0.75)]), None)],
+                                             0.004)
+        assert big == objects.inflated(sp, 0.004) and quat is None
+        np.testing.assert_allclose(pos, [0.1, 0.2, objects.object_rest_z(big, 0.75)], atol=1e-12)
 
 
 def test_verdict_margins_and_margin_choice():

@@ -32,6 +32,8 @@ def max_pool_2x2(x: jax.Array) -> jax.Array:
 
 
 def _fwd(x):
+    # only the input is kept: the window maxima are recomputed in the backward, fused into the mask, rather
+    # than stored as a second residual tensor
     return max_pool_2x2(x), x
 
 
