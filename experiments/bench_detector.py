@@ -23,7 +23,9 @@ Usage:
   inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
-  conv's and pool's forward + backward alone, --pool-ab times trunk+RPN and the step with the old reduce_window
+  conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
+  stage with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled
+  and to blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window
   pool and the new one instead of the full cut); JSON lines on stdout
   and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
 """
@@ -204,8 +206,8 @@ def run_jax():
             rec["bf16_roofline_fraction"] = round(flops * ips / peak, 3)
         emit(**rec)
 
-    def train(dtype, b):
-        cfg = base.replace(dtype=dtype)
+    def train(dtype, b, tag="default", **over):
+        cfg = base.replace(dtype=dtype, **over)
         model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
         model.train()
         gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
@@ -244,7 +246,7 @@ def run_jax():
         counter = iter(range(2, 1000))
         t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
         m = jax.device_get(step(99))
-        emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
+        emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
              ms_per_step=round(t * 1e3, 2), compile_s=round(ct, 1), train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
 
@@ -314,6 +316,8 @@ def run_jax():
         for n, (st, ci, co) in enumerate(convs):
             if left() < 20:
                 return
+            if ARGS.get("trunk-ops") == "conv1":   # --trunk-ops=conv1: conv1_1's forms alone
+                break
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ci)), dt)
             k = jnp.asarray(rng.normal(size=(3, 3, ci, co)) * 0.05, dt)
@@ -359,6 +363,8 @@ def run_jax():
             emit(kind="trunk_op", dtype=dtype, batch=b, op=f"conv1_1 as {tag}", fwd_ms=round(tf, 3),
                  fwd_plus_dw_ms=round(tw, 3), max_abs_diff_to_direct=err)
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
+            if ARGS.get("trunk-ops") == "conv1":
+                break
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
             rec = {}
@@ -472,32 +478,56 @@ def run_jax():
             t = timeit(lambda: jax.block_until_ready(compiled(*args)), 3 if TINY else 8)
             emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=name, ms=round(t * 1e3, 3),
                  compile_s=round(ct, 1), temp_gib=temp_gib, pool=POOL_NOW[0])
-        if only is not None:
+        if only is not None and "propose alone" not in only:
             return
-        # the proposals' NMS (12000 boxes per image under vmap) with each exact method
+        # the proposals' NMS (12000 boxes per image under vmap) with each exact method; "none" = top-k, decode
+        # and clip without any NMS (the first 2000 boxes kept): what the NMS costs on top
         from jaxdet import ops as jops
-        nms0 = jops.nms
-        for meth in ("fixpoint", "fixpoint_unrolled", "rank"):
+        import importlib
+        nms_mod = importlib.import_module("jaxdet.ops.nms")  # the module (jaxdet.ops.nms is also the function)
+        nms0, block0 = jops.nms, nms_mod.BLOCK
+        variants = [("fixpoint", None), ("fixpoint_unrolled", None), ("rank", None), ("none", None)] + [
+            ("blocked", blk) for blk in (512, 1024, 2048, 4096)]
+        for meth, blk in variants:
             if left() < 15:
                 break
-            jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+            if meth == "none":
+                jops.nms = lambda boxes, scores, thr, m, **k: (jnp.arange(m, dtype=jnp.int32), jnp.int32(m))
+            else:
+                jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+            nms_mod.BLOCK = blk or block0
+            tag = meth if blk is None else f"{meth}{blk}"
             try:
                 fn = jax.jit(lambda o, d, hw: propose_alone(o, d, hw)).lower(obj0, dl0, batch["image_hw"]).compile()
                 out = fn(obj0, dl0, batch["image_hw"])
                 same = bool(np.array_equal(np.asarray(out[1]), np.asarray(fixed[1])))
                 t = timeit(lambda: jax.block_until_ready(fn(obj0, dl0, batch["image_hw"])), 3 if TINY else 10)
-                emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=f"propose alone nms={meth}",
-                     ms=round(t * 1e3, 3), same_valid_as_default=same)
+                same_boxes = bool(np.array_equal(np.asarray(out[0]), np.asarray(fixed[0])))
+                emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=f"propose alone nms={tag}",
+                     ms=round(t * 1e3, 3), same_valid_as_default=same, same_boxes_as_default=same_boxes,
+                     kept=int(np.asarray(out[1]).sum()))
             finally:
-                jops.nms = nms0
+                jops.nms, nms_mod.BLOCK = nms0, block0
 
     need_inf, need_train = (5, 5) if TINY else (14, 60)
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
     if PLAN == "train-stages":  # where the batch-8 train step's time goes (bf16, then fp32)
+        if "proposals" in ARGS:   # the proposal stage alone, with each NMS method
+            guarded(f"jax proposals bf16 b{t0}", lambda: train_stages("bfloat16", t0, ("propose alone",)), 30)
         if "trunk-ops" in ARGS:
             guarded(f"jax trunk ops bf16 b{t0}", lambda: trunk_ops("bfloat16", t0), 30)
-            if "only" in ARGS:
-                return
+        if "nms-ab" in ARGS:   # the train step with the RPN's NMS forced to each method
+            from jaxdet import ops as jops
+            nms0 = jops.nms
+            for meth in ("fixpoint_unrolled", "blocked"):
+                jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+                try:
+                    guarded(f"jax train bf16 b{t0} nms={meth}", lambda: train("bfloat16", t0, f"nms={meth}"),
+                            need_train)
+                finally:
+                    jops.nms = nms0
+        if "only" in ARGS:
+            return
         if "pool-ab" in ARGS:   # the same parts with the old pool, then the new one, in this run
             only = ("trunk+rpn", "full step")
             for kind in ("lax", "mask"):   # inference: only the pool's forward differs
@@ -737,7 +767,8 @@ def main():
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
-               f"--{k}" for k in ("trunk-ops", "pool-ab", "only") if k in ARGS]
+               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab")
+               if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
             out, err = p.stdout, p.stderr

@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 from jaxdet import ops
 
 N = 40
-METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
+METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy", "blocked")
 
 
 @functools.lru_cache(maxsize=None)
@@ -130,6 +130,34 @@ def test_long_suppression_chain_and_score_ties(method):
     b, _ = rand_case(rng)
     sr = rng.integers(0, 4, N).astype(np.float32)
     check(f(b, sr, 0.3, np.ones(N, bool)), ref_nms(b, sr, 0.3))
+
+
+@pytest.mark.parametrize("block", (1, 7, 16))
+def test_blocked_across_blocks(monkeypatch, block):
+    # N = 40 fits one default block: shrink the block so the kept list, the cross-block test, the last
+    # partial block and the early stop at max_output are all exercised.
+    import importlib
+
+    nms_mod = importlib.import_module("jaxdet.ops.nms")
+    monkeypatch.setattr(nms_mod, "BLOCK", block)
+    rng = np.random.default_rng(61907 + block)
+    one = lambda m: jax.jit(lambda b, s, v: ops.nms(b, s, 0.5, m, valid=v, method="blocked"))  # noqa: E731
+    b, s = rand_case(rng)
+    valid = rng.random(N) > 0.2
+    s[rng.integers(0, N, 3)] = np.nan
+    for m in (N, 5, 1):
+        check(one(m)(b, s, valid), ref_nms(b, s, 0.5, valid=valid), max_output=m)
+    c = rng.integers(0, 3, N).astype(np.int32)
+    f = jax.jit(lambda b, s, c: ops.batched_nms(b, s, c, 0.4, N, method="blocked"))
+    check(f(b, np.nan_to_num(s), c), ref_nms(b, np.nan_to_num(s), 0.4, classes=c))
+    x = np.arange(N, dtype=np.float32) * 2.0
+    chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
+    check(one(N)(chain, np.linspace(1.0, 0.5, N).astype(np.float32), np.ones(N, bool)), list(range(0, N, 2)))
+    bb = jnp.stack([rand_case(rng)[0] for _ in range(3)])
+    ss = jnp.asarray(rng.random((3, N)), jnp.float32)
+    idx, num = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, 0.5, 10, method="blocked")))(bb, ss)
+    for k in range(3):
+        check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=10)
 
 
 def test_vmap_over_batch():

@@ -8,7 +8,8 @@ entries are final, so the loop is exact; it stops as soon as a sweep changes not
 sweeps on detector output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain:
 6-9 on RPN-like proposals at 2000-6000 boxes) rather than N.
 
-* ``method="auto"`` (default): ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU,
+* ``method="auto"`` (default): ``"blocked"`` when ``max_output <= N / 2`` (the RPN's 12000 -> 2000 and
+  6000 -> 1000), otherwise ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU and
   ``"fixpoint"`` elsewhere (``jax.lax.platform_dependent``). H100, 2026-12-13 (BENCHMARKS.md), ms at
   2000 / 6000 boxes, one image: fixpoint_unrolled 0.337 / 0.633, fixpoint 0.460 / 0.705, rank 0.546 / 0.942,
   torchvision 0.460 / 1.126; 8 images under vmap: 0.623 / 1.79, 0.783 / 1.96, 0.660 / 2.52 (torchvision,
@@ -24,6 +25,12 @@ sweeps on detector output (the length of the longest "suppressed-by-a-box-that-i
 * ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration (a GPU loop
   iteration costs a condition round trip, a sweep over the packed matrix little), ``nonzero`` compaction.
 * ``method="fixpoint_bool"``: ``fixpoint`` with an unpacked bool matrix.
+* ``method="blocked"``: boxes sorted, then taken ``BLOCK`` (1024) at a time: each block is tested against the
+  compact list of boxes kept so far (at most max_output) and resolved inside by the fixed point of its own
+  ``BLOCK x BLOCK`` matrix; the loop ends when max_output boxes are kept. No N x N matrix, and the work
+  stops early: 8 images x 12000 boxes -> 2000 on an H200 took 2.32 ms for the RPN's whole proposal stage
+  against 4.07 with fixpoint_unrolled (blocks of 512 / 2048 / 4096: 2.63 / 2.37 / 3.33). With max_output = N
+  it does about as much as fixpoint (2-core CPU, 6000 boxes: 122 vs 123 ms; 2000 boxes: 26 vs 19).
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
@@ -35,12 +42,15 @@ from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes, _iou_pairs
 
-_METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy")
+_METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy", "blocked")
 # Sweeps per device-loop iteration of the "rank" / "fixpoint_unrolled" methods: RPN-like proposals converge in
 # 6-7 sweeps at 2000 boxes and 8-9 at 6000 (bench_ops' boxes), so one or two loop iterations instead of 7-10,
 # each of which costs a loop-condition round trip on a GPU; an extra sweep over a packed 2000 x 2000 matrix
 # reads 0.5 MB.
 SWEEPS_PER_ITER = 8
+# Boxes per block of the "blocked" method: each block's in-block matrix is BLOCK x BLOCK bools (1 MB), and its
+# test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
+BLOCK = 1024
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -140,6 +150,55 @@ def _greedy_keep(b, ok, iou_threshold, cls, max_output):
     return keep
 
 
+def _blocked_nms(b, ok, cls, iou_threshold, max_output, block):
+    """``method="blocked"`` on score-sorted boxes: greedy NMS one block of ``block`` boxes at a time.
+
+    The kept boxes so far are held compactly (at most ``max_output`` of them: ``[max_output, 4]``). A block's
+    boxes are first tested against that list (one ``max_output x block`` IoU reduction, never stored), then
+    resolved among themselves by the fixed point of a ``block x block`` sweep (as ``fixpoint``), and its kept
+    boxes are appended in order. The loop stops once ``max_output`` boxes are kept or the blocks run out, so
+    it does ``O((max_output + block) * blocks_needed * block)`` IoUs instead of ``N^2``, with no N x N
+    matrix in memory: the RPN's training proposals (12000 boxes, 2000 kept) need a few blocks of 12.
+    Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
+    n = b.shape[0]
+    t = min(block, n)
+    nb = -(-n // t)
+    pad = nb * t - n
+    bp = jnp.pad(b, ((0, pad), (0, 0)))
+    okp = jnp.pad(ok, (0, pad))
+    cp = None if cls is None else jnp.pad(jnp.asarray(cls), (0, pad))
+    tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
+    slot_ids = lax.iota(jnp.int32, max_output)
+
+    def cond(c):
+        k, m = c[0], c[1]
+        return (k < nb) & (m < max_output)
+
+    def body(c):
+        k, m, kept_b, kept_c, pos = c
+        cur = lax.dynamic_slice_in_dim(bp, k * t, t)
+        okc = lax.dynamic_slice_in_dim(okp, k * t, t)
+        hit = (_iou_pairs(kept_b[:, None, :], cur[None, :, :]) > iou_threshold) & (slot_ids < m)[:, None]
+        if cp is not None:
+            cc = lax.dynamic_slice_in_dim(cp, k * t, t)
+            hit = hit & (kept_c[:, None] == cc[None, :])
+        base = okc & ~jnp.any(hit, axis=0)
+        same = None if cp is None else cc[:, None] == cc[None, :]
+        keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri, sweeps=SWEEPS_PER_ITER)
+        # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
+        slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
+        kept_b = kept_b.at[slot].set(cur, mode="drop")
+        if cp is not None:
+            kept_c = kept_c.at[slot].set(cc, mode="drop")
+        pos = pos.at[slot].set(k * t + lax.iota(jnp.int32, t), mode="drop")
+        return k + 1, m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
+
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
+            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
+    _, m, _, _, pos = lax.while_loop(cond, body, init)
+    return pos, jnp.minimum(m, max_output)
+
+
 def _rank_nms(boxes, scores, ok, classes, iou_threshold, max_output):
     """``method="rank"``: no sort. The order "j ranks above i" (higher score, ties to the lower index, valid
     boxes only) is a comparison folded into the suppression matrix's kernel; after the fixed point, a kept
@@ -169,6 +228,11 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     n = boxes.shape[0]
     if n == 0 or max_output == 0:
         return _empty(max_output)
+    if method == "auto" and 2 * max_output <= n:
+        # The RPN's case (12000 -> 2000 in training, 6000 -> 1000 at test): the blocked loop stops once
+        # max_output boxes are kept. H200, 8 images x 12000 -> 2000 under vmap, the whole proposal stage:
+        # 2.32 ms against fixpoint_unrolled's 4.07 (top-k + decode alone: 0.37); 2-core CPU: 66 vs 158 ms.
+        method = "blocked"
     if method == "auto":
         # One H100 run (BENCHMARKS.md): 8 sweeps per iteration beat 1 on the GPU at every size (2000 boxes:
         # 0.34 vs 0.46 ms, torchvision 0.46), while on the CPU the extra sweeps cost 2x at 6000 boxes.
@@ -183,6 +247,10 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     b = boxes[order].astype(jnp.float32)
     ok_s = ok[order]
     cls = None if classes is None else jnp.asarray(classes)[order]
+    if method == "blocked":
+        pos, num = _blocked_nms(b, ok_s, cls, iou_threshold, max_output, BLOCK)
+        out = jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1).astype(jnp.int32)
+        return out, num
     if method.startswith("fixpoint"):
         same = None if cls is None else cls[:, None] == cls[None, :]
         keep = _fixpoint_keep(b, ok_s, iou_threshold, same, packed=method != "fixpoint_bool",
@@ -209,8 +277,8 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
       iou_threshold: float (may be traced).
       max_output: static int, size of the output.
       valid: optional ``[N]`` bool mask for padded inputs.
-      method: "auto" (default: "fixpoint_unrolled" where the computation runs on an NVIDIA GPU, "fixpoint"
-        elsewhere), "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
+      method: "auto" (default: "blocked" when max_output <= N / 2, else "fixpoint_unrolled" where the
+        computation runs on an NVIDIA GPU and "fixpoint" elsewhere), "blocked" (see :func:`_blocked_nms`), "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
         sweeps per loop iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8
         sweeps per loop iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see
         module docstring).
