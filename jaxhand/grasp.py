@@ -22,7 +22,8 @@ chosen per candidate from a small grid by the IK error of both target sets plus 
 the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
 
 Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
-(top across the rim / neck, side across the body), bowl (top: a rim pinch, thumb inside the wall and fingers outside). Positions are the object body
+(top across the rim / neck, side across the body; a cup also by a rim pinch), bowl (top: a rim pinch, thumb inside
+the wall and fingers outside). Positions are the object body
 origin (centre of its collision bounding box) in the world; ``yaw`` its rotation about +z.
 """
 from __future__ import annotations
@@ -69,9 +70,13 @@ class GraspConfig:
       top_depth: how far below the object's top the top-approach contacts lie (fraction of its height,
         clipped to ``top_depth_max``).
       top_depth_max: m.
-      rim_thumb_depth, rim_finger_depth: a bowl's top approach is a rim pinch (thumb inside the wall, fingers
-        outside): the thumb's / fingers' contacts lie this far below the rim (m; clipped to 0.4 / 0.75 of the
-        bowl's height).
+      rim_pinch: kinds whose top approaches include rim pinches (thumb inside the hollow wall, fingers
+        outside); a bowl's top approaches are rim pinches only (it is too wide to grasp across), a cup's
+        are grasps across the rim, plus rim pinches when "cup" is listed. Not by default: on three cups alone
+        (7-10 cm, 0.15-0.35 kg; MuJoCo C) 1 of 18 IK-feasible rim pinches held against 30 of 36 grasps
+        across the rim, and deeper finger contacts (45-60 mm) left no rim pinch IK-feasible.
+      rim_thumb_depth, rim_finger_depth: in a rim pinch, the thumb's / fingers' contacts lie this far below
+        the rim (m; clipped to 0.4 / 0.75 of the vessel's height).
       side_height: contact height of side approaches as a fraction of the object height above its bottom.
       bottle_side_height: the same for bottles (clipped to 2 cm below the shoulder): near the body's centre
         of mass, so a grip that slips turns the bottle less and a brushing approach tips it less.
@@ -95,6 +100,7 @@ class GraspConfig:
     yaw_samples: int = 8
     top_depth: float = 0.5
     top_depth_max: float = 0.035
+    rim_pinch: tuple = ("bowl",)
     rim_thumb_depth: float = 0.012
     rim_finger_depth: float = 0.03
     side_height: float = 0.55
@@ -115,6 +121,8 @@ class GraspConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         if not set(self.preshapes) <= set(PRESHAPES) or not self.preshapes:
             raise ValueError(f"preshapes must be a non-empty subset of {PRESHAPES}, got {self.preshapes!r}")
+        if not set(self.rim_pinch) <= {"bowl", "cup"}:
+            raise ValueError(f"rim_pinch must be a subset of ('bowl', 'cup'), got {self.rim_pinch!r}")
         if not (self.top or self.side):
             raise ValueError("enable top and/or side approaches")
         if self.open_min > self.open_offset or int(self.open_levels) < 1:
@@ -147,7 +155,7 @@ class GraspFrames:
     ``half_f [N, 4]`` (metres; NaN where that finger misses the object), ``extent [N]`` (object extent from
     the centre toward the palm along -approach), ``preshape [N]`` (str), ``approach_kind [N]`` ("top"/"side"),
     ``finger_drop [N]`` (metres the finger contacts lie deeper along the approach than the thumb's; 0 except
-    a bowl's rim pinch)."""
+    in a rim pinch)."""
 
     centre: np.ndarray
     axis: np.ndarray
@@ -219,9 +227,9 @@ def _half_width(spec, z_local, lateral):
         rb, rt = p["radius_bottom"], p["radius_top"]
         r = rb + (rt - rb) * (z_local + h / 2) / h
     elif spec.kind == "bowl":   # the collision wall's outer profile (jaxhand.objects), piecewise linear
-        from .objects import bowl_collision_profile
+        from .objects import vessel_collision_profile
 
-        prof = bowl_collision_profile(p)
+        prof = vessel_collision_profile("bowl", p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
     elif spec.kind == "can":
         r = p["radius"]
@@ -253,9 +261,9 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
         top_yaws = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
         side_az = yaw + np.arange(cfg.yaw_samples) * (2 * np.pi / cfg.yaw_samples)
     ez = np.array([0.0, 0.0, 1.0])
-    if cfg.top and kind == "bowl":
+    if cfg.top and kind in cfg.rim_pinch:
         rows.extend(_rim_rows(spec, pos, top_yaws, cfg))
-    elif cfg.top:
+    if cfg.top and kind != "bowl":    # a bowl (12-15 cm) is too wide to grasp across its rim
         if kind == "bottle":
             depth = 0.5 * spec.params["neck_length"]
         else:
@@ -308,22 +316,22 @@ class _Row(NamedTuple):
 
 
 def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
-    """Rim pinches of a bowl (top approach): per azimuth, the grasp axis points radially out, the thumb
-    presses on the inside of the wall ``rim_thumb_depth`` below the rim and the fingers on the outside
-    ``rim_finger_depth`` below it. The bowl hangs inward of the grip, and its weight turns it about the
-    rim's tangent; the thumb high inside and the fingers low outside make the opposing couple (normal force
-    times their height difference), as in a human's one-handed bowl pick-up.
+    """Rim pinches of a hollow vessel (bowl or cup; top approach): per azimuth, the grasp axis points
+    radially out, the thumb presses on the inside of the wall ``rim_thumb_depth`` below the rim and the
+    fingers on the outside ``rim_finger_depth`` below it. The vessel hangs inward of the grip, and its weight
+    turns it about the rim's tangent; the thumb high inside and the fingers low outside make the opposing
+    couple (normal force times their height difference), as in a human's one-handed bowl or mug pick-up.
 
     The grasp centre lies in the wall at the thumb's height; ``half_t`` is the distance to the inner surface
     (along -axis), ``half_f`` to the outer surface at each finger's lateral offset and the fingers' height
     (along +axis; the wall narrows downward, so it may be negative), ``drop`` how much deeper along the
     approach the fingers' contacts lie."""
-    from .objects import BOWL_WALL, bowl_collision_profile, object_half_height
+    from .objects import VESSEL_WALL, object_half_height, vessel_collision_profile
 
     p = spec.params
-    prof = bowl_collision_profile(p)
+    prof = vessel_collision_profile(spec.kind, p)
     R = lambda z: float(np.interp(z, prof[:, 1], prof[:, 0]))     # outer radius at body height z
-    t = min(BOWL_WALL, 0.5 * p["radius_bottom"])
+    t = min(VESSEL_WALL, 0.5 * p["radius_bottom"])
     half_h = object_half_height(spec)
     h = 2 * half_h
     d_t = min(cfg.rim_thumb_depth, 0.4 * h)

@@ -14,7 +14,9 @@ MuJoCo takes their hull). No cylinders (MJX has no cylinder-box or cylinder-mesh
 (MJX has no margin for meshes). Every hull face has at most ``N_SIDES`` vertices (MJX's hull faces are capped
 at 20). Collision geoms are in geom group 3 (hidden in default renders); visual geoms are in group 2 with
 ``contype = conaffinity = 0`` and zero mass, and may be hollow (cups, bowls) or non-convex.
-The body's mass is carried by its collision geoms alone, so its inertia is that of the solid collision shape.
+Cups and bowls collide as hollow vessels (a base disc and a wall tiled by convex prisms, :data:`VESSEL_WALL`
+thick), so a thumb fits inside the rim; the other kinds as solids. The body's mass is carried by its collision
+geoms alone, split by their volumes, so its inertia is that of the collision shape at uniform density.
 
 Geom names are ``{name}_col{i}`` (collision) and ``{name}_vis{i}`` (visual); the joint is ``{name}_free``;
 a site ``{name}_center`` marks the body origin. Asset names are prefixed with ``{name}_``.
@@ -335,36 +337,48 @@ def _bowl_outer(p: dict[str, float], k: int = 5) -> list[tuple[float, float]]:
     return [(rb + (rt - rb) * math.sin(0.5 * math.pi * si), -h / 2 + h * si) for si in s]
 
 
-BOWL_WALL = 0.005
-"""Wall thickness (metres, horizontal) of the bowl's collision model: at least the visual shell's 2.4-4 mm, so
-that a fingertip pressed a few millimetres into the wall from either side cannot be pushed through it (the
-contact normal of a thin convex part flips once a capsule's centre passes its mid-plane)."""
+VESSEL_WALL = 0.005
+"""Wall thickness (metres, horizontal) of the cup's and bowl's hollow collision model: at least the visual
+shell's 2.4-4 mm, so that a fingertip pressed a few millimetres into the wall from either side cannot be pushed
+through it (the contact normal of a thin convex part flips once a capsule's centre passes its mid-plane)."""
 
 BOWL_BANDS = 3
-"""Height bands of the bowl's collision wall (the rounded profile as a polyline of BOWL_BANDS segments)."""
+"""Height bands of the bowl's collision wall (the rounded profile as a polyline of BOWL_BANDS segments); a
+cup's straight, tapered wall is one band."""
+
+
+def vessel_collision_profile(kind: str, p: dict[str, float]) -> np.ndarray:
+    """Outer profile ``[bands + 1, 2]`` (radius, z) of a cup's or bowl's collision wall (metres, body frame),
+    base to rim: the bowl's rounded curve (:func:`_bowl_outer`, BOWL_BANDS segments) or the cup's straight
+    taper; the wall's inner surface lies :data:`VESSEL_WALL` further in (horizontally), the base disc is
+    :data:`VESSEL_WALL` thick."""
+    if kind == "bowl":
+        return np.asarray(_bowl_outer(p, BOWL_BANDS + 1), np.float64)
+    if kind == "cup":
+        h = p["height"]
+        return np.asarray([(p["radius_bottom"], -h / 2), (p["radius_top"], h / 2)], np.float64)
+    raise ValueError(f"vessel_collision_profile: {kind!r} is not a hollow vessel (cup, bowl)")
 
 
 def bowl_collision_profile(p: dict[str, float]) -> np.ndarray:
-    """Outer profile ``[BOWL_BANDS + 1, 2]`` (radius, z) of the bowl's collision wall (metres, body frame),
-    base to rim: points of :func:`_bowl_outer`'s rounded curve; the wall's inner surface lies
-    :data:`BOWL_WALL` further in (horizontally), the base disc is :data:`BOWL_WALL` thick."""
-    return np.asarray(_bowl_outer(p, BOWL_BANDS + 1), np.float64)
+    """:func:`vessel_collision_profile` of a bowl."""
+    return vessel_collision_profile("bowl", p)
 
 
-def _bowl_num_parts() -> int:
-    return 1 + N_SIDES * BOWL_BANDS
+def _vessel_num_parts(kind: str) -> int:
+    return 1 + N_SIDES * (BOWL_BANDS if kind == "bowl" else 1)
 
 
-def _bowl_collision_parts(p: dict[str, float]) -> list[np.ndarray]:
-    """Vertices of the bowl's convex collision parts (body frame, metres): a base disc (an N_SIDES-gon prism,
-    BOWL_WALL thick) and, per height band and polygon side, one wall segment: the prism between the outer
-    polygon (circumscribing the profile's circle, as the other revolved hulls) and the polygon BOWL_WALL
-    further in, at the band's two heights. The segments tile a hollow wall, so a thumb can press on the
-    inside while the fingers press on the outside (a rim pinch); MJX collides convex meshes with the hand's
-    capsules and the table plane."""
-    prof = bowl_collision_profile(p)
+def _vessel_collision_parts(kind: str, p: dict[str, float]) -> list[np.ndarray]:
+    """Vertices of a cup's or bowl's convex collision parts (body frame, metres): a base disc (an
+    N_SIDES-gon prism, VESSEL_WALL thick) and, per height band and polygon side, one wall segment: the prism
+    between the outer polygon (circumscribing the profile's circle, as the other revolved hulls) and the
+    polygon VESSEL_WALL further in, at the band's two heights. The segments tile a hollow wall, so a thumb
+    can press on the inside while the fingers press on the outside (a rim pinch); MJX collides convex meshes
+    with the hand's capsules and the table plane."""
+    prof = vessel_collision_profile(kind, p)
     rb, z0 = prof[0]
-    t = min(BOWL_WALL, 0.5 * rb)
+    t = min(VESSEL_WALL, 0.5 * rb)
     parts = [_hull_vertices([(rb, z0), (rb, z0 + t)])]
     n = N_SIDES
     for (r0, za), (r1, zb) in zip(prof[:-1], prof[1:]):
@@ -377,13 +391,13 @@ def _bowl_collision_parts(p: dict[str, float]) -> list[np.ndarray]:
     return parts
 
 
-def _bowl_part_volumes(p: dict[str, float]) -> np.ndarray:
-    """Volumes (m^3) of :func:`_bowl_collision_parts`, in order: the base prism, then each wall segment as
+def _vessel_part_volumes(kind: str, p: dict[str, float]) -> np.ndarray:
+    """Volumes (m^3) of :func:`_vessel_collision_parts`, in order: the base prism, then each wall segment as
     1 / N_SIDES of the difference of the outer and inner polygon frusta of its band (exact: both ends of a
-    band are similar regular polygons), so the mass splits as a uniform-density hollow bowl's."""
-    prof = bowl_collision_profile(p)
+    band are similar regular polygons), so the mass splits as a uniform-density hollow vessel's."""
+    prof = vessel_collision_profile(kind, p)
     rb, _ = prof[0]
-    t = min(BOWL_WALL, 0.5 * rb)
+    t = min(VESSEL_WALL, 0.5 * rb)
     n = N_SIDES
     area = lambda r: n * r * r * math.tan(math.pi / n)      # polygon circumscribing a circle of radius r
     frustum = lambda ra, rb_, h: h / 3.0 * (area(ra) + area(rb_) + math.sqrt(area(ra) * area(rb_)))
@@ -430,14 +444,13 @@ def _meshes(spec: ObjectSpec, name: str) -> list[str]:
         out.append(f'<mesh name="{mname}" vertex="{_fmt(v)}" face="{_fmt(f)}" texcoord="{_fmt(uv)}" '
                    f'inertia="shell"/>')
 
+    if spec.kind in ("cup", "bowl"):
+        for i, verts in enumerate(_vessel_collision_parts(spec.kind, p)):
+            out.append(f'<mesh name="{name}_part{i}" vertex="{_fmt(verts)}"/>')
     if spec.kind == "cup":
-        h = p["height"]
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(p["radius_bottom"], -h / 2), (p["radius_top"], h / 2)]))}"/>')
         vis_mesh(f"{name}_shell", _wall(p, thickness=min(0.004, 0.1 * p["radius_bottom"])))
     elif spec.kind == "bowl":
         outer = _bowl_outer(p)
-        for i, verts in enumerate(_bowl_collision_parts(p)):
-            out.append(f'<mesh name="{name}_part{i}" vertex="{_fmt(verts)}"/>')
         th = min(0.004, 0.1 * p["radius_bottom"])
         inner = [(max(r - th, 1e-4), z + th * (1.0 - i / (len(outer) - 1))) for i, (r, z) in enumerate(outer)]
         inner[-1] = (outer[-1][0] - th, outer[-1][1])
@@ -544,7 +557,7 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
             geoms.append(f'<geom name="{name}_vis{k + 1}" type="cylinder" size="{r * 0.94:.6g} 0.001" '
                          f'pos="0 0 {z:.6g}" {vis}/>')
     elif spec.kind == "cup":
-        cols.append(f'type="mesh" mesh="{name}_hull"')
+        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_vessel_num_parts("cup")))
         geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
         # Handle: a "C" of capsules in the xz-plane on the +x side.
         h, rt, rb = p["height"], p["radius_top"], p["radius_bottom"]
@@ -559,7 +572,7 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
             geoms.append(f'<geom name="{name}_vis{k + 1}" type="capsule" size="{tube:.6g}" '
                          f'fromto="{_fmt([x1, 0, z1, x2, 0, z2])}" {vis}/>')
     elif spec.kind == "bowl":
-        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_bowl_num_parts()))
+        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_vessel_num_parts("bowl")))
         geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
     elif spec.kind == "bottle":
         r, h, rn, ln = p["radius"], p["height"], p["neck_radius"], p["neck_length"]
@@ -575,8 +588,8 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
                      f'rgba="{_fmt(spec.rgba2)}"/>')
     if spec.kind == "bottle":
         masses = _bottle_mass_split(spec)
-    elif spec.kind == "bowl":
-        vol = _bowl_part_volumes(p)
+    elif spec.kind in ("cup", "bowl"):
+        vol = _vessel_part_volumes(spec.kind, p)
         masses = list(spec.mass * vol / vol.sum())
     else:
         masses = [spec.mass]

@@ -123,16 +123,28 @@ def test_planned_grasps_hold_in_mujoco_c(kind):
 
 def test_grasp_frames_and_config():
     spec = objects.ObjectSpec("cup", (0.03, 0.04, 0.08), mass=0.2)
-    fr = grasp.grasp_frames(spec, (0.0, 0.0, 0.04), config=grasp.GraspConfig(yaw_samples=6))
+    fr = grasp.grasp_frames(spec, (0.0, 0.0, 0.04), config=grasp.GraspConfig(yaw_samples=6, rim_pinch=("cup",)))
     top = fr.approach_kind == "top"
-    assert top.sum() == 6 * 2 and (~top).sum() == 6 * 2 * 2
+    rim = fr.finger_drop > 0      # with rim_pinch=("cup",): rim pinches and grasps across the rim
+    assert rim.sum() == 6 * 2 and (top & ~rim).sum() == 6 * 2 and (~top).sum() == 6 * 2 * 2
+    assert np.all(top[rim])
     np.testing.assert_allclose(np.linalg.norm(fr.axis, axis=1), 1.0)
     np.testing.assert_allclose((fr.axis * fr.approach).sum(1), 0.0, atol=1e-12)
     assert np.allclose(fr.approach[~top, 2], 0.0) and np.allclose(fr.axis[:, 2], 0.0)
     # cup walls: the half width at the contact height follows the linear taper (radius 3 cm at the bottom)
-    z_local = fr.centre[0, 2] - 0.04
+    across = top & ~rim
+    z_local = fr.centre[across][0, 2] - 0.04
     r_ref = 0.03 + 0.01 * (z_local + 0.04) / 0.08
-    np.testing.assert_allclose(fr.half_t[top], r_ref, rtol=1e-9)
+    np.testing.assert_allclose(fr.half_t[across], r_ref, rtol=1e-9)
+    # the rim pinch's thumb presses on the hollow wall's inside: centre mid-wall, 12 mm under the rim
+    z_t = 0.04 - 0.012
+    r_out = 0.03 + 0.01 * (z_t + 0.04) / 0.08
+    np.testing.assert_allclose(np.linalg.norm(fr.centre[rim, :2], axis=1), r_out - objects.VESSEL_WALL / 2)
+    np.testing.assert_allclose(fr.half_t[rim], objects.VESSEL_WALL / 2)
+    no_rim = grasp.grasp_frames(spec, (0.0, 0.0, 0.04), config=grasp.GraspConfig(yaw_samples=6))   # the default
+    assert no_rim.centre.shape[0] == fr.centre.shape[0] - 12 and not (no_rim.finger_drop > 0).any()
+    with pytest.raises(ValueError, match="rim_pinch"):
+        grasp.GraspConfig(rim_pinch=("bottle",))
     with pytest.raises(ValueError, match="preshapes"):
         grasp.GraspConfig(preshapes=("fist",))
     with pytest.raises(ValueError, match="pos"):
@@ -213,7 +225,7 @@ def test_bowl_rim_pinch_geometry_and_hold():
     r = np.linalg.norm(tips[..., :2] - pos[:2], axis=-1)
     z = tips[..., 2] - pos[2]
     r_out = np.interp(z, prof[:, 1], prof[:, 0])
-    wall = objects.BOWL_WALL
+    wall = objects.VESSEL_WALL
     np.testing.assert_allclose(r[:, 0], r_out[:, 0] - wall + cfg.squeeze, atol=1e-6)
     fingers = np.isfinite(r[:, 1:])
     lat = np.broadcast_to(np.array([grasp._LATERAL[p] for p in plan.preshape]), fingers.shape)
@@ -226,21 +238,26 @@ def test_bowl_rim_pinch_geometry_and_hold():
     assert res["success"].any() and not res["unstable"].any(), res
 
 
-def test_bowl_collision_model_is_hollow():
-    """The bowl's collision parts leave the cavity free (a fingertip fits inside the rim) and carry the mass
-    of a uniform-density shell (their volumes: the convex hulls of their vertices)."""
+@pytest.mark.parametrize("kind", ["bowl", "cup"])
+def test_vessel_collision_model_is_hollow(kind):
+    """A bowl's and a cup's collision parts leave the cavity free (a fingertip fits inside the rim) and carry
+    the mass of a uniform-density shell (their volumes: the convex hulls of their vertices)."""
     from scipy.spatial import ConvexHull
 
     import re
 
-    spec = objects.ObjectSpec("bowl", (0.03, 0.07, 0.06), mass=0.25)
+    if kind == "bowl":
+        spec = objects.ObjectSpec("bowl", (0.03, 0.07, 0.06), mass=0.25)
+        probe = np.array([[0.0, 0.0, 0.0], [0.045, 0.0, 0.02], [0.0, -0.05, 0.025]])   # inside the cavity
+    else:
+        spec = objects.ObjectSpec("cup", (0.03, 0.04, 0.08), mass=0.25)
+        probe = np.array([[0.0, 0.0, -0.03], [0.028, 0.0, 0.03], [0.0, -0.024, -0.02]])
     xml = objects.object_mjcf(spec, pos=(0, 0, 0), floor=False)
     m = mujoco.MjModel.from_xml_string(xml)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     cols = [g for g in range(m.ngeom) if m.geom(g).name.startswith("object_col")]
-    assert len(cols) == 1 + objects.N_SIDES * objects.BOWL_BANDS
-    probe = np.array([[0.0, 0.0, 0.0], [0.045, 0.0, 0.02], [0.0, -0.05, 0.025]])   # inside the cavity
+    assert len(cols) == 1 + objects.N_SIDES * (objects.BOWL_BANDS if kind == "bowl" else 1)
     vols = []
     for g in cols:
         mid = m.geom_dataid[g]
