@@ -14,7 +14,7 @@ Reported (``experiments/results/pipeline.md`` and ``.json``):
     failure of that class).
 
 usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
-       [--rollouts 256] [--refine 8] [--squeeze 0.012] [--only 3,5,17] [--out experiments/results]
+       [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out experiments/results]
 """
 from __future__ import annotations
 
@@ -96,6 +96,34 @@ def truth_for(objs, record: dict | None = None):
     return truth
 
 
+def apply_overrides(cfg, items):
+    """``cfg`` (a PipelineConfig) with ``FIELD=VALUE`` / ``grasp.FIELD=VALUE`` overrides applied; a value is a
+    Python literal (a bare word is a string). Unknown fields and values of the wrong type raise ValueError."""
+    import ast
+
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        owner, name = ("grasp", key[6:]) if key.startswith("grasp.") else (None, key)
+        target = cfg.grasp if owner else cfg
+        names = {f.name for f in dataclasses.fields(target)}
+        if name not in names:
+            raise ValueError(f"--set {key}: unknown field; {type(target).__name__} has {sorted(names)}")
+        old = getattr(target, name)
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if old is not None and not (isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))):
+            raise ValueError(f"--set {key}={text}: expected a {type(old).__name__} like {old!r}")
+        new = dataclasses.replace(target, **{name: value})
+        cfg = dataclasses.replace(cfg, grasp=new) if owner else new
+    return cfg
+
+
 def main(argv=None) -> int:
     import jax
     from tqdm import tqdm
@@ -120,6 +148,10 @@ def main(argv=None) -> int:
     ap.add_argument("--obstacle-margin", type=float, default=None,
                     help="pipeline.PipelineConfig.obstacle_margin (metres the perceived neighbours grow by in the "
                          "validation); an A/B knob, default the pipeline's")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override a pipeline.PipelineConfig field, or a grasp.GraspConfig one as grasp.FIELD "
+                         "(e.g. --set obstacle_margin=0 --set grasp.rim_pinch=\"('bowl','cup')\"); values are "
+                         "Python literals; repeatable: the generic A/B knob")
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
@@ -142,6 +174,7 @@ def main(argv=None) -> int:
     if args.squeeze is not None:
         cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze,
                                                                     bottle_squeeze=args.squeeze))
+    cfg0 = apply_overrides(cfg0, args.set)
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()
@@ -227,6 +260,7 @@ def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
         f"`python experiments/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics} "
         f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}"
         + (f" --refine {args.refine}" if getattr(args, "refine", None) is not None else "")
+        + "".join(f" --set {kv}" for kv in getattr(args, "set", None) or [])
         + (f" --only {args.only}" if getattr(args, "only", None) else "") + "` "
         f"on {summary['hardware']}; {wall / 60:.1f} min wall. Scenes drawn with seed {args.seed} (the shipped "
         "detector was trained on seed 2026 scenes); grasps executed on the true objects among the "

@@ -445,3 +445,25 @@ def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
     views[(1, "ball")] = _lo("ball", 0.07, 0.015, 0.2)
     dets = [{"class_name": "cup", "score": 0.9}, {"class_name": "ball", "score": 0.15}]
     assert pipeline.choose_target(dets, {0: tall}, "cup", lambda i, kind: views.get((i, kind)))[0] is None
+
+
+def test_pipeline_eval_set_overrides():
+    """``experiments/pipeline_eval.py --set``: PipelineConfig and grasp.GraspConfig fields from Python literals;
+    unknown names, wrong types and missing '=' are errors that name the field."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "pipeline_eval.py"
+    spec = importlib.util.spec_from_file_location("pipeline_eval_under_test", path)
+    pe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(pe)
+    cfg = pipeline.default_config()
+    got = pe.apply_overrides(cfg, ["obstacle_margin=0", "grasp.rim_pinch=('bowl', 'cup')", "grasp.squeeze=0.02",
+                                   "hypotheses=3"])
+    assert (got.obstacle_margin, got.grasp.rim_pinch, got.grasp.squeeze, got.hypotheses) == \
+        (0.0, ("bowl", "cup"), 0.02, 3)
+    assert got.grasp.bottle_squeeze == cfg.grasp.bottle_squeeze and pe.apply_overrides(cfg, []) == cfg
+    for bad, match in ((["hypothesis=3"], "unknown field"), (["grasp.squeeze=wide"], "expected a float"),
+                       (["obstacle_margin"], "FIELD=VALUE"), (["obstacle_margin=-1"], "obstacle_margin")):
+        with pytest.raises(ValueError, match=match):
+            pe.apply_overrides(cfg, bad)
