@@ -278,10 +278,10 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
       max_output: static int, size of the output.
       valid: optional ``[N]`` bool mask for padded inputs.
       method: "auto" (default: "blocked" when max_output <= N / 2, else "fixpoint_unrolled" where the
-        computation runs on an NVIDIA GPU and "fixpoint" elsewhere), "blocked" (see :func:`_blocked_nms`), "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8
-        sweeps per loop iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8
-        sweeps per loop iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see
-        module docstring).
+        computation runs on an NVIDIA GPU and "fixpoint" elsewhere), "blocked" (see :func:`_blocked_nms`),
+        "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8 sweeps per loop
+        iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8 sweeps per loop
+        iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see module docstring).
     Returns:
       ``(indices int32[max_output], num_valid int32[])``: indices into boxes of the kept boxes in descending
       score order, padded with -1; num_valid = min(number kept, max_output).
