@@ -29,7 +29,8 @@ Target choice (:func:`choose_target`): among the detections of the target class,
 and top width fit that class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a
 ball as a cube), and among them one inside the class's own size ranges before one inside the widened ranges
 only, then the best score; if none fits, a detection of another class that fits the target and not its own
-label is taken; failing that, a detection of the target class scoring between ``target_score_threshold`` and
+label is taken, unless another box on the same object fits that box's own label (the object is then
+explained as something else); failing that, a detection of the target class scoring between ``target_score_threshold`` and
 ``score_threshold`` that fits; failing that, one of another class in that score band that fits the target and
 not its own label. A detection of the target class whose measured size contradicts the class is never taken
 (the run reports the target absent, naming those detections).
@@ -333,8 +334,15 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
             return list(found)
 
         if not pool:
-            # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball)
-            pool = as_target([i for i in located if i not in named and not fits[i]], relabelled_as=target)
+            # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball),
+            # unless another box on the same object fits its own label (not the target's): that object is
+            # explained, and one of its boxes measured small is not the target (seed 9494 scene 21: a can
+            # boxed twice as "can", once measured 4.3 cm wide, which fit a cup and outscored the true cup).
+            # target_choice_eval.py, 862 scenes of nine seeds: that scene fixed, no other choice changed.
+            explained = {j for j in located if fits[j] and dets[j]["class_name"] != target}
+            pool = as_target([i for i in located if i not in named and not fits[i]
+                              and not any(j != i and _same_object(located[i], located[j]) for j in explained)],
+                             relabelled_as=target)
         low = [i for i, d in enumerate(dets) if target_score_threshold <= d["score"] < score_threshold]
         if not pool:
             # the named class below the listing threshold, confirmed by the depth
@@ -646,6 +654,16 @@ def _yaw_quat(yaw: float) -> tuple:
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
 
+def _radius(lo) -> float:
+    return float(np.max(_obj.object_half_extents(lo.spec)[:2]))
+
+
+def _same_object(a, b) -> bool:
+    """Whether two localized boxes are on one physical object: their centres lie within the larger of the two
+    objects' radii (horizontally; soft-NMS leaves overlapping boxes of different classes on one object)."""
+    return bool(np.linalg.norm(a.position[:2] - b.position[:2]) < max(_radius(a), _radius(b)))
+
+
 def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, relabel=None) -> list:
     """The other localized objects as validation obstacles ``(spec, pos, quat)``, one per physical object.
 
@@ -657,18 +675,14 @@ def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, rel
     validation that hit the real neighbour. If no label of the object fits, ``relabel(i, kind)`` (a
     :class:`jaxhand.localize.LocalizedObject` of detection ``i`` as ``kind``, or None) is tried for the other
     classes in :data:`jaxhand.objects.CLASSES` order and the first that fits is used; else the top label."""
-    from jaxhand.objects import CLASSES, object_half_extents
-
-    def radius(lo):
-        return float(np.max(object_half_extents(lo.spec)[:2]))
+    from jaxhand.objects import CLASSES
 
     leads, groups = [located[target]], [None]       # group None: boxes on the target itself
     for i in sorted(located, key=lambda i: -dets[i]["score"]):
         if i == target:
             continue
         lo = located[i]
-        near = [k for k, ld in enumerate(leads)
-                if np.linalg.norm(lo.position[:2] - ld.position[:2]) < max(radius(lo), radius(ld))]
+        near = [k for k, ld in enumerate(leads) if _same_object(lo, ld)]
         if near:
             if groups[near[0]] is not None:
                 groups[near[0]].append(i)
