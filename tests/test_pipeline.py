@@ -447,6 +447,29 @@ def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
     assert pipeline.choose_target(dets, {0: tall}, "cup", lambda i, kind: views.get((i, kind)))[0] is None
 
 
+def test_choose_target_leaves_an_explained_object_alone():
+    """Seed 9494 scene 21's case: no "cup" box; a "can" box measured small (4.3 cm wide, fits a cup, not a can)
+    on a can that a second "can" box explains as a can, and a "cube" box on the true cup. The can's small box
+    is not relabelled as the cup even though it scores higher; without the second box it would be."""
+    from jaxhand import localize
+
+    can_small = _lo("can", 0.085, 0.043, 0.1)       # the can's box measured as a cup-sized object
+    can_ok = _lo("can", 0.115, 0.033, 0.105)        # the same can measured right
+    cube_on_cup = _lo("cube", 0.085, 0.040, 0.3)
+    assert not localize.plausible(can_small) and localize.plausible(can_ok)
+    assert not localize.plausible(cube_on_cup)
+    as_cup = {0: _lo("cup", 0.085, 0.043, 0.1), 2: _lo("cup", 0.085, 0.040, 0.3)}
+    relabel = lambda i, kind: as_cup.get(i) if kind == "cup" else None  # noqa: E731
+    dets = [{"class_name": "can", "score": 0.73}, {"class_name": "can", "score": 0.5},
+            {"class_name": "cube", "score": 0.66}]
+    idx, _ = pipeline.choose_target(dets, {0: can_small, 1: can_ok, 2: cube_on_cup}, "cup", relabel)
+    assert idx == 2 and dets[2]["relabelled_as"] == "cup" and "relabelled_as" not in dets[0]
+    dets = [{"class_name": "can", "score": 0.73}, {"class_name": "cube", "score": 0.66}]
+    idx, _ = pipeline.choose_target(dets, {0: can_small, 1: cube_on_cup}, "cup",
+                                    lambda i, kind: as_cup.get({0: 0, 1: 2}[i]) if kind == "cup" else None)
+    assert idx == 0
+
+
 def test_pipeline_eval_set_overrides():
     """``experiments/pipeline_eval.py --set``: PipelineConfig and grasp.GraspConfig fields from Python literals;
     unknown names, wrong types and missing '=' are errors that name the field."""
