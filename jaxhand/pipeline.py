@@ -338,7 +338,9 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
             # unless another box on the same object fits its own label (not the target's): that object is
             # explained, and one of its boxes measured small is not the target (seed 9494 scene 21: a can
             # boxed twice as "can", once measured 4.3 cm wide, which fit a cup and outscored the true cup).
-            # target_choice_eval.py, 862 scenes of nine seeds: that scene fixed, no other choice changed.
+            # target_choice_eval.py on the nine seeds used before (862 scenes): that scene fixed, no other
+            # choice changed; on fresh seed 1313 (97): one wrong choice fixed (scene 95), one right one lost
+            # (scene 7: a cup's "can" box, 7.3 cm wide and 9.4 cm tall, fits a can as well as a cup).
             explained = {j for j in located if fits[j] and dets[j]["class_name"] != target}
             pool = as_target([i for i in located if i not in named and not fits[i]
                               and not any(j != i and _same_object(located[i], located[j]) for j in explained)],
