@@ -22,8 +22,8 @@ chosen per candidate from a small grid by the IK error of both target sets plus 
 the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
 
 Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
-(top across the rim / neck, side across the body; a cup also by a rim pinch), bowl (top: a rim pinch, thumb inside
-the wall and fingers outside). Positions are the object body
+(top across the rim / neck, side across the body; a cup also by rim pinches when ``GraspConfig.rim_pinch`` lists
+it), bowl (top: a rim pinch, thumb inside the wall and fingers outside). Positions are the object body
 origin (centre of its collision bounding box) in the world; ``yaw`` its rotation about +z.
 """
 from __future__ import annotations
