@@ -302,6 +302,13 @@ def run_jax():
         for mod in (vgg, fusion, faster_rcnn):
             mod.max_pool_2x2 = fn
 
+    def force_nms(method):
+        """Make the model's ``jaxdet.ops.nms`` calls use ``method`` (callers restore ``jaxdet.ops.nms``)."""
+        from jaxdet import ops as jops
+        from jaxdet.ops.nms import nms as nms_fn
+
+        jops.nms = lambda *a, **k: nms_fn(*a, **{**k, "method": method})
+
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
         dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -494,7 +501,7 @@ def run_jax():
             if meth == "none":
                 jops.nms = lambda boxes, scores, thr, m, **k: (jnp.arange(m, dtype=jnp.int32), jnp.int32(m))
             else:
-                jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+                force_nms(meth)
             nms_mod.BLOCK = blk or block0
             tag = meth if blk is None else f"{meth}{blk}"
             try:
@@ -520,7 +527,7 @@ def run_jax():
             from jaxdet import ops as jops
             nms0 = jops.nms
             for meth in ("fixpoint_unrolled", "blocked"):
-                jops.nms = lambda *a, _m=meth, **k: nms0(*a, **{**k, "method": _m})
+                force_nms(meth)
                 try:
                     guarded(f"jax train bf16 b{t0} nms={meth}", lambda: train("bfloat16", t0, f"nms={meth}"),
                             need_train)

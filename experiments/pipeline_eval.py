@@ -169,12 +169,10 @@ def main(argv=None) -> int:
     det = demo._detector(args.checkpoint)
     cfg0 = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
                                    hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
-    if args.obstacle_margin is not None:
-        cfg0 = dataclasses.replace(cfg0, obstacle_margin=args.obstacle_margin)
-    if args.squeeze is not None:
-        cfg0 = dataclasses.replace(cfg0, grasp=dataclasses.replace(cfg0.grasp, squeeze=args.squeeze,
-                                                                    bottle_squeeze=args.squeeze))
-    cfg0 = apply_overrides(cfg0, args.set)
+    # --obstacle-margin and --squeeze (quoted by earlier results) are shorthands for --set
+    legacy = ([] if args.obstacle_margin is None else [f"obstacle_margin={args.obstacle_margin!r}"]) + (
+        [] if args.squeeze is None else [f"grasp.squeeze={args.squeeze!r}", f"grasp.bottle_squeeze={args.squeeze!r}"])
+    cfg0 = apply_overrides(cfg0, legacy + args.set)
     images, anns, results = [], [], []
     loc_err, runs = [], []
     t_start = time.perf_counter()

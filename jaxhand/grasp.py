@@ -222,19 +222,15 @@ def _half_width(spec, z_local, lateral):
     if spec.kind == "ball":
         r2 = p["radius"] ** 2 - z_local ** 2 - lateral ** 2
         return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
-    h = spec.size[2] if spec.kind in ("cup", "bowl") else p["height"]
-    if spec.kind == "cup":
-        rb, rt = p["radius_bottom"], p["radius_top"]
-        r = rb + (rt - rb) * (z_local + h / 2) / h
-    elif spec.kind == "bowl":   # the collision wall's outer profile (jaxhand.objects), piecewise linear
+    if spec.kind in ("cup", "bowl"):   # the collision wall's outer profile (jaxhand.objects), piecewise linear
         from .objects import vessel_collision_profile
 
-        prof = vessel_collision_profile("bowl", p)
+        prof = vessel_collision_profile(spec.kind, p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
     elif spec.kind == "can":
         r = p["radius"]
     else:  # bottle: body below the shoulder, neck above
-        top = h / 2
+        top = p["height"] / 2
         r = np.where(z_local > top - p["neck_length"], p["neck_radius"], p["radius"])
     r2 = r ** 2 - lateral ** 2
     return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)

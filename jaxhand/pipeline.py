@@ -30,8 +30,8 @@ and top width fit that class (:func:`jaxhand.localize.plausible`) come first (th
 ball as a cube), and among them one inside the class's own size ranges before one inside the widened ranges
 only, then the best score; if none fits, a detection of another class that fits the target and not its own
 label is taken, unless another box on the same object fits that box's own label (the object is then
-explained as something else); failing that, a detection of the target class scoring between ``target_score_threshold`` and
-``score_threshold`` that fits; failing that, one of another class in that score band that fits the target and
+explained as something else); failing that, a detection of the target class scoring between
+``target_score_threshold`` and ``score_threshold`` that fits; failing that, one of another class in that score band that fits the target and
 not its own label. A detection of the target class whose measured size contradicts the class is never taken
 (the run reports the target absent, naming those detections).
 
