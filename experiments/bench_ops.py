@@ -7,7 +7,8 @@ order (the RoI pool first: it is the open lever):
   table), the table capped by ``max_bin`` (what the detector's head now passes), the same without the
   exactness test (what the lax.cond costs), ``method="rowexact"``, and torchvision (float32, same values)
   in the same process, with max differences to torchvision.
-* nms at 2000 and 6000 boxes, one image and vmap over 8: methods rank, fixpoint_unrolled, fixpoint (default)
+* nms at 2000 and 6000 boxes, one image and vmap over 8: methods rank, fixpoint_unrolled, fixpoint, blocked
+  (every kept box; at >= 4000 boxes also blocked / fixpoint_unrolled keeping 2000, the RPN's case),
   torchvision nms / batched_nms / a loop; NumPy greedy.
 * soft_nms (linear, T = 0.3, score threshold 0.001, 300 selections) at 2000 and 6000 boxes: ours at unroll
   1 / 4 / 8 and gaussian; two NumPy references: the same algorithm stopping after 300 selections, and the
@@ -340,7 +341,7 @@ def main():
 
     # ---------------- NMS ----------------
     def bench_nms():
-        methods = ("rank", "fixpoint_unrolled", "fixpoint") + (("fixpoint_bool", "greedy") if VARIANTS else ())
+        methods = ("rank", "fixpoint_unrolled", "fixpoint", "blocked") + (("fixpoint_bool", "greedy") if VARIANTS else ())
         for n in sizes:
             cases = [make_boxes(rng, n) for _ in range(batch)]
             b1, s1 = cases[0]
@@ -366,7 +367,11 @@ def main():
                 emit(kind="nms", impl="torchvision-loop", device=tdev, n=n, batch=batch, ms=t_loop,
                      ms_per_image=t_loop / batch)
             for method in methods:
-                for max_out in ((n, 300) if method == "greedy" else (n,)):
+                # the RPN's case keeps 2000 of 6000 / 12000 (where "auto" picks blocked): torchvision has no
+                # max_output, so its time is the full nms either way
+                trunc = (300,) if method == "greedy" else (
+                    (2000,) if method in ("blocked", "fixpoint_unrolled") and n >= 4000 else ())
+                for max_out in (n,) + trunc:
                     if over_budget(f"nms {method} n={n} max_output={max_out}"):
                         continue
                     f1 = jax.jit(lambda b, s, m=method, k=max_out: ops.nms(b, s, thr, k, method=m))
