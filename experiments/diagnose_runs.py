@@ -15,7 +15,9 @@ A variant that flips the verdict against ``truth`` names what the validation got
 geometry, the mass and friction, or the neighbours. ``--sweep N`` also runs the chosen grasp on N poses of the
 true object around its true pose (the hypotheses' spread: +-3 mm, a cube's yaw +-0.05 rad, a round object's
 yaw over one side of its collision polygon), true neighbours, and prints the share that held: how fragile the
-grasp is to what perception cannot pin down.
+grasp is to what perception cannot pin down. ``--attribute`` also executes the truth with one property at a time
+set to its perceived value (each size parameter, the mass, the sliding and torsional friction): a property whose
+perceived value turns a failure into a hold is one the validation's model got wrong in a way that mattered.
 """
 from __future__ import annotations
 
@@ -44,7 +46,7 @@ def _yaw_err(kind, a, b):
     return float(d)
 
 
-def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0) -> dict:
+def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = False) -> dict:
     s, f, target = scene_and_target(seed, i)
     if target is None:
         return {"scene": i, "target": None, "status": "no target class in the scene"}
@@ -79,6 +81,25 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0) -> dict:
         "physics @ percept": (dataclasses.replace(lo.spec, **phys), lo.position, lo.yaw, obs_true),
         "percept": (lo.spec, lo.position, lo.yaw, obs_true),
     }
+    if attribute:
+        from jaxhand import objects as _obj
+
+        for j, name in enumerate(_obj.SIZE_FIELDS[o.spec.kind]):
+            size = list(o.spec.size)
+            size[j] = lo.spec.size[j]
+            try:
+                spec_j = dataclasses.replace(o.spec, size=tuple(size))
+            except ValueError:  # e.g. a perceived neck wider than the true body: not a valid object
+                continue
+            pos_j = np.asarray(o.pos, np.float64).copy()
+            pos_j[2] = _obj.object_rest_z(spec_j, s.table_z)  # a changed height still rests on the table
+            variants[f"truth, perceived {name}"] = (spec_j, pos_j, o.yaw, obs_true)
+        variants["truth, perceived mass"] = (dataclasses.replace(o.spec, mass=lo.spec.mass), o.pos, o.yaw, obs_true)
+        for j, name in ((0, "sliding friction"), (1, "torsional friction")):
+            fr = list(o.spec.friction)
+            fr[j] = lo.spec.friction[j]
+            variants[f"truth, perceived {name}"] = (dataclasses.replace(o.spec, friction=tuple(fr)), o.pos, o.yaw,
+                                                   obs_true)
     res = {}
     for name, (spec, pos, yaw, obs) in variants.items():
         v = pipeline.execute_grasp(hand, spec, np.asarray(pos, np.float64), float(yaw), c1, vcfg, frames=0,
@@ -114,6 +135,8 @@ def main(argv=None) -> int:
     ap.add_argument("--hypotheses", type=int, default=6)
     ap.add_argument("--rollouts", type=int, default=256)
     ap.add_argument("--sweep", type=int, default=0, help="poses of the true object to run the chosen grasp on")
+    ap.add_argument("--attribute", action="store_true",
+                    help="also execute the truth with each property set to its perceived value, one at a time")
     ap.add_argument("--out", default=None, help="folder for diagnosis.json (default: print only)")
     args = ap.parse_args(argv)
     det = demo._detector(args.checkpoint)
@@ -122,7 +145,7 @@ def main(argv=None) -> int:
                                    hypotheses=args.hypotheses, max_rollouts=args.rollouts)
     rows = []
     for i in [int(v) for v in args.only.split(",") if v.strip()]:
-        d = diagnose(args.seed, i, det, cfg0, args.sweep)
+        d = diagnose(args.seed, i, det, cfg0, args.sweep, args.attribute)
         rows.append(d)
         print(json.dumps(d), flush=True)
     if args.out:

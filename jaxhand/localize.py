@@ -9,8 +9,10 @@ Sizes per class (metres, ``h = top_z - table_z`` is the measured height, ``r`` t
 band in world x and y):
   cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
   bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
-  radius is not seen from above and takes the class's typical 3.25 cm (clipped to exceed the neck). A bottle's
-  box is first widened by ``BOTTLE_BOX_PAD`` (15%) on each side: detector boxes often cut the cap's far edge.
+  radius and axis come from a circle fitted to the body's visible side (:func:`_fit_body_circle`), and where
+  that fit fails (the body hidden behind a neighbour) the axis stays the cap's and the radius takes the
+  class's typical 3.25 cm (clipped to exceed the neck). A bottle's box is first widened by
+  ``BOTTLE_BOX_PAD`` (15%) on each side: detector boxes often cut the cap's far edge.
 Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened on each side
 by 30% of its span plus 15% of its lower end, so a noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
 
@@ -38,7 +40,7 @@ _RANGES = {  # (lo, hi) of each measured size (metres): objects.sample_object's 
     "cube_edge": (0.04, 0.07), "ball_radius": (0.03, 0.045), "can_radius": (0.026, 0.034),
     "can_height": (0.09, 0.125), "cup_radius": (0.035, 0.045), "cup_height": (0.07, 0.10),
     "bowl_radius": (0.06, 0.075), "bowl_height": (0.05, 0.07), "bottle_height": (0.18, 0.22),
-    "bottle_neck": (0.012, 0.016),
+    "bottle_neck": (0.012, 0.016), "bottle_radius": (0.030, 0.035),
 }
 
 
@@ -61,6 +63,8 @@ class LocalizedObject:
       top_z: world z of its top (metres). num_points: depth pixels that supported the estimate.
       height, half_xy: the raw measurements (metres, before clipping to the class's sizes): top above the
         table, and the top band's mean half extent in world x and y (NaN when unknown).
+      body_radius: a bottle's body radius fitted to its visible side (metres; NaN when not measured: other
+        classes, or a body too hidden to fit).
     """
 
     kind: str
@@ -71,14 +75,17 @@ class LocalizedObject:
     num_points: int
     height: float = math.nan
     half_xy: float = math.nan
+    body_radius: float = math.nan
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "position": [float(v) for v in self.position], "yaw": float(self.yaw),
                 "size": dict(self.spec.params), "top_z": float(self.top_z), "num_points": int(self.num_points)}
 
 
-def spec_from_measurements(kind: str, height: float, half_xy: float) -> obj.ObjectSpec:
-    """ObjectSpec of ``kind`` from a measured height and top half extent (metres); see the module docstring.
+def spec_from_measurements(kind: str, height: float, half_xy: float,
+                           body_radius: float = math.nan) -> obj.ObjectSpec:
+    """ObjectSpec of ``kind`` from a measured height and top half extent (metres), and for a bottle its body
+    radius when measured (NaN: the class's typical one); see the module docstring.
 
     Raises: ValueError for a kind outside :data:`jaxhand.objects.CLASSES`."""
     if kind not in obj.CLASSES:
@@ -96,7 +103,8 @@ def spec_from_measurements(kind: str, height: float, half_xy: float) -> obj.Obje
     else:  # bottle
         height_b = _clip("bottle_height", h)
         neck = _clip("bottle_neck", r)
-        radius = max(_TYPICAL["bottle_radius"], neck + 0.01)
+        radius = _clip("bottle_radius", body_radius) if math.isfinite(body_radius) else _TYPICAL["bottle_radius"]
+        radius = max(radius, neck + 0.01)
         size = (radius, height_b, neck, 0.2 * height_b, 0.2 * height_b)
     return obj.ObjectSpec(kind=kind, size=size, mass=_TYPICAL["mass"][kind])
 
@@ -167,14 +175,72 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)
-    spec = spec_from_measurements(kind, height, float(np.mean(half)))
+    axis_xy, body_r = np.asarray(est.position, np.float64)[:2], math.nan
+    if kind == "bottle":
+        fit = _fit_body_circle(_body_band_xy(box, depth, intr, T_world_cam, float(table_z), height), axis_xy)
+        if fit is not None:
+            axis_xy, body_r = fit
+    spec = spec_from_measurements(kind, height, float(np.mean(half)), body_r)
     yaw = _cube_yaw(np.asarray(box, np.float64), np.asarray(depth, np.float32), intr, T_world_cam,
                     np.asarray(est.position), float(est.top_z), half) if kind == "cube" else 0.0
     # The body origin is the centre of the collision bounding box: on the table, half the modelled height up.
     position = np.array(est.position, np.float64)
+    position[:2] = axis_xy
     position[2] = float(table_z) + obj.object_half_height(spec)
     return LocalizedObject(kind=kind, position=position, yaw=yaw, spec=spec, top_z=float(est.top_z),
-                           num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)))
+                           num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)),
+                           body_radius=float(body_r))
+
+
+# A bottle's body between these fractions of its height above the table: below the shortest bottle's shoulder
+# (neck + shoulder are at most 10 cm of at least 18) and above the table's contact shadow.
+BODY_BAND = (0.10, 0.35)
+
+
+def _body_band_xy(box, depth, intr: cam.Intrinsics, T_world_cam, table_z: float, height: float) -> np.ndarray:
+    """World x, y [n, 2] of the depth points inside ``box`` between :data:`BODY_BAND` of ``height`` above the
+    table (a bottle's body, seen from the side by the elevated camera, plus whatever else the box holds)."""
+    b = np.asarray(box, np.float64)
+    x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
+    x1, y1 = min(int(math.ceil(b[2])), intr.width), min(int(math.ceil(b[3])), intr.height)
+    sub = np.zeros_like(np.asarray(depth, np.float32))
+    sub[y0:y1, x0:x1] = np.asarray(depth, np.float32)[y0:y1, x0:x1]
+    pts, valid = cam.depth_to_points(sub, intr, T_world_cam)
+    pts = pts[valid]
+    z = pts[:, 2] - table_z
+    return pts[(z > BODY_BAND[0] * height) & (z < BODY_BAND[1] * height), :2]
+
+
+def _fit_body_circle(xy: np.ndarray, axis_xy: np.ndarray, *, max_shift: float = 0.005,
+                     min_points: int = 20) -> tuple[np.ndarray, float] | None:
+    """Centre [2] and radius (metres) of the circle through a round body's visible side ``xy`` [n, 2] (world
+    x, y), or None when no such circle is found near ``axis_xy`` (the axis measured from the object's top).
+
+    An algebraic (Kasa) least-squares circle, refitted three times on the points within 1.5 mm of the last
+    circle (the first pass 3 mm of a circle around ``axis_xy`` at the points' median distance), so points of
+    a neighbour inside the box drop out. The camera sees about half the circumference, which pins the centre
+    and the radius down (on clean depth, 15 bottles of seed 4242 under the shipped detector's boxes: radius
+    within 0.15 mm, centre within 0.1 mm; the cap's axis is 0.6-1.8 mm off, toward the camera). None when
+    fewer than ``min_points`` points fit, the centre lands over ``max_shift`` from ``axis_xy``, or the radius
+    is outside 2.4-4.2 cm (not a bottle's body)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    c = np.asarray(axis_xy, np.float64)[:2]
+    d = np.linalg.norm(xy - c, axis=1)
+    near = (d > 0.018) & (d < 0.049)
+    if near.sum() < min_points:
+        return None
+    r = float(np.median(d[near]))
+    for tol in (0.003, 0.0015, 0.0015, 0.0015):
+        keep = np.abs(np.linalg.norm(xy - c, axis=1) - r) < tol
+        if keep.sum() < min_points:
+            return None
+        q = xy[keep]
+        sol = np.linalg.lstsq(np.c_[2.0 * q, np.ones(len(q))], (q ** 2).sum(axis=1), rcond=None)[0]
+        c = sol[:2]
+        r = float(np.sqrt(max(sol[2] + c @ c, 0.0)))
+    if np.linalg.norm(c - np.asarray(axis_xy, np.float64)[:2]) > max_shift or not 0.024 < r < 0.042:
+        return None
+    return c, r
 
 
 def _within(name: str, v: float, tol: float) -> bool:
@@ -254,8 +320,9 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
         perceived-object choice failed, a fixed heaviest-and-most-slippery hypothesis held almost no
         candidate and so told them apart worse than plain draws from the class);
       sizes (``vary_size``): measured ones (cube edge, cup / bowl rim radius and height, bottle height and neck
-        radius) shifted uniformly by up to ``size_error`` metres; unseen ones (cup / bowl base ratio, bottle
-        body radius, neck and shoulder lengths) drawn from the class's range;
+        radius) shifted uniformly by up to ``size_error`` metres (a bottle's fitted body radius and its neck
+        radius by half that); unseen ones (cup / bowl base ratio, a bottle's body radius when not fitted, its
+        neck and shoulder lengths) drawn from the class's range;
       position: a horizontal offset, each axis uniform in ``[-position_error, position_error]`` metres; the
         height follows the hypothesis's size (resting on the same table);
       yaw: a cube's measured yaw within ``yaw_error`` radians; the classes treated as round get a uniform yaw
@@ -288,7 +355,7 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
         ft = u(*dist["friction"]["torsional"])
         size = spec0.size
         if vary_size:
-            size = _jitter_size(spec0, dist["size"], size_error, rng)
+            size = _jitter_size(spec0, dist["size"], size_error, rng, measured_radius=math.isfinite(lo.body_radius))
         spec = dataclasses.replace(spec0, size=size, mass=mass, friction=(fs, ft, spec0.friction[2]))
         pos = np.asarray(lo.position, np.float64).copy()
         pos[:2] += rng.uniform(-position_error, position_error, 2)
@@ -301,7 +368,8 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
     return out
 
 
-def _jitter_size(spec: obj.ObjectSpec, ranges: dict, err: float, rng: np.random.Generator) -> tuple:
+def _jitter_size(spec: obj.ObjectSpec, ranges: dict, err: float, rng: np.random.Generator, *,
+                 measured_radius: bool = False) -> tuple:
     """Sizes of a hypothesis (see :func:`hypotheses`): measured ones within ``err``, unseen ones from the class."""
     p = dict(spec.params)
     e = lambda: float(rng.uniform(-err, err))
@@ -313,7 +381,8 @@ def _jitter_size(spec: obj.ObjectSpec, ranges: dict, err: float, rng: np.random.
     if spec.kind == "bottle":
         height = p["height"] + e()
         neck = p["neck_radius"] + 0.5 * e()
-        radius = max(float(rng.uniform(*ranges["radius"])), neck + 0.01)
+        radius = p["radius"] + 0.5 * e() if measured_radius else float(rng.uniform(*ranges["radius"]))
+        radius = max(radius, neck + 0.01)
         nl = float(rng.uniform(*ranges["neck_length"]))
         sl = float(rng.uniform(*ranges["shoulder_length"]))
         return (radius, height, neck, nl, sl)

@@ -329,6 +329,9 @@ def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):
         lo = localize.localize("bottle", b, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
         return float(np.linalg.norm(lo.position[:2] - truth[:2]))
 
+    # the cap's axis alone (what localize falls back to when the body is hidden): the fitted body would
+    # otherwise place the bottle whatever the cap band lost
+    monkeypatch.setattr(localize, "_fit_body_circle", lambda *a, **k: None)
     padded = err()
     monkeypatch.setattr(localize, "BOTTLE_BOX_PAD", 0.0)
     unpadded = err()
@@ -337,6 +340,47 @@ def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):
     with pytest.raises(ValueError):   # a box outside the image still gets the clear error
         localize.localize("bottle", [1e4, 1e4, 1e4 + 5, 1e4 + 5], f.depth, f.intrinsics, f.T_world_cam,
                           table_z=s.table_z)
+
+
+def test_bottle_body_circle_fit_recovers_centre_and_radius():
+    """_fit_body_circle on half a circle of points (what the elevated camera sees of a bottle's body) with a
+    neighbour's points mixed in: the exact centre and radius (float64 reference: the circle the points were
+    drawn on); None when too few points fit, the centre lands too far from the cap's axis, or the radius is
+    no bottle's."""
+    from jaxhand import localize
+
+    rng = np.random.default_rng(3)
+    c, r = np.array([0.31, -0.12]), 0.0337
+    t = rng.uniform(-0.1, np.pi + 0.1, 400)  # the near half, seen from -y
+    arc = c + r * np.c_[np.cos(t), -np.sin(t)] + rng.normal(0, 2e-4, (400, 2))
+    other = np.array([0.31 + 0.045, -0.12 - 0.02]) + rng.uniform(-0.01, 0.01, (150, 2))  # a touching neighbour
+    got = localize._fit_body_circle(np.r_[arc, other], c + [0.0015, -0.0012])  # the cap's axis, 2 mm off
+    assert got is not None
+    np.testing.assert_allclose(got[0], c, atol=1e-4)
+    assert abs(got[1] - r) < 1e-4
+    assert localize._fit_body_circle(arc[:10], c) is None                                # too few points
+    assert localize._fit_body_circle(arc, c + [0.0, 0.012]) is None                     # not this cap's body
+    assert localize._fit_body_circle(c + 0.02 * np.c_[np.cos(t), np.sin(t)], c) is None  # 2 cm: no bottle
+
+
+def test_bottle_body_is_fitted_from_its_visible_side(frame):
+    """localize fits a bottle's body radius and axis to the depth of its visible side: on the default scene,
+    from its visible box, the true radius within 0.3 mm and the true axis within 0.5 mm (the cap's axis alone
+    is off by about a millimetre, toward the camera); the hypotheses then keep the body radius within half
+    the size error of the fitted one instead of drawing it from the class's range."""
+    from jaxhand import localize
+
+    s, f, dets = frame
+    k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bottle")
+    o = s.objects[k]
+    lo = localize.localize("bottle", localize._pad_box(dets["boxes"][k], 0.05, f.intrinsics), f.depth,
+                           f.intrinsics, f.T_world_cam, table_z=s.table_z)
+    assert abs(lo.body_radius - o.spec.params["radius"]) < 3e-4, (lo.body_radius, o.spec.params["radius"])
+    assert lo.spec.params["radius"] == pytest.approx(lo.body_radius)
+    assert np.linalg.norm(lo.position[:2] - np.asarray(o.pos[:2])) < 5e-4
+    hyps = localize.hypotheses(lo, 8, np.random.default_rng(0), size_error=0.003)
+    assert all(abs(h[0].params["radius"] - lo.body_radius) <= 0.0015 + 1e-12 for h in hyps)
+    assert len({h[0].params["radius"] for h in hyps}) == 8
 
 
 def test_target_found_under_another_label_is_relabelled(frame):
