@@ -65,6 +65,8 @@ class LocalizedObject:
         table, and the top band's mean half extent in world x and y (NaN when unknown).
       body_radius: a bottle's body radius fitted to its visible side (metres; NaN when not measured: other
         classes, or a body too hidden to fit).
+      top_inner_frac: share of the top band's points within half its radius of the axis (:data:`OPEN_TOP_FRAC`:
+        an open vessel's rim is a ring, a closed top a disc); NaN when unknown.
     """
 
     kind: str
@@ -76,6 +78,7 @@ class LocalizedObject:
     height: float = math.nan
     half_xy: float = math.nan
     body_radius: float = math.nan
+    top_inner_frac: float = math.nan
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "position": [float(v) for v in self.position], "yaw": float(self.yaw),
@@ -109,15 +112,21 @@ def spec_from_measurements(kind: str, height: float, half_xy: float,
     return obj.ObjectSpec(kind=kind, size=size, mass=_TYPICAL["mass"][kind])
 
 
-def _cube_yaw(box, depth, intr, T_world_cam, position, top_z, half) -> float:
-    """Yaw of a cube's top face from the min-area rectangle of its top-face points (world xy)."""
-    x0, y0, x1, y1 = (int(v) for v in (math.floor(box[0]), math.floor(box[1]), math.ceil(box[2]), math.ceil(box[3])))
-    x0, y0 = max(x0, 0), max(y0, 0)
-    x1, y1 = min(x1, intr.width), min(y1, intr.height)
-    sub = np.zeros_like(depth)
-    sub[y0:y1, x0:x1] = depth[y0:y1, x0:x1]
+def _box_points(box, depth, intr: cam.Intrinsics, T_world_cam) -> np.ndarray:
+    """World points [n, 3] (metres) of the depth pixels with a reading inside ``box`` (xyxy pixels)."""
+    b = np.asarray(box, np.float64)
+    x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
+    x1, y1 = min(int(math.ceil(b[2])), intr.width), min(int(math.ceil(b[3])), intr.height)
+    d = np.asarray(depth, np.float32)
+    sub = np.zeros_like(d)
+    sub[y0:y1, x0:x1] = d[y0:y1, x0:x1]
     pts, valid = cam.depth_to_points(sub, intr, T_world_cam)
-    pts = pts[valid]
+    return pts[valid]
+
+
+def _cube_yaw(pts, position, top_z, half) -> float:
+    """Yaw of a cube's top face from the min-area rectangle of its top-face points (world xy) among the box's
+    points ``pts`` [n, 3]."""
     r = 1.6 * max(float(np.max(half)), 0.01)
     near = (np.abs(pts[:, 2] - top_z) < 0.006) & (np.linalg.norm(pts[:, :2] - position[:2], axis=1) < r)
     if near.sum() < 8:
@@ -175,21 +184,22 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)
+    pts = _box_points(box, depth, intr, T_world_cam)
     axis_xy, body_r = np.asarray(est.position, np.float64)[:2], math.nan
+    inner = _top_inner_fraction(pts, axis_xy, float(est.top_z), float(np.mean(half)))
     if kind == "bottle":
-        fit = _fit_body_circle(_body_band_xy(box, depth, intr, T_world_cam, float(table_z), height), axis_xy)
+        fit = _fit_body_circle(_body_band_xy(pts, float(table_z), height), axis_xy)
         if fit is not None:
             axis_xy, body_r = fit
     spec = spec_from_measurements(kind, height, float(np.mean(half)), body_r)
-    yaw = _cube_yaw(np.asarray(box, np.float64), np.asarray(depth, np.float32), intr, T_world_cam,
-                    np.asarray(est.position), float(est.top_z), half) if kind == "cube" else 0.0
+    yaw = _cube_yaw(pts, np.asarray(est.position), float(est.top_z), half) if kind == "cube" else 0.0
     # The body origin is the centre of the collision bounding box: on the table, half the modelled height up.
     position = np.array(est.position, np.float64)
     position[:2] = axis_xy
     position[2] = float(table_z) + obj.object_half_height(spec)
     return LocalizedObject(kind=kind, position=position, yaw=yaw, spec=spec, top_z=float(est.top_z),
                            num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)),
-                           body_radius=float(body_r))
+                           body_radius=float(body_r), top_inner_frac=inner)
 
 
 # A bottle's body between these fractions of its height above the table: below the shortest bottle's shoulder
@@ -197,18 +207,31 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
 BODY_BAND = (0.10, 0.35)
 
 
-def _body_band_xy(box, depth, intr: cam.Intrinsics, T_world_cam, table_z: float, height: float) -> np.ndarray:
-    """World x, y [n, 2] of the depth points inside ``box`` between :data:`BODY_BAND` of ``height`` above the
+def _body_band_xy(pts: np.ndarray, table_z: float, height: float) -> np.ndarray:
+    """World x, y [n, 2] of the box's points ``pts`` [n, 3] between :data:`BODY_BAND` of ``height`` above the
     table (a bottle's body, seen from the side by the elevated camera, plus whatever else the box holds)."""
-    b = np.asarray(box, np.float64)
-    x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
-    x1, y1 = min(int(math.ceil(b[2])), intr.width), min(int(math.ceil(b[3])), intr.height)
-    sub = np.zeros_like(np.asarray(depth, np.float32))
-    sub[y0:y1, x0:x1] = np.asarray(depth, np.float32)[y0:y1, x0:x1]
-    pts, valid = cam.depth_to_points(sub, intr, T_world_cam)
-    pts = pts[valid]
     z = pts[:, 2] - table_z
     return pts[(z > BODY_BAND[0] * height) & (z < BODY_BAND[1] * height), :2]
+
+
+# A top band with fewer than this share of its points within half its radius of the axis is a ring (the rim of
+# an open cup or bowl), with more a disc (the closed top of a can or a cube). 25 scenes of seed 4242, visible
+# boxes: cups 0-0.04 (90th percentile; two cups at 0.12-0.14 were mislocalized by 2-3 cm, their band a
+# neighbour's), bowls 0, cans 0.19-0.22, cubes 0.17-0.37 (a disc's inner half holds a quarter of its area).
+OPEN_TOP_FRAC = 0.1
+
+
+def _top_inner_fraction(pts: np.ndarray, axis_xy, top_z: float, half_xy: float, band: float = 0.005) -> float:
+    """Share of the top band's points (within ``band`` of ``top_z`` and 1.6 ``half_xy`` of the axis) that lie
+    within 0.5 ``half_xy`` of the axis: about 0 for a ring (an open vessel's rim), about a quarter for a
+    disc; NaN when the band has fewer than 20 points or no extent."""
+    if not (math.isfinite(half_xy) and half_xy > 0):
+        return math.nan
+    d = np.linalg.norm(pts[:, :2] - np.asarray(axis_xy, np.float64)[:2], axis=1)
+    top = (np.abs(pts[:, 2] - top_z) < band) & (d < 1.6 * half_xy)
+    if top.sum() < 20:
+        return math.nan
+    return float(np.mean(d[top] < 0.5 * half_xy))
 
 
 def _fit_body_circle(xy: np.ndarray, axis_xy: np.ndarray, *, max_shift: float = 0.005,
@@ -282,14 +305,20 @@ def plausible(lo: LocalizedObject, tol: float = 0.25) -> bool:
     """Whether the raw measurements of ``lo`` fit its class: height and top half extent within the class's
     sizes (:data:`_RANGES`, widened by ``tol`` of each range's span plus 3 mm), and for a cube a top band as
     wide as its height says (half extent 0.4-0.8 of the height: a square face seen at any yaw), for a ball a
-    much narrower one (a crown). Unknown measurements (NaN) count as plausible.
+    much narrower one (a crown), and a top of the right form where it was measured (``top_inner_frac``): a
+    ring for an open cup or bowl, a disc for a can or a cube. Unknown measurements (NaN) count as plausible.
 
-    The detector confuses cubes and balls of a similar size and colour; the depth tells them apart."""
+    The detector confuses cubes and balls of a similar size and colour, and cans and cups (a cup 7-10 cm tall
+    and a can 9-12.5 cm tall, 5-9 cm across, overlap in both measurements); the depth tells them apart."""
     h, r = float(lo.height), float(lo.half_xy)
     if not (math.isfinite(h) and math.isfinite(r)):
         return True
 
     k = lo.kind
+    f = float(lo.top_inner_frac)
+    if math.isfinite(f) and ((k in ("cup", "bowl") and f >= OPEN_TOP_FRAC)
+                             or (k in ("can", "cube") and f < OPEN_TOP_FRAC)):
+        return False
     if k == "cube":
         return _cube_fits(h, r, tol)
     if k == "ball":
@@ -326,7 +355,7 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
       position: a horizontal offset, each axis uniform in ``[-position_error, position_error]`` metres; the
         height follows the hypothesis's size (resting on the same table);
       yaw: a cube's measured yaw within ``yaw_error`` radians; the classes treated as round get a uniform yaw
-        over one side of their collision polygon (``2 pi / objects.N_SIDES``; the view cannot tell it).
+        over one side of their collision polygon (``2 pi / objects.hull_sides(kind)``; the view cannot tell it).
     With ``vary_size=False`` every hypothesis keeps the perceived geometry (what one compiled MJX model can
     batch: only mass, friction and position differ).
 
@@ -363,7 +392,7 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
         if spec.kind == "cube":
             yaw = float(lo.yaw) + float(rng.uniform(-yaw_error, yaw_error))
         else:
-            yaw = float(lo.yaw) + float(rng.uniform(0.0, 2.0 * math.pi / obj.N_SIDES))
+            yaw = float(lo.yaw) + float(rng.uniform(0.0, 2.0 * math.pi / obj.hull_sides(spec.kind)))
         out.append((spec, pos, yaw))
     return out
 
