@@ -11,8 +11,8 @@ A cup's handle points along the body's +x axis.
 Collision geometry is what MJX (mujoco 3.17) can collide with everything a hand is made of (capsules, boxes,
 spheres) and with the floor plane: boxes, spheres, capsules and convex meshes (given as vertices only,
 MuJoCo takes their hull). No cylinders (MJX has no cylinder-box or cylinder-mesh pair) and no geom margins
-(MJX has no margin for meshes). Every hull face has at most ``N_SIDES`` vertices (MJX's hull faces are capped
-at 20). Collision geoms are in geom group 3 (hidden in default renders); visual geoms are in group 2 with
+(MJX has no margin for meshes). Every hull face has at most ``BOTTLE_SIDES`` = 20 vertices (MJX's hull faces are
+capped at 20). Collision geoms are in geom group 3 (hidden in default renders); visual geoms are in group 2 with
 ``contype = conaffinity = 0`` and zero mass, and may be hollow (cups, bowls) or non-convex.
 Cups and bowls collide as hollow vessels (a base disc and a wall tiled by convex prisms, :data:`VESSEL_WALL`
 thick), so a thumb fits inside the rim; the other kinds as solids. The body's mass is carried by its collision
@@ -32,7 +32,18 @@ CLASSES: tuple[str, ...] = ("cube", "cup", "bowl", "bottle", "ball", "can")
 """Object kinds, in category order (COCO category id = index + 1)."""
 
 N_SIDES = 12
-"""Polygon sides of revolved collision hulls (cup, bowl, bottle body, can)."""
+"""Polygon sides of revolved collision hulls (cup, bowl, can; a bottle's body has :data:`BOTTLE_SIDES`)."""
+
+BOTTLE_SIDES = 20
+"""Polygon sides of a bottle body's collision hull (MJX caps hull faces at 20 vertices). Why more than
+:data:`N_SIDES`: a side grasp closes on the body, and on a 12-gon its verdict turned on the polygon's yaw, which
+no view can see on a round bottle (seed 2424 scene 15 and seed 1313 scene 83: the true bottle at its exact
+position held or slipped as the hull turned by a fraction of a side)."""
+
+
+def hull_sides(kind: str) -> int:
+    """Polygon sides of the collision hull of a revolved object of ``kind`` (its yaw is unseen within one side)."""
+    return BOTTLE_SIDES if kind == "bottle" else N_SIDES
 
 _VIS_SIDES = 32  # visual meshes are only rendered, so they can be smooth
 
@@ -462,7 +473,7 @@ def _meshes(spec: ObjectSpec, name: str) -> list[str]:
         # Collision: body + shoulder as one convex hull (the shoulder narrows to the neck radius); the neck
         # is a capsule.
         shoulder = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in (0.0, 0.5, 1.0)]
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(r, z0)] + shoulder))}"/>')
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(r, z0)] + shoulder, BOTTLE_SIDES))}"/>')
         fine = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in np.linspace(0, 1, 8)]
         vis_mesh(f"{name}_shell", [(0.0, z0), (r, z0)] + fine + [(rn, h / 2), (0.0, h / 2)])
     elif spec.kind == "can":

@@ -210,7 +210,8 @@ def _support(obj: PlacedObject, direction: np.ndarray) -> float:
     ang = math.atan2(direction[1], direction[0]) - obj.yaw
     if s.kind == "cube":
         return float(e[0] * (abs(math.cos(ang)) + abs(math.sin(ang))))
-    # Revolved shapes collide as N-gon hulls circumscribing their circle: up to r / cos(pi / N) out.
+    # Revolved shapes collide as N-gon hulls circumscribing their circle: up to r / cos(pi / N) out (with
+    # N = N_SIDES, an upper bound for a bottle's finer hull; kept so the scenes of every seed stay as drawn).
     r = float(e[0]) if s.kind == "ball" else float(e[0]) / math.cos(math.pi / N_SIDES)
     if s.kind == "cup" and math.cos(ang) > math.cos(math.radians(70)):
         return float(object_half_extents(s, visual=True)[0])  # handle side

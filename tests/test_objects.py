@@ -101,6 +101,25 @@ def test_mjcf_compiles_masses_geoms_and_extents():
         assert np.all(vpts.max(0) >= vext - 0.01)
 
 
+def test_bottle_body_hull_is_a_finer_polygon():
+    """A bottle's body collides as a BOTTLE_SIDES-gon circumscribing its circle (its yaw is unseen, so the
+    polygon should matter little): MuJoCo's compiled hull keeps every vertex ring of that many points at
+    r / cos(pi / n) from the axis, its sides at r."""
+    s = sample_object("bottle", np.random.default_rng(5))
+    xml = ("<mujoco><asset>" + object_asset_xml(s, "b") + "</asset><worldbody>"
+           + object_body_xml(s, "b", (0.0, 0.0, objects.object_rest_z(s))) + "</worldbody></mujoco>")
+    m = mujoco.MjModel.from_xml_string(xml)
+    mid = m.mesh("b_hull").id
+    v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
+    r, n = s.params["radius"], objects.BOTTLE_SIDES
+    assert objects.hull_sides("bottle") == n == 20 and objects.hull_sides("can") == objects.N_SIDES
+    rad = np.linalg.norm(v[:, :2], axis=1)
+    bottom = np.isclose(rad, r / np.cos(np.pi / n), atol=1e-6)
+    assert bottom.sum() >= 2 * n                 # the body's base and shoulder-start rings
+    ang = np.sort(np.arctan2(v[bottom, 1], v[bottom, 0]))
+    assert len(np.unique(np.round(ang, 6))) == n
+
+
 def test_mjx_accepts_objects_against_hand_primitives():
     from mujoco import mjx
 

@@ -238,7 +238,7 @@ def test_object_hypotheses_follow_the_class_and_the_measurements():
         assert dist["size"]["neck_length"][0] <= q["neck_length"] <= dist["size"]["neck_length"][1]
         assert np.all(np.abs(p[:2] - pos[:2]) <= 0.004 + 1e-12)
         np.testing.assert_allclose(p[2], objects.object_rest_z(s, table_z), atol=1e-12)
-        assert 0.0 <= y < 2 * np.pi / objects.N_SIDES                  # the hull polygon's unseen turn
+        assert 0.0 <= y < 2 * np.pi / objects.BOTTLE_SIDES             # the hull polygon's unseen turn
     assert len({h[0].params["radius"] for h in hyps}) == 6           # the unseen body radius varies
     same = localize.hypotheses(lo, 6, np.random.default_rng(0), size_error=0.003, position_error=0.004)
     assert all(a[0] == b[0] and np.array_equal(a[1], b[1]) for a, b in zip(hyps, same))
