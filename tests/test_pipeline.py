@@ -383,6 +383,35 @@ def test_bottle_body_is_fitted_from_its_visible_side(frame):
     assert len({h[0].params["radius"] for h in hyps}) == 8
 
 
+def test_open_and_closed_tops_are_told_apart(frame):
+    """_top_inner_fraction: a ring of points (an open vessel's rim) has none within half its radius of the
+    axis, a uniformly filled disc a quarter; on the default scene the cup's and the bowl's tops are rings and
+    the cube's a disc, and the cup measured as a can fits a can's sizes but not its closed top (plausible)."""
+    import dataclasses
+
+    from jaxhand import localize
+
+    rng = np.random.default_rng(0)
+    t, u = rng.uniform(0, 2 * np.pi, 4000), rng.uniform(0, 1, 4000)
+    rim = np.c_[0.04 * np.cos(t), 0.04 * np.sin(t), np.zeros(4000)] + [0.2, 0.1, 0.8]
+    disc = np.c_[0.04 * np.sqrt(u) * np.cos(t), 0.04 * np.sqrt(u) * np.sin(t), np.zeros(4000)] + [0.2, 0.1, 0.8]
+    assert localize._top_inner_fraction(rim, [0.2, 0.1], 0.8, 0.04) == 0.0
+    assert localize._top_inner_fraction(disc, [0.2, 0.1], 0.8, 0.04) == pytest.approx(0.25, abs=0.02)
+    assert np.isnan(localize._top_inner_fraction(disc[:5], [0.2, 0.1], 0.8, 0.04))   # too few points
+    s, f, dets = frame
+    box = {o.spec.kind: localize._pad_box(b, 0.05, f.intrinsics) for o, b in zip(s.objects, dets["boxes"])}
+    loc = lambda kind, as_kind: localize.localize(as_kind, box[kind], f.depth, f.intrinsics, f.T_world_cam,
+                                                  table_z=s.table_z)
+    for kind in ("cup", "bowl"):
+        lo = loc(kind, kind)
+        assert lo.top_inner_frac < localize.OPEN_TOP_FRAC and localize.plausible(lo), (kind, lo.top_inner_frac)
+    cube = loc("cube", "cube")
+    assert cube.top_inner_frac > localize.OPEN_TOP_FRAC and localize.plausible(cube)
+    cup_as_can = loc("cup", "can")  # 9 cm tall, 7.8 cm across: a can's sizes, but an open top
+    assert not localize.plausible(cup_as_can)
+    assert localize.plausible(dataclasses.replace(cup_as_can, top_inner_frac=float("nan")))
+
+
 def test_target_found_under_another_label_is_relabelled(frame):
     """The detector calls the cube a "ball" and names no cube: the target search localizes every detection
     whose own label's geometry does not fit as the target class, and takes the one that fits (the cube). The
