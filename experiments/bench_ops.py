@@ -341,7 +341,8 @@ def main():
 
     # ---------------- NMS ----------------
     def bench_nms():
-        methods = ("rank", "fixpoint_unrolled", "fixpoint", "blocked") + (("fixpoint_bool", "greedy") if VARIANTS else ())
+        methods = ("rank", "fixpoint_unrolled", "fixpoint", "blocked") + (
+            ("fixpoint_bool", "greedy") if VARIANTS else ())
         for n in sizes:
             cases = [make_boxes(rng, n) for _ in range(batch)]
             b1, s1 = cases[0]

@@ -117,7 +117,8 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
         for _ in range(sweep):
             p = np.asarray(o.pos, np.float64).copy()
             p[:2] += rng.uniform(-0.003, 0.003, 2)
-            dy = rng.uniform(-0.05, 0.05) if o.spec.kind == "cube" else rng.uniform(0, 2 * math.pi / _obj.hull_sides(o.spec.kind))
+            side = 2 * math.pi / _obj.hull_sides(o.spec.kind)
+            dy = rng.uniform(-0.05, 0.05) if o.spec.kind == "cube" else rng.uniform(0, side)
             hyps.append((o.spec, p, quat(float(o.yaw) + dy)))
         rv = _sim.RobustValidator(hand, hyps, vcfg, obstacles=obs_true)
         held = np.asarray(rv.validate_c(c1).success)[:, 0]

@@ -103,8 +103,8 @@ def test_mjcf_compiles_masses_geoms_and_extents():
 
 def test_bottle_body_hull_is_a_finer_polygon():
     """A bottle's body collides as a BOTTLE_SIDES-gon circumscribing its circle (its yaw is unseen, so the
-    polygon should matter little): MuJoCo's compiled hull keeps every vertex ring of that many points at
-    r / cos(pi / n) from the axis, its sides at r."""
+    polygon should matter little): MuJoCo's compiled hull keeps the body's vertex rings, each of n points at
+    r / cos(pi / n) from the axis at n distinct angles."""
     s = sample_object("bottle", np.random.default_rng(5))
     xml = ("<mujoco><asset>" + object_asset_xml(s, "b") + "</asset><worldbody>"
            + object_body_xml(s, "b", (0.0, 0.0, objects.object_rest_z(s))) + "</worldbody></mujoco>")
