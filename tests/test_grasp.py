@@ -158,8 +158,11 @@ def test_grasp_frames_and_config():
 
 
 def test_bottle_side_grasp_holds_in_mujoco_c():
-    """A side grasp across the bottle's body (below the shoulder) is planned IK-feasible and holds the bottle
-    through the lift and the six-direction disturbance on MuJoCo C."""
+    """A side pinch across the bottle's body (below the shoulder) is planned IK-feasible and holds the bottle
+    through the lift and the six-direction disturbance on MuJoCo C: at least 6 of the 8 planned side pinches
+    (on the 20-gon hull 7 hold and one ends at 2.1 cm against the 2 cm bound; on the old 12-gon all 8 held). The
+    side power grasps of this plan drop this bottle (none holds), which is why the planner offers both and the
+    validation chooses."""
     hand = H.paper_hand()
     spec = objects.ObjectSpec("bottle", (0.032, 0.2, 0.014, 0.04, 0.04), mass=0.4, friction=(0.7, 0.01, 1e-4))
     pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
@@ -175,7 +178,9 @@ def test_bottle_side_grasp_holds_in_mujoco_c():
                                0.032 - grasp.default_config().bottle_squeeze, atol=1e-6)
     sub = plan.select(side)
     res = sim.GraspValidator(hand, spec, object_pos=pos).validate_c(sub.candidates, nthread=2).numpy()
-    assert res["success"].mean() >= 0.5, res
+    pinch = sub.preshape == "pinch"
+    assert pinch.sum() == 8, sub.preshape
+    assert res["success"][pinch].sum() >= 6, res
     assert not res["unstable"].any()
 
 
