@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -36,6 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from jaxhand import demo, pipeline  # noqa: E402
+from jaxhand import objects as _obj  # noqa: E402
 from jaxhand import sim as _sim  # noqa: E402
 from pipeline_eval import scene_and_target, truth_for  # noqa: E402  (the evaluation's scenes and truth)
 
@@ -82,8 +84,6 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
         "percept": (lo.spec, lo.position, lo.yaw, obs_true),
     }
     if attribute:
-        from jaxhand import objects as _obj
-
         for j, name in enumerate(_obj.SIZE_FIELDS[o.spec.kind]):
             size = list(o.spec.size)
             size[j] = lo.spec.size[j]
@@ -108,10 +108,6 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
                      for k in ("success", "lift", "displacement", "max_penetration") if k in v}
     out["variants"] = res
     if sweep > 0:
-        import math
-
-        from jaxhand import objects as _obj
-
         rng = np.random.default_rng([seed, i, 99])
         hyps = []
         for _ in range(sweep):

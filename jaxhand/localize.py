@@ -117,11 +117,11 @@ def _box_points(box, depth, intr: cam.Intrinsics, T_world_cam) -> np.ndarray:
     b = np.asarray(box, np.float64)
     x0, y0 = max(int(math.floor(b[0])), 0), max(int(math.floor(b[1])), 0)
     x1, y1 = min(int(math.ceil(b[2])), intr.width), min(int(math.ceil(b[3])), intr.height)
-    d = np.asarray(depth, np.float32)
-    sub = np.zeros_like(d)
-    sub[y0:y1, x0:x1] = d[y0:y1, x0:x1]
-    pts, valid = cam.depth_to_points(sub, intr, T_world_cam)
-    return pts[valid]
+    # only the crop is unprojected (as estimate_from_box does), not the whole image
+    d = np.asarray(depth, np.float32)[y0:y1, x0:x1].astype(np.float64)
+    ok = np.isfinite(d) & (d > 0)
+    uv = cam.pixel_grid(intr.height, intr.width)[y0:y1, x0:x1][ok]
+    return cam.transform_points(np.asarray(T_world_cam, np.float64), cam.unproject(uv, d[ok], intr))
 
 
 def _cube_yaw(pts, position, top_z, half) -> float:
