@@ -296,10 +296,25 @@ def _surface_components(depth: np.ndarray, usable: np.ndarray, jump: float,
     return labels.astype(np.int32), stats
 
 
+def _xy_clusters(xy: np.ndarray, cell: float) -> list:
+    """Index arrays of the clusters of ``xy`` [n, 2] (world x, y, metres): points in 8-connected occupied
+    cells of a ``cell``-sized grid (so points up to ~2.8 cells apart link), the largest cluster first."""
+    import cv2
+
+    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
+    occ = np.zeros(tuple(ij.max(axis=0) + 1), np.uint8)
+    occ[ij[:, 0], ij[:, 1]] = 1
+    _, lab = cv2.connectedComponents(occ, connectivity=8)
+    ids = lab[ij[:, 0], ij[:, 1]]
+    groups = [np.flatnonzero(ids == k) for k in np.unique(ids)]
+    return sorted(groups, key=len, reverse=True)
+
+
 def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: float | None = None,
                       min_height: float = 0.004, depth_jump: float = 0.02, depth_jump_rel: float = 0.02,
                       top_band: float = 0.005, centre_tol: float = 0.25, centre_test: str = "band",
-                      trim: float = 1.0, min_points: int = 5, accept=None) -> BoxEstimate:
+                      trim: float = 1.0, min_points: int = 5, accept=None,
+                      split_cell: float = 0.003) -> BoxEstimate:
     """Estimates the 3D centre of the upright object inside a detection box from a depth image.
 
     Method (robust to background inside the box):
@@ -330,6 +345,11 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
       and lower ones tried (up to 24 levels), and when none passes the first centred band is used as
       without ``accept``. :func:`jaxhand.localize.localize` uses it for cubes: a flat face of the class's size
       with the higher points beside it, not over it (a taller touching neighbour merged into the region).
+      A band that ``accept`` rejects whole and that falls into several clusters in world x, y (``split_cell``
+      grid, 8-connected: parts more than ~8 mm apart, each of at least ``min_points``) is then offered
+      cluster by cluster (each at its own top, the largest first): two objects whose tops lie at the same
+      height share a band (seed 4646 scene 78: a cube's face and a ball's crown; seed 5757 scene 6: a cube's
+      face and the rim of the bowl in front of it), and the band's midrange would sit between them.
 
     Args:
       box: [4] xyxy pixels. depth: [H, W] float z-depth metres (0 / non-finite = no reading).
@@ -402,17 +422,37 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         uv, _ = project(transform_points(T_cam_world, np.array([mid[0], mid[1], foot_z])), intr)
         return float(uv[0])
 
+    def _band_parts(inband, level):
+        # the band whole, then, when it falls into several clusters in world x, y, each cluster (at its own top:
+        # the band's level may be set by another cluster's higher points), the largest first
+        idx = np.flatnonzero(inband)
+        parts = [p for p in _xy_clusters(pts[idx, :2], split_cell) if len(p) >= min_points] if len(idx) else []
+        out = [(inband, level)]
+        if len(parts) <= 1:
+            return out
+        for p in parts:
+            m = np.zeros_like(inband)
+            m[idx[p]] = True
+            out.append((m, float(np.percentile(pts[idx[p], 2], 99))))
+        return out
+
+    def is_centred(m):
+        return m.sum() >= 3 and abs(column(m) - box_cu) <= centre_tol * box_w
+
     remaining = np.ones(len(pts), dtype=bool)
     highest = centred = accepted = None
     for _ in range(8 if accept is None else 24):
         level = float(np.percentile(pts[remaining, 2], 99))
         inband = remaining & (pts[:, 2] >= level - top_band)
         highest = highest or (inband, level)
-        if inband.sum() >= 3 and abs(column(inband) - box_cu) <= centre_tol * box_w:
+        if is_centred(inband):
             centred = centred or (inband, level)
-            if accept is None or accept(pts[inband], level, pts[~remaining]):
-                accepted = (inband, level)
+        for cand, top in ([(inband, level)] if accept is None else _band_parts(inband, level)):
+            if is_centred(cand) and (accept is None or accept(pts[cand], top, pts[~remaining])):
+                accepted = (cand, top)
                 break
+        if accepted is not None:
+            break
         remaining &= pts[:, 2] < level - top_band
         if remaining.sum() < min_points:
             break

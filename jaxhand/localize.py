@@ -291,9 +291,16 @@ def _cube_face(table_z: float):
         lo_, hi_ = np.percentile(band[:, :2], 1, axis=0), np.percentile(band[:, :2], 99, axis=0)
         half = 0.5 * (hi_ - lo_)
         r = float(np.mean(half))
-        # a square face has a square bounding box at any yaw; a slice of a round side (a can or cup seen
-        # below its rim) is a thin arc
+        # a square face has a square bounding box at any yaw, and its minimum-area rectangle is the face: square
+        # and no longer than the cube is tall. A slice of a round side (a can or cup seen below its rim) or a
+        # piece of a neighbour's rim is a thin arc, whose axis-aligned box is square when it runs diagonally
+        # (seed 5757 scene 93: a bowl's rim, 1.7 x 7.9 cm); a face merged with a neighbour's top at the same
+        # height is longer than the edge (cube faces of 40 scenes of seed 4242, visible boxes: sides 0.73-1 of
+        # each other, the longer one 1.00 of the edge but for one face merged with its neighbour: 1.39)
         if not (_cube_fits(h, r) and half.min() >= 0.6 * half.max()):
+            return False
+        (_, _), (rw, rh), _ = cv2.minAreaRect(band[:, :2].astype(np.float32))
+        if min(rw, rh) < 0.6 * max(rw, rh) or max(rw, rh) > 1.15 * h:
             return False
         if len(above) < 3:
             return True

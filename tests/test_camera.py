@@ -273,3 +273,62 @@ def test_cube_touching_a_taller_neighbour_is_measured_from_its_own_face():
     lo = L.localize("cube", boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
     assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 3e-3
     assert abs(lo.height - cube.spec.size[0]) < 2e-3 and L.plausible(lo, tol=0)
+
+
+def test_xy_clusters_split_at_gaps_and_keep_rings_whole():
+    """``_xy_clusters``: points on a 1 mm grid in two 3 cm squares 2 cm apart are two clusters (the larger
+    first); a 4 cm rim ring (1 mm pitch) is one; the grid links points up to ~2.8 cells apart, not farther."""
+    g = np.arange(0.0, 0.03, 0.001)
+    sq = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    small = sq[sq[:, 0] < 0.02] + [0.05, 0.0]
+    parts = C._xy_clusters(np.concatenate([small, sq]), 0.003)
+    assert [len(p) for p in parts] == [len(sq), len(small)]
+    assert parts[0].min() == len(small)          # indices into the input, the larger square second there
+    t = np.arange(0.0, 2 * math.pi, 0.001 / 0.04)
+    ring = 0.04 * np.stack([np.cos(t), np.sin(t)], -1)
+    assert len(C._xy_clusters(ring, 0.003)) == 1
+    pair = np.array([[0.0, 0.0], [0.0095, 0.0]])
+    assert len(C._xy_clusters(pair, 0.003)) == 2
+
+
+@pytest.mark.parametrize("seed, scene", [(4646, 78), (5757, 6)])
+def test_cube_sharing_its_top_height_with_a_neighbour_is_measured_from_its_own_face(seed, scene):
+    """Two objects whose tops lie at the same height share a top band: seed 4646 scene 78 of
+    ``pipeline_eval.py``, a 6.3 cm cube's face and a ball's crown (the ball 6.3 cm tall, beside it); seed 5757
+    scene 6, a 5.1 cm cube's face and the far rim of a 5.8 cm bowl in front of it. Taken whole, the band (or a
+    lower one) is measured 1-6 cm off the cube (the failure: ``split_cell`` = 1 m keeps every band whole);
+    split into its clusters in world x, y, the cube's own face is found."""
+    from jaxhand import localize as L
+
+    s = S.sample_scene(np.random.default_rng([seed, scene]))
+    out = S.render(s)
+    boxes, _ = S.visible_boxes(out.segmentation, len(s.objects), 30)
+    k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
+    cube = s.objects[k]
+    args = (boxes[k], out.depth, out.intrinsics, out.T_world_cam)
+    whole = C.estimate_from_box(*args, table_z=s.table_z, accept=L._cube_face(s.table_z), split_cell=1.0)
+    assert np.linalg.norm(whole.position[:2] - np.asarray(cube.pos)[:2]) > 0.01        # the failure
+    lo = L.localize("cube", *args, table_z=s.table_z)
+    assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 3e-3
+    assert abs(lo.height - cube.spec.size[0]) < 1e-3 and L.plausible(lo, tol=0)
+
+
+def test_a_diagonal_piece_of_a_rim_is_not_taken_for_a_cube_face():
+    """Seed 5757 scene 93: the shipped detector boxes a piece of a bowl's rim (the bowl 5.5 cm tall, mostly
+    outside the box) as a cube, and the rim's band inside the box, split from the rest, runs diagonally: its
+    axis-aligned extent is square (what the cube-face test measured) while its minimum-area rectangle is 1.7 x
+    7.9 cm. It is no cube face; the scene's cube, half hidden behind a ball, is found in the detector's other
+    cube box."""
+    from jaxhand import localize as L
+
+    s = S.sample_scene(np.random.default_rng([5757, 93]))
+    out = S.render(s)
+    bowl = next(o for o in s.objects if o.spec.kind == "bowl" and o.pos[1] > 0.1)
+    cube = next(o for o in s.objects if o.spec.kind == "cube")
+    args = (out.depth, out.intrinsics, out.T_world_cam)
+    rim = L.localize("cube", [271.3, 139.8, 300.4, 183.9], *args, table_z=s.table_z)
+    assert abs(rim.height - bowl.spec.params["height"]) < 2e-3          # the band is the rim's
+    assert not L.plausible(rim)
+    lo = L.localize("cube", [268.2, 190.8, 319.8, 256.7], *args, table_z=s.table_z)
+    assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 8e-3
+    assert abs(lo.height - cube.spec.size[0]) < 1e-3 and L.plausible(lo, tol=0)
