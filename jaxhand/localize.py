@@ -81,8 +81,12 @@ class LocalizedObject:
     top_inner_frac: float = math.nan
 
     def to_dict(self) -> dict:
+        """JSON-ready fields; the raw measurements under ``"measured"`` (metres; None where unknown)."""
+        num = lambda v: float(v) if math.isfinite(v) else None
         return {"kind": self.kind, "position": [float(v) for v in self.position], "yaw": float(self.yaw),
-                "size": dict(self.spec.params), "top_z": float(self.top_z), "num_points": int(self.num_points)}
+                "size": dict(self.spec.params), "top_z": float(self.top_z), "num_points": int(self.num_points),
+                "measured": {"height": num(self.height), "half_xy": num(self.half_xy),
+                             "body_radius": num(self.body_radius), "top_inner_frac": num(self.top_inner_frac)}}
 
 
 def spec_from_measurements(kind: str, height: float, half_xy: float,

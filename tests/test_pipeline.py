@@ -563,3 +563,12 @@ def test_pipeline_eval_set_overrides():
                        (["obstacle_margin"], "FIELD=VALUE"), (["obstacle_margin=-1"], "obstacle_margin")):
         with pytest.raises(ValueError, match=match):
             pe.apply_overrides(cfg, bad)
+
+
+def test_localized_object_record_is_strict_json_with_its_measurements():
+    """``LocalizedObject.to_dict`` (what the detection records and report.json carry): the raw measurements
+    under "measured", unknown ones (NaN) as null, so the report stays valid JSON."""
+    lo = _lo("cup", 0.085, 0.04)
+    rec = json.loads(json.dumps(lo.to_dict(), allow_nan=False))
+    assert rec["measured"] == {"height": 0.085, "half_xy": 0.04, "body_radius": None, "top_inner_frac": None}
+    assert rec["size"]["radius_top"] == pytest.approx(0.04) and rec["kind"] == "cup"
