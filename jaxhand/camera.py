@@ -347,9 +347,9 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
       with the higher points beside it, not over it (a taller touching neighbour merged into the region).
       A band that ``accept`` rejects whole and that falls into several clusters in world x, y (``split_cell``
       grid, 8-connected: parts more than ~8 mm apart, each of at least ``min_points``) is then offered
-      cluster by cluster (each at its own top, the largest first): two objects whose tops lie at the same
-      height share a band (seed 4646 scene 78: a cube's face and a ball's crown; seed 5757 scene 6: a cube's
-      face and the rim of the bowl in front of it), and the band's midrange would sit between them.
+      cluster by cluster (the largest first, each at its own top where lower): two objects whose tops lie at
+      the same height share a band (seed 4646 scene 78: a cube's face and a ball's crown; seed 5757 scene 6: a
+      cube's face and the rim of the bowl in front of it), and the band's midrange would sit between them.
 
     Args:
       box: [4] xyxy pixels. depth: [H, W] float z-depth metres (0 / non-finite = no reading).
@@ -423,8 +423,9 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         return float(uv[0])
 
     def _band_parts(inband, level):
-        # the band whole, then, when it falls into several clusters in world x, y, each cluster (at its own top:
-        # the band's level may be set by another cluster's higher points), the largest first
+        # the band whole, then, when it falls into several clusters in world x, y, each cluster, the largest
+        # first, at its own top where that is lower (the band's level may be set by another cluster's higher
+        # points; a cluster's own top can be higher, when a neighbour's higher points touch it)
         idx = np.flatnonzero(inband)
         parts = [p for p in _xy_clusters(pts[idx, :2], split_cell) if len(p) >= min_points] if len(idx) else []
         out = [(inband, level)]
@@ -433,7 +434,7 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         for p in parts:
             m = np.zeros_like(inband)
             m[idx[p]] = True
-            out.append((m, float(np.percentile(pts[idx[p], 2], 99))))
+            out.append((m, min(level, float(np.percentile(pts[idx[p], 2], 99)))))
         return out
 
     def is_centred(m):

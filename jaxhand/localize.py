@@ -191,18 +191,23 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     pts = _box_points(box, depth, intr, T_world_cam)
     axis_xy, body_r = np.asarray(est.position, np.float64)[:2], math.nan
     inner = _top_inner_fraction(pts, axis_xy, float(est.top_z), float(np.mean(half)))
+    half_xy = float(np.mean(half))
     if kind == "bottle":
         fit = _fit_body_circle(_body_band_xy(pts, float(table_z), height), axis_xy)
         if fit is not None:
             axis_xy, body_r = fit
-    spec = spec_from_measurements(kind, height, float(np.mean(half)), body_r)
+    if kind in ("cup", "bowl"):
+        fit = _fit_rim_circle(pts, axis_xy, float(est.top_z), half_xy)
+        if fit is not None:
+            axis_xy, half_xy = fit
+    spec = spec_from_measurements(kind, height, half_xy, body_r)
     yaw = _cube_yaw(pts, np.asarray(est.position), float(est.top_z), half) if kind == "cube" else 0.0
     # The body origin is the centre of the collision bounding box: on the table, half the modelled height up.
     position = np.array(est.position, np.float64)
     position[:2] = axis_xy
     position[2] = float(table_z) + obj.object_half_height(spec)
     return LocalizedObject(kind=kind, position=position, yaw=yaw, spec=spec, top_z=float(est.top_z),
-                           num_points=int(est.num_points), height=height, half_xy=float(np.mean(half)),
+                           num_points=int(est.num_points), height=height, half_xy=half_xy,
                            body_radius=float(body_r), top_inner_frac=inner)
 
 
@@ -256,8 +261,21 @@ def _fit_body_circle(xy: np.ndarray, axis_xy: np.ndarray, *, max_shift: float = 
     near = (d > 0.018) & (d < 0.049)
     if near.sum() < min_points:
         return None
-    r = float(np.median(d[near]))
-    for tol in (0.003, 0.0015, 0.0015, 0.0015):
+    fit = _refit_circle(xy, c, float(np.median(d[near])), (0.003, 0.0015, 0.0015, 0.0015), min_points)
+    if fit is None:
+        return None
+    c, r, _ = fit
+    if np.linalg.norm(c - np.asarray(axis_xy, np.float64)[:2]) > max_shift or not 0.024 < r < 0.042:
+        return None
+    return c, r
+
+
+def _refit_circle(xy: np.ndarray, c, r: float, tols, min_points: int):
+    """Kasa least-squares circle through the points of ``xy`` [n, 2] within each of ``tols`` (metres, in
+    turn) of the last circle, starting from centre ``c`` and radius ``r``: ``(centre [2], radius, points used
+    [m, 2])``, or None when fewer than ``min_points`` remain."""
+    c = np.asarray(c, np.float64)
+    for tol in tols:
         keep = np.abs(np.linalg.norm(xy - c, axis=1) - r) < tol
         if keep.sum() < min_points:
             return None
@@ -265,9 +283,44 @@ def _fit_body_circle(xy: np.ndarray, axis_xy: np.ndarray, *, max_shift: float = 
         sol = np.linalg.lstsq(np.c_[2.0 * q, np.ones(len(q))], (q ** 2).sum(axis=1), rcond=None)[0]
         c = sol[:2]
         r = float(np.sqrt(max(sol[2] + c @ c, 0.0)))
-    if np.linalg.norm(c - np.asarray(axis_xy, np.float64)[:2]) > max_shift or not 0.024 < r < 0.042:
+    return c, r, q
+
+
+# A cup's or bowl's rim is fitted as a circle (:func:`_fit_rim_circle`) from the points within RIM_BAND of its
+# top (the rim's upper surface: a thicker band takes in the outer wall on the near side and the inner wall on
+# the far side, which pull a fitted centre toward the camera), and the fit replaces the band's midrange when
+# less than RIM_COVERAGE of the ring's angle is seen (36 sectors): a ring partly hidden by a neighbour or cut by
+# the box has a midrange off its axis, while a fully seen ring's midrange is exact. The fitted radius is the
+# rim's centre line; RIM_OFFSET (half the visual shell's 2.4-4 mm) gives the outer radius the sizes use. On 50
+# scenes each of seeds 4242 and 4646 (the shipped detector's boxes, 59 cups and 63 bowls): the fit was used for
+# 12 of them, horizontal error 95th percentile cups 2.0 -> 1.8 mm, bowls 6.8 -> 2.8 mm (e.g. 8.6 -> 2.8, 7.0
+# -> 3.0, 4.9 -> 1.1 mm), median unchanged; fitted radii 1.7-2.5 mm inside the outer one.
+RIM_BAND = 0.002
+RIM_COVERAGE = 0.9
+RIM_OFFSET = 0.002
+
+
+def _fit_rim_circle(pts: np.ndarray, axis_xy, top_z: float, half_xy: float, *, max_shift: float = 0.02,
+                    min_points: int = 20) -> tuple[np.ndarray, float] | None:
+    """Axis [2] and outer rim radius (metres) of a cup's or bowl's rim from the box's points ``pts`` [n, 3]
+    (world) within :data:`RIM_BAND` of ``top_z``, when the ring is seen over less than :data:`RIM_COVERAGE` of
+    its angle; None when it is seen (nearly) whole, the fit fails, or the centre lands over ``max_shift`` from
+    ``axis_xy`` (the band's midrange)."""
+    if not (math.isfinite(half_xy) and half_xy > 0):
         return None
-    return c, r
+    c0 = np.asarray(axis_xy, np.float64)[:2]
+    sel = (np.abs(pts[:, 2] - top_z) < RIM_BAND) & (np.linalg.norm(pts[:, :2] - c0, axis=1) < 1.6 * half_xy + 0.01)
+    if sel.sum() < min_points:
+        return None
+    fit = _refit_circle(pts[sel, :2], c0, half_xy, (0.004, 0.002, 0.0015, 0.0015), min_points)
+    if fit is None:
+        return None
+    c, r, q = fit
+    ang = np.arctan2(q[:, 1] - c[1], q[:, 0] - c[0])
+    coverage = len(np.unique(np.floor((ang + math.pi) / (2 * math.pi / 36)))) / 36
+    if coverage >= RIM_COVERAGE or np.linalg.norm(c - c0) > max_shift:
+        return None
+    return c, r + RIM_OFFSET
 
 
 def _within(name: str, v: float, tol: float) -> bool:

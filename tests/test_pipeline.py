@@ -572,3 +572,44 @@ def test_localized_object_record_is_strict_json_with_its_measurements():
     rec = json.loads(json.dumps(lo.to_dict(), allow_nan=False))
     assert rec["measured"] == {"height": 0.085, "half_xy": 0.04, "body_radius": None, "top_inner_frac": None}
     assert rec["size"]["radius_top"] == pytest.approx(0.04) and rec["kind"] == "cup"
+
+
+def test_rim_circle_fit_on_a_partly_seen_ring():
+    """_fit_rim_circle: a rim band (points on its 2 mm-wide upper surface, centre line radius 6 cm) seen over
+    200 degrees gives the axis within 0.3 mm and the outer radius (centre line + RIM_OFFSET), from a midrange
+    guess 9 mm off; the whole ring is left to the midrange (None); so is a fit that lands 2 cm away."""
+    from jaxhand import localize
+
+    rng = np.random.default_rng(0)
+    c, top = np.array([0.11, -0.04]), 0.80
+    t = rng.uniform(np.radians(-20), np.radians(180), 600)
+    rr = 0.06 + rng.uniform(-0.001, 0.001, t.size)
+    pts = np.c_[c + rr[:, None] * np.c_[np.cos(t), np.sin(t)], top - rng.uniform(0, 0.0015, t.size)]
+    got = localize._fit_rim_circle(pts, c + [0.0, 0.009], top, 0.055)
+    assert got is not None
+    assert np.linalg.norm(got[0] - c) < 3e-4 and abs(got[1] - (0.06 + localize.RIM_OFFSET)) < 3e-4
+    t = rng.uniform(-np.pi, np.pi, 1200)
+    ring = np.c_[c + 0.06 * np.c_[np.cos(t), np.sin(t)], np.full(t.size, top)]
+    assert localize._fit_rim_circle(ring, c + [0.0, 0.002], top, 0.06) is None
+    assert localize._fit_rim_circle(pts, c + [0.0, 0.009], top, 0.055, max_shift=0.005) is None
+
+
+@pytest.mark.parametrize("seed, scene, box", [(4242, 22, [244.2, 195.4, 319.5, 263.7]),
+                                              (4242, 32, [185.8, 176.9, 263.7, 243.2])])
+def test_partly_hidden_bowl_is_placed_from_its_rim_circle(seed, scene, box, monkeypatch):
+    """Bowls of ``pipeline_eval.py`` scenes, boxed by the shipped detector (boxes given here), whose rim is
+    partly hidden: the top band's midrange lies 5-9 mm off the axis (the failure, with the fit switched off);
+    the circle through the visible rim puts it within 3 mm and the rim radius within 2.5 mm."""
+    from jaxhand import localize
+    from jaxhand import scene as sc
+
+    s = sc.sample_scene(np.random.default_rng([seed, scene]))
+    f = sc.render(s)
+    lo = localize.localize("bowl", box, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+    bowl = min((o for o in s.objects if o.spec.kind == "bowl"),
+               key=lambda o: np.linalg.norm(np.asarray(o.pos[:2]) - lo.position[:2]))
+    assert np.linalg.norm(lo.position[:2] - np.asarray(bowl.pos[:2])) < 3e-3
+    assert abs(lo.spec.params["radius_top"] - bowl.spec.params["radius_top"]) < 2.5e-3
+    monkeypatch.setattr(localize, "_fit_rim_circle", lambda *a, **k: None)
+    mid = localize.localize("bowl", box, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+    assert np.linalg.norm(mid.position[:2] - np.asarray(bowl.pos[:2])) > 4e-3          # the failure
