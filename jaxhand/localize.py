@@ -8,7 +8,9 @@ planner and the physics validation need), plus a yaw for boxes, whose grasp axes
 Sizes per class (metres, ``h = top_z - table_z`` is the measured height, ``r`` the mean half extent of the top
 band in world x and y):
   cube: edge = h. ball: radius = h / 2. can: (r, h). cup: rim radius r, base 0.8 r, height h.
-  bowl: rim radius r, base 0.5 r, height h. bottle: the top band is the cap, so the neck radius is r; the body
+  bowl: rim radius r, base 0.5 r, height h. A cup's or bowl's rim seen over less than 90% of its angle (a
+  neighbour hides part of it, or the box cuts it) takes its axis and r from a circle fitted to the rim
+  (:func:`_fit_rim_circle`). bottle: the top band is the cap, so the neck radius is r; the body
   radius and axis come from a circle fitted to the body's visible side (:func:`_fit_body_circle`), and where
   that fit fails (the body hidden behind a neighbour) the axis stays the cap's and the radius takes the
   class's typical 3.25 cm (clipped to exceed the neck). A bottle's box is first widened by
