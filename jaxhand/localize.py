@@ -350,16 +350,20 @@ def _cube_face(table_z: float):
         lo_, hi_ = np.percentile(band[:, :2], 1, axis=0), np.percentile(band[:, :2], 99, axis=0)
         half = 0.5 * (hi_ - lo_)
         r = float(np.mean(half))
-        # a square face has a square bounding box at any yaw, and its minimum-area rectangle is the face: square
-        # and no longer than the cube is tall. A slice of a round side (a can or cup seen below its rim) or a
+        # a square face has a square bounding box at any yaw, and in the frame of its minimum-area rectangle
+        # its extent (2nd-98th percentile, so a few stray points of a touching neighbour do not count) is
+        # square and about the cube's height. A slice of a round side (a can or cup seen below its rim) or a
         # piece of a neighbour's rim is a thin arc, whose axis-aligned box is square when it runs diagonally
-        # (seed 5757 scene 93: a bowl's rim, 1.7 x 7.9 cm); a face merged with a neighbour's top at the same
-        # height is longer than the edge (cube faces of 40 scenes of seed 4242, visible boxes: sides 0.73-1 of
-        # each other, the longer one 1.00 of the edge but for one face merged with its neighbour: 1.39)
+        # (seed 5757 scene 93: a bowl's rim, sides 0.2-0.3 of each other); a face merged with a neighbour's top
+        # at the same height is longer than the edge (seeds 4646 / 5757 scenes 78 / 6: 1.64 / 1.53 of it). Cube
+        # faces of 30 scenes of seed 4242 (visible boxes): sides >= 0.78 of each other, the longer <= 1.23 of h.
         if not (_cube_fits(h, r) and half.min() >= 0.6 * half.max()):
             return False
-        (_, _), (rw, rh), _ = cv2.minAreaRect(band[:, :2].astype(np.float32))
-        if min(rw, rh) < 0.6 * max(rw, rh) or max(rw, rh) > 1.15 * h:
+        xy = band[:, :2]
+        a = math.radians(cv2.minAreaRect(xy.astype(np.float32))[2])
+        q = xy @ np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+        ext = np.percentile(q, 98, axis=0) - np.percentile(q, 2, axis=0)
+        if ext.min() < 0.6 * ext.max() or ext.max() > 1.3 * h:
             return False
         if len(above) < 3:
             return True
