@@ -293,10 +293,11 @@ def _refit_circle(xy: np.ndarray, c, r: float, tols, min_points: int):
 # the far side, which pull a fitted centre toward the camera), and the fit replaces the band's midrange when
 # less than RIM_COVERAGE of the ring's angle is seen (36 sectors): a ring partly hidden by a neighbour or cut by
 # the box has a midrange off its axis, while a fully seen ring's midrange is exact. The fitted radius is the
-# rim's centre line; RIM_OFFSET (half the visual shell's 2.4-4 mm) gives the outer radius the sizes use. On 50
-# scenes each of seeds 4242 and 4646 (the shipped detector's boxes, 59 cups and 63 bowls): the fit was used for
-# 12 of them, horizontal error 95th percentile cups 2.0 -> 1.8 mm, bowls 6.8 -> 2.8 mm (e.g. 8.6 -> 2.8, 7.0
-# -> 3.0, 4.9 -> 1.1 mm), median unchanged; fitted radii 1.7-2.5 mm inside the outer one.
+# rim's centre line; RIM_OFFSET (half the visual shell's 2.4-4 mm) gives the outer radius the sizes use (fitted
+# radii of whole rings: 1.7-2.5 mm inside the outer one). The shipped detector's boxes on seeds 777, 9001, 5150
+# and 2424 (221 cups, 264 bowls; the best box of each visible target-class object): horizontal error over 5 mm
+# cups 16 -> 10, bowls 48 -> 32 (over 10 mm 9 -> 7, 27 -> 19), rim radius 5th percentile -9.2 -> -2.5 mm (bowls),
+# medians unchanged (0.7 / 0.8 mm); the fresh seeds 4646 and 5757 (112 cups, 133 bowls): over 5 mm 7 -> 6, 14 -> 8.
 RIM_BAND = 0.002
 RIM_COVERAGE = 0.9
 RIM_OFFSET = 0.002
