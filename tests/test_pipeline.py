@@ -577,7 +577,7 @@ def test_localized_object_record_is_strict_json_with_its_measurements():
 def test_rim_circle_fit_on_a_partly_seen_ring():
     """_fit_rim_circle: a rim band (points on its 2 mm-wide upper surface, centre line radius 6 cm) seen over
     200 degrees gives the axis within 0.3 mm and the outer radius (centre line + RIM_OFFSET), from a midrange
-    guess 9 mm off; the whole ring is left to the midrange (None); so is a fit that lands 2 cm away."""
+    guess 9 mm off; the whole ring is left to the midrange (None); so is a fit farther than max_shift from it."""
     from jaxhand import localize
 
     rng = np.random.default_rng(0)
