@@ -426,16 +426,16 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
         # the band whole, then, when it falls into several clusters in world x, y, each cluster, the largest
         # first, at its own top where that is lower (the band's level may be set by another cluster's higher
         # points; a cluster's own top can be higher, when a neighbour's higher points touch it)
+        # (a generator: the clusters are only computed once the whole band has been rejected)
+        yield inband, level
         idx = np.flatnonzero(inband)
         parts = [p for p in _xy_clusters(pts[idx, :2], split_cell) if len(p) >= min_points] if len(idx) else []
-        out = [(inband, level)]
         if len(parts) <= 1:
-            return out
+            return
         for p in parts:
             m = np.zeros_like(inband)
             m[idx[p]] = True
-            out.append((m, min(level, float(np.percentile(pts[idx[p], 2], 99)))))
-        return out
+            yield m, min(level, float(np.percentile(pts[idx[p], 2], 99)))
 
     def is_centred(m):
         return m.sum() >= 3 and abs(column(m) - box_cu) <= centre_tol * box_w
