@@ -314,10 +314,15 @@ class HandModel:
         """
         if method not in FK_METHODS:
             raise ValueError(f"method must be one of {FK_METHODS}, got {method!r}")
-        q = self.check_q(q)
+        # Through one jit (cached per hand structure, shape, dtype and method): called eagerly, the scan and
+        # the platform-dependent kernel choice were traced and compiled anew on every call (2 s on a CPU);
+        # inside a caller's jit, vmap or grad the nested jit is inlined.
+        return _fk_jit(self, self.check_q(q), method)
+
+    def _fk(self, q, method: str) -> FKResult:
         if method in ("auto", "pallas"):
             if not self._pallas_ok(q):
-                return self.fk(q, method="staged")
+                return self._fk(q, "staged")
             res = self._fk_staged(q)
             frames = _pallas_frames(self, q, method == "auto")
             return dataclasses.replace(res, frames=frames)
@@ -657,6 +662,9 @@ def paper_hand(side: str = "right", hand_length: float = HAND_LENGTH, dtype=None
         wrist, fingers = _mirror_tables(wrist, fingers)
     return HandModel(DHChain(convention="standard", dtype=dtype, **wrist),
                      DHChain(convention="standard", dtype=dtype, **fingers), side=side, hand_length=hand_length)
+
+
+_fk_jit = jax.jit(lambda hand, q, method: hand._fk(q, method), static_argnums=2)
 
 
 @jax.tree_util.register_pytree_node_class

@@ -127,13 +127,15 @@ def test_init_weights_starts_a_run_from_an_exported_model(shapes, tmp_path):
     from jaxdet.train import init_from_model, init_model
 
     train_ds = shapes[0]
+    # The same seed as the source run (a seed is compiled into the train step and the initializer: another
+    # one costs two compiles); the source was trained 3 steps, so a fresh model differs from it.
     src = train(tiny_cfg("steps=3", "lr=0.01"), train_ds, str(tmp_path / "src"), log=lambda m: None)
-    cfg = tiny_cfg("steps=1", "lr=0.01", "seed=7")
-    fresh = init_model(cfg.model, train_ds.num_classes, 7)
+    cfg = tiny_cfg("steps=1", "lr=0.01")
+    fresh = init_model(cfg.model, train_ds.num_classes, cfg.seed)
     n = init_from_model(fresh, src["model_dir"], train_ds.class_names)
     a, b = _params({"model": fresh}), _params(src)
-    assert n == len(a) == len(b) and any(not np.array_equal(x, y) for x, y in
-                                         zip(a, _params({"model": init_model(cfg.model, train_ds.num_classes, 7)})))
+    untouched = _params({"model": init_model(cfg.model, train_ds.num_classes, cfg.seed)})
+    assert n == len(a) == len(b) and any(not np.array_equal(x, y) for x, y in zip(a, untouched))
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
     msgs = []
@@ -141,9 +143,10 @@ def test_init_weights_starts_a_run_from_an_exported_model(shapes, tmp_path):
                 log=msgs.append)
     assert res["step"] == 1 and any(m.startswith(f"initialized {n} weight arrays") for m in msgs), msgs
     with pytest.raises(ValueError, match="classes"):
-        init_from_model(init_model(cfg.model, 2, 7), src["model_dir"], ("disc", "rectangle"))
+        init_from_model(init_model(cfg.model, 2, cfg.seed), src["model_dir"], ("disc", "rectangle"))
     with pytest.raises(ValueError, match="architecture"):
-        init_from_model(init_model(replace(cfg.model, width=0.25), 2, 7), src["model_dir"], train_ds.class_names)
+        init_from_model(init_model(replace(cfg.model, width=0.25), 2, cfg.seed), src["model_dir"],
+                        train_ds.class_names)
 
 
 def test_divergence_stops_and_keeps_last_good_checkpoint(shapes, tmp_path):
