@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml | $(VENV)/bin/python
 install: $(STAMP)
 
 test: $(STAMP)
-	JAX_PLATFORMS=cpu $(VENV)/bin/python -m pytest -n auto -q --durations=25 tests
+	JAX_PLATFORMS=cpu $(VENV)/bin/python -m pytest -n auto --dist loadgroup -q --durations=25 tests
 
 demo: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(VENV)/bin/python -m jaxhand demo --out out

@@ -1,10 +1,11 @@
 """Shared test setup: CPU only, float32 JAX (references are float64 NumPy written in the tests).
 
 Also shared here (the suite must stay well inside CI's 15 minutes on 2 cores, where compiles dominate):
-  * ``-n N`` without ``--dist`` schedules by ``xdist_group`` (``loadgroup``): tests that share one expensive
-    compiled function (the MJX validation of the test cube, the tiny detector's train step) are marked with a
-    group and run on one worker, so the compile happens once, not once per worker that drew one of them.
-    Unmarked tests are still spread one by one.
+  * ``make test`` passes ``--dist loadgroup``: tests that share one expensive compiled function (the MJX
+    validation of the test cube, the tiny detector's train step) are marked with an ``xdist_group`` and run on
+    one worker, so the compile happens once, not once per worker that drew one of them. Unmarked tests are
+    still spread one by one. (Plain ``-n N`` ignores the groups: the workers must see ``--dist loadgroup`` on
+    the command line to tag their tests with the group.)
   * ``cheap_compiles()``: XLA CPU compiles at optimization level 0 for the MJX rollouts (about half the compile
     time of the default level; the 300-step runs take a few seconds longer, far less than the compile saves).
   * Reproducible randomness: NumPy generators in the tests take fixed seeds, and hypothesis runs the
@@ -26,14 +27,6 @@ from hypothesis import settings  # noqa: E402
 settings.register_profile("repro", derandomize=True)
 settings.register_profile("explore", derandomize=False)
 settings.load_profile("repro")
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_cmdline_main(config):
-    # runs before xdist's own hook, which turns an unset --dist into "load" whenever -n is given
-    if getattr(config.option, "numprocesses", None) and getattr(config.option, "dist", None) == "no" \
-            and not getattr(config.option, "distload", False):
-        config.option.dist = "loadgroup"
 
 
 @contextlib.contextmanager
