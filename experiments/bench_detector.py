@@ -309,6 +309,23 @@ def run_jax():
 
         jops.nms = lambda *a, **k: nms_fn(*a, **{**k, "method": method})
 
+    def force_roi_pool(method):
+        """Make the head's ``jaxdet.ops.roi_pool`` calls use ``method`` (callers restore ``jaxdet.ops.roi_pool``)."""
+        from jaxdet import ops as jops
+        from jaxdet.ops.roi import roi_pool as pool_fn
+
+        jops.roi_pool = lambda *a, **k: pool_fn(*a, **{**k, "method": method})
+
+    def with_roi_pool(method, fn):
+        from jaxdet import ops as jops
+
+        keep = jops.roi_pool
+        force_roi_pool(method)
+        try:
+            fn()
+        finally:
+            jops.roi_pool = keep
+
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
         dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -565,6 +582,12 @@ def run_jax():
             guarded(f"jax infer bf16 b{b0} {tag}", lambda: infer("bfloat16", b0, tag, **over), need_inf)
         for dt in DTYPES:
             guarded(f"jax train {dt} b{t0}", lambda: train(dt, t0), need_train)
+        # A/B in the same run: the RoI max pool by the range-max table (the default before the direct kernel)
+        tag = "roi_pool=table2d"
+        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
+            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
+        guarded(f"jax train bf16 b{t0} {tag}", lambda: with_roi_pool(
+            "table2d", lambda: train("bfloat16", t0, tag)), need_train)
         return
     # full plan, priority order: the batch-8 numbers first; each guarded by the remaining budget
     for dt in DTYPES:
@@ -757,6 +780,8 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
+        if ref is None and v.startswith("roi_pool="):   # a jaxdet-only variant: against torchvision's default
+            ref = by.get(("torchvision", mode, dt, b, "default"))
         if ref:
             emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],
                  torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2))

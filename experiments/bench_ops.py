@@ -315,7 +315,10 @@ def main():
                          ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale), 20), **common)
                 emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd+bwd",
                      ms=time_torch(tpb, 20), **common)
-            pv = [("previous default: full 2D table (table2d, max_bin=None)", dict(method="table2d")),
+            pv = [("direct (Pallas kernel; the default on GPU), per image [N,R,4] (as the head calls it)",
+                   dict(method="direct", per_image=True)),
+                  ("direct (Pallas kernel)", dict(method="direct")),
+                  ("previous default: full 2D table (table2d, max_bin=None)", dict(method="table2d")),
                   (f"table2d max_bin={max_bin} (detector head's bound; default path of the head)",
                    dict(method="table2d", max_bin=max_bin)),
                   (f"table2d max_bin={max_bin}, no fallback test (benchmark only)",

@@ -397,3 +397,47 @@ def test_roi_pool_max_bin_bad_values():
         ops.roi_pool(f, b, i, 2, method="rowexact")
     with pytest.raises(ValueError, match="extent_hw"):
         ops.roi_pool_max_bin((-1, 3), 7)
+
+
+def test_roi_pool_direct_kernel_matches_reference():
+    # The GPU default's Pallas kernel, run here in interpret mode: values against the reference (3 channels:
+    # padded to 4 inside), the gradient on ties to the first maximum in row-major order, per-image RoIs,
+    # vmap, bfloat16 (a max is exact in any dtype) and RoIs past the map's edge (bins clipped or empty).
+    rng = np.random.default_rng(76011)
+    feat = rng.integers(0, 3, size=(N, H, W, C)).astype(np.float32)
+    boxes, bidx = make_boxes(rng, 1.0)
+    boxes[-1] = [W - 1.0, 2.0, W + 6.0, H + 5.0]                      # partly outside: empty bins give 0
+    gout = rng.normal(size=(len(boxes), PH, PW, C)).astype(np.float32)
+    direct = lambda x, b=boxes, i=bidx: ops.roi_pool(x, b, i, (PH, PW), 1.0, method="direct")  # noqa: E731
+    np.testing.assert_array_equal(jax.jit(direct)(feat), ref_roi_pool(feat, boxes, bidx, PH, PW, 1.0))
+    g = jax.jit(jax.grad(lambda x: jnp.sum(jnp.asarray(gout) * direct(x))))(feat)
+    g_table = jax.jit(jax.grad(lambda x: jnp.sum(jnp.asarray(gout) * ops.roi_pool(
+        x, boxes, bidx, (PH, PW), 1.0, method="table2d"))))(feat)
+    np.testing.assert_array_equal(g, g_table)                          # table2d's tie rule is tested above
+    per_image = np.stack([boxes, boxes[::-1]])
+    got = jax.jit(lambda x: ops.roi_pool(x, per_image, None, (PH, PW), 1.0, method="direct"))(feat)
+    flat, fb = per_image.reshape(-1, 4), np.repeat(np.arange(N, dtype=np.int32), len(boxes))
+    np.testing.assert_array_equal(got.reshape(-1, PH, PW, C), ref_roi_pool(feat, flat, fb, PH, PW, 1.0))
+    vm = jax.jit(jax.vmap(lambda f, b: ops.roi_pool(f[None], b, np.zeros(len(b), np.int32), (PH, PW), 1.0,
+                                                    method="direct")))(feat, per_image)
+    np.testing.assert_array_equal(vm, got)
+    half = jax.jit(direct)(jnp.asarray(feat, jnp.bfloat16))
+    assert half.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(np.asarray(half, np.float32), ref_roi_pool(feat, boxes, bidx, PH, PW, 1.0))
+
+
+def test_roi_pool_default_lowers_to_the_kernel_on_gpu_only():
+    # Lowered for a GPU (no GPU needed; Pallas lowers the kernel to Triton here): the default's forward and
+    # its gradient (argmax by the kernel, then the scatter) run the kernel; lowered for a CPU they take the
+    # table.
+    from jax import export
+
+    unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    f = jnp.zeros((2, 38, 64, 96), jnp.bfloat16)     # 96 channels: padded to 128 for Triton
+    b = jnp.zeros((2, 10, 4), jnp.float32)
+    fwd = lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16)  # noqa: E731
+    grad = lambda f, b: jax.grad(lambda x: jnp.sum(fwd(x, b).astype(jnp.float32)))(f)  # noqa: E731
+    lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(f, b).mlir_module()  # noqa
+    assert "xla.gpu.triton" in lower(fwd, "cuda", disabled_checks=unsafe)
+    assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
+    assert "xla.gpu.triton" not in lower(fwd, "cpu")

@@ -33,7 +33,7 @@ from jax import lax
 
 from jaxdet.ops.boxes import _check_boxes
 
-POOL_METHODS = ("table2d", "rowexact", "table1d")
+POOL_METHODS = ("auto", "direct", "table2d", "rowexact", "table1d")
 ALIGN_METHODS = ("auto", "gather_dense", "gather", "dense")  # (+ "gather_autodiff" inside, for benchmarks)
 
 
@@ -215,6 +215,64 @@ def _pool_table2d_max(feat, hs, lenh, ws, lenw, bidx, lh: int, lw: int, with_arg
     return _lookup(tv, ta, q)
 
 
+# ------------------------------------------------------------------------------------ direct (Pallas) pool
+DIRECT_WARPS = 4
+
+
+def _pool_direct_kernel(hs_ref, lh_ref, ws_ref, lw_ref, b_ref, f_ref, o_ref, *a_ref, w: int):
+    """One program per bin (grid (R, ph, pw)): the max over the bin's cells of C-vectors read from the map, rows
+    then columns; a strictly greater value replaces the running max, so the first maximal cell in row-major
+    order wins, as torchvision's argmax (``a_ref``: its flat index y * W + x, when asked for)."""
+    from jax.experimental import pallas as pl
+
+    r, p, q = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    b, y0, ny, x0, nx = b_ref[r], hs_ref[r, p], lh_ref[r, p], ws_ref[r, q], lw_ref[r, q]
+    c = f_ref.shape[-1]
+
+    def row(i, carry):
+        def col(j, carry):
+            acc, arg = carry
+            v = f_ref[b, y0 + i, x0 + j, :].astype(jnp.float32)
+            better = v > acc
+            return jnp.where(better, v, acc), jnp.where(better, (y0 + i) * w + x0 + j, arg)
+        return lax.fori_loop(0, nx, col, carry)
+
+    acc, arg = lax.fori_loop(0, ny, row, (jnp.full((c,), -jnp.inf, jnp.float32), jnp.zeros((c,), jnp.int32)))
+    o_ref[r, p, q, :] = acc.astype(o_ref.dtype)
+    if a_ref:
+        a_ref[0][r, p, q, :] = arg
+
+
+def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: bool = False):
+    """``method="direct"``: per bin the max of its cells (and, with_arg, the flat index y * W + x of the first
+    maximal cell), one Pallas (Triton) program per bin reading the bin's C-vectors straight from the map (it
+    stays in a GPU's L2: 2.4 MB per bfloat16 image at 38 x 64 x 512); no table is built. Bins as
+    :func:`_pool_table2d_max`'s (every one >= 1 cell and inside the map). Channels are zero-padded to a power of
+    two for Triton. ``interpret``: Pallas interpret mode (any backend; slow, for tests).
+    Returns ``([R, ph, pw, C] in feat's dtype, int32 of the same shape or None)``."""
+    from jax.experimental import pallas as pl
+
+    n, h, w, c = feat.shape
+    r, ph = hs.shape
+    pw = ws.shape[1]
+    cp = 1 << (c - 1).bit_length()
+    if cp != c:
+        feat = jnp.pad(feat, ((0, 0), (0, 0), (0, 0), (0, cp - c)))
+    shape = (r, ph, pw, cp)
+    outs = [jax.ShapeDtypeStruct(shape, feat.dtype)] + ([jax.ShapeDtypeStruct(shape, jnp.int32)] if with_arg
+                                                        else [])
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=DIRECT_WARPS, num_stages=1)
+    i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
+    res = pl.pallas_call(functools.partial(_pool_direct_kernel, w=w), out_shape=outs, grid=(r, ph, pw),
+                         interpret=interpret, name="jaxdet_roi_pool_direct", **kw)(
+        i32(hs), i32(lenh), i32(ws), i32(lenw), i32(bidx), feat)
+    v = res[0][..., :c]
+    return v, (res[1][..., :c] if with_arg else None)
+
+
 def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, structure="table2d", fallback=True):
     """max_bin: None (full table) or static (rows, cols): the capped structure answers bins up to that size;
     a call with a longer bin takes the full table instead (lax.cond; fallback=False skips that test and is
@@ -244,7 +302,7 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
     zero = np.zeros((), features.dtype)  # a constant, not a tracer: the custom VJP rules close over it
     hw = h * w
 
-    def maxes(feat, bins, over, with_arg):
+    def table_maxes(feat, bins, over, with_arg):
         if capped is None:
             return _pool_table2d_max(feat, *bins, *full, with_arg)
         fast = lambda f, b: capped_fn(f, *b, *capped, with_arg)  # noqa: E731
@@ -253,6 +311,16 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
         # Bins longer than the cap would need more windows than the capped table offers: such a call runs
         # the full table (exact for every bin) instead of returning a wrong max.
         return lax.cond(over, lambda f, b: _pool_table2d_max(f, *b, *full, with_arg), fast, feat, bins)
+
+    def maxes(feat, bins, over, with_arg):
+        if structure not in ("auto", "direct"):
+            return table_maxes(feat, bins, over, with_arg)
+        # The kernel where the computation runs on an NVIDIA GPU (chosen at lowering time); elsewhere "auto"
+        # takes the table and "direct" the same kernel in Pallas interpret mode.
+        cuda = lambda f, b: _pool_direct_max(f, *b, with_arg)  # noqa: E731
+        other = ((lambda f, b: _pool_direct_max(f, *b, with_arg, interpret=True)) if structure == "direct"
+                 else (lambda f, b: table_maxes(f, b, over, with_arg)))
+        return lax.platform_dependent(feat, bins, cuda=cuda, default=other)
 
     @jax.custom_vjp
     def pool(feat, bins, empty, over):
@@ -352,7 +420,7 @@ def roi_pool_max_bin(extent_hw, output_size) -> tuple[int, int]:
 
 
 def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float = 1.0, *,
-             method: str = "table2d", max_bin=None):
+             method: str = "auto", max_bin=None):
     """Max-pool each RoI into an ``output_size`` grid, as ``torchvision.ops.roi_pool``.
 
     Box corners are scaled by ``spatial_scale`` and rounded half away from zero; the RoI spans
@@ -361,6 +429,14 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     The gradient flows to the first maximal cell of each bin in row-major order (torchvision's argmax).
     Bin edges are exact (float32 as torchvision) for RoIs up to max(4 * size, 1024) cells long; longer ones
     may move an edge by one cell where the float32 product is an exact integer.
+
+    Methods (the same values and gradients; speed in BENCHMARKS.md):
+      "auto" (default): "direct" where the computation runs on an NVIDIA GPU (chosen at lowering time),
+        "table2d" elsewhere.
+      "direct": one Pallas (Triton) program per bin that reads the bin's cells from the map (L2-resident) and
+        keeps the running max and its first argmax; no table. On other backends the same kernel runs in
+        Pallas interpret mode (slow; for tests). ``max_bin`` is not needed (any bin is exact).
+      "table2d", "rowexact", "table1d": below.
 
     Cost (``method="table2d"``): range-max tables of ``bit_length(H) * bit_length(W)`` map-sized levels (e.g.
     36 x the map at 38 x 63), then 4 C-vector lookups per bin; under differentiation an int32 argmax table of
@@ -385,8 +461,9 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
       box_batch_index: ``[R]`` int, the image of each RoI (out-of-range values are clamped), or None.
       output_size: int or ``(ph, pw)`` static.
       spatial_scale: feature cells per image pixel, e.g. 1/16.
-      method: "table2d" (default), "rowexact" or "table1d".
-      max_bin: None (full table), a static int >= 1 or (rows, cols) of ints >= 1.
+      method: "auto" (default), "direct", "table2d", "rowexact" or "table1d".
+      max_bin: None (full table), a static int >= 1 or (rows, cols) of ints >= 1 (the table methods, and
+        "auto" where it takes the table).
     Returns:
       ``[R, ph, pw, C]`` (``[N, R, ph, pw, C]`` per image) in the dtype of features.
     Raises:
@@ -407,7 +484,7 @@ def _check_max_bin(max_bin):
     return int(max_bin[0]), int(max_bin[1])
 
 
-def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="table2d",
+def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="auto",
               max_bin=None, fallback=True):
     """roi_pool with the benchmark-only knob ``fallback=False`` (no exactness test: wrong for longer bins)."""
     per_image = _check_roi_inputs(features, boxes, box_batch_index)
