@@ -574,20 +574,21 @@ def run_jax():
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
-        for dt in DTYPES:
-            guarded(f"jax infer {dt} b{b0}", lambda: infer(dt, b0), need_inf)
+        # First the A/B of the RoI max pool: the default (the direct kernel on a GPU) and the range-max table
+        # (the default before it), inference and train step, bf16.
+        tag = "roi_pool=table2d"
+        guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
+        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
+            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
+        guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
+        guarded(f"jax train bf16 b{t0} {tag}", lambda: with_roi_pool(
+            "table2d", lambda: train("bfloat16", t0, tag)), need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
+        guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
+        guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
         for tag, over in (("rpn_post_nms_top_n_test=300", dict(rpn_post_nms_top_n_test=300)),
                           ("roi_op=align", dict(roi_op="align")), ("nms=hard", dict(nms="hard"))):
             guarded(f"jax infer bf16 b{b0} {tag}", lambda: infer("bfloat16", b0, tag, **over), need_inf)
-        for dt in DTYPES:
-            guarded(f"jax train {dt} b{t0}", lambda: train(dt, t0), need_train)
-        # A/B in the same run: the RoI max pool by the range-max table (the default before the direct kernel)
-        tag = "roi_pool=table2d"
-        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
-            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
-        guarded(f"jax train bf16 b{t0} {tag}", lambda: with_roi_pool(
-            "table2d", lambda: train("bfloat16", t0, tag)), need_train)
         return
     # full plan, priority order: the batch-8 numbers first; each guarded by the remaining budget
     for dt in DTYPES:
