@@ -199,7 +199,8 @@ def init_model(mcfg, num_classes: int, seed: int):
     """Build a FasterRCNN with its parameters initialised by one jitted call (instead of one compile per
     initializer shape, which costs minutes on a small CPU). The seed is an argument of that call, so it compiles
     once per (config, K, PRNG impl); the parameters are cached per seed in-process. On a CPU the call compiles
-    at XLA optimization level 1 (it runs once: 4 s instead of 16 s for the tiny preset, the same parameters).
+    at XLA optimization level 1 (it runs once: 4 s instead of 16 s for the tiny preset, with bitwise the same
+    parameters as the default level there).
     Returns a fresh model each call."""
     from jaxdet.models.faster_rcnn import build
 

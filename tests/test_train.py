@@ -127,8 +127,8 @@ def test_init_weights_starts_a_run_from_an_exported_model(shapes, tmp_path):
     from jaxdet.train import init_from_model, init_model
 
     train_ds = shapes[0]
-    # The same seed as the source run (a seed is compiled into the train step and the initializer: another
-    # one costs two compiles); the source was trained 3 steps, so a fresh model differs from it.
+    # The same seed as the source run (a seed is compiled into the train step: another one costs a compile);
+    # the source was trained 3 steps, so a fresh model differs from it.
     src = train(tiny_cfg("steps=3", "lr=0.01"), train_ds, str(tmp_path / "src"), log=lambda m: None)
     cfg = tiny_cfg("steps=1", "lr=0.01")
     fresh = init_model(cfg.model, train_ds.num_classes, cfg.seed)
