@@ -574,15 +574,15 @@ def run_jax():
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
-        # First the A/B of the RoI max pool: the default (the direct kernel on a GPU) and the range-max table
-        # (the default before it), inference and train step, bf16.
-        tag = "roi_pool=table2d"
+        # First the A/B of the RoI max pool: the default (the range-max table) and the direct Pallas kernel
+        # (jaxdet.ops.roi_pool(method="direct"), not yet timed on a GPU), inference and train step, bf16.
+        tag = "roi_pool=direct"
         guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
-            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
+            "direct", lambda: infer("bfloat16", b0, tag)), need_inf)
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} {tag}", lambda: with_roi_pool(
-            "table2d", lambda: train("bfloat16", t0, tag)), need_train)
+            "direct", lambda: train("bfloat16", t0, tag)), need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)

@@ -315,7 +315,7 @@ def main():
                          ms=time_torch(lambda: tv.roi_pool(tf, trois, out, scale), 20), **common)
                 emit(kind="roi_pool", impl="torchvision", device=tdev, torch_dtype="float32", pass_="fwd+bwd",
                      ms=time_torch(tpb, 20), **common)
-            pv = [("direct (Pallas kernel; the default on GPU), per image [N,R,4] (as the head calls it)",
+            pv = [("direct (Pallas kernel), per image [N,R,4] (as the head calls it)",
                    dict(method="direct", per_image=True)),
                   ("direct (Pallas kernel)", dict(method="direct")),
                   ("previous default: full 2D table (table2d, max_bin=None)", dict(method="table2d")),

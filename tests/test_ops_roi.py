@@ -426,18 +426,19 @@ def test_roi_pool_direct_kernel_matches_reference():
     np.testing.assert_array_equal(np.asarray(half, np.float32), ref_roi_pool(feat, boxes, bidx, PH, PW, 1.0))
 
 
-def test_roi_pool_default_lowers_to_the_kernel_on_gpu_only():
-    # Lowered for a GPU (no GPU needed; Pallas lowers the kernel to Triton here): the default's forward and
+def test_roi_pool_auto_lowers_to_the_kernel_on_gpu_only():
+    # Lowered for a GPU (no GPU needed; Pallas lowers the kernel to Triton here): method="auto"'s forward and
     # its gradient (argmax by the kernel, then the scatter) run the kernel; lowered for a CPU they take the
-    # table.
+    # table, as does the default (table2d) lowered for a GPU.
     from jax import export
 
     unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     f = jnp.zeros((2, 38, 64, 96), jnp.bfloat16)     # 96 channels: padded to 128 for Triton
     b = jnp.zeros((2, 10, 4), jnp.float32)
-    fwd = lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16)  # noqa: E731
+    fwd = lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16, method="auto")  # noqa: E731
     grad = lambda f, b: jax.grad(lambda x: jnp.sum(fwd(x, b).astype(jnp.float32)))(f)  # noqa: E731
     lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(f, b).mlir_module()  # noqa
     assert "xla.gpu.triton" in lower(fwd, "cuda", disabled_checks=unsafe)
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
     assert "xla.gpu.triton" not in lower(fwd, "cpu")
+    assert "xla.gpu.triton" not in lower(lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16), "cuda")
