@@ -309,18 +309,13 @@ def run_jax():
 
         jops.nms = lambda *a, **k: nms_fn(*a, **{**k, "method": method})
 
-    def force_roi_pool(method):
-        """Make the head's ``jaxdet.ops.roi_pool`` calls use ``method`` (callers restore ``jaxdet.ops.roi_pool``)."""
+    def with_roi_pool(method, fn):
+        """Runs ``fn()`` with the head's ``jaxdet.ops.roi_pool`` calls using ``method``, then restores it."""
         from jaxdet import ops as jops
         from jaxdet.ops.roi import roi_pool as pool_fn
 
-        jops.roi_pool = lambda *a, **k: pool_fn(*a, **{**k, "method": method})
-
-    def with_roi_pool(method, fn):
-        from jaxdet import ops as jops
-
         keep = jops.roi_pool
-        force_roi_pool(method)
+        jops.roi_pool = lambda *a, **k: pool_fn(*a, **{**k, "method": method})
         try:
             fn()
         finally:

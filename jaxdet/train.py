@@ -207,16 +207,16 @@ def init_model(mcfg, num_classes: int, seed: int):
     impl = str(jax.random.key_impl(jax.random.key(0)))
     fkey = (json.dumps(mcfg.to_dict(), sort_keys=True), int(num_classes), impl)
     key = fkey + (int(seed),)
+    if fkey not in _INIT_FN_CACHE:
+        make = lambda k: build(mcfg, num_classes, rngs=nnx.Rngs(k))  # noqa: E731
+        graphdef, _ = nnx.split(nnx.eval_shape(make, jax.random.key(0)))
+        lowered = jax.jit(lambda k: nnx.split(make(k))[1]).lower(jax.random.key(0))
+        opts = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
+        _INIT_FN_CACHE[fkey] = (graphdef, lowered.compile(compiler_options=opts))
+    graphdef, fn = _INIT_FN_CACHE[fkey]
     if key not in _INIT_CACHE:
-        if fkey not in _INIT_FN_CACHE:
-            make = lambda k: build(mcfg, num_classes, rngs=nnx.Rngs(k))  # noqa: E731
-            graphdef, _ = nnx.split(nnx.eval_shape(make, jax.random.key(0)))
-            lowered = jax.jit(lambda k: nnx.split(make(k))[1]).lower(jax.random.key(0))
-            opts = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
-            _INIT_FN_CACHE[fkey] = (graphdef, lowered.compile(compiler_options=opts))
-        graphdef, fn = _INIT_FN_CACHE[fkey]
-        _INIT_CACHE[key] = (graphdef, fn(jax.random.key(int(seed))))
-    graphdef, state = _INIT_CACHE[key]
+        _INIT_CACHE[key] = fn(jax.random.key(int(seed)))
+    state = _INIT_CACHE[key]
     # Fresh buffers: the train step donates its inputs, the cache must survive that.
     return nnx.merge(graphdef, jax.tree.map(jnp.copy, state))
 

@@ -400,7 +400,7 @@ def test_roi_pool_max_bin_bad_values():
 
 
 def test_roi_pool_direct_kernel_matches_reference():
-    # The GPU default's Pallas kernel, run here in interpret mode: values against the reference (3 channels:
+    # The Pallas kernel of method="direct" ("auto" on a GPU), run here in interpret mode: values against the reference (3 channels:
     # padded to 4 inside), the gradient on ties to the first maximum in row-major order, per-image RoIs,
     # vmap, bfloat16 (a max is exact in any dtype) and RoIs past the map's edge (bins clipped or empty).
     rng = np.random.default_rng(76011)
