@@ -11,13 +11,17 @@ fingers close toward each other along the hand's distal axis, as in a human top 
 
 Pre-shapes:
   ``pinch``: thumb against index + middle (tripod); ring and little stay extended.
-  ``power``: thumb against all four fingers, their tips spread across the object's face.
+  ``power``: thumb against all four fingers, their tips spread across the object's face. A bottle's side power
+  grasp wraps (``GraspConfig.wrap_angle``): the closing contacts lie around the body past the widest chord and
+  the palm rests on it.
 
 Fingertip targets (hand frame): the thumb at ``c - (w_t/2 - squeeze) g``, each finger at
 ``c + (w_f/2 - squeeze) g + lateral offset`` for the closing targets (``squeeze`` inside the surface, so the
 position servos press), and ``open_offset`` outside the surface for the pre-shape; ``w_t/2``, ``w_f/2`` are the
 object's surface distances from the axis along -g / +g at that lateral offset and height (box faces, circle
-chords, sphere chords). The hand placement relative to the grasp centre (distal, lateral, palm stand-off) is
+chords, sphere chords; the lateral offset, hand y, is horizontal in a top grasp, so the fingers sit on parallel
+chords, and vertical in a side grasp, so they sit on the widest chord at their own heights). A wrapping side
+grasp turns each closing contact by the wrap angle around the body, toward its far side. The hand placement relative to the grasp centre (distal, lateral, palm stand-off) is
 chosen per candidate from a small grid by the IK error of both target sets plus penalties for hand points below
 the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
 
@@ -77,6 +81,17 @@ class GraspConfig:
         across the rim, and deeper finger contacts (45-60 mm) left no rim pinch IK-feasible.
       rim_thumb_depth, rim_finger_depth: in a rim pinch, the thumb's / fingers' contacts lie this far below
         the rim (m; clipped to 0.4 / 0.75 of the vessel's height).
+      wrap_angle: radians; the side power grasps of the kinds in ``wrap_kinds`` wrap the body: their closing
+        contacts lie this far around it past the widest chord (toward the far side, thumb and fingers alike),
+        the palm against the body (stand-offs ``wrap_standoff_grid``); the pre-shape still opens across the
+        widest chord, so the hand clears the body on its way in. 0: plain power grasps (contacts on the widest
+        chord, the palm ``standoff_grid`` off the body). Why bottles (the heaviest class, up to 0.8 kg): on the
+        53 bottle runs of seeds 6868 and 7979 (pipeline_eval, everything else equal) the wrap held 53 executed
+        grasps against 50 with plain power grasps, and the validation chose a power grasp in 47 runs against 38
+        (``experiments/results/pipeline.md``, session 13).
+      wrap_kinds: kinds whose side power grasps wrap (of "cup", "can", "bottle").
+      wrap_standoff_grid: palm stand-offs of the wrapping grasps, one per ``standoff_grid`` entry (the
+        placement grid keeps one shape for every candidate).
       side_height: contact height of side approaches as a fraction of the object height above its bottom.
       bottle_side_height: the same for bottles (clipped to 2 cm below the shoulder): near the body's centre
         of mass, so a grip that slips turns the bottle less and a brushing approach tips it less.
@@ -103,6 +118,9 @@ class GraspConfig:
     rim_pinch: tuple = ("bowl",)
     rim_thumb_depth: float = 0.012
     rim_finger_depth: float = 0.03
+    wrap_angle: float = 1.0
+    wrap_kinds: tuple = ("bottle",)
+    wrap_standoff_grid: tuple = (0.0, 0.005, 0.01)
     side_height: float = 0.55
     bottle_side_height: float = 0.4
     distal_grid: tuple = (0.055, 0.07, 0.085, 0.10)
@@ -133,6 +151,13 @@ class GraspConfig:
         for name in ("distal_grid", "lateral_grid", "standoff_grid"):
             if len(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must not be empty")
+        if not (math.isfinite(self.wrap_angle) and 0.0 <= self.wrap_angle < math.pi / 2):
+            raise ValueError(f"wrap_angle must lie in [0, pi/2) radians, got {self.wrap_angle!r}")
+        if not set(self.wrap_kinds) <= {"cup", "can", "bottle"}:
+            raise ValueError(f"wrap_kinds must be a subset of ('cup', 'can', 'bottle'), got {self.wrap_kinds!r}")
+        if len(self.wrap_standoff_grid) != len(self.standoff_grid):
+            raise ValueError(f"wrap_standoff_grid needs one entry per standoff_grid entry "
+                             f"({len(self.standoff_grid)}), got {self.wrap_standoff_grid!r}")
 
 
     @property
@@ -155,7 +180,8 @@ class GraspFrames:
     ``half_f [N, 4]`` (metres; NaN where that finger misses the object), ``extent [N]`` (object extent from
     the centre toward the palm along -approach), ``preshape [N]`` (str), ``approach_kind [N]`` ("top"/"side"),
     ``finger_drop [N]`` (metres the finger contacts lie deeper along the approach than the thumb's; 0 except
-    in a rim pinch)."""
+    in a rim pinch), ``wrap [N]`` (radians the closing contacts lie around the body past the widest chord; 0
+    except in a wrapping side grasp)."""
 
     centre: np.ndarray
     axis: np.ndarray
@@ -166,6 +192,7 @@ class GraspFrames:
     preshape: np.ndarray
     approach_kind: np.ndarray
     finger_drop: np.ndarray
+    wrap: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +210,8 @@ class GraspPlan:
         None for plans built without it.
       table_clear: ``[N]`` bool, the chosen placement keeps the hand ``table_clearance`` above the table at the
         pre-shape and closing poses (whatever the IK error); None for plans built without it.
+      wrap: ``[N]`` radians, the wrap angle of a wrapping side grasp (0 for every other candidate;
+        :attr:`GraspConfig.wrap_angle`); None for plans built without it.
     """
 
     candidates: GraspCandidates
@@ -193,6 +222,7 @@ class GraspPlan:
     fingertip_targets: np.ndarray
     open_offset: np.ndarray | None = None
     table_clear: np.ndarray | None = None
+    wrap: np.ndarray | None = None
 
     def select(self, mask) -> "GraspPlan":
         """The plan restricted to ``mask`` (bool [N]) or integer indices."""
@@ -200,7 +230,8 @@ class GraspPlan:
         return GraspPlan(self.candidates[idx], self.feasible[idx], self.ik_error[idx], self.preshape[idx],
                          self.approach_kind[idx], self.fingertip_targets[idx],
                          None if self.open_offset is None else self.open_offset[idx],
-                         None if self.table_clear is None else self.table_clear[idx])
+                         None if self.table_clear is None else self.table_clear[idx],
+                         None if self.wrap is None else self.wrap[idx])
 
 
 def rotation_quat(R) -> np.ndarray:
@@ -212,13 +243,18 @@ def rotation_quat(R) -> np.ndarray:
 
 def _half_width(spec, z_local, lateral):
     """Distance from the object's vertical axis to its collision surface at body height ``z_local`` along a
-    horizontal direction, for a chord at ``lateral`` offset; NaN where the chord misses. Boxes: along a face
-    normal (yaw-aligned axes only)."""
+    horizontal direction, for a chord at ``lateral`` offset (both broadcast); NaN where the chord misses or the
+    height lies within 4 mm of the object's top or bottom (or beyond). Boxes: along a face normal (yaw-aligned
+    axes only)."""
+    from .objects import object_half_height
+
     p = spec.params
     lateral = np.asarray(lateral, np.float64)
+    z_local = np.asarray(z_local, np.float64)
+    on_body = np.abs(z_local) < object_half_height(spec) - 0.004
     if spec.kind == "cube":
         e = p["edge"] / 2
-        return np.where(np.abs(lateral) < e - 0.004, e, np.nan)
+        return np.where((np.abs(lateral) < e - 0.004) & on_body, e, np.nan)
     if spec.kind == "ball":
         r2 = p["radius"] ** 2 - z_local ** 2 - lateral ** 2
         return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
@@ -228,12 +264,13 @@ def _half_width(spec, z_local, lateral):
         prof = vessel_collision_profile(spec.kind, p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
     elif spec.kind == "can":
-        r = p["radius"]
-    else:  # bottle: body below the shoulder, neck above
-        top = p["height"] / 2
-        r = np.where(z_local > top - p["neck_length"], p["neck_radius"], p["radius"])
+        r = np.full_like(z_local, p["radius"])
+    else:  # bottle: the collision hull's body and shoulder (jaxhand.objects), the neck above
+        r0, rn, ls = p["radius"], p["neck_radius"], p["shoulder_length"]
+        zs = p["height"] / 2 - p["neck_length"] - ls
+        r = np.interp(z_local, [zs, zs + ls / 2, zs + ls], [r0, rn + (r0 - rn) * math.cos(math.pi / 4), rn])
     r2 = r ** 2 - lateral ** 2
-    return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
+    return np.where((r2 > (0.004) ** 2) & on_body, np.sqrt(np.maximum(r2, 0)), np.nan)
 
 
 def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None) -> GraspFrames:
@@ -278,26 +315,27 @@ def grasp_frames(spec, pos, yaw: float = 0.0, config: GraspConfig | None = None)
             a = np.array([math.cos(th), math.sin(th), 0.0])       # toward the object axis
             for sgn in (1.0, -1.0):
                 g = sgn * np.cross(ez, a)
+                ext = float(_half_width(spec, z_local, 0.0))
                 for ps in cfg.preshapes:
-                    ext = float(_half_width(spec, z_local, 0.0))
-                    rows.append(_Row(pos + z_local * ez, g, a, z_local, ext, ps, "side"))
+                    wrap = float(cfg.wrap_angle) if ps == "power" and kind in cfg.wrap_kinds else 0.0
+                    rows.append(_Row(pos + z_local * ez, g, a, z_local, ext, ps, "side", wrap=wrap, vertical=sgn))
     centre = np.stack([r.centre for r in rows])
     axis = np.stack([r.axis for r in rows])
     approach = np.stack([r.approach for r in rows])
     # rim rows carry their own contact distances (thumb inside the wall, fingers outside and lower)
     half_t = np.array([r.half_t if r.half_t is not None else float(_half_width(spec, r.z_local, 0.0))
                        for r in rows])
-    half_f = np.stack([r.half_f if r.half_f is not None
-                       else _half_width(spec, r.z_local, np.asarray(_LATERAL[r.preshape])) for r in rows])
+    half_f = np.stack([r.half_f if r.half_f is not None else _finger_half_widths(spec, r) for r in rows])
     return GraspFrames(centre=centre, axis=axis, approach=approach, half_t=half_t, half_f=half_f,
                        extent=np.array([r.extent for r in rows]), preshape=np.array([r.preshape for r in rows]),
                        approach_kind=np.array([r.kind for r in rows]),
-                       finger_drop=np.array([r.drop for r in rows]))
+                       finger_drop=np.array([r.drop for r in rows]), wrap=np.array([r.wrap for r in rows]))
 
 
 class _Row(NamedTuple):
     """One candidate's frame while :func:`grasp_frames` collects them; ``half_t`` / ``half_f`` None: the
-    contact distances follow from the object's surface at ``z_local`` (every row but a bowl's rim pinch)."""
+    contact distances follow from the object's surface at ``z_local`` (every row but a bowl's rim pinch);
+    ``vertical``: +-1 in a side grasp (the fingers' lateral offsets run along world +-z), 0 otherwise."""
 
     centre: np.ndarray
     axis: np.ndarray
@@ -309,6 +347,18 @@ class _Row(NamedTuple):
     half_t: float | None = None
     half_f: np.ndarray | None = None
     drop: float = 0.0
+    wrap: float = 0.0
+    vertical: float = 0.0
+
+
+def _finger_half_widths(spec, row: _Row) -> np.ndarray:
+    """[4] surface distances from the axis at the fingers' lateral offsets (hand y). In a side grasp the hand
+    y runs along world ``row.vertical * z`` (``R = [g, a x g, a]`` with ``g = +-z x a``), so the fingers sit at
+    other heights on the widest chord; in a top grasp it is horizontal, so they sit on parallel chords."""
+    lat = np.asarray(_LATERAL[row.preshape], np.float64)
+    if row.vertical:
+        return _half_width(spec, row.z_local + row.vertical * lat, 0.0)
+    return _half_width(spec, row.z_local, lat)
 
 
 def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
@@ -390,21 +440,30 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     half_t = np.nan_to_num(fr.half_t)
     drop = np.asarray(fr.finger_drop, np.float64)
     # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
+    wrap = np.asarray(fr.wrap, np.float64)
+    standoff = np.where((wrap > 0)[:, None],
+                        np.array([s for d in cfg.distal_grid for l in cfg.lateral_grid
+                                  for s in cfg.wrap_standoff_grid])[None, :], grid[None, :, 2])   # [N, G]
     c_h = np.zeros((N, G, 3))
     c_h[..., 0] = grid[None, :, 0]
     c_h[..., 1] = grid[None, :, 1]
-    c_h[..., 2] = face_z + fr.extent[:, None] + grid[None, :, 2]
+    c_h[..., 2] = face_z + fr.extent[:, None] + standoff
+    # Unit directions (hand frame) from the object's axis to each contact: across the widest chord (-x for
+    # the thumb, +x for the fingers), turned by the wrap angle toward the far side (+z, away from the palm).
+    radial = np.zeros((N, 5, 3))
+    radial[:, 0, 0] = -np.cos(wrap)
+    radial[:, 1:, 0] = np.cos(wrap)[:, None]
+    radial[:, :, 2] = np.sin(wrap)[:, None]
 
-    def targets(offset):
-        t = np.zeros((N, G, 5, 3))
-        t[..., 0, :] = c_h
-        t[..., 0, 0] -= (half_t[:, None] + offset)
-        for f in range(4):
-            t[..., f + 1, :] = c_h
-            t[..., f + 1, 0] += half_f[:, None, f] + offset
-            t[..., f + 1, 1] += lat[:, None, f]
-            t[..., f + 1, 2] += drop[:, None]
-        return t
+    def targets(offset, wrapped=True):
+        """[N, G, 5, 3] fingertip targets ``offset`` outside the surface (inside for < 0); the pre-shape
+        (``wrapped=False``) opens across the widest chord whatever the wrap, so it clears the body."""
+        u = radial if wrapped else np.where(np.arange(3) == 2, 0.0, np.sign(radial))
+        dist = np.concatenate([half_t[:, None], half_f], 1) + offset                    # [N, 5]
+        t = c_h[:, :, None, :] + (dist[..., None] * u)[:, None]
+        t[..., 1:, 1] += lat[:, None, :]
+        t[..., 1:, 2] += drop[:, None, None]
+        return t, u
 
     # One IK call for the closing targets and every pre-shape opening (widest first): the pre-shape only has
     # to clear the object, so a candidate whose widest opening is out of the hand's span (a bowl's rim, a
@@ -412,8 +471,8 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     opens = cfg.open_offsets
     L = len(opens)
     squeeze = cfg.bottle_squeeze if spec.kind == "bottle" else cfg.squeeze
-    t_close = targets(-squeeze)
-    t_all = np.stack([t_close] + [targets(o) for o in opens], 0)                      # [1 + L, N, G, 5, 3]
+    t_close, u_close = targets(-squeeze)
+    t_all = np.stack([t_close] + [targets(o, wrapped=False)[0] for o in opens], 0)   # [1 + L, N, G, 5, 3]
     mask = np.broadcast_to(used[None, :, None, :], (1 + L, N, G, 5)).reshape(-1, 5)
     sol = _ik.solve(hand, jnp.asarray(t_all.reshape(-1, 5, 3), jnp.float32), key, fingers=mask,
                     num_seeds=cfg.ik_seeds, max_iters=cfg.ik_iters, tol=cfg.ik_tol)
@@ -421,12 +480,12 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     e_all = np.asarray(sol.error, np.float64).reshape(1 + L, N, G)
     qc = q_all[0]
     # Closing targets lie ``squeeze`` inside the surface only to set the grip through the servos: a tip that
-    # stops short along the grasp axis still presses as long as it ends ``min_squeeze`` inside. So the
-    # closing error counts the axial miss only beyond that slack (and the off-axis miss in full).
+    # stops short along its pressing direction (the surface normal) still presses as long as it ends
+    # ``min_squeeze`` inside. So the closing error counts that miss only beyond the slack (and the rest in full).
     tips_c = np.asarray(hand.fingertips(jnp.asarray(qc.reshape(-1, 21), jnp.float32)), np.float64)
     d_c = tips_c.reshape(N, G, 5, 3) - t_close
-    ax = d_c[..., 0]
-    perp = np.linalg.norm(d_c[..., 1:], axis=-1)
+    ax = np.einsum("ngfk,nfk->ngf", d_c, u_close)
+    perp = np.linalg.norm(d_c - ax[..., None] * u_close[:, None], axis=-1)
     slack = max(squeeze - cfg.min_squeeze, 0.0)
     e_f = np.sqrt(perp ** 2 + np.maximum(np.abs(ax) - slack, 0.0) ** 2)
     err_c = np.max(np.where(used[:, None, :], e_f, 0.0), -1)
@@ -463,7 +522,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     return GraspPlan(candidates=cands, feasible=feasible, ik_error=err[ar, best], preshape=fr.preshape,
                      approach_kind=fr.approach_kind, fingertip_targets=tips_world,
                      open_offset=np.asarray(opens, np.float64)[lvl[ar, best]],
-                     table_clear=table_violation[ar, best] <= 1e-9)
+                     table_clear=table_violation[ar, best] <= 1e-9, wrap=wrap)
 
 
 def _lowest(hand, q, R, p_base):

@@ -476,6 +476,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     key = jax.random.PRNGKey(cfg.seed)
     plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
     result.candidates = [{"approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
+                          "wrap": float(plan.wrap[j]),
                           "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j])}
                          for j in range(len(plan.feasible))]
     feas = np.flatnonzero(plan.feasible)
@@ -568,6 +569,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     j = int(order[best])
     c1 = plan.candidates[np.array([j])]
     result.grasp = {"candidate": j, "approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
+                    "wrap": float(plan.wrap[j]),
                     "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
                     "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
                     "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),

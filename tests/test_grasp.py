@@ -158,11 +158,12 @@ def test_grasp_frames_and_config():
 
 
 def test_bottle_side_grasp_holds_in_mujoco_c():
-    """A side pinch across the bottle's body (below the shoulder) is planned IK-feasible and holds the bottle
+    """Side grasps across the bottle's body (below the shoulder) are planned IK-feasible and hold the bottle
     through the lift and the six-direction disturbance on MuJoCo C: at least 6 of the 8 planned side pinches
-    (on the 20-gon hull 7 hold and one ends at 2.1 cm against the 2 cm bound; on the old 12-gon all 8 held). The
-    side power grasps of this plan drop this bottle (none holds), which is why the planner offers both and the
-    validation chooses."""
+    (6 hold; the two that fail end at 2.0 and 2.1 cm against the 2 cm bound) and of the 8 side power grasps (all 8
+    hold). Until session 13 the power grasps' outer fingers (index, little) were aimed at a horizontal chord of
+    the body 27 mm off its axis, 15 mm inside the surface, though in a side grasp they sit 27 mm above and
+    below the thumb on the widest chord; then none of the 8 held."""
     hand = H.paper_hand()
     spec = objects.ObjectSpec("bottle", (0.032, 0.2, 0.014, 0.04, 0.04), mass=0.4, friction=(0.7, 0.01, 1e-4))
     pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
@@ -179,8 +180,9 @@ def test_bottle_side_grasp_holds_in_mujoco_c():
     sub = plan.select(side)
     res = sim.GraspValidator(hand, spec, object_pos=pos).validate_c(sub.candidates, nthread=2).numpy()
     pinch = sub.preshape == "pinch"
-    assert pinch.sum() == 8, sub.preshape
+    assert pinch.sum() == 8 and (~pinch).sum() == 8, sub.preshape
     assert res["success"][pinch].sum() >= 6, res
+    assert res["success"][~pinch].sum() >= 6, res
     assert not res["unstable"].any()
 
 
@@ -293,3 +295,54 @@ def test_wide_objects_get_a_narrower_preshape():
     assert np.all(np.isin(bp.open_offset, cfg.open_offsets))
     with pytest.raises(ValueError, match="open_min"):
         grasp.GraspConfig(open_min=0.05)
+
+
+def test_bottle_power_grasps_wrap_the_body():
+    """A bottle's side power grasps wrap: MuJoCo's kinematics of the mounted hand put every closing fingertip of
+    the IK-feasible ones inside the body (pressing), ``wrap_angle`` past the widest chord (on the far side of
+    the axis from the palm), and every pre-shape fingertip outside it; ``wrap_angle=0`` gives the plain power
+    grasps (contacts on the widest chord). Side pinches and top grasps never wrap."""
+    hand = H.paper_hand()
+    spec = objects.ObjectSpec("bottle", (0.032, 0.2, 0.014, 0.04, 0.04), mass=0.4, friction=(0.7, 0.01, 1e-4))
+    pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
+    cfg = grasp.GraspConfig(yaw_samples=4)
+    plan = grasp.plan_grasps(hand, spec, pos, config=cfg)
+    wrap = (plan.approach_kind == "side") & (plan.preshape == "power")
+    np.testing.assert_array_equal(plan.wrap, np.where(wrap, cfg.wrap_angle, 0.0))
+    sel = wrap & plan.feasible
+    assert sel.sum() >= 4, plan.ik_error[wrap]
+    sub = plan.select(sel)
+    tips = _mounted_tips(hand, sub.candidates)
+    a = np.asarray(sub.candidates.approach, np.float64)                # [n, 3] toward the axis, horizontal
+    r = 0.032
+    sq = cfg.bottle_squeeze
+    for name in ("q_close", "q_pre"):
+        rel = tips[name][..., :2] - pos[:2]                            # [n, 5, 2] from the axis
+        rad = np.linalg.norm(rel, axis=-1)
+        if name == "q_close":
+            assert (rad <= r - cfg.min_squeeze + 1e-4).all(), rad        # pressing into the body
+            # the planned contacts (r - squeeze from the axis) lie wrap_angle past the chord through the axis
+            t = sub.fingertip_targets[..., :2] - pos[:2]
+            np.testing.assert_allclose(np.linalg.norm(t, axis=-1), r - sq, atol=1e-6)
+            np.testing.assert_allclose(np.einsum("nfi,ni->nf", t, a[:, :2]), (r - sq) * np.sin(cfg.wrap_angle),
+                                       atol=1e-6)
+            # MuJoCo's tips: on the far side of the axis, and off their contact (tangentially, vertically)
+            # by at most the IK tolerance
+            assert (np.einsum("nfi,ni->nf", rel, a[:, :2]) > 0).all()
+            d = tips[name] - sub.fingertip_targets
+            radial = np.concatenate([t / np.linalg.norm(t, axis=-1, keepdims=True), np.zeros(t.shape[:-1] + (1,))],
+                                    -1)
+            along = np.einsum("nfi,nfi->nf", d, radial)
+            perp = np.linalg.norm(d - along[..., None] * radial, axis=-1)
+            assert (perp <= cfg.max_ik_error + 1e-4).all(), perp
+        else:
+            assert (rad > r).all(), rad                                 # the opened hand clears the body
+    plain = grasp.plan_grasps(hand, spec, pos, config=dataclasses.replace(cfg, wrap_angle=0.0))
+    assert not plain.wrap.any()
+    t0 = plain.fingertip_targets[wrap][..., :2] - pos[:2]
+    np.testing.assert_allclose(np.einsum("nfi,ni->nf", t0, np.asarray(plain.candidates.approach)[wrap][:, :2]),
+                               0.0, atol=1e-6)
+    with pytest.raises(ValueError, match="wrap_angle"):
+        grasp.GraspConfig(wrap_angle=2.0)
+    with pytest.raises(ValueError, match="wrap_standoff_grid"):
+        grasp.GraspConfig(wrap_standoff_grid=(0.0,))

@@ -297,8 +297,10 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
         fallback = False
     capped_fn = _pool_rowexact_max if structure == "rowexact" else _pool_table2d_max
     bins = (hs, lenh, ws, lenw, bidx)
-    # Exactness test on the bins actually used (empty bins count as 1 cell): one scalar per call.
-    over = (jnp.any(lenh > fits_h) | jnp.any(lenw > fits_w)) if capped is not None and fallback else jnp.bool_(0)
+    # Exactness test on the bins actually used (empty bins count as 1 cell): one scalar per call (the direct
+    # kernel reads every cell of a bin, so it needs none).
+    tested = capped is not None and fallback and structure != "direct"
+    over = (jnp.any(lenh > fits_h) | jnp.any(lenw > fits_w)) if tested else jnp.bool_(0)
     zero = np.zeros((), features.dtype)  # a constant, not a tracer: the custom VJP rules close over it
     hw = h * w
 
