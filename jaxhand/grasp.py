@@ -21,9 +21,10 @@ position servos press), and ``open_offset`` outside the surface for the pre-shap
 object's surface distances from the axis along -g / +g at that lateral offset and height (box faces, circle
 chords, sphere chords; the lateral offset, hand y, is horizontal in a top grasp, so the fingers sit on parallel
 chords, and vertical in a side grasp, so they sit on the widest chord at their own heights). A wrapping side
-grasp turns each closing contact by the wrap angle around the body, toward its far side. The hand placement relative to the grasp centre (distal, lateral, palm stand-off) is
-chosen per candidate from a small grid by the IK error of both target sets plus penalties for hand points below
-the table (``table_clearance``); everything is batched: ``num_candidates x grid`` IK problems in one call.
+grasp turns each closing contact by the wrap angle around the body, toward its far side. The hand placement
+relative to the grasp centre (distal, lateral, palm stand-off) is chosen per candidate from a small grid by the
+IK error of both target sets plus penalties for hand points below the table (``table_clearance``); everything is
+batched: ``num_candidates x grid`` IK problems in one call.
 
 Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
 (top across the rim / neck, side across the body; a cup also by rim pinches when ``GraspConfig.rim_pinch`` lists

@@ -73,7 +73,7 @@ def _md(report: dict, pictures: dict) -> str:
         v = g["validation"]
         lines += [f"Chosen: candidate {g['candidate']}, {g['approach']} approach, {g['preshape']} pre-shape"
                   + (f" wrapping {math.degrees(g['wrap']):.0f} deg past the widest chord" if g.get("wrap") else "")
-                  + f", "
+                  + ", "
                   f"{g['hand']} hand, IK error {g['ik_error'] * 1000:.2f} mm; validation: lift "
                   f"{v['lift'] * 100:.1f} cm, displacement under disturbance {v['displacement'] * 1000:.1f} mm"
                   + (f"; held on {g['hypotheses_held']:.0%} of {g['hypotheses']} object hypotheses (the perceived "

@@ -135,6 +135,12 @@ def test_report_files_and_fields(frame, tmp_path):
         assert key in rep
     assert rep["success"] is False and rep["grasp"] is None
     assert "far" in (tmp_path / "report.md").read_text()
+    # a chosen wrapping grasp is named with its angle in the summary
+    grasp = {"candidate": 3, "approach": "side", "preshape": "power", "wrap": 1.0, "hand": "right", "ik_error": 0.001,
+             "validation": {"lift": 0.09, "displacement": 0.004}}
+    md = report._md({**rep, "grasp": grasp, "status": "ok", "message": ""}, {})
+    assert "side approach, power pre-shape wrapping 57 deg past the widest chord, right hand" in md
+    assert "wrapping" not in report._md({**rep, "grasp": {**grasp, "wrap": 0.0}, "status": "ok", "message": ""}, {})
 
 
 def _cube_candidates():
