@@ -267,9 +267,10 @@ def _half_width(spec, z_local, lateral):
     elif spec.kind == "can":
         r = np.full_like(z_local, p["radius"])
     else:  # bottle: the collision hull's body and shoulder (jaxhand.objects), the neck above
-        r0, rn, ls = p["radius"], p["neck_radius"], p["shoulder_length"]
-        zs = p["height"] / 2 - p["neck_length"] - ls
-        r = np.interp(z_local, [zs, zs + ls / 2, zs + ls], [r0, rn + (r0 - rn) * math.cos(math.pi / 4), rn])
+        from .objects import bottle_collision_profile
+
+        prof = bottle_collision_profile(p)
+        r = np.interp(z_local, prof[:, 1], prof[:, 0])
     r2 = r ** 2 - lateral ** 2
     return np.where((r2 > (0.004) ** 2) & on_body, np.sqrt(np.maximum(r2, 0)), np.nan)
 
@@ -430,7 +431,9 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     N = fr.centre.shape[0]
     palm = _mjcf.palm_frame(hand)
     face_z = float(palm["centre"][2])                      # palm's volar face (hand z) at q = 0
-    grid = np.array([(d, l, s) for d in cfg.distal_grid for l in cfg.lateral_grid for s in cfg.standoff_grid])
+    # placements (distal, lateral, stand-off, a wrapping grasp's stand-off)
+    grid = np.array([(d, l, s, sw) for d in cfg.distal_grid for l in cfg.lateral_grid
+                     for s, sw in zip(cfg.standoff_grid, cfg.wrap_standoff_grid)])
     G = grid.shape[0]
     R = np.stack([fr.axis, np.cross(fr.approach, fr.axis), fr.approach], axis=-1)      # [N, 3, 3] world<-hand
     used = np.array([_USED[p] for p in fr.preshape])                                   # [N, 5]
@@ -442,24 +445,24 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     drop = np.asarray(fr.finger_drop, np.float64)
     # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
     wrap = np.asarray(fr.wrap, np.float64)
-    standoff = np.where((wrap > 0)[:, None],
-                        np.array([s for d in cfg.distal_grid for l in cfg.lateral_grid
-                                  for s in cfg.wrap_standoff_grid])[None, :], grid[None, :, 2])   # [N, G]
     c_h = np.zeros((N, G, 3))
     c_h[..., 0] = grid[None, :, 0]
     c_h[..., 1] = grid[None, :, 1]
-    c_h[..., 2] = face_z + fr.extent[:, None] + standoff
-    # Unit directions (hand frame) from the object's axis to each contact: across the widest chord (-x for
-    # the thumb, +x for the fingers), turned by the wrap angle toward the far side (+z, away from the palm).
-    radial = np.zeros((N, 5, 3))
-    radial[:, 0, 0] = -np.cos(wrap)
-    radial[:, 1:, 0] = np.cos(wrap)[:, None]
-    radial[:, :, 2] = np.sin(wrap)[:, None]
+    c_h[..., 2] = face_z + fr.extent[:, None] + np.where((wrap > 0)[:, None], grid[None, :, 3], grid[None, :, 2])
+
+    def directions(angle):
+        """[N, 5, 3] unit directions (hand frame) from the object's axis to each contact: across the widest
+        chord (-x for the thumb, +x for the fingers), turned by ``angle [N]`` toward the far side (+z)."""
+        u = np.zeros((N, 5, 3))
+        u[:, :, 0] = np.cos(angle)[:, None] * np.array([-1.0, 1, 1, 1, 1])
+        u[:, :, 2] = np.sin(angle)[:, None]
+        return u
 
     def targets(offset, wrapped=True):
-        """[N, G, 5, 3] fingertip targets ``offset`` outside the surface (inside for < 0); the pre-shape
-        (``wrapped=False``) opens across the widest chord whatever the wrap, so it clears the body."""
-        u = radial if wrapped else np.where(np.arange(3) == 2, 0.0, np.sign(radial))
+        """[N, G, 5, 3] fingertip targets ``offset`` outside the surface (inside for < 0) and their
+        directions; the pre-shape (``wrapped=False``) opens across the widest chord whatever the wrap, so it
+        clears the body."""
+        u = directions(wrap if wrapped else np.zeros(N))
         dist = np.concatenate([half_t[:, None], half_f], 1) + offset                    # [N, 5]
         t = c_h[:, :, None, :] + (dist[..., None] * u)[:, None]
         t[..., 1:, 1] += lat[:, None, :]

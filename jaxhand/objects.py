@@ -371,6 +371,16 @@ def vessel_collision_profile(kind: str, p: dict[str, float]) -> np.ndarray:
     raise ValueError(f"vessel_collision_profile: {kind!r} is not a hollow vessel (cup, bowl)")
 
 
+def bottle_collision_profile(p: dict[str, float]) -> np.ndarray:
+    """Profile ``[5, 2]`` (radius, z) of a bottle's convex collision hull (metres, body frame), base to the
+    neck: the body, then the shoulder narrowing to the neck radius along a quarter cosine (three vertices); the
+    neck above it is a capsule of ``neck_radius``."""
+    r, h, rn, ln, ls = p["radius"], p["height"], p["neck_radius"], p["neck_length"], p["shoulder_length"]
+    zs = h / 2 - ln - ls
+    shoulder = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in (0.0, 0.5, 1.0)]
+    return np.asarray([(r, -h / 2)] + shoulder, np.float64)
+
+
 def bowl_collision_profile(p: dict[str, float]) -> np.ndarray:
     """:func:`vessel_collision_profile` of a bowl."""
     return vessel_collision_profile("bowl", p)
@@ -472,8 +482,8 @@ def _meshes(spec: ObjectSpec, name: str) -> list[str]:
         z0, zs = -h / 2, h / 2 - ln - ls
         # Collision: body + shoulder as one convex hull (the shoulder narrows to the neck radius); the neck
         # is a capsule.
-        shoulder = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in (0.0, 0.5, 1.0)]
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(r, z0)] + shoulder, BOTTLE_SIDES))}"/>')
+        hull = [tuple(v) for v in bottle_collision_profile(p)]
+        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices(hull, BOTTLE_SIDES))}"/>')
         fine = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in np.linspace(0, 1, 8)]
         vis_mesh(f"{name}_shell", [(0.0, z0), (r, z0)] + fine + [(rn, h / 2), (0.0, h / 2)])
     elif spec.kind == "can":
