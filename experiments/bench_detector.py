@@ -20,7 +20,9 @@ the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 thr
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
-  inference ratios, per-stage costs and variants (post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
+  inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2, the
+  fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, post-NMS 300, RoIAlign,
+  hard NMS); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
@@ -569,15 +571,16 @@ def run_jax():
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
-        # First the A/B of the RoI max pool: the default (the range-max table) and the direct Pallas kernel
-        # (jaxdet.ops.roi_pool(method="direct"), not yet timed on a GPU), inference and train step, bf16.
-        tag = "roi_pool=direct"
+        # The default (roi_pool "auto": the direct Pallas kernel on a GPU) against the range-max table it
+        # replaced (session 14's A/B), then the train step with conv1-2 frozen (the fine-tuning recipe; both
+        # frameworks), bf16.
+        tag = "roi_pool=table2d"
         guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
-        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
-            "direct", lambda: infer("bfloat16", b0, tag)), need_inf)
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
-        guarded(f"jax train bf16 b{t0} {tag}", lambda: with_roi_pool(
-            "direct", lambda: train("bfloat16", t0, tag)), need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
+            "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
+        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
+            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
@@ -716,8 +719,13 @@ def run_torch():
         emit(kind="result", impl="torchvision", mode="inference", dtype=dtype, batch=b, variant=tag,
              img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3), mean_dets=dets)
 
-    def train(dtype, b):
+    def train(dtype, b, tag="default", frozen_stages=0):
+        """``frozen_stages=2``: conv1-2 not trained (``requires_grad=False``, jaxdet's ``frozen_stages=2``)."""
         model.train()
+        frozen = [p for p in model.backbone.body[:10].parameters()] if frozen_stages == 2 else []
+        assert frozen_stages in (0, 2) and (not frozen_stages or len(frozen) == 8)
+        for p in frozen:
+            p.requires_grad_(False)
         boxes, labels, mask = synthetic_gt(b)
         imgs = [torch.rand(3, H, W, generator=g).to(dev) for _ in range(b)]
         tg = [{"boxes": torch.from_numpy(boxes[i][mask[i]]).to(dev),
@@ -734,12 +742,16 @@ def run_torch():
             sync()
             loss_box[:] = [float(loss)]
 
-        step()
-        step()
-        reps = 2 if TINY else (5 if b >= 8 else 10)
-        t = timeit(step, reps)
-        emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, img_per_s=round(b / t, 2),
-             ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
+        try:
+            step()
+            step()
+            reps = 2 if TINY else (5 if b >= 8 else 10)
+            t = timeit(step, reps)
+        finally:
+            for p in frozen:
+                p.requires_grad_(True)
+        emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
+             img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
 
     def infer_post(dtype, b, post):
         model.rpn._post_nms_top_n["testing"] = post
@@ -758,6 +770,9 @@ def run_torch():
         guarded(f"torch infer {dt} b{b0}", lambda: infer(dt, b0), 8)
     for dt in DTYPES:
         guarded(f"torch train {dt} b{t0}", lambda: train(dt, t0), 10)
+    if PLAN == "final":
+        guarded(f"torch train bfloat16 b{t0} frozen_stages=2",
+                lambda: train("bfloat16", t0, "frozen_stages=2", frozen_stages=2), 10)
     for dt in DTYPES:
         guarded(f"torch infer {dt} b{b0} post300", lambda: infer_post(dt, b0, 300), 8)
     for b in INFER_BATCHES[1:]:

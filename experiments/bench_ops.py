@@ -25,6 +25,8 @@ Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--budget-s=S]
   --roi-only: the old flag, = --only=roi_pool,roi_align.
   --roi-variants: also the losing variants (roi_align dense forms, roi_pool table1d, nms fixpoint_bool/greedy).
   --channels: override the RoI maps' channel count (CPU proxies).
+  --direct-warps=1,2,8: also time roi_pool's direct kernel (per image) with these Triton warp counts
+    (jaxdet.ops.roi.DIRECT_WARPS; GPU only).
 """
 from __future__ import annotations
 
@@ -330,8 +332,19 @@ def main():
                    dict(method="table2d", max_bin=max_bin, per_image=True))]
             if VARIANTS:
                 pv.append(("table1d (before the 2D table)", dict(method="table1d")))
+            for nw in (int(v) for v in (flag("direct-warps") or "").split(",") if v):
+                pv.append((f"direct (Pallas kernel), per image, num_warps={nw}",
+                           dict(method="direct", per_image=True, warps=nw)))
             for name, kw in pv:
                 def one_pool(name=name, kw=dict(kw)):
+                    keep_warps = roi_mod.DIRECT_WARPS
+                    roi_mod.DIRECT_WARPS = kw.pop("warps", keep_warps)  # read when the kernel is traced
+                    try:
+                        pool_once(name, kw)
+                    finally:
+                        roi_mod.DIRECT_WARPS = keep_warps
+
+                def pool_once(name, kw):
                     if kw.pop("per_image", False):
                         rois_pi = d["rois_pi"]
                         fn = lambda f: roi_mod._roi_pool(f, rois_pi, None, out, scale, **kw).reshape(  # noqa

@@ -25,7 +25,7 @@ from typing import Any
 from jaxdet.config import ModelConfig, get_preset
 from jaxdet.targets import TargetConfig
 
-__all__ = ["TrainConfig", "default_config", "apply_overrides", "schedule_steps", "make_optimizer",
+__all__ = ["TrainConfig", "default_config", "apply_overrides", "schedule_steps", "make_optimizer", "frozen_param",
            "config_to_dict", "config_from_dict"]
 
 
@@ -38,7 +38,9 @@ class TrainConfig:
       epochs: length in epochs (float allowed); steps: total steps (0 = from epochs).
       lr, lr_decay_epochs, lr_decay_factor: piecewise-constant schedule, milestones in epochs.
       momentum, weight_decay: SGD; decay applies to conv/linear kernels only (rank >= 2), not to biases
-        or normalization scales (as Caffe's decay_mult 0 on biases).
+        or normalization scales (as Caffe's decay_mult 0 on biases). Parameters of the stages frozen by
+        ``model.frozen_stages`` (``--set frozen_stages=2``: conv1-2, the original fine-tuning recipe) are
+        not updated at all.
       warmup_steps, warmup_factor: linear ramp from lr * warmup_factor over the first steps (0 = off).
       grad_clip_norm: global-norm clip (0 = off).
     Losses
@@ -173,7 +175,23 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int):
         parts.append(optax.add_decayed_weights(cfg.weight_decay, mask=lambda p: jax.tree.map(lambda x: x.ndim >= 2, p)))
     if cfg.momentum > 0:
         parts.append(optax.trace(decay=cfg.momentum, nesterov=False))
-    return optax.chain(*parts), sched, total
+    tx = optax.chain(*parts)
+    k = int(cfg.model.frozen_stages)
+    if k > 0:
+        # Frozen stages get a zero direction: no weight decay, no momentum (their gradients are zero already,
+        # the trunk stops them), so their parameters stay bitwise as loaded.
+        labels = lambda params: jax.tree_util.tree_map_with_path(  # noqa: E731
+            lambda path, _: "frozen" if frozen_param(path, k) else "train", params)
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+    return tx, sched, total
+
+
+def frozen_param(path, frozen_stages: int) -> bool:
+    """Whether the parameter at a key path of the model's ``nnx.Param`` state belongs to a frozen VGG16
+    stage (``backbone.layers.conv{s}_*`` with ``s <= frozen_stages``)."""
+    keys = [getattr(k, "key", getattr(k, "name", None)) for k in path]
+    return (len(keys) > 2 and keys[0] == "backbone" and keys[1] == "layers" and isinstance(keys[2], str)
+            and keys[2].startswith("conv") and int(keys[2][4]) <= frozen_stages)
 
 
 # -- overrides ---------------------------------------------------------------------------------------

@@ -347,6 +347,44 @@ def test_stages_shapes_masks_and_gradients():
     np.testing.assert_array_equal(np.asarray(e1), np.asarray(e2))
 
 
+def test_frozen_stages_stop_gradients_below_and_keep_them_above():
+    """frozen_stages=2 (conv1-2, the original fine-tuning recipe): the same forward values, exactly zero
+    gradients for conv1_x / conv2_x, and the unfrozen model's gradients for conv3_1 up (the frozen convs are
+    constants, so nothing above them changes)."""
+    from jaxdet.models.vgg import VGG16
+
+    x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 32, 48, 3)).astype(np.float32))
+
+    def loss_of(frozen):
+        w = np.random.default_rng(4)  # the same projections for both models
+        cfg = ModelConfig(width=1 / 16, frozen_stages=frozen)
+        net = VGG16(cfg, rngs=rngs(5))
+        gd, st = nnx.split(net)
+        out = jax.eval_shape(lambda s: nnx.merge(gd, s)(x), st)
+        proj = {k: jnp.asarray(w.normal(size=out[k].shape).astype(np.float32)) for k in ("conv4_3", "conv5_3")}
+
+        def f(s):
+            o = nnx.merge(gd, s)(x)
+            return sum(jnp.sum(o[k] * proj[k]) for k in proj)
+
+        return jax.jit(jax.value_and_grad(f))(st)
+
+    (v0, g0), (v2, g2) = loss_of(0), loss_of(2)
+    assert float(v0) == float(v2)
+    for name in ("conv1_1", "conv1_2", "conv2_1", "conv2_2"):
+        for leaf in ("kernel", "bias"):
+            a = np.asarray(g2["layers"][name]["conv"][leaf][...])
+            assert np.all(a == 0), name
+            assert np.any(np.asarray(g0["layers"][name]["conv"][leaf][...]) != 0), name
+    for name in ("conv3_1", "conv4_3", "conv5_3"):
+        np.testing.assert_allclose(np.asarray(g2["layers"][name]["conv"]["kernel"][...]),
+                                   np.asarray(g0["layers"][name]["conv"]["kernel"][...]), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="frozen_stages=6"):
+        ModelConfig(frozen_stages=6)
+    with pytest.raises(ValueError, match="BatchNorm"):
+        ModelConfig(frozen_stages=2, norm="batch")
+
+
 def test_bad_shapes_raise():
     m, _, _ = get_model("tiny")
     with pytest.raises(ValueError, match=r"\[B,H,W,3\]"):

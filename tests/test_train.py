@@ -209,6 +209,40 @@ def test_weight_decay_momentum_update_matches_sgd_formula():
     np.testing.assert_allclose(np.asarray(params["b"]), b, rtol=1e-6)
 
 
+def test_frozen_stages_are_never_updated():
+    """With model.frozen_stages=2 the optimizer leaves conv1_x / conv2_x bitwise as they were, even where a
+    gradient is non-zero and weight decay would move them; every other parameter follows the SGD formula."""
+    from flax import nnx
+
+    import jaxdet
+
+    cfg = apply_overrides(default_config(), ["lr=0.1", "frozen_stages=2"])
+    assert cfg.model.frozen_stages == 2
+    model = jaxdet.build("tiny", 2, rngs=nnx.Rngs(jax.random.key(0, impl="unsafe_rbg")), norm="group",
+                         frozen_stages=2)
+    params = nnx.state(model, nnx.Param)
+    tx, _, _ = make_optimizer(cfg, 10)
+    grads = jax.tree.map(lambda p: np.full(p.shape, 0.5, np.float32), params)
+    st = tx.init(params)
+    new = params
+    for _ in range(2):
+        d, st = tx.update(grads, st, new)
+        new = jax.tree.map(lambda p, x: p - 0.1 * x, new, d)
+    frozen = {"conv1_1", "conv1_2", "conv2_1", "conv2_2"}
+    layers = model.backbone.layer_names
+    for name in layers:
+        before = np.asarray(params["backbone"]["layers"][name]["conv"]["kernel"][...])
+        after = np.asarray(new["backbone"]["layers"][name]["conv"]["kernel"][...])
+        if name in frozen:
+            np.testing.assert_array_equal(after, before, err_msg=name)
+        else:  # two SGD-momentum steps with decay: v1 = g + wd w0, w1 = w0 - lr v1, v2 = 0.9 v1 + g + wd w1
+            v1 = 0.5 + 1e-4 * before
+            w1 = before - 0.1 * v1
+            np.testing.assert_allclose(after, w1 - 0.1 * (0.9 * v1 + 0.5 + 1e-4 * w1), rtol=1e-5, atol=1e-7,
+                                       err_msg=name)
+    assert frozen < set(layers)
+
+
 def test_loader_deterministic_resumable_and_padded(shapes):
     ds = shapes[0]
     mk = lambda seed: TrainLoader(ds, batch_size=4, min_size=S, max_size=S, buckets=((S, S),), max_gt=3,  # noqa: E731

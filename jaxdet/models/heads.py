@@ -39,7 +39,8 @@ def roi_features(cfg: ModelConfig, fmap: jax.Array, rois: jax.Array) -> jax.Arra
     if cfg.roi_op == "pool":
         # Proposals are clipped to the image, which is at most the map's size (+1 cell where the backbone
         # floors) times the stride: that bounds every bin (7 x 11 cells on a 38 x 64 map), so the range-max
-        # table needs 3 x 4 levels instead of 6 x 7. Any longer bin still gets the exact max (roi_pool's fallback).
+        # table needs 3 x 4 levels instead of 6 x 7 (the CPU's path; a GPU runs the direct kernel, which needs no
+        # bound). Any longer bin still gets the exact max (roi_pool's fallback).
         max_bin = ops.roi_pool_max_bin((fmap.shape[1] + 1, fmap.shape[2] + 1), size)
         pooled = ops.roi_pool(fmap, boxes, None, size, scale, max_bin=max_bin)
     else:

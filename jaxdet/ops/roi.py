@@ -422,7 +422,7 @@ def roi_pool_max_bin(extent_hw, output_size) -> tuple[int, int]:
 
 
 def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float = 1.0, *,
-             method: str = "table2d", max_bin=None):
+             method: str = "auto", max_bin=None):
     """Max-pool each RoI into an ``output_size`` grid, as ``torchvision.ops.roi_pool``.
 
     Box corners are scaled by ``spatial_scale`` and rounded half away from zero; the RoI spans
@@ -433,13 +433,14 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     may move an edge by one cell where the float32 product is an exact integer.
 
     Methods (the same values and gradients; speed in BENCHMARKS.md):
-      "table2d" (default), "rowexact", "table1d": below.
+      "auto" (default): "direct" where the computation runs on an NVIDIA GPU (chosen at lowering time),
+        "table2d" elsewhere.
       "direct": one Pallas (Triton) program per bin that reads the bin's cells from the map (L2-resident) and
         keeps the running max and its first argmax; no table. On other backends the same kernel runs in
-        Pallas interpret mode (slow; for tests). ``max_bin`` is not needed (any bin is exact). Not yet timed
-        on a GPU, hence not the default: ``experiments/bench_detector.py --plan=final`` runs the A/B first.
-      "auto": "direct" where the computation runs on an NVIDIA GPU (chosen at lowering time), "table2d"
-        elsewhere: the candidate default once the A/B shows the kernel faster.
+        Pallas interpret mode (slow; for tests). ``max_bin`` is not needed (any bin is exact). On an H100
+        (8 x 1000 RoIs, 38 x 64 x 512 bf16 maps) 0.73 ms forward / 2.24 ms forward + backward against the
+        capped table's 1.96 / 11.2 and torchvision's 2.65 / 4.97.
+      "table2d", "rowexact", "table1d": below (the CPU's choice).
 
     Cost (``method="table2d"``): range-max tables of ``bit_length(H) * bit_length(W)`` map-sized levels (e.g.
     36 x the map at 38 x 63), then 4 C-vector lookups per bin; under differentiation an int32 argmax table of
@@ -464,7 +465,7 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
       box_batch_index: ``[R]`` int, the image of each RoI (out-of-range values are clamped), or None.
       output_size: int or ``(ph, pw)`` static.
       spatial_scale: feature cells per image pixel, e.g. 1/16.
-      method: "table2d" (default), "rowexact", "table1d", "direct" or "auto".
+      method: "auto" (default), "direct", "table2d", "rowexact" or "table1d".
       max_bin: None (full table), a static int >= 1 or (rows, cols) of ints >= 1 (the table methods, and
         "auto" where it takes the table).
     Returns:
@@ -487,7 +488,7 @@ def _check_max_bin(max_bin):
     return int(max_bin[0]), int(max_bin[1])
 
 
-def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="table2d",
+def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="auto",
               max_bin=None, fallback=True):
     """roi_pool with the benchmark-only knob ``fallback=False`` (no exactness test: wrong for longer bins)."""
     per_image = _check_roi_inputs(features, boxes, box_batch_index)
