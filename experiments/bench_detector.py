@@ -21,8 +21,8 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2, the
-  fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, post-NMS 300, RoIAlign,
-  hard NMS); --plan=train: the training
+  fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, float32 weights cast per
+  call, torchvision with model.bfloat16(), post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
@@ -178,9 +178,13 @@ def run_jax():
     peak = peak_for(card) or peak_for(dev.device_kind)
     rng = np.random.default_rng(0)
 
-    def infer(dtype, b, tag="default", **over):
+    def infer(dtype, b, tag="default", weights_f32=False, **over):
+        """Inference as ``jaxdet.Detector`` runs it: a bfloat16 model's weights held in bfloat16
+        (``jaxdet.cast_for_inference``; bitwise the same detections); ``weights_f32``: float32 weights cast
+        on every call instead (the state the model trains with)."""
         cfg = base.replace(dtype=dtype, **over)
         gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
+        st = state if weights_f32 else jaxdet.cast_for_inference(nnx.merge(gd, state))
 
         def fwd(st, x, hw):
             m = nnx.merge(gd, st)
@@ -191,13 +195,13 @@ def run_jax():
         x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32))
         hw = jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32))
         t0 = time.time()
-        compiled = fn.lower(state, x, hw).compile()
+        compiled = fn.lower(st, x, hw).compile()
         ct = time.time() - t0
-        jax.block_until_ready(compiled(state, x, hw))
-        jax.block_until_ready(compiled(state, x, hw))
+        jax.block_until_ready(compiled(st, x, hw))
+        jax.block_until_ready(compiled(st, x, hw))
         reps = 3 if TINY else (10 if b >= 8 else 30)
-        t = timeit(lambda: jax.block_until_ready(compiled(state, x, hw)), reps)
-        out = compiled(state, x, hw)
+        t = timeit(lambda: jax.block_until_ready(compiled(st, x, hw)), reps)
+        out = compiled(st, x, hw)
         flops = detector_flops(cfg, HP, WP, cfg.rpn_post_nms_top_n_test, K)
         ips = b / t
         rec = dict(kind="result", impl="jaxdet", mode="inference", dtype=dtype, batch=b, variant=tag,
@@ -282,14 +286,15 @@ def run_jax():
             return jax.jit(f)
 
         names = ["backbone+fusion", "+rpn+proposals(nms)", "+roi_pool", "+box_head", "+postprocess(soft-nms)"]
+        st = jaxdet.cast_for_inference(nnx.merge(gd, state))  # as infer() and jaxdet.Detector
         prev = 0.0
         for n, name in enumerate(names):
             if left() < 12:
                 emit(kind="skipped", what=f"stage {name}", reason="budget")
                 return
-            fn = jax.jit(upto(n)).lower(state, x, hw).compile()
-            jax.block_until_ready(fn(state, x, hw))
-            t = timeit(lambda: jax.block_until_ready(fn(state, x, hw)), 3 if TINY else 10)
+            fn = jax.jit(upto(n)).lower(st, x, hw).compile()
+            jax.block_until_ready(fn(st, x, hw))
+            t = timeit(lambda: jax.block_until_ready(fn(st, x, hw)), 3 if TINY else 10)
             emit(kind="stage", impl="jaxdet", dtype=dtype, batch=b, upto=name, ms_cumulative=round(t * 1e3, 3),
                  ms_stage=round((t - prev) * 1e3, 3))
             prev = t
@@ -581,6 +586,8 @@ def run_jax():
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
             "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
+        guarded(f"jax infer bf16 b{b0} weights_f32", lambda: infer(
+            "bfloat16", b0, "weights_f32", weights_f32=True), need_inf)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
@@ -753,6 +760,29 @@ def run_torch():
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
              img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
 
+    def infer_pure_bf16(b):
+        """torchvision with the whole model and its inputs in bfloat16 (``model.bfloat16()``, no autocast):
+        weights cast once, as jaxdet's Detector holds them (but every op in bfloat16, RPN decoding included)."""
+        model.bfloat16()
+        try:
+            model.eval()
+            imgs = [torch.rand(3, H, W, generator=g).to(dev, torch.bfloat16) for _ in range(b)]
+
+            def run():
+                with torch.no_grad():
+                    out = model(imgs)
+                sync()
+                return out
+
+            run()
+            run()
+            t = timeit(run, 2 if TINY else 10)
+            emit(kind="result", impl="torchvision", mode="inference", dtype="bfloat16", batch=b,
+                 variant="model.bfloat16()", img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3),
+                 mean_dets=float(np.mean([len(o["scores"]) for o in run()])))
+        finally:
+            model.float()
+
     def infer_post(dtype, b, post):
         model.rpn._post_nms_top_n["testing"] = post
         try:
@@ -773,6 +803,7 @@ def run_torch():
     if PLAN == "final":
         guarded(f"torch train bfloat16 b{t0} frozen_stages=2",
                 lambda: train("bfloat16", t0, "frozen_stages=2", frozen_stages=2), 10)
+        guarded(f"torch infer bfloat16 b{b0} model.bfloat16()", lambda: infer_pure_bf16(b0), 8)
     for dt in DTYPES:
         guarded(f"torch infer {dt} b{b0} post300", lambda: infer_post(dt, b0, 300), 8)
     for b in INFER_BATCHES[1:]:
@@ -791,7 +822,7 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        if ref is None and v.startswith("roi_pool="):   # a jaxdet-only variant: against torchvision's default
+        if ref is None and v.startswith(("roi_pool=", "weights_")):  # jaxdet-only: against torchvision's default
             ref = by.get(("torchvision", mode, dt, b, "default"))
         if ref:
             emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],

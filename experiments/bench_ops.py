@@ -26,7 +26,8 @@ Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--budget-s=S]
   --roi-variants: also the losing variants (roi_align dense forms, roi_pool table1d, nms fixpoint_bool/greedy).
   --channels: override the RoI maps' channel count (CPU proxies).
   --direct-warps=1,2,8: also time roi_pool's direct kernel (per image) with these Triton warp counts
-    (jaxdet.ops.roi.DIRECT_WARPS; GPU only).
+    (jaxdet.ops.roi.DIRECT_WARPS; GPU only); --direct-only: of roi_pool's JAX rows only the direct ones.
+  --workload=issue|detector: only that RoI workload.
 """
 from __future__ import annotations
 
@@ -249,6 +250,8 @@ def main():
                      ("detector", 2, 30, (38, 64, 16), "bfloat16", True)]
     if flag("channels"):
         workloads = [(w, n, r, (fh, fw, int(flag("channels"))), d, a) for w, n, r, (fh, fw, _), d, a in workloads]
+    if flag("workload"):
+        workloads = [wl for wl in workloads if wl[0] == flag("workload")]
     roi_data = {}
 
     def roi_workload(wl, nimg, r_per, fh, fw, c, dtname):
@@ -332,6 +335,8 @@ def main():
                    dict(method="table2d", max_bin=max_bin, per_image=True))]
             if VARIANTS:
                 pv.append(("table1d (before the 2D table)", dict(method="table1d")))
+            if "--direct-only" in sys.argv:
+                pv = [row for row in pv if row[1]["method"] == "direct"]
             for nw in (int(v) for v in (flag("direct-warps") or "").split(",") if v):
                 pv.append((f"direct (Pallas kernel), per image, num_warps={nw}",
                            dict(method="direct", per_image=True, warps=nw)))

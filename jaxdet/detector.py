@@ -8,6 +8,7 @@ Each image is resized (shorter side min_size, longer at most max_size) and padde
 bucket that holds it (jaxdet.data.transforms); images of one bucket run together in fixed-size batches
 (the last batch padded), so the jit-compiled ``detect_batch`` is traced once per bucket: a stream of mixed
 sizes compiles at most ``len(buckets)`` times. ``Detector.traces`` counts traces per (batch, H, W).
+A bfloat16 model's weights are held in bfloat16 (:func:`jaxdet.models.faster_rcnn.cast_for_inference`).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import numpy as np
 from flax import nnx
 
 from jaxdet.data import transforms as T
+from jaxdet.models.faster_rcnn import cast_for_inference
 
 
 class Detector:
@@ -54,7 +56,10 @@ class Detector:
         self.score_threshold = float(score_threshold)
         self.traces: dict[tuple[int, int, int], int] = defaultdict(int)
         model.eval()
-        self._graphdef, self._state = nnx.split(model)
+        # The compiled call holds its own copy of the parameters with the bfloat16 layers' weights stored in
+        # bfloat16 (bitwise the same detections, no per-call cast; the caller's model keeps float32).
+        self._graphdef = nnx.graphdef(model)
+        self._state = cast_for_inference(model)
 
         def run(state, images, image_hw):
             self.traces[tuple(images.shape[:3])] += 1  # Python side effect: runs once per trace

@@ -69,6 +69,27 @@ def test_single_image_and_batch_agree_with_direct_model_call(model, detector):
         np.testing.assert_allclose(out["scores"], one["scores"], rtol=1e-4, atol=1e-5)
 
 
+def test_bf16_detector_holds_bf16_weights_with_bitwise_equal_detections():
+    """A bfloat16 model's Detector stores its conv / linear weights in bfloat16 (cast once, not per call) and
+    returns exactly the float32-parameter model's detections; the caller's model keeps float32."""
+    m = jaxdet.build("tiny", 3, rngs=nnx.Rngs(jax.random.key(1, impl="unsafe_rbg")), score_threshold=0.0,
+                     dtype="bfloat16")
+    m.eval()
+    det = jaxdet.Detector(m, NAMES)
+    dtypes = lambda st: {str(x.dtype) for x in jax.tree.leaves(nnx.state(st, nnx.Param))}  # noqa: E731
+    assert dtypes(m) == {"float32"}
+    held = nnx.merge(det._graphdef, det._state)
+    assert held.backbone.layers["conv1_1"].conv.kernel[...].dtype == np.dtype("bfloat16")
+    assert held.box_head.fc6.bias[...].dtype == np.dtype("bfloat16")
+    assert held.fusion.norm4.scale[...].dtype == np.float32  # float32 L2 normalization: left alone
+    padded, _, hw = T.resize_to_bucket(image(300, 400, 3), 96, 128, det.buckets)
+    hw = np.asarray([hw], np.float32)
+    want = nnx.jit(lambda mm, x, h: mm.detect_batch(x, h))(m, padded[None], hw)
+    got = det._run(det._state, padded[None], hw)
+    for k in want:
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)
+
+
 def test_bad_input_is_named(detector):
     with pytest.raises(TypeError, match="dtype float32"):
         detector.detect(np.zeros((32, 32, 3), np.float32))

@@ -428,8 +428,8 @@ def test_roi_pool_direct_kernel_matches_reference():
 
 def test_roi_pool_auto_lowers_to_the_kernel_on_gpu_only():
     # Lowered for a GPU (no GPU needed; Pallas lowers the kernel to Triton here): method="auto"'s forward and
-    # its gradient (argmax by the kernel, then the scatter) run the kernel; lowered for a CPU they take the
-    # table, as does the default (table2d) lowered for a GPU.
+    # its gradient (argmax by the kernel, then the scatter) run the kernel, as does the default ("auto");
+    # lowered for a CPU they take the table, as does method="table2d" lowered for a GPU.
     from jax import export
 
     unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
@@ -441,4 +441,7 @@ def test_roi_pool_auto_lowers_to_the_kernel_on_gpu_only():
     assert "xla.gpu.triton" in lower(fwd, "cuda", disabled_checks=unsafe)
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
     assert "xla.gpu.triton" not in lower(fwd, "cpu")
-    assert "xla.gpu.triton" not in lower(lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16), "cuda")
+    assert "xla.gpu.triton" in lower(lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16), "cuda",
+                                     disabled_checks=unsafe)
+    assert "xla.gpu.triton" not in lower(lambda f, b: ops.roi_pool(f, b, None, 7, 1 / 16, method="table2d"),
+                                         "cuda")

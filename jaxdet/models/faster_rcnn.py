@@ -155,6 +155,27 @@ def postprocess(cfg: ModelConfig, cls_logits: jax.Array, box_deltas: jax.Array, 
                          jnp.asarray(image_hw, jnp.float32))
 
 
+def cast_for_inference(model: FasterRCNN) -> nnx.State:
+    """The model's state (``nnx.state(model)``) with the kernels and biases of every convolution and linear
+    layer that computes in bfloat16 stored as bfloat16, for inference (``nnx.merge(graphdef, state)``;
+    training keeps float32 master weights). The model itself is not modified. Each such layer casts its
+    float32 parameters to bfloat16 on every call anyway, so the detections are bitwise the same; what goes
+    is that cast (the full detector's 138.8M parameters read as float32 and written as bfloat16 on every
+    forward pass, ~0.8 GB of memory traffic) and half the weight memory. Layers computing in float32, the
+    fusion's L2-normalization scale and norm layers keep their dtype; a float32 model's state is returned
+    as it is."""
+    cast = {tuple(path) for path, m in nnx.iter_modules(model)
+            if isinstance(m, (nnx.Conv, nnx.Linear)) and m.dtype == jnp.bfloat16}
+
+    def leaf(path, x):
+        keys = tuple(getattr(k, "key", getattr(k, "idx", None)) for k in path
+                     if not isinstance(k, jax.tree_util.GetAttrKey))
+        hit = keys[-1:] in (("kernel",), ("bias",)) and keys[:-1] in cast and jnp.issubdtype(x.dtype, jnp.floating)
+        return x.astype(jnp.bfloat16) if hit else x
+
+    return jax.tree_util.tree_map_with_path(leaf, nnx.state(model))
+
+
 def build(preset: str | ModelConfig = "vgg16_c4c5_2fc", num_classes: int = 80, rngs: nnx.Rngs | None = None,
           **overrides: Any) -> FasterRCNN:
     """Build a detector from a preset name (jaxdet.presets()) or a ModelConfig, with field overrides.
