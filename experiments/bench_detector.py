@@ -22,7 +22,7 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2, the
   fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, float32 weights cast per
-  call, torchvision with model.bfloat16(), post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
+  call, post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
@@ -760,29 +760,6 @@ def run_torch():
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
              img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
 
-    def infer_pure_bf16(b):
-        """torchvision with the whole model and its inputs in bfloat16 (``model.bfloat16()``, no autocast):
-        weights cast once, as jaxdet's Detector holds them (but every op in bfloat16, RPN decoding included)."""
-        model.bfloat16()
-        try:
-            model.eval()
-            imgs = [torch.rand(3, H, W, generator=g).to(dev, torch.bfloat16) for _ in range(b)]
-
-            def run():
-                with torch.no_grad():
-                    out = model(imgs)
-                sync()
-                return out
-
-            run()
-            run()
-            t = timeit(run, 2 if TINY else 10)
-            emit(kind="result", impl="torchvision", mode="inference", dtype="bfloat16", batch=b,
-                 variant="model.bfloat16()", img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3),
-                 mean_dets=float(np.mean([len(o["scores"]) for o in run()])))
-        finally:
-            model.float()
-
     def infer_post(dtype, b, post):
         model.rpn._post_nms_top_n["testing"] = post
         try:
@@ -803,7 +780,6 @@ def run_torch():
     if PLAN == "final":
         guarded(f"torch train bfloat16 b{t0} frozen_stages=2",
                 lambda: train("bfloat16", t0, "frozen_stages=2", frozen_stages=2), 10)
-        guarded(f"torch infer bfloat16 b{b0} model.bfloat16()", lambda: infer_pure_bf16(b0), 8)
     for dt in DTYPES:
         guarded(f"torch infer {dt} b{b0} post300", lambda: infer_post(dt, b0, 300), 8)
     for b in INFER_BATCHES[1:]:

@@ -57,7 +57,7 @@ class Detector:
         self.traces: dict[tuple[int, int, int], int] = defaultdict(int)
         model.eval()
         # The compiled call holds its own copy of the parameters with the bfloat16 layers' weights stored in
-        # bfloat16 (bitwise the same detections, no per-call cast; the caller's model keeps float32).
+        # bfloat16: bitwise the same detections in half the weight memory; the caller's model keeps float32.
         self._graphdef = nnx.graphdef(model)
         self._state = cast_for_inference(model)
 

@@ -159,9 +159,10 @@ def cast_for_inference(model: FasterRCNN) -> nnx.State:
     """The model's state (``nnx.state(model)``) with the kernels and biases of every convolution and linear
     layer that computes in bfloat16 stored as bfloat16, for inference (``nnx.merge(graphdef, state)``;
     training keeps float32 master weights). The model itself is not modified. Each such layer casts its
-    float32 parameters to bfloat16 on every call anyway, so the detections are bitwise the same; what goes
-    is that cast (the full detector's 138.8M parameters read as float32 and written as bfloat16 on every
-    forward pass, ~0.8 GB of memory traffic) and half the weight memory. Layers computing in float32, the
+    float32 parameters to bfloat16 on every call anyway, so the detections are bitwise the same and the
+    weights take half the memory (278 MB instead of 555 MB for the full detector). Speed is unchanged: on an
+    H100 the full detector ran 626.8 img/s with it and 628.3 without (batch 8, BENCHMARKS.md): XLA already
+    fuses the per-call cast into its consumers. Layers computing in float32, the
     fusion's L2-normalization scale and norm layers keep their dtype; a float32 model's state is returned
     as it is."""
     cast = {tuple(path) for path, m in nnx.iter_modules(model)
