@@ -22,7 +22,8 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2, the
   fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, float32 weights cast per
-  call, post-NMS 300, RoIAlign, hard NMS); --plan=train: the training
+  call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage
+  cut alone (trunk, + fusion, + RPN, ...); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
@@ -102,9 +103,10 @@ def synthetic_gt(b, seed=0):
     return boxes, labels, mask
 
 
-def detector_flops(cfg, hp, wp, rois_per_image, k) -> float:
+def detector_flops(cfg, hp, wp, rois_per_image, k, trunk_only=False) -> float:
     """2 x multiply-adds of every conv and fc of one image's inference (trunk, fusion, RPN, head) at the
-    padded size hp x wp; NMS, RoI pooling and elementwise work are not counted."""
+    padded size hp x wp; NMS, RoI pooling and elementwise work are not counted. ``trunk_only``: the 13
+    VGG16 convs alone."""
     c = cfg.channels
     ch = [(3, c(64)), (c(64), c(64)), (c(64), c(128)), (c(128), c(128)), (c(128), c(256)), (c(256), c(256)),
           (c(256), c(256)), (c(256), c(512)), (c(512), c(512)), (c(512), c(512)), (c(512), c(512)),
@@ -114,6 +116,8 @@ def detector_flops(cfg, hp, wp, rois_per_image, k) -> float:
     for (ci, co), s in zip(ch, stage):
         h, w = hp // 2 ** (s - 1), wp // 2 ** (s - 1)
         f += 2 * 9 * ci * co * h * w
+    if trunk_only:
+        return f
     h16, w16 = hp // 16, wp // 16
     cf = c(cfg.fusion_channels) if cfg.features == "c4c5" else c(512)
     if cfg.features == "c4c5":
@@ -269,6 +273,9 @@ def run_jax():
             def f(st, x, hw):
                 m = nnx.merge(gd, st)
                 m.eval()
+                if n == -1:  # the VGG16 trunk alone (conv4_3 and conv5_3, no fusion)
+                    out = m.backbone(x)
+                    return out["conv4_3"], out["conv5_3"]
                 fmap = m.features(x)
                 if n == 0:
                     return fmap
@@ -285,18 +292,25 @@ def run_jax():
                 return m.detect_batch(x, hw)
             return jax.jit(f)
 
-        names = ["backbone+fusion", "+rpn+proposals(nms)", "+roi_pool", "+box_head", "+postprocess(soft-nms)"]
+        names = ["backbone", "+fusion", "+rpn+proposals(nms)", "+roi_pool", "+box_head", "+postprocess(soft-nms)"]
         st = jaxdet.cast_for_inference(nnx.merge(gd, state))  # as infer() and jaxdet.Detector
         prev = 0.0
-        for n, name in enumerate(names):
+        for n, name in enumerate(names, start=-1):
             if left() < 12:
                 emit(kind="skipped", what=f"stage {name}", reason="budget")
                 return
             fn = jax.jit(upto(n)).lower(st, x, hw).compile()
             jax.block_until_ready(fn(st, x, hw))
             t = timeit(lambda: jax.block_until_ready(fn(st, x, hw)), 3 if TINY else 10)
+            extra = {}
+            if n == -1:  # the trunk's own rate, against the issue's bare-trunk figure (61% of an H200's peak)
+                tf = detector_flops(cfg, HP, WP, 0, K, trunk_only=True) * b / t / 1e12
+                extra = dict(trunk_tflop_per_s=round(tf, 1))
+                peak = peak_for(card_name())
+                if peak:
+                    extra["trunk_roofline_fraction"] = round(tf * 1e12 / peak, 3)
             emit(kind="stage", impl="jaxdet", dtype=dtype, batch=b, upto=name, ms_cumulative=round(t * 1e3, 3),
-                 ms_stage=round((t - prev) * 1e3, 3))
+                 ms_stage=round((t - prev) * 1e3, 3), **extra)
             prev = t
 
     def set_pool(kind):
@@ -569,6 +583,9 @@ def run_jax():
             return
         for dt in DTYPES:
             guarded(f"jax train stages {dt} b{t0}", lambda: train_stages(dt, t0), 60)
+        return
+    if PLAN == "stages":  # inference's cumulative stage cut alone (bf16, batch 8)
+        guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         return
     if PLAN == "train":  # training steps only (batch 8 then 2, both precisions): a device call of their own
         for b in TRAIN_BATCHES:
