@@ -70,7 +70,7 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
                perceived_mass=lo.spec.mass, perceived_friction=list(lo.spec.friction))
     c1 = _sim.GraspCandidates(*(np.asarray(g[k], np.float32)[None] for k in
                                 ("wrist_pos", "wrist_quat", "approach_dir", "q_pre", "q_close")))
-    hand = pipeline._hand(cfg.side)
+    hand = pipeline._hand(g["hand"])
     vcfg = dataclasses.replace(cfg.validation, table_z=s.table_z)
     quat = lambda yaw: pipeline._yaw_quat(yaw)
     obs_true = [(sp, p, quat(y)) for sp, p, y in others]

@@ -208,7 +208,8 @@ def main(argv=None) -> int:
         ok_truth = bool(r.success and r.execution and r.execution["on"] == "ground_truth")
         runs.append({"scene": i, "target": target, "status": r.status, "success": ok_truth,
                      "chosen": None if r.grasp is None else (f"{r.grasp['approach']} {r.grasp['preshape']}"
-                                                           + (" wrap" if r.grasp.get("wrap") else "")),
+                                                           + (" wrap" if r.grasp.get("wrap") else "")
+                                                           + (" (left hand)" if r.grasp["hand"] == "left" else "")),
                      "executed_on": None if r.execution is None else r.execution["on"],
                      "candidates": len(r.candidates), "feasible": n_feas,
                      "validated_ok": sum(bool(c.get("success")) for c in r.candidates),

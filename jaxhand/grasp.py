@@ -412,7 +412,11 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     """Grasp candidates with IK-solved pre-shape and closing targets (module docstring).
 
     Args:
-      hand: ``HandModel`` (``paper_hand(side)``, identity mount).
+      hand: ``HandModel`` (``paper_hand(side)``, identity mount). A left hand is planned as the mirror image
+        of the right one: the right hand's plan for the object mirrored through the world x-z plane, mirrored
+        back (same joint targets; wrist ``R -> W R M``, positions ``p -> W p``, ``W = M = diag(1, -1, 1)``).
+        Every object class is symmetric about its own x-z plane (a cup's handle points along +x), so the
+        mirrored object is the same object at ``(x, -y, z)``, yaw ``-yaw``.
       spec: ``jaxhand.objects.ObjectSpec``.
       pos: ``[3]`` object body origin in the world (metres); yaw: radians about +z.
       config: :class:`GraspConfig`. key: PRNG key for the IK seeds (default ``PRNGKey(0)``).
@@ -427,6 +431,8 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
 
     cfg = default_config() if config is None else config
     key = jax.random.PRNGKey(0) if key is None else key
+    if getattr(hand, "side", "right") == "left":
+        return _mirrored_plan(hand, spec, pos, yaw, cfg, key)
     fr = grasp_frames(spec, pos, yaw, cfg)
     N = fr.centre.shape[0]
     palm = _mjcf.palm_frame(hand)
@@ -527,6 +533,39 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
                      approach_kind=fr.approach_kind, fingertip_targets=tips_world,
                      open_offset=np.asarray(opens, np.float64)[lvl[ar, best]],
                      table_clear=table_violation[ar, best] <= 1e-9, wrap=wrap)
+
+
+_MIRROR = np.diag([1.0, -1.0, 1.0])
+
+
+def _quat_matrix(q) -> np.ndarray:
+    """``[..., 4]`` quaternions (w, x, y, z) -> ``[..., 3, 3]`` rotation matrices, float64."""
+    q = np.asarray(q, np.float64)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+
+
+def _mirrored_plan(hand, spec, pos, yaw, cfg, key) -> GraspPlan:
+    """A left hand's plan: the right twin's plan on the mirrored object, mirrored back (see plan_grasps)."""
+    from .hand import paper_hand
+
+    twin = paper_hand("right", hand_length=hand.hand_length)
+    q = jnp.asarray(np.random.default_rng(0).uniform(np.asarray(hand.lower), np.asarray(hand.upper), (4, 21)),
+                    jnp.float32)
+    want = np.einsum("ij,nfj->nfi", _MIRROR, np.asarray(twin.fingertips(q), np.float64))
+    if not np.allclose(np.asarray(hand.fingertips(q), np.float64), want, atol=1e-5):
+        raise ValueError("plan_grasps plans a left hand as the mirror image of paper_hand('right'); this left "
+                         "hand is not that mirror image (other segments or limits, or a non-identity mount)")
+    pos = np.asarray(pos, np.float64)
+    p = plan_grasps(twin, spec, _MIRROR @ pos, -float(yaw), cfg, key=key)
+    c = p.candidates
+    R = np.einsum("ij,njk,kl->nil", _MIRROR, _quat_matrix(np.asarray(c.wrist_quat)), _MIRROR)
+    flip = lambda v: jnp.asarray(np.asarray(v, np.float64) @ _MIRROR, jnp.float32)  # noqa: E731  (W v, rows)
+    cands = GraspCandidates(wrist_pos=flip(c.wrist_pos), wrist_quat=jnp.asarray(rotation_quat(R), jnp.float32),
+                            approach=flip(c.approach), q_pre=c.q_pre, q_close=c.q_close)
+    return dataclasses.replace(p, candidates=cands, fingertip_targets=p.fingertip_targets @ _MIRROR)
 
 
 def _lowest(hand, q, R, p_base):

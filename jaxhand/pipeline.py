@@ -86,7 +86,11 @@ class PipelineConfig:
         first (``low_score_target`` in their detection record): a score threshold decides what to list,
         while a named class's best box that the depth confirms is the answer to "where is the cup". On seed
         9001 scene 83 the cup's box scored 0.299 (and "can" 0.52 on the same cup). 1.0 turns it off.
-      side: "right" or "left" hand.
+      side: "right", "left" or "auto" (default): which hand grasps. "auto" tries the right hand, then the
+        left one when the target is beyond the right hand's reach or the right hand finds no IK-feasible or
+        validated grasp (seed 8080 scene 82, seed 9191 scene 29: targets 0.61-0.63 m from the right hand's
+        home, 0.27-0.31 m from the left's). The left hand plans as the right hand's mirror image
+        (:func:`jaxhand.grasp.plan_grasps`).
       physics: "mjx" or "c" (validation engine).
       max_candidates: at most this many candidates are validated in one batch (fixed batch: the MJX compile
         is reused across calls; the batch is padded by repeating candidates): the IK-feasible ones by IK
@@ -105,8 +109,9 @@ class PipelineConfig:
         validation model, as static boxes (:func:`jaxhand.occupancy.unexplained_boxes`: missed, mislabelled
         or misplaced neighbours); None (default): as ``obstacles``.
       reach: hand workspace (metres): the target's horizontal distance from the hand's home
-        ``home_xy`` must not exceed it, else the object is out of reach.
-      home_xy: the hand mount's home position in the world xy (metres).
+        (``home_xy`` / ``left_home_xy``) must not exceed it, else the object is out of that hand's reach.
+      home_xy, left_home_xy: the right / left hand mount's home position in the world xy (metres; the
+        left is the right's mirror image across the robot's midline, y = 0).
       grasp: :class:`jaxhand.grasp.GraspConfig` (its ``table_z`` is set from the frame).
       validation: :class:`jaxhand.sim.ValidationConfig` (its ``table_z`` is set from the frame).
       frames: number of execution frames rendered (0: none). frame_size: (H, W) of those renders.
@@ -133,7 +138,7 @@ class PipelineConfig:
     target: Optional[str] = None
     score_threshold: float = 0.3
     target_score_threshold: float = 0.1
-    side: str = "right"
+    side: str = "auto"
     physics: str = "mjx"
     max_candidates: int = 32
     near_ik_error: float = 0.02
@@ -142,6 +147,7 @@ class PipelineConfig:
     occupancy: Optional[bool] = None
     reach: float = 0.6
     home_xy: tuple[float, float] = (0.0, -0.35)
+    left_home_xy: tuple[float, float] = (0.0, 0.35)
     grasp: _grasp.GraspConfig = dataclasses.field(default_factory=_grasp.default_config)
     validation: _sim.ValidationConfig = dataclasses.field(default_factory=_sim.default_config)
     frames: int = 6
@@ -155,8 +161,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.target is not None and self.target not in _obj.CLASSES:
             raise ValueError(f"unknown target class {self.target!r}; expected one of {_obj.CLASSES}")
-        if self.side not in ("right", "left"):
-            raise ValueError(f"side must be 'right' or 'left', got {self.side!r}")
+        if self.side not in ("right", "left", "auto"):
+            raise ValueError(f"side must be 'right', 'left' or 'auto', got {self.side!r}")
         if self.physics not in ("mjx", "c"):
             raise ValueError(f"physics must be 'mjx' or 'c', got {self.physics!r}")
         if int(self.max_candidates) < 1:
@@ -383,7 +389,8 @@ class _Clock:
         t0 = time.perf_counter()
         out = fn(*args, **kwargs)
         out = jax.block_until_ready(out) if isinstance(out, jax.Array) else out
-        self.timings[name] = round(time.perf_counter() - t0, 4)
+        # A stage run again (the second hand's plan and validation) adds to its time.
+        self.timings[name] = round(self.timings.get(name, 0.0) + time.perf_counter() - t0, 4)
         return out
 
 
@@ -463,42 +470,22 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         return result
     result.target = target
     lo = located[target]
-    home = np.asarray(cfg.home_xy, np.float64)
-    dist = float(np.linalg.norm(lo.position[:2] - home))
-    if dist > cfg.reach:
+    homes = {"right": cfg.home_xy, "left": cfg.left_home_xy}
+    sides = ("right", "left") if cfg.side == "auto" else (cfg.side,)
+    dists = {sd: float(np.linalg.norm(lo.position[:2] - np.asarray(homes[sd], np.float64))) for sd in sides}
+    within = [sd for sd in sides if dists[sd] <= cfg.reach]
+    if not within:
+        where = " and ".join(f"{dists[sd]:.2f} m from the {sd} hand's home" for sd in sides)
         result.status, result.message = STATUS_UNREACHABLE, (
-            f"the {lo.kind} is {dist:.2f} m from the hand's home, beyond its reach of {cfg.reach:.2f} m")
+            f"the {lo.kind} is {where}, beyond the reach of {cfg.reach:.2f} m")
         return result
 
-    hand = _hand(cfg.side)
     gcfg = dataclasses.replace(cfg.grasp, table_z=tz)
     vcfg = dataclasses.replace(cfg.validation, table_z=tz)
-    key = jax.random.PRNGKey(cfg.seed)
-    plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
-    result.candidates = [{"approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
-                          "wrap": float(plan.wrap[j]),
-                          "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j])}
-                         for j in range(len(plan.feasible))]
-    feas = np.flatnonzero(plan.feasible)
-    near = np.flatnonzero(~plan.feasible & plan.table_clear & (plan.ik_error <= cfg.near_ik_error))
-    if feas.size == 0 and near.size == 0:
-        result.status, result.message = STATUS_NO_IK, (
-            f"the {lo.kind} is within reach, but no grasp candidate's fingertip targets are reachable by the hand: "
-            f"best IK error {float(np.min(plan.ik_error)) * 1000:.1f} mm over {len(plan.feasible)} candidates "
-            f"(feasible: <= {gcfg.max_ik_error * 1000:.1f} mm)")
-        return result
-    order = np.concatenate([feas[np.argsort(plan.ik_error[feas], kind="stable")],
-                            near[np.argsort(plan.ik_error[near], kind="stable")]])
     K = (6 if cfg.physics == "c" else 1) if cfg.hypotheses is None else int(cfg.hypotheses)
     rollouts = (256 if cfg.physics == "c" else 64) if cfg.max_rollouts is None else int(cfg.max_rollouts)
     n_max = max(1, min(int(cfg.max_candidates), rollouts // K))
-    order = order[:n_max]
-    n = len(order)
-    # MJX compiles once per batch size: pad to the fixed size. The C engine has nothing to compile per size
-    # that a new object does not recompile anyway, so it simulates only the real candidates.
-    cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
     use_obs = (cfg.physics == "c") if cfg.obstacles is None else bool(cfg.obstacles)
-
     obstacles = _perceived_obstacles(located, target, dets, fits, relabel_as) if use_obs else []
     use_occ = use_obs if cfg.occupancy is None else bool(cfg.occupancy)
     static = np.zeros((0, 6))
@@ -509,74 +496,111 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     perceived_obstacles, obstacles = obstacles, _padded(obstacles, cfg.obstacle_margin)
     hyps = _loc.hypotheses(lo, K, np.random.default_rng([int(cfg.seed), 7]), vary_size=cfg.physics == "c")
 
-    def validate_on(hyps_, cands_):
-        """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles."""
-        v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
-                                 obstacles=obstacles, static_boxes=static)
-        return v.validate_mjx(cands_) if cfg.physics == "mjx" else v.validate_c(cands_)
+    def attempt(side):
+        """Plan, validate and choose with one hand: ``(status, message, hand, chosen [1] candidates | None)``;
+        the candidates go to ``result.candidates`` with their hand."""
+        hand = _hand(side)
+        key = jax.random.PRNGKey(cfg.seed)
+        plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
+        first = len(result.candidates)
+        result.candidates.extend({"hand": side, "approach": str(plan.approach_kind[j]),
+                                  "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
+                                  "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j])}
+                                 for j in range(len(plan.feasible)))
+        feas = np.flatnonzero(plan.feasible)
+        near = np.flatnonzero(~plan.feasible & plan.table_clear & (plan.ik_error <= cfg.near_ik_error))
+        if feas.size == 0 and near.size == 0:
+            return STATUS_NO_IK, (
+                f"the {lo.kind} is within reach of the {side} hand, but no grasp candidate's fingertip targets "
+                f"are reachable by it: best IK error {float(np.min(plan.ik_error)) * 1000:.1f} mm over "
+                f"{len(plan.feasible)} candidates (feasible: <= {gcfg.max_ik_error * 1000:.1f} mm)"), hand, None
+        order = np.concatenate([feas[np.argsort(plan.ik_error[feas], kind="stable")],
+                                near[np.argsort(plan.ik_error[near], kind="stable")]])[:n_max]
+        n = len(order)
+        # MJX compiles once per batch size: pad to the fixed size. The C engine has nothing to compile per size
+        # that a new object does not recompile anyway, so it simulates only the real candidates.
+        cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
 
-    def validate():
-        if K == 1:   # the perceived object only: the plain validator, verdicts as [1, B]
-            v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
-            r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
-            return jax.tree.map(lambda x: x[None], r)
-        return validate_on(hyps, cands)
+        def validate_on(hyps_, cands_):
+            """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles."""
+            v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
+                                     obstacles=obstacles, static_boxes=static)
+            return v.validate_mjx(cands_) if cfg.physics == "mjx" else v.validate_c(cands_)
 
-    res = clock.stage("validate", validate)
-    d = res.numpy()                                             # [K, B] each, one device-to-host copy
-    succ = d["success"][:, :n]
-    margin = verdict_margins(d, vcfg)[:, :n]                    # [K, n]
-    verdicts = [{k: (bool(v[0, i]) if v.dtype == bool else float(v[0, i])) for k, v in d.items()} for i in range(n)]
-    held = succ.mean(axis=0)
-    worst = margin.min(axis=0)
-    for k, j in enumerate(order):
-        result.candidates[j].update({"validated": True, **verdicts[k], "hypotheses_held": float(held[k]),
-                                     "worst_margin": float(worst[k])})
-    # Best: held on the most object hypotheses, then the largest worst-case margin to the success bounds
-    # over the hypotheses, then the smaller IK error (margin_choice).
-    best = margin_choice(succ, margin, plan.ik_error[order])
-    if best < 0:
-        result.status, result.message = STATUS_NO_GRASP, (
-            f"none of the {n} validated candidates held the {lo.kind} in simulation "
-            f"(on any of {K} object hypotheses)")
+        def validate():
+            if K == 1:   # the perceived object only: the plain validator, verdicts as [1, B]
+                v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
+                r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
+                return jax.tree.map(lambda x: x[None], r)
+            return validate_on(hyps, cands)
+
+        res = clock.stage("validate", validate)
+        d = res.numpy()                                             # [K, B] each, one device-to-host copy
+        succ = d["success"][:, :n]
+        margin = verdict_margins(d, vcfg)[:, :n]                    # [K, n]
+        verdicts = [{k: (bool(v[0, i]) if v.dtype == bool else float(v[0, i])) for k, v in d.items()}
+                    for i in range(n)]
+        held = succ.mean(axis=0)
+        worst = margin.min(axis=0)
+        for k, j in enumerate(order):
+            result.candidates[first + j].update({"validated": True, **verdicts[k],
+                                                 "hypotheses_held": float(held[k]), "worst_margin": float(worst[k])})
+        # Best: held on the most object hypotheses, then the largest worst-case margin to the success bounds
+        # over the hypotheses, then the smaller IK error (margin_choice).
+        best = margin_choice(succ, margin, plan.ik_error[order])
+        if best < 0:
+            return STATUS_NO_GRASP, (f"none of the {n} validated candidates of the {side} hand held the {lo.kind} "
+                                     f"in simulation (on any of {K} object hypotheses)"), hand, None
+        K_all, held_best = K, float(held[best])
+        M_req = (8 if cfg.physics == "c" and K > 1 else 0) if cfg.refine is None else int(cfg.refine)
+        M = min(M_req, int(np.sum(succ.sum(axis=0) > 0)))
+        if M > 0 and cfg.refine_hypotheses > 0:
+            # Second look at the M best: with 42 candidates judged on 6 hypotheses, a fragile grasp reaches 6 of
+            # 6 by luck often enough to win (experiments/results/pipeline.md). Fresh draws, the same perception.
+            rank = np.lexsort((plan.ik_error[order], -worst, -succ.sum(axis=0)))[:M]
+            K2 = int(cfg.refine_hypotheses)
+            hyps2 = _loc.hypotheses(lo, K2 + 1, np.random.default_rng([int(cfg.seed), 8]),
+                                    vary_size=cfg.physics == "c")[1:]
+
+            def refine():
+                c2 = plan.candidates[order[rank]]
+                c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
+                return validate_on(hyps2, c2)
+
+            d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
+            succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
+            margin2 = np.concatenate([margin[:, rank], verdict_margins(d2, vcfg)], 0)
+            held2 = succ2.mean(axis=0)
+            for r, k in enumerate(rank):
+                result.candidates[first + order[k]].update({"refine_held": float(held2[r]),
+                                                            "refine_worst_margin": float(margin2[:, r].min())})
+            b2 = margin_choice(succ2, margin2, plan.ik_error[order[rank]])
+            if b2 >= 0:
+                best, K_all, held_best = int(rank[b2]), K + K2, float(held2[b2])
+        j = int(order[best])
+        c1 = plan.candidates[np.array([j])]
+        result.grasp = {"candidate": first + j, "approach": str(plan.approach_kind[j]),
+                        "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
+                        "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
+                        "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
+                        "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
+                        "approach_dir": np.asarray(c1.approach[0]).tolist(),
+                        "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
+                        "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
+                        "hand": side}
+        return STATUS_OK, "", hand, c1
+
+    failures = []
+    for side in within:
+        status, message, hand, c1 = attempt(side)
+        if status == STATUS_OK:
+            break
+        failures.append((status, message))
+    else:
+        # the furthest any hand got decides the status (a grasp validated and failed beats no IK solution)
+        status = STATUS_NO_GRASP if any(f[0] == STATUS_NO_GRASP for f in failures) else STATUS_NO_IK
+        result.status, result.message = status, "; ".join(m for _, m in failures)
         return result
-    K_all, held_best = K, float(held[best])
-    M_req = (8 if cfg.physics == "c" and K > 1 else 0) if cfg.refine is None else int(cfg.refine)
-    M = min(M_req, int(np.sum(succ.sum(axis=0) > 0)))
-    if M > 0 and cfg.refine_hypotheses > 0:
-        # Second look at the M best: with 42 candidates judged on 6 hypotheses, a fragile grasp reaches 6 of 6 by
-        # luck often enough to win (experiments/results/pipeline.md). Fresh draws, the same perception.
-        rank = np.lexsort((plan.ik_error[order], -worst, -succ.sum(axis=0)))[:M]
-        K2 = int(cfg.refine_hypotheses)
-        hyps2 = _loc.hypotheses(lo, K2 + 1, np.random.default_rng([int(cfg.seed), 8]),
-                                vary_size=cfg.physics == "c")[1:]
-
-        def refine():
-            c2 = plan.candidates[order[rank]]
-            c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
-            return validate_on(hyps2, c2)
-
-        d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
-        succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
-        margin2 = np.concatenate([margin[:, rank], verdict_margins(d2, vcfg)], 0)
-        held2 = succ2.mean(axis=0)
-        for r, k in enumerate(rank):
-            result.candidates[order[k]].update({"refine_held": float(held2[r]),
-                                                "refine_worst_margin": float(margin2[:, r].min())})
-        b2 = margin_choice(succ2, margin2, plan.ik_error[order[rank]])
-        if b2 >= 0:
-            best, K_all, held_best = int(rank[b2]), K + K2, float(held2[b2])
-    j = int(order[best])
-    c1 = plan.candidates[np.array([j])]
-    result.grasp = {"candidate": j, "approach": str(plan.approach_kind[j]), "preshape": str(plan.preshape[j]),
-                    "wrap": float(plan.wrap[j]),
-                    "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
-                    "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
-                    "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
-                    "approach_dir": np.asarray(c1.approach[0]).tolist(),
-                    "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
-                    "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
-                    "hand": cfg.side}
 
     truth = ground_truth(lo) if ground_truth is not None else None
     if truth is not None:

@@ -90,6 +90,33 @@ def test_cube_plan_geometry():
             assert (ax_dist[sel] > half).all()
 
 
+def test_left_hand_plans_as_the_mirror_image_and_holds_in_mujoco_c():
+    """A left hand's plan (the right hand's on the mirrored cube, mirrored back): MuJoCo's kinematics of the
+    mounted LEFT hand put its closing fingertips on the planned targets, the targets are the mirror image of
+    the right plan's on the mirrored cube, and the same top grasps hold the cube in MuJoCo C."""
+    _, spec, pos, right = _cube_plan()
+    left_hand = H.paper_hand("left")
+    plan = grasp.plan_grasps(left_hand, spec, pos * [1, -1, 1], yaw=-0.3)   # the mirror of the cached scene
+    np.testing.assert_array_equal(plan.feasible, right.feasible)
+    W = np.diag([1.0, -1.0, 1.0])
+    np.testing.assert_allclose(np.nan_to_num(plan.fingertip_targets), np.nan_to_num(right.fingertip_targets) @ W,
+                               atol=1e-6)
+    tips = _mounted_tips(left_hand, plan.candidates)["q_close"]
+    used = np.isfinite(plan.fingertip_targets[..., 0]) & plan.feasible[:, None]
+    cfg = grasp.default_config()
+    miss = np.linalg.norm(tips - np.nan_to_num(plan.fingertip_targets), axis=-1)[used]
+    assert (miss <= cfg.max_ik_error + cfg.squeeze).all(), miss.max()
+    q = np.asarray(plan.candidates.q_close)
+    assert (q >= np.asarray(left_hand.lower) - 1e-6).all() and (q <= np.asarray(left_hand.upper) + 1e-6).all()
+    top = np.flatnonzero(plan.approach_kind == "top")
+    res = sim.GraspValidator(left_hand, spec, object_pos=pos * [1, -1, 1], object_quat=(np.cos(-0.15), 0, 0,
+                             np.sin(-0.15))).validate_c(plan.candidates[top], nthread=2).numpy()
+    assert res["success"].all(), res["success"]
+    shifted = left_hand.replace(mount=np.eye(4) + np.eye(4, k=3) * 0.01)   # not the right hand's mirror image
+    with pytest.raises(ValueError, match="mirror image"):
+        grasp.plan_grasps(shifted, spec, pos)
+
+
 def test_feasible_plans_clear_the_table():
     hand, spec, pos, plan = _cube_plan()
     v = sim.GraspValidator(hand, spec, object_pos=pos)

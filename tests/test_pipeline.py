@@ -114,8 +114,27 @@ def test_nothing_detected_and_target_absent(frame):
 def test_object_out_of_reach(frame):
     s, f, dets = frame
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
-                     config=_fast_cfg(target="bowl", home_xy=(2.0, 2.0)))
+                     config=_fast_cfg(target="bowl", home_xy=(2.0, 2.0), left_home_xy=(2.0, 2.0)))
     assert r.status == "out_of_reach" and "reach" in r.message and r.grasp is None
+    assert "right hand" in r.message and "left hand" in r.message
+
+
+def test_left_hand_takes_a_target_beyond_the_right_hands_reach(frame):
+    """side="auto" (the default): the cube is beyond the right hand's reach (its home moved away), so the left
+    hand plans (as the right one's mirror image), validates and executes the grasp, and it holds the true
+    cube (MuJoCo C). With side="right" the same run is out of reach."""
+    s, f, dets = frame
+    cube = next(o for o in s.objects if o.spec.kind == "cube")
+    truth = lambda lo: (cube.spec, np.asarray(cube.pos), cube.yaw)  # noqa: E731
+    cfg = _fast_cfg(target="cube", home_xy=(2.0, 2.0))
+    assert cfg.side == "auto"
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets, config=cfg, ground_truth=truth)
+    assert r.status == "ok", r.message
+    assert r.grasp["hand"] == "left" and {c["hand"] for c in r.candidates} == {"left"}
+    assert r.success and r.execution["on"] == "ground_truth"
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), side="right"))
+    assert r.status == "out_of_reach" and "right hand" in r.message and "left" not in r.message
 
 
 def test_unknown_target_class_rejected():
@@ -428,7 +447,7 @@ def test_target_found_under_another_label_is_relabelled(frame):
     names[i_cube] = "ball"
     wrong = dict(dets, class_names=names)
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=wrong,
-                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0)))
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), left_home_xy=(2.0, 2.0)))
     assert r.status == "out_of_reach", r.message
     assert r.target == i_cube
     d = r.detections[i_cube]
@@ -439,7 +458,7 @@ def test_target_found_under_another_label_is_relabelled(frame):
     i_bowl = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bowl")
     only_bowl = {k: (np.asarray(v)[[i_bowl]] if k != "class_names" else ["ball"]) for k, v in dets.items()}
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=only_bowl,
-                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0)))
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), left_home_xy=(2.0, 2.0)))
     assert r.status == "target_absent" and r.target is None
 
 
@@ -453,12 +472,12 @@ def test_named_target_below_the_score_threshold_is_taken_when_the_depth_fits(fra
     scores = np.array(dets["scores"], np.float32)
     scores[i_cube] = 0.2
     low = dict(dets, scores=scores)
-    cfg = _fast_cfg(target="cube", home_xy=(2.0, 2.0))
+    cfg = _fast_cfg(target="cube", home_xy=(2.0, 2.0), left_home_xy=(2.0, 2.0))
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=low, config=cfg)
     assert r.status == "out_of_reach" and r.target == i_cube
     assert r.detections[i_cube]["low_score_target"] and r.detections[i_cube]["kind"] == "cube"
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=low,
-                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), target_score_threshold=1.0))
+                     config=_fast_cfg(target="cube", home_xy=(2.0, 2.0), left_home_xy=(2.0, 2.0), target_score_threshold=1.0))
     assert r.status == "target_absent"
     rest = [i for i in range(len(scores)) if i != i_cube]     # no box on the cube; a 0.2 "cube" on the bowl
     on_bowl = {"boxes": np.asarray(dets["boxes"])[rest],
