@@ -21,9 +21,15 @@ Compiles: the detector once per image shape bucket, the IK once per candidate co
 model (a new object spec is a new MuJoCo model). On a CPU, ``physics="c"`` avoids the MJX compile.
 
 Bad input never crashes or returns NaN silently: shape, dtype and depth mismatches raise ``ValueError`` at the
-entry; "nothing detected", "target class absent", "object out of reach" (beyond the arm's reach from its
-home), "no IK solution" (within reach, but no grasp candidate's fingertip targets are reachable by the hand) and
+entry; "nothing detected", "target class absent", "object out of reach" (beyond both arms' reach from their
+homes), "no IK solution" (within reach, but no grasp candidate's fingertip targets are reachable by the hand) and
 "no candidate held the object" come back as ``PipelineResult.status`` with a message.
+
+Hands (``PipelineConfig.side``): "auto" (default) plans, validates and chooses with the right hand, and when
+the target is beyond its reach or none of its candidates is IK-feasible or held in the validation, does the same
+with the left hand (the right hand's mirror image, homed across the robot's midline); the chosen grasp names its
+hand (``grasp["hand"]``) and every candidate record carries ``"hand"``. Grasps with both hands at once (the
+seed's Figure 9 b) are not planned.
 
 Target choice (:func:`choose_target`): among the detections of the target class, those whose measured height
 and top width fit that class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a
