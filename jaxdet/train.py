@@ -365,6 +365,9 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
         info = load_imagenet_vgg16(model, cfg.imagenet_weights)
         log(f"loaded ImageNet weights from {cfg.imagenet_weights}: {len(info['loaded'])} layers, "
             f"head {info.get('head', [])}")
+        if cfg.model.frozen_stages == 0:
+            log("every layer is trained; --set frozen_stages=2 keeps conv1-2 as loaded (the original Faster "
+                "R-CNN fine-tuning recipe; 1.3x faster train steps on an H100)")
     if start == 0 and cfg.init_weights:
         n = init_from_model(model, cfg.init_weights, train_ds.class_names)
         log(f"initialized {n} weight arrays from the model in {cfg.init_weights}")

@@ -117,6 +117,20 @@ def test_left_hand_plans_as_the_mirror_image_and_holds_in_mujoco_c():
         grasp.plan_grasps(shifted, spec, pos)
 
 
+def test_quaternion_matrix_round_trip_matches_mujoco():
+    """grasp._quat_matrix (used to mirror a plan for the left hand) against MuJoCo's mju_quat2Mat, and
+    rotation_quat(_quat_matrix(q)) = +-q, on random unit quaternions (float64)."""
+    q = np.random.default_rng(11).normal(size=(64, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    R = grasp._quat_matrix(q)
+    for qi, Ri in zip(q, R):
+        ref = np.zeros(9)
+        mujoco.mju_quat2Mat(ref, qi)
+        np.testing.assert_allclose(Ri, ref.reshape(3, 3), atol=1e-12)
+    back = grasp.rotation_quat(R)
+    np.testing.assert_allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-12)
+
+
 def test_feasible_plans_clear_the_table():
     hand, spec, pos, plan = _cube_plan()
     v = sim.GraspValidator(hand, spec, object_pos=pos)
