@@ -106,6 +106,11 @@ class PipelineConfig:
       obstacles: put the other localized objects into the validation model; None (default): on for
         ``physics="c"`` (its broad phase skips far pairs), off for MJX (which pays for every hand-obstacle pair
         of every candidate at every step, and compiles a bigger model).
+      obstacle_jitter: metres (standard deviation); > 0 with ``physics="c"`` and ``hypotheses > 1``: every
+        object hypothesis but the first (and every refine hypothesis) sees the neighbours shifted by a random
+        horizontal offset of this spread, so a grasp must hold whatever their exact place (0 = off, the
+        default: an A/B knob; seed 1212's executed failures held their object alone and failed among the true
+        neighbours).
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
@@ -150,6 +155,7 @@ class PipelineConfig:
     near_ik_error: float = 0.02
     obstacles: Optional[bool] = None
     obstacle_margin: float = 0.004
+    obstacle_jitter: float = 0.0
     occupancy: Optional[bool] = None
     reach: float = 0.6
     home_xy: tuple[float, float] = (0.0, -0.35)
@@ -181,6 +187,8 @@ class PipelineConfig:
             raise ValueError(f"refine_hypotheses must be >= 0, got {self.refine_hypotheses}")
         if self.max_rollouts is not None and int(self.max_rollouts) < 1:
             raise ValueError(f"max_rollouts must be >= 1, got {self.max_rollouts}")
+        if not (math.isfinite(float(self.obstacle_jitter)) and 0.0 <= float(self.obstacle_jitter) <= 0.05):
+            raise ValueError(f"obstacle_jitter must be in [0, 0.05] m, got {self.obstacle_jitter}")
         if not (math.isfinite(float(self.obstacle_margin)) and 0.0 <= float(self.obstacle_margin) <= 0.05):
             raise ValueError(f"obstacle_margin must be in [0, 0.05] m, got {self.obstacle_margin}")
         if not (0.0 <= self.score_threshold <= 1.0):
@@ -527,10 +535,17 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         # that a new object does not recompile anyway, so it simulates only the real candidates.
         cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
 
-        def validate_on(hyps_, cands_):
-            """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles."""
+        def validate_on(hyps_, cands_, stream):
+            """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles (or,
+            with ``obstacle_jitter``, the obstacles shifted per hypothesis; hypothesis 0 of the first
+            validation keeps them in place)."""
+            per = None
+            if cfg.obstacle_jitter > 0 and cfg.physics == "c" and obstacles:
+                rng = np.random.default_rng([int(cfg.seed), stream])
+                per = [obstacles if (stream == 9 and k == 0) else
+                       _jittered(obstacles, cfg.obstacle_jitter, rng, (lo.spec, lo.position)) for k in range(len(hyps_))]
             v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
-                                     obstacles=obstacles, static_boxes=static)
+                                     obstacles=obstacles, static_boxes=static, hypothesis_obstacles=per)
             return v.validate_mjx(cands_) if cfg.physics == "mjx" else v.validate_c(cands_)
 
         def validate():
@@ -538,7 +553,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                 v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
                 r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
                 return jax.tree.map(lambda x: x[None], r)
-            return validate_on(hyps, cands)
+            return validate_on(hyps, cands, 9)
 
         res = clock.stage("validate", validate)
         d = res.numpy()                                             # [K, B] each, one device-to-host copy
@@ -571,7 +586,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             def refine():
                 c2 = plan.candidates[order[rank]]
                 c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
-                return validate_on(hyps2, c2)
+                return validate_on(hyps2, c2, 10)
 
             d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
             succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
@@ -735,6 +750,32 @@ def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, rel
                     break
         pick = located[g[0]] if pick is None else pick
         out.append((pick.spec, pick.position, _yaw_quat(pick.yaw)))
+    return out
+
+
+def _jittered(obstacles: list, sigma: float, rng: np.random.Generator, target) -> list:
+    """The obstacles ``(spec, pos, quat)`` each moved by a horizontal offset drawn from N(0, sigma^2) per axis
+    (clipped at 2 sigma), for validating among neighbours whose exact place is uncertain. A draw that would
+    bring its bounding cylinder into the target's (``target = (spec, pos)``) or another obstacle's, closer than
+    the perceived scene has them, is drawn again (up to 8 times, then the obstacle stays put): a simulation must
+    not start with bodies inside each other."""
+    feet = [_footprint(sp, p) for sp, p, _ in obstacles]
+    t_xy, t_r, _ = _footprint(*target)
+    out = []
+    for i, (spec, pos, quat) in enumerate(obstacles):
+        xy, r, _ = feet[i]
+        new = np.asarray(pos, np.float64)
+        for _ in range(8):
+            d = np.clip(rng.normal(0.0, sigma, 2), -2 * sigma, 2 * sigma)
+            c = xy + d
+            # apart by the bounding cylinders, or at least no closer than the perceived scene put them
+            clear = np.linalg.norm(c - t_xy) >= min(r + t_r, np.linalg.norm(xy - t_xy)) and all(
+                np.linalg.norm(c - f[0]) >= min(r + f[1], np.linalg.norm(xy - f[0]))
+                for j, f in enumerate(feet) if j != i)
+            if clear:
+                new = new + np.array([d[0], d[1], 0.0])
+                break
+        out.append((spec, new, quat))
     return out
 
 

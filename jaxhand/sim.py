@@ -760,6 +760,8 @@ class RobustValidator:
         :func:`jaxhand.localize.hypotheses`); hypothesis 0 is the nominal one.
       config, mjcf_config, obstacles, static_boxes: as :class:`GraspValidator` (the same for every
         hypothesis).
+      hypothesis_obstacles: optional K obstacle lists, one per hypothesis, replacing ``obstacles`` (e.g. the
+        neighbours at jittered poses); MuJoCo C only (MJX runs every row on hypothesis 0's model).
 
     Engines:
       C (:meth:`run_c`): one ``mujoco.rollout`` call over ``K * B`` rows, row ``k * B + b`` on hypothesis
@@ -775,15 +777,20 @@ class RobustValidator:
     """
 
     def __init__(self, hand, hypotheses, config: ValidationConfig | None = None, mjcf_config=None,
-                 obstacles=(), static_boxes=()):
+                 obstacles=(), static_boxes=(), hypothesis_obstacles=None):
         hyps = [tuple(h) + (None,) * (3 - len(h)) for h in hypotheses]
         if not hyps:
             raise ValueError("need at least one object hypothesis")
         kinds = {h[0].kind for h in hyps}
         if len(kinds) != 1:
             raise ValueError(f"hypotheses must be of one object kind, got {sorted(kinds)}")
-        self.validators = [GraspValidator(hand, s, p, q, config, mjcf_config, obstacles, static_boxes)
-                           for s, p, q in hyps]
+        if hypothesis_obstacles is not None and len(hypothesis_obstacles) != len(hyps):
+            raise ValueError(f"hypothesis_obstacles needs one obstacle list per hypothesis ({len(hyps)}), "
+                             f"got {len(hypothesis_obstacles)}")
+        per = [obstacles] * len(hyps) if hypothesis_obstacles is None else list(hypothesis_obstacles)
+        self.per_hypothesis_obstacles = hypothesis_obstacles is not None
+        self.validators = [GraspValidator(hand, s, p, q, config, mjcf_config, o, static_boxes)
+                           for (s, p, q), o in zip(hyps, per)]
         self.K = len(self.validators)
         v0 = self.validators[0]
         self.config, self.T = v0.config, v0.T
@@ -915,6 +922,9 @@ class RobustValidator:
         Returns: ``(records, ValidationResult)`` as :meth:`run_c`.
         Raises: ValueError when the hypotheses differ in geometry; as :meth:`GraspValidator.run_mjx`.
         """
+        if self.per_hypothesis_obstacles:
+            raise ValueError("per-hypothesis obstacles need the C engine (MJX runs every row on hypothesis 0's "
+                             "model)")
         c = cands.checked()
         B, K = c.batch_size, self.K
         qo, rows, force, self._dofs = self._mjx_rows()

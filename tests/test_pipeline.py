@@ -137,6 +137,35 @@ def test_left_hand_takes_a_target_beyond_the_right_hands_reach(frame):
     assert r.status == "out_of_reach" and "right hand" in r.message and "left" not in r.message
 
 
+def test_jittered_neighbours_move_sideways_but_never_closer():
+    """pipeline._jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
+    and no neighbour ends closer to the target or to another neighbour than both their bounding cylinders
+    allow or the perceived scene had them."""
+    from jaxhand import objects
+
+    cube = objects.ObjectSpec("cube", (0.05,))
+    cup = objects.sample_object("cup", np.random.default_rng(1))
+    target = (cube, np.array([0.0, 0.0, objects.object_rest_z(cube)]))
+    obs = [(cup, np.array([0.075, 0.0, objects.object_rest_z(cup)]), None),        # close to the cube
+           (cube, np.array([-0.2, 0.1, objects.object_rest_z(cube)]), None)]       # far from everything
+    feet = [pipeline._footprint(sp, p) for sp, p, _ in obs]
+    t_xy, t_r, _ = pipeline._footprint(*target)
+    rng = np.random.default_rng(0)
+    moved = 0
+    for _ in range(50):
+        out = pipeline._jittered(obs, 0.003, rng, target)
+        for (sp, p, _), (_, p0, _), (xy, r, _) in zip(out, obs, feet):
+            d = p - p0
+            assert d[2] == 0.0 and np.all(np.abs(d[:2]) <= 0.006 + 1e-12)
+            assert np.linalg.norm(p[:2] - t_xy) >= min(r + t_r, np.linalg.norm(xy - t_xy)) - 1e-12
+            moved += bool(np.any(d != 0))
+        assert np.linalg.norm(out[0][1][:2] - out[1][1][:2]) >= min(feet[0][1] + feet[1][1],
+                                                                     np.linalg.norm(feet[0][0] - feet[1][0])) - 1e-12
+    assert moved > 50          # most draws move (the far cube always can)
+    with pytest.raises(ValueError, match="obstacle_jitter"):
+        pipeline.default_config(obstacle_jitter=0.5)
+
+
 def test_unknown_target_class_rejected():
     with pytest.raises(ValueError, match="unknown target class"):
         pipeline.default_config(target="giraffe")

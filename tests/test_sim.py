@@ -308,6 +308,16 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
         sim.RobustValidator(r["hand"], [])
     with pytest.raises(ValueError, match="geometry"):
         r["rv"]._mjx_rows()                                  # the heavy hypothesis is bigger
+    ball = (objects.ObjectSpec("ball", (0.03,)), (0.12, 0.0, objects.object_rest_z(objects.ObjectSpec("ball", (0.03,)))),
+            None)
+    with pytest.raises(ValueError, match="one obstacle list per hypothesis"):
+        sim.RobustValidator(r["hand"], r["hyps"], hypothesis_obstacles=[[ball]])
+    moved = (ball[0], np.asarray(ball[1]) + [0.004, -0.003, 0.0], None)
+    per = sim.RobustValidator(r["hand"], r["hyps"][:1] * 2, hypothesis_obstacles=[[ball], [moved]])
+    q0, q1 = (v.model_c.qpos0[-7:-4] for v in per.validators)              # the ball's rest position per model
+    np.testing.assert_allclose(q1 - q0, [0.004, -0.003, 0.0], atol=1e-9)
+    with pytest.raises(ValueError, match="need the C engine"):
+        per.run_mjx(r["rbatch"])
 
 
 def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation):
