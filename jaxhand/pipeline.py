@@ -543,7 +543,8 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             if cfg.obstacle_jitter > 0 and cfg.physics == "c" and obstacles:
                 rng = np.random.default_rng([int(cfg.seed), stream])
                 per = [obstacles if (stream == 9 and k == 0) else
-                       _jittered(obstacles, cfg.obstacle_jitter, rng, (lo.spec, lo.position)) for k in range(len(hyps_))]
+                       _jittered(obstacles, cfg.obstacle_jitter, rng, (lo.spec, lo.position))
+                       for k in range(len(hyps_))]
             v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
                                      obstacles=obstacles, static_boxes=static, hypothesis_obstacles=per)
             return v.validate_mjx(cands_) if cfg.physics == "mjx" else v.validate_c(cands_)

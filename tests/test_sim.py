@@ -308,8 +308,8 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
         sim.RobustValidator(r["hand"], [])
     with pytest.raises(ValueError, match="geometry"):
         r["rv"]._mjx_rows()                                  # the heavy hypothesis is bigger
-    ball = (objects.ObjectSpec("ball", (0.03,)), (0.12, 0.0, objects.object_rest_z(objects.ObjectSpec("ball", (0.03,)))),
-            None)
+    bspec = objects.ObjectSpec("ball", (0.03,))
+    ball = (bspec, (0.12, 0.0, objects.object_rest_z(bspec)), None)
     with pytest.raises(ValueError, match="one obstacle list per hypothesis"):
         sim.RobustValidator(r["hand"], r["hyps"], hypothesis_obstacles=[[ball]])
     moved = (ball[0], np.asarray(ball[1]) + [0.004, -0.003, 0.0], None)
