@@ -414,7 +414,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     Args:
       hand: ``HandModel`` (``paper_hand(side)``, identity mount). A left hand is planned as the mirror image
         of the right one: the right hand's plan for the object mirrored through the world x-z plane, mirrored
-        back (same joint targets; wrist ``R -> W R M``, positions ``p -> W p``, ``W = M = diag(1, -1, 1)``).
+        back (same joint targets; wrist ``R -> M R M``, positions ``p -> M p``, ``M = diag(1, -1, 1)``).
         Every object class is symmetric about its own x-z plane (a cup's handle points along +x), so the
         mirrored object is the same object at ``(x, -y, z)``, yaw ``-yaw``.
       spec: ``jaxhand.objects.ObjectSpec``.
@@ -538,13 +538,11 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
 _MIRROR = np.diag([1.0, -1.0, 1.0])
 
 
-def _quat_matrix(q) -> np.ndarray:
-    """``[..., 4]`` quaternions (w, x, y, z) -> ``[..., 3, 3]`` rotation matrices, float64."""
-    q = np.asarray(q, np.float64)
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+def _mirrored_quat(q) -> np.ndarray:
+    """``[..., 4]`` quaternions (w, x, y, z) of rotations ``R`` -> those of ``M R M``, ``M = diag(1, -1, 1)``
+    (the reflection through the x-z plane; ``M R M`` is the conjugation of ``R`` by the half turn about y, so
+    the quaternion becomes ``(w, -x, y, -z)``), float64."""
+    return np.asarray(q, np.float64) * np.array([1.0, -1.0, 1.0, -1.0])
 
 
 def _mirrored_plan(hand, spec, pos, yaw, cfg, key) -> GraspPlan:
@@ -561,10 +559,10 @@ def _mirrored_plan(hand, spec, pos, yaw, cfg, key) -> GraspPlan:
     pos = np.asarray(pos, np.float64)
     p = plan_grasps(twin, spec, _MIRROR @ pos, -float(yaw), cfg, key=key)
     c = p.candidates
-    R = np.einsum("ij,njk,kl->nil", _MIRROR, _quat_matrix(np.asarray(c.wrist_quat)), _MIRROR)
     flip = lambda v: jnp.asarray(np.asarray(v, np.float64) @ _MIRROR, jnp.float32)  # noqa: E731  (W v, rows)
-    cands = GraspCandidates(wrist_pos=flip(c.wrist_pos), wrist_quat=jnp.asarray(rotation_quat(R), jnp.float32),
-                            approach=flip(c.approach), q_pre=c.q_pre, q_close=c.q_close)
+    quat = jnp.asarray(_mirrored_quat(c.wrist_quat), jnp.float32)
+    cands = GraspCandidates(wrist_pos=flip(c.wrist_pos), wrist_quat=quat, approach=flip(c.approach),
+                            q_pre=c.q_pre, q_close=c.q_close)
     return dataclasses.replace(p, candidates=cands, fingertip_targets=p.fingertip_targets @ _MIRROR)
 
 

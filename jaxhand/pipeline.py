@@ -535,14 +535,14 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         # that a new object does not recompile anyway, so it simulates only the real candidates.
         cands = _pad_to(plan.candidates[order], n_max) if cfg.physics == "mjx" else plan.candidates[order]
 
-        def validate_on(hyps_, cands_, stream):
+        def validate_on(hyps_, cands_, stream, nominal_first):
             """Verdicts [len(hyps_), B] of ``cands_`` on the object hypotheses, among the same obstacles (or,
-            with ``obstacle_jitter``, the obstacles shifted per hypothesis; hypothesis 0 of the first
-            validation keeps them in place)."""
+            with ``obstacle_jitter``, the obstacles shifted per hypothesis by draws from PRNG ``stream``, the
+            first hypothesis's left in place when ``nominal_first``)."""
             per = None
             if cfg.obstacle_jitter > 0 and cfg.physics == "c" and obstacles:
                 rng = np.random.default_rng([int(cfg.seed), stream])
-                per = [obstacles if (stream == 9 and k == 0) else
+                per = [obstacles if (nominal_first and k == 0) else
                        _jittered(obstacles, cfg.obstacle_jitter, rng, (lo.spec, lo.position))
                        for k in range(len(hyps_))]
             v = _sim.RobustValidator(hand, [(s_, p_, _yaw_quat(y_)) for s_, p_, y_ in hyps_], vcfg,
@@ -554,7 +554,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                 v = _validator(hand, lo.spec, lo.position, lo.yaw, vcfg, obstacles, static)
                 r = v.validate_mjx(cands) if cfg.physics == "mjx" else v.validate_c(cands)
                 return jax.tree.map(lambda x: x[None], r)
-            return validate_on(hyps, cands, 9)
+            return validate_on(hyps, cands, 9, nominal_first=True)
 
         res = clock.stage("validate", validate)
         d = res.numpy()                                             # [K, B] each, one device-to-host copy
@@ -587,7 +587,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             def refine():
                 c2 = plan.candidates[order[rank]]
                 c2 = _pad_to(c2, M_req) if cfg.physics == "mjx" else c2      # one MJX compile per M_req
-                return validate_on(hyps2, c2, 10)
+                return validate_on(hyps2, c2, 10, nominal_first=False)
 
             d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
             succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]

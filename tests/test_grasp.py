@@ -117,18 +117,18 @@ def test_left_hand_plans_as_the_mirror_image_and_holds_in_mujoco_c():
         grasp.plan_grasps(shifted, spec, pos)
 
 
-def test_quaternion_matrix_round_trip_matches_mujoco():
-    """grasp._quat_matrix (used to mirror a plan for the left hand) against MuJoCo's mju_quat2Mat, and
-    rotation_quat(_quat_matrix(q)) = +-q, on random unit quaternions (float64)."""
+def test_mirrored_quaternion_matches_mujoco():
+    """grasp._mirrored_quat (used to mirror a plan for the left hand) is M R M, M = diag(1, -1, 1), by MuJoCo's
+    mju_quat2Mat on random unit quaternions (float64), and a proper rotation again."""
     q = np.random.default_rng(11).normal(size=(64, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    R = grasp._quat_matrix(q)
-    for qi, Ri in zip(q, R):
-        ref = np.zeros(9)
-        mujoco.mju_quat2Mat(ref, qi)
-        np.testing.assert_allclose(Ri, ref.reshape(3, 3), atol=1e-12)
-    back = grasp.rotation_quat(R)
-    np.testing.assert_allclose(np.abs(np.sum(back * q, axis=1)), 1.0, atol=1e-12)
+    M = np.diag([1.0, -1.0, 1.0])
+    for qi, mi in zip(q, grasp._mirrored_quat(q)):
+        R, Rm = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(R, qi)
+        mujoco.mju_quat2Mat(Rm, mi)
+        np.testing.assert_allclose(Rm.reshape(3, 3), M @ R.reshape(3, 3) @ M, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(grasp._mirrored_quat(q), axis=1), 1.0, atol=1e-12)
 
 
 def test_feasible_plans_clear_the_table():
