@@ -306,7 +306,6 @@ def run_jax():
             if n == -1:  # the trunk's own rate, against the issue's bare-trunk figure (61% of an H200's peak)
                 tf = detector_flops(cfg, HP, WP, 0, K, trunk_only=True) * b / t / 1e12
                 extra = dict(trunk_tflop_per_s=round(tf, 1))
-                peak = peak_for(card_name())
                 if peak:
                     extra["trunk_roofline_fraction"] = round(tf * 1e12 / peak, 3)
             emit(kind="stage", impl="jaxdet", dtype=dtype, batch=b, upto=name, ms_cumulative=round(t * 1e3, 3),
