@@ -68,8 +68,7 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
                true_size={k: round(v, 4) for k, v in o.spec.params.items()},
                true_mass=o.spec.mass, true_friction=list(o.spec.friction),
                perceived_mass=lo.spec.mass, perceived_friction=list(lo.spec.friction))
-    c1 = _sim.GraspCandidates(*(np.asarray(g[k], np.float32)[None] for k in
-                                ("wrist_pos", "wrist_quat", "approach_dir", "q_pre", "q_close")))
+    c1 = pipeline.grasp_candidates(g)
     hand = pipeline._hand(g["hand"])
     vcfg = dataclasses.replace(cfg.validation, table_z=s.table_z)
     quat = lambda yaw: pipeline._yaw_quat(yaw)

@@ -97,8 +97,9 @@ def truth_for(objs, record: dict | None = None):
 
 
 def apply_overrides(cfg, items):
-    """``cfg`` (a PipelineConfig) with ``FIELD=VALUE`` / ``grasp.FIELD=VALUE`` overrides applied; a value is a
-    Python literal (a bare word is a string). Unknown fields and values of the wrong type raise ValueError."""
+    """``cfg`` (a PipelineConfig) with ``FIELD=VALUE`` / ``grasp.FIELD=VALUE`` / ``bimanual.FIELD=VALUE``
+    overrides applied; a value is a Python literal (a bare word is a string). Unknown fields and values of the
+    wrong type raise ValueError."""
     import ast
 
     for item in items:
@@ -109,8 +110,10 @@ def apply_overrides(cfg, items):
             value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             value = text
-        owner, name = ("grasp", key[6:]) if key.startswith("grasp.") else (None, key)
-        target = cfg.grasp if owner else cfg
+        owner, _, name = key.rpartition(".")
+        if owner not in ("", "grasp", "bimanual"):
+            raise ValueError(f"--set {key}: only PipelineConfig fields and grasp.FIELD / bimanual.FIELD are set")
+        target = getattr(cfg, owner) if owner else cfg
         names = {f.name for f in dataclasses.fields(target)}
         if name not in names:
             raise ValueError(f"--set {key}: unknown field; {type(target).__name__} has {sorted(names)}")
@@ -120,7 +123,7 @@ def apply_overrides(cfg, items):
         if old is not None and not (isinstance(value, type(old)) or (isinstance(old, float) and isinstance(value, int))):
             raise ValueError(f"--set {key}={text}: expected a {type(old).__name__} like {old!r}")
         new = dataclasses.replace(target, **{name: value})
-        cfg = dataclasses.replace(cfg, grasp=new) if owner else new
+        cfg = dataclasses.replace(cfg, **{owner: new}) if owner else new
     return cfg
 
 
@@ -209,7 +212,8 @@ def main(argv=None) -> int:
         runs.append({"scene": i, "target": target, "status": r.status, "success": ok_truth,
                      "chosen": None if r.grasp is None else (f"{r.grasp['approach']} {r.grasp['preshape']}"
                                                            + (" wrap" if r.grasp.get("wrap") else "")
-                                                           + (" (left hand)" if r.grasp["hand"] == "left" else "")),
+                                                           + {"left": " (left hand)", "both": " (both hands)"}.get(
+                                                               r.grasp["hand"], "")),
                      "executed_on": None if r.execution is None else r.execution["on"],
                      "candidates": len(r.candidates), "feasible": n_feas,
                      "validated_ok": sum(bool(c.get("success")) for c in r.candidates),

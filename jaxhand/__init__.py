@@ -35,14 +35,16 @@ from jaxhand.mjcf import hand_xml, mounted_hand_xml  # noqa: E402
 __all__ += ["hand_xml", "mounted_hand_xml"]
 
 # batched grasp validation (MJX + MuJoCo C) and grasp candidates (helper D)
-from jaxhand.sim import (GraspCandidates, GraspValidator, RobustValidator, ValidationConfig,  # noqa: E402
-                         ValidationResult)
+from jaxhand.sim import (BimanualCandidates, GraspCandidates, GraspValidator, RobustValidator,  # noqa: E402
+                         ValidationConfig, ValidationResult)
 from jaxhand.grasp import plan_grasps  # noqa: E402
+from jaxhand.bimanual import BimanualConfig, BimanualPlan, plan_bimanual  # noqa: E402  (both hands at once)
 # over the devices of a mesh (jax.sharding)
 from jaxhand.sharding import solve_sharded, validate_sharded  # noqa: E402
 
-__all__ += ["GraspCandidates", "GraspValidator", "RobustValidator", "ValidationConfig", "ValidationResult",
-            "plan_grasps", "solve_sharded", "validate_sharded"]
+__all__ += ["BimanualCandidates", "GraspCandidates", "GraspValidator", "RobustValidator", "ValidationConfig",
+            "ValidationResult", "plan_grasps", "BimanualConfig", "BimanualPlan", "plan_bimanual", "solve_sharded",
+            "validate_sharded"]
 
 # perception -> grasp: localization, the end-to-end pipeline, reports, the demo
 from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)

@@ -82,8 +82,9 @@ def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
     p.add_argument("--refine", type=int, default=None,
                    help="best candidates validated again on 24 fresh hypotheses before the choice (default: 8 "
                         "with --physics c and more than one hypothesis, else 0)")
-    p.add_argument("--hand", choices=("auto", "right", "left"), default="auto",
-                   help="which hand grasps (auto: the right, else the left when the right cannot)")
+    p.add_argument("--hand", choices=("auto", "right", "left", "both"), default="auto",
+                   help="which hand grasps (auto: the right, else the left when the right cannot, else both at "
+                        "once for a cube; both: only two-hand clamps, as the seed's Figure 9 b)")
     p.add_argument("--score-threshold", type=float, default=0.3, help="ignore detections below this score")
     p.add_argument("--frames", type=int, default=6, help="frames of the executed grasp to render (0: none)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the IK seeds")

@@ -27,9 +27,11 @@ homes), "no IK solution" (within reach, but no grasp candidate's fingertip targe
 
 Hands (``PipelineConfig.side``): "auto" (default) plans, validates and chooses with the right hand, and when
 the target is beyond its reach or none of its candidates is IK-feasible or held in the validation, does the same
-with the left hand (the right hand's mirror image, homed across the robot's midline); the chosen grasp names its
-hand (``grasp["hand"]``) and every candidate record carries ``"hand"``. Grasps with both hands at once (the
-seed's Figure 9 b) are not planned.
+with the left hand (the right hand's mirror image, homed across the robot's midline), and, for a cube within both
+hands' reach that neither holds alone, with both hands at once (the seed's Figure 9 b: a two-palm clamp,
+:mod:`jaxhand.bimanual`, validated with both hands in one model); "both" plans only those. The chosen grasp names
+its hand (``grasp["hand"]``: "right", "left" or "both"; a two-hand grasp's wrist poses and joint targets are
+``[right, left]`` pairs) and every candidate record carries ``"hand"``.
 
 Target choice (:func:`choose_target`): among the detections of the target class, those whose measured height
 and top width fit that class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a
@@ -59,6 +61,7 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import numpy as np
 
+from jaxhand import bimanual as _bi
 from jaxhand import camera as cam
 from jaxhand import grasp as _grasp
 from jaxhand import localize as _loc
@@ -66,7 +69,7 @@ from jaxhand import objects as _obj
 from jaxhand import occupancy as _occ
 from jaxhand import sim as _sim
 
-__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
+__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp", "grasp_candidates",
            "STATUS_OK", "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK",
            "STATUS_NO_GRASP", "verdict_margins", "margin_choice"]
 
@@ -92,11 +95,12 @@ class PipelineConfig:
         first (``low_score_target`` in their detection record): a score threshold decides what to list,
         while a named class's best box that the depth confirms is the answer to "where is the cup". On seed
         9001 scene 83 the cup's box scored 0.299 (and "can" 0.52 on the same cup). 1.0 turns it off.
-      side: "right", "left" or "auto" (default): which hand grasps. "auto" tries the right hand, then the
-        left one when the target is beyond the right hand's reach or the right hand finds no IK-feasible or
+      side: "right", "left", "both" or "auto" (default): which hand grasps. "auto" tries the right hand, then
+        the left one when the target is beyond the right hand's reach or the right hand finds no IK-feasible or
         validated grasp (seed 8080 scene 82, seed 9191 scene 29: targets 0.61-0.63 m from the right hand's
-        home, 0.27-0.31 m from the left's). The left hand plans as the right hand's mirror image
-        (:func:`jaxhand.grasp.plan_grasps`).
+        home, 0.27-0.31 m from the left's), then both hands at once for a cube within both hands' reach. The
+        left hand plans as the right hand's mirror image (:func:`jaxhand.grasp.plan_grasps`). "both": only
+        two-hand clamps (:func:`jaxhand.bimanual.plan_bimanual`; cubes only, else "no IK solution").
       physics: "mjx" or "c" (validation engine).
       max_candidates: at most this many candidates are validated in one batch (fixed batch: the MJX compile
         is reused across calls; the batch is padded by repeating candidates): the IK-feasible ones by IK
@@ -124,6 +128,7 @@ class PipelineConfig:
       home_xy, left_home_xy: the right / left hand mount's home position in the world xy (metres; the
         left is the right's mirror image across the robot's midline, y = 0).
       grasp: :class:`jaxhand.grasp.GraspConfig` (its ``table_z`` is set from the frame).
+      bimanual: :class:`jaxhand.bimanual.BimanualConfig` of the two-hand clamps (``table_z`` set likewise).
       validation: :class:`jaxhand.sim.ValidationConfig` (its ``table_z`` is set from the frame).
       frames: number of execution frames rendered (0: none). frame_size: (H, W) of those renders.
       seed: PRNG seed of the IK seeds and of the object hypotheses.
@@ -161,6 +166,7 @@ class PipelineConfig:
     home_xy: tuple[float, float] = (0.0, -0.35)
     left_home_xy: tuple[float, float] = (0.0, 0.35)
     grasp: _grasp.GraspConfig = dataclasses.field(default_factory=_grasp.default_config)
+    bimanual: _bi.BimanualConfig = dataclasses.field(default_factory=_bi.default_config)
     validation: _sim.ValidationConfig = dataclasses.field(default_factory=_sim.default_config)
     frames: int = 6
     frame_size: tuple[int, int] = (360, 480)
@@ -173,8 +179,8 @@ class PipelineConfig:
     def __post_init__(self):
         if self.target is not None and self.target not in _obj.CLASSES:
             raise ValueError(f"unknown target class {self.target!r}; expected one of {_obj.CLASSES}")
-        if self.side not in ("right", "left", "auto"):
-            raise ValueError(f"side must be 'right', 'left' or 'auto', got {self.side!r}")
+        if self.side not in ("right", "left", "both", "auto"):
+            raise ValueError(f"side must be 'right', 'left', 'both' or 'auto', got {self.side!r}")
         if self.physics not in ("mjx", "c"):
             raise ValueError(f"physics must be 'mjx' or 'c', got {self.physics!r}")
         if int(self.max_candidates) < 1:
@@ -382,9 +388,31 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
 
 
 def _hand(side: str):
+    """The hand of ``side`` ("right" / "left"), or the (right, left) pair for "both"."""
     from jaxhand.hand import paper_hand
 
-    return paper_hand(side)
+    return (paper_hand("right"), paper_hand("left")) if side == "both" else paper_hand(side)
+
+
+_GRASP_KEYS = (("wrist_pos", "wrist_pos"), ("wrist_quat", "wrist_quat"), ("approach_dir", "approach"),
+               ("q_pre", "q_pre"), ("q_close", "q_close"))
+
+
+def _grasp_fields(c1) -> dict:
+    """A chosen candidate ``[1]``'s wrist pose and joint targets as lists (``[right, left]`` pairs of a two-hand
+    candidate), keyed as in ``PipelineResult.grasp``."""
+    parts = c1.hands() if isinstance(c1, _sim.BimanualCandidates) else (c1,)
+    out = {k: [np.asarray(getattr(p, f)[0]).tolist() for p in parts] for k, f in _GRASP_KEYS}
+    return {k: v[0] for k, v in out.items()} if len(parts) == 1 else out
+
+
+def grasp_candidates(grasp: dict):
+    """The candidate ``[1]`` of a ``PipelineResult.grasp`` record (from its JSON form too), to execute again:
+    :class:`jaxhand.sim.GraspCandidates`, or :class:`jaxhand.sim.BimanualCandidates` when ``hand`` is "both"."""
+    def one(h=None):
+        return _sim.GraspCandidates(*(np.asarray(grasp[k] if h is None else grasp[k][h], np.float32)[None]
+                                      for k, _ in _GRASP_KEYS))
+    return _sim.BimanualCandidates(one(0), one(1)) if grasp.get("hand") == "both" else one()
 
 
 def _pad_to(cands: _sim.GraspCandidates, n: int) -> _sim.GraspCandidates:
@@ -485,16 +513,25 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
     result.target = target
     lo = located[target]
     homes = {"right": cfg.home_xy, "left": cfg.left_home_xy}
-    sides = ("right", "left") if cfg.side == "auto" else (cfg.side,)
-    dists = {sd: float(np.linalg.norm(lo.position[:2] - np.asarray(homes[sd], np.float64))) for sd in sides}
-    within = [sd for sd in sides if dists[sd] <= cfg.reach]
+    dists = {sd: float(np.linalg.norm(lo.position[:2] - np.asarray(homes[sd], np.float64))) for sd in homes}
+    reach = {sd: dists[sd] <= cfg.reach for sd in homes}
+    reach["both"] = reach["right"] and reach["left"]
+    if cfg.side == "auto":
+        # both hands at once only where a two-hand grasp is planned: it comes last, after each hand alone
+        sides = ("right", "left") + (("both",) if lo.kind in _bi.BIMANUAL_KINDS else ())
+    else:
+        sides = (cfg.side,)
+    within = [sd for sd in sides if reach[sd]]
     if not within:
-        where = " and ".join(f"{dists[sd]:.2f} m from the {sd} hand's home" for sd in sides)
+        named = ("right", "left") if cfg.side in ("auto", "both") else (cfg.side,)
+        where = " and ".join(f"{dists[sd]:.2f} m from the {sd} hand's home" for sd in named)
         result.status, result.message = STATUS_UNREACHABLE, (
-            f"the {lo.kind} is {where}, beyond the reach of {cfg.reach:.2f} m")
+            f"the {lo.kind} is {where}, beyond the reach of {cfg.reach:.2f} m"
+            + (" (a grasp with both hands needs both within reach)" if cfg.side == "both" else ""))
         return result
 
     gcfg = dataclasses.replace(cfg.grasp, table_z=tz)
+    bcfg = dataclasses.replace(cfg.bimanual, table_z=tz)
     vcfg = dataclasses.replace(cfg.validation, table_z=tz)
     K = (6 if cfg.physics == "c" else 1) if cfg.hypotheses is None else int(cfg.hypotheses)
     rollouts = (256 if cfg.physics == "c" else 64) if cfg.max_rollouts is None else int(cfg.max_rollouts)
@@ -515,7 +552,14 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         the candidates go to ``result.candidates`` with their hand."""
         hand = _hand(side)
         key = jax.random.PRNGKey(cfg.seed)
-        plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
+        if side == "both":
+            if lo.kind not in _bi.BIMANUAL_KINDS:
+                return STATUS_NO_IK, (f"grasps with both hands are planned for {_bi.BIMANUAL_KINDS} only, "
+                                      f"not for a {lo.kind}"), hand, None
+            plan = clock.stage("plan", _bi.plan_bimanual, *hand, lo.spec, lo.position, lo.yaw, bcfg,
+                               right_home_xy=cfg.home_xy)
+        else:
+            plan = clock.stage("plan", _grasp.plan_grasps, hand, lo.spec, lo.position, lo.yaw, gcfg, key=key)
         first = len(result.candidates)
         result.candidates.extend({"hand": side, "approach": str(plan.approach_kind[j]),
                                   "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
@@ -523,6 +567,14 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                                  for j in range(len(plan.feasible)))
         feas = np.flatnonzero(plan.feasible)
         near = np.flatnonzero(~plan.feasible & plan.table_clear & (plan.ik_error <= cfg.near_ik_error))
+        if side == "both":
+            near = near[:0]             # a clamp is infeasible only by the table or a clash of the hands
+            if feas.size == 0:
+                return STATUS_NO_IK, (
+                    f"no two-hand clamp of the {lo.kind} keeps both hands clear of the table and of each other "
+                    f"({int(np.sum(plan.table_clear))} of {len(plan.feasible)} clear the table; the closest pair "
+                    f"of hands among them {float(np.max(plan.hand_gap[plan.table_clear], initial=-np.inf)) * 1000:.1f} mm "
+                    "apart)"), hand, None
         if feas.size == 0 and near.size == 0:
             return STATUS_NO_IK, (
                 f"the {lo.kind} is within reach of the {side} hand, but no grasp candidate's fingertip targets "
@@ -571,7 +623,8 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         # over the hypotheses, then the smaller IK error (margin_choice).
         best = margin_choice(succ, margin, plan.ik_error[order])
         if best < 0:
-            return STATUS_NO_GRASP, (f"none of the {n} validated candidates of the {side} hand held the {lo.kind} "
+            who = "with both hands" if side == "both" else f"of the {side} hand"
+            return STATUS_NO_GRASP, (f"none of the {n} validated candidates {who} held the {lo.kind} "
                                      f"in simulation (on any of {K} object hypotheses)"), hand, None
         K_all, held_best = K, float(held[best])
         M_req = (8 if cfg.physics == "c" and K > 1 else 0) if cfg.refine is None else int(cfg.refine)
@@ -604,11 +657,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         result.grasp = {"candidate": first + j, "approach": str(plan.approach_kind[j]),
                         "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
                         "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
-                        "wrist_pos": np.asarray(c1.wrist_pos[0]).tolist(),
-                        "wrist_quat": np.asarray(c1.wrist_quat[0]).tolist(),
-                        "approach_dir": np.asarray(c1.approach[0]).tolist(),
-                        "q_pre": np.asarray(c1.q_pre[0]).tolist(), "q_close": np.asarray(c1.q_close[0]).tolist(),
-                        "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
+                        **_grasp_fields(c1), "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
                         "hand": side}
         return STATUS_OK, "", hand, c1
 
@@ -793,7 +842,9 @@ def _padded(obstacles: list, margin: float) -> list:
 
 def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.ValidationConfig, *,
                   frames: int = 6, frame_size=(360, 480), obstacles=(), static_boxes=()) -> dict:
-    """Runs one candidate once on MuJoCo's C engine on the given object (and ``obstacles``, ``(spec, pos,
+    """Runs one candidate (``hand`` a ``HandModel`` and ``cand`` :class:`jaxhand.sim.GraspCandidates` ``[1]``, or
+    ``hand`` the (right, left) pair and ``cand`` :class:`jaxhand.sim.BimanualCandidates` ``[1]``) once on MuJoCo's C
+    engine on the given object (and ``obstacles``, ``(spec, pos,
     quat)`` of the other objects on the table; ``static_boxes``, ``[M, 6]`` fixed boxes) and renders ``frames``
     RGB frames evenly over the schedule (first and last included). The verdict comes from the same run, with
     the validation's criteria and checkpoint conventions (:meth:`jaxhand.sim.GraspValidator.run_c`), so it
@@ -812,7 +863,7 @@ def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.V
     rec_q = np.zeros((len(ck), m.nq))
     rec_p = np.zeros(len(ck))
     vmax, reset = 0.0, False
-    adr = v._sensor_adr
+    adrs = v._sensor_adrs
     out = []
     at = set(np.linspace(0, v.T - 1, frames).round().astype(int).tolist()) if frames > 0 else set()
     h, w = frame_size
@@ -839,9 +890,8 @@ def execute_grasp(hand, spec, pos, yaw, cand: _sim.GraspCandidates, vcfg: _sim.V
             for i, c in enumerate(ck):
                 if t + 1 == c:
                     rec_q[i] = d.qpos
-                if t == c:
-                    found = d.sensordata[adr] > 0
-                    rec_p[i] = max(-d.sensordata[adr + 1], 0.0) if found else 0.0
+                if t == c:     # the deepest of each hand's hand-object contacts
+                    rec_p[i] = max([max(-d.sensordata[a + 1], 0.0) if d.sensordata[a] > 0 else 0.0 for a in adrs])
             vel = np.abs(d.qvel)
             vmax = max(vmax, float(vel.max())) if np.all(np.isfinite(vel)) else math.inf
             reset |= abs(d.time - (t + 1) * m.opt.timestep) > 0.5 * m.opt.timestep

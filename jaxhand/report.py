@@ -74,7 +74,8 @@ def _md(report: dict, pictures: dict) -> str:
         lines += [f"Chosen: candidate {g['candidate']}, {g['approach']} approach, {g['preshape']} pre-shape"
                   + (f" wrapping {math.degrees(g['wrap']):.0f} deg past the widest chord" if g.get("wrap") else "")
                   + ", "
-                  f"{g['hand']} hand, IK error {g['ik_error'] * 1000:.2f} mm; validation: lift "
+                  + ("both hands (a two-palm clamp), " if g["hand"] == "both" else f"{g['hand']} hand, ")
+                  + f"IK error {g['ik_error'] * 1000:.2f} mm; validation: lift "
                   f"{v['lift'] * 100:.1f} cm, displacement under disturbance {v['displacement'] * 1000:.1f} mm"
                   + (f"; held on {g['hypotheses_held']:.0%} of {g['hypotheses']} object hypotheses (the perceived "
                      "object and draws from its class and the localization error)" if "hypotheses" in g else "")

@@ -40,6 +40,13 @@ object in the hand base frame,
 ``success = lifted & held & penetration & table & stable & ~invalid``. Nothing raises for a bad or unstable
 candidate; shape / type errors of the inputs raise at the boundary.
 
+Two hands (``GraspValidator((right, left), ...)``, :class:`BimanualCandidates`): both hands on their own mounts in
+one model (names prefixed ``right_`` / ``left_``; qpos: right mount 6 + hand 21, left mount 6 + hand 21, object 7,
+obstacles; ctrl: right 28, left 28, disturbance 3), on the same schedule; the left hand's geoms carry contype 32,
+so the two hands collide with each other and never with themselves. Verdict as above with ``held`` taken in both
+hands' frames (the larger displacement), ``penetration`` the deepest of either hand's contacts and ``table`` over
+both hands. Used for the two-palm clamps of :mod:`jaxhand.bimanual` (the seed's Figure 9 b).
+
 Checkpoint ``i`` means "the state after ``i`` steps": MJX reads the qpos before scan iteration ``i`` and the
 contacts that iteration's ``mjx.step`` computes at that state; the C engine reads rollout state row ``i - 1``
 and the contact sensor of row ``i`` (computed during step ``i + 1`` at the same state).
@@ -61,17 +68,23 @@ import numpy as np
 
 from . import mjcf as _mjcf
 
-__all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "ValidationResult",
+__all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "BimanualCandidates",
+           "ValidationResult",
            "GraspValidator", "RobustValidator", "validation_xml", "agreement"]
 
 _DIRS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32)
 HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
-OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1 | 4
+# the second hand of a two-hand model: its own bit, so that the two hands collide with each other (neither
+# collides with itself) and with everything the first hand collides with
+SECOND_HAND_CONTYPE, SECOND_HAND_CONAFFINITY = 32, 1
+OBJECT_CONTYPE, OBJECT_CONAFFINITY = 2, 1 | 4 | 32
 TABLE_CONTYPE, TABLE_CONAFFINITY = 4, 0
-OBSTACLE_CONTYPE, OBSTACLE_CONAFFINITY = 8, 1 | 2 | 4
+OBSTACLE_CONTYPE, OBSTACLE_CONAFFINITY = 8, 1 | 2 | 4 | 32
 # static boxes stop the hand only: a world-fixed box the object touched would be a wall it cannot push away, and
 # grasps that held only because the object leaned on such a wall failed on the real (movable) neighbour
-STATIC_CONTYPE, STATIC_CONAFFINITY = 16, 1
+STATIC_CONTYPE, STATIC_CONAFFINITY = 16, 1 | 32
+HAND_PREFIXES = ("right_", "left_")
+"""Name prefixes of the two hands in a two-hand validation model (a one-hand model has none)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,6 +252,45 @@ class GraspCandidates:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class BimanualCandidates:
+    """B grasp candidates of two hands on one object at once: row b is ``right[b]`` and ``left[b]`` together
+    (each a :class:`GraspCandidates` ``[B]`` of that hand; world frame, metres, radians). Both hands follow the
+    same schedule (approach, close, lift, hold, disturbance) in the same steps."""
+
+    right: GraspCandidates
+    left: GraspCandidates
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.right.wrist_pos.shape[0])
+
+    def __getitem__(self, idx) -> "BimanualCandidates":
+        return jax.tree.map(lambda x: x[idx], self)
+
+    @staticmethod
+    def concatenate(parts) -> "BimanualCandidates":
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
+
+    def checked(self) -> "BimanualCandidates":
+        """Both hands' candidates checked (:meth:`GraspCandidates.checked`), with one batch size.
+
+        Raises: ValueError / TypeError as :meth:`GraspCandidates.checked`, or when the batch sizes differ.
+        """
+        if not isinstance(self.right, GraspCandidates) or not isinstance(self.left, GraspCandidates):
+            raise TypeError("BimanualCandidates.right and .left must be GraspCandidates, got "
+                            f"{type(self.right).__name__}, {type(self.left).__name__}")
+        r, l = self.right.checked(), self.left.checked()
+        if r.batch_size != l.batch_size:
+            raise ValueError(f"the right hand has {r.batch_size} candidates and the left {l.batch_size}")
+        return BimanualCandidates(right=r, left=l)
+
+    def hands(self) -> tuple:
+        """(right, left) :class:`GraspCandidates`."""
+        return (self.right, self.left)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class ValidationResult:
     """Per-candidate verdicts ``[B]`` (see the module docstring for the criteria).
 
@@ -274,12 +326,28 @@ def agreement(a: ValidationResult, b: ValidationResult) -> float:
 
 
 # ------------------------------------------------------------------------------------------------------------
+def _hands_of(hand) -> tuple:
+    """``hand`` (one ``HandModel``) or ``(right, left)`` -> a tuple of 1 or 2 hands, checked."""
+    hands = tuple(hand) if isinstance(hand, (tuple, list)) else (hand,)
+    if len(hands) not in (1, 2):
+        raise ValueError(f"a validation model has one hand or two (right, left), got {len(hands)}")
+    if len(hands) == 2 and tuple(getattr(h, "side", None) for h in hands) != ("right", "left"):
+        raise ValueError("a two-hand validation model takes (right hand, left hand), got sides "
+                         f"{tuple(getattr(h, 'side', None) for h in hands)}")
+    for h in hands:
+        if not np.allclose(np.asarray(h.mount, np.float64), np.eye(4), atol=1e-9):
+            raise ValueError("the validation model needs hands with identity mount (paper_hand(side))")
+    return hands
+
+
 def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
                    mjcf_config=None, *, engine: str = "mjx", obstacles=(), static_boxes=()) -> str:
     """MJCF of the validation scene: hand on its mount + one object + table plane (+ disturbance motors).
 
     Args:
-      hand: ``HandModel`` with identity ``mount`` (``paper_hand(side)``).
+      hand: ``HandModel`` with identity ``mount`` (``paper_hand(side)``), or ``(right, left)``: both hands on
+        their own mounts (names prefixed :data:`HAND_PREFIXES`; the two hands collide with each other, the
+        left through contype 32), for grasps with both hands at once (:class:`BimanualCandidates`).
       spec: ``jaxhand.objects.ObjectSpec``.
       object_pos: ``[3]`` object body position (world, metres); e.g. ``(x, y, table_z + object_half_height)``.
       object_quat: optional ``[4]`` (w, x, y, z).
@@ -294,21 +362,24 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         cannot lean on what is in truth something movable.
 
     Returns:
-      str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21), object free joint (7), then 7 per
-      obstacle; ctrl: mount (6), gears (22), object force (3).
+      str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21) [, the left hand's mount (6) and hand
+      (21)], object free joint (7), then 7 per obstacle; ctrl: mount (6), gears (22) [, the left hand's mount
+      (6) and gears (22)], object force (3).
 
     Raises:
-      ValueError: unknown engine, a hand with a non-identity mount, bad object pose (via objects).
+      ValueError: unknown engine, a hand with a non-identity mount, two hands not (right, left), bad object
+        pose (via objects).
     """
     from . import objects as _objects
 
     cfg = default_config() if config is None else config
     if engine not in ("mjx", "c"):
         raise ValueError(f"engine must be 'mjx' or 'c', got {engine!r}")
-    if not np.allclose(np.asarray(hand.mount, np.float64), np.eye(4), atol=1e-9):
-        raise ValueError("the validation model needs a hand with identity mount (paper_hand(side))")
-    parts = _mjcf.hand_parts(hand, mjcf_config, mount=True, self_collision=False, contype=HAND_CONTYPE,
-                             conaffinity=HAND_CONAFFINITY)
+    hands = _hands_of(hand)
+    masks = [(HAND_CONTYPE, HAND_CONAFFINITY), (SECOND_HAND_CONTYPE, SECOND_HAND_CONAFFINITY)]
+    prefixes = ("",) if len(hands) == 1 else HAND_PREFIXES
+    all_parts = [_mjcf.hand_parts(h, mjcf_config, prefix=pre, mount=True, self_collision=False, contype=ct,
+                                  conaffinity=ca) for h, pre, (ct, ca) in zip(hands, prefixes, masks)]
     obj = _objects.object_body_xml(spec, "object", object_pos, object_quat, contype=OBJECT_CONTYPE,
                                    conaffinity=OBJECT_CONAFFINITY, condim=cfg.object_condim)
     obs_xml, obs_assets = [], []
@@ -332,8 +403,10 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
     custom = f"<custom>\n{chr(10).join(numerics)}\n</custom>\n" if numerics else ""
     sensor = ""
     if engine == "c":
-        sensor = (f'<sensor>\n<contact name="hand_object" subtree1="{parts.root}" body2="object" '
-                  'data="found dist" reduce="mindist" num="1"/>\n</sensor>\n')
+        sensor = "<sensor>\n" + "".join(
+            f'<contact name="{pre}hand_object" subtree1="{parts.root}" body2="object" '
+            'data="found dist" reduce="mindist" num="1"/>\n' for pre, parts in zip(prefixes, all_parts)) \
+            + "</sensor>\n"
     motors = "\n".join(
         f'<motor name="disturb_{ax}" joint="object_free" gear="{_mjcf._fmt(g)}" '
         f'ctrlrange="{-fmax:.6g} {fmax:.6g}"/>'
@@ -349,8 +422,8 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         '<light pos="0 0 1.5" dir="0 0 -1"/>\n'
         f'<geom name="table" type="plane" size="2 2 0.05" pos="0 0 {cfg.table_z:.10g}" '
         f'contype="{TABLE_CONTYPE}" conaffinity="{TABLE_CONAFFINITY}" rgba="0.6 0.5 0.4 1"/>\n'
-        f"{parts.body}\n{obj}\n{chr(10).join(obs_xml)}\n</worldbody>\n"
-        f"<actuator>\n{parts.actuator}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
+        f"{chr(10).join(p.body for p in all_parts)}\n{obj}\n{chr(10).join(obs_xml)}\n</worldbody>\n"
+        f"<actuator>\n{chr(10).join(p.actuator for p in all_parts)}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
 
 
 def _cpu_device():
@@ -361,12 +434,15 @@ def _cpu_device():
         return jax.devices()[0]
 
 
-def _c_records(st, se, ck, adr, nq, nv, expect, dt):
+def _c_records(st, se, ck, adrs, nq, nv, expect, dt):
     """Checkpoint records of C rollouts: rollout ``state [n, T, nstate]`` and ``sensordata [n, T, ns]`` ->
-    (qpos at the checkpoints [n, K, nq], hand-object penetration [n, K], max |qvel| [n], reset [n])."""
+    (qpos at the checkpoints [n, K, nq], hand-object penetration [n, K] (the deepest over the contact sensors
+    at ``adrs``, one per hand), max |qvel| [n], reset [n])."""
     q = st[:, ck - 1, 1:1 + nq]
-    found = se[:, ck, adr] > 0
-    pen = np.where(found, np.maximum(-se[:, ck, adr + 1], 0.0), 0.0)
+    pen = np.zeros(q.shape[:2])
+    for adr in adrs:
+        found = se[:, ck, adr] > 0
+        pen = np.maximum(pen, np.where(found, np.maximum(-se[:, ck, adr + 1], 0.0), 0.0))
     vel = np.abs(st[:, :, 1 + nq:1 + nq + nv])
     vmax = np.where(np.isfinite(vel).all(axis=(1, 2)), vel.max(axis=(1, 2)), np.inf)
     reset = np.any(np.abs(st[:, :, 0] - expect) > 0.5 * dt, axis=1)
@@ -382,7 +458,10 @@ class GraspValidator:
     """Validation of grasp candidates on one object, in MJX and in MuJoCo C.
 
     Args:
-      hand: ``HandModel`` (identity mount).
+      hand: ``HandModel`` (identity mount); or ``(right, left)`` for grasps with both hands at once, whose
+        candidates are then :class:`BimanualCandidates` (both hands follow one schedule; the verdict's
+        displacement is the larger of the object's displacements in either hand, the penetration the deepest
+        of either hand's contacts, the table check covers both hands).
       spec: ``ObjectSpec`` of the object.
       object_pos: ``[3]`` object position (world); default: resting upright on the table at the origin.
       object_quat: optional ``[4]`` (w, x, y, z).
@@ -391,9 +470,9 @@ class GraspValidator:
         object's in qpos. Default none. static_boxes: fixed boxes ``[M, 6]`` (see :func:`validation_xml`).
 
     Attributes:
-      config, hand, spec; ``xml`` / ``xml_c`` (MJX / C variants), ``model`` / ``model_c`` (MjModel),
-      ``mjx_model`` (created on first MJX use), ``T`` (steps), ``nu``; index slices ``q_mount`` (0:6),
-      ``q_hand`` (6:27), ``q_object`` (27:34) into qpos.
+      config, hand (the first hand), hands (all), spec; ``xml`` / ``xml_c`` (MJX / C variants), ``model`` /
+      ``model_c`` (MjModel), ``mjx_model`` (created on first MJX use), ``T`` (steps), ``nu``; index slices
+      ``q_mount`` (0:6), ``q_hand`` (6:27), ``q_object`` (27:34; 54:61 with two hands) into qpos.
 
     Raises:
       ValueError: as :func:`validation_xml`.
@@ -406,7 +485,9 @@ class GraspValidator:
         self.config = default_config() if config is None else config
         if not isinstance(self.config, ValidationConfig):
             raise TypeError(f"config must be a ValidationConfig, got {type(self.config).__name__}")
-        self.hand, self.spec = hand, spec
+        self.hands = _hands_of(hand)
+        self.hand, self.spec = self.hands[0], spec
+        H = len(self.hands)
         self.mjcf_config = _mjcf.default_config() if mjcf_config is None else mjcf_config
         if object_pos is None:
             object_pos = (0.0, 0.0, _objects.object_rest_z(spec, self.config.table_z))
@@ -420,23 +501,31 @@ class GraspValidator:
         self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.model_c = mujoco.MjModel.from_xml_string(self.xml_c)
         m = self.model
-        self.q_mount, self.q_hand, self.q_object = slice(0, 6), slice(6, 27), slice(27, 34)
+        o = 27 * H                                     # the object's free joint follows the hands' 27 each
+        self._o = o
+        self.q_mount, self.q_hand, self.q_object = slice(0, 6), slice(6, 27), slice(o, o + 7)
+        self.prefixes = ("",) if H == 1 else HAND_PREFIXES
         names = [m.joint(i).name for i in range(m.njnt)]
-        if names[:6] != list(_mjcf.MOUNT_JOINTS) or names[6:27] != list(hand.joint_names) or \
-                m.jnt_qposadr[m.joint("object_free").id] != 27 or m.nq != 34 + 7 * len(self.obstacles):
+        want = [n for pre, h in zip(self.prefixes, self.hands)
+                for n in [pre + j for j in _mjcf.MOUNT_JOINTS] + [pre + j for j in h.joint_names]]
+        if names[:o] != want or m.jnt_qposadr[m.joint("object_free").id] != o or \
+                m.nq != o + 7 + 7 * len(self.obstacles):
             raise RuntimeError("unexpected qpos layout of the validation model")
         self.T = self.config.total_steps
         self.nu = m.nu
         self.object_body = m.body("object").id
         self.object_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] == self.object_body
                                       and m.geom_contype[g] | m.geom_conaffinity[g]], np.int32)
-        hand_bodies = {m.body(n).id for n in _mjcf.hand_parts(hand, self.mjcf_config, mount=True).body_names}
+        hand_bodies = {m.body(n).id for h, pre in zip(self.hands, self.prefixes)
+                       for n in _mjcf.hand_parts(h, self.mjcf_config, prefix=pre, mount=True).body_names}
         self.hand_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in hand_bodies
                                     and m.geom_contype[g] | m.geom_conaffinity[g]], np.int32)
         self.object_mass = float(m.body_subtreemass[self.object_body])
         self.force = float(self.config.disturb_accel * self.object_mass)
-        self.object_z0 = float(m.qpos0[29])
-        self._sensor_adr = int(self.model_c.sensor_adr[self.model_c.sensor("hand_object").id])
+        self.object_z0 = float(m.qpos0[o + 2])
+        mc = self.model_c
+        self._sensor_adrs = tuple(int(mc.sensor_adr[mc.sensor(f"{pre}hand_object").id]) for pre in self.prefixes)
+        self._sensor_adr = self._sensor_adrs[0]
         # table check: per finger (MCP/CMC, PIP/MCP, DIP/IP, tip) capsule radii; palm box in the palm frame
         c = self.mjcf_config
         radii = []
@@ -444,11 +533,11 @@ class GraspValidator:
             r1, r2, r3 = c.thumb_radius if f == 0 else c.finger_radius
             radii.append([r1, max(r1, r2), max(r2, r3), r3])
         self._tip_radii = jnp.asarray(np.array(radii, np.float32).reshape(-1))
-        pts, r_palm = _mjcf.palm_points(hand, c)
-        self._palm_points = jnp.asarray(pts, jnp.float32)
-        self._palm_radius = float(r_palm)
-        self._lo = np.asarray(hand.lower, np.float32)
-        self._hi = np.asarray(hand.upper, np.float32)
+        palm = [_mjcf.palm_points(h, c) for h in self.hands]
+        self._palm_points = [jnp.asarray(pts, jnp.float32) for pts, _ in palm]
+        self._palm_radius = float(palm[0][1])
+        self._lo = [np.asarray(h.lower, np.float32) for h in self.hands]
+        self._hi = [np.asarray(h.upper, np.float32) for h in self.hands]
         self._mjx_model = None
         self._mjx_fn = None
         self._cin_fn = None
@@ -456,19 +545,40 @@ class GraspValidator:
         self.last_c_timing = None
 
     # -- schedule ----------------------------------------------------------------------------------------
-    def _sanitize(self, c: GraspCandidates):
-        """(candidates with non-finite rows replaced by a safe stand-in, invalid [B] bool)."""
-        bad = jnp.zeros(c.wrist_pos.shape[0], bool)
-        for x in (c.wrist_pos, c.wrist_quat, c.approach, c.q_pre, c.q_close):
-            bad = bad | ~jnp.all(jnp.isfinite(x), axis=-1)
-        bad = bad | (jnp.linalg.norm(c.wrist_quat, axis=-1) < 1e-6) | (jnp.linalg.norm(c.approach, axis=-1) < 1e-6)
-        safe = GraspCandidates(
-            wrist_pos=jnp.asarray([0.0, 0.0, 0.5], jnp.float32) + jnp.zeros_like(c.wrist_pos),
-            wrist_quat=jnp.asarray([1.0, 0, 0, 0], jnp.float32) + jnp.zeros_like(c.wrist_quat),
-            approach=jnp.asarray([0.0, 0, -1], jnp.float32) + jnp.zeros_like(c.approach),
-            q_pre=jnp.zeros_like(c.q_pre), q_close=jnp.zeros_like(c.q_close))
-        pick = lambda s, x: jnp.where(bad[:, None], s, x)
-        return jax.tree.map(pick, safe, c), bad
+    def _parts(self, c) -> tuple:
+        """Per-hand :class:`GraspCandidates` of candidates ``c`` (batched or one row)."""
+        return c.hands() if isinstance(c, BimanualCandidates) else (c,)
+
+    def _whole(self, parts):
+        return parts[0] if len(parts) == 1 else BimanualCandidates(*parts)
+
+    def _checked(self, cands):
+        """``cands.checked()``, of the kind this model's hands take."""
+        want = GraspCandidates if len(self.hands) == 1 else BimanualCandidates
+        if not isinstance(cands, want):
+            raise TypeError(f"a validator with {len(self.hands)} hand(s) takes {want.__name__}, got "
+                            f"{type(cands).__name__}")
+        return cands.checked()
+
+    def _sanitize(self, c):
+        """(candidates with non-finite rows replaced by a safe stand-in, invalid [B] bool); a row of two hands
+        is invalid when either hand's is, and then both get their stand-in (the second hand 0.3 m along +y)."""
+        parts = self._parts(c)
+        bad = jnp.zeros(parts[0].wrist_pos.shape[0], bool)
+        for p in parts:
+            for x in (p.wrist_pos, p.wrist_quat, p.approach, p.q_pre, p.q_close):
+                bad = bad | ~jnp.all(jnp.isfinite(x), axis=-1)
+            bad = bad | (jnp.linalg.norm(p.wrist_quat, axis=-1) < 1e-6) | (jnp.linalg.norm(p.approach, axis=-1) < 1e-6)
+        out = []
+        for h, p in enumerate(parts):
+            safe = GraspCandidates(
+                wrist_pos=jnp.asarray([0.0, 0.3 * h, 0.5], jnp.float32) + jnp.zeros_like(p.wrist_pos),
+                wrist_quat=jnp.asarray([1.0, 0, 0, 0], jnp.float32) + jnp.zeros_like(p.wrist_quat),
+                approach=jnp.asarray([0.0, 0, -1], jnp.float32) + jnp.zeros_like(p.approach),
+                q_pre=jnp.zeros_like(p.q_pre), q_close=jnp.zeros_like(p.q_close))
+            pick = lambda s, x: jnp.where(bad[:, None], s, x)
+            out.append(jax.tree.map(pick, safe, p))
+        return self._whole(out), bad
 
     def _start(self, c1: GraspCandidates):
         """Per candidate (no batch dim): start and grasp mount targets, hinge angles, unit approach."""
@@ -477,38 +587,43 @@ class GraspValidator:
         p0 = c1.wrist_pos - self.config.approach_distance * a
         return p0, c1.wrist_pos, m6[3:]
 
-    def _ctrl_at(self, c1: GraspCandidates, t, force=None):
-        """Controls ``[nu]`` at step index ``t`` (float scalar) for one candidate; ``force``: disturbance
-        magnitude (newtons; default this object's ``disturb_accel * mass``)."""
+    def _ctrl_at(self, c1, t, force=None):
+        """Controls ``[nu]`` at step index ``t`` (float scalar) for one candidate (one row of each hand);
+        ``force``: disturbance magnitude (newtons; default this object's ``disturb_accel * mass``)."""
         cfg = self.config
-        lo, hi = jnp.asarray(self._lo), jnp.asarray(self._hi)
-        p0, pw, ang = self._start(c1)
         ta, tc, tl, th = cfg.approach_steps, cfg.close_steps, cfg.lift_steps, cfg.hold_steps
         s_app = _smooth((t + 1.0) / ta)
         s_cl = _smooth((t + 1.0 - ta) / tc)
         s_lift = _smooth((t + 1.0 - ta - tc) / tl)
-        pos = p0 + (pw - p0) * s_app + jnp.asarray([0.0, 0.0, cfg.lift_height], jnp.float32) * s_lift
-        q = jnp.clip(c1.q_pre + (c1.q_close - c1.q_pre) * s_cl, lo, hi)
+        hands = []
+        for h, p in enumerate(self._parts(c1)):
+            p0, pw, ang = self._start(p)
+            pos = p0 + (pw - p0) * s_app + jnp.asarray([0.0, 0.0, cfg.lift_height], jnp.float32) * s_lift
+            q = jnp.clip(p.q_pre + (p.q_close - p.q_pre) * s_cl, jnp.asarray(self._lo[h]), jnp.asarray(self._hi[h]))
+            hands += [pos, ang, _mjcf.gear_ctrl(q)]
         td = t - (ta + tc + tl + th)
         j = jnp.floor(td / cfg.disturb_steps).astype(jnp.int32)
         on = (td >= 0) & (j < 6)
         f = jnp.where(on, self.force if force is None else force, 0.0) * jnp.asarray(_DIRS)[jnp.clip(j, 0, 5)]
-        return jnp.concatenate([pos, ang, _mjcf.gear_ctrl(q), f]).astype(jnp.float32)
+        return jnp.concatenate(hands + [f]).astype(jnp.float32)
 
-    def controls(self, cands: GraspCandidates):
+    def controls(self, cands):
         """``[B, T, nu]`` float32 controls of the whole schedule (the C engine's input; MJX computes the same
         values step by step in-graph). Non-finite candidates get the stand-in's controls."""
-        return self._c_inputs(cands.checked())[0]
+        return self._c_inputs(self._checked(cands))[0]
 
-    def initial_qpos(self, cands: GraspCandidates):
-        """``[B, nq]`` float32 initial joint values (mount at the approach start, fingers at ``q_pre``)."""
-        return self._c_inputs(cands.checked())[1]
+    def initial_qpos(self, cands):
+        """``[B, nq]`` float32 initial joint values (mounts at the approach start, fingers at ``q_pre``)."""
+        return self._c_inputs(self._checked(cands))[1]
 
     def _qpos0_one(self, c1):
-        p0, _, ang = self._start(c1)
-        lo, hi = jnp.asarray(self._lo), jnp.asarray(self._hi)
         q0 = jnp.asarray(self.model.qpos0, jnp.float32)
-        return q0.at[0:3].set(p0).at[3:6].set(ang).at[6:27].set(jnp.clip(c1.q_pre, lo, hi))
+        for h, p in enumerate(self._parts(c1)):
+            p0, _, ang = self._start(p)
+            b = 27 * h
+            q = jnp.clip(p.q_pre, jnp.asarray(self._lo[h]), jnp.asarray(self._hi[h]))
+            q0 = q0.at[b:b + 3].set(p0).at[b + 3:b + 6].set(ang).at[b + 6:b + 27].set(q)
+        return q0
 
     # -- MJX ---------------------------------------------------------------------------------------------
     @property
@@ -540,7 +655,7 @@ class GraspValidator:
         d = mjx.make_data(mx)
         q0 = self._qpos0_one(c1)
         if qpos_object is not None:
-            q0 = q0.at[27:34].set(qpos_object)
+            q0 = q0.at[self.q_object].set(qpos_object)
         d = d.replace(qpos=q0.astype(d.qpos.dtype))
         nq = d.qpos.shape[0]
 
@@ -573,16 +688,16 @@ class GraspValidator:
                        reset=jnp.zeros(rec_p.shape[0], bool), invalid=invalid)
         return records, self.evaluate(records)
 
-    def run_mjx(self, cands: GraspCandidates):
+    def run_mjx(self, cands):
         """Simulate in MJX (one jit(vmap(scan)) per batch size, compiled once and cached).
 
         Returns:
-          ``(records, ValidationResult)``; records: ``qpos [B, 3, 34]`` at the checkpoints, ``penetration
+          ``(records, ValidationResult)``; records: ``qpos [B, 3, nq]`` at the checkpoints, ``penetration
           [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``.
         Raises:
-          ValueError / TypeError: bad candidate shapes or types.
+          ValueError / TypeError: bad candidate shapes or types (:class:`BimanualCandidates` for two hands).
         """
-        c = cands.checked()
+        c = self._checked(cands)
         if self._mjx_fn is None:
             self._mjx_fn = jax.jit(self._mjx_run)
         return self._mjx_fn(self.mjx_model, c)
@@ -611,7 +726,7 @@ class GraspValidator:
         t_start = time.perf_counter()
         cpu = _cpu_device()
         with jax.default_device(cpu):
-            c = jax.device_put(cands.checked(), cpu)
+            c = jax.device_put(self._checked(cands), cpu)
         invalid = np.zeros(c.batch_size, bool)
         m = self.model_c
         nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
@@ -651,7 +766,7 @@ class GraspValidator:
                 r.rollout(m, datas, init, ctrl, state=st, sensordata=se)
                 t2 = time.perf_counter()
                 out_q[b0:b1], out_p[b0:b1], vmax[b0:b1], reset[b0:b1] = _c_records(
-                    st, se, ck, self._sensor_adr, nq, nv, expect, m.opt.timestep)
+                    st, se, ck, self._sensor_adrs, nq, nv, expect, m.opt.timestep)
                 t_prep += (t1 - t0) + (time.perf_counter() - t2)
                 t_sim += t2 - t1
         records = dict(qpos=out_q.astype(np.float32), penetration=out_p.astype(np.float32),
@@ -682,9 +797,9 @@ class GraspValidator:
         n = min(chunk, batch_size)
         cpu = _cpu_device()
         z = lambda *s: np.zeros(s, np.float32)
-        dummy = GraspCandidates(wrist_pos=z(n, 3), wrist_quat=z(n, 4) + np.array([1, 0, 0, 0], np.float32),
-                                approach=z(n, 3) + np.array([0, 0, -1], np.float32), q_pre=z(n, 21),
-                                q_close=z(n, 21))
+        dummy = self._whole([GraspCandidates(wrist_pos=z(n, 3), wrist_quat=z(n, 4) + np.array([1, 0, 0, 0], np.float32),
+                                             approach=z(n, 3) + np.array([0, 0, -1], np.float32), q_pre=z(n, 21),
+                                             q_close=z(n, 21)) for _ in self.hands])
         K = len(self.config.checkpoints)
         rec = dict(qpos=z(batch_size, K, self.model.nq), penetration=z(batch_size, K), max_speed=z(batch_size),
                    reset=np.zeros(batch_size, bool), invalid=np.zeros(batch_size, bool))
@@ -700,22 +815,28 @@ class GraspValidator:
 
     # -- verdict -----------------------------------------------------------------------------------------
     def hand_lowest_z(self, qpos):
-        """``[...]`` lowest z (world) of the hand's capsules (fingers and palm) from joint values ``qpos [..., 34]``
-        (or ``[..., 27]``: mount + hand), by the D-H FK of ``jaxhand.hand``."""
+        """``[...]`` lowest z (world) of the hands' capsules (fingers and palm) from joint values ``qpos [...,
+        nq]`` (or the hands' first ``27 * hands``: mount + hand each), by the D-H FK of ``jaxhand.hand``."""
         qpos = jnp.asarray(qpos)
-        p, R = _mjcf.mount_pose(qpos[..., 0:6])
-        fk = self.hand.fk(qpos[..., 6:27])
-        pts = fk.frames[..., 1:, :3, 3]                                       # [..., 20, 3] MCP, PIP, DIP, tip
-        z = jnp.einsum("...j,...kj->...k", R[..., 2, :], pts) + p[..., None, 2] - self._tip_radii
-        pc = jnp.einsum("...ij,kj->...ki", fk.palm[..., :3, :3], self._palm_points) + fk.palm[..., None, :3, 3]
-        zc = jnp.einsum("...j,...kj->...k", R[..., 2, :], pc) + p[..., None, 2] - self._palm_radius
-        return jnp.minimum(jnp.min(z, -1), jnp.min(zc, -1))
+        low = None
+        for h, hand in enumerate(self.hands):
+            b = 27 * h
+            p, R = _mjcf.mount_pose(qpos[..., b:b + 6])
+            fk = hand.fk(qpos[..., b + 6:b + 27])
+            pts = fk.frames[..., 1:, :3, 3]                                   # [..., 20, 3] MCP, PIP, DIP, tip
+            z = jnp.einsum("...j,...kj->...k", R[..., 2, :], pts) + p[..., None, 2] - self._tip_radii
+            pc = (jnp.einsum("...ij,kj->...ki", fk.palm[..., :3, :3], self._palm_points[h])
+                  + fk.palm[..., None, :3, 3])
+            zc = jnp.einsum("...j,...kj->...k", R[..., 2, :], pc) + p[..., None, 2] - self._palm_radius
+            lz = jnp.minimum(jnp.min(z, -1), jnp.min(zc, -1))
+            low = lz if low is None else jnp.minimum(low, lz)
+        return low
 
     def evaluate(self, records, object_z0=None) -> ValidationResult:
         """Verdicts from checkpoint records (see the module docstring). JAX; jit-able.
 
         Args:
-          records: dict with ``qpos [B, 3, 34]``, ``penetration [B, 3]``, ``max_speed [B]``, ``reset [B]``,
+          records: dict with ``qpos [B, 3, nq]``, ``penetration [B, 3]``, ``max_speed [B]``, ``reset [B]``,
             ``invalid [B]`` (as returned by :meth:`run_mjx` / :meth:`run_c`).
           object_z0: optional ``[B]`` initial object heights (metres; rows simulated on other object
             hypotheses, :class:`RobustValidator`); default this model's.
@@ -723,12 +844,16 @@ class GraspValidator:
         cfg = self.config
         q = jnp.asarray(records["qpos"], jnp.float32)
         pen_ck = jnp.asarray(records["penetration"], jnp.float32)
-        p_obj = q[..., 27:30]
-        p_h, R_h = _mjcf.mount_pose(q[..., 0:6])
-        rel = jnp.einsum("...ji,...j->...i", R_h, p_obj - p_h)
+        o = self._o
+        p_obj = q[..., o:o + 3]
         z0 = self.object_z0 if object_z0 is None else jnp.asarray(object_z0, jnp.float32)
         lift = p_obj[:, 2, 2] - z0
-        disp = jnp.linalg.norm(rel[:, 2] - rel[:, 1], axis=-1)
+        disp = None
+        for h in range(len(self.hands)):       # with two hands: the object must stay put in both
+            p_h, R_h = _mjcf.mount_pose(q[..., 27 * h:27 * h + 6])
+            rel = jnp.einsum("...ji,...j->...i", R_h, p_obj - p_h)
+            d_h = jnp.linalg.norm(rel[:, 2] - rel[:, 1], axis=-1)
+            disp = d_h if disp is None else jnp.maximum(disp, d_h)
         pen = jnp.max(pen_ck, axis=-1)
         low = self.hand_lowest_z(q[:, :2])                                  # close, hold
         table_pen = jnp.max(cfg.table_z - low, axis=-1)
@@ -755,7 +880,7 @@ class RobustValidator:
     batched call), for choosing the grasp that holds across the perception's uncertainty.
 
     Args:
-      hand: ``HandModel`` (identity mount).
+      hand: ``HandModel`` (identity mount), or ``(right, left)`` (:class:`GraspValidator`).
       hypotheses: K >= 1 tuples ``(ObjectSpec, pos [3], quat [4] | None)`` of one object (same kind; e.g.
         :func:`jaxhand.localize.hypotheses`); hypothesis 0 is the nominal one.
       config, mjcf_config, obstacles, static_boxes: as :class:`GraspValidator` (the same for every
@@ -827,7 +952,7 @@ class RobustValidator:
         v0 = self.validators[0]
         cpu = _cpu_device()
         with jax.default_device(cpu):
-            c = jax.device_put(cands.checked(), cpu)
+            c = jax.device_put(v0._checked(cands), cpu)
             ctrl, qpos0, bad = v0._c_inputs(c)
         B, K, T = c.batch_size, self.K, self.T
         ctrl = np.asarray(ctrl, np.float64)
@@ -843,7 +968,7 @@ class RobustValidator:
             # the disturbance is per kilogram of this hypothesis (the same float32 value its own controls have)
             ck_[..., -3:] = np.sign(ck_[..., -3:]) * np.float64(np.float32(v.force))
             q = qpos0.copy()
-            q[:, 27:] = v.model_c.qpos0[27:]              # this hypothesis's object (and the obstacles) at rest
+            q[:, v0._o:] = v.model_c.qpos0[v0._o:]        # this hypothesis's object (and the obstacles) at rest
             init = np.tile(st0, (B, 1))
             init[:, 1:1 + nq] = q
             ctrls.append(ck_)
@@ -857,7 +982,7 @@ class RobustValidator:
         t2 = time.perf_counter()
         ck = np.asarray(self.config.checkpoints)
         expect = (np.arange(1, T + 1) * m0.opt.timestep)[None]
-        q, pen, vmax, reset = _c_records(st, se, ck, v0._sensor_adr, nq, nv, expect, m0.opt.timestep)
+        q, pen, vmax, reset = _c_records(st, se, ck, v0._sensor_adrs, nq, nv, expect, m0.opt.timestep)
         records = dict(qpos=q.astype(np.float32), penetration=pen.astype(np.float32),
                        max_speed=vmax.astype(np.float32), reset=reset, invalid=np.tile(np.asarray(bad), K))
         z0 = np.repeat(self.object_z0, B)
@@ -885,7 +1010,7 @@ class RobustValidator:
                     and m.nmeshvert == m0.nmeshvert and np.allclose(m.mesh_vert, m0.mesh_vert)):
                 raise ValueError("MJX hypotheses must share the nominal object's geometry (sample them with "
                                  "vary_size=False); only mass, friction and pose may differ")
-        qo = np.stack([v.model.qpos0[27:34] for v in self.validators])
+        qo = np.stack([v.model.qpos0[v0.q_object] for v in self.validators])
         dofs = slice(int(m0.jnt_dofadr[m0.joint("object_free").id]), int(m0.jnt_dofadr[m0.joint("object_free").id]) + 6)
         # mass-dependent model constants as well: the inverse weights set the contacts' softness (MuJoCo's
         # constraint regularization), the disturbance motors' range scales with the mass
@@ -925,11 +1050,11 @@ class RobustValidator:
         if self.per_hypothesis_obstacles:
             raise ValueError("per-hypothesis obstacles need the C engine (MJX runs every row on hypothesis 0's "
                              "model)")
-        c = cands.checked()
+        c = self.validators[0]._checked(cands)
         B, K = c.batch_size, self.K
         qo, rows, force, self._dofs = self._mjx_rows()
         rep = lambda x: jnp.asarray(np.repeat(x, B, axis=0), jnp.float32)
-        c_all = GraspCandidates.concatenate([c] * K)
+        c_all = type(c).concatenate([c] * K)
         if self._mjx_fn is None:
             self._mjx_fn = jax.jit(self._mjx_run)
         records = self._mjx_fn(self.validators[0].mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))

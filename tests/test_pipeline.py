@@ -23,8 +23,8 @@ def frame():
 
 
 def _fast_cfg(**kw):
-    kw = {"refine": 2, "refine_hypotheses": 3, **kw}
-    return pipeline.default_config(physics="c", frames=2, frame_size=(60, 80), max_candidates=8, **kw)
+    kw = {"refine": 2, "refine_hypotheses": 3, "frames": 2, **kw}
+    return pipeline.default_config(physics="c", frame_size=(60, 80), max_candidates=8, **kw)
 
 
 def test_ground_truth_boxes_to_held_cube(frame):
@@ -137,6 +137,51 @@ def test_left_hand_takes_a_target_beyond_the_right_hands_reach(frame):
     assert r.status == "out_of_reach" and "right hand" in r.message and "left" not in r.message
 
 
+def test_both_hands_clamp_the_cube_when_neither_hand_alone_can(frame):
+    """side="auto": with no single-hand candidate IK-feasible (tolerances set to zero), the right and then the
+    left hand report no IK solution and both hands at once clamp the cube (the seed's Figure 9 b); the clamp
+    holds the true cube among the true neighbours (MuJoCo C). The chosen grasp's [right, left] wrist poses,
+    read back from the JSON record, execute to the same verdict."""
+    import dataclasses
+    import json
+
+    from jaxhand import grasp as _grasp
+
+    s, f, dets = frame
+    cube = next(o for o in s.objects if o.spec.kind == "cube")
+    others = [(o.spec, np.asarray(o.pos), o.yaw) for o in s.objects if o is not cube]
+    truth = lambda lo: (cube.spec, np.asarray(cube.pos), cube.yaw, others)  # noqa: E731
+    cfg = _fast_cfg(target="cube", near_ik_error=0.0, frames=0,
+                    grasp=dataclasses.replace(_grasp.default_config(), max_ik_error=0.0))
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets, config=cfg, ground_truth=truth,
+                     table_z=s.table_z)
+    assert r.status == "ok", r.message
+    assert r.grasp["hand"] == "both" and r.grasp["approach"] == "clamp"
+    assert [c["hand"] for c in r.candidates][0] == "right" and {c["hand"] for c in r.candidates} == {
+        "right", "left", "both"}
+    assert not any(c.get("validated") for c in r.candidates if c["hand"] != "both")
+    assert r.success and r.execution["on"] == "ground_truth" and r.execution["obstacles"] == len(others)
+    g = json.loads(json.dumps(r.grasp))
+    assert np.asarray(g["wrist_pos"]).shape == (2, 3) and np.asarray(g["q_close"]).shape == (2, 21)
+    c1 = pipeline.grasp_candidates(g)
+    ex = pipeline.execute_grasp(pipeline._hand("both"), cube.spec, np.asarray(cube.pos), cube.yaw, c1,
+                                dataclasses.replace(cfg.validation, table_z=s.table_z), frames=0,
+                                obstacles=[(sp, p, pipeline._yaw_quat(y)) for sp, p, y in others])
+    assert ex["verdict"] == {k: r.execution[k] for k in ex["verdict"]}
+
+
+def test_both_hands_only_where_planned(frame):
+    """side="both" on a bowl: no two-hand grasp is planned for it, said so; out of one hand's reach, a grasp
+    with both hands is out of reach too."""
+    s, f, dets = frame
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
+                     config=_fast_cfg(target="bowl", side="both"))
+    assert r.status == "no_ik_solution" and "cube" in r.message and r.grasp is None
+    r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
+                     config=_fast_cfg(target="cube", side="both", left_home_xy=(2.0, 2.0)))
+    assert r.status == "out_of_reach" and "both within reach" in r.message
+
+
 def test_jittered_neighbours_move_sideways_but_never_closer():
     """pipeline._jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
     and no neighbour ends closer to the target or to another neighbour than both their bounding cylinders
@@ -235,13 +280,16 @@ def test_execute_grasp_runs_once_and_matches_validation():
 
 
 def test_no_ik_solution_is_told_apart_from_out_of_reach(frame):
+    """No single-hand candidate IK-feasible: "no IK solution" naming both hands (a cup: no two-hand grasp
+    follows; a cube's is test_both_hands_clamp_the_cube_when_neither_hand_alone_can)."""
     from jaxhand import grasp
 
     s, f, dets = frame
     strict = grasp.GraspConfig(max_ik_error=0.0)
     r = pipeline.run(f.rgb, f.depth, f.intrinsics, f.T_world_cam, detections=dets,
-                     config=_fast_cfg(target="cube", grasp=strict, near_ik_error=0.0))
+                     config=_fast_cfg(target="cup", grasp=strict, near_ik_error=0.0))
     assert r.status == "no_ik_solution" and "within reach" in r.message and r.grasp is None
+    assert "right hand" in r.message and "left hand" in r.message
     assert len(r.candidates) > 0 and not any(c["feasible"] for c in r.candidates)
 
 
@@ -598,7 +646,8 @@ def test_choose_target_leaves_an_explained_object_alone():
 
 
 def test_pipeline_eval_set_overrides():
-    """``experiments/pipeline_eval.py --set``: PipelineConfig and grasp.GraspConfig fields from Python literals;
+    """``experiments/pipeline_eval.py --set``: PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
+    fields from Python literals;
     unknown names, wrong types and missing '=' are errors that name the field."""
     import importlib.util
     from pathlib import Path
@@ -613,7 +662,10 @@ def test_pipeline_eval_set_overrides():
     assert (got.obstacle_margin, got.grasp.rim_pinch, got.grasp.squeeze, got.hypotheses) == \
         (0.0, ("bowl", "cup"), 0.02, 3)
     assert got.grasp.bottle_squeeze == cfg.grasp.bottle_squeeze and pe.apply_overrides(cfg, []) == cfg
+    got = pe.apply_overrides(cfg, ["side=both", "bimanual.squeeze=0.012"])
+    assert (got.side, got.bimanual.squeeze, got.grasp) == ("both", 0.012, cfg.grasp)
     for bad, match in ((["hypothesis=3"], "unknown field"), (["grasp.squeeze=wide"], "expected a float"),
+                       (["validation.timestep=0.01"], "only PipelineConfig fields"),
                        (["obstacle_margin"], "FIELD=VALUE"), (["obstacle_margin=-1"], "obstacle_margin")):
         with pytest.raises(ValueError, match=match):
             pe.apply_overrides(cfg, bad)
