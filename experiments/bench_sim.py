@@ -1,8 +1,9 @@
 """Grasp validations per second: MJX (jit(vmap(scan(mjx.step))) on the default JAX device) vs MuJoCo's C
 engine (mujoco.rollout on all CPU cores), same candidates, same model, same 300 steps, with verdict agreement.
 
-Candidates: the planner's (jaxhand.grasp) top and side grasps of a 5 cm, 100 g cube (and optionally a cup),
-tiled to the batch size and jittered (wrist position sigma 1 cm, yaw sigma 0.15 rad, closing targets sigma
+Candidates: the planner's (jaxhand.grasp) top and side grasps of a 5 cm, 100 g cube (and optionally a cup), or
+with ``--hands 2`` the feasible two-palm clamps of the cube (jaxhand.bimanual; both hands in one model), tiled
+to the batch size and jittered (wrist position sigma 1 cm, yaw sigma 0.15 rad, closing targets sigma
 0.1 rad; fixed seed) so the batch holds both successes and failures near the decision boundary.
 
 Prints one JSON line per (object, config, batch size) and a final summary line; --out writes them as JSON.
@@ -10,6 +11,7 @@ Prints one JSON line per (object, config, batch size) and a final summary line; 
   python experiments/bench_sim.py                       # sizes 1024 4096 16384, configs default
   python experiments/bench_sim.py --configs default,fast --sizes 4096,16384
   python experiments/bench_sim.py --configs 'default,it2:iterations=2;ls_iterations=4' --sizes 4096
+  python experiments/bench_sim.py --hands 2            # both hands clamping the cube (jaxhand.bimanual)
   JAX_PLATFORMS=cpu python experiments/bench_sim.py --quick     # CPU smoke test (tiny batch)
 """
 from __future__ import annotations
@@ -29,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from jaxhand import grasp, objects, sim  # noqa: E402
+from jaxhand import bimanual, grasp, objects, sim  # noqa: E402
 from jaxhand import hand as H  # noqa: E402
 
 
@@ -50,9 +52,27 @@ def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
     """``n`` candidates: ``base`` tiled, wrist position / yaw / closing targets perturbed (fixed seed)."""
     rng = np.random.default_rng(seed)
     idx = np.arange(n) % base.batch_size
-    c = base[idx]
-    pos = np.asarray(c.wrist_pos, np.float64) + rng.normal(0, 0.01, (n, 3))
+    dpos = rng.normal(0, 0.01, (n, 3))                   # draws in this order: the sessions' runs repeat exactly
     yaw = rng.normal(0, 0.15, n)
+    return _perturbed(base[idx], yaw, dpos, rng.normal(0, 0.1, (n, 21)))
+
+
+def jitter_pair(base: sim.BimanualCandidates, n: int, seed: int) -> sim.BimanualCandidates:
+    """Two-hand candidates as :func:`jitter`: both hands turned by the same yaw about the object (the clamp
+    stays a clamp), each hand's wrist position and targets perturbed on its own."""
+    rng = np.random.default_rng(seed)
+    idx = np.arange(n) % base.batch_size
+    c = base[idx]
+    yaw = rng.normal(0, 0.15, n)
+    return sim.BimanualCandidates(*(_perturbed(h, yaw, rng.normal(0, 0.01, (n, 3)), rng.normal(0, 0.1, (n, 21)))
+                                    for h in c.hands()))
+
+
+def _perturbed(c: sim.GraspCandidates, yaw, dpos, dq) -> sim.GraspCandidates:
+    """``c`` turned by ``yaw [n]`` about world z through the origin, wrists moved by ``dpos [n, 3]`` (before the
+    turn), closing targets by ``dq [n, 21]``."""
+    n = c.batch_size
+    pos = np.asarray(c.wrist_pos, np.float64) + dpos
     qz = np.stack([np.cos(yaw / 2), np.zeros(n), np.zeros(n), np.sin(yaw / 2)], 1)    # about world z
     q = np.asarray(c.wrist_quat, np.float64)
     w1, x1, y1, z1 = qz.T
@@ -64,7 +84,7 @@ def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
     pos = np.stack([cz * pos[:, 0] - sz * pos[:, 1], sz * pos[:, 0] + cz * pos[:, 1], pos[:, 2]], 1)
     app = np.asarray(c.approach, np.float64)
     app = np.stack([cz * app[:, 0] - sz * app[:, 1], sz * app[:, 0] + cz * app[:, 1], app[:, 2]], 1)
-    qc = np.asarray(c.q_close, np.float64) + rng.normal(0, 0.1, (n, 21))
+    qc = np.asarray(c.q_close, np.float64) + dq
     return sim.GraspCandidates(wrist_pos=jnp.asarray(pos, jnp.float32), wrist_quat=jnp.asarray(quat, jnp.float32),
                                approach=jnp.asarray(app, jnp.float32), q_pre=c.q_pre,
                                q_close=jnp.asarray(qc, jnp.float32))
@@ -86,6 +106,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=2, help="timed MJX runs after the compiling one")
     ap.add_argument("--no-c", action="store_true", help="skip the C engine")
     ap.add_argument("--c-max", type=int, default=1 << 30, help="largest batch run on the C engine")
+    ap.add_argument("--hands", type=int, choices=(1, 2), default=1,
+                    help="2: both hands clamp the cube at once (cube only)")
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
@@ -115,14 +137,23 @@ def main(argv=None):
         spec = make_object(kind)
         pos = np.array([0.0, 0.0, objects.object_rest_z(spec)])
         t0 = time.perf_counter()
-        plan = grasp.plan_grasps(hand, spec, pos)
+        if args.hands == 2:
+            if kind != "cube":
+                raise SystemExit("--hands 2 clamps the cube only")
+            hands = (H.paper_hand("right"), H.paper_hand("left"))
+            plan = bimanual.plan_bimanual(*hands, spec, pos)
+            base, shake = plan.candidates[np.flatnonzero(plan.feasible)], jitter_pair
+        else:
+            hands = hand
+            plan = grasp.plan_grasps(hand, spec, pos)
+            base, shake = plan.candidates, jitter
         t_plan = time.perf_counter() - t0
         for centry in args.configs.split(","):
             cname, cfg = config_of(centry)
-            v = sim.GraspValidator(hand, spec, object_pos=pos, config=cfg)
+            v = sim.GraspValidator(hands, spec, object_pos=pos, config=cfg)
             for n in sizes:
-                cands = jitter(plan.candidates, n, seed=n)
-                row = dict(object=kind, config=cname, batch=n, steps=cfg.total_steps, iterations=cfg.iterations,
+                cands = shake(base, n, seed=n)
+                row = dict(object=kind, hands=args.hands, config=cname, batch=n, steps=cfg.total_steps, iterations=cfg.iterations,
                            ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
                            max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
                            planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))

@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from jaxhand import demo, pipeline  # noqa: E402
 from jaxhand import objects as _obj  # noqa: E402
 from jaxhand import sim as _sim  # noqa: E402
-from pipeline_eval import scene_and_target, truth_for  # noqa: E402  (the evaluation's scenes and truth)
+from pipeline_eval import apply_overrides, scene_and_target, truth_for  # noqa: E402  (the evaluation's runs)
 
 
 def _yaw_err(kind, a, b):
@@ -133,12 +133,14 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", type=int, default=0, help="poses of the true object to run the chosen grasp on")
     ap.add_argument("--attribute", action="store_true",
                     help="also execute the truth with each property set to its perceived value, one at a time")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="PipelineConfig overrides, as pipeline_eval.py's --set (e.g. side=both)")
     ap.add_argument("--out", default=None, help="folder for diagnosis.json (default: print only)")
     args = ap.parse_args(argv)
     det = demo._detector(args.checkpoint)
     # pipeline_eval.py's settings, so the same grasp is chosen
-    cfg0 = pipeline.default_config(physics="c", frames=0, max_candidates=args.candidates,
-                                   hypotheses=args.hypotheses, max_rollouts=args.rollouts)
+    cfg0 = apply_overrides(pipeline.default_config(physics="c", frames=0, max_candidates=args.candidates,
+                                                   hypotheses=args.hypotheses, max_rollouts=args.rollouts), args.set)
     rows = []
     for i in [int(v) for v in args.only.split(",") if v.strip()]:
         d = diagnose(args.seed, i, det, cfg0, args.sweep, args.attribute)

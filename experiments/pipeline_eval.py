@@ -215,6 +215,9 @@ def main(argv=None) -> int:
                                                            + {"left": " (left hand)", "both": " (both hands)"}.get(
                                                                r.grasp["hand"], "")),
                      "executed_on": None if r.execution is None else r.execution["on"],
+                     # what the executed grasp did to the other objects (reported, not part of success)
+                     "neighbour_shift": None if r.execution is None else r.execution.get("neighbour_shift"),
+                     "neighbour_tilt": None if r.execution is None else r.execution.get("neighbour_tilt"),
                      "candidates": len(r.candidates), "feasible": n_feas,
                      "validated_ok": sum(bool(c.get("success")) for c in r.candidates),
                      "hypotheses_held": None if r.grasp is None else r.grasp.get("hypotheses_held"),
@@ -227,6 +230,19 @@ def main(argv=None) -> int:
              "runs": runs, "wall_s": time.perf_counter() - t_start}))
     wall = time.perf_counter() - t_start
     return _report(args, images, anns, results, loc_err, runs, wall, out_dir)
+
+
+NEIGHBOUR_TILT_DEG, NEIGHBOUR_SHIFT_CM = 30, 2
+
+
+def _disturbed(runs) -> dict:
+    """Executed runs whose grasp knocked a neighbour over (it ends leaning more than NEIGHBOUR_TILT_DEG) or
+    pushed one (more than NEIGHBOUR_SHIFT_CM on the table), from the execution's neighbour measures."""
+    ex = [r for r in runs if r.get("neighbour_tilt") is not None]
+    tilt = [r for r in ex if r["neighbour_tilt"] > np.radians(NEIGHBOUR_TILT_DEG)]
+    push = [r for r in ex if r["neighbour_shift"] > NEIGHBOUR_SHIFT_CM / 100]
+    return {"executed": len(ex), "knocked_over": len(tilt), "pushed": len(push),
+            "knocked_over_scenes": [r["scene"] for r in tilt], "pushed_scenes": [r["scene"] for r in push]}
 
 
 def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
@@ -255,6 +271,7 @@ def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
                "feasible_share": float(sum(r["feasible"] for r in planned) / max(1, sum(r["candidates"] for r in planned)))},
         "executed_success": per_class,
         "status_counts": {s: sum(r["status"] == s for r in runs) for s in sorted({r["status"] for r in runs})},
+        "neighbours_disturbed": _disturbed(runs),
         "runs": runs,
     }
     (out / "pipeline.json").write_text(json.dumps(summary, indent=1))
@@ -284,6 +301,11 @@ def _report(args, images, anns, results, loc_err, runs, wall, out) -> int:
     lines += ["", "Per-class AP50: " + ", ".join(f"{c} {v:.3f}" for c, v in summary["per_class_ap50"].items()
                                                  if v is not None), "",
               "Run outcomes: " + ", ".join(f"{k} {v}" for k, v in summary["status_counts"].items()), ""]
+    nd = summary["neighbours_disturbed"]
+    if nd["executed"]:
+        lines += [f"Neighbours disturbed by the executed grasp (reported, not counted in success): one knocked over "
+                  f"(leaning > {NEIGHBOUR_TILT_DEG} deg) in {nd['knocked_over']} of {nd['executed']} executed runs, one "
+                  f"pushed > {NEIGHBOUR_SHIFT_CM} cm in {nd['pushed']}.", ""]
     (out / "pipeline.md").write_text("\n".join(l for l in lines if l is not None) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "runs"}, indent=1))
     return 0

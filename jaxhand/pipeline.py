@@ -49,7 +49,9 @@ same check as the target's) and grown by ``obstacle_margin`` (4 mm: a collision 
 size and position), and what the depth shows around the target that no perceived object explains
 becomes static boxes that stop the hand (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced
 by perception; the object does not collide with them, since a fixed box would hold up what leans on it);
-the execution stage runs on the true scene objects when ``ground_truth`` gives them.
+the execution stage runs on the true scene objects when ``ground_truth`` gives them. Every verdict also says
+what the grasp did to the neighbours (``neighbour_shift``, ``neighbour_tilt``: reported, not part of success;
+``PipelineConfig.spare_neighbours`` prefers grasps that leave them standing).
 """
 from __future__ import annotations
 
@@ -71,7 +73,7 @@ from jaxhand import sim as _sim
 
 __all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp", "grasp_candidates",
            "STATUS_OK", "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK",
-           "STATUS_NO_GRASP", "verdict_margins", "margin_choice"]
+           "STATUS_NO_GRASP", "verdict_margins", "margin_choice", "spared"]
 
 STATUS_OK = "ok"
 STATUS_NOTHING = "nothing_detected"
@@ -115,6 +117,12 @@ class PipelineConfig:
         horizontal offset of this spread, so a grasp must hold whatever their exact place (0 = off, the
         default: an A/B knob; seed 1212's executed failures held their object alone and failed among the true
         neighbours).
+      spare_neighbours: prefer grasps that leave the neighbours standing: the choice ranks first by the
+        hypotheses on which a candidate held the object AND no neighbour ended leaning more than
+        ``neighbour_tilt`` (radians) or moved more than ``neighbour_shift`` (metres) on the table
+        (:class:`jaxhand.sim.ValidationResult`'s neighbour measures, in the validation's perceived scene), then
+        as without (a grasp that knocks a neighbour still beats none). Off by default (an A/B knob; every
+        candidate record carries ``neighbours_spared`` either way).
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
@@ -161,6 +169,9 @@ class PipelineConfig:
     obstacles: Optional[bool] = None
     obstacle_margin: float = 0.004
     obstacle_jitter: float = 0.0
+    spare_neighbours: bool = False
+    neighbour_tilt: float = 0.5
+    neighbour_shift: float = 0.02
     occupancy: Optional[bool] = None
     reach: float = 0.6
     home_xy: tuple[float, float] = (0.0, -0.35)
@@ -195,6 +206,9 @@ class PipelineConfig:
             raise ValueError(f"max_rollouts must be >= 1, got {self.max_rollouts}")
         if not (math.isfinite(float(self.obstacle_jitter)) and 0.0 <= float(self.obstacle_jitter) <= 0.05):
             raise ValueError(f"obstacle_jitter must be in [0, 0.05] m, got {self.obstacle_jitter}")
+        for name in ("neighbour_tilt", "neighbour_shift"):
+            if not (math.isfinite(float(getattr(self, name))) and float(getattr(self, name)) > 0):
+                raise ValueError(f"{name} must be a positive number, got {getattr(self, name)!r}")
         if not (math.isfinite(float(self.obstacle_margin)) and 0.0 <= float(self.obstacle_margin) <= 0.05):
             raise ValueError(f"obstacle_margin must be in [0, 0.05] m, got {self.obstacle_margin}")
         if not (0.0 <= self.score_threshold <= 1.0):
@@ -612,16 +626,20 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         d = res.numpy()                                             # [K, B] each, one device-to-host copy
         succ = d["success"][:, :n]
         margin = verdict_margins(d, vcfg)[:, :n]                    # [K, n]
+        calm = spared(d, cfg.neighbour_tilt, cfg.neighbour_shift)[:, :n]
+        prefer = calm if cfg.spare_neighbours else None
         verdicts = [{k: (bool(v[0, i]) if v.dtype == bool else float(v[0, i])) for k, v in d.items()}
                     for i in range(n)]
         held = succ.mean(axis=0)
         worst = margin.min(axis=0)
         for k, j in enumerate(order):
             result.candidates[first + j].update({"validated": True, **verdicts[k],
-                                                 "hypotheses_held": float(held[k]), "worst_margin": float(worst[k])})
+                                                 "hypotheses_held": float(held[k]), "worst_margin": float(worst[k]),
+                                                 "neighbours_spared": float(calm[:, k].mean())})
         # Best: held on the most object hypotheses, then the largest worst-case margin to the success bounds
-        # over the hypotheses, then the smaller IK error (margin_choice).
-        best = margin_choice(succ, margin, plan.ik_error[order])
+        # over the hypotheses, then the smaller IK error (margin_choice; spare_neighbours ranks by the
+        # hypotheses held with the neighbours left standing first).
+        best = margin_choice(succ, margin, plan.ik_error[order], prefer=prefer)
         if best < 0:
             who = "with both hands" if side == "both" else f"of the {side} hand"
             return STATUS_NO_GRASP, (f"none of the {n} validated candidates {who} held the {lo.kind} "
@@ -632,7 +650,10 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         if M > 0 and cfg.refine_hypotheses > 0:
             # Second look at the M best: with 42 candidates judged on 6 hypotheses, a fragile grasp reaches 6 of
             # 6 by luck often enough to win (experiments/results/pipeline.md). Fresh draws, the same perception.
-            rank = np.lexsort((plan.ik_error[order], -worst, -succ.sum(axis=0)))[:M]
+            keys = (plan.ik_error[order], -worst, -succ.sum(axis=0))
+            if prefer is not None:
+                keys += (-(succ & prefer).sum(axis=0),)
+            rank = np.lexsort(keys)[:M]
             K2 = int(cfg.refine_hypotheses)
             hyps2 = _loc.hypotheses(lo, K2 + 1, np.random.default_rng([int(cfg.seed), 8]),
                                     vary_size=cfg.physics == "c")[1:]
@@ -645,11 +666,13 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             d2 = {k: v[:, :M] for k, v in clock.stage("refine", refine).numpy().items()}
             succ2 = np.concatenate([succ[:, rank], d2["success"]], 0)              # [K + K2, M]
             margin2 = np.concatenate([margin[:, rank], verdict_margins(d2, vcfg)], 0)
+            calm2 = np.concatenate([calm[:, rank], spared(d2, cfg.neighbour_tilt, cfg.neighbour_shift)], 0)
             held2 = succ2.mean(axis=0)
             for r, k in enumerate(rank):
                 result.candidates[first + order[k]].update({"refine_held": float(held2[r]),
                                                             "refine_worst_margin": float(margin2[:, r].min())})
-            b2 = margin_choice(succ2, margin2, plan.ik_error[order[rank]])
+            b2 = margin_choice(succ2, margin2, plan.ik_error[order[rank]],
+                               prefer=calm2 if cfg.spare_neighbours else None)
             if b2 >= 0:
                 best, K_all, held_best = int(rank[b2]), K + K2, float(held2[b2])
         j = int(order[best])
@@ -657,7 +680,8 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         result.grasp = {"candidate": first + j, "approach": str(plan.approach_kind[j]),
                         "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
                         "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
-                        **_grasp_fields(c1), "validation": verdicts[best], "hypotheses": K_all, "hypotheses_held": held_best,
+                        **_grasp_fields(c1), "validation": verdicts[best],
+                        "neighbours_spared": float(calm[:, best].mean()), "hypotheses": K_all, "hypotheses_held": held_best,
                         "hand": side}
         return STATUS_OK, "", hand, c1
 
@@ -721,7 +745,7 @@ def verdict_margins(verdicts: dict, vcfg: _sim.ValidationConfig) -> np.ndarray:
     return np.where(bad, -1.0, m)
 
 
-def margin_choice(success, margin, ik_error) -> int:
+def margin_choice(success, margin, ik_error, prefer=None) -> int:
     """Index of the grasp to execute from verdicts on K object hypotheses: the most hypotheses held, then
     the largest worst-case margin over all K hypotheses (:func:`verdict_margins`; a grasp that held the
     perceived object with 1 mm of penetration to spare loses to one with 5 mm), then the smaller IK error.
@@ -732,6 +756,8 @@ def margin_choice(success, margin, ik_error) -> int:
 
     Args:
       success: ``[K, B]`` bool. margin: ``[K, B]`` float. ik_error: ``[B]`` metres.
+      prefer: optional ``[K, B]`` bool (e.g. :func:`spared`): ranked first by the hypotheses held where it
+        holds too, then as above.
 
     Returns: candidate index, or -1 when no candidate held on any hypothesis.
     Raises: ValueError for mismatched shapes.
@@ -745,8 +771,24 @@ def margin_choice(success, margin, ik_error) -> int:
     if not np.any(count > 0):
         return -1
     worst = m.min(axis=0)
-    order = np.lexsort((e, -worst, -count))          # last key is primary
+    keys = (e, -worst, -count)
+    if prefer is not None:
+        p = np.asarray(prefer, bool)
+        if p.shape != s.shape:
+            raise ValueError(f"prefer must be [K, B] like success, got {p.shape}")
+        keys += (-(s & p).sum(axis=0),)
+    order = np.lexsort(keys)          # last key is primary
     return int(order[0])
+
+
+def spared(verdicts: dict, tilt: float = 0.5, shift: float = 0.02) -> np.ndarray:
+    """Whether each simulated grasp left the neighbours in place: no obstacle ended leaning more than ``tilt``
+    radians nor moved more than ``shift`` metres on the table (``neighbour_tilt`` / ``neighbour_shift`` of
+    :class:`jaxhand.sim.ValidationResult`; an unstable run's NaN counts as disturbed). Bool array of the
+    fields' shape."""
+    t = np.asarray(verdicts["neighbour_tilt"], np.float64)
+    d = np.asarray(verdicts["neighbour_shift"], np.float64)
+    return (t <= tilt) & (d <= shift)
 
 
 def _yaw_quat(yaw: float) -> tuple:

@@ -84,7 +84,10 @@ def _md(report: dict, pictures: dict) -> str:
     if ex:
         lines += ["## Execution", "", f"Run on the {ex['on'].replace('_', ' ')} object: success **{ex['success']}**, "
                   f"lift {ex['lift'] * 100:.1f} cm, displacement {ex['displacement'] * 1000:.1f} mm, "
-                  f"deepest penetration {ex['penetration'] * 1000:.1f} mm.", ""]
+                  f"deepest penetration {ex['penetration'] * 1000:.1f} mm"
+                  + (f"; the other objects: the one moved most ended {ex['neighbour_shift'] * 100:.1f} cm from its "
+                     f"place, the one leaning most {math.degrees(ex['neighbour_tilt']):.0f} deg"
+                     if ex.get("obstacles") and ex.get("neighbour_shift") is not None else "") + ".", ""]
         if "grasp.png" in pictures:
             lines += ["![grasp](grasp.png)", ""]
     lines += ["## Timings (s)", "", "| stage | seconds |", "|---|---|"]

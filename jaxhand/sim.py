@@ -297,7 +297,10 @@ class ValidationResult:
     Boolean: success, lifted, held, penetration_ok, table_ok, unstable, invalid.
     Float32 metres: lift (object rise at the end), displacement (in the hand over the disturbance),
     penetration (deepest hand-object contact at the checkpoints), table_penetration (deepest hand point below
-    the table at close / hold). Non-finite measures of unstable runs are reported as NaN.
+    the table at close / hold), neighbour_shift (how far the obstacle that moved most is from its start, on
+    the table plane, at the end; 0 without obstacles). Float32 radians: neighbour_tilt (the largest lean of an
+    obstacle's vertical axis at the end: a bottle knocked over lies at pi/2). The neighbour measures are
+    reported, not part of ``success``. Non-finite measures of unstable runs are reported as NaN.
     """
 
     success: jax.Array
@@ -311,6 +314,8 @@ class ValidationResult:
     displacement: jax.Array
     penetration: jax.Array
     table_penetration: jax.Array
+    neighbour_shift: jax.Array
+    neighbour_tilt: jax.Array
 
     def numpy(self) -> dict:
         """All fields as NumPy arrays in a dict."""
@@ -523,6 +528,7 @@ class GraspValidator:
         self.object_mass = float(m.body_subtreemass[self.object_body])
         self.force = float(self.config.disturb_accel * self.object_mass)
         self.object_z0 = float(m.qpos0[o + 2])
+        self._obstacle_xy0 = jnp.asarray(np.asarray(m.qpos0[o + 7:], np.float32).reshape(-1, 7)[:, :2])
         mc = self.model_c
         self._sensor_adrs = tuple(int(mc.sensor_adr[mc.sensor(f"{pre}hand_object").id]) for pre in self.prefixes)
         self._sensor_adr = self._sensor_adrs[0]
@@ -832,7 +838,7 @@ class GraspValidator:
             low = lz if low is None else jnp.minimum(low, lz)
         return low
 
-    def evaluate(self, records, object_z0=None) -> ValidationResult:
+    def evaluate(self, records, object_z0=None, obstacle_xy0=None) -> ValidationResult:
         """Verdicts from checkpoint records (see the module docstring). JAX; jit-able.
 
         Args:
@@ -840,6 +846,8 @@ class GraspValidator:
             ``invalid [B]`` (as returned by :meth:`run_mjx` / :meth:`run_c`).
           object_z0: optional ``[B]`` initial object heights (metres; rows simulated on other object
             hypotheses, :class:`RobustValidator`); default this model's.
+          obstacle_xy0: optional ``[B, n_obstacles, 2]`` initial obstacle positions (world xy, metres; rows
+            with obstacles at other places); default this model's.
         """
         cfg = self.config
         q = jnp.asarray(records["qpos"], jnp.float32)
@@ -866,12 +874,24 @@ class GraspValidator:
         pen_ok = stable & (pen <= cfg.max_penetration)
         table_ok = stable & (table_pen <= cfg.max_table_penetration)
         success = lifted & held & pen_ok & table_ok & ~invalid
+        # the neighbours at the end: how far the farthest moved on the table, how far the most tilted one leans
+        n_obs = (q.shape[-1] - o - 7) // 7
+        if n_obs:
+            ob = q[:, 2, o + 7:o + 7 + 7 * n_obs].reshape(q.shape[0], n_obs, 7)
+            xy0 = self._obstacle_xy0 if obstacle_xy0 is None else jnp.asarray(obstacle_xy0, jnp.float32)
+            shift = jnp.max(jnp.linalg.norm(ob[..., :2] - xy0, axis=-1), axis=-1)
+            qt = ob[..., 3:7] / jnp.linalg.norm(ob[..., 3:7], axis=-1, keepdims=True)
+            up = 1.0 - 2.0 * (qt[..., 1] ** 2 + qt[..., 2] ** 2)         # world z of the body's z axis
+            tilt = jnp.max(jnp.arccos(jnp.clip(up, -1.0, 1.0)), axis=-1)
+        else:
+            shift = tilt = jnp.zeros(q.shape[0], jnp.float32)
         nan = jnp.float32(jnp.nan)
         clean = lambda x: jnp.where(stable, x, nan).astype(jnp.float32)
         return ValidationResult(success=success, lifted=lifted, held=held, penetration_ok=pen_ok,
                                 table_ok=table_ok, unstable=~stable | invalid, invalid=invalid, lift=clean(lift),
                                 displacement=clean(disp), penetration=clean(pen),
-                                table_penetration=clean(table_pen))
+                                table_penetration=clean(table_pen), neighbour_shift=clean(shift),
+                                neighbour_tilt=clean(tilt))
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -932,10 +952,14 @@ class RobustValidator:
     def _reshape(self, res: ValidationResult, B: int) -> ValidationResult:
         return jax.tree.map(lambda x: jnp.reshape(x, (self.K, B)), res)
 
-    def _evaluate(self, records, z0):
+    def _evaluate(self, records, z0, xy0):
         if self._eval_fn is None:
             self._eval_fn = jax.jit(self.validators[0].evaluate)
-        return self._eval_fn(records, z0)
+        return self._eval_fn(records, z0, xy0)
+
+    def _obstacle_xy0(self, B: int) -> np.ndarray:
+        """``[K * B, n, 2]`` each row's initial obstacle positions (its hypothesis's obstacles)."""
+        return np.repeat(np.stack([np.asarray(v._obstacle_xy0) for v in self.validators]), B, axis=0)
 
     def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None):
         """All ``K * B`` rollouts in one ``mujoco.rollout`` call (threads: ``nthread``, default all CPUs).
@@ -987,7 +1011,7 @@ class RobustValidator:
                        max_speed=vmax.astype(np.float32), reset=reset, invalid=np.tile(np.asarray(bad), K))
         z0 = np.repeat(self.object_z0, B)
         with jax.default_device(cpu):
-            res = jax.block_until_ready(self._evaluate(jax.device_put(records, cpu), z0))
+            res = jax.block_until_ready(self._evaluate(jax.device_put(records, cpu), z0, self._obstacle_xy0(B)))
         self.last_c_timing = dict(total=time.perf_counter() - t_start, rollout=t2 - t1)
         return records, self._reshape(res, B)
 
@@ -1058,7 +1082,7 @@ class RobustValidator:
         if self._mjx_fn is None:
             self._mjx_fn = jax.jit(self._mjx_run)
         records = self._mjx_fn(self.validators[0].mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
-        res = self._evaluate(records, jnp.asarray(np.repeat(self.object_z0, B)))
+        res = self._evaluate(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))
         return records, self._reshape(res, B)
 
     def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:

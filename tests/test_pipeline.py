@@ -382,7 +382,7 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
 def test_verdict_margins_and_margin_choice():
     """The margin of each verdict to the validation's bounds (written out here per field), its sign against
     the verdict's success, and the choice: most hypotheses held, then the largest worst-case margin, then
-    the smaller IK error."""
+    the smaller IK error; with a preference (spare_neighbours), the hypotheses held where it holds first."""
     from jaxhand import sim
 
     vcfg = sim.default_config()
@@ -412,6 +412,17 @@ def test_verdict_margins_and_margin_choice():
     assert pipeline.margin_choice(np.zeros((2, 3), bool), m, np.zeros(3)) == -1
     with pytest.raises(ValueError, match="margin"):
         pipeline.margin_choice(success, m[:, :2], np.zeros(3))
+    # spare_neighbours' preference: candidate 1 (the best) knocked a neighbour over on one hypothesis, 0 on none
+    v.update(neighbour_tilt=np.array([[0.0, 0.1, 0.0], [0.2, 1.4, 0.0]]),
+             neighbour_shift=np.array([[0.0, 0.001, 0.0], [0.019, 0.0, np.nan]]))
+    calm = pipeline.spared(v)
+    assert calm.tolist() == [[True, True, True], [True, False, False]]
+    assert pipeline.spared(v, tilt=1.5, shift=0.01).tolist() == [[True, True, True], [False, True, False]]
+    assert pipeline.margin_choice(success, m, np.array([0.001, 0.003, 0.0]), prefer=calm) == 0
+    # none spares the neighbours on a hypothesis it held: as without the preference (a grasp beats none)
+    assert pipeline.margin_choice(success, m, np.array([0.001, 0.003, 0.0]), prefer=np.zeros((2, 3), bool)) == 1
+    with pytest.raises(ValueError, match="prefer"):
+        pipeline.margin_choice(success, m, np.zeros(3), prefer=calm[:, :2])
 
 
 def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):

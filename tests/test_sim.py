@@ -316,6 +316,9 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
     per = sim.RobustValidator(r["hand"], r["hyps"][:1] * 2, hypothesis_obstacles=[[ball], [moved]])
     q0, q1 = (v.model_c.qpos0[-7:-4] for v in per.validators)              # the ball's rest position per model
     np.testing.assert_allclose(q1 - q0, [0.004, -0.003, 0.0], atol=1e-9)
+    # each row's neighbour_shift is measured from its own hypothesis's ball (else row 1 would read 5 mm)
+    ns = per.validate_c(r["rbatch"][np.array([0])], nthread=2).numpy()["neighbour_shift"]
+    assert ns.shape == (2, 1) and (ns < 1e-3).all(), ns
     with pytest.raises(ValueError, match="need the C engine"):
         per.run_mjx(r["rbatch"])
 
@@ -341,3 +344,36 @@ def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation):
     # the empty lift leaves the second hypothesis's object where it was put; its disturbance is 3x
     np.testing.assert_allclose(np.asarray(rec_m["qpos"])[5, 0, 27:29], [0.002, -0.002], atol=1e-5)
     np.testing.assert_allclose(rv.force[1] / rv.force[0], 3.0, rtol=1e-3)
+
+
+def test_neighbour_shift_and_tilt_match_mujoco(cube_validation):
+    """A light can 1.5 cm beside the cube, where the top grasps' fingers open: the verdict's neighbour_shift /
+    neighbour_tilt equal the can's displacement on the table and the lean of its axis that MuJoCo's own body
+    pose gives after the run (mj_step, state after T - 1 steps); without obstacles both are exactly 0, and a
+    can 1 m away neither moves nor leans."""
+    cv = cube_validation
+    good = cv["batch"][np.array(GOOD)]
+    can = objects.ObjectSpec("can", (0.02, 0.12), mass=0.05)
+    at = lambda x: ((can, np.array([x, 0.0, objects.object_rest_z(can)]), None),)  # noqa: E731
+    v = sim.GraspValidator(cv["hand"], cv["spec"], obstacles=at(0.06))
+    res = v.validate_c(good, nthread=2).numpy()
+    m, d = v.model_c, mujoco.MjData(v.model_c)
+    ctrl = np.asarray(v.controls(good), np.float64)
+    q0 = np.asarray(v.initial_qpos(good), np.float64)
+    body = m.body("obstacle0").id
+    for b in range(good.batch_size):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = q0[b]
+        for t in range(v.T - 1):
+            d.ctrl[:] = ctrl[b, t]
+            mujoco.mj_step(m, d)
+        mujoco.mj_kinematics(m, d)
+        shift = np.linalg.norm(d.xpos[body][:2] - [0.06, 0.0])
+        tilt = np.arccos(np.clip(d.xmat[body].reshape(3, 3)[2, 2], -1, 1))
+        assert res["neighbour_shift"][b] == pytest.approx(shift, abs=1e-5)
+        assert res["neighbour_tilt"][b] == pytest.approx(tilt, abs=1e-4)
+    assert res["neighbour_shift"].max() > 0.003 or res["neighbour_tilt"].max() > 0.05   # it was touched
+    alone = sim.GraspValidator(cv["hand"], cv["spec"]).validate_c(good, nthread=2).numpy()
+    assert (alone["neighbour_shift"] == 0).all() and (alone["neighbour_tilt"] == 0).all()
+    far = sim.GraspValidator(cv["hand"], cv["spec"], obstacles=at(1.0)).validate_c(good, nthread=2).numpy()
+    assert (far["neighbour_shift"] < 1e-3).all() and (far["neighbour_tilt"] < 1e-2).all()
