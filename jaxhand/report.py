@@ -66,8 +66,10 @@ def _md(report: dict, pictures: dict) -> str:
         n_val = sum(1 for c in cands if c.get("validated"))
         n_ok = sum(1 for c in cands if c.get("success"))
         lines += ["", "## Grasp search", "",
-                  f"{len(cands)} candidates planned, {sum(c['feasible'] for c in cands)} reachable by IK, "
-                  f"{n_val} validated in simulation, {n_ok} held the perceived object.", ""]
+                  f"{len(cands)} candidates planned, {sum(c['feasible'] for c in cands)} "
+                  + ("feasible (reachable by IK; a two-hand clamp: both hands clear of the table and of each other), "
+                     if any(c.get("hand") == "both" for c in cands) else "reachable by IK, ")
+                  + f"{n_val} validated in simulation, {n_ok} held the perceived object.", ""]
     g = report.get("grasp")
     if g:
         v = g["validation"]

@@ -96,7 +96,8 @@ _VALIDATE_CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
 
 def _pad_candidates(cands, n: int):
-    """Pads a checked ``GraspCandidates`` to a multiple of ``n`` rows with zero candidates (reported invalid)."""
+    """Pads checked candidates (one or two hands) to a multiple of ``n`` rows with zero candidates (reported
+    invalid)."""
     b = cands.batch_size
     pad = -(-b // n) * n - b
     if pad == 0:
@@ -123,8 +124,9 @@ def run_sharded(validator, candidates, *, mesh: Mesh | None = None, axis: str | 
 
     Args:
       validator: ``jaxhand.sim.GraspValidator``.
-      candidates: ``jaxhand.sim.GraspCandidates`` with ``B >= 1`` rows (any B: padded to a multiple of the
-        device count with invalid zero candidates, cut back afterwards).
+      candidates: ``jaxhand.sim.GraspCandidates`` (``BimanualCandidates`` for a two-hand validator) with
+        ``B >= 1`` rows (any B: padded to a multiple of the device count with invalid zero candidates, cut
+        back afterwards).
       mesh: a ``jax.sharding.Mesh``; ``axis`` the mesh axis the batch is split over (default: its first).
 
     Returns:
