@@ -153,7 +153,8 @@ def main(argv=None):
             v = sim.GraspValidator(hands, spec, object_pos=pos, config=cfg)
             for n in sizes:
                 cands = shake(base, n, seed=n)
-                row = dict(object=kind, hands=args.hands, config=cname, batch=n, steps=cfg.total_steps, iterations=cfg.iterations,
+                row = dict(object=kind, hands=args.hands, config=cname, batch=n, steps=cfg.total_steps,
+                           iterations=cfg.iterations,
                            ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
                            max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
                            planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))

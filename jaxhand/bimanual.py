@@ -17,16 +17,20 @@ left hand is the right one's mirror image, :func:`jaxhand.hand.paper_hand`) is t
 reflected through the cube's mid-plane normal to ``n``: with ``S = I - 2 n n^T`` and ``M = diag(1, -1, 1)``,
 ``R_left = S R M``, ``p_left = c + S (p - c)``, the same joint values; then its fingertips, palm and thumb are the
 mirror images of the right hand's, so it presses from ``+n`` with its palm normal ``-n``. The two hands' distal
-placements are chosen independently from ``distal_grid``, so a pair can stagger its thumbs.
+placements and thumb joints are chosen independently, so a pair can stagger its thumbs.
 
 Placement grid per axis and distal direction: the object's centre along each palm's distal axis (``distal_grid``,
 right and left independently), the palm centre's height above the cube's centre (``palm_heights``) and each
 thumb's base joint (``thumb_grid``). A candidate is feasible when both hands clear the table by
 ``table_clearance`` (the D-H FK of every capsule end, as :mod:`jaxhand.grasp` checks) at the grasp and the two
-hands keep ``hand_clearance`` apart (capsules as chains of spheres, :func:`hand_spheres`). There is no fingertip IK to solve: the wrist
-poses follow from the faces, the fingers stay straight. The plan lists feasible candidates first, then by the
-palm's height (a lower palm covers more of the face), then by the gap between the hands (largest first), so a
-pipeline that validates the first few takes these.
+hands keep ``hand_clearance`` apart (capsules as chains of spheres, :func:`hand_spheres`). There is no fingertip
+IK to solve: the wrist poses follow from the faces, the fingers stay straight. The plan lists feasible candidates
+first, then by the palm's height (a lower palm covers more of the face), then by the gap between the hands
+(largest first), so a pipeline that validates the first few takes these.
+
+What it does not do: clamps need room on both sides of the cube (on seed 2323's cluttered tables they disturbed a
+neighbour twice as often as one hand's top grasps, ``experiments/results/pipeline.md``), and other kinds than cubes
+have no flat faces for the palms (a tall object would also meet the opposed thumbs).
 """
 from __future__ import annotations
 

@@ -71,8 +71,8 @@ from jaxhand import objects as _obj
 from jaxhand import occupancy as _occ
 from jaxhand import sim as _sim
 
-__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp", "grasp_candidates",
-           "STATUS_OK", "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK",
+__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
+           "grasp_candidates", "STATUS_OK", "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK",
            "STATUS_NO_GRASP", "verdict_margins", "margin_choice", "spared"]
 
 STATUS_OK = "ok"
@@ -586,9 +586,9 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
             if feas.size == 0:
                 return STATUS_NO_IK, (
                     f"no two-hand clamp of the {lo.kind} keeps both hands clear of the table and of each other "
-                    f"({int(np.sum(plan.table_clear))} of {len(plan.feasible)} clear the table; the closest pair "
-                    f"of hands among them {float(np.max(plan.hand_gap[plan.table_clear], initial=-np.inf)) * 1000:.1f} mm "
-                    "apart)"), hand, None
+                    f"({int(np.sum(plan.table_clear))} of {len(plan.feasible)} clear the table; the widest gap "
+                    "between the hands among them "
+                    f"{float(np.max(plan.hand_gap[plan.table_clear], initial=-np.inf)) * 1000:.1f} mm)"), hand, None
         if feas.size == 0 and near.size == 0:
             return STATUS_NO_IK, (
                 f"the {lo.kind} is within reach of the {side} hand, but no grasp candidate's fingertip targets "
@@ -681,7 +681,8 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
                         "preshape": str(plan.preshape[j]), "wrap": float(plan.wrap[j]),
                         "ik_error": float(plan.ik_error[j]), "feasible": bool(plan.feasible[j]),
                         **_grasp_fields(c1), "validation": verdicts[best],
-                        "neighbours_spared": float(calm[:, best].mean()), "hypotheses": K_all, "hypotheses_held": held_best,
+                        "neighbours_spared": float(calm[:, best].mean()), "hypotheses": K_all,
+                        "hypotheses_held": held_best,
                         "hand": side}
         return STATUS_OK, "", hand, c1
 
