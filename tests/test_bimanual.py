@@ -154,10 +154,14 @@ def test_clamp_holds_the_cube_and_neither_hand_alone_does(plan, validator):
 
 
 def test_clamp_mjx_agrees_with_c(plan):
-    """The two-hand model in MJX (one compile, 2 candidates): same verdicts as MuJoCo C, the measures close."""
+    """The two-hand model in MJX (one compile, at XLA's level 0 as tests/test_sim.py's; 2 candidates): same
+    verdicts as MuJoCo C, the measures close."""
+    from conftest import cheap_compiles
+
     v = sim.GraspValidator((RIGHT, LEFT), CUBE, POS, _quat(YAW))
     c = plan.candidates[np.flatnonzero(plan.feasible)[[0, 5]]]
-    rc, rm = v.validate_c(c).numpy(), v.validate_mjx(c).numpy()
+    with cheap_compiles():
+        rc, rm = v.validate_c(c).numpy(), v.validate_mjx(c).numpy()
     np.testing.assert_array_equal(rc["success"], rm["success"])
     assert rc["success"].all()
     np.testing.assert_allclose(rm["lift"], rc["lift"], atol=0.005)
