@@ -50,8 +50,8 @@ size and position), and what the depth shows around the target that no perceived
 becomes static boxes that stop the hand (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced
 by perception; the object does not collide with them, since a fixed box would hold up what leans on it);
 the execution stage runs on the true scene objects when ``ground_truth`` gives them. Every verdict also says
-what the grasp did to the neighbours (``neighbour_shift``, ``neighbour_tilt``: reported, not part of success;
-``PipelineConfig.spare_neighbours`` prefers grasps that leave them standing).
+what the grasp did to the neighbours (``neighbour_shift``, ``neighbour_tilt``: reported, not part of success),
+and the choice prefers grasps that leave them standing (``PipelineConfig.spare_neighbours``, on by default).
 """
 from __future__ import annotations
 
@@ -121,8 +121,10 @@ class PipelineConfig:
         hypotheses on which a candidate held the object AND no neighbour ended leaning more than
         ``neighbour_tilt`` (radians) or moved more than ``neighbour_shift`` (metres) on the table
         (:class:`jaxhand.sim.ValidationResult`'s neighbour measures, in the validation's perceived scene), then
-        as without (a grasp that knocks a neighbour still beats none). Off by default (an A/B knob; every
-        candidate record carries ``neighbours_spared`` either way).
+        as without (a grasp that knocks a neighbour still beats none). On by default: on seed 2323's 100
+        scenes the executed grasps knocked a neighbour over in 2 runs of 93 against 8 without, pushed one
+        more than 2 cm in 5 against 14, and held 92 of 96 targets against 91 (no run lost;
+        ``experiments/results/pipeline.md``). Every candidate record carries ``neighbours_spared``.
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
@@ -169,7 +171,7 @@ class PipelineConfig:
     obstacles: Optional[bool] = None
     obstacle_margin: float = 0.004
     obstacle_jitter: float = 0.0
-    spare_neighbours: bool = False
+    spare_neighbours: bool = True
     neighbour_tilt: float = 0.5
     neighbour_shift: float = 0.02
     occupancy: Optional[bool] = None
