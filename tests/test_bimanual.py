@@ -177,3 +177,9 @@ def test_small_cube_and_plan_order():
     assert 0 < k < len(p.feasible) and p.feasible[:k].all()
     assert np.all(np.diff(p.palm_height[:k]) >= 0)
     assert (p.hand_gap[:k] >= bimanual.default_config().hand_clearance).all()
+    sel = p.select(p.feasible)
+    assert sel.candidates.batch_size == k and sel.feasible.all()
+    np.testing.assert_array_equal(np.asarray(sel.candidates.left.wrist_pos), np.asarray(p.candidates.left.wrist_pos)[:k])
+    np.testing.assert_array_equal(sel.thumb, p.thumb[:k])
+    with pytest.raises(ValueError, match="spacing"):
+        bimanual.hand_spheres(RIGHT, np.zeros((1, 21)), np.eye(3)[None], np.zeros((1, 3)), spacing=0.0)
