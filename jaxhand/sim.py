@@ -38,7 +38,9 @@ object in the hand base frame,
                are simulated from a safe stand-in state and reported ``invalid``;
 
 ``success = lifted & held & penetration & table & stable & ~invalid``. Nothing raises for a bad or unstable
-candidate; shape / type errors of the inputs raise at the boundary.
+candidate; shape / type errors of the inputs raise at the boundary. Reported beside the verdict, not part of it:
+what the grasp did to the obstacles (``neighbour_shift``: the largest displacement on the table plane from its
+start, ``neighbour_tilt``: the largest lean of an obstacle's vertical axis, both at ``end``).
 
 Two hands (``GraspValidator((right, left), ...)``, :class:`BimanualCandidates`): both hands on their own mounts in
 one model (names prefixed ``right_`` / ``left_``; qpos: right mount 6 + hand 21, left mount 6 + hand 21, object 7,

@@ -41,7 +41,8 @@ def test_ground_truth_boxes_to_held_cube(frame):
     assert np.linalg.norm(np.asarray(d["position"]) - np.asarray(cube.pos)) < 0.01
     assert r.execution["on"] == "ground_truth" and r.execution["success"]
     assert r.grasp["validation"]["success"]
-    # what the grasp did to the three neighbours, measured in the validation and in the execution
+    # the neighbours: spared on some share of the hypotheses in the validation (the three perceived ones); the
+    # execution's truth here has none, so nothing moved
     assert pipeline.default_config().spare_neighbours and 0.0 <= r.grasp["neighbours_spared"] <= 1.0
     assert r.execution["obstacles"] == 0 and r.execution["neighbour_shift"] == 0.0   # truth without neighbours
     assert len(r.frames) == 2 and r.frames[0].shape == (60, 80, 3) and r.frames[0].dtype == np.uint8
