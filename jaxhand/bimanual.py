@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import mjcf as _mjcf
+from .grasp import is_mirror_image, rotation_quat
 from .sim import BimanualCandidates, GraspCandidates
 
 __all__ = ["BimanualConfig", "default_config", "BimanualPlan", "plan_bimanual", "BIMANUAL_KINDS",
@@ -195,7 +196,8 @@ def plan_bimanual(right, left, spec, pos, yaw: float = 0.0, config: BimanualConf
     pos = np.asarray(pos, np.float64)
     if pos.shape != (3,) or not np.all(np.isfinite(pos)) or not math.isfinite(yaw):
         raise ValueError(f"pos must be 3 finite numbers and yaw finite, got {pos!r}, {yaw!r}")
-    _check_mirror(right, left)
+    if not is_mirror_image(left, right):
+        raise ValueError("the left hand is not the right hand's mirror image (paper_hand('left') is)")
     half = 0.5 * float(spec.params["edge"])
     ez = np.array([0.0, 0.0, 1.0])
     M = np.diag([1.0, -1.0, 1.0])
@@ -242,8 +244,6 @@ def plan_bimanual(right, left, spec, pos, yaw: float = 0.0, config: BimanualConf
     feasible = table_clear & (gap >= cfg.hand_clearance)
     heights = np.array([r[7] for r in rows], np.float64)
     order = np.lexsort((-gap, heights, ~feasible))             # last key first: feasible, low palm, wide gap
-    from .grasp import rotation_quat
-
     f32 = lambda x: jnp.asarray(np.asarray(x)[order], jnp.float32)  # noqa: E731
     cands = BimanualCandidates(
         right=GraspCandidates(wrist_pos=f32(pr), wrist_quat=f32(rotation_quat(Rr)), approach=f32(axis),
@@ -255,12 +255,3 @@ def plan_bimanual(right, left, spec, pos, yaw: float = 0.0, config: BimanualConf
                         table_clear=table_clear[order], hand_gap=gap[order], axis=axis[order],
                         distal=np.array([(r[5], r[6]) for r in rows], np.float64)[order],
                         palm_height=heights[order], thumb=thumbs[order])
-
-
-def _check_mirror(right, left):
-    """The left hand must be the right one's mirror image through the base x-z plane (same joint values)."""
-    q = jnp.asarray(np.random.default_rng(0).uniform(np.asarray(right.lower), np.asarray(right.upper), (4, 21)),
-                    jnp.float32)
-    want = np.asarray(right.fingertips(q), np.float64) * np.array([1.0, -1.0, 1.0])
-    if not np.allclose(np.asarray(left.fingertips(q), np.float64), want, atol=1e-5):
-        raise ValueError("the left hand is not the right hand's mirror image (paper_hand('left') is)")

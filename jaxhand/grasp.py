@@ -45,7 +45,7 @@ from . import mjcf as _mjcf
 from .sim import GraspCandidates
 
 __all__ = ["GraspConfig", "default_config", "PRESHAPES", "plan_grasps", "grasp_frames", "GraspPlan",
-           "rotation_quat"]
+           "rotation_quat", "is_mirror_image"]
 
 PRESHAPES = ("pinch", "power")
 _USED = {"pinch": (True, True, True, False, False), "power": (True, True, True, True, True)}
@@ -545,15 +545,21 @@ def _mirrored_quat(q) -> np.ndarray:
     return np.asarray(q, np.float64) * np.array([1.0, -1.0, 1.0, -1.0])
 
 
+def is_mirror_image(left, right) -> bool:
+    """Whether ``left``'s fingertips are ``right``'s reflected through the base x-z plane at the same joint
+    values (checked by FK at 4 fixed random poses within the limits, 10 um)."""
+    q = jnp.asarray(np.random.default_rng(0).uniform(np.asarray(right.lower), np.asarray(right.upper), (4, 21)),
+                    jnp.float32)
+    want = np.einsum("ij,nfj->nfi", _MIRROR, np.asarray(right.fingertips(q), np.float64))
+    return bool(np.allclose(np.asarray(left.fingertips(q), np.float64), want, atol=1e-5))
+
+
 def _mirrored_plan(hand, spec, pos, yaw, cfg, key) -> GraspPlan:
     """A left hand's plan: the right twin's plan on the mirrored object, mirrored back (see plan_grasps)."""
     from .hand import paper_hand
 
     twin = paper_hand("right", hand_length=hand.hand_length)
-    q = jnp.asarray(np.random.default_rng(0).uniform(np.asarray(hand.lower), np.asarray(hand.upper), (4, 21)),
-                    jnp.float32)
-    want = np.einsum("ij,nfj->nfi", _MIRROR, np.asarray(twin.fingertips(q), np.float64))
-    if not np.allclose(np.asarray(hand.fingertips(q), np.float64), want, atol=1e-5):
+    if not is_mirror_image(hand, twin):
         raise ValueError("plan_grasps plans a left hand as the mirror image of paper_hand('right'); this left "
                          "hand is not that mirror image (other segments or limits, or a non-identity mount)")
     pos = np.asarray(pos, np.float64)

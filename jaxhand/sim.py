@@ -193,9 +193,20 @@ def fast_config() -> ValidationConfig:
     return ValidationConfig(iterations=2, ls_iterations=4)
 
 
+class _Rows:
+    """Row indexing and concatenation of a candidate pytree (every leaf batched along axis 0)."""
+
+    def __getitem__(self, idx):
+        return jax.tree.map(lambda x: x[idx], self)
+
+    @staticmethod
+    def concatenate(parts):
+        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class GraspCandidates:
+class GraspCandidates(_Rows):
     """B grasp candidates (float32 arrays; world frame; metres, radians).
 
     Attributes:
@@ -217,13 +228,6 @@ class GraspCandidates:
     @property
     def batch_size(self) -> int:
         return int(self.wrist_pos.shape[0])
-
-    def __getitem__(self, idx) -> "GraspCandidates":
-        return jax.tree.map(lambda x: x[idx], self)
-
-    @staticmethod
-    def concatenate(parts) -> "GraspCandidates":
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
 
     def checked(self) -> "GraspCandidates":
         """Shapes and dtypes validated, arrays as float32.
@@ -254,7 +258,7 @@ class GraspCandidates:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class BimanualCandidates:
+class BimanualCandidates(_Rows):
     """B grasp candidates of two hands on one object at once: row b is ``right[b]`` and ``left[b]`` together
     (each a :class:`GraspCandidates` ``[B]`` of that hand; world frame, metres, radians). Both hands follow the
     same schedule (approach, close, lift, hold, disturbance) in the same steps."""
@@ -265,13 +269,6 @@ class BimanualCandidates:
     @property
     def batch_size(self) -> int:
         return int(self.right.wrist_pos.shape[0])
-
-    def __getitem__(self, idx) -> "BimanualCandidates":
-        return jax.tree.map(lambda x: x[idx], self)
-
-    @staticmethod
-    def concatenate(parts) -> "BimanualCandidates":
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
 
     def checked(self) -> "BimanualCandidates":
         """Both hands' candidates checked (:meth:`GraspCandidates.checked`), with one batch size.
