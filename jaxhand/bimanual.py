@@ -185,8 +185,6 @@ def plan_bimanual(right, left, spec, pos, yaw: float = 0.0, config: BimanualConf
     Raises:
       ValueError: a kind without a clamp, bad pose, hands that are not a right hand and its mirror image.
     """
-    from .objects import object_half_height
-
     cfg = default_config() if config is None else config
     if spec.kind not in BIMANUAL_KINDS:
         raise ValueError(f"grasps with both hands are planned for {BIMANUAL_KINDS} (two flat faces for the "
