@@ -21,8 +21,8 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2, the
-  fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, float32 weights cast per
-  call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage
+  fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, soft-NMS by the XLA
+  loop instead of the Pallas kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage
   cut alone (trunk, + fusion, + RPN, ...); --plan=train: the training
   steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
@@ -341,6 +341,18 @@ def run_jax():
         finally:
             jops.roi_pool = keep
 
+    def with_soft_nms(impl, fn):
+        """Runs ``fn()`` with the post-processing's ``jaxdet.ops.batched_soft_nms`` forced to ``impl``."""
+        from jaxdet import ops as jops
+        from jaxdet.ops.soft_nms import batched_soft_nms as soft_fn
+
+        keep = jops.batched_soft_nms
+        jops.batched_soft_nms = lambda *a, **k: soft_fn(*a, **{**k, "impl": impl})
+        try:
+            fn()
+        finally:
+            jops.batched_soft_nms = keep
+
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
         dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -602,6 +614,8 @@ def run_jax():
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
             "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
+        guarded(f"jax infer bf16 b{b0} soft_nms=loop", lambda: with_soft_nms(
+            "loop", lambda: infer("bfloat16", b0, "soft_nms=loop")), need_inf)
         guarded(f"jax infer bf16 b{b0} weights_f32", lambda: infer(
             "bfloat16", b0, "weights_f32", weights_f32=True), need_inf)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)

@@ -410,6 +410,8 @@ def main():
 
     # ---------------- soft-NMS ----------------
     def bench_soft_nms():
+        soft_mod = sys.modules["jaxdet.ops.soft_nms"]  # the module (jaxdet.ops.soft_nms is also the function)
+        warps0 = soft_mod.PALLAS_WARPS
         max_out = 300
         for n in sizes:
             cases = [make_boxes(rng, n) for _ in range(batch)]
@@ -426,12 +428,19 @@ def main():
                 t_full = median_ms(lambda: np_soft_nms_full(b1, s1, 0.3, 0.001), 1 if n > 3000 or QUICK else 3)
                 emit(kind="soft_nms", impl="numpy-linear full O(N^2) (Bodla et al., all N steps)", n=n, batch=1,
                      ms=t_full, selected=len(full), first_300_equal_to_stopping_reference=full[:max_out] == want)
+            # impl "loop" at three unrolls, then the Pallas kernel (one program per image) at two warp counts
+            forms = {"linear": [("loop", 1), ("loop", 4), ("loop", 8), ("pallas", 4), ("pallas", 8)],
+                     "gaussian": [("loop", 4), ("pallas", 4)]}
             for method in ("linear", "gaussian"):
-                for unroll in ((1, 4, 8) if method == "linear" else (4,)):
-                    if over_budget(f"soft_nms {method} unroll={unroll} n={n}"):
+                for impl, knob in forms[method]:
+                    name = f"unroll={knob}" if impl == "loop" else f"warps={knob}"
+                    if over_budget(f"soft_nms {method} {impl} {name} n={n}"):
                         continue
+                    if impl == "pallas" and backend != "gpu":
+                        continue  # interpret mode off a GPU: not a speed
+                    soft_mod.PALLAS_WARPS = knob if impl == "pallas" else soft_mod.PALLAS_WARPS
                     kw = dict(method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.001, max_output=max_out,
-                              unroll=unroll)
+                              unroll=knob if impl == "loop" else 8, impl=impl)
                     f1 = jax.jit(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw))
                     fb = jax.jit(jax.vmap(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw)))
                     extra = {}
@@ -441,14 +450,36 @@ def main():
                     t1 = time_jax(f1, b1, s1)
                     t8 = time_jax(fb, bb, sb)
                     per = t8 / batch
-                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
-                         max_output=max_out, batch=1, ms=t1, speedup_vs_numpy=t_np / t1, **extra)
+                    tag = dict(soft_impl=impl, unroll=knob if impl == "loop" else None,
+                               warps=knob if impl == "pallas" else None)
+                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out, batch=1,
+                         ms=t1, speedup_vs_numpy=t_np / t1, **tag, **extra)
                     ratios = dict(speedup_vs_numpy_per_image=t_np / per)
                     if t_full is not None:
                         ratios["speedup_vs_numpy_full_per_image"] = t_full / per
-                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, unroll=unroll, n=n,
-                         max_output=max_out, batch=batch, ms=t8, ms_per_image=per, target_ms_per_image=1.0,
-                         numpy_stop300_ms=t_np, numpy_full_ms=t_full, **ratios)
+                    emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out,
+                         batch=batch, ms=t8, ms_per_image=per, target_ms_per_image=1.0, numpy_stop300_ms=t_np,
+                         numpy_full_ms=t_full, **tag, **ratios)
+            soft_mod.PALLAS_WARPS = warps0
+        # The detector's post-processing case: 2000 (box, class) candidates of 80 classes per image, 100
+        # selections, class-aware, 8 images; the kernel's selections against the loop's.
+        if over_budget("soft_nms detector workload"):
+            return
+        cases = [make_boxes(rng, 2000) for _ in range(batch)]
+        bb = np.stack([c[0] for c in cases])
+        sb = np.stack([c[1] for c in cases])
+        cb = rng.integers(0, 80, size=sb.shape).astype(np.int32)
+        outs = {}
+        for impl in ("loop", "pallas") if backend == "gpu" else ("loop",):
+            fb = jax.jit(jax.vmap(lambda b, s, c, impl=impl: ops.batched_soft_nms(
+                b, s, c, max_output=100, impl=impl)))
+            outs[impl] = [np.asarray(x) for x in fb(bb, sb, cb)]
+            emit(kind="soft_nms", impl="jax-linear batched (classes)", workload="detector", soft_impl=impl,
+                 backend=backend, n=2000, classes=80, max_output=100, batch=batch, ms=time_jax(fb, bb, sb, cb))
+        if "pallas" in outs:
+            (li, ls, _), (pi, ps, _) = outs["loop"], outs["pallas"]
+            emit(kind="soft_nms_agreement", workload="detector", same_indices=bool(np.all(li == pi)),
+                 max_abs_score_diff=float(np.max(np.abs(ls - ps))))
 
     # ---------------- roi_align ----------------
     def bench_roi_align():

@@ -160,6 +160,72 @@ def test_blocked_across_blocks(monkeypatch, block):
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=10)
 
 
+def test_blocked_fast_pass_and_its_fallback():
+    # The pass without host round trips resolves each block by FAST_SWEEPS sweeps and reports whether that
+    # reached the fixed point; a chain of 40 boxes, each suppressing the next, needs ~40 sweeps in one block,
+    # so it reports False and the exact loop gives the answer. Under vmap one such image among random ones.
+    import importlib
+
+    nms_mod = importlib.import_module("jaxdet.ops.nms")
+    rng = np.random.default_rng(61908)
+    x = np.arange(N, dtype=np.float32) * 2.0
+    chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
+    chain_s = np.linspace(1.0, 0.5, N).astype(np.float32)
+    b, s = rand_case(rng)
+    fast = jax.jit(lambda b, s: nms_mod._blocked_pass(b[jnp.argsort(-s)], jnp.ones(N, bool), None, 0.5, N,
+                                                       nms_mod.BLOCK, exact=False))
+    pos, m, conv = fast(b, s)
+    assert bool(conv)
+    want = ref_nms(b, s, 0.5)
+    assert int(m) == len(want)
+    assert sorted(np.argsort(-s)[np.asarray(pos)[:len(want)]].tolist()) == sorted(want)
+    assert not bool(fast(chain, chain_s)[2])
+    # the GPU's path (fast pass + fallback; the CPU runs the exact loop alone), under vmap
+    bb = jnp.stack([b, chain, rand_case(rng)[0]])
+    ss = jnp.stack([s, chain_s, rng.random(N).astype(np.float32)])
+
+    def gpu_path(b, s):
+        order = jnp.argsort(-s)
+        pos, num = nms_mod._blocked_nms(b[order], jnp.ones(N, bool), None, 0.5, 12, nms_mod.BLOCK, fast=True)
+        return jnp.where(pos < N, order[jnp.minimum(pos, N - 1)], -1), num
+
+    idx, num = jax.jit(jax.vmap(gpu_path))(bb, ss)
+    for k in range(3):
+        check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=12)
+
+
+def test_blocked_loops_outside_the_fallback_have_known_trip_counts():
+    # A GPU while loop of unknown trip count reads its condition back to the host every iteration. Outside the
+    # fallback (a while loop whose body is the exact pass), the blocked method's GPU path has only scans (known
+    # trip counts): walk the jaxpr, descending into calls but not into loop bodies. Lowered for a GPU, ops.nms
+    # takes that path.
+    def loops(jaxpr, out):
+        for e in jaxpr.eqns:
+            if e.primitive.name in ("while", "scan"):
+                out.append((e.primitive.name, e))
+            for p in e.params.values():
+                sub = getattr(p, "jaxpr", None)
+                if sub is not None and e.primitive.name not in ("while", "scan"):
+                    loops(getattr(sub, "jaxpr", sub), out)
+        return out
+
+    import importlib
+
+    nms_mod = importlib.import_module("jaxdet.ops.nms")
+    b, _ = rand_case(np.random.default_rng(61909), n=300)
+    fn = lambda b: nms_mod._blocked_nms(b, jnp.ones(300, bool), None, 0.7, 100, nms_mod.BLOCK, fast=True)  # noqa: E731
+    top = loops(jax.make_jaxpr(fn)(b).jaxpr, [])
+    assert [name for name, _ in top] == ["scan", "while"]
+    assert top[0][1].params["length"] == 1  # 300 boxes: one block of BLOCK
+    inner = loops(top[1][1].params["body_jaxpr"].jaxpr, [])
+    assert [name for name, _ in inner] == ["while"]  # the exact pass: its block loop (holding the fixpoint's)
+    from jax import export
+
+    mods = {p: export.export(jax.jit(lambda b, s: ops.nms(b, s, 0.7, 100, method="blocked")), platforms=[p])(
+        b, jnp.ones(300)).mlir_module() for p in ("cuda", "cpu")}
+    assert mods["cuda"].count("stablehlo.while") > mods["cpu"].count("stablehlo.while")
+
+
 def test_vmap_over_batch():
     rng = np.random.default_rng(61906)
     cases = [rand_case(rng) for _ in range(3)]

@@ -44,14 +44,14 @@ def ref_soft_nms(boxes, scores, method, t, sigma, thr, max_output, classes=None,
 
 
 @functools.lru_cache(maxsize=None)
-def jitted(method, batched=False, max_output=K, unroll=4):
+def jitted(method, batched=False, max_output=K, unroll=4, impl="auto"):
     if batched:
         return jax.jit(lambda b, s, c, v: ops.batched_soft_nms(
             b, s, c, method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.05, max_output=max_output,
-            valid=v, unroll=unroll))
+            valid=v, unroll=unroll, impl=impl))
     return jax.jit(lambda b, s, v: ops.soft_nms(b, s, method=method, iou_threshold=0.3, sigma=0.5,
                                                 score_threshold=0.05, max_output=max_output, valid=v,
-                                                unroll=unroll))
+                                                unroll=unroll, impl=impl))
 
 
 def rand_case(rng, n=N, scale=60.0):
@@ -136,6 +136,65 @@ def test_vmap_over_batch():
         check((idx[k], sc[k], num[k]), ref_soft_nms(b, s, "gaussian", 0.3, 0.5, 0.05, K))
 
 
+@pytest.mark.parametrize("method", ["linear", "gaussian"])
+def test_pallas_kernel_against_reference(method):
+    # The GPU default's kernel (impl="pallas"), here in Pallas interpret mode, against the float64 reference:
+    # random boxes, class-aware, identical boxes (linear zeroes them: -inf * 0 must stay dead), equal scores,
+    # NaN and invalid boxes, max_output above N (padding of both axes), and under vmap (the mapped axis becomes
+    # the kernel's grid). It also equals the loop bitwise here.
+    rng = np.random.default_rng(73406)
+    ones = np.ones(N, bool)
+    b, s = rand_case(rng)
+    kern, loop = jitted(method, impl="pallas"), jitted(method, impl="loop")
+    got = kern(b, s, ones)
+    check(got, ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, K))
+    for x, y in zip(got, loop(b, s, ones)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    c = rng.integers(0, 3, N).astype(np.int32)
+    check(jitted(method, True, impl="pallas")(b, s, c, ones), ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, K,
+                                                                        classes=c))
+    bb = np.repeat(b[:1], N, 0)
+    check(kern(bb, s, ones), ref_soft_nms(bb, s, method, 0.3, 0.5, 0.05, K))
+    eq = np.full(N, 0.5, np.float32)
+    check(kern(b, eq, ones), ref_soft_nms(b, eq, method, 0.3, 0.5, 0.05, K))
+    sn = s.copy()
+    sn[::4] = np.nan
+    v = np.arange(N) % 3 != 0
+    check(kern(b, sn, v), ref_soft_nms(b, sn, method, 0.3, 0.5, 0.05, K, valid=v))
+    check(kern(b, s, np.zeros(N, bool)), [])
+    many = N + 10
+    check(jitted(method, max_output=many, impl="pallas")(b, s, ones),
+          ref_soft_nms(b, s, method, 0.3, 0.5, 0.05, many), max_output=many)
+    cases = [rand_case(rng) for _ in range(3)]
+    fn = jax.jit(jax.vmap(lambda b, s: ops.soft_nms(b, s, method=method, score_threshold=0.05, max_output=K,
+                                                    impl="pallas")))
+    idx, sc, num = fn(jnp.stack([c[0] for c in cases]), jnp.stack([c[1] for c in cases]))
+    for k, (bk, sk) in enumerate(cases):
+        check((idx[k], sc[k], num[k]), ref_soft_nms(bk, sk, method, 0.3, 0.5, 0.05, K))
+
+
+def test_auto_wiring_and_gpu_lowering():
+    # "auto" is the loop here (CPU) and the Triton kernel when lowered for a GPU (no GPU needed): one kernel
+    # launch for a vmapped batch of images, as the detector's post-processing calls it; "loop" never is.
+    from jax import export
+
+    rng = np.random.default_rng(73407)
+    b, s = rand_case(rng)
+    ones = np.ones(N, bool)
+    for x, y in zip(jitted("linear")(b, s, ones), jitted("linear", impl="loop")(b, s, ones)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    bb, ss, cc = jnp.zeros((8, 300, 4)), jnp.zeros((8, 300)), jnp.zeros((8, 300), jnp.int32)
+
+    def lower(impl):
+        f = jax.vmap(lambda b, s, c: ops.batched_soft_nms(b, s, c, max_output=100, impl=impl))
+        return export.export(jax.jit(f), platforms=["cuda"], disabled_checks=unsafe)(bb, ss, cc).mlir_module()
+
+    assert lower("auto").count("xla.gpu.triton") == 1
+    assert "grid_x = 8" in lower("auto")
+    assert "xla.gpu.triton" not in lower("loop")
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2 ** 31 - 1), st.sampled_from(["linear", "gaussian"]))
 def test_property_never_raises_a_score(seed, method):
@@ -161,3 +220,5 @@ def test_bad_inputs_raise():
         ops.soft_nms(b, np.zeros(4), max_output=2.5)
     with pytest.raises(ValueError, match="classes"):
         ops.batched_soft_nms(b, np.zeros(4), np.zeros(3, np.int32), max_output=3)
+    with pytest.raises(ValueError, match="impl"):
+        ops.soft_nms(b, np.zeros(4), max_output=3, impl="cuda")

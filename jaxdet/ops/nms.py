@@ -51,6 +51,9 @@ SWEEPS_PER_ITER = 8
 # Boxes per block of the "blocked" method: each block's in-block matrix is BLOCK x BLOCK bools (1 MB), and its
 # test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
 BLOCK = 1024
+# Sweeps per block in "blocked"'s pass without host round trips (see _blocked_nms): a block's answer is final
+# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this.
+FAST_SWEEPS = 10
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -150,16 +153,42 @@ def _greedy_keep(b, ok, iou_threshold, cls, max_output):
     return keep
 
 
-def _blocked_nms(b, ok, cls, iou_threshold, max_output, block):
+def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     """``method="blocked"`` on score-sorted boxes: greedy NMS one block of ``block`` boxes at a time.
 
     The kept boxes so far are held compactly (at most ``max_output`` of them: ``[max_output, 4]``). A block's
     boxes are first tested against that list (one ``max_output x block`` IoU reduction, never stored), then
     resolved among themselves by the fixed point of a ``block x block`` sweep (as ``fixpoint``), and its kept
-    boxes are appended in order. The loop stops once ``max_output`` boxes are kept or the blocks run out, so
-    it does ``O((max_output + block) * blocks_needed * block)`` IoUs instead of ``N^2``, with no N x N
-    matrix in memory: the RPN's training proposals (12000 boxes, 2000 kept) need a few blocks of 12.
-    Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
+    boxes are appended in order; it does ``O((max_output + block) * blocks * block)`` IoUs instead of ``N^2``,
+    with no N x N matrix in memory.
+
+    No host round trip on the way: a GPU while loop whose trip count XLA cannot know copies its condition to
+    the host every iteration (an H200 sat idle ~40 us each time, 20 times per detector call: 0.8 of 11.2 ms).
+    So the pass that counts is a loop of known trip count over every block, each block resolved by
+    :data:`FAST_SWEEPS` sweeps unrolled, which also tells whether its last sweep still changed something. Only
+    if some block had not reached its fixed point by then (a suppression chain longer than FAST_SWEEPS - 1,
+    which RPN-like proposals do not have) does the exact loop below run, once, for the whole call; a single
+    condition is read back either way. ``fast=False``: the exact loop alone (what the CPU runs: a loop
+    condition costs nothing there, and the unrolled sweeps over every block cost 4-5x the exact loop's time
+    on 8 x 6000 RPN-like boxes). Returns (positions in sorted order ``int32[max_output]`` padded with N, number
+    kept)."""
+    if not fast:
+        pos, m, _ = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=True)
+        return pos, jnp.minimum(m, max_output)
+    pos, m, converged = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=False)
+
+    def redo(c):
+        pos, m, _ = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=True)
+        return pos, m, jnp.ones((), bool)
+
+    pos, m, _ = lax.while_loop(lambda c: ~c[2], redo, (pos, m, converged))
+    return pos, jnp.minimum(m, max_output)
+
+
+def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
+    """One pass of :func:`_blocked_nms`. ``exact``: each block's fixed point by the convergence loop and the
+    block loop stopping once max_output are kept (data-dependent loops); else every block, FAST_SWEEPS sweeps
+    each (loops of known trip count). Returns (pos, kept count, every block converged)."""
     n = b.shape[0]
     t = min(block, n)
     nb = -(-n // t)
@@ -170,12 +199,8 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block):
     tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
     slot_ids = lax.iota(jnp.int32, max_output)
 
-    def cond(c):
-        k, m = c[0], c[1]
-        return (k < nb) & (m < max_output)
-
-    def body(c):
-        k, m, kept_b, kept_c, pos = c
+    def body(k, c):
+        m, kept_b, kept_c, pos, conv = c
         cur = lax.dynamic_slice_in_dim(bp, k * t, t)
         okc = lax.dynamic_slice_in_dim(okp, k * t, t)
         hit = (_iou_pairs(kept_b[:, None, :], cur[None, :, :]) > iou_threshold) & (slot_ids < m)[:, None]
@@ -184,19 +209,44 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block):
             hit = hit & (kept_c[:, None] == cc[None, :])
         base = okc & ~jnp.any(hit, axis=0)
         same = None if cp is None else cc[:, None] == cc[None, :]
-        keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri, sweeps=SWEEPS_PER_ITER)
+        if exact:
+            keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri,
+                                  sweeps=SWEEPS_PER_ITER)
+        else:
+            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
+            conv = conv & done
         # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
         slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
         kept_b = kept_b.at[slot].set(cur, mode="drop")
         if cp is not None:
             kept_c = kept_c.at[slot].set(cc, mode="drop")
         pos = pos.at[slot].set(k * t + lax.iota(jnp.int32, t), mode="drop")
-        return k + 1, m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
+        return m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos, conv
 
-    init = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
-            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
-    _, m, _, _, pos = lax.while_loop(cond, body, init)
-    return pos, jnp.minimum(m, max_output)
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
+            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32),
+            jnp.ones((), bool))
+    if exact:
+        def cond(c):
+            return (c[0] < nb) & (c[1] < max_output)
+
+        out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
+        m, _, _, pos, conv = out[1:]
+    else:
+        m, _, _, pos, conv = lax.fori_loop(0, nb, body, init)
+    return pos, m, conv
+
+
+def _swept_keep(b, ok, iou_threshold, same, before, sweeps):
+    """``sweeps`` sweeps of the fixed-point iteration of :func:`_fixpoint_keep` (unpacked matrix), unrolled:
+    (keep, converged = the last sweep changed nothing, i.e. keep is the fixed point)."""
+    sup = (_iou_pairs(b[:, None, :], b[None, :, :]) > iou_threshold) & before & ok[:, None]
+    if same is not None:
+        sup = sup & same
+    keep = prev = ok
+    for _ in range(sweeps):
+        prev, keep = keep, ok & ~jnp.any(sup & keep[:, None], axis=0)
+    return keep, jnp.all(keep == prev)
 
 
 def _rank_nms(boxes, scores, ok, classes, iou_threshold, max_output):
@@ -248,7 +298,9 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     ok_s = ok[order]
     cls = None if classes is None else jnp.asarray(classes)[order]
     if method == "blocked":
-        pos, num = _blocked_nms(b, ok_s, cls, iou_threshold, max_output, BLOCK)
+        # The pass without host round trips where the computation runs on an NVIDIA GPU (see _blocked_nms).
+        run = lambda fast: lambda b_, ok_: _blocked_nms(b_, ok_, cls, iou_threshold, max_output, BLOCK, fast)  # noqa: E731
+        pos, num = jax.lax.platform_dependent(b, ok_s, cuda=run(True), default=run(False))
         out = jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1).astype(jnp.int32)
         return out, num
     if method.startswith("fixpoint"):

@@ -1,0 +1,184 @@
+"""Where the detector's GPU time goes, kernel by kernel: a JAX profiler trace of batch-8 bf16 inference and of
+the train step (the setup of bench_detector.py), summed per kernel name.
+
+Usage:
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny] [--modes=infer,train]
+      [--set FIELD=VALUE ...] [--top=40]
+  (--tiny: CPU check with the tiny preset at 96 x 128.) Prints JSON lines: per mode the wall time per call, the
+  GPU busy time per call, and the top kernels (name, calls and ms per call, share of the busy time, the HLO op
+  XLA names for it when the trace carries one); the same lines go to $OUT/profile_detector.jsonl and the raw
+  trace (perfetto JSON) to $OUT/trace_<mode>.json.gz.
+"""
+from __future__ import annotations
+
+import collections
+import glob
+import gzip
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ARGS = {}
+SETS = []
+for a in sys.argv[1:]:
+    k, _, v = a.lstrip("-").partition("=")
+    if k == "set":
+        SETS.append(v)
+    else:
+        ARGS[k] = v or "1"
+TINY = "tiny" in ARGS
+MODES = ARGS.get("modes", "infer,train").split(",")
+TOP = int(ARGS.get("top", 40))
+K = 3 if TINY else 80
+H, W = (96, 128) if TINY else (600, 1000)
+HP, WP = (96, 128) if TINY else (608, 1024)
+B = 2 if TINY else 8
+REPS = 3
+
+
+def emit(**kw):
+    line = json.dumps(kw)
+    print(line, flush=True)
+    if os.environ.get("OUT"):
+        with open(os.path.join(os.environ["OUT"], "profile_detector.jsonl"), "a") as fh:
+            fh.write(line + "\n")
+
+
+def parse_value(v):
+    for cast in (int, float):
+        try:
+            return cast(v)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(v.lower(), v)
+
+
+def kernels(trace_path):
+    """{name: [total_us, calls, hlo_op]} over the device's kernel events of a perfetto trace, and the busy
+    time (us) they cover."""
+    with gzip.open(trace_path, "rt") as fh:
+        tr = json.load(fh)
+    events = tr["traceEvents"] if isinstance(tr, dict) else tr
+    procs = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {p for p, n in procs.items() if "GPU" in n or "/device:" in n}
+    threads = {(e["pid"], e["tid"]): e["args"]["name"] for e in events
+               if e.get("ph") == "M" and e.get("name") == "thread_name"}
+    streams = {pt for pt, n in threads.items() if pt[0] in dev and "stream" in n.lower()}
+    emit(kind="trace_layout", device_processes=sorted(procs[p] for p in dev),
+         device_threads=sorted({n for pt, n in threads.items() if pt[0] in dev})[:12])
+    out = collections.defaultdict(lambda: [0.0, 0, ""])
+    spans = []
+    for e in events:
+        if e.get("ph") != "X" or e.get("pid") not in dev:
+            continue
+        if streams and (e["pid"], e["tid"]) not in streams:
+            continue
+        rec = out[e["name"]]
+        rec[0] += float(e.get("dur", 0))
+        rec[1] += 1
+        args = e.get("args", {})
+        rec[2] = rec[2] or str(args.get("hlo_op", args.get("long_name", "")))[:160]
+        spans.append((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))))
+    busy, end = 0.0, -1e30
+    for s, t in sorted(spans):  # union of the kernel intervals (streams may overlap)
+        if t > end:
+            busy += t - max(s, end)
+            end = t
+    return out, busy
+
+
+def main():
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    import jaxdet
+    from jaxdet import train as jtrain
+    from jaxdet import train_config as tcm
+
+    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS)
+    over = dict(parse_value_pair(s) for s in SETS)
+    preset = "tiny" if TINY else "vgg16_c4c5_2fc"
+    cfg = jaxdet.get_preset(preset).replace(dtype="bfloat16", **over)
+    model = jaxdet.build(cfg, K, rngs=nnx.Rngs(0))
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(B, HP, WP, 3)).astype(np.float32))
+    hw = jnp.asarray(np.tile([[H, W]], (B, 1)).astype(np.float32))
+    out_dir = os.environ.get("OUT")
+
+    def profile(mode, call):
+        call()
+        call()
+        t0 = time.perf_counter()
+        for _ in range(REPS):
+            call()
+        wall = (time.perf_counter() - t0) / REPS
+        tmp = tempfile.mkdtemp()
+        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+            for _ in range(REPS):
+                call()
+        path = glob.glob(os.path.join(tmp, "**", "*perfetto_trace.json.gz"), recursive=True)
+        if not path:
+            emit(kind="error", mode=mode, error=f"no perfetto trace under {tmp}")
+            return
+        if out_dir:
+            shutil.copy(path[0], os.path.join(out_dir, f"trace_{mode}.json.gz"))
+        ks, busy = kernels(path[0])
+        emit(kind="profile", mode=mode, batch=B, wall_ms=round(wall * 1e3, 3),
+             gpu_busy_ms=round(busy / REPS / 1e3, 3), kernels=len(ks),
+             launches=int(sum(v[1] for v in ks.values()) / REPS))
+        total = sum(v[0] for v in ks.values()) or 1.0
+        for name, (us, calls, hlo) in sorted(ks.items(), key=lambda kv: -kv[1][0])[:TOP]:
+            emit(kind="kernel", mode=mode, name=name[:120], ms_per_call=round(us / REPS / 1e3, 4),
+                 calls_per_call=calls / REPS, share=round(us / total, 4), hlo_op=hlo)
+
+    if "infer" in MODES:
+        st = jaxdet.cast_for_inference(model)
+        gd = nnx.graphdef(model)
+
+        @jax.jit
+        def fwd(st, x, hw):
+            m = nnx.merge(gd, st)
+            m.eval()
+            return m.detect_batch(x, hw)
+
+        profile("infer", lambda: jax.block_until_ready(fwd(st, x, hw)))
+    if "train" in MODES:
+        import dataclasses
+
+        model.train()
+        gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+        tc = dataclasses.replace(tcm.default_config(preset), model=cfg, batch_size=B)
+        tx = tcm.make_optimizer(tc, 1000)[0]
+        step_fn = jax.jit(jtrain.make_train_step(gd, rng_state, tc, tx, 0), donate_argnums=(0, 1, 2))
+        opt_state = tx.init(params)
+        big = 0.3 * min(H, W)
+        xy = rng.uniform(0, [W - big, H - big], size=(B, 16, 2))
+        wh = rng.uniform(big / 10, big, size=(B, 16, 2))
+        mask = np.zeros((B, 16), bool)
+        mask[:, :6] = True
+        batch = {"images": x, "image_hw": hw, "gt_boxes": jnp.asarray(np.concatenate([xy, xy + wh], -1), jnp.float32),
+                 "gt_labels": jnp.asarray(rng.integers(0, K, size=(B, 16)), jnp.int32), "gt_mask": jnp.asarray(mask)}
+        carry = [params, other, opt_state]
+        counter = iter(range(10**6))
+
+        def step():
+            p, o, s, m = step_fn(carry[0], carry[1], carry[2], batch, jnp.int32(next(counter)), jnp.float32(1e-3))
+            carry[:] = [p, o, s]
+            jax.block_until_ready(m)
+
+        profile("train", step)
+
+
+def parse_value_pair(s):
+    k, _, v = s.partition("=")
+    return k, parse_value(v)
+
+
+if __name__ == "__main__":
+    main()
