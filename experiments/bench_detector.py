@@ -146,12 +146,26 @@ def peak_for(name):
 
 
 def timeit(fn, reps):
+    """Median seconds of ``fn()`` (which waits for its result): each call alone, host dispatch included."""
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def pipelined(launch, wait, reps):
+    """Seconds per call of ``reps`` calls of ``launch()`` back to back, then one ``wait(last result)``: the rate
+    of a loop that does not wait for each step (a training loop; a stream of batches), where the host's
+    dispatch of call i + 1 overlaps the device's work on call i."""
+    wait(launch())
+    t0 = time.perf_counter()
+    out = None
+    for _ in range(reps):
+        out = launch()
+    wait(out)
+    return (time.perf_counter() - t0) / reps
 
 
 # ----------------------------------------------------------------------------------------------- jaxdet
@@ -203,13 +217,15 @@ def run_jax():
         ct = time.time() - t0
         jax.block_until_ready(compiled(st, x, hw))
         jax.block_until_ready(compiled(st, x, hw))
-        reps = 3 if TINY else (10 if b >= 8 else 30)
+        reps = 3 if TINY else (20 if b >= 8 else 30)
         t = timeit(lambda: jax.block_until_ready(compiled(st, x, hw)), reps)
+        tp = pipelined(lambda: compiled(st, x, hw), jax.block_until_ready, reps)
         out = compiled(st, x, hw)
         flops = detector_flops(cfg, HP, WP, cfg.rpn_post_nms_top_n_test, K)
         ips = b / t
         rec = dict(kind="result", impl="jaxdet", mode="inference", dtype=dtype, batch=b, variant=tag,
-                   img_per_s=round(ips, 2), ms_per_batch=round(t * 1e3, 3), compile_s=round(ct, 1),
+                   img_per_s=round(ips, 2), ms_per_batch=round(t * 1e3, 3), img_per_s_pipelined=round(b / tp, 2),
+                   compile_s=round(ct, 1),
                    gflop_per_img=round(flops / 1e9, 1), tflop_per_s=round(flops * ips / 1e12, 1),
                    mean_dets=float(np.mean(np.asarray(out["num"]))))
         if peak:
@@ -252,12 +268,14 @@ def run_jax():
 
         jax.block_until_ready(step(0))
         jax.block_until_ready(step(1))
-        reps = 2 if TINY else (5 if b >= 8 else 10)
+        reps = 2 if TINY else (8 if b >= 8 else 10)
         counter = iter(range(2, 1000))
         t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
+        tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps)
         m = jax.device_get(step(99))
         emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
-             ms_per_step=round(t * 1e3, 2), compile_s=round(ct, 1), train_step=which,
+             ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2), compile_s=round(ct, 1),
+             train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
 
     def stages(dtype, b):
@@ -742,19 +760,24 @@ def run_torch():
         model.eval()
         imgs = [torch.rand(3, H, W, generator=g).to(dev) for _ in range(b)]
 
-        def run():
+        def launch():
             with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
-                out = model(imgs)
+                return model(imgs)
+
+        def run():
+            out = launch()
             sync()
             return out
 
         run()
         run()
-        reps = 2 if TINY else (10 if b >= 8 else 30)
+        reps = 2 if TINY else (20 if b >= 8 else 30)
         t = timeit(run, reps)
+        tp = pipelined(launch, lambda _: sync(), reps)
         dets = float(np.mean([len(o["scores"]) for o in run()]))
         emit(kind="result", impl="torchvision", mode="inference", dtype=dtype, batch=b, variant=tag,
-             img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3), mean_dets=dets)
+             img_per_s=round(b / t, 2), ms_per_batch=round(t * 1e3, 3), img_per_s_pipelined=round(b / tp, 2),
+             mean_dets=dets)
 
     def train(dtype, b, tag="default", frozen_stages=0):
         """``frozen_stages=2``: conv1-2 not trained (``requires_grad=False``, jaxdet's ``frozen_stages=2``)."""
@@ -769,26 +792,32 @@ def run_torch():
                "labels": torch.from_numpy(labels[i][mask[i]].astype(np.int64) + 1).to(dev)} for i in range(b)]
         loss_box = []
 
-        def step():
+        def launch():
             opt.zero_grad(set_to_none=True)
             with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
                 ld = model(imgs, tg)
             loss = sum(ld.values())
             loss.backward()
             opt.step()
+            return loss
+
+        def step():
+            loss = launch()
             sync()
             loss_box[:] = [float(loss)]
 
         try:
             step()
             step()
-            reps = 2 if TINY else (5 if b >= 8 else 10)
+            reps = 2 if TINY else (8 if b >= 8 else 10)
             t = timeit(step, reps)
+            tp = pipelined(launch, lambda _: sync(), reps)
         finally:
             for p in frozen:
                 p.requires_grad_(True)
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
-             img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), loss=loss_box[0])
+             img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
+             loss=loss_box[0])
 
     def infer_post(dtype, b, post):
         model.rpn._post_nms_top_n["testing"] = post
@@ -828,11 +857,15 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        if ref is None and v.startswith(("roi_pool=", "weights_")):  # jaxdet-only: against torchvision's default
+        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=")):  # jaxdet-only variants
             ref = by.get(("torchvision", mode, dt, b, "default"))
         if ref:
+            extra = {}
+            if r.get("img_per_s_pipelined") and ref.get("img_per_s_pipelined"):
+                extra = dict(jaxdet_pipelined=r["img_per_s_pipelined"], torchvision_pipelined=ref["img_per_s_pipelined"],
+                             speedup_pipelined=round(r["img_per_s_pipelined"] / ref["img_per_s_pipelined"], 2))
             emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],
-                 torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2))
+                 torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2), **extra)
 
 
 def main():

@@ -194,7 +194,7 @@ def test_blocked_fast_pass_and_its_fallback():
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=12)
 
 
-def test_blocked_loops_outside_the_fallback_have_known_trip_counts():
+def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
     # A GPU while loop of unknown trip count reads its condition back to the host every iteration. Outside the
     # fallback (a while loop whose body is the exact pass), the blocked method's GPU path has only scans (known
     # trip counts): walk the jaxpr, descending into calls but not into loop bodies. Lowered for a GPU, ops.nms
@@ -213,10 +213,16 @@ def test_blocked_loops_outside_the_fallback_have_known_trip_counts():
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
     b, _ = rand_case(np.random.default_rng(61909), n=300)
-    fn = lambda b: nms_mod._blocked_nms(b, jnp.ones(300, bool), None, 0.7, 100, nms_mod.BLOCK, fast=True)  # noqa: E731
-    top = loops(jax.make_jaxpr(fn)(b).jaxpr, [])
+    def gpu_loops():  # a new function each time: make_jaxpr caches traces by function
+        return loops(jax.make_jaxpr(lambda b: nms_mod._blocked_nms(
+            b, jnp.ones(300, bool), None, 0.7, 100, nms_mod.BLOCK, fast=True))(b).jaxpr, [])
+
+    top = gpu_loops()
+    assert [name for name, _ in top] == ["while"]  # 300 boxes: one block (unrolled), then the fallback
+    monkeypatch.setattr(nms_mod, "BLOCK", 64)
+    top = gpu_loops()
     assert [name for name, _ in top] == ["scan", "while"]
-    assert top[0][1].params["length"] == 1  # 300 boxes: one block of BLOCK
+    assert top[0][1].params["length"] == 4  # blocks 2-5 of 64 (the first is unrolled before the loop)
     inner = loops(top[1][1].params["body_jaxpr"].jaxpr, [])
     assert [name for name, _ in inner] == ["while"]  # the exact pass: its block loop (holding the fixpoint's)
     from jax import export

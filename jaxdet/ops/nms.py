@@ -52,8 +52,11 @@ SWEEPS_PER_ITER = 8
 # test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
 BLOCK = 1024
 # Sweeps per block in "blocked"'s pass without host round trips (see _blocked_nms): a block's answer is final
-# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this.
-FAST_SWEEPS = 10
+# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this. The RPN of an
+# untrained vgg16_c4c5_2fc (608 x 1024, 12000 -> 2000 and 6000 -> 1000) needed 9-10 sweeps in the first block
+# and 2-6 in each later one; each extra sweep costs ~5 us per block on an H200 (8 images).
+FIRST_BLOCK_SWEEPS = 16
+FAST_SWEEPS = 12
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -199,7 +202,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
     tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
     slot_ids = lax.iota(jnp.int32, max_output)
 
-    def body(k, c):
+    def body(k, c, sweeps=FAST_SWEEPS):
         m, kept_b, kept_c, pos, conv = c
         cur = lax.dynamic_slice_in_dim(bp, k * t, t)
         okc = lax.dynamic_slice_in_dim(okp, k * t, t)
@@ -213,7 +216,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
             keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri,
                                   sweeps=SWEEPS_PER_ITER)
         else:
-            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
+            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, sweeps)
             conv = conv & done
         # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
         slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
@@ -233,7 +236,10 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
         out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
         m, _, _, pos, conv = out[1:]
     else:
-        m, _, _, pos, conv = lax.fori_loop(0, nb, body, init)
+        # The first block holds the best-scoring, most crowded boxes: its chains are the longest (RPN-like
+        # proposals: 9-10 sweeps there, at most 6 in any later block), so it gets more sweeps.
+        first = body(0, init, FIRST_BLOCK_SWEEPS)
+        m, _, _, pos, conv = lax.fori_loop(1, nb, body, first) if nb > 1 else first
     return pos, m, conv
 
 
