@@ -30,7 +30,10 @@ sweeps on detector output (the length of the longest "suppressed-by-a-box-that-i
   ``BLOCK x BLOCK`` matrix; the loop ends when max_output boxes are kept. No N x N matrix, and the work
   stops early: 8 images x 12000 boxes -> 2000 on an H200 took 2.32 ms for the RPN's whole proposal stage
   against 4.07 with fixpoint_unrolled (blocks of 512 / 2048 / 4096: 2.63 / 2.37 / 3.33). With max_output = N
-  it does about as much as fixpoint (2-core CPU, 6000 boxes: 122 vs 123 ms; 2000 boxes: 26 vs 19).
+  it does about as much as fixpoint (2-core CPU, 6000 boxes: 122 vs 123 ms; 2000 boxes: 26 vs 19). On an
+  NVIDIA GPU it runs without host round trips (a GPU while loop of unknown trip count reads its condition back
+  every iteration): every block, a fixed number of sweeps each, and the exact loop only if some block had not
+  converged by then (see :func:`_blocked_nms`).
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
