@@ -217,12 +217,10 @@ def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
         return loops(jax.make_jaxpr(lambda b: nms_mod._blocked_nms(
             b, jnp.ones(300, bool), None, 0.7, 100, nms_mod.BLOCK, fast=True))(b).jaxpr, [])
 
-    top = gpu_loops()
-    assert [name for name, _ in top] == ["while"]  # 300 boxes: one block (unrolled), then the fallback
     monkeypatch.setattr(nms_mod, "BLOCK", 64)
     top = gpu_loops()
     assert [name for name, _ in top] == ["scan", "while"]
-    assert top[0][1].params["length"] == 4  # blocks 2-5 of 64 (the first is unrolled before the loop)
+    assert top[0][1].params["length"] == 5  # 300 boxes: 5 blocks of 64
     inner = loops(top[1][1].params["body_jaxpr"].jaxpr, [])
     assert [name for name, _ in inner] == ["while"]  # the exact pass: its block loop (holding the fixpoint's)
     from jax import export

@@ -55,11 +55,11 @@ SWEEPS_PER_ITER = 8
 # test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
 BLOCK = 1024
 # Sweeps per block in "blocked"'s pass without host round trips (see _blocked_nms): a block's answer is final
-# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this. The RPN of an
-# untrained vgg16_c4c5_2fc (608 x 1024, 12000 -> 2000 and 6000 -> 1000) needed 9-10 sweeps in the first block
-# and 2-6 in each later one; each extra sweep costs ~5 us per block on an H200 (8 images).
-FIRST_BLOCK_SWEEPS = 16
-FAST_SWEEPS = 12
+# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this. The RPN of
+# vgg16_c4c5_2fc at 608 x 1024 (12000 -> 2000), from random weights and after 1 and 4 SGD steps, needed 2-10
+# sweeps per block (CPU, 2 images); 10 were too few on the GPU's train step (it ran the fallback every step).
+# Each sweep costs ~5 us per block on an H200 (8 images).
+FAST_SWEEPS = 16
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -205,7 +205,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
     tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
     slot_ids = lax.iota(jnp.int32, max_output)
 
-    def body(k, c, sweeps=FAST_SWEEPS):
+    def body(k, c):
         m, kept_b, kept_c, pos, conv = c
         cur = lax.dynamic_slice_in_dim(bp, k * t, t)
         okc = lax.dynamic_slice_in_dim(okp, k * t, t)
@@ -219,7 +219,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
             keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri,
                                   sweeps=SWEEPS_PER_ITER)
         else:
-            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, sweeps)
+            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
             conv = conv & done
         # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
         slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
@@ -239,10 +239,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
         out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
         m, _, _, pos, conv = out[1:]
     else:
-        # The first block holds the best-scoring, most crowded boxes: its chains are the longest (RPN-like
-        # proposals: 9-10 sweeps there, at most 6 in any later block), so it gets more sweeps.
-        first = body(0, init, FIRST_BLOCK_SWEEPS)
-        m, _, _, pos, conv = lax.fori_loop(1, nb, body, first) if nb > 1 else first
+        m, _, _, pos, conv = lax.fori_loop(0, nb, body, init)
     return pos, m, conv
 
 
