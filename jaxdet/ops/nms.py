@@ -172,9 +172,10 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     the host every iteration (an H200 sat idle ~40 us each time, 20 times per detector call: 0.8 of 11.2 ms).
     So the pass that counts is a loop of known trip count over every block, each block resolved by
     :data:`FAST_SWEEPS` sweeps unrolled, which also tells whether its last sweep still changed something. Only
-    if some block had not reached its fixed point by then (a suppression chain longer than FAST_SWEEPS - 1,
-    which RPN-like proposals do not have) does the exact loop below run, once, for the whole call; a single
-    condition is read back either way. ``fast=False``: the exact loop alone (what the CPU runs: a loop
+    if some block had not reached its fixed point by then (a suppression chain of FAST_SWEEPS or more; an RPN's
+    proposals needed 2-10 sweeps per block) does the exact loop below run, once, for the whole call, on top of
+    the pass (so such a call costs more than the exact loop alone); a single condition is read back either
+    way. ``fast=False``: the exact loop alone (what the CPU runs: a loop
     condition costs nothing there, and the unrolled sweeps over every block cost 4-5x the exact loop's time
     on 8 x 6000 RPN-like boxes). Returns (positions in sorted order ``int32[max_output]`` padded with N, number
     kept)."""

@@ -30,7 +30,9 @@ from jaxdet.ops.nms import _check_inputs, _valid_mask
 _METHODS = ("linear", "gaussian")
 _IMPLS = ("auto", "loop", "pallas")
 PALLAS_WARPS = 4
-PALLAS_MAX_N = 16384  # boxes per image held by one program (in registers); larger N takes the loop
+# Boxes per image held by one program (in registers); larger N takes the loop. Measured on a GPU at N = 2000
+# (the detector's pre_nms_detections); past a few thousand the vectors spill out of registers.
+PALLAS_MAX_N = 4096
 
 
 def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, score_threshold, max_output,
