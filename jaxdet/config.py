@@ -63,10 +63,11 @@ class ModelConfig:
       group_norm_groups: groups for norm="group" (reduced to a divisor of the channel count).
       frozen_stages: leading VGG16 stages (0-5) whose convolutions are not trained: no gradient flows below
         the end of stage ``frozen_stages`` (the backward pass skips them) and the optimizer leaves their
-        parameters as they are. 0 (default) trains every layer, as from scratch; 2 freezes conv1_x and
-        conv2_x, the recipe of py-faster-rcnn and tf-faster-rcnn (the seed's base code) when fine-tuning
-        ImageNet weights. No effect at inference. Needs norm "none" or "group" (BatchNorm's running
-        statistics would still move).
+        parameters as they are. None (default): the training run decides (:func:`jaxdet.train_config.resolve_frozen_stages`):
+        2 (conv1_x and conv2_x frozen) when it starts from ImageNet weights, the recipe of tf-faster-rcnn (the
+        seed's base code), py-faster-rcnn and torchvision's pretrained default, else 0 (every layer, as from
+        scratch); the model itself treats None as 0. No effect at inference. A value > 0 needs norm "none" or
+        "group" (BatchNorm's running statistics would still move).
       drop_convs: names from VGG16_LAYERS to remove (the paper's "removing the convolutional layer"); the
         first conv of a stage cannot be dropped (it changes the channel count). "conv4_3"/"conv5_3" in the
         backbone's output then name the last remaining conv of stages 4/5.
@@ -103,7 +104,7 @@ class ModelConfig:
     norm: str = "none"
     group_norm_groups: int = 32
     drop_convs: tuple[str, ...] = ()
-    frozen_stages: int = 0
+    frozen_stages: int | None = None
     # features
     features: str = "c4c5"
     fusion_stride: int = 16
@@ -183,8 +184,10 @@ class ModelConfig:
         choice("dtype", ("float32", "bfloat16"))
         if not self.width > 0:
             raise ValueError(f"ModelConfig.width={self.width!r} must be > 0")
-        if not 0 <= int(self.frozen_stages) <= 5:
-            raise ValueError(f"ModelConfig.frozen_stages={self.frozen_stages!r} must be in 0..5 (VGG16 stages)")
+        fs = self.frozen_stages
+        if fs is not None and not (isinstance(fs, int) and 0 <= fs <= 5):
+            raise ValueError(f"ModelConfig.frozen_stages={fs!r} must be None (decided by the training run) or an "
+                             f"int in 0..5 (VGG16 stages)")
         if self.frozen_stages and self.norm == "batch":
             raise ValueError("ModelConfig.frozen_stages > 0 needs norm 'none' or 'group': BatchNorm's running "
                              "statistics of the frozen stages would still update")

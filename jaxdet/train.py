@@ -45,7 +45,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jaxdet import losses, targets
 from jaxdet.data.coco import DetectionDataset
 from jaxdet.data.loader import TrainLoader, normalize_on_device
-from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer
+from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer, resolve_frozen_stages
 
 __all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh", "init_from_model"]
 
@@ -279,6 +279,16 @@ def _fmt_metrics(m):
     return {k: float(v) for k, v in m.items()}
 
 
+def _saved_frozen_stages(workdir) -> int | None:
+    """model.frozen_stages of the run that started in ``workdir`` (its train_config.json), or None."""
+    try:
+        with open(os.path.join(workdir, "train_config.json")) as f:
+            v = json.load(f).get("model", {}).get("frozen_stages")
+    except (OSError, ValueError):
+        return None
+    return int(v) if isinstance(v, int) else None
+
+
 def _check_resume_config(workdir, cfg, log):
     path = os.path.join(workdir, "train_config.json")
     now = config_to_dict(cfg)
@@ -346,6 +356,10 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
         if not lead:
             log = lambda m: None  # noqa: E731  (process 0 reports for everyone)
     os.makedirs(workdir, exist_ok=True)
+    ckpt = _Checkpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
+    start = ckpt.latest_step() or 0
+    cfg, why = resolve_frozen_stages(cfg, _saved_frozen_stages(workdir) if start else None)
+    log(why)
     if lead:
         _check_resume_config(workdir, cfg, log)
     mcfg = cfg.model
@@ -357,17 +371,12 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
 
     model = init_model(mcfg, train_ds.num_classes, cfg.seed)
     model.train()
-    ckpt = _Checkpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
-    start = ckpt.latest_step() or 0
     if start == 0 and cfg.imagenet_weights:
         from jaxdet.weights import load_imagenet_vgg16
 
         info = load_imagenet_vgg16(model, cfg.imagenet_weights)
         log(f"loaded ImageNet weights from {cfg.imagenet_weights}: {len(info['loaded'])} layers, "
             f"head {info.get('head', [])}")
-        if cfg.model.frozen_stages == 0:
-            log("every layer is trained; --set frozen_stages=2 keeps conv1-2 as loaded (the original Faster "
-                "R-CNN fine-tuning recipe; 1.3x faster train steps on an H100)")
     if start == 0 and cfg.init_weights:
         n = init_from_model(model, cfg.init_weights, train_ds.class_names)
         log(f"initialized {n} weight arrays from the model in {cfg.init_weights}")

@@ -8,7 +8,8 @@ A :class:`TrainConfig` holds the detector's :class:`jaxdet.config.ModelConfig` (
 assignment's :class:`jaxdet.targets.TargetConfig` (``targets``). :func:`apply_overrides` resolves each
 ``key=value`` by field name across the three (``lr``, ``width``, ``rpn_batch`` ...); a dotted name
 (``model.width``) selects one explicitly. Values are parsed by the field's current type: bools accept
-true/false/1/0, tuples accept JSON (``[[96,128],[128,96]]``) or comma lists (``7,10``).
+true/false/1/0, tuples accept JSON (``[[96,128],[128,96]]``) or comma lists (``7,10``), ``frozen_stages``
+an integer or ``auto`` (None: decided by :func:`resolve_frozen_stages`).
 
 Schedules are given in epochs. When ``steps`` is set (> 0) training runs that many steps and the epoch
 milestones scale to it (milestone e -> round(e / epochs * steps)); otherwise
@@ -26,6 +27,7 @@ from jaxdet.config import ModelConfig, get_preset
 from jaxdet.targets import TargetConfig
 
 __all__ = ["TrainConfig", "default_config", "apply_overrides", "schedule_steps", "make_optimizer", "frozen_param",
+           "resolve_frozen_stages",
            "config_to_dict", "config_from_dict"]
 
 
@@ -39,8 +41,9 @@ class TrainConfig:
       lr, lr_decay_epochs, lr_decay_factor: piecewise-constant schedule, milestones in epochs.
       momentum, weight_decay: SGD; decay applies to conv/linear kernels only (rank >= 2), not to biases
         or normalization scales (as Caffe's decay_mult 0 on biases). Parameters of the stages frozen by
-        ``model.frozen_stages`` (``--set frozen_stages=2``: conv1-2, the original fine-tuning recipe) are
-        not updated at all.
+        ``model.frozen_stages`` are not updated at all; left at None, the run freezes conv1-2 when it starts
+        from ``imagenet_weights`` (the paper's fine-tuning recipe) and nothing otherwise, see
+        :func:`resolve_frozen_stages`.
       warmup_steps, warmup_factor: linear ramp from lr * warmup_factor over the first steps (0 = off).
       grad_clip_norm: global-norm clip (0 = off).
     Losses
@@ -176,7 +179,7 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int):
     if cfg.momentum > 0:
         parts.append(optax.trace(decay=cfg.momentum, nesterov=False))
     tx = optax.chain(*parts)
-    k = int(cfg.model.frozen_stages)
+    k = int(cfg.model.frozen_stages or 0)
     if k > 0:
         # Frozen stages get a zero direction: no weight decay, no momentum (their gradients are zero already,
         # the trunk stops them), so their parameters stay bitwise as loaded.
@@ -184,6 +187,35 @@ def make_optimizer(cfg: TrainConfig, steps_per_epoch: int):
             lambda path, _: "frozen" if frozen_param(path, k) else "train", params)
         tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
     return tx, sched, total
+
+
+PRETRAINED_FROZEN_STAGES = 2
+
+
+def resolve_frozen_stages(cfg: TrainConfig, saved: int | None = None) -> tuple[TrainConfig, str]:
+    """The config with ``model.frozen_stages`` decided, and why (a sentence for the log).
+
+    An explicit value (an int) stands. None becomes, in order: ``saved`` (the value the run being resumed
+    started with, so a resume never changes which layers train), else :data:`PRETRAINED_FROZEN_STAGES` = 2
+    when the run starts from ``imagenet_weights``: conv1_x and conv2_x keep their ImageNet values, as in
+    tf-faster-rcnn's VGG16 (``trainable=False`` on conv1 and conv2; the seed says its code is based on the
+    official TensorFlow Faster R-CNN), py-faster-rcnn (``lr_mult: 0``) and torchvision's detectors with a
+    pretrained backbone; it also skips their backward pass, the most expensive layers per FLOP. With
+    norm "batch" (vgg16_bn) that would leave BatchNorm statistics moving under frozen weights, so such a
+    run trains every layer. Else (from scratch, or ``init_weights``) 0: every layer.
+    """
+    m = cfg.model
+    if m.frozen_stages is not None:
+        return cfg, f"frozen_stages={m.frozen_stages} (set in the config)"
+    if saved is not None:
+        k, why = int(saved), "as when this run started"
+    elif cfg.imagenet_weights and m.norm != "batch":
+        k, why = PRETRAINED_FROZEN_STAGES, "conv1-2 keep their ImageNet weights (the paper's recipe)"
+    elif cfg.imagenet_weights:
+        k, why = 0, "every layer trains: BatchNorm layers (norm 'batch') cannot be frozen here"
+    else:
+        k, why = 0, "every layer trains (no ImageNet weights)"
+    return dataclasses.replace(cfg, model=dataclasses.replace(m, frozen_stages=k)), f"frozen_stages={k}: {why}"
 
 
 def frozen_param(path, frozen_stages: int) -> bool:
@@ -199,6 +231,11 @@ def frozen_param(path, frozen_stages: int) -> bool:
 def _parse(value: str, current: Any, name: str):
     v = value.strip()
     try:
+        if current is None or (name.split(".")[-1] == "frozen_stages"):
+            # the one optional field: an int, or auto/none for "let the training run decide"
+            if v.lower() in ("auto", "none", "null"):
+                return None
+            current = 0
         if isinstance(current, bool):
             if v.lower() in ("1", "true", "yes", "on"):
                 return True

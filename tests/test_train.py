@@ -1,5 +1,6 @@
 """Training: a tiny detector learns simple shapes; resume repeats an uninterrupted run; divergence stops cleanly;
 the train config's recipe, schedule and --set overrides; the loader's determinism."""
+import dataclasses
 import json
 import os
 import subprocess
@@ -114,6 +115,10 @@ def test_resume_equals_uninterrupted(shapes, tmp_path):
     second = train(cfg, train_ds, str(tmp_path / "b"), log=msgs.append)
     assert any(m.startswith("resuming from step 5") for m in msgs), msgs
     assert second["start_step"] == 5 and second["step"] == 12
+    # frozen_stages was left to the run (None): resolved to 0 (no ImageNet weights), logged and recorded
+    assert "frozen_stages=0: every layer trains (no ImageNet weights)" in msgs
+    assert "frozen_stages=0: as when this run started" in msgs
+    assert json.load(open(tmp_path / "b" / "train_config.json"))["model"]["frozen_stages"] == 0
     for a, b in zip(_params(ref), _params(second)):
         np.testing.assert_array_equal(a, b)
     assert ref["last"]["loss"] == second["last"]["loss"]
@@ -187,6 +192,35 @@ def test_recipe_schedule_and_overrides():
         apply_overrides(cfg, ["norm=layer"])
     with pytest.raises(ValueError, match="KEY=VALUE"):
         apply_overrides(cfg, ["steps"])
+
+
+def test_frozen_stages_default_follows_the_paper_recipe():
+    """frozen_stages left at None: conv1-2 frozen when the run starts from ImageNet weights (the seed's
+    tf-faster-rcnn base code), every layer otherwise; an explicit value or a resumed run's value stands."""
+    from jaxdet.train_config import PRETRAINED_FROZEN_STAGES, resolve_frozen_stages
+
+    cfg = default_config()
+    assert cfg.model.frozen_stages is None and PRETRAINED_FROZEN_STAGES == 2
+    cases = [((), None, 0, "no ImageNet"), (("imagenet_weights=vgg16.pth",), None, 2, "ImageNet"),
+             (("imagenet_weights=vgg16_bn.pth", "norm=batch"), None, 0, "BatchNorm"),
+             (("imagenet_weights=vgg16.pth", "frozen_stages=0"), None, 0, "set in the config"),
+             (("frozen_stages=3",), None, 3, "set in the config"),
+             (("imagenet_weights=vgg16.pth",), 0, 0, "as when this run started"),
+             (("frozen_stages=auto",), 4, 4, "as when this run started")]
+    for extra, saved, want, why in cases:
+        c = apply_overrides(cfg, list(extra))
+        out, msg = resolve_frozen_stages(c, saved)
+        assert out.model.frozen_stages == want and why in msg and msg.startswith(f"frozen_stages={want}"), (extra, msg)
+        # everything else is untouched, and resolving twice changes nothing
+        assert dataclasses.replace(out.model, frozen_stages=c.model.frozen_stages) == c.model
+        assert resolve_frozen_stages(out)[0] == out
+    assert apply_overrides(cfg, ["model.frozen_stages=2", "frozen_stages=none"]).model.frozen_stages is None
+    with pytest.raises(ValueError, match="frozen_stages=6 must be None"):
+        apply_overrides(cfg, ["frozen_stages=6"])
+    with pytest.raises(ValueError, match="cannot parse as int"):
+        apply_overrides(cfg, ["frozen_stages=two"])
+    with pytest.raises(ValueError, match="needs norm 'none' or 'group'"):
+        apply_overrides(cfg, ["norm=batch", "frozen_stages=2"])
 
 
 def test_weight_decay_momentum_update_matches_sgd_formula():
