@@ -67,7 +67,7 @@ def save_model(path, model, class_names, extra: dict[str, Any] | None = None) ->
     tmp = path.parent / f".{path.name}.tmp-{tag}"
     tmp.mkdir()
     try:
-        weights = nnx.state(model, _WEIGHTS).to_pure_dict()
+        weights = nnx.to_pure_dict(nnx.state(model, _WEIGHTS))
         weights = jax.tree.map(lambda a: np.asarray(jax.device_get(a)), weights)
         ck = _checkpointer()
         ck.save(tmp / "params", weights)
@@ -127,7 +127,7 @@ def load_model(path, **config_overrides: Any):
     # Build abstractly (no random init: the weights come from disk), then materialise the rest (RNG streams).
     abstract = nnx.eval_shape(lambda: FasterRCNN(cfg, int(meta["num_classes"]), rngs=nnx.Rngs(0)))
     graphdef, state, rest = nnx.split(abstract, _WEIGHTS, ...)
-    target = state.to_pure_dict()
+    target = nnx.to_pure_dict(state)
     try:
         restored = _checkpointer().restore(path / "params", target)
     except Exception as e:  # orbax raises assorted types for a tree / shape mismatch

@@ -70,7 +70,7 @@ def init_from_model(model, path, class_names) -> int:
         raise ValueError(f"init_weights {path}: its classes {list(meta['class_names'])} differ from the training "
                          f"set's {list(class_names)}")
     dst_state, src_state = nnx.state(model, _WEIGHTS), nnx.state(src, _WEIGHTS)
-    dst, new = dst_state.to_pure_dict(), src_state.to_pure_dict()
+    dst, new = nnx.to_pure_dict(dst_state), nnx.to_pure_dict(src_state)
     flat_d = dict(jax.tree_util.tree_flatten_with_path(dst)[0])
     flat_s = dict(jax.tree_util.tree_flatten_with_path(new)[0])
     bad = [jax.tree_util.keystr(k) for k in flat_d if k not in flat_s or flat_s[k].shape != flat_d[k].shape]
@@ -177,7 +177,7 @@ def make_train_step(graphdef, rng_state, cfg: TrainConfig, tx, seed: int) -> Cal
 
         direction, opt_state = tx.update(grads, opt_state, params)
         params = jax.tree.map(lambda p, d: p - (lr * d).astype(p.dtype), params, direction)
-        metrics = {"loss": total, **terms, **stats, "grad_norm": optax.global_norm(grads), "lr": lr}
+        metrics = {"loss": total, **terms, **stats, "grad_norm": optax.tree.norm(grads), "lr": lr}
         return params, new_other, opt_state, jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), metrics)
 
     return step_fn
