@@ -1,5 +1,6 @@
 """nms / batched_nms against a float64 NumPy greedy NMS written from the definition (torchvision semantics)."""
 import functools
+import re
 
 import jax
 import jax.numpy as jnp
@@ -160,45 +161,79 @@ def test_blocked_across_blocks(monkeypatch, block):
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=10)
 
 
-def test_blocked_fast_pass_and_its_fallback():
-    # The pass without host round trips resolves each block by FAST_SWEEPS sweeps and reports whether that
-    # reached the fixed point; a chain of 40 boxes, each suppressing the next, needs ~40 sweeps in one block,
-    # so it reports False and the exact loop gives the answer. Under vmap one such image among random ones.
+def _gpu_path(b, s, thr, max_output, valid=None, classes=None):
+    """ops.nms(method="blocked") as an NVIDIA GPU runs it (fast=True; the CPU runs the exact loop)."""
     import importlib
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
-    rng = np.random.default_rng(61908)
+    n = b.shape[0]
+    ok = nms_mod._valid_mask(s, valid)
+    order = nms_mod._sort_desc(s, ok)
+    cls = None if classes is None else classes[order]
+    pos, num = nms_mod._blocked_nms(b[order], ok[order], cls, thr, max_output, nms_mod.BLOCK, fast=True)
+    return jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1), num
+
+
+@pytest.mark.parametrize("block, sweeps", [(40, 2), (16, 3), (7, 1), (16, 16)])
+def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps):
+    # The GPU path keeps of each window only the lanes its last sweep settled and starts the next window after
+    # them, so it is exact whatever FAST_SWEEPS is: a chain of 40 boxes, each suppressing the next, needs ~40
+    # sweeps in one window; with 1-3 sweeps nearly every window stops short and the while loop after the
+    # known-trip-count pass runs the rest. Random boxes, validity, NaN scores, classes, max_output, vmap.
+    import importlib
+
+    nms_mod = importlib.import_module("jaxdet.ops.nms")
+    monkeypatch.setattr(nms_mod, "BLOCK", block)
+    monkeypatch.setattr(nms_mod, "FAST_SWEEPS", sweeps)
+    rng = np.random.default_rng(61908 + block + sweeps)
     x = np.arange(N, dtype=np.float32) * 2.0
     chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
     chain_s = np.linspace(1.0, 0.5, N).astype(np.float32)
-    b, s = rand_case(rng)
-    fast = jax.jit(lambda b, s: nms_mod._blocked_pass(b[jnp.argsort(-s)], jnp.ones(N, bool), None, 0.5, N,
-                                                       nms_mod.BLOCK, exact=False))
-    pos, m, conv = fast(b, s)
-    assert bool(conv)
-    want = ref_nms(b, s, 0.5)
-    assert int(m) == len(want)
-    assert sorted(np.argsort(-s)[np.asarray(pos)[:len(want)]].tolist()) == sorted(want)
-    assert not bool(fast(chain, chain_s)[2])
-    # the GPU's path (fast pass + fallback; the CPU runs the exact loop alone), under vmap
-    bb = jnp.stack([b, chain, rand_case(rng)[0]])
-    ss = jnp.stack([s, chain_s, rng.random(N).astype(np.float32)])
-
-    def gpu_path(b, s):
-        order = jnp.argsort(-s)
-        pos, num = nms_mod._blocked_nms(b[order], jnp.ones(N, bool), None, 0.5, 12, nms_mod.BLOCK, fast=True)
-        return jnp.where(pos < N, order[jnp.minimum(pos, N - 1)], -1), num
-
-    idx, num = jax.jit(jax.vmap(gpu_path))(bb, ss)
+    f = jax.jit(_gpu_path, static_argnums=(2, 3))
+    check(f(chain, chain_s, 0.6, N), list(range(0, N, 2)))
+    for m in (N, 12, 1):
+        b, s = rand_case(rng)
+        valid = rng.random(N) > 0.2
+        s[rng.integers(0, N, 3)] = np.nan
+        check(f(b, s, 0.5, m, valid), ref_nms(b, s, 0.5, valid=valid), max_output=m)
+        c = rng.integers(0, 3, N).astype(np.int32)
+        s = np.nan_to_num(s)
+        check(f(b, s, 0.4, m, None, c), ref_nms(b, s, 0.4, classes=c), max_output=m)
+    bb = jnp.stack([rand_case(rng)[0], chain, rand_case(rng)[0]])
+    ss = jnp.stack([rng.random(N).astype(np.float32), chain_s, rng.random(N).astype(np.float32)])
+    idx, num = jax.jit(jax.vmap(lambda b, s: _gpu_path(b, s, 0.5, 12)))(bb, ss)
     for k in range(3):
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=12)
 
 
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), block=st.sampled_from([3, 8, 40]), sweeps=st.integers(1, 4),
+       thr=st.sampled_from([0.3, 0.5, 0.7]))
+def test_blocked_gpu_windows_property(seed, block, sweeps, thr):
+    # any window size and sweep count: the same kept list as the float64 greedy reference
+    import importlib
+
+    nms_mod = importlib.import_module("jaxdet.ops.nms")
+    old = nms_mod.BLOCK, nms_mod.FAST_SWEEPS
+    nms_mod.BLOCK, nms_mod.FAST_SWEEPS = block, sweeps
+    try:
+        rng = np.random.default_rng(seed)
+        b, s = rand_case(rng, scale=float(rng.choice([20.0, 60.0])))
+        check(_gpu_window_fn(block, sweeps, thr)(b, s), ref_nms(b, s, thr))
+    finally:
+        nms_mod.BLOCK, nms_mod.FAST_SWEEPS = old
+
+
+@functools.lru_cache(maxsize=None)
+def _gpu_window_fn(block, sweeps, thr):  # one compile per (block, sweeps, threshold) across examples
+    return jax.jit(lambda b, s: _gpu_path(b, s, thr, N))
+
+
 def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
-    # A GPU while loop of unknown trip count reads its condition back to the host every iteration. Outside the
-    # fallback (a while loop whose body is the exact pass), the blocked method's GPU path has only scans (known
-    # trip counts): walk the jaxpr, descending into calls but not into loop bodies. Lowered for a GPU, ops.nms
-    # takes that path.
+    # A GPU while loop of unknown trip count reads its condition back to the host every iteration. The
+    # blocked method's GPU path is one scan (known trip count: one window per block) and then one while loop
+    # that runs only the windows left over: walk the jaxpr, descending into calls but not into loop bodies;
+    # neither body holds a loop (each window's sweeps are unrolled). Lowered for a GPU, ops.nms takes that path.
     def loops(jaxpr, out):
         for e in jaxpr.eqns:
             if e.primitive.name in ("while", "scan"):
@@ -220,14 +255,24 @@ def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
     monkeypatch.setattr(nms_mod, "BLOCK", 64)
     top = gpu_loops()
     assert [name for name, _ in top] == ["scan", "while"]
-    assert top[0][1].params["length"] == 5  # 300 boxes: 5 blocks of 64
-    inner = loops(top[1][1].params["body_jaxpr"].jaxpr, [])
-    assert [name for name, _ in inner] == ["while"]  # the exact pass: its block loop (holding the fixpoint's)
+    assert top[0][1].params["length"] == 5  # 300 boxes: 5 windows of 64
+    assert loops(top[0][1].params["jaxpr"].jaxpr, []) == []
+    assert loops(top[1][1].params["body_jaxpr"].jaxpr, []) == []
     from jax import export
 
     mods = {p: export.export(jax.jit(lambda b, s: ops.nms(b, s, 0.7, 100, method="blocked")), platforms=[p])(
         b, jnp.ones(300)).mlir_module() for p in ("cuda", "cpu")}
-    assert mods["cuda"].count("stablehlo.while") > mods["cpu"].count("stablehlo.while")
+    def while_depths(text):  # brace depth at each stablehlo.while (a scan lowers to a while as well)
+        depth, out = 0, []
+        for tok in re.findall(r"stablehlo\.while|\{|\}", text):
+            depth += {"{": 1, "}": -1}.get(tok, 0)
+            if tok == "stablehlo.while":
+                out.append(depth)
+        return out
+
+    gpu, cpu = while_depths(mods["cuda"]), while_depths(mods["cpu"])
+    assert len(gpu) == 2 and gpu[0] == gpu[1]  # the windows' scan, then the while of leftovers
+    assert len(cpu) == 2 and cpu[1] > cpu[0]  # the CPU's exact loop: block loop holding each fixed point's
 
 
 def test_vmap_over_batch():

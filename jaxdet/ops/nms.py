@@ -32,8 +32,9 @@ sweeps on detector output (the length of the longest "suppressed-by-a-box-that-i
   against 4.07 with fixpoint_unrolled (blocks of 512 / 2048 / 4096: 2.63 / 2.37 / 3.33). With max_output = N
   it does about as much as fixpoint (2-core CPU, 6000 boxes: 122 vs 123 ms; 2000 boxes: 26 vs 19). On an
   NVIDIA GPU it runs without host round trips (a GPU while loop of unknown trip count reads its condition back
-  every iteration): every block, a fixed number of sweeps each, and the exact loop only if some block had not
-  converged by then (see :func:`_blocked_nms`).
+  every iteration): one window per block, a fixed number of sweeps each, each window keeping the lanes those
+  sweeps settled; only windows left over after that (a block whose suppression chain was longer) run in a
+  while loop (see :func:`_blocked_nms`). Exact either way.
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
@@ -54,11 +55,12 @@ SWEEPS_PER_ITER = 8
 # Boxes per block of the "blocked" method: each block's in-block matrix is BLOCK x BLOCK bools (1 MB), and its
 # test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
 BLOCK = 1024
-# Sweeps per block in "blocked"'s pass without host round trips (see _blocked_nms): a block's answer is final
-# when its last sweep changes nothing, i.e. its longest suppression chain is shorter than this. The RPN of
-# vgg16_c4c5_2fc at 608 x 1024 (12000 -> 2000), from random weights and after 1 and 4 SGD steps, needed 2-10
-# sweeps per block (CPU, 2 images); 10 were too few on the GPU's train step (it ran the fallback every step).
-# Each sweep costs ~5 us per block on an H200 (8 images).
+# Sweeps per window in "blocked"'s GPU pass (see _blocked_nms): a window is settled at once when its longest
+# suppression chain is shorter than this, else only up to the first lane its last sweep changed (the rest goes
+# to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py replays the
+# benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU) needed 10, 11, 15
+# sweeps in its first block after 0, 1, 2 SGD steps and 2-11 in the others. Each sweep costs ~5 us per
+# window on an H200 (8 images).
 FAST_SWEEPS = 16
 
 
@@ -160,42 +162,73 @@ def _greedy_keep(b, ok, iou_threshold, cls, max_output):
 
 
 def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
-    """``method="blocked"`` on score-sorted boxes: greedy NMS one block of ``block`` boxes at a time.
+    """``method="blocked"`` on score-sorted boxes: greedy NMS one window of ``block`` boxes at a time.
 
-    The kept boxes so far are held compactly (at most ``max_output`` of them: ``[max_output, 4]``). A block's
+    The kept boxes so far are held compactly (at most ``max_output`` of them: ``[max_output, 4]``). A window's
     boxes are first tested against that list (one ``max_output x block`` IoU reduction, never stored), then
     resolved among themselves by the fixed point of a ``block x block`` sweep (as ``fixpoint``), and its kept
-    boxes are appended in order; it does ``O((max_output + block) * blocks * block)`` IoUs instead of ``N^2``,
-    with no N x N matrix in memory.
+    boxes are appended in order; it does ``O((max_output + block) * windows * block)`` IoUs instead of
+    ``N^2``, with no N x N matrix in memory.
 
-    No host round trip on the way: a GPU while loop whose trip count XLA cannot know copies its condition to
-    the host every iteration (an H200 sat idle ~40 us each time, 20 times per detector call: 0.8 of 11.2 ms).
-    So the pass that counts is a loop of known trip count over every block, each block resolved by
-    :data:`FAST_SWEEPS` sweeps unrolled, which also tells whether its last sweep still changed something. Only
-    if some block had not reached its fixed point by then (a suppression chain of FAST_SWEEPS or more; an RPN's
-    proposals needed 2-10 sweeps per block) does the exact loop below run, once, for the whole call, on top of
-    the pass (so such a call costs more than the exact loop alone); a single condition is read back either
-    way. ``fast=False``: the exact loop alone (what the CPU runs: a loop
-    condition costs nothing there, and the unrolled sweeps over every block cost 4-5x the exact loop's time
-    on 8 x 6000 RPN-like boxes). Returns (positions in sorted order ``int32[max_output]`` padded with N, number
-    kept)."""
+    ``fast=False`` (what the CPU runs): windows are the consecutive blocks, each swept to its fixed point by a
+    convergence loop, and the loop over blocks stops once max_output are kept.
+
+    ``fast=True`` (an NVIDIA GPU): no host round trip on the way. A GPU while loop whose trip count XLA
+    cannot know copies its condition to the host every iteration (an H200 sat idle ~40 us each time, 20 times
+    per detector call: 0.8 of 11.2 ms). So each window gets :data:`FAST_SWEEPS` sweeps, unrolled, and keeps
+    the part of it they settled: the sweep's boxes depend only on higher-ranked ones, so when the last sweep
+    changed nothing before lane p (and changed lane p), lanes 0..p hold their final values; the next window
+    starts after p (or after the whole window when nothing changed, the usual case). That is exact for any
+    input. One loop of known trip count runs as many windows as there are blocks (the same work as one
+    FAST_SWEEPS-sweep pass over every block); only if some window stopped short does a while loop run the
+    remaining windows, reading its condition back once per window (once in all when nothing is left).
+    Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
     if not fast:
-        pos, m, _ = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=True)
+        pos, m = _blocked_pass(b, ok, cls, iou_threshold, max_output, block)
         return pos, jnp.minimum(m, max_output)
-    pos, m, converged = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=False)
+    n = b.shape[0]
+    t = min(block, n)
+    bp = jnp.pad(b, ((0, t), (0, 0)))  # a window may start anywhere before n
+    okp = jnp.pad(ok, (0, t))
+    cp = None if cls is None else jnp.pad(jnp.asarray(cls), (0, t))
+    tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
+    lane = lax.iota(jnp.int32, t)
+    slot_ids = lax.iota(jnp.int32, max_output)
 
-    def redo(c):
-        pos, m, _ = _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact=True)
-        return pos, m, jnp.ones((), bool)
+    def window(c):
+        start, m, kept_b, kept_c, pos = c
+        cur = lax.dynamic_slice_in_dim(bp, start, t)
+        okc = lax.dynamic_slice_in_dim(okp, start, t)
+        hit = (_iou_pairs(kept_b[:, None, :], cur[None, :, :]) > iou_threshold) & (slot_ids < m)[:, None]
+        cc = None
+        if cp is not None:
+            cc = lax.dynamic_slice_in_dim(cp, start, t)
+            hit = hit & (kept_c[:, None] == cc[None, :])
+        base = okc & ~jnp.any(hit, axis=0)
+        same = None if cc is None else cc[:, None] == cc[None, :]
+        keep, prev = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
+        changed = keep != prev
+        unsettled = jnp.any(changed)
+        p = jnp.argmax(changed).astype(jnp.int32)  # the first lane the last sweep changed
+        keep = keep & (~unsettled | (lane <= p))
+        slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
+        kept_b = kept_b.at[slot].set(cur, mode="drop")
+        if cp is not None:
+            kept_c = kept_c.at[slot].set(cc, mode="drop")
+        pos = pos.at[slot].set(start + lane, mode="drop")
+        nxt = jnp.minimum(start + jnp.where(unsettled, p + 1, t), n)
+        return nxt, m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
 
-    pos, m, _ = lax.while_loop(lambda c: ~c[2], redo, (pos, m, converged))
-    return pos, jnp.minimum(m, max_output)
+    init = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
+            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
+    state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c), init)
+    state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), window, state)
+    return state[4], jnp.minimum(state[1], max_output)
 
 
-def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
-    """One pass of :func:`_blocked_nms`. ``exact``: each block's fixed point by the convergence loop and the
-    block loop stopping once max_output are kept (data-dependent loops); else every block, FAST_SWEEPS sweeps
-    each (loops of known trip count). Returns (pos, kept count, every block converged)."""
+def _blocked_pass(b, ok, cls, iou_threshold, max_output, block):
+    """:func:`_blocked_nms`'s exact loop (``fast=False``): consecutive blocks, each block's fixed point by the
+    convergence loop, the block loop stopping once max_output are kept. Returns (pos, kept count)."""
     n = b.shape[0]
     t = min(block, n)
     nb = -(-n // t)
@@ -207,7 +240,7 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
     slot_ids = lax.iota(jnp.int32, max_output)
 
     def body(k, c):
-        m, kept_b, kept_c, pos, conv = c
+        m, kept_b, kept_c, pos = c
         cur = lax.dynamic_slice_in_dim(bp, k * t, t)
         okc = lax.dynamic_slice_in_dim(okp, k * t, t)
         hit = (_iou_pairs(kept_b[:, None, :], cur[None, :, :]) > iou_threshold) & (slot_ids < m)[:, None]
@@ -216,44 +249,36 @@ def _blocked_pass(b, ok, cls, iou_threshold, max_output, block, exact):
             hit = hit & (kept_c[:, None] == cc[None, :])
         base = okc & ~jnp.any(hit, axis=0)
         same = None if cp is None else cc[:, None] == cc[None, :]
-        if exact:
-            keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri,
-                                  sweeps=SWEEPS_PER_ITER)
-        else:
-            keep, done = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
-            conv = conv & done
+        keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri, sweeps=SWEEPS_PER_ITER)
         # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
         slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
         kept_b = kept_b.at[slot].set(cur, mode="drop")
         if cp is not None:
             kept_c = kept_c.at[slot].set(cc, mode="drop")
         pos = pos.at[slot].set(k * t + lax.iota(jnp.int32, t), mode="drop")
-        return m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos, conv
+        return m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
 
     init = (jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
-            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32),
-            jnp.ones((), bool))
-    if exact:
-        def cond(c):
-            return (c[0] < nb) & (c[1] < max_output)
+            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
 
-        out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
-        m, _, _, pos, conv = out[1:]
-    else:
-        m, _, _, pos, conv = lax.fori_loop(0, nb, body, init)
-    return pos, m, conv
+    def cond(c):
+        return (c[0] < nb) & (c[1] < max_output)
+
+    out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
+    m, _, _, pos = out[1:]
+    return pos, m
 
 
 def _swept_keep(b, ok, iou_threshold, same, before, sweeps):
     """``sweeps`` sweeps of the fixed-point iteration of :func:`_fixpoint_keep` (unpacked matrix), unrolled:
-    (keep, converged = the last sweep changed nothing, i.e. keep is the fixed point)."""
+    (keep after the last sweep, keep before it). Where the two agree on lanes 0..p-1, lanes 0..p are final."""
     sup = (_iou_pairs(b[:, None, :], b[None, :, :]) > iou_threshold) & before & ok[:, None]
     if same is not None:
         sup = sup & same
     keep = prev = ok
     for _ in range(sweeps):
         prev, keep = keep, ok & ~jnp.any(sup & keep[:, None], axis=0)
-    return keep, jnp.all(keep == prev)
+    return keep, prev
 
 
 def _rank_nms(boxes, scores, ok, classes, iou_threshold, max_output):

@@ -1,0 +1,208 @@
+"""How many fixed-point sweeps each block of the RPN's ``blocked`` NMS needs, step by step of the benchmark's train
+step: the number behind ``jaxdet.ops.nms.FAST_SWEEPS``, and how many windows the GPU pass then runs.
+
+On an NVIDIA GPU the blocked NMS gives each window of ``BLOCK`` score-sorted boxes ``FAST_SWEEPS`` unrolled sweeps
+and keeps the lanes they settled, starting the next window after them (see ``jaxdet.ops.nms._blocked_nms``):
+one window per block when every block settles, more (each costing a window and a host read-back) when a block's
+longest suppression chain is FAST_SWEEPS or longer. A block needs ``s`` sweeps when its s-th sweep is the first
+that changes nothing. This script trains the model of ``experiments/bench_detector.py``'s train step (the full
+``vgg16_c4c5_2fc`` at 608 x 1024 unless ``--tiny``, random weights, random-normal images, the same synthetic
+ground truth every step, SGD lr 1e-3), records the RPN's NMS inputs inside each jitted step
+(``jax.debug.callback``: a host copy, so this is a measurement tool, not a benchmark) and replays them on the
+host in float32 NumPy: the exact blocked algorithm with each block's sweep count (checked against jaxdet's own
+NMS on the first image of each step), and the GPU's windows with FAST_SWEEPS sweeps each.
+
+Usage:
+  PYTHONPATH=$PWD python3 experiments/nms_sweeps.py [--steps=20] [--batch=2] [--dtype=float32] [--tiny]
+      [--fast-sweeps=16] [--block=1024]
+Prints one JSON line per step (max sweeps over the batch, per block; the most windows any image needed) and a
+summary line.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+import time
+
+import numpy as np
+
+ARGS = dict(a.lstrip("-").split("=", 1) if "=" in a else (a.lstrip("-"), "1") for a in sys.argv[1:])
+
+
+def iou_pairs(a, b):
+    """float32 IoU as jaxdet.ops.boxes._iou_pairs: a [M,4], b [N,4] -> [M,N]."""
+    a, b = a[:, None, :], b[None, :, :]
+    area_a = np.maximum(a[..., 2] - a[..., 0], 0) * np.maximum(a[..., 3] - a[..., 1], 0)
+    area_b = np.maximum(b[..., 2] - b[..., 0], 0) * np.maximum(b[..., 3] - b[..., 1], 0)
+    iw = np.maximum(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0)
+    ih = np.maximum(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0)
+    inter = iw * ih
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0).astype(np.float32)
+
+
+def block_sweeps(boxes, scores, valid, iou_threshold, max_output, block):
+    """The blocked NMS of one image replayed: (sweeps each block needed, kept box indices in kept order).
+
+    Sorted as jaxdet (valid boxes by descending score, ties to the lower index, invalid ones last); every block
+    is tested against the kept list (at most max_output) and then swept to its fixed point, as the GPU's fast
+    pass does (it visits every block, also after max_output are kept)."""
+    ok = np.asarray(valid, bool) & np.isfinite(scores)
+    key = np.where(ok, -scores.astype(np.float64), np.inf)
+    order = np.lexsort((np.arange(len(scores)), key))
+    b, okv = boxes[order].astype(np.float32), ok[order]
+    kept = np.zeros((0, 4), np.float32)
+    kept_pos: list[int] = []
+    counts = []
+    for k in range(0, len(b), block):
+        cur, okc = b[k:k + block], okv[k:k + block]
+        base = okc.copy()
+        if len(kept):
+            base &= ~np.any(iou_pairs(kept, cur) > iou_threshold, axis=0)
+        t = len(cur)
+        tri = np.arange(t)[:, None] < np.arange(t)[None, :]
+        sup = (iou_pairs(cur, cur) > iou_threshold) & tri & base[:, None]
+        keep, s = base, 0
+        while True:
+            s += 1
+            new = base & ~np.any(sup & keep[:, None], axis=0)
+            if np.array_equal(new, keep):
+                break
+            keep = new
+        counts.append(s)
+        idx = np.nonzero(keep)[0]
+        room = max_output - len(kept)
+        if room > 0:
+            kept = np.concatenate([kept, cur[idx[:room]]])
+            kept_pos += list(k + idx[:room])
+    return counts, order[np.asarray(kept_pos, np.int64)]
+
+
+def gpu_windows(boxes, scores, valid, iou_threshold, max_output, block, sweeps):
+    """The GPU pass of one image replayed: (windows run, kept box indices). A window's lanes up to the first one
+    its last sweep changed are final; the next window starts after them."""
+    ok = np.asarray(valid, bool) & np.isfinite(scores)
+    key = np.where(ok, -scores.astype(np.float64), np.inf)
+    order = np.lexsort((np.arange(len(scores)), key))
+    b, okv = boxes[order].astype(np.float32), ok[order]
+    n = len(b)
+    kept = np.zeros((0, 4), np.float32)
+    kept_pos: list[int] = []
+    start, windows = 0, 0
+    nb = -(-n // block)
+    while windows < nb or (start < n and len(kept) < max_output):  # the scan's nb windows, then the while's
+        windows += 1
+        cur, okc = b[start:start + block], okv[start:start + block]
+        if len(cur) == 0:
+            continue
+        base = okc.copy()
+        if len(kept):
+            base &= ~np.any(iou_pairs(kept, cur) > iou_threshold, axis=0)
+        t = len(cur)
+        sup = (iou_pairs(cur, cur) > iou_threshold) & (np.arange(t)[:, None] < np.arange(t)[None, :]) & base[:, None]
+        keep = prev = base
+        for _ in range(sweeps):
+            prev, keep = keep, base & ~np.any(sup & keep[:, None], axis=0)
+        changed = keep != prev
+        settled = t if not changed.any() else int(np.argmax(changed)) + 1
+        idx = np.nonzero(keep[:settled])[0]
+        room = max_output - len(kept)
+        if room > 0:
+            kept = np.concatenate([kept, cur[idx[:room]]])
+            kept_pos += list(start + idx[:room])
+        start = min(start + settled, n)
+    return windows, order[np.asarray(kept_pos, np.int64)]
+
+
+def main():
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    import jaxdet
+    import jaxdet.ops as ops
+    from jaxdet import train as jtrain
+    from jaxdet import train_config as tcm
+    nms_mod = importlib.import_module("jaxdet.ops.nms")  # the module (jaxdet.ops.nms is also the function)
+
+    tiny = "tiny" in ARGS
+    steps = int(ARGS.get("steps", 20))
+    b = int(ARGS.get("batch", 2))
+    dtype = ARGS.get("dtype", "float32")
+    h, w = (96, 128) if tiny else (600, 1000)
+    hp, wp = (96, 128) if tiny else (608, 1024)
+    k_cls = 3 if tiny else 80
+    cfg = jaxdet.get_preset("tiny" if tiny else "vgg16_c4c5_2fc").replace(dtype=dtype)
+    block = int(ARGS.get("block", nms_mod.BLOCK))
+    fast = int(ARGS.get("fast-sweeps", nms_mod.FAST_SWEEPS))
+    print(json.dumps(dict(kind="env", jax=jax.__version__, device=str(jax.devices()[0]), features=cfg.features,
+                          size=[hp, wp], batch=b, dtype=dtype, block=block, fast_sweeps=fast,
+                          pre=cfg.rpn_pre_nms_top_n_train, post=cfg.rpn_post_nms_top_n_train)), flush=True)
+
+    records: list = []
+    orig = ops.nms
+
+    def spy(boxes, scores, iou_threshold, max_output, *, valid=None, method="auto"):
+        jax.debug.callback(lambda bx, sc, va: records.append((np.asarray(bx), np.asarray(sc), np.asarray(va))),
+                           boxes, scores, valid)
+        return orig(boxes, scores, iou_threshold, max_output, valid=valid, method=method)
+
+    ops.nms = spy  # the RPN calls jaxdet.ops.nms at trace time
+    model = jaxdet.build(cfg, k_cls, rngs=nnx.Rngs(0))
+    model.train()
+    gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+    tc = tcm.TrainConfig(preset="x", model=cfg, batch_size=b)
+    tx = tcm.make_optimizer(tc, 1000)[0]
+    step_fn = jax.jit(jtrain.make_train_step(gd, rng_state, tc, tx, 0), donate_argnums=(0, 1, 2))
+    opt_state = tx.init(params)
+    rng = np.random.default_rng(0)
+    big = 0.3 * min(h, w)
+    xy = rng.uniform(0, [w - big, h - big], size=(b, 16, 2))
+    wh = rng.uniform(big / 10, big, size=(b, 16, 2))
+    gt = np.concatenate([xy, xy + wh], -1).astype(np.float32)
+    mask = np.zeros((b, 16), bool)
+    mask[:, :6] = True
+    batch = {"images": jnp.asarray(rng.normal(size=(b, hp, wp, 3)).astype(np.float32)),
+             "image_hw": jnp.asarray(np.tile([[h, w]], (b, 1)).astype(np.float32)),
+             "gt_boxes": jnp.asarray(gt), "gt_labels": jnp.asarray(rng.integers(0, k_cls, (b, 16)), jnp.int32),
+             "gt_mask": jnp.asarray(mask)}
+    lr = jnp.float32(1e-3)
+    worst_all, fallbacks, extra_windows = 0, 0, 0
+    for i in range(steps):
+        t0 = time.time()
+        records.clear()
+        params, other, opt_state, m = step_fn(params, other, opt_state, batch, jnp.int32(i), lr)
+        loss = float(m["loss"])  # waits for the step and its callbacks
+        imgs = []
+        for bx, sc, va in records:  # one record per image, or one batched record (vmap of the callback)
+            if bx.ndim == 3:
+                imgs += [(bx[j], sc[j], va[j]) for j in range(bx.shape[0])]
+            else:
+                imgs.append((bx, sc, va))
+        per_block, match, most_windows = None, None, 0
+        for bx, sc, va in imgs:
+            counts, kept = block_sweeps(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block)
+            nwin, kept_w = gpu_windows(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block, fast)
+            if not np.array_equal(kept_w, kept):
+                raise AssertionError(f"step {i}: the windowed replay kept other boxes than the blocked one")
+            most_windows = max(most_windows, nwin)
+            if match is None:  # the replay checked against jaxdet's own NMS on the first image
+                ref, num = orig(jnp.asarray(bx), jnp.asarray(sc), cfg.rpn_nms_threshold,
+                                cfg.rpn_post_nms_top_n_train, valid=jnp.asarray(va))
+                match = np.array_equal(np.asarray(ref)[:int(num)], kept)
+            per_block = counts if per_block is None else [max(x, y) for x, y in zip(per_block, counts)]
+        worst = max(per_block)
+        worst_all = max(worst_all, worst)
+        fallbacks += worst > fast
+        extra_windows = max(extra_windows, most_windows - len(per_block))
+        print(json.dumps(dict(kind="step", step=i, loss=round(loss, 4), images=len(imgs), max_sweeps=worst,
+                              per_block=per_block, replay_matches_jaxdet=bool(match), converged_at_fast=worst <= fast,
+                              gpu_windows=most_windows, blocks=len(per_block),
+                              seconds=round(time.time() - t0, 1))), flush=True)
+    print(json.dumps(dict(kind="summary", steps=steps, max_sweeps=worst_all, fast_sweeps=fast,
+                          steps_with_an_unsettled_block=fallbacks, most_extra_windows=extra_windows)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
