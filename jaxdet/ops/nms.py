@@ -58,8 +58,8 @@ BLOCK = 1024
 # Sweeps per window in "blocked"'s GPU pass (see _blocked_nms): a window is settled at once when its longest
 # suppression chain is shorter than this, else only up to the first lane its last sweep changed (the rest goes
 # to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py replays the
-# benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU) needed 10, 11, 15
-# sweeps in its first block after 0, 1, 2 SGD steps and 2-11 in the others. Each sweep costs ~5 us per
+# benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU, float32) needed
+# 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others. Each sweep costs ~5 us per
 # window on an H200 (8 images).
 FAST_SWEEPS = 16
 
