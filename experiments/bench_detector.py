@@ -21,10 +21,10 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
-  jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and variants (RoI pool by the range-max table, soft-NMS by the XLA
-  loop instead of the Pallas kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage
-  cut alone (trunk, + fusion, + RPN, ...); --plan=train: the training
-  steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
+  jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
+  variants (RoI pool by the range-max table, soft-NMS by the XLA loop instead of the Pallas kernel, float32
+  weights cast per call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage cut alone (trunk,
+  + fusion, + RPN, ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
   stage with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled

@@ -100,7 +100,8 @@ def gpu_windows(boxes, scores, valid, iou_threshold, max_output, block, sweeps):
         if len(kept):
             base &= ~np.any(iou_pairs(kept, cur) > iou_threshold, axis=0)
         t = len(cur)
-        sup = (iou_pairs(cur, cur) > iou_threshold) & (np.arange(t)[:, None] < np.arange(t)[None, :]) & base[:, None]
+        tri = np.arange(t)[:, None] < np.arange(t)[None, :]
+        sup = (iou_pairs(cur, cur) > iou_threshold) & tri & base[:, None]
         keep = prev = base
         for _ in range(sweeps):
             prev, keep = keep, base & ~np.any(sup & keep[:, None], axis=0)
@@ -183,7 +184,8 @@ def main():
         per_block, match, most_windows = None, None, 0
         for bx, sc, va in imgs:
             counts, kept = block_sweeps(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block)
-            nwin, kept_w = gpu_windows(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block, fast)
+            nwin, kept_w = gpu_windows(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block,
+                                       fast)
             if not np.array_equal(kept_w, kept):
                 raise AssertionError(f"step {i}: the windowed replay kept other boxes than the blocked one")
             most_windows = max(most_windows, nwin)
@@ -197,7 +199,8 @@ def main():
         fallbacks += worst > fast
         extra_windows = max(extra_windows, most_windows - len(per_block))
         print(json.dumps(dict(kind="step", step=i, loss=round(loss, 4), images=len(imgs), max_sweeps=worst,
-                              per_block=per_block, replay_matches_jaxdet=bool(match), converged_at_fast=worst <= fast,
+                              per_block=per_block, replay_matches_jaxdet=bool(match),
+                              converged_at_fast=worst <= fast,
                               gpu_windows=most_windows, blocks=len(per_block),
                               seconds=round(time.time() - t0, 1))), flush=True)
     print(json.dumps(dict(kind="summary", steps=steps, max_sweeps=worst_all, fast_sweeps=fast,

@@ -63,8 +63,8 @@ class ModelConfig:
       group_norm_groups: groups for norm="group" (reduced to a divisor of the channel count).
       frozen_stages: leading VGG16 stages (0-5) whose convolutions are not trained: no gradient flows below
         the end of stage ``frozen_stages`` (the backward pass skips them) and the optimizer leaves their
-        parameters as they are. None (default): the training run decides (:func:`jaxdet.train_config.resolve_frozen_stages`):
-        2 (conv1_x and conv2_x frozen) when it starts from ImageNet weights, the recipe of tf-faster-rcnn (the
+        parameters as they are. None (default): the training run decides
+        (:func:`jaxdet.train_config.resolve_frozen_stages`): 2 (conv1_x and conv2_x frozen) when it starts from ImageNet weights, the recipe of tf-faster-rcnn (the
         seed's base code), py-faster-rcnn and torchvision's pretrained default, else 0 (every layer, as from
         scratch); the model itself treats None as 0. No effect at inference. A value > 0 needs norm "none" or
         "group" (BatchNorm's running statistics would still move).

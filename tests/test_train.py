@@ -210,7 +210,8 @@ def test_frozen_stages_default_follows_the_paper_recipe():
     for extra, saved, want, why in cases:
         c = apply_overrides(cfg, list(extra))
         out, msg = resolve_frozen_stages(c, saved)
-        assert out.model.frozen_stages == want and why in msg and msg.startswith(f"frozen_stages={want}"), (extra, msg)
+        assert out.model.frozen_stages == want and why in msg, (extra, msg)
+        assert msg.startswith(f"frozen_stages={want}"), msg
         # everything else is untouched, and resolving twice changes nothing
         assert dataclasses.replace(out.model, frozen_stages=c.model.frozen_stages) == c.model
         assert resolve_frozen_stages(out)[0] == out

@@ -66,8 +66,8 @@ class VGG16(nnx.Module):
     (``"conv1_1"`` ... ``"conv5_3"``, NHWC, compute dtype), with ``"conv4_3"`` / ``"conv5_3"`` always naming
     the last conv of stage 4 / 5 (even when that conv was dropped, see ModelConfig.drop_convs), plus
     ``"pool4"`` (stride 16). Strides: stage s is at 2**(s-1) (floor division for odd sizes).
-    ``cfg.frozen_stages = k`` (None: 0): every conv output of stages <= k is a constant for differentiation (at k = 5
-    the whole trunk is), so no gradient reaches their parameters.
+    ``cfg.frozen_stages = k`` (None: 0): every conv output of stages <= k is a constant for differentiation (at
+    k = 5 the whole trunk is), so no gradient reaches their parameters.
     Raises ValueError if images are not rank-4 with 3 channels.
     """
 
