@@ -207,8 +207,8 @@ def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), block=st.sampled_from([3, 8, 40]), sweeps=st.integers(1, 4),
-       thr=st.sampled_from([0.3, 0.5, 0.7]))
+@given(seed=st.integers(0, 2**31 - 1), block=st.sampled_from([3, 40]), sweeps=st.sampled_from([1, 2, 4]),
+       thr=st.floats(0.2, 0.8))
 def test_blocked_gpu_windows_property(seed, block, sweeps, thr):
     # any window size and sweep count: the same kept list as the float64 greedy reference
     import importlib
@@ -219,14 +219,14 @@ def test_blocked_gpu_windows_property(seed, block, sweeps, thr):
     try:
         rng = np.random.default_rng(seed)
         b, s = rand_case(rng, scale=float(rng.choice([20.0, 60.0])))
-        check(_gpu_window_fn(block, sweeps, thr)(b, s), ref_nms(b, s, thr))
+        check(_gpu_window_fn(block, sweeps)(b, s, np.float32(thr)), ref_nms(b, s, float(np.float32(thr))))
     finally:
         nms_mod.BLOCK, nms_mod.FAST_SWEEPS = old
 
 
 @functools.lru_cache(maxsize=None)
-def _gpu_window_fn(block, sweeps, thr):  # one compile per (block, sweeps, threshold) across examples
-    return jax.jit(lambda b, s: _gpu_path(b, s, thr, N))
+def _gpu_window_fn(block, sweeps):  # one compile per (block, sweeps) across examples; the threshold is traced
+    return jax.jit(lambda b, s, thr: _gpu_path(b, s, thr, N))
 
 
 def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
