@@ -22,9 +22,10 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
-  variants (RoI pool by the range-max table, soft-NMS by the XLA loop instead of the Pallas kernel, float32
-  weights cast per call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage cut alone (trunk,
-  + fusion, + RPN, ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
+  variants (the RPN NMS's GPU windows with 8 sweeps instead of 16, RoI pool by the range-max table, soft-NMS by
+  the XLA loop instead of the Pallas kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard NMS);
+  --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN, ...); --plan=train: the training steps
+  alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
   RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
   conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms), --proposals the proposal
   stage with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled
@@ -371,6 +372,19 @@ def run_jax():
         finally:
             jops.batched_soft_nms = keep
 
+    def with_fast_sweeps(k, fn):
+        """Runs ``fn()`` with the RPN's blocked NMS giving each GPU window ``k`` sweeps (FAST_SWEEPS; exact for any
+        k: fewer sweeps per window, more windows when a block's chain is longer)."""
+        import importlib
+
+        mod = importlib.import_module("jaxdet.ops.nms")
+        keep = mod.FAST_SWEEPS
+        mod.FAST_SWEEPS = k
+        try:
+            fn()
+        finally:
+            mod.FAST_SWEEPS = keep
+
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
         dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -630,6 +644,13 @@ def run_jax():
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
+        # the RPN NMS's sweeps per window: 8 instead of 16 (experiments/nms_sweeps.py: no extra window on the CPU
+        # replay of this train step); infer() / train() trace afresh, so the constant takes effect
+        fs = "nms_fast_sweeps=8"
+        guarded(f"jax infer bf16 b{b0} {fs}", lambda: with_fast_sweeps(8, lambda: infer("bfloat16", b0, fs)),
+                need_inf)
+        guarded(f"jax train bf16 b{t0} {fs}", lambda: with_fast_sweeps(8, lambda: train("bfloat16", t0, fs)),
+                need_train)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
             "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
         guarded(f"jax infer bf16 b{b0} soft_nms=loop", lambda: with_soft_nms(
@@ -857,7 +878,7 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=")):  # jaxdet-only variants
+        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=")):  # jaxdet-only
             ref = by.get(("torchvision", mode, dt, b, "default"))
         if ref:
             extra = {}

@@ -10,7 +10,8 @@ that changes nothing. This script trains the model of ``experiments/bench_detect
 ground truth every step, SGD lr 1e-3), records the RPN's NMS inputs inside each jitted step
 (``jax.debug.callback``: a host copy, so this is a measurement tool, not a benchmark) and replays them on the
 host in float32 NumPy: the exact blocked algorithm with each block's sweep count (checked against jaxdet's own
-NMS on the first image of each step), and the GPU's windows with FAST_SWEEPS sweeps each.
+NMS on the first image of each step), and the GPU's windows with FAST_SWEEPS sweeps each (checked against the
+replayed kept lists; jaxdet's own windowed pass is also run on the first image and compared).
 
 Usage:
   PYTHONPATH=$PWD python3 experiments/nms_sweeps.py [--steps=20] [--batch=2] [--dtype=float32] [--tiny]
@@ -137,11 +138,22 @@ def main():
     cfg = jaxdet.get_preset("tiny" if tiny else "vgg16_c4c5_2fc").replace(dtype=dtype)
     block = int(ARGS.get("block", nms_mod.BLOCK))
     fast = int(ARGS.get("fast-sweeps", nms_mod.FAST_SWEEPS))
+    # this process's blocked NMS uses these (the train step on a GPU, and gpu_pass below on any backend)
+    nms_mod.BLOCK, nms_mod.FAST_SWEEPS = block, fast
     print(json.dumps(dict(kind="env", jax=jax.__version__, device=str(jax.devices()[0]), features=cfg.features,
                           size=[hp, wp], batch=b, dtype=dtype, block=block, fast_sweeps=fast,
                           pre=cfg.rpn_pre_nms_top_n_train, post=cfg.rpn_post_nms_top_n_train)), flush=True)
 
     records: list = []
+
+    @jax.jit
+    def gpu_pass(bx, sc, va):
+        """jaxdet's GPU form of the blocked NMS (the windows), run here on whatever backend this is."""
+        ok = nms_mod._valid_mask(sc, va)
+        order = nms_mod._sort_desc(sc, ok)
+        pos, num = nms_mod._blocked_nms(bx[order].astype(jnp.float32), ok[order], None, cfg.rpn_nms_threshold,
+                                        cfg.rpn_post_nms_top_n_train, block, fast=True)
+        return jnp.where(pos < bx.shape[0], order[jnp.minimum(pos, bx.shape[0] - 1)], -1), num
     orig = ops.nms
 
     def spy(boxes, scores, iou_threshold, max_output, *, valid=None, method="auto"):
@@ -193,6 +205,8 @@ def main():
                 ref, num = orig(jnp.asarray(bx), jnp.asarray(sc), cfg.rpn_nms_threshold,
                                 cfg.rpn_post_nms_top_n_train, valid=jnp.asarray(va))
                 match = np.array_equal(np.asarray(ref)[:int(num)], kept)
+                gidx, gnum = gpu_pass(jnp.asarray(bx), jnp.asarray(sc), jnp.asarray(va))
+                gpu_match = int(gnum) == int(num) and np.array_equal(np.asarray(gidx), np.asarray(ref))
             per_block = counts if per_block is None else [max(x, y) for x, y in zip(per_block, counts)]
         worst = max(per_block)
         worst_all = max(worst_all, worst)
@@ -201,7 +215,7 @@ def main():
         print(json.dumps(dict(kind="step", step=i, loss=round(loss, 4), images=len(imgs), max_sweeps=worst,
                               per_block=per_block, replay_matches_jaxdet=bool(match),
                               converged_at_fast=worst <= fast,
-                              gpu_windows=most_windows, blocks=len(per_block),
+                              gpu_windows=most_windows, blocks=len(per_block), jax_gpu_pass_matches=gpu_match,
                               seconds=round(time.time() - t0, 1))), flush=True)
     print(json.dumps(dict(kind="summary", steps=steps, max_sweeps=worst_all, fast_sweeps=fast,
                           steps_with_an_unsettled_block=fallbacks, most_extra_windows=extra_windows)), flush=True)
