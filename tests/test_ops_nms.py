@@ -229,7 +229,7 @@ def _gpu_window_fn(block, sweeps):  # one compile per (block, sweeps) across exa
     return jax.jit(lambda b, s, thr: _gpu_path(b, s, thr, N))
 
 
-def test_blocked_loops_outside_the_fallback_have_known_trip_counts(monkeypatch):
+def test_blocked_gpu_path_loops_and_trip_counts(monkeypatch):
     # A GPU while loop of unknown trip count reads its condition back to the host every iteration. The
     # blocked method's GPU path is one scan (known trip count: one window per block) and then one while loop
     # that runs only the windows left over: walk the jaxpr, descending into calls but not into loop bodies;
