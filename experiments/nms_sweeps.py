@@ -9,9 +9,10 @@ that changes nothing. This script trains the model of ``experiments/bench_detect
 ``vgg16_c4c5_2fc`` at 608 x 1024 unless ``--tiny``, random weights, random-normal images, the same synthetic
 ground truth every step, SGD lr 1e-3), records the RPN's NMS inputs inside each jitted step
 (``jax.debug.callback``: a host copy, so this is a measurement tool, not a benchmark) and replays them on the
-host in float32 NumPy: the exact blocked algorithm with each block's sweep count (checked against jaxdet's own
-NMS on the first image of each step), and the GPU's windows with FAST_SWEEPS sweeps each (checked against the
-replayed kept lists; jaxdet's own windowed pass is also run on the first image and compared).
+host in float32 NumPy: the exact blocked algorithm with each block's sweep count (checked against jaxdet's
+textbook NMS loop, ``method="greedy"``, on the first image of each step), and the GPU's windows with FAST_SWEEPS
+sweeps each (checked against the replayed kept lists); jaxdet's own windowed pass is also run on the first image
+on this backend and compared with the greedy loop.
 
 Usage:
   PYTHONPATH=$PWD python3 experiments/nms_sweeps.py [--steps=20] [--batch=2] [--dtype=float32] [--tiny]
@@ -154,6 +155,7 @@ def main():
         pos, num = nms_mod._blocked_nms(bx[order].astype(jnp.float32), ok[order], None, cfg.rpn_nms_threshold,
                                         cfg.rpn_post_nms_top_n_train, block, fast=True)
         return jnp.where(pos < bx.shape[0], order[jnp.minimum(pos, bx.shape[0] - 1)], -1), num
+
     orig = ops.nms
 
     def spy(boxes, scores, iou_threshold, max_output, *, valid=None, method="auto"):
@@ -201,9 +203,9 @@ def main():
             if not np.array_equal(kept_w, kept):
                 raise AssertionError(f"step {i}: the windowed replay kept other boxes than the blocked one")
             most_windows = max(most_windows, nwin)
-            if match is None:  # the replay checked against jaxdet's own NMS on the first image
+            if match is None:  # the replays checked against jaxdet's textbook NMS loop on the first image
                 ref, num = orig(jnp.asarray(bx), jnp.asarray(sc), cfg.rpn_nms_threshold,
-                                cfg.rpn_post_nms_top_n_train, valid=jnp.asarray(va))
+                                cfg.rpn_post_nms_top_n_train, valid=jnp.asarray(va), method="greedy")
                 match = np.array_equal(np.asarray(ref)[:int(num)], kept)
                 gidx, gnum = gpu_pass(jnp.asarray(bx), jnp.asarray(sc), jnp.asarray(va))
                 gpu_match = int(gnum) == int(num) and np.array_equal(np.asarray(gidx), np.asarray(ref))
