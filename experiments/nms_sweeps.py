@@ -44,56 +44,27 @@ def iou_pairs(a, b):
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0).astype(np.float32)
 
 
-def block_sweeps(boxes, scores, valid, iou_threshold, max_output, block):
-    """The blocked NMS of one image replayed: (sweeps each block needed, kept box indices in kept order).
+def replay(boxes, scores, valid, iou_threshold, max_output, block, sweeps=None):
+    """The blocked NMS of one image replayed on the host.
 
-    Sorted as jaxdet (valid boxes by descending score, ties to the lower index, invalid ones last); every block
-    is tested against the kept list (at most max_output) and then swept to its fixed point, as the GPU's fast
-    pass does (it visits every block, also after max_output are kept)."""
-    ok = np.asarray(valid, bool) & np.isfinite(scores)
-    key = np.where(ok, -scores.astype(np.float64), np.inf)
-    order = np.lexsort((np.arange(len(scores)), key))
-    b, okv = boxes[order].astype(np.float32), ok[order]
-    kept = np.zeros((0, 4), np.float32)
-    kept_pos: list[int] = []
-    counts = []
-    for k in range(0, len(b), block):
-        cur, okc = b[k:k + block], okv[k:k + block]
-        base = okc.copy()
-        if len(kept):
-            base &= ~np.any(iou_pairs(kept, cur) > iou_threshold, axis=0)
-        t = len(cur)
-        tri = np.arange(t)[:, None] < np.arange(t)[None, :]
-        sup = (iou_pairs(cur, cur) > iou_threshold) & tri & base[:, None]
-        keep, s = base, 0
-        while True:
-            s += 1
-            new = base & ~np.any(sup & keep[:, None], axis=0)
-            if np.array_equal(new, keep):
-                break
-            keep = new
-        counts.append(s)
-        idx = np.nonzero(keep)[0]
-        room = max_output - len(kept)
-        if room > 0:
-            kept = np.concatenate([kept, cur[idx[:room]]])
-            kept_pos += list(k + idx[:room])
-    return counts, order[np.asarray(kept_pos, np.int64)]
-
-
-def gpu_windows(boxes, scores, valid, iou_threshold, max_output, block, sweeps):
-    """The GPU pass of one image replayed: (windows run, kept box indices). A window's lanes up to the first one
-    its last sweep changed are final; the next window starts after them."""
+    Sorted as jaxdet (valid boxes by descending score, ties to the lower index, invalid ones last). Each window
+    of ``block`` sorted boxes is tested against the kept list (at most max_output) and then swept.
+    ``sweeps=None``: the exact blocked algorithm, every block (also after max_output are kept) swept to its
+    fixed point; returns (sweeps each block needed, kept box indices in kept order). ``sweeps=k``: the GPU's
+    windows, k sweeps each, keeping the lanes up to the first one the last sweep changed and starting the next
+    window after them (one window per block, then more while boxes are left and fewer than max_output are
+    kept); returns (windows run, kept box indices)."""
     ok = np.asarray(valid, bool) & np.isfinite(scores)
     key = np.where(ok, -scores.astype(np.float64), np.inf)
     order = np.lexsort((np.arange(len(scores)), key))
     b, okv = boxes[order].astype(np.float32), ok[order]
     n = len(b)
+    nb = -(-n // block)
     kept = np.zeros((0, 4), np.float32)
     kept_pos: list[int] = []
+    counts: list[int] = []
     start, windows = 0, 0
-    nb = -(-n // block)
-    while windows < nb or (start < n and len(kept) < max_output):  # the scan's nb windows, then the while's
+    while windows < nb or (sweeps is not None and start < n and len(kept) < max_output):
         windows += 1
         cur, okc = b[start:start + block], okv[start:start + block]
         if len(cur) == 0:
@@ -105,8 +76,13 @@ def gpu_windows(boxes, scores, valid, iou_threshold, max_output, block, sweeps):
         tri = np.arange(t)[:, None] < np.arange(t)[None, :]
         sup = (iou_pairs(cur, cur) > iou_threshold) & tri & base[:, None]
         keep = prev = base
-        for _ in range(sweeps):
+        done = 0
+        while sweeps is None or done < sweeps:
+            done += 1
             prev, keep = keep, base & ~np.any(sup & keep[:, None], axis=0)
+            if sweeps is None and np.array_equal(keep, prev):
+                break
+        counts.append(done)
         changed = keep != prev
         settled = t if not changed.any() else int(np.argmax(changed)) + 1
         idx = np.nonzero(keep[:settled])[0]
@@ -115,7 +91,7 @@ def gpu_windows(boxes, scores, valid, iou_threshold, max_output, block, sweeps):
             kept = np.concatenate([kept, cur[idx[:room]]])
             kept_pos += list(start + idx[:room])
         start = min(start + settled, n)
-    return windows, order[np.asarray(kept_pos, np.int64)]
+    return (counts if sweeps is None else windows), order[np.asarray(kept_pos, np.int64)]
 
 
 def main():
@@ -197,9 +173,9 @@ def main():
                 imgs.append((bx, sc, va))
         per_block, match, most_windows = None, None, 0
         for bx, sc, va in imgs:
-            counts, kept = block_sweeps(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block)
-            nwin, kept_w = gpu_windows(bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block,
-                                       fast)
+            args = (bx, sc, va, cfg.rpn_nms_threshold, cfg.rpn_post_nms_top_n_train, block)
+            counts, kept = replay(*args)
+            nwin, kept_w = replay(*args, sweeps=fast)
             if not np.array_equal(kept_w, kept):
                 raise AssertionError(f"step {i}: the windowed replay kept other boxes than the blocked one")
             most_windows = max(most_windows, nwin)
