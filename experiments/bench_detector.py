@@ -348,42 +348,35 @@ def run_jax():
 
         jops.nms = lambda *a, **k: nms_fn(*a, **{**k, "method": method})
 
-    def with_roi_pool(method, fn):
-        """Runs ``fn()`` with the head's ``jaxdet.ops.roi_pool`` calls using ``method``, then restores it."""
-        from jaxdet import ops as jops
-        from jaxdet.ops.roi import roi_pool as pool_fn
-
-        keep = jops.roi_pool
-        jops.roi_pool = lambda *a, **k: pool_fn(*a, **{**k, "method": method})
+    def patched(module, name, value, fn):
+        """Runs ``fn()`` with ``module.name`` set to ``value`` (read when fn traces afresh), then restores it."""
+        keep = getattr(module, name)
+        setattr(module, name, value)
         try:
             fn()
         finally:
-            jops.roi_pool = keep
+            setattr(module, name, keep)
+
+    def with_roi_pool(method, fn):
+        """Runs ``fn()`` with the head's ``jaxdet.ops.roi_pool`` calls using ``method``."""
+        from jaxdet import ops as jops
+        from jaxdet.ops.roi import roi_pool as pool_fn
+
+        patched(jops, "roi_pool", lambda *a, **k: pool_fn(*a, **{**k, "method": method}), fn)
 
     def with_soft_nms(impl, fn):
         """Runs ``fn()`` with the post-processing's ``jaxdet.ops.batched_soft_nms`` forced to ``impl``."""
         from jaxdet import ops as jops
         from jaxdet.ops.soft_nms import batched_soft_nms as soft_fn
 
-        keep = jops.batched_soft_nms
-        jops.batched_soft_nms = lambda *a, **k: soft_fn(*a, **{**k, "impl": impl})
-        try:
-            fn()
-        finally:
-            jops.batched_soft_nms = keep
+        patched(jops, "batched_soft_nms", lambda *a, **k: soft_fn(*a, **{**k, "impl": impl}), fn)
 
     def with_fast_sweeps(k, fn):
         """Runs ``fn()`` with the RPN's blocked NMS giving each GPU window ``k`` sweeps (FAST_SWEEPS; exact for any
         k: fewer sweeps per window, more windows when a block's chain is longer)."""
         import importlib
 
-        mod = importlib.import_module("jaxdet.ops.nms")
-        keep = mod.FAST_SWEEPS
-        mod.FAST_SWEEPS = k
-        try:
-            fn()
-        finally:
-            mod.FAST_SWEEPS = keep
+        patched(importlib.import_module("jaxdet.ops.nms"), "FAST_SWEEPS", k, fn)
 
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
