@@ -176,10 +176,13 @@ def run_jax():
     from flax import nnx
 
     import jaxdet
+    from jaxdet.models import vgg
 
+    if "conv-impl" in ARGS:  # --conv-impl=xla: every row with conv1_1 by nnx.Conv (cuDNN), not the kernel
+        vgg.CONV_IMPL = ARGS["conv-impl"]
     dev = jax.devices()[0]
     card = card_name()
-    emit(kind="env", part="jax", jax=jax.__version__, devices=str(jax.devices()), device_kind=dev.device_kind,
+    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, jax=jax.__version__, devices=str(jax.devices()), device_kind=dev.device_kind,
          card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)
@@ -378,6 +381,13 @@ def run_jax():
 
         patched(importlib.import_module("jaxdet.ops.nms"), "FAST_SWEEPS", k, fn)
 
+    def with_conv_impl(impl, fn):
+        """Runs ``fn()`` with the trunk's conv + bias + ReLU by ``impl`` (jaxdet.models.vgg.CONV_IMPL: "auto" =
+        the Pallas kernel for conv1_1 on a GPU, "xla" = nnx.Conv for every layer)."""
+        from jaxdet.models import vgg
+
+        patched(vgg, "CONV_IMPL", impl, fn)
+
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
         dt = jnp.bfloat16 if dtype == "bfloat16" else jnp.float32
@@ -425,9 +435,14 @@ def run_jax():
             km = jnp.concatenate([k.reshape(27, -1), jnp.zeros((5, k.shape[-1]), k.dtype)], 0)
             return jnp.einsum("bhwk,kc->bhwc", pat, km, preferred_element_type=jnp.float32).astype(x.dtype)
 
+        from jaxdet.ops import conv3x3_relu
+
+        def fused(x, k):  # jaxdet.ops.conv3x3_relu without its ReLU: the Pallas kernel on a GPU
+            return conv3x3_relu(x, k, jnp.zeros((k.shape[-1],), k.dtype), relu=False)
+
         ref = jax.jit(conv)(x, k)
-        for tag, f in (("direct", conv), ("pad4", padc(4)), ("pad8", padc(8)), ("pad16", padc(16)),
-                       ("im2col32", im2col)):
+        for tag, f in (("direct", conv), ("pallas", fused), ("pad4", padc(4)), ("pad8", padc(8)),
+                       ("pad16", padc(16)), ("im2col32", im2col)):
             if left() < 15:
                 return
             fwd = jax.jit(f)
@@ -637,6 +652,14 @@ def run_jax():
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
+        # conv1_1 by XLA's convolution (cuDNN) instead of jaxdet.ops.conv3x3_relu's Pallas kernel
+        ci = "conv_impl=xla"
+        guarded(f"jax infer bf16 b{b0} {ci}", lambda: with_conv_impl("xla", lambda: infer("bfloat16", b0, ci)),
+                need_inf)
+        guarded(f"jax train bf16 b{t0} {ci}", lambda: with_conv_impl("xla", lambda: train("bfloat16", t0, ci)),
+                need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2 {ci}", lambda: with_conv_impl("xla", lambda: train(
+            "bfloat16", t0, f"frozen_stages=2 {ci}", frozen_stages=2)), need_train)
         # the RPN NMS's sweeps per window: 8 instead of 16 (experiments/nms_sweeps.py: no extra window on the CPU
         # replay of this train step); infer() / train() trace afresh, so the constant takes effect
         fs = "nms_fast_sweeps=8"
@@ -871,8 +894,10 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=")):  # jaxdet-only
+        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=", "conv_impl=")):  # jaxdet-only
             ref = by.get(("torchvision", mode, dt, b, "default"))
+        if ref is None and " conv_impl=" in v:  # a jaxdet-only change on top of a shared variant
+            ref = by.get(("torchvision", mode, dt, b, v.split(" conv_impl=")[0]))
         if ref:
             extra = {}
             if r.get("img_per_s_pipelined") and ref.get("img_per_s_pipelined"):
@@ -894,7 +919,8 @@ def main():
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
-               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab")
+               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab",
+                                                              "conv-impl")
                if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))

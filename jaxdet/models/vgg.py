@@ -17,6 +17,9 @@ from jaxdet import ops
 from jaxdet.config import VGG16_LAYERS, ModelConfig
 
 _CHANNELS = {1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
+# How conv + bias + ReLU runs without a norm layer: "auto" = jaxdet.ops.conv3x3_relu (its Pallas kernel for
+# conv1_1 on an NVIDIA GPU, XLA's convolution for every other layer and backend), "xla" = nnx.Conv + ReLU.
+CONV_IMPL = "auto"
 
 
 def compute_dtype(cfg: ModelConfig):
@@ -53,6 +56,12 @@ class ConvBlock(nnx.Module):
         self.dtype = dt
 
     def __call__(self, x: jax.Array) -> jax.Array:
+        cout = self.conv.out_features
+        if self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x.shape, cout):
+            # thin input (conv1_1 on RGB): the fused kernel (jaxdet.ops.conv: cuDNN runs it at ~10% of the
+            # bandwidth it needs); the same numbers as nnx.Conv's path below up to float32 rounding
+            dt = self.dtype
+            return ops.conv3x3_relu(x.astype(dt), self.conv.kernel[...].astype(dt), self.conv.bias[...].astype(dt))
         y = self.conv(x)
         if self.norm is not None:
             y = self.norm(y).astype(self.dtype)

@@ -1,0 +1,146 @@
+"""3x3 convolution + bias + ReLU for inputs with few channels (VGG's conv1_1 on RGB), as one Pallas kernel.
+
+Why: conv1_1 reads 3 channels and writes 64, so it is bound by writing its output (8 x 608 x 1024 x 64
+bfloat16 = 637 MB per batch of 8: ~0.14 ms at an H200's bandwidth), yet cuDNN runs it as an implicit GEMM
+with K = 27 padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding on an H200 (session 16's
+profile), 8% of the detector's inference. Session 9 had timed the XLA rewrites (channels zero-padded to 4 / 8 /
+16, an im2col matrix product): none beat the direct convolution inside the detector. This kernel computes each
+output tile with 9 x Cin rank-1 updates on the CUDA cores (27 x 64 multiply-adds per pixel: cheap), reads the
+input (3 channel planes, L2-resident) and writes each output tile once.
+
+``conv3x3_relu(x, kernel, bias)``: ``y = relu(conv(x, kernel, stride 1, zero padding 1) + bias)``; NHWC
+``x [B, H, W, Cin]``, HWIO ``kernel [3, 3, Cin, Cout]``, ``bias [Cout]``; the output has x's dtype. On an
+NVIDIA GPU the kernel runs when :func:`conv3x3_kernel_applies` (Cin <= 4, Cout a power of two in 16..256, W a
+multiple of 32); otherwise, and on other backends, ``lax.conv_general_dilated`` as flax's ``nnx.Conv`` calls
+it. The kernel multiplies in float32 (x and kernel as given, e.g. bfloat16-rounded), accumulates in float32
+and rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient (custom VJP):
+the ReLU mask from the saved output, then XLA's transposed convolutions for the input and kernel, on every
+backend.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+MAX_CIN = 4  # the kernel's rank-1 updates pay off only for a thin input (RGB, RGB-D)
+TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
+WARPS = 4  # 128 threads for a [128, 64] float32 accumulator: 64 registers each
+_DIMS = ("NHWC", "HWIO", "NHWC")
+
+
+def conv3x3_kernel_applies(x_shape, cout: int) -> bool:
+    """Whether :func:`conv3x3_relu` can use the Pallas kernel for an input of ``x_shape`` ([B, H, W, Cin]) and
+    ``cout`` output channels (where it can, it does so on an NVIDIA GPU)."""
+    b, h, w, cin = x_shape
+    return cin <= MAX_CIN and 16 <= cout <= 256 and cout & (cout - 1) == 0 and _tile(w) is not None and h >= 1
+
+
+def _tile(w: int):
+    return next((t for t in TILES if w % t == 0), None)
+
+
+def _conv_xla(x, kernel, bias, relu: bool):
+    y = lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=_DIMS)
+    y = y + bias.reshape(1, 1, 1, -1)
+    return jax.nn.relu(y) if relu else y
+
+
+def _conv_kernel(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool):
+    """Program (n, h, j): output row h of image n, columns [j * tile, (j + 1) * tile), all channels.
+    ``x_ref [B, Cin, H + 2, W + 2]`` (channel planes, zero border), ``w_ref [9 * Cin, Cout]`` float32 (rows in
+    (dy, dx, c) order), ``b_ref [Cout]`` float32, ``o_ref [B, H, W, Cout]``."""
+    from jax.experimental import pallas as pl
+
+    n, h, j = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    w0 = j * tile
+    acc = jnp.broadcast_to(b_ref[...][None, :], (tile, o_ref.shape[-1]))
+    for dy in range(3):
+        for dx in range(3):
+            for c in range(cin):
+                v = x_ref[n, c, h + dy, pl.ds(w0 + dx, tile)].astype(jnp.float32)
+                acc = acc + v[:, None] * w_ref[(dy * 3 + dx) * cin + c, :][None, :]
+    if relu:
+        acc = jnp.maximum(acc, 0.0)
+    o_ref[n, h, pl.ds(w0, tile), :] = acc.astype(o_ref.dtype)
+
+
+def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False):
+    from jax.experimental import pallas as pl
+
+    b, h, w, cin = x.shape
+    cout = kernel.shape[-1]
+    tile = _tile(w)
+    # Channel planes with the zero border in place: every load of the kernel is in bounds and unmasked (the
+    # same in interpret mode, which clamps out-of-range slices).
+    xp = jnp.pad(jnp.transpose(x, (0, 3, 1, 2)), ((0, 0), (0, 0), (1, 1), (1, 1)))
+    wk = kernel.astype(jnp.float32).reshape(9 * cin, cout)
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=WARPS, num_stages=1)
+    return pl.pallas_call(functools.partial(_conv_kernel, cin=cin, tile=tile, relu=relu),
+                          out_shape=jax.ShapeDtypeStruct((b, h, w, cout), x.dtype), grid=(b, h, w // tile),
+                          interpret=interpret, name="jaxdet_conv3x3", **kw)(xp, wk, bias.astype(jnp.float32))
+
+
+@functools.lru_cache(maxsize=None)
+def _fused(relu: bool, impl: str):
+    """The custom-VJP op for one (relu, impl): impl "auto" (kernel on CUDA, XLA elsewhere) or "interpret"
+    (the kernel in Pallas interpret mode on any backend: tests)."""
+    def forward(x, kernel, bias):
+        kern = lambda a, k, c: _conv_pallas(a, k, c, relu)  # noqa: E731
+        if impl == "interpret":
+            return _conv_pallas(x, kernel, bias, relu, interpret=True)
+        return lax.platform_dependent(x, kernel, bias, cuda=kern,
+                                      default=lambda a, k, c: _conv_xla(a, k, c, relu))
+
+    @jax.custom_vjp
+    def op(x, kernel, bias):
+        return forward(x, kernel, bias)
+
+    def fwd(x, kernel, bias):
+        y = forward(x, kernel, bias)
+        return y, (x, kernel, y)
+
+    def bwd(res, g):
+        x, kernel, y = res
+        gz = jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g
+        gz = gz.astype(x.dtype)
+        db = jnp.sum(gz.astype(jnp.float32), axis=(0, 1, 2))
+        conv = lambda a, k: lax.conv_general_dilated(a, k, (1, 1), ((1, 1), (1, 1)),  # noqa: E731
+                                                     dimension_numbers=_DIMS)
+        (dk,) = jax.linear_transpose(lambda k: conv(x, k), kernel)(gz)
+        (dx,) = jax.linear_transpose(lambda a: conv(a, kernel), x)(gz)
+        return dx.astype(x.dtype), dk.astype(kernel.dtype), db.astype(x.dtype)
+
+    op.defvjp(fwd, bwd)
+    return op
+
+
+def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool = True,
+                 impl: str = "auto") -> jax.Array:
+    """``relu(conv3x3(x, kernel) + bias)`` (``relu=False``: without the ReLU), stride 1, zero padding 1.
+
+    x [B, H, W, Cin] float (NHWC), kernel [3, 3, Cin, Cout] (HWIO), bias [Cout]; x, kernel and bias share one
+    dtype (cast them first, as ``nnx.Conv(dtype=...)`` does). Returns [B, H, W, Cout] in that dtype.
+    ``impl``: "auto" (the Pallas kernel on an NVIDIA GPU where :func:`conv3x3_kernel_applies`, else XLA's
+    convolution), "xla", or "interpret" (the kernel in Pallas interpret mode on any backend: slow, for tests).
+    Raises ValueError on other shapes or mixed dtypes.
+    """
+    if x.ndim != 4 or kernel.shape[:3] != (3, 3, x.shape[-1]) or bias.shape != kernel.shape[-1:]:
+        raise ValueError(f"conv3x3_relu expects x [B,H,W,Cin], kernel [3,3,Cin,Cout], bias [Cout]; got "
+                         f"{x.shape}, {kernel.shape}, {bias.shape}")
+    if not (x.dtype == kernel.dtype == bias.dtype) or not jnp.issubdtype(x.dtype, jnp.floating):
+        raise ValueError(f"conv3x3_relu expects one float dtype, got {x.dtype}, {kernel.dtype}, {bias.dtype}")
+    if impl not in ("auto", "xla", "interpret"):
+        raise ValueError(f"impl must be 'auto', 'xla' or 'interpret', got {impl!r}")
+    applies = conv3x3_kernel_applies(x.shape, kernel.shape[-1])
+    if impl == "interpret" and not applies:
+        raise ValueError(f"the conv3x3 kernel does not apply to x {x.shape} -> {kernel.shape[-1]} channels "
+                         f"(Cin <= {MAX_CIN}, Cout a power of two in 16..256, W a multiple of {TILES[-1]})")
+    if impl == "xla" or not applies:
+        return _conv_xla(x, kernel, bias, relu)
+    return _fused(relu, impl)(x, kernel, bias)

@@ -1,0 +1,146 @@
+"""conv3x3_relu (conv1_1's fused kernel) against a float64 NumPy convolution and torch's conv2d backward; the
+kernel itself runs in Pallas interpret mode here (on a GPU the same program is compiled by Triton)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxdet import ops
+from jaxdet.models import vgg
+
+
+def ref_conv(x, k, b, relu=True):
+    """Float64 y = relu(sum_{dy,dx,c} xpad[h+dy, w+dx, c] k[dy,dx,c,:] + b), zero padding 1, NHWC / HWIO."""
+    x = np.asarray(x, np.float64)
+    bsz, h, w, _ = x.shape
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    y = np.broadcast_to(np.asarray(b, np.float64), (bsz, h, w, k.shape[-1])).copy()
+    for dy in range(3):
+        for dx in range(3):
+            y += np.einsum("nhwc,co->nhwo", xp[:, dy:dy + h, dx:dx + w], np.asarray(k[dy, dx], np.float64))
+    return np.maximum(y, 0.0) if relu else y
+
+
+def ref_grads(x, k, b, g):
+    """Float64 gradients of sum(g * relu(conv + b)) w.r.t. x, k, b (the ReLU's gradient 0 where its input is <= 0)."""
+    x, k, g = (np.asarray(a, np.float64) for a in (x, k, g))
+    bsz, h, w, _ = x.shape
+    gz = g * (ref_conv(x, k, b, relu=False) > 0)
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    dk = np.zeros(k.shape)
+    dxp = np.zeros(xp.shape)
+    for dy in range(3):
+        for dx in range(3):
+            dk[dy, dx] = np.einsum("nhwc,nhwo->co", xp[:, dy:dy + h, dx:dx + w], gz)
+            dxp[:, dy:dy + h, dx:dx + w] += np.einsum("nhwo,co->nhwc", gz, k[dy, dx])
+    return dxp[:, 1:-1, 1:-1], dk, gz.sum(axis=(0, 1, 2))
+
+
+def _data(shape, cout, dtype=np.float32, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=shape).astype(dtype)
+    k = (rng.normal(size=(3, 3, shape[-1], cout)) * 0.3).astype(dtype)
+    b = (rng.normal(size=(cout,)) * 0.5).astype(dtype)
+    return x, k, b
+
+
+@pytest.mark.parametrize("impl", ["interpret", "xla"])
+@pytest.mark.parametrize("shape,cout", [((2, 5, 64, 3), 32),    # RGB, borders on every side, 2 tiles of 32
+                                        ((1, 3, 128, 1), 16),   # one channel, one tile of 128
+                                        ((1, 4, 96, 4), 64)])   # RGB-D, 3 tiles of 32
+def test_forward_matches_float64_reference(impl, shape, cout):
+    x, k, b = _data(shape, cout)
+    y = jax.jit(lambda *a: ops.conv3x3_relu(*a, impl=impl))(x, k, b)
+    assert y.shape == shape[:3] + (cout,) and y.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(y), ref_conv(x, k, b), rtol=1e-5, atol=2e-5)
+
+
+def test_without_relu_and_negative_outputs_survive():
+    x, k, b = _data((1, 4, 32, 3), 16, seed=1)
+    y = ops.conv3x3_relu(x, k, b, relu=False, impl="interpret")
+    assert float(jnp.min(y)) < 0
+    np.testing.assert_allclose(np.asarray(y), ref_conv(x, k, b, relu=False), rtol=1e-5, atol=2e-5)
+
+
+def test_bfloat16_rounds_once_from_float32_accumulation():
+    x, k, b = _data((1, 4, 64, 3), 64, seed=2)
+    xb, kb, bb = (jnp.asarray(a, jnp.bfloat16) for a in (x, k, b))
+    y = ops.conv3x3_relu(xb, kb, bb, impl="interpret")
+    assert y.dtype == jnp.bfloat16
+    # the reference on the bfloat16-rounded operands, then one rounding: equal up to that last rounding
+    want = ref_conv(*(np.asarray(a.astype(jnp.float32)) for a in (xb, kb, bb)))
+    np.testing.assert_allclose(np.asarray(y.astype(jnp.float32)), want, rtol=2 ** -8, atol=1e-6)
+
+
+@pytest.mark.parametrize("impl", ["interpret", "xla"])
+def test_gradients_match_float64_reference(impl):
+    x, k, b = _data((2, 4, 32, 3), 16, seed=3)
+    g = np.random.default_rng(4).normal(size=(2, 4, 32, 16)).astype(np.float32)
+    f = lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, impl=impl) * g)  # noqa: E731
+    got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(x, k, b)
+    for a, want in zip(got, ref_grads(x, k, b, g)):
+        np.testing.assert_allclose(np.asarray(a), want, rtol=1e-4, atol=1e-4)
+
+
+def test_gradients_match_torch_conv2d_backward():
+    torch = pytest.importorskip("torch")
+    x, k, b = _data((1, 3, 32, 3), 16, seed=5)
+    g = np.random.default_rng(6).normal(size=(1, 3, 32, 16)).astype(np.float32)
+    xt = torch.tensor(x.transpose(0, 3, 1, 2), requires_grad=True)
+    kt = torch.tensor(k.transpose(3, 2, 0, 1).copy(), requires_grad=True)
+    bt = torch.tensor(b, requires_grad=True)
+    yt = torch.relu(torch.nn.functional.conv2d(xt, kt, bt, padding=1))
+    yt.backward(torch.tensor(g.transpose(0, 3, 1, 2)))
+    dx, dk, db = jax.grad(lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, impl="interpret") * g),
+                          argnums=(0, 1, 2))(x, k, b)
+    np.testing.assert_allclose(np.asarray(dx), xt.grad.numpy().transpose(0, 2, 3, 1), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(dk), kt.grad.numpy().transpose(2, 3, 1, 0), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(db), bt.grad.numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_vmap_over_a_leading_axis():
+    x, k, b = _data((3, 1, 4, 32, 3), 16, seed=7)[0], *_data((1, 4, 32, 3), 16, seed=7)[1:]
+    y = jax.vmap(lambda a: ops.conv3x3_relu(a, k, b, impl="interpret"))(x)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(y[i]), ref_conv(x[i], k, b), rtol=1e-5, atol=2e-5)
+
+
+def test_where_the_kernel_applies():
+    assert ops.conv3x3_kernel_applies((8, 608, 1024, 3), 64)    # conv1_1 at the benchmark's bucket
+    assert not ops.conv3x3_kernel_applies((8, 608, 1024, 64), 64)   # conv1_2: cuDNN's case
+    assert not ops.conv3x3_kernel_applies((1, 8, 100, 3), 64)   # W not a multiple of 32
+    assert not ops.conv3x3_kernel_applies((1, 8, 64, 3), 48)    # Cout not a power of two
+    # where it does not apply, "auto" is XLA's convolution and "interpret" refuses
+    x, k, b = _data((1, 3, 20, 3), 16)
+    np.testing.assert_allclose(np.asarray(ops.conv3x3_relu(x, k, b)), ref_conv(x, k, b), rtol=1e-5, atol=2e-5)
+    with pytest.raises(ValueError, match="does not apply"):
+        ops.conv3x3_relu(x, k, b, impl="interpret")
+
+
+@pytest.mark.parametrize("bad,match", [
+    (lambda x, k, b: (x[0], k, b), "expects x"),
+    (lambda x, k, b: (x, k[:2], b), "expects x"),
+    (lambda x, k, b: (x, k, b[:3]), "expects x"),
+    (lambda x, k, b: (x, k.astype(np.float16), b), "one float dtype"),
+    (lambda x, k, b: (x.astype(np.int32), k.astype(np.int32), b.astype(np.int32)), "one float dtype"),
+])
+def test_bad_inputs_name_the_problem(bad, match):
+    with pytest.raises(ValueError, match=match):
+        ops.conv3x3_relu(*bad(*_data((1, 3, 32, 3), 16)))
+    with pytest.raises(ValueError, match="impl"):
+        ops.conv3x3_relu(*_data((1, 3, 32, 3), 16), impl="cudnn")
+
+
+def test_vgg_conv1_1_by_the_kernel_equals_nnx_conv(monkeypatch):
+    """The trunk's first block through conv3x3_relu (the kernel, interpreted) and through nnx.Conv + ReLU."""
+    from flax import nnx
+
+    from jaxdet.config import ModelConfig
+
+    block = vgg.ConvBlock(3, 16, ModelConfig(), rngs=nnx.Rngs(0))
+    x = np.random.default_rng(8).normal(size=(1, 4, 32, 3)).astype(np.float32)
+    monkeypatch.setattr(vgg, "CONV_IMPL", "xla")
+    want = np.asarray(block(x))
+    monkeypatch.setattr(vgg, "CONV_IMPL", "auto")
+    monkeypatch.setattr(ops, "conv3x3_relu", lambda *a, **k: ops.conv.conv3x3_relu(*a, impl="interpret"))
+    np.testing.assert_allclose(np.asarray(block(x)), want, rtol=1e-5, atol=1e-5)
