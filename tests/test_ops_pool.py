@@ -89,3 +89,11 @@ def test_bad_shapes_raise():
         ops.max_pool_2x2(jnp.zeros((1, 1, 4, 3)))
     with pytest.raises(ValueError, match=r"\[B, H, W, C\]"):
         ops.max_pool_2x2(jnp.zeros((4, 4, 3)))
+
+
+def test_a_window_holding_nan_gets_no_gradient():
+    x = np.arange(2 * 4 * 4, dtype=np.float32).reshape(2, 4, 4, 1)
+    x[0, 0, 1, 0] = np.nan
+    dx = np.asarray(_vjp(x, np.ones((2, 2, 2, 1), np.float32)))
+    assert not dx[0, :2, :2].any()                       # the NaN's window: nothing routed
+    assert dx[0, 1, 3, 0] == 1 and dx[1].sum() == 4     # every other window: its maximum, once

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def _windows(x: jax.Array) -> jax.Array:
@@ -32,22 +33,24 @@ def max_pool_2x2(x: jax.Array) -> jax.Array:
 
 
 def _fwd(x):
-    # only the input is kept: the window maxima are recomputed in the backward, fused into the mask, rather
-    # than stored as a second residual tensor
-    return max_pool_2x2(x), x
+    # the pooled output is kept beside the input: in a network it is the next layer's input, which that layer
+    # keeps for its own backward anyway, and with it the backward reads x once
+    y = max_pool_2x2(x)
+    return y, (x, y)
 
 
-def _bwd(x, g):
+# position of each element in its 2 x 2 window, row-major: the first maximum is the lowest rank among the
+# elements equal to the window's max
+_RANK = np.array([[0, 1], [2, 3]], np.int8).reshape(1, 1, 2, 1, 2, 1)
+
+
+def _bwd(res, g):
+    x, y = res
     win = _windows(x)
-    top = jnp.max(win, axis=(2, 4))
-    taken = jnp.zeros(top.shape, bool)
-    parts = {}
-    for i in (0, 1):
-        for j in (0, 1):
-            hit = (win[:, :, i, :, j, :] == top) & ~taken
-            taken = taken | hit
-            parts[i, j] = jnp.where(hit, g, jnp.zeros_like(g))
-    dwin = jnp.stack([jnp.stack([parts[i, 0], parts[i, 1]], axis=3) for i in (0, 1)], axis=2)
+    rank = jnp.asarray(_RANK)
+    # one broadcast expression (no stack / concatenate): XLA fuses it into a pass over x and g
+    first = jnp.min(jnp.where(win == y[:, :, None, :, None, :], rank, jnp.int8(4)), axis=(2, 4), keepdims=True)
+    dwin = jnp.where(rank == first, g[:, :, None, :, None, :], jnp.zeros((), g.dtype))
     b, h2, _, w2, _, c = dwin.shape
     dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
     dx = jnp.pad(dx, ((0, 0), (0, x.shape[1] - 2 * h2), (0, x.shape[2] - 2 * w2), (0, 0)))
