@@ -23,15 +23,16 @@ Usage:
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
   variants (the RPN NMS's GPU windows with 8 sweeps instead of 16, RoI pool by the range-max table, soft-NMS by
-  the XLA loop instead of the Pallas kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard NMS);
-  --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN, ...); --plan=train: the training steps
-  alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk +
-  RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG
-  conv's and pool's forward + backward alone (--trunk-ops=conv1: only conv1_1's forms, among them
-  jaxdet.ops.conv3x3_relu's kernel, and the pools), --proposals the proposal stage with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled
-  and to blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window
-  pool and the new one instead of the full cut); JSON lines on stdout
-  and in $OUT/bench_detector.jsonl; --budget-s: wall-clock budget, measurements past it are skipped)
+  the XLA loop instead of the Pallas kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per
+  call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
+  ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
+  train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
+  temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
+  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools), --proposals the proposal stage
+  with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
+  blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
+  the new one instead of the full cut); JSON lines on stdout and in $OUT/bench_detector.jsonl; --budget-s: wall-
+  clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
 
