@@ -238,7 +238,8 @@ def _pool_direct_kernel(hs_ref, lh_ref, ws_ref, lw_ref, b_ref, f_ref, o_ref, *a_
         return lax.fori_loop(0, nx, col, carry)
 
     acc, arg = lax.fori_loop(0, ny, row, (jnp.full((c,), -jnp.inf, jnp.float32), jnp.zeros((c,), jnp.int32)))
-    o_ref[r, p, q, :] = acc.astype(o_ref.dtype)
+    # an empty bin (ny or nx 0) is written as 0 here rather than masked by another pass over the output
+    o_ref[r, p, q, :] = jnp.where((ny > 0) & (nx > 0), acc, 0.0).astype(o_ref.dtype)
     if a_ref:
         a_ref[0][r, p, q, :] = arg
 
@@ -247,7 +248,8 @@ def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: 
     """``method="direct"``: per bin the max of its cells (and, with_arg, the flat index y * W + x of the first
     maximal cell), one Pallas (Triton) program per bin reading the bin's C-vectors straight from the map (it
     stays in a GPU's L2: 2.4 MB per bfloat16 image at 38 x 64 x 512); no table is built. Bins as
-    :func:`_pool_table2d_max`'s (every one >= 1 cell and inside the map). Channels are zero-padded to a power of
+    :func:`_pool_table2d_max`'s (inside the map), except that a length may be 0: that bin is empty and its
+    value 0 (its index 0, unused: the backward masks empty bins). Channels are zero-padded to a power of
     two for Triton. ``interpret``: Pallas interpret mode (any backend; slow, for tests).
     Returns ``([R, ph, pw, C] in feat's dtype, int32 of the same shape or None)``."""
     from jax.experimental import pallas as pl
@@ -280,7 +282,8 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
     n, h, w, c = features.shape
     hs, he = _pool_bins(boxes[:, 1], boxes[:, 3], scale, ph, h)  # [R, ph]
     ws, we = _pool_bins(boxes[:, 0], boxes[:, 2], scale, pw, w)  # [R, pw]
-    empty = (he <= hs)[:, :, None] | (we <= ws)[:, None, :]  # [R, ph, pw]
+    empty_h, empty_w = he <= hs, we <= ws
+    empty = empty_h[:, :, None] | empty_w[:, None, :]  # [R, ph, pw]
     # Empty bins get a valid 1-cell query (masked afterwards) so every lookup stays inside the tables.
     hs, ws = jnp.minimum(hs, h - 1), jnp.minimum(ws, w - 1)
     lenh, lenw = jnp.maximum(he - hs, 1), jnp.maximum(we - ws, 1)
@@ -314,34 +317,41 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
         # the full table (exact for every bin) instead of returning a wrong max.
         return lax.cond(over, lambda f, b: _pool_table2d_max(f, *b, *full, with_arg), fast, feat, bins)
 
-    def maxes(feat, bins, over, with_arg):
+    # the kernel's bins: an empty one has length 0 (it writes the 0 itself)
+    kbins = (hs, jnp.where(empty_h, 0, lenh), ws, jnp.where(empty_w, 0, lenw), bidx)
+
+    def maxes(feat, bins, kbins, empty, over, with_arg):
+        """Per-bin maxima with empty bins 0 (and the argmax, with_arg)."""
+        def table(f, b, e):
+            v, a = table_maxes(f, b, over, with_arg)
+            return jnp.where(e[..., None], zero, v), a
+
         if structure not in ("auto", "direct"):
-            return table_maxes(feat, bins, over, with_arg)
+            return table(feat, bins, empty)
         # The kernel where the computation runs on an NVIDIA GPU (chosen at lowering time); elsewhere "auto"
         # takes the table and "direct" the same kernel in Pallas interpret mode.
-        cuda = lambda f, b: _pool_direct_max(f, *b, with_arg)  # noqa: E731
-        other = ((lambda f, b: _pool_direct_max(f, *b, with_arg, interpret=True)) if structure == "direct"
-                 else (lambda f, b: table_maxes(f, b, over, with_arg)))
-        return lax.platform_dependent(feat, bins, cuda=cuda, default=other)
+        cuda = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg)  # noqa: E731
+        other = ((lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg, interpret=True)) if structure == "direct"
+                 else (lambda f, b, kb, e: table(f, b, e)))
+        return lax.platform_dependent(feat, bins, kbins, empty, cuda=cuda, default=other)
 
     @jax.custom_vjp
-    def pool(feat, bins, empty, over):
-        v, _ = maxes(feat, bins, over, False)
-        return jnp.where(empty[..., None], zero, v)
+    def pool(feat, bins, kbins, empty, over):
+        return maxes(feat, bins, kbins, empty, over, False)[0]
 
-    def pool_fwd(feat, bins, empty, over):
-        v, a = maxes(feat, bins, over, True)
+    def pool_fwd(feat, bins, kbins, empty, over):
+        v, a = maxes(feat, bins, kbins, empty, over, True)
         flat = (bins[4][:, None, None, None] * hw + a) * c + jnp.arange(c, dtype=jnp.int32)  # [R, ph, pw, C]
-        return jnp.where(empty[..., None], zero, v), (flat, empty)
+        return v, (flat, empty)
 
     def pool_bwd(res, g):
         flat, empty = res
         g = jnp.where(empty[..., None], 0.0, g.astype(jnp.float32))
         df = jnp.zeros((n * hw * c,), jnp.float32).at[flat.reshape(-1)].add(g.reshape(-1))
-        return df.reshape(n, h, w, c).astype(features.dtype), None, None, None
+        return df.reshape(n, h, w, c).astype(features.dtype), None, None, None, None
 
     pool.defvjp(pool_fwd, pool_bwd)
-    return pool(features, bins, empty, over)
+    return pool(features, bins, kbins, empty, over)
 
 
 def _roi_pool_table1d(features, boxes, bidx, ph, pw, scale):
