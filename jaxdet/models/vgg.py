@@ -58,10 +58,11 @@ class ConvBlock(nnx.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         cout = self.conv.out_features
         if self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x.shape, cout):
-            # thin input (conv1_1 on RGB): the fused kernel (jaxdet.ops.conv: cuDNN runs it at ~10% of the
-            # bandwidth it needs); the same numbers as nnx.Conv's path below up to float32 rounding
+            # thin input (conv1_1 on RGB): the fused kernel (jaxdet.ops.conv: cuDNN takes ~6x the time writing
+            # its output needs); the same numbers as nnx.Conv's path below up to float32 rounding
             dt = self.dtype
-            return ops.conv3x3_relu(x.astype(dt), self.conv.kernel[...].astype(dt), self.conv.bias[...].astype(dt))
+            kernel, bias = self.conv.kernel[...].astype(dt), self.conv.bias[...].astype(dt)
+            return ops.conv3x3_relu(x.astype(dt), kernel, bias)
         y = self.conv(x)
         if self.norm is not None:
             y = self.norm(y).astype(self.dtype)
