@@ -647,14 +647,15 @@ def run_jax():
         # replaced (session 14's A/B), then the train step with conv1-2 frozen (the fine-tuning recipe; both
         # frameworks), bf16.
         tag = "roi_pool=table2d"
+        # conv1_1 by XLA's convolution (cuDNN) instead of jaxdet.ops.conv3x3_relu's Pallas kernel: the
+        # "conv_impl=xla" rows
+        ci = "conv_impl=xla"
         guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
+        guarded(f"jax infer bf16 b{b0} {ci}", lambda: with_conv_impl("xla", lambda: infer("bfloat16", b0, ci)),
+                need_inf)
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
-        # conv1_1 by XLA's convolution (cuDNN) instead of jaxdet.ops.conv3x3_relu's Pallas kernel
-        ci = "conv_impl=xla"
-        guarded(f"jax infer bf16 b{b0} {ci}", lambda: with_conv_impl("xla", lambda: infer("bfloat16", b0, ci)),
-                need_inf)
         guarded(f"jax train bf16 b{t0} {ci}", lambda: with_conv_impl("xla", lambda: train("bfloat16", t0, ci)),
                 need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2 {ci}", lambda: with_conv_impl("xla", lambda: train(
