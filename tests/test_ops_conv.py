@@ -144,3 +144,20 @@ def test_vgg_conv1_1_by_the_kernel_equals_nnx_conv(monkeypatch):
     monkeypatch.setattr(vgg, "CONV_IMPL", "auto")
     monkeypatch.setattr(ops, "conv3x3_relu", lambda *a, **k: ops.conv.conv3x3_relu(*a, impl="interpret"))
     np.testing.assert_allclose(np.asarray(block(x)), want, rtol=1e-5, atol=1e-5)
+
+
+def test_auto_lowers_to_the_kernel_on_gpu_only():
+    # Lowered for a GPU (no GPU needed: Pallas lowers the kernel to Triton here), the forward and the weight
+    # gradient run the kernel; lowered for a CPU they are XLA's convolution, as is impl="xla" on a GPU.
+    from jax import export
+
+    unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    x = jnp.zeros((2, 16, 64, 3), jnp.bfloat16)
+    k, b = jnp.zeros((3, 3, 3, 64), jnp.bfloat16), jnp.zeros((64,), jnp.bfloat16)
+    fwd = lambda x, k, b: ops.conv3x3_relu(x, k, b)  # noqa: E731
+    grad = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)
+    lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(x, k, b).mlir_module()  # noqa
+    assert lower(fwd, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
+    assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
+    assert "xla.gpu.triton" not in lower(fwd, "cpu")
+    assert "xla.gpu.triton" not in lower(lambda x, k, b: ops.conv3x3_relu(x, k, b, impl="xla"), "cuda")
