@@ -183,8 +183,8 @@ def run_jax():
         vgg.CONV_IMPL = ARGS["conv-impl"]
     dev = jax.devices()[0]
     card = card_name()
-    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, jax=jax.__version__, devices=str(jax.devices()), device_kind=dev.device_kind,
-         card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
+    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, jax=jax.__version__, devices=str(jax.devices()),
+         device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)
     make = lambda cfg: jaxdet.build(cfg, K, rngs=nnx.Rngs(0))  # noqa: E731
@@ -894,7 +894,8 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        if ref is None and v.startswith(("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=", "conv_impl=")):  # jaxdet-only
+        jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=", "conv_impl=")
+        if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
         if ref is None and " conv_impl=" in v:  # a jaxdet-only change on top of a shared variant
             ref = by.get(("torchvision", mode, dt, b, v.split(" conv_impl=")[0]))
@@ -919,8 +920,7 @@ def main():
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
-               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab",
-                                                              "conv-impl")
+               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl")
                if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
