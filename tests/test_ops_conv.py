@@ -22,7 +22,8 @@ def ref_conv(x, k, b, relu=True):
 
 
 def ref_grads(x, k, b, g):
-    """Float64 gradients of sum(g * relu(conv + b)) w.r.t. x, k, b (the ReLU's gradient 0 where its input is <= 0)."""
+    """Float64 gradients of sum(g * relu(conv + b)) w.r.t. x, k, b (the ReLU's gradient: 0 where its input
+    is <= 0)."""
     x, k, g = (np.asarray(a, np.float64) for a in (x, k, g))
     bsz, h, w, _ = x.shape
     gz = g * (ref_conv(x, k, b, relu=False) > 0)

@@ -11,6 +11,6 @@ from jaxdet.ops.soft_nms import batched_soft_nms, soft_nms
 __all__ = [
     "BBOX_XFORM_CLIP", "box_area", "box_iou", "clip_boxes", "encode_boxes", "decode_boxes",
     "base_anchors", "generate_anchors", "num_anchors",
-    "conv3x3_relu", "conv3x3_kernel_applies", "nms", "batched_nms", "max_pool_2x2", "soft_nms", "batched_soft_nms",
-    "roi_pool", "roi_pool_max_bin", "roi_align",
+    "conv3x3_relu", "conv3x3_kernel_applies", "nms", "batched_nms", "max_pool_2x2",
+    "soft_nms", "batched_soft_nms", "roi_pool", "roi_pool_max_bin", "roi_align",
 ]

@@ -331,8 +331,8 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
         # The kernel where the computation runs on an NVIDIA GPU (chosen at lowering time); elsewhere "auto"
         # takes the table and "direct" the same kernel in Pallas interpret mode.
         cuda = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg)  # noqa: E731
-        other = ((lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg, interpret=True)) if structure == "direct"
-                 else (lambda f, b, kb, e: table(f, b, e)))
+        interpreted = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg, interpret=True)  # noqa: E731
+        other = interpreted if structure == "direct" else (lambda f, b, kb, e: table(f, b, e))
         return lax.platform_dependent(feat, bins, kbins, empty, cuda=cuda, default=other)
 
     @jax.custom_vjp
