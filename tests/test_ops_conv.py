@@ -162,3 +162,23 @@ def test_auto_lowers_to_the_kernel_on_gpu_only():
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
     assert "xla.gpu.triton" not in lower(fwd, "cpu")
     assert "xla.gpu.triton" not in lower(lambda x, k, b: ops.conv3x3_relu(x, k, b, impl="xla"), "cuda")
+
+
+def test_vgg_trunk_lowered_for_gpu_runs_conv1_1_by_the_kernel(monkeypatch):
+    from flax import nnx
+    from jax import export
+
+    from jaxdet.config import ModelConfig
+
+    trunk = vgg.VGG16(ModelConfig(dtype="bfloat16"), stages=1, rngs=nnx.Rngs(0))
+    graph, state = nnx.split(trunk)
+    fn = jax.jit(lambda s, x: nnx.merge(graph, s)(x)["conv1_2"])
+    x = jnp.zeros((1, 16, 64, 3), jnp.float32)
+    unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
+    lower = lambda: export.export(fn, platforms=["cuda"], disabled_checks=unsafe)(state, x).mlir_module()  # noqa
+    text = lower()
+    assert text.count('name = "jaxdet_conv3x3"') == 1 and text.count("stablehlo.convolution") == 1  # conv1_2
+    monkeypatch.setattr(vgg, "CONV_IMPL", "xla")
+    fn = jax.jit(lambda s, x: nnx.merge(graph, s)(x)["conv1_2"])
+    text = lower()
+    assert "jaxdet_conv3x3" not in text and text.count("stablehlo.convolution") == 2
