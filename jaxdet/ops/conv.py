@@ -6,7 +6,8 @@ with K = 27 padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding
 profile), 8% of the detector's inference. Session 9 had timed the XLA rewrites (channels zero-padded to 4 / 8 /
 16, an im2col matrix product): none beat the direct convolution inside the detector. This kernel computes each
 output tile with 9 x Cin rank-1 updates on the CUDA cores (27 x 64 multiply-adds per pixel: cheap), reads the
-input (3 channel planes, L2-resident) and writes each output tile once.
+input (3 channel planes, L2-resident) and writes each output tile once. Not yet timed on a GPU (BENCHMARKS.md,
+session 18: no device came); ``jaxdet.models.vgg.CONV_IMPL = "xla"`` takes the trunk back to nnx.Conv.
 
 ``conv3x3_relu(x, kernel, bias)``: ``y = relu(conv(x, kernel, stride 1, zero padding 1) + bias)``; NHWC
 ``x [B, H, W, Cin]``, HWIO ``kernel [3, 3, Cin, Cout]``, ``bias [Cout]``; the output has x's dtype. On an
