@@ -385,8 +385,6 @@ def run_jax():
     def with_conv_impl(impl, fn):
         """Runs ``fn()`` with the trunk's conv + bias + ReLU by ``impl`` (jaxdet.models.vgg.CONV_IMPL: "auto" =
         the Pallas kernel for conv1_1 on a GPU, "xla" = nnx.Conv for every layer)."""
-        from jaxdet.models import vgg
-
         patched(vgg, "CONV_IMPL", impl, fn)
 
     def trunk_ops(dtype, b):

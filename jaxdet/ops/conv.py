@@ -43,9 +43,12 @@ def _tile(w: int):
     return next((t for t in TILES if w % t == 0), None)
 
 
+def _conv(x, kernel):
+    return lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=_DIMS)
+
+
 def _conv_xla(x, kernel, bias, relu: bool):
-    y = lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=_DIMS)
-    y = y + bias.reshape(1, 1, 1, -1)
+    y = _conv(x, kernel) + bias.reshape(1, 1, 1, -1)
     return jax.nn.relu(y) if relu else y
 
 
@@ -111,10 +114,8 @@ def _fused(relu: bool, impl: str):
         gz = jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g
         gz = gz.astype(x.dtype)
         db = jnp.sum(gz.astype(jnp.float32), axis=(0, 1, 2))
-        conv = lambda a, k: lax.conv_general_dilated(a, k, (1, 1), ((1, 1), (1, 1)),  # noqa: E731
-                                                     dimension_numbers=_DIMS)
-        (dk,) = jax.linear_transpose(lambda k: conv(x, k), kernel)(gz)
-        (dx,) = jax.linear_transpose(lambda a: conv(a, kernel), x)(gz)
+        (dk,) = jax.linear_transpose(lambda k: _conv(x, k), kernel)(gz)
+        (dx,) = jax.linear_transpose(lambda a: _conv(a, kernel), x)(gz)
         return dx.astype(x.dtype), dk.astype(kernel.dtype), db.astype(x.dtype)
 
     op.defvjp(fwd, bwd)

@@ -183,9 +183,6 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     FAST_SWEEPS-sweep pass over every block); only if some window stopped short does a while loop run the
     remaining windows, reading its condition back once per window (once in all when nothing is left).
     Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
-    if not fast:
-        pos, m = _blocked_pass(b, ok, cls, iou_threshold, max_output, block)
-        return pos, jnp.minimum(m, max_output)
     n = b.shape[0]
     t = min(block, n)
     bp = jnp.pad(b, ((0, t), (0, 0)))  # a window may start anywhere before n
@@ -206,67 +203,30 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
             hit = hit & (kept_c[:, None] == cc[None, :])
         base = okc & ~jnp.any(hit, axis=0)
         same = None if cc is None else cc[:, None] == cc[None, :]
-        keep, prev = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
-        changed = keep != prev
-        unsettled = jnp.any(changed)
-        p = jnp.argmax(changed).astype(jnp.int32)  # the first lane the last sweep changed
-        keep = keep & (~unsettled | (lane <= p))
+        if fast:
+            keep, prev = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
+            changed = keep != prev
+            unsettled = jnp.any(changed)
+            p = jnp.argmax(changed).astype(jnp.int32)  # the first lane the last sweep changed
+            keep = keep & (~unsettled | (lane <= p))
+            step = jnp.where(unsettled, p + 1, t)
+        else:
+            keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri, sweeps=SWEEPS_PER_ITER)
+            step = t
+        # append this window's kept boxes (in order) after the m kept so far; slots past max_output drop
         slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
         kept_b = kept_b.at[slot].set(cur, mode="drop")
         if cp is not None:
             kept_c = kept_c.at[slot].set(cc, mode="drop")
         pos = pos.at[slot].set(start + lane, mode="drop")
-        nxt = jnp.minimum(start + jnp.where(unsettled, p + 1, t), n)
-        return nxt, m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
+        return jnp.minimum(start + step, n), m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
 
-    init = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
-            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
-    state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c), init)
+    state = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
+             jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
+    if fast:  # one window per block with a known trip count: no condition read back
+        state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c), state)
     state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), window, state)
     return state[4], jnp.minimum(state[1], max_output)
-
-
-def _blocked_pass(b, ok, cls, iou_threshold, max_output, block):
-    """:func:`_blocked_nms`'s exact loop (``fast=False``): consecutive blocks, each block's fixed point by the
-    convergence loop, the block loop stopping once max_output are kept. Returns (pos, kept count)."""
-    n = b.shape[0]
-    t = min(block, n)
-    nb = -(-n // t)
-    pad = nb * t - n
-    bp = jnp.pad(b, ((0, pad), (0, 0)))
-    okp = jnp.pad(ok, (0, pad))
-    cp = None if cls is None else jnp.pad(jnp.asarray(cls), (0, pad))
-    tri = lax.broadcasted_iota(jnp.int32, (t, t), 0) < lax.broadcasted_iota(jnp.int32, (t, t), 1)
-    slot_ids = lax.iota(jnp.int32, max_output)
-
-    def body(k, c):
-        m, kept_b, kept_c, pos = c
-        cur = lax.dynamic_slice_in_dim(bp, k * t, t)
-        okc = lax.dynamic_slice_in_dim(okp, k * t, t)
-        hit = (_iou_pairs(kept_b[:, None, :], cur[None, :, :]) > iou_threshold) & (slot_ids < m)[:, None]
-        if cp is not None:
-            cc = lax.dynamic_slice_in_dim(cp, k * t, t)
-            hit = hit & (kept_c[:, None] == cc[None, :])
-        base = okc & ~jnp.any(hit, axis=0)
-        same = None if cp is None else cc[:, None] == cc[None, :]
-        keep = _fixpoint_keep(cur, base, iou_threshold, same, packed=False, before=tri, sweeps=SWEEPS_PER_ITER)
-        # append this block's kept boxes (in order) after the m kept so far; slots past max_output drop
-        slot = jnp.where(keep, m + jnp.cumsum(keep, dtype=jnp.int32) - 1, max_output)
-        kept_b = kept_b.at[slot].set(cur, mode="drop")
-        if cp is not None:
-            kept_c = kept_c.at[slot].set(cc, mode="drop")
-        pos = pos.at[slot].set(k * t + lax.iota(jnp.int32, t), mode="drop")
-        return m + jnp.sum(keep, dtype=jnp.int32), kept_b, kept_c, pos
-
-    init = (jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
-            jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
-
-    def cond(c):
-        return (c[0] < nb) & (c[1] < max_output)
-
-    out = lax.while_loop(cond, lambda c: (c[0] + 1,) + body(c[0], c[1:]), (jnp.zeros((), jnp.int32),) + init)
-    m, _, _, pos = out[1:]
-    return pos, m
 
 
 def _swept_keep(b, ok, iou_threshold, same, before, sweeps):
