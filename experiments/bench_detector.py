@@ -31,7 +31,8 @@ Usage:
   conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools), --proposals the proposal stage
   with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
-  the new one instead of the full cut); JSON lines on stdout and in $OUT/bench_detector.jsonl; --budget-s: wall-
+  the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. dot:128:4) sets conv1_1's kernel
+  form for every row (--trunk-ops=conv1 sweeps them); JSON lines on stdout and in $OUT/bench_detector.jsonl; --budget-s: wall-
   clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
@@ -181,9 +182,13 @@ def run_jax():
 
     if "conv-impl" in ARGS:  # --conv-impl=xla: every row with conv1_1 by nnx.Conv (cuDNN), not the kernel
         vgg.CONV_IMPL = ARGS["conv-impl"]
+    if "conv-kernel" in ARGS:  # --conv-kernel=dot:128:4: the kernel's form, tile and warps for every row
+        from jaxdet.ops import conv as conv_mod
+        v, t, w = ARGS["conv-kernel"].split(":")
+        conv_mod.VARIANT, conv_mod.TILES, conv_mod.WARPS = v, (int(t),), int(w)
     dev = jax.devices()[0]
     card = card_name()
-    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, jax=jax.__version__, devices=str(jax.devices()),
+    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, conv_kernel=ARGS.get("conv-kernel", "default"), jax=jax.__version__, devices=str(jax.devices()),
          device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)
@@ -452,6 +457,29 @@ def run_jax():
             tw = timeit(lambda: jax.block_until_ready(dw(x, k)), 10) * 1e3
             emit(kind="trunk_op", dtype=dtype, batch=b, op=f"conv1_1 as {tag}", fwd_ms=round(tf, 3),
                  fwd_plus_dw_ms=round(tw, 3), max_abs_diff_to_direct=err)
+        # The kernel's forms and launch shapes, each timed back to back (pipelined: dispatch hidden, so the
+        # numbers are the GPU's) next to cuDNN's direct convolution timed the same way.
+        from jaxdet.ops import conv as conv_mod
+        zb = jnp.zeros((k.shape[-1],), k.dtype)
+        direct = jax.jit(conv)
+        jax.block_until_ready(direct(x, k))
+        t_direct = pipelined(lambda: direct(x, k), jax.block_until_ready, 30) * 1e3
+        emit(kind="conv1_sweep", dtype=dtype, batch=b, variant="cudnn", ms=round(t_direct, 3))
+        for variant in ("rank1", "dot"):
+            for tile in (64, 128, 256):
+                for warps in (2, 4, 8):
+                    if left() < 12:
+                        return
+                    fn = jax.jit(lambda x, k, _v=variant, _t=tile, _w=warps: conv_mod._conv_pallas(
+                        x, k, zb, False, variant=_v, tile=_t, warps=_w))
+                    try:
+                        err = float(jnp.max(jnp.abs(fn(x, k).astype(jnp.float32) - ref.astype(jnp.float32))))
+                        t = pipelined(lambda: fn(x, k), jax.block_until_ready, 30) * 1e3
+                    except Exception as e:  # noqa: BLE001 - a launch shape Triton rejects is a result too
+                        emit(kind="conv1_sweep", variant=variant, tile=tile, warps=warps, error=repr(e)[:300])
+                        continue
+                    emit(kind="conv1_sweep", dtype=dtype, batch=b, variant=variant, tile=tile, warps=warps,
+                         ms=round(t, 3), vs_cudnn=round(t_direct / t, 2), max_abs_diff_to_direct=err)
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
@@ -918,7 +946,8 @@ def main():
         budget = max(10.0, left() * share) if part == "torch" else left()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
-               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl")
+               f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl",
+                                     "conv-kernel")
                if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))

@@ -56,6 +56,32 @@ def test_forward_matches_float64_reference(impl, shape, cout):
     np.testing.assert_allclose(np.asarray(y), ref_conv(x, k, b), rtol=1e-5, atol=2e-5)
 
 
+@pytest.mark.parametrize("variant", ["rank1", "dot"])
+@pytest.mark.parametrize("dtype", [np.float32, jnp.bfloat16])
+@pytest.mark.parametrize("shape,cout,tile", [((2, 5, 64, 3), 32, 32),   # RGB: K = 27 padded to 32
+                                             ((1, 3, 64, 1), 16, 64),   # one channel: K = 9 padded to 16
+                                             ((1, 4, 64, 4), 64, 32)])  # RGB-D: K = 36 padded to 64
+def test_each_kernel_form_matches_float64_reference(monkeypatch, variant, dtype, shape, cout, tile):
+    """Both forms of the kernel (rank-1 updates; im2col gather + dot) and their launch shapes, against the
+    float64 reference on the same (rounded) operands: float32 to float32 summation error, bfloat16 to its one
+    final rounding."""
+    from jaxdet.ops import conv
+
+    x, k, b = (jnp.asarray(a, dtype) for a in _data(shape, cout, seed=9))
+    y = jax.jit(lambda *a: conv._conv_pallas(*a, True, interpret=True, variant=variant, tile=tile))(x, k, b)
+    assert y.shape == shape[:3] + (cout,) and y.dtype == x.dtype
+    want = ref_conv(*(np.asarray(a.astype(jnp.float32)) for a in (x, k, b)))
+    tol = dict(rtol=1e-5, atol=2e-5) if dtype == np.float32 else dict(rtol=2 ** -8, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(y.astype(jnp.float32)), want, **tol)
+    monkeypatch.setattr(conv, "VARIANT", variant)   # the module default routes conv3x3_relu the same way
+    np.testing.assert_array_equal(np.asarray(ops.conv3x3_relu(x, k, b, impl="interpret")),
+                                  np.asarray(conv._conv_pallas(x, k, b, True, interpret=True, variant=variant)))
+    with pytest.raises(ValueError, match="does not divide"):
+        conv._conv_pallas(x, k, b, True, interpret=True, variant=variant, tile=48)
+    with pytest.raises(ValueError, match="variant"):
+        conv._conv_pallas(x, k, b, True, interpret=True, variant="winograd")
+
+
 def test_without_relu_and_negative_outputs_survive():
     x, k, b = _data((1, 4, 32, 3), 16, seed=1)
     y = ops.conv3x3_relu(x, k, b, relu=False, impl="interpret")
@@ -160,6 +186,11 @@ def test_auto_lowers_to_the_kernel_on_gpu_only():
     lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(x, k, b).mlir_module()  # noqa
     assert lower(fwd, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
+    from jaxdet.ops import conv
+    for variant, tile, warps in (("dot", 64, 4), ("dot", 32, 2), ("rank1", 64, 8)):  # the other forms lower too
+        f = lambda x, k, b, _a=(variant, tile, warps): conv._conv_pallas(  # noqa: E731
+            x, k, b, True, variant=_a[0], tile=_a[1], warps=_a[2])
+        assert lower(f, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
     assert "xla.gpu.triton" not in lower(fwd, "cpu")
     assert "xla.gpu.triton" not in lower(lambda x, k, b: ops.conv3x3_relu(x, k, b, impl="xla"), "cuda")
 

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from jax import lax
 
 MAX_CIN = 4  # the kernel's rank-1 updates pay off only for a thin input (RGB, RGB-D)
+VARIANT = "rank1"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2col tile + tensor-core product
 TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
 WARPS = 4  # 128 threads for a [128, 64] float32 accumulator: 64 registers each
 _DIMS = ("NHWC", "HWIO", "NHWC")
@@ -53,7 +54,7 @@ def _conv_xla(x, kernel, bias, relu: bool):
 
 
 def _conv_kernel(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool):
-    """Program (n, h, j): output row h of image n, columns [j * tile, (j + 1) * tile), all channels.
+    """"rank1" program (n, h, j): output row h of image n, columns [j * tile, (j + 1) * tile), all channels.
     ``x_ref [B, Cin, H + 2, W + 2]`` (channel planes, zero border), ``w_ref [9 * Cin, Cout]`` float32 (rows in
     (dy, dx, c) order), ``b_ref [Cout]`` float32, ``o_ref [B, H, W, Cout]``."""
     from jax.experimental import pallas as pl
@@ -71,23 +72,57 @@ def _conv_kernel(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool)
     o_ref[n, h, pl.ds(w0, tile), :] = acc.astype(o_ref.dtype)
 
 
-def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False):
+def _conv_kernel_dot(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool, hp: int, wp: int):
+    """"dot" program (n, h, j), the same output tile as :func:`_conv_kernel`: one gather builds the tile's
+    im2col patch [tile, KP] straight from the channel planes (``x_ref [B, Cin * (H + 2) * (W + 2)]``, flat),
+    then one matrix product with ``w_ref [KP, Cout]`` (rows in (dy, dx, c) order, zero past 9 * Cin) on the
+    tensor cores for bfloat16 / float16 (exact products, float32 sums), IEEE float32 FMAs for float32."""
+    from jax.experimental import pallas as pl
+
+    n, h, j = pl.program_id(0), pl.program_id(1), pl.program_id(2)
+    kp = w_ref.shape[0]
+    k = jnp.minimum(lax.broadcasted_iota(jnp.int32, (tile, kp), 1), 9 * cin - 1)  # padded rows: zero weights
+    px = lax.broadcasted_iota(jnp.int32, (tile, kp), 0)
+    dy, dx, c = k // (3 * cin), (k // cin) % 3, k % cin
+    patch = x_ref[n, c * (hp * wp) + (h + dy) * wp + j * tile + px + dx]
+    acc = pl.dot(patch, w_ref[...]) + b_ref[...][None, :]
+    if relu:
+        acc = jnp.maximum(acc, 0.0)
+    o_ref[n, h, pl.ds(j * tile, tile), :] = acc.astype(o_ref.dtype)
+
+
+def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, variant: str | None = None,
+                 tile: int | None = None, warps: int | None = None):
+    """The kernel call; ``variant`` ("rank1" / "dot"), ``tile`` (must divide W) and ``warps`` default to the
+    module's VARIANT, the first of TILES that divides W, and WARPS (experiments/bench_detector.py sweeps them)."""
     from jax.experimental import pallas as pl
 
     b, h, w, cin = x.shape
     cout = kernel.shape[-1]
-    tile = _tile(w)
+    variant = variant or VARIANT
+    tile = tile or _tile(w)
+    if w % tile:
+        raise ValueError(f"tile {tile} does not divide W = {w}")
     # Channel planes with the zero border in place: every load of the kernel is in bounds and unmasked (the
     # same in interpret mode, which clamps out-of-range slices).
     xp = jnp.pad(jnp.transpose(x, (0, 3, 1, 2)), ((0, 0), (0, 0), (1, 1), (1, 1)))
-    wk = kernel.astype(jnp.float32).reshape(9 * cin, cout)
+    if variant == "rank1":
+        body = functools.partial(_conv_kernel, cin=cin, tile=tile, relu=relu)
+        wk = kernel.astype(jnp.float32).reshape(9 * cin, cout)
+    elif variant == "dot":
+        body = functools.partial(_conv_kernel_dot, cin=cin, tile=tile, relu=relu, hp=h + 2, wp=w + 2)
+        kp = max(16, 1 << (9 * cin - 1).bit_length())  # the tensor cores' K: a power of two >= 16
+        wk = jnp.pad(kernel.reshape(9 * cin, cout), ((0, kp - 9 * cin), (0, 0)))
+        xp = xp.reshape(b, -1)
+    else:
+        raise ValueError(f"variant must be 'rank1' or 'dot', got {variant!r}")
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=WARPS, num_stages=1)
-    return pl.pallas_call(functools.partial(_conv_kernel, cin=cin, tile=tile, relu=relu),
-                          out_shape=jax.ShapeDtypeStruct((b, h, w, cout), x.dtype), grid=(b, h, w // tile),
-                          interpret=interpret, name="jaxdet_conv3x3", **kw)(xp, wk, bias.astype(jnp.float32))
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps or WARPS, num_stages=1)
+    return pl.pallas_call(body, out_shape=jax.ShapeDtypeStruct((b, h, w, cout), x.dtype),
+                          grid=(b, h, w // tile), interpret=interpret, name="jaxdet_conv3x3",
+                          **kw)(xp, wk, bias.astype(jnp.float32))
 
 
 @functools.lru_cache(maxsize=None)
