@@ -22,7 +22,7 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
-  variants (the RPN NMS's GPU windows with 8 sweeps instead of 16, RoI pool by the range-max table, soft-NMS by
+  variants (the RPN NMS's GPU windows with 16 sweeps instead of 8, RoI pool by the range-max table, soft-NMS by
   the XLA loop instead of the Pallas kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per
   call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
@@ -686,12 +686,12 @@ def run_jax():
                 need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2 {ci}", lambda: with_conv_impl("xla", lambda: train(
             "bfloat16", t0, f"frozen_stages=2 {ci}", frozen_stages=2)), need_train)
-        # the RPN NMS's sweeps per window: 8 instead of 16 (experiments/nms_sweeps.py: no extra window on the CPU
-        # replay of this train step); infer() / train() trace afresh, so the constant takes effect
-        fs = "nms_fast_sweeps=8"
-        guarded(f"jax infer bf16 b{b0} {fs}", lambda: with_fast_sweeps(8, lambda: infer("bfloat16", b0, fs)),
+        # the RPN NMS's sweeps per window: 16 (the default until session 19) instead of 8; infer() / train()
+        # trace afresh, so the constant takes effect
+        fs = "nms_fast_sweeps=16"
+        guarded(f"jax infer bf16 b{b0} {fs}", lambda: with_fast_sweeps(16, lambda: infer("bfloat16", b0, fs)),
                 need_inf)
-        guarded(f"jax train bf16 b{t0} {fs}", lambda: with_fast_sweeps(8, lambda: train("bfloat16", t0, fs)),
+        guarded(f"jax train bf16 b{t0} {fs}", lambda: with_fast_sweeps(16, lambda: train("bfloat16", t0, fs)),
                 need_train)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
             "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)

@@ -59,9 +59,10 @@ BLOCK = 1024
 # suppression chain is shorter than this, else only up to the first lane its last sweep changed (the rest goes
 # to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py replays the
 # benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU, float32) needed
-# 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others. Each sweep costs ~5 us per
-# window on an H200 (8 images).
-FAST_SWEEPS = 16
+# 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others; with 8 its windowed pass
+# needed no window beyond one per block (the deferred lanes fit before the 2000th kept box). Timed on an H200
+# (session 19, BENCHMARKS.md), 8 against 16: inference 10.67 vs 10.79 ms, train step 24.60 vs 24.87 ms.
+FAST_SWEEPS = 8
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
