@@ -1,22 +1,25 @@
 """3x3 convolution + bias + ReLU for inputs with few channels (VGG's conv1_1 on RGB), as one Pallas kernel.
 
-Why: conv1_1 reads 3 channels and writes 64, so it is bound by writing its output (8 x 608 x 1024 x 64
-bfloat16 = 637 MB per batch of 8: ~0.14 ms at an H200's bandwidth), yet cuDNN runs it as an implicit GEMM
-with K = 27 padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding on an H200 (session 16's
-profile), 8% of the detector's inference. Session 9 had timed the XLA rewrites (channels zero-padded to 4 / 8 /
-16, an im2col matrix product): none beat the direct convolution inside the detector. This kernel computes each
-output tile with 9 x Cin rank-1 updates on the CUDA cores (27 x 64 multiply-adds per pixel: cheap), reads the
-input (3 channel planes, L2-resident) and writes each output tile once. Not yet timed on a GPU (BENCHMARKS.md,
-session 18: no device came); ``jaxdet.models.vgg.CONV_IMPL = "xla"`` takes the trunk back to nnx.Conv.
+Why: conv1_1 reads 3 channels and writes 64, so it is bound by writing its output (8 x 608 x 1024 x 64 bfloat16
+= 637 MB per batch of 8: ~0.19 ms at an H100's 3.35 TB/s), yet cuDNN runs it as an implicit GEMM with K = 27
+padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding on an H200 (session 16's profile), 8% of
+the detector's inference. Session 9 had timed the XLA rewrites (channels zero-padded to 4 / 8 / 16, an im2col
+matrix product in HBM): none beat the direct convolution inside the detector. Each program here builds the
+im2col patch of 128 output pixels ([128, 32] for RGB: K = 27 padded) in registers by one gather from the input's
+channel planes (30 MB per batch, L2-resident), multiplies it by the [32, Cout] kernel on the tensor cores and
+writes its output tile once. Timed on an H100 (session 19, BENCHMARKS.md): 0.29 ms against cuDNN's 0.85 for
+conv1_1 at batch 8; the detector's inference 9.82 against 10.43 ms. The first form of session 18 ("rank1": 9 x
+Cin rank-1 updates on the CUDA cores) ran 0.82-1.0 ms, no better than cuDNN, and stays as ``VARIANT = "rank1"``
+for comparison; ``jaxdet.models.vgg.CONV_IMPL = "xla"`` takes the trunk back to nnx.Conv.
 
 ``conv3x3_relu(x, kernel, bias)``: ``y = relu(conv(x, kernel, stride 1, zero padding 1) + bias)``; NHWC
-``x [B, H, W, Cin]``, HWIO ``kernel [3, 3, Cin, Cout]``, ``bias [Cout]``; the output has x's dtype. On an
-NVIDIA GPU the kernel runs when :func:`conv3x3_kernel_applies` (Cin <= 4, Cout a power of two in 16..256, W a
-multiple of 32); otherwise, and on other backends, ``lax.conv_general_dilated`` as flax's ``nnx.Conv`` calls
-it. The kernel multiplies in float32 (x and kernel as given, e.g. bfloat16-rounded), accumulates in float32
-and rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient (custom VJP):
-the ReLU mask from the saved output, then XLA's transposed convolutions for the input and kernel, on every
-backend.
+``x [B, H, W, Cin]``, HWIO ``kernel [3, 3, Cin, Cout]``, ``bias [Cout]``; the output has x's dtype. On an NVIDIA GPU the
+kernel runs when :func:`conv3x3_kernel_applies` (Cin <= 4, Cout a power of two in 16..256, W a multiple of 32);
+otherwise, and on other backends, ``lax.conv_general_dilated`` as flax's ``nnx.Conv`` calls it. The kernel's
+products are exact (bfloat16 / float16 operands on the tensor cores; float32 ones by IEEE FMAs), its sums
+float32, and it rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient
+(custom VJP): the ReLU mask from the saved output, then XLA's transposed convolutions for the input and kernel,
+on every backend.
 """
 from __future__ import annotations
 
@@ -26,10 +29,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-MAX_CIN = 4  # the kernel's rank-1 updates pay off only for a thin input (RGB, RGB-D)
-VARIANT = "rank1"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2col tile + tensor-core product
+MAX_CIN = 4  # a thin input (RGB, RGB-D): K = 9 x Cin <= 36 fits one patch tile; wider inputs are cuDNN's case
+VARIANT = "dot"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2col tile + tensor-core product
 TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
-WARPS = 4  # 128 threads for a [128, 64] float32 accumulator: 64 registers each
+WARPS = 4  # the best of 2 / 4 / 8 at tile 128 on an H100 (session 19's sweep: 0.29-0.30 ms for all)
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 
@@ -85,7 +88,7 @@ def _conv_kernel_dot(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: b
     px = lax.broadcasted_iota(jnp.int32, (tile, kp), 0)
     dy, dx, c = k // (3 * cin), (k // cin) % 3, k % cin
     patch = x_ref[n, c * (hp * wp) + (h + dy) * wp + j * tile + px + dx]
-    acc = pl.dot(patch, w_ref[...]) + b_ref[...][None, :]
+    acc = jnp.dot(patch, w_ref[...], preferred_element_type=jnp.float32) + b_ref[...][None, :]
     if relu:
         acc = jnp.maximum(acc, 0.0)
     o_ref[n, h, pl.ds(j * tile, tile), :] = acc.astype(o_ref.dtype)
