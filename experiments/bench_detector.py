@@ -31,9 +31,9 @@ Usage:
   conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools), --proposals the proposal stage
   with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
-  the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. dot:128:4) sets conv1_1's kernel
-  form for every row (--trunk-ops=conv1 sweeps them); JSON lines on stdout and in $OUT/bench_detector.jsonl; --budget-s: wall-
-  clock budget, measurements past it are skipped)
+  the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. rank1:128:4) sets conv1_1's
+  kernel form for every row (--trunk-ops=conv1 sweeps them); JSON lines on stdout and in $OUT/bench_detector.jsonl;
+  --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
 
@@ -188,7 +188,8 @@ def run_jax():
         conv_mod.VARIANT, conv_mod.TILES, conv_mod.WARPS = v, (int(t),), int(w)
     dev = jax.devices()[0]
     card = card_name()
-    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, conv_kernel=ARGS.get("conv-kernel", "default"), jax=jax.__version__, devices=str(jax.devices()),
+    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, conv_kernel=ARGS.get("conv-kernel", "default"),
+         jax=jax.__version__, devices=str(jax.devices()),
          device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)
