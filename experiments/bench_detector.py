@@ -22,13 +22,15 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
-  variants (the RPN NMS's GPU windows with 16 sweeps instead of 8, RoI pool by the range-max table, soft-NMS by
-  the XLA loop instead of the Pallas kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per
-  call, post-NMS 300, RoIAlign, hard NMS); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
+  variants (the train step with the ReLUs' gradient from their input as jax.nn.relu's, with the pools' backward
+  by the min-rank reduction, RoI pool by the range-max table, soft-NMS by the XLA loop instead of the Pallas
+  kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard
+  NMS); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
-  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools), --proposals the proposal stage
+  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools; --trunk-ops=pools: the pools
+  alone), --proposals the proposal stage
   with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
   the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. rank1:128:4) sets conv1_1's
@@ -381,12 +383,11 @@ def run_jax():
 
         patched(jops, "batched_soft_nms", lambda *a, **k: soft_fn(*a, **{**k, "impl": impl}), fn)
 
-    def with_fast_sweeps(k, fn):
-        """Runs ``fn()`` with the RPN's blocked NMS giving each GPU window ``k`` sweeps (FAST_SWEEPS; exact for any
-        k: fewer sweeps per window, more windows when a block's chain is longer)."""
+    def with_switch(module, name, value, fn):
+        """Runs ``fn()`` with the constant ``name`` of the module named ``module`` set to ``value``."""
         import importlib
 
-        patched(importlib.import_module("jaxdet.ops.nms"), "FAST_SWEEPS", k, fn)
+        patched(importlib.import_module(module), name, value, fn)
 
     def with_conv_impl(impl, fn):
         """Runs ``fn()`` with the trunk's conv + bias + ReLU by ``impl`` (jaxdet.models.vgg.CONV_IMPL: "auto" =
@@ -407,7 +408,7 @@ def run_jax():
         for n, (st, ci, co) in enumerate(convs):
             if left() < 20:
                 return
-            if ARGS.get("trunk-ops") == "conv1":   # --trunk-ops=conv1: conv1_1's forms alone
+            if ARGS.get("trunk-ops") in ("conv1", "pools"):   # conv1_1's forms and the pools / the pools alone
                 break
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ci)), dt)
@@ -426,6 +427,8 @@ def run_jax():
                  fwd_tflops=round(fl / rec["fwd"] / 1e9, 1), bwd_tflops=round(2 * fl / rec["bwd_dx_dw"] / 1e9, 1))
         # conv1_1 (3 input channels: cuDNN's worst case) computed other ways; fwd and fwd + weight gradient
         # (what a train step needs: the image gets no gradient)
+        if ARGS.get("trunk-ops") == "pools":
+            return pools(dt, b, hw)
         x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)), dt)
         k = jnp.asarray(rng.normal(size=(3, 3, 3, 64)) * 0.1, dt)
 
@@ -481,20 +484,37 @@ def run_jax():
                         continue
                     emit(kind="conv1_sweep", dtype=dtype, batch=b, variant=variant, tile=tile, warps=warps,
                          ms=round(t, 3), vs_cudnn=round(t_direct / t, 2), max_abs_diff_to_direct=err)
+        pools(dt, b, hw)
+
+    def pools(dt, b, hw):
+        # The pools' forward + backward: XLA's select_and_scatter ("lax"), jaxdet's mask by its two backward
+        # forms (jaxdet.ops.pool.BACKWARD), and ReLU + pool as the trunk runs them (conv output -> ReLU -> pool,
+        # differentiated back to the conv output) with the ReLU's gradient from its input (jax.nn.relu, before
+        # session 20) or from its output (jaxdet.ops.relu); each timed pipelined (the GPU's time).
+        import importlib
+
+        pool_mod = importlib.import_module("jaxdet.ops.pool")
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
+            lax_pool = lambda v: nnx.max_pool(v, window_shape=(2, 2), strides=(2, 2), padding="VALID")  # noqa: E731
             rec = {}
-            for kind in ("lax", "mask"):
-                set_pool(kind)
-                from jaxdet.models import vgg
-                p = vgg.max_pool_2x2
-                fn = jax.jit(lambda x, _p=p: jax.vjp(_p, x)[1](jnp.ones_like(_p(x)))[0])
-                jax.block_until_ready(fn(x))
-                rec[kind] = timeit(lambda: jax.block_until_ready(fn(x)), 10) * 1e3
-            set_pool("mask")
-            emit(kind="trunk_op", dtype=dtype, batch=b, op=f"pool{st} @{h}x{w}x{ch} fwd+bwd",
-                 lax_select_and_scatter_ms=round(rec["lax"], 3), mask_ms=round(rec["mask"], 3))
+            for tag, form, f in (("lax", None, lax_pool), ("mask_reduce", "reduce", jaxdet.ops.max_pool_2x2),
+                                 ("mask_slices", "slices", jaxdet.ops.max_pool_2x2),
+                                 ("nn_relu+reduce", "reduce", lambda v: jaxdet.ops.max_pool_2x2(jax.nn.relu(v))),
+                                 ("ops_relu+slices", "slices", lambda v: jaxdet.ops.max_pool_2x2(jaxdet.ops.relu(v)))):
+                if left() < 8:
+                    return
+                keep = pool_mod.BACKWARD
+                pool_mod.BACKWARD = form or keep
+                try:
+                    fn = jax.jit(lambda x, _f=f: jax.vjp(_f, x)[1](jnp.ones_like(_f(x)))[0])
+                    jax.block_until_ready(fn(x))
+                finally:
+                    pool_mod.BACKWARD = keep
+                rec[tag] = round(pipelined(lambda: fn(x), jax.block_until_ready, 20) * 1e3, 3)
+            emit(kind="trunk_op", dtype=jnp.dtype(dt).name, batch=b, op=f"pool{st} @{h}x{w}x{ch} fwd+bwd pipelined ms",
+                 **rec)
 
     def train_stages(dtype, b, only=None):
         """Where the train step's time goes: the step's loss cut into parts, each jitted alone (value_and_grad
@@ -685,15 +705,18 @@ def run_jax():
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
         guarded(f"jax train bf16 b{t0} {ci}", lambda: with_conv_impl("xla", lambda: train("bfloat16", t0, ci)),
                 need_train)
-        guarded(f"jax train bf16 b{t0} frozen_stages=2 {ci}", lambda: with_conv_impl("xla", lambda: train(
-            "bfloat16", t0, f"frozen_stages=2 {ci}", frozen_stages=2)), need_train)
-        # the RPN NMS's sweeps per window: 16 (the default until session 19) instead of 8; infer() / train()
-        # trace afresh, so the constant takes effect
-        fs = "nms_fast_sweeps=16"
-        guarded(f"jax infer bf16 b{b0} {fs}", lambda: with_fast_sweeps(16, lambda: infer("bfloat16", b0, fs)),
-                need_inf)
-        guarded(f"jax train bf16 b{t0} {fs}", lambda: with_fast_sweeps(16, lambda: train("bfloat16", t0, fs)),
-                need_train)
+        # session 20's two train-step changes, each undone alone: the ReLUs' gradient from their input
+        # (jax.nn.relu: the pre-activations kept, cuDNN's conv + bias + ReLU fusion lost) and the pools'
+        # backward by the min-rank reduction
+        rg = "relu_grad=input"
+        guarded(f"jax train bf16 b{t0} {rg}", lambda: with_switch(
+            "jaxdet.ops.activations", "GRAD_FROM", "input", lambda: train("bfloat16", t0, rg)), need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2 {rg}", lambda: with_switch(
+            "jaxdet.ops.activations", "GRAD_FROM", "input", lambda: train(
+                "bfloat16", t0, f"frozen_stages=2 {rg}", frozen_stages=2)), need_train)
+        pb = "pool_bwd=reduce"
+        guarded(f"jax train bf16 b{t0} {pb}", lambda: with_switch(
+            "jaxdet.ops.pool", "BACKWARD", "reduce", lambda: train("bfloat16", t0, pb)), need_train)
         guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
             "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
         guarded(f"jax infer bf16 b{b0} soft_nms=loop", lambda: with_soft_nms(
@@ -921,11 +944,12 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "nms_fast_sweeps=", "conv_impl=")
+        jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=")
         if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
-        if ref is None and " conv_impl=" in v:  # a jaxdet-only change on top of a shared variant
-            ref = by.get(("torchvision", mode, dt, b, v.split(" conv_impl=")[0]))
+        for only in (" conv_impl=", " relu_grad="):  # a jaxdet-only change on top of a shared variant
+            if ref is None and only in v:
+                ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:
             extra = {}
             if r.get("img_per_s_pipelined") and ref.get("img_per_s_pipelined"):

@@ -3,10 +3,13 @@ the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny] [--modes=infer,train]
-      [--set FIELD=VALUE ...] [--top=40]
+      [--set FIELD=VALUE ...] [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
+  (--switch sets a module constant read at trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or
+  jaxdet.ops.activations.GRAD_FROM=input: the forms they replaced, for A/B profiles.)
   (--tiny: CPU check with the tiny preset at 96 x 128.) Prints JSON lines: per mode the wall time per call, the
   GPU busy time per call, and the top kernels (name, calls and ms per call, share of the busy time, the HLO op
-  XLA names for it when the trace carries one); the same lines go to $OUT/profile_detector.jsonl and the raw
+  XLA names for it when the trace carries one), the GPU's idle time between kernels and its largest gaps by
+  the kernels around them; the same lines go to $OUT/profile_detector.jsonl and the raw
   trace (perfetto JSON) to $OUT/trace_<mode>.json.gz.
 """
 from __future__ import annotations
@@ -25,10 +28,13 @@ import numpy as np
 
 ARGS = {}
 SETS = []
+SWITCHES = []
 for a in sys.argv[1:]:
     k, _, v = a.lstrip("-").partition("=")
     if k == "set":
         SETS.append(v)
+    elif k == "switch":
+        SWITCHES.append(v)
     else:
         ARGS[k] = v or "1"
 TINY = "tiny" in ARGS
@@ -83,13 +89,18 @@ def kernels(trace_path):
         rec[1] += 1
         args = e.get("args", {})
         rec[2] = rec[2] or str(args.get("hlo_op", args.get("long_name", "")))[:160]
-        spans.append((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0))))
-    busy, end = 0.0, -1e30
-    for s, t in sorted(spans):  # union of the kernel intervals (streams may overlap)
-        if t > end:
-            busy += t - max(s, end)
-            end = t
-    return out, busy
+        spans.append((float(e["ts"]), float(e["ts"]) + float(e.get("dur", 0)), e["name"]))
+    busy, end, last = 0.0, None, ""
+    gaps = collections.defaultdict(lambda: [0.0, 0])  # (kernel before, kernel after) -> [idle us, count]
+    for s, t, name in sorted(spans):  # union of the kernel intervals (streams may overlap)
+        if end is None or t > end:
+            if end is not None and s > end:
+                g = gaps[(last[:60], name[:60])]
+                g[0] += s - end
+                g[1] += 1
+            busy += t - (s if end is None else max(s, end))
+            end, last = t, name
+    return out, busy, gaps
 
 
 def main():
@@ -101,7 +112,16 @@ def main():
     from jaxdet import train as jtrain
     from jaxdet import train_config as tcm
 
-    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS)
+    import importlib
+
+    for sw in SWITCHES:
+        target, _, value = sw.partition("=")
+        mod, _, const = target.rpartition(".")
+        module = importlib.import_module(mod)
+        if not hasattr(module, const):
+            raise SystemExit(f"--switch: {mod} has no constant {const}")
+        setattr(module, const, parse_value(value))
+    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS, switches=SWITCHES)
     over = dict(parse_value_pair(s) for s in SETS)
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     cfg = jaxdet.get_preset(preset).replace(dtype="bfloat16", **over)
@@ -128,7 +148,7 @@ def main():
             return
         if out_dir:
             shutil.copy(path[0], os.path.join(out_dir, f"trace_{mode}.json.gz"))
-        ks, busy = kernels(path[0])
+        ks, busy, gaps = kernels(path[0])
         emit(kind="profile", mode=mode, batch=B, wall_ms=round(wall * 1e3, 3),
              gpu_busy_ms=round(busy / REPS / 1e3, 3), kernels=len(ks),
              launches=int(sum(v[1] for v in ks.values()) / REPS))
@@ -136,6 +156,12 @@ def main():
         for name, (us, calls, hlo) in sorted(ks.items(), key=lambda kv: -kv[1][0])[:TOP]:
             emit(kind="kernel", mode=mode, name=name[:120], ms_per_call=round(us / REPS / 1e3, 4),
                  calls_per_call=calls / REPS, share=round(us / total, 4), hlo_op=hlo)
+        # where the GPU waits: idle time between consecutive kernels, by the pair around it (the pair that
+        # spans two calls shows REPS - 1 times: the host's time between calls)
+        emit(kind="idle", mode=mode, idle_ms=round(sum(v[0] for v in gaps.values()) / REPS / 1e3, 3))
+        for (a, b), (us, n) in sorted(gaps.items(), key=lambda kv: -kv[1][0])[:TOP // 2]:
+            emit(kind="gap", mode=mode, before=a, after=b, ms_per_call=round(us / REPS / 1e3, 4),
+                 count_per_call=round(n / REPS, 2), mean_us=round(us / n, 1))
 
     if "infer" in MODES:
         st = jaxdet.cast_for_inference(model)

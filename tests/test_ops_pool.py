@@ -97,3 +97,28 @@ def test_a_window_holding_nan_gets_no_gradient():
     dx = np.asarray(_vjp(x, np.ones((2, 2, 2, 1), np.float32)))
     assert not dx[0, :2, :2].any()                       # the NaN's window: nothing routed
     assert dx[0, 1, 3, 0] == 1 and dx[1].sum() == 4     # every other window: its maximum, once
+
+
+@pytest.mark.parametrize("form", ["slices", "reduce"])
+@pytest.mark.parametrize("shape", [(2, 6, 8, 3), (1, 5, 7, 2), (1, 4, 4, 1)])
+def test_each_backward_form_matches_the_reference_with_ties(monkeypatch, form, shape):
+    from jaxdet.ops import pool
+
+    monkeypatch.setattr(pool, "BACKWARD", form)
+    rng = np.random.default_rng(3)
+    x = rng.integers(-1, 2, size=shape).astype(np.float32)        # values in {-1, 0, 1}: ties in most windows
+    x[0, 0, :2, 0] = x[0, 1, :2, 0] = 5.0                         # a window of four equal maxima
+    b, h, w, c = shape
+    g = rng.normal(size=(b, h // 2, w // 2, c)).astype(np.float32)
+    vjp = jax.jit(lambda a, t: jax.vjp(ops.max_pool_2x2, a)[1](t)[0])  # traced afresh for this form
+    np.testing.assert_array_equal(np.asarray(vjp(x, g)), ref_grad(x, g))
+    xb = jnp.asarray(x, jnp.bfloat16)
+    assert vjp(xb, jnp.asarray(g, jnp.bfloat16)).dtype == jnp.bfloat16
+
+
+def test_unknown_backward_form_is_named(monkeypatch):
+    from jaxdet.ops import pool
+
+    monkeypatch.setattr(pool, "BACKWARD", "scatter")
+    with pytest.raises(ValueError, match="BACKWARD"):
+        jax.vjp(ops.max_pool_2x2, jnp.ones((1, 2, 2, 1)))[1](jnp.ones((1, 1, 1, 1)))

@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from jaxdet import ops
 from jaxdet.config import ModelConfig
 from jaxdet.models.vgg import compute_dtype, max_pool_2x2
 
@@ -78,4 +79,4 @@ class Fusion(nnx.Module):
                 raise ValueError(f"pooled conv4_3 {a.shape} and conv5_3 {b.shape} disagree")
         else:
             b = resize_bilinear(b, a.shape[1:3]).astype(self.dtype)
-        return jax.nn.relu(self.conv(jnp.concatenate([a, b], axis=-1)))
+        return ops.relu(self.conv(jnp.concatenate([a, b], axis=-1)))

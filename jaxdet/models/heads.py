@@ -75,11 +75,11 @@ class BoxHead(nnx.Module):
         m = pooled.shape[0]
         if self.kind in ("2fc", "1fc"):
             # (h, w, c) flatten order; jaxdet.weights permutes torch's (c, h, w) fc6 rows to it.
-            x = self.dropout(jax.nn.relu(self.fc6(pooled.reshape(m, -1))))
+            x = self.dropout(ops.relu(self.fc6(pooled.reshape(m, -1))))
             if self.fc7 is not None:
-                x = self.dropout(jax.nn.relu(self.fc7(x)))
+                x = self.dropout(ops.relu(self.fc7(x)))
         else:
-            x = jax.nn.relu(self.conv2(jax.nn.relu(self.conv1(pooled))))
+            x = ops.relu(self.conv2(ops.relu(self.conv1(pooled))))
             x = jnp.mean(x.astype(jnp.float32), axis=(1, 2)).astype(x.dtype)
         logits = self.cls(x).astype(jnp.float32)
         deltas = self.bbox(x).astype(jnp.float32).reshape(m, self.num_classes + 1, 4)

@@ -37,7 +37,7 @@ class RPNHead(nnx.Module):
         if fmap.ndim != 4:
             raise ValueError(f"RPN expects a feature map [B,H,W,C], got shape {fmap.shape}")
         b, h, w, _ = fmap.shape
-        t = jax.nn.relu(self.conv(fmap))
+        t = ops.relu(self.conv(fmap))
         obj = self.cls(t).astype(jnp.float32).reshape(b, h * w * self.num_anchors)
         deltas = self.bbox(t).astype(jnp.float32).reshape(b, h * w * self.num_anchors, 4)
         return obj, deltas

@@ -66,7 +66,7 @@ class ConvBlock(nnx.Module):
         y = self.conv(x)
         if self.norm is not None:
             y = self.norm(y).astype(self.dtype)
-        return jax.nn.relu(y)
+        return ops.relu(y)
 
 
 class VGG16(nnx.Module):

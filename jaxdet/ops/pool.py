@@ -44,13 +44,32 @@ def _fwd(x):
 _RANK = np.array([[0, 1], [2, 3]], np.int8).reshape(1, 1, 2, 1, 2, 1)
 
 
+# How the backward finds each window's first maximum: "slices" (default since session 20) compares every
+# element with the window's max and with the (at most three) window elements ranked before it, read as slices
+# of the same [B, H/2, 2, W/2, 2, C] view: one loop fusion over dx with no reduction. "reduce" (session 18)
+# takes the min rank of the maxima first, a reduction over the two non-minor window axes that XLA's GPU
+# emitter runs at a fraction of the bandwidth (session 19, H200: 0.59 + 0.52 ms for pool1 at batch 8 against
+# ~0.15 ms of memory traffic). Both give the same gradient bit for bit; read at trace time.
+BACKWARD = "slices"
+
+
 def _bwd(res, g):
     x, y = res
     win = _windows(x)
     rank = jnp.asarray(_RANK)
-    # one broadcast expression (no stack / concatenate): XLA fuses it into a pass over x and g
-    first = jnp.min(jnp.where(win == y[:, :, None, :, None, :], rank, jnp.int8(4)), axis=(2, 4), keepdims=True)
-    dwin = jnp.where(rank == first, g[:, :, None, :, None, :], jnp.zeros((), g.dtype))
+    gb = g[:, :, None, :, None, :]
+    if BACKWARD == "reduce":
+        first = jnp.min(jnp.where(win == y[:, :, None, :, None, :], rank, jnp.int8(4)), axis=(2, 4),
+                        keepdims=True)
+        dwin = jnp.where(rank == first, gb, jnp.zeros((), g.dtype))
+    elif BACKWARD == "slices":
+        eq = win == y[:, :, None, :, None, :]
+        # an earlier maximum in the window (row-major) takes the gradient instead
+        before = (((rank >= 1) & eq[:, :, :1, :, :1]) | ((rank >= 2) & eq[:, :, :1, :, 1:])
+                  | ((rank >= 3) & eq[:, :, 1:, :, :1]))
+        dwin = jnp.where(eq & ~before, gb, jnp.zeros((), g.dtype))
+    else:
+        raise ValueError(f"jaxdet.ops.pool.BACKWARD must be 'slices' or 'reduce', got {BACKWARD!r}")
     b, h2, _, w2, _, c = dwin.shape
     dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
     dx = jnp.pad(dx, ((0, 0), (0, x.shape[1] - 2 * h2), (0, x.shape[2] - 2 * w2), (0, 0)))

@@ -1,0 +1,72 @@
+"""jaxdet.ops.relu against the published definition (max(x, 0), derivative 1 for x > 0 and 0 otherwise) in
+float64 NumPy, and the property it exists for: its backward keeps the output, not the input."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from jaxdet import ops
+from jaxdet.ops import activations
+
+
+def _ref(x):
+    x = np.asarray(x, np.float64)
+    return np.maximum(x, 0.0), (x > 0).astype(np.float64)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3, allow_nan=False, width=32), min_size=1, max_size=40))
+def test_value_and_gradient_match_float64_definition(vals):
+    x = np.asarray(vals, np.float32)
+    w = np.linspace(-2.0, 3.0, x.size).astype(np.float32)  # a non-uniform cotangent
+    y, dx = jax.jit(jax.value_and_grad(lambda a: jnp.sum(ops.relu(a) * w)))(x)
+    ry, rmask = _ref(x)
+    assert float(y) == pytest.approx(float(np.sum(ry * w)), rel=1e-5, abs=1e-4)
+    np.testing.assert_array_equal(np.asarray(dx), (rmask * w).astype(np.float32))
+
+
+def test_edge_cases_zero_negative_zero_nan_inf():
+    x = jnp.array([0.0, -0.0, -1.0, 2.5, jnp.nan, jnp.inf, -jnp.inf], jnp.float32)
+    y = np.asarray(ops.relu(x))
+    np.testing.assert_array_equal(y[[0, 1, 2, 3, 5, 6]], [0.0, 0.0, 0.0, 2.5, np.inf, 0.0])
+    assert np.isnan(y[4])
+    g = jax.grad(lambda a: jnp.sum(ops.relu(a)))(x)
+    # derivative at 0 is 0 (jax.nn.relu's and torch's choice); NaN gets no gradient
+    np.testing.assert_array_equal(np.asarray(g), [0, 0, 0, 1, 0, 1, 0])
+    np.testing.assert_array_equal(np.asarray(g), np.asarray(jax.grad(lambda a: jnp.sum(jax.nn.relu(a)))(x)))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16, jnp.float16])
+def test_dtype_kept_and_vmap_matches_loop(dtype):
+    x = jax.random.normal(jax.random.key(5), (3, 5, 4)).astype(dtype)
+    f = jax.grad(lambda a: jnp.sum(ops.relu(a).astype(jnp.float32) ** 2))
+    assert ops.relu(x).dtype == dtype and f(x).dtype == dtype
+    np.testing.assert_array_equal(np.asarray(jax.vmap(f)(x), np.float32),
+                                  np.stack([np.asarray(f(x[i]), np.float32) for i in range(3)]))
+    rx = np.asarray(x, np.float64)
+    np.testing.assert_array_equal(np.asarray(f(x), np.float64), (2 * np.maximum(rx, 0)).astype(dtype).astype(np.float64))
+
+
+def test_backward_keeps_the_output_not_the_input():
+    x = jnp.array([-3.0, -1.0, 0.5, 2.0], jnp.float32)
+    _, vjp_fn = jax.vjp(ops.relu, x)
+    res = jax.tree_util.tree_leaves(vjp_fn)
+    assert len(res) == 1
+    np.testing.assert_array_equal(np.asarray(res[0]), [0.0, 0.0, 0.5, 2.0])  # relu(x) itself
+    _, vjp_ref = jax.vjp(jax.nn.relu, x)  # for contrast: jax.nn.relu keeps a mask of its input
+    assert any(leaf.dtype == jnp.bool_ for leaf in jax.tree_util.tree_leaves(vjp_ref))
+
+
+def test_grad_from_input_switch_and_errors(monkeypatch):
+    x = jnp.array([-1.0, 1.0])
+    monkeypatch.setattr(activations, "GRAD_FROM", "input")
+    _, vjp_fn = jax.vjp(ops.relu, x)
+    assert any(leaf.dtype == jnp.bool_ for leaf in jax.tree_util.tree_leaves(vjp_fn))
+    monkeypatch.setattr(activations, "GRAD_FROM", "bogus")
+    with pytest.raises(ValueError, match="GRAD_FROM"):
+        ops.relu(x)
+    monkeypatch.setattr(activations, "GRAD_FROM", "output")
+    with pytest.raises(TypeError, match="float"):
+        ops.relu(jnp.array([1, 2], jnp.int32))
