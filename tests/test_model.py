@@ -385,6 +385,31 @@ def test_frozen_stages_stop_gradients_below_and_keep_them_above():
         ModelConfig(frozen_stages=2, norm="batch")
 
 
+def test_trunk_backward_keeps_activations_not_pre_activation_masks(monkeypatch):
+    """The trunk's residuals for the backward pass are the ReLU outputs themselves (jaxdet.ops.relu), so no
+    [B, H, W, C] mask of the pre-activations is kept (what jax.nn.relu keeps, and what stops XLA from fusing
+    the ReLU into cuDNN's conv + bias); the gradients are the same either way."""
+    from jaxdet.models.vgg import VGG16
+    from jaxdet.ops import activations
+
+    x = jnp.asarray(np.random.default_rng(6).normal(size=(1, 16, 32, 3)).astype(np.float32))
+    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(7)))
+
+    def residuals_and_grad():
+        f = lambda s: jnp.sum(nnx.merge(gd, s)(x)["conv5_3"] ** 2)  # noqa: E731
+        y, vjp_fn = jax.jit(lambda s: jax.vjp(f, s))(st)  # the residuals come back as the Partial's leaves
+        masks = [r.shape for r in jax.tree.leaves(vjp_fn) if r.dtype == jnp.bool_ and r.ndim == 4]
+        return masks, jax.jit(lambda v, t: v(t)[0])(vjp_fn, jnp.ones_like(y))
+
+    masks, g = residuals_and_grad()
+    assert masks == []
+    monkeypatch.setattr(activations, "GRAD_FROM", "input")
+    masks_ref, g_ref = residuals_and_grad()
+    assert len(masks_ref) == 13  # one per conv
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_bad_shapes_raise():
     m, _, _ = get_model("tiny")
     with pytest.raises(ValueError, match=r"\[B,H,W,3\]"):
