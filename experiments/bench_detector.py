@@ -191,7 +191,7 @@ def run_jax():
     dev = jax.devices()[0]
     card = card_name()
     emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, conv_kernel=ARGS.get("conv-kernel", "default"),
-         jax=jax.__version__, devices=str(jax.devices()),
+         jax=jax.__version__, devices=str(jax.devices()), xla_flags=os.environ.get("XLA_FLAGS", ""),
          device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)

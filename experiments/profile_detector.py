@@ -2,11 +2,12 @@
 the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
-  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny] [--modes=infer,train]
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny] [--modes=infer,train[,train_pipelined]]
       [--set FIELD=VALUE ...] [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
   (--switch sets a module constant read at trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or
   jaxdet.ops.activations.GRAD_FROM=input: the forms they replaced, for A/B profiles.)
-  (--tiny: CPU check with the tiny preset at 96 x 128.) Prints JSON lines: per mode the wall time per call, the
+  (--tiny: CPU check with the tiny preset at 96 x 128; train_pipelined: the train steps launched without waiting
+  for each, as bench_detector.py's pipelined rate.) Prints JSON lines: per mode the wall time per call, the
   GPU busy time per call, and the top kernels (name, calls and ms per call, share of the busy time, the HLO op
   XLA names for it when the trace carries one), the GPU's idle time between kernels and its largest gaps by
   the kernels around them; the same lines go to $OUT/profile_detector.jsonl and the raw
@@ -121,7 +122,8 @@ def main():
         if not hasattr(module, const):
             raise SystemExit(f"--switch: {mod} has no constant {const}")
         setattr(module, const, parse_value(value))
-    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS, switches=SWITCHES)
+    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS, switches=SWITCHES,
+         xla_flags=os.environ.get("XLA_FLAGS", ""))
     over = dict(parse_value_pair(s) for s in SETS)
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     cfg = jaxdet.get_preset(preset).replace(dtype="bfloat16", **over)
@@ -131,17 +133,23 @@ def main():
     hw = jnp.asarray(np.tile([[H, W]], (B, 1)).astype(np.float32))
     out_dir = os.environ.get("OUT")
 
-    def profile(mode, call):
-        call()
-        call()
+    def profile(mode, call, finish=None):
+        """``call()`` REPS times, timed and traced; ``finish`` (pipelined modes): ``call()`` returns without
+        waiting and ``finish(last result)`` waits once at the end, as a training loop that does not block."""
+        def run():
+            out = None
+            for _ in range(REPS):
+                out = call()
+            if finish is not None:
+                finish(out)
+
+        run()
         t0 = time.perf_counter()
-        for _ in range(REPS):
-            call()
+        run()
         wall = (time.perf_counter() - t0) / REPS
         tmp = tempfile.mkdtemp()
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
-            for _ in range(REPS):
-                call()
+            run()
         path = glob.glob(os.path.join(tmp, "**", "*perfetto_trace.json.gz"), recursive=True)
         if not path:
             emit(kind="error", mode=mode, error=f"no perfetto trace under {tmp}")
@@ -193,12 +201,14 @@ def main():
         carry = [params, other, opt_state]
         counter = iter(range(10**6))
 
-        def step():
+        def launch():
             p, o, s, m = step_fn(carry[0], carry[1], carry[2], batch, jnp.int32(next(counter)), jnp.float32(1e-3))
             carry[:] = [p, o, s]
-            jax.block_until_ready(m)
+            return m
 
-        profile("train", step)
+        profile("train", lambda: jax.block_until_ready(launch()))
+        if "train_pipelined" in MODES:  # the same steps launched back to back (bench_detector's pipelined rate)
+            profile("train_pipelined", launch, jax.block_until_ready)
 
 
 def parse_value_pair(s):
