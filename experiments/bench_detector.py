@@ -160,17 +160,23 @@ def timeit(fn, reps):
     return float(np.median(ts))
 
 
-def pipelined(launch, wait, reps):
+def pipelined(launch, wait, reps, both=False):
     """Seconds per call of ``reps`` calls of ``launch()`` back to back, then one ``wait(last result)``: the rate
     of a loop that does not wait for each step (a training loop; a stream of batches), where the host's
-    dispatch of call i + 1 overlaps the device's work on call i."""
+    dispatch of call i + 1 overlaps the device's work on call i. One untimed round of ``reps`` such calls goes
+    first: a cost paid once when calls first overlap (more buffers in flight than the calls one at a time had
+    used) stays out of the rate (session 19's pipelined train steps ran ~10 ms per step slower than one at a
+    time, for reasons not known then). ``both``: (first round's seconds per call, the timed round's)."""
     wait(launch())
-    t0 = time.perf_counter()
-    out = None
-    for _ in range(reps):
-        out = launch()
-    wait(out)
-    return (time.perf_counter() - t0) / reps
+    rounds = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        out = None
+        for _ in range(reps):
+            out = launch()
+        wait(out)
+        rounds.append((time.perf_counter() - t0) / reps)
+    return tuple(rounds) if both else rounds[1]
 
 
 # ----------------------------------------------------------------------------------------------- jaxdet
@@ -284,10 +290,11 @@ def run_jax():
         reps = 2 if TINY else (8 if b >= 8 else 10)
         counter = iter(range(2, 1000))
         t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
-        tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps)
+        tp0, tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps, both=True)
         m = jax.device_get(step(99))
         emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
-             ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2), compile_s=round(ct, 1),
+             ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
+             img_per_s_pipelined_first_round=round(b / tp0, 2), compile_s=round(ct, 1),
              train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
 
