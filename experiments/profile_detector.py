@@ -2,8 +2,8 @@
 the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
-  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny] [--modes=infer,train[,train_pipelined]]
-      [--set FIELD=VALUE ...] [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny]
+      [--modes=infer,train[,train_pipelined]] [--set FIELD=VALUE ...] [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
   (--switch sets a module constant read at trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or
   jaxdet.ops.activations.GRAD_FROM=input: the forms they replaced, for A/B profiles.)
   (--tiny: CPU check with the tiny preset at 96 x 128; train_pipelined: the train steps launched without waiting

@@ -46,7 +46,8 @@ def test_dtype_kept_and_vmap_matches_loop(dtype):
     np.testing.assert_array_equal(np.asarray(jax.vmap(f)(x), np.float32),
                                   np.stack([np.asarray(f(x[i]), np.float32) for i in range(3)]))
     rx = np.asarray(x, np.float64)
-    np.testing.assert_array_equal(np.asarray(f(x), np.float64), (2 * np.maximum(rx, 0)).astype(dtype).astype(np.float64))
+    want = (2 * np.maximum(rx, 0)).astype(dtype).astype(np.float64)  # d/dx relu(x)^2 = 2 relu(x)
+    np.testing.assert_array_equal(np.asarray(f(x), np.float64), want)
 
 
 def test_backward_keeps_the_output_not_the_input():

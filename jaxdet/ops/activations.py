@@ -1,10 +1,10 @@
 """ReLU whose gradient reads its output, not its input.
 
 ``jax.nn.relu``'s derivative is ``x > 0`` of the *input* ``x``, so in a training step the pre-activation of
-every layer stays alive until the backward pass: XLA can then not fold the ReLU into cuDNN's fused
-convolution + bias + activation (which writes only the activated output), writes the pre-activation, and
-runs the ReLU as a separate pass over it (the ``loop_maximum_fusion`` kernels of session 19's train-step
-profile on an H200, ~0.7 ms per batch-8 step). ``relu(x) > 0`` holds exactly where ``x > 0`` holds, so the
+every layer stays alive until the backward pass. Session 19's train-step profile on an H200 shows what XLA
+makes of that: the pre-activations written by cuDNN's convolution + bias, and ReLU passes of their own over
+them (``loop_maximum_fusion`` kernels, ~0.7 ms per batch-8 step), where inference's profile has the ReLU inside
+cuDNN's fused convolution + bias + activation. ``relu(x) > 0`` holds exactly where ``x > 0`` holds, so the
 same mask comes from the output, which the next layer keeps for its own weight gradient anyway; nothing is
 stored twice and the forward matches inference's fused kernels.
 
@@ -13,7 +13,8 @@ NaN (NaN > 0 is false; the value itself is NaN, as ``jnp.maximum`` gives). A ``c
 (``jax.grad``, ``jax.vjp``) only; ``jax.jvp`` / ``jax.jacfwd`` through it raise, as through any custom VJP.
 
 ``GRAD_FROM = "input"`` makes :func:`relu` ``jax.nn.relu`` itself (experiments/bench_detector.py's A/B rows;
-read when a function is traced).
+read when a function is traced). Not timed on a GPU yet (session 20 had no device time; the bench's
+``relu_grad=input`` rows are the A/B).
 """
 from __future__ import annotations
 

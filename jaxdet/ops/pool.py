@@ -49,7 +49,8 @@ _RANK = np.array([[0, 1], [2, 3]], np.int8).reshape(1, 1, 2, 1, 2, 1)
 # of the same [B, H/2, 2, W/2, 2, C] view: one loop fusion over dx with no reduction. "reduce" (session 18)
 # takes the min rank of the maxima first, a reduction over the two non-minor window axes that XLA's GPU
 # emitter runs at a fraction of the bandwidth (session 19, H200: 0.59 + 0.52 ms for pool1 at batch 8 against
-# ~0.15 ms of memory traffic). Both give the same gradient bit for bit; read at trace time.
+# ~0.15 ms of memory traffic). Both give the same gradient bit for bit; read at trace time. The slices form is
+# not timed on a GPU yet (session 20 had no device time; bench_detector.py's row pool_bwd=reduce is the A/B).
 BACKWARD = "slices"
 
 
