@@ -16,12 +16,16 @@ def _ref(x):
     return np.maximum(x, 0.0), (x > 0).astype(np.float64)
 
 
+_value_and_grad = jax.jit(jax.value_and_grad(lambda a, w: jnp.sum(ops.relu(a) * w)))
+
+
 @settings(max_examples=25, deadline=None)
-@given(st.lists(st.floats(-1e3, 1e3, allow_nan=False, width=32), min_size=1, max_size=40))
+# one shape (one compile); no subnormals: XLA flushes them to zero, so they get jax.nn.relu's gradient 0 too
+@given(st.lists(st.floats(-1e3, 1e3, allow_nan=False, allow_subnormal=False, width=32), min_size=40, max_size=40))
 def test_value_and_gradient_match_float64_definition(vals):
     x = np.asarray(vals, np.float32)
     w = np.linspace(-2.0, 3.0, x.size).astype(np.float32)  # a non-uniform cotangent
-    y, dx = jax.jit(jax.value_and_grad(lambda a: jnp.sum(ops.relu(a) * w)))(x)
+    y, dx = _value_and_grad(x, w)
     ry, rmask = _ref(x)
     assert float(y) == pytest.approx(float(np.sum(ry * w)), rel=1e-5, abs=1e-4)
     np.testing.assert_array_equal(np.asarray(dx), (rmask * w).astype(np.float32))
@@ -36,6 +40,9 @@ def test_edge_cases_zero_negative_zero_nan_inf():
     # derivative at 0 is 0 (jax.nn.relu's and torch's choice); NaN gets no gradient
     np.testing.assert_array_equal(np.asarray(g), [0, 0, 0, 1, 0, 1, 0])
     np.testing.assert_array_equal(np.asarray(g), np.asarray(jax.grad(lambda a: jnp.sum(jax.nn.relu(a)))(x)))
+    tiny = jnp.array([1e-45, 1e-39], jnp.float32)  # float32 subnormals: flushed to zero by XLA, as for jax.nn.relu
+    np.testing.assert_array_equal(np.asarray(jax.jit(jax.grad(lambda a: jnp.sum(ops.relu(a))))(tiny)),
+                                  np.asarray(jax.jit(jax.grad(lambda a: jnp.sum(jax.nn.relu(a))))(tiny)))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.bfloat16, jnp.float16])
