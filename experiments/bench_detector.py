@@ -25,7 +25,8 @@ Usage:
   variants (the train step with the ReLUs' gradient from their input as jax.nn.relu's, with the pools' backward
   by the min-rank reduction, RoI pool by the range-max table, soft-NMS by the XLA loop instead of the Pallas
   kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard
-  NMS); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
+  NMS), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
+  --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
@@ -696,6 +697,15 @@ def run_jax():
             for dt in DTYPES:
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
+    if PLAN == "train-cb-off":  # the final plan's last part: its bf16 train rows in a process whose XLA_FLAGS
+        # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?
+        cb = "command_buffers=off"
+        if "--xla_gpu_enable_command_buffer=" not in os.environ.get("XLA_FLAGS", ""):
+            raise SystemExit("--plan=train-cb-off wants XLA_FLAGS=--xla_gpu_enable_command_buffer= (the driver sets it)")
+        guarded(f"jax train bf16 b{t0} {cb}", lambda: train("bfloat16", t0, cb), need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2 {cb}", lambda: train(
+            "bfloat16", t0, f"frozen_stages=2 {cb}", frozen_stages=2), need_train)
+        return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
         # The default (roi_pool "auto": the direct Pallas kernel on a GPU) against the range-max table it
         # replaced (session 14's A/B), then the train step with conv1-2 frozen (the fine-tuning recipe; both
@@ -951,10 +961,11 @@ def summarize(lines):
         if impl != "jaxdet":
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
-        jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=")
+        jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=",
+                       "command_buffers=")
         if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
-        for only in (" conv_impl=", " relu_grad="):  # a jaxdet-only change on top of a shared variant
+        for only in (" conv_impl=", " relu_grad=", " command_buffers="):  # jaxdet-only, on a shared variant
             if ref is None and only in v:
                 ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:
@@ -974,15 +985,23 @@ def main():
     lines = []
     # torchvision first (no compiles: fast), then jaxdet; separate processes so neither holds the other's
     # GPU memory and each framework's allocator starts clean.
-    for part, share in (("torch", 0.4), ("jax", 1.0)):
+    # The final plan ends with its bf16 train rows again in a third process without XLA's command buffers
+    # (XLA_FLAGS are read when the backend starts), 110 s kept for it.
+    parts = [("torch", 0.4, PLAN), ("jax", 1.0, PLAN)] + ([("jax", 1.0, "train-cb-off")] if PLAN == "final" else [])
+    for part, share, plan in parts:
         budget = max(10.0, left() * share) if part == "torch" else left()
+        if PLAN == "final" and plan == "final" and part == "jax":
+            budget = max(10.0, budget - (40 if TINY else 110))
+        env = dict(os.environ)
+        if plan == "train-cb-off":
+            env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
-               f"--t0={time.time():.3f}", f"--plan={PLAN}"] + (["--tiny"] if TINY else []) + [
+               f"--t0={time.time():.3f}", f"--plan={plan}"] + (["--tiny"] if TINY else []) + [
                f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl",
                                      "conv-kernel")
                if k in ARGS]
         try:
-            p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60))
+            p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60), env=env)
             out, err = p.stdout, p.stderr
         except subprocess.TimeoutExpired as e:
             out = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
