@@ -23,9 +23,10 @@ Usage:
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
   variants (the train step with the ReLUs' gradient from their input as jax.nn.relu's, with the pools' backward
-  by the min-rank reduction, RoI pool by the range-max table, soft-NMS by the XLA loop instead of the Pallas
-  kernel, conv1_1 by XLA instead of jaxdet's kernel, float32 weights cast per call, post-NMS 300, RoIAlign, hard
-  NMS), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
+  by the min-rank reduction, with XLA's command buffers off by compiler option, inference with conv1_1 by XLA
+  instead of jaxdet's kernel, post-NMS 300, RoIAlign, hard NMS; session 19's rows with the RoI pool by the
+  range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone: settled), and last the
+  bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
@@ -252,7 +253,7 @@ def run_jax():
             rec["bf16_roofline_fraction"] = round(flops * ips / peak, 3)
         emit(**rec)
 
-    def train(dtype, b, tag="default", **over):
+    def train(dtype, b, tag="default", compiler_options=None, **over):
         cfg = base.replace(dtype=dtype, **over)
         model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
         model.train()
@@ -277,7 +278,7 @@ def run_jax():
         fn = jax.jit(step_fn, donate_argnums=(0, 1, 2))
         lr = jnp.float32(1e-3)
         t0 = time.time()
-        compiled = fn.lower(params, other, opt_state, batch, jnp.int32(0), lr).compile()
+        compiled = fn.lower(params, other, opt_state, batch, jnp.int32(0), lr).compile(compiler_options=compiler_options)
         ct = time.time() - t0
         carry = [params, other, opt_state]
 
@@ -376,20 +377,6 @@ def run_jax():
             fn()
         finally:
             setattr(module, name, keep)
-
-    def with_roi_pool(method, fn):
-        """Runs ``fn()`` with the head's ``jaxdet.ops.roi_pool`` calls using ``method``."""
-        from jaxdet import ops as jops
-        from jaxdet.ops.roi import roi_pool as pool_fn
-
-        patched(jops, "roi_pool", lambda *a, **k: pool_fn(*a, **{**k, "method": method}), fn)
-
-    def with_soft_nms(impl, fn):
-        """Runs ``fn()`` with the post-processing's ``jaxdet.ops.batched_soft_nms`` forced to ``impl``."""
-        from jaxdet import ops as jops
-        from jaxdet.ops.soft_nms import batched_soft_nms as soft_fn
-
-        patched(jops, "batched_soft_nms", lambda *a, **k: soft_fn(*a, **{**k, "impl": impl}), fn)
 
     def with_switch(module, name, value, fn):
         """Runs ``fn()`` with the constant ``name`` of the module named ``module`` set to ``value``."""
@@ -707,12 +694,9 @@ def run_jax():
             "bfloat16", t0, f"frozen_stages=2 {cb}", frozen_stages=2), need_train)
         return
     if PLAN == "final":  # second device call: same-run ratios at batch 8, where the time goes, variants
-        # The default (roi_pool "auto": the direct Pallas kernel on a GPU) against the range-max table it
-        # replaced (session 14's A/B), then the train step with conv1-2 frozen (the fine-tuning recipe; both
-        # frameworks), bf16.
-        tag = "roi_pool=table2d"
-        # conv1_1 by XLA's convolution (cuDNN) instead of jaxdet.ops.conv3x3_relu's Pallas kernel: the
-        # "conv_impl=xla" rows
+        # The defaults (inference; the train step with every layer trained and with conv1-2 frozen, the
+        # fine-tuning recipe, in both frameworks), bf16; inference with conv1_1 by XLA's convolution (cuDNN)
+        # instead of jaxdet.ops.conv3x3_relu's Pallas kernel ("conv_impl=xla")
         ci = "conv_impl=xla"
         guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
         guarded(f"jax infer bf16 b{b0} {ci}", lambda: with_conv_impl("xla", lambda: infer("bfloat16", b0, ci)),
@@ -720,8 +704,11 @@ def run_jax():
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
-        guarded(f"jax train bf16 b{t0} {ci}", lambda: with_conv_impl("xla", lambda: train("bfloat16", t0, ci)),
-                need_train)
+        # command buffers (CUDA graphs) off for this one executable, the way a fix in jaxdet.train would be
+        # made (the driver's third process does the same through XLA_FLAGS: the two should agree)
+        co = "command_buffers=off_by_compiler_options"
+        guarded(f"jax train bf16 b{t0} {co}", lambda: train(
+            "bfloat16", t0, co, compiler_options={"xla_gpu_enable_command_buffer": ""}), need_train)
         # session 20's two train-step changes, each undone alone: the ReLUs' gradient from their input
         # (jax.nn.relu: the pre-activations kept, cuDNN's conv + bias + ReLU fusion lost) and the pools'
         # backward by the min-rank reduction
@@ -734,12 +721,6 @@ def run_jax():
         pb = "pool_bwd=reduce"
         guarded(f"jax train bf16 b{t0} {pb}", lambda: with_switch(
             "jaxdet.ops.pool", "BACKWARD", "reduce", lambda: train("bfloat16", t0, pb)), need_train)
-        guarded(f"jax infer bf16 b{b0} {tag}", lambda: with_roi_pool(
-            "table2d", lambda: infer("bfloat16", b0, tag)), need_inf)
-        guarded(f"jax infer bf16 b{b0} soft_nms=loop", lambda: with_soft_nms(
-            "loop", lambda: infer("bfloat16", b0, "soft_nms=loop")), need_inf)
-        guarded(f"jax infer bf16 b{b0} weights_f32", lambda: infer(
-            "bfloat16", b0, "weights_f32", weights_f32=True), need_inf)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
