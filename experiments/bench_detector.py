@@ -278,7 +278,8 @@ def run_jax():
         fn = jax.jit(step_fn, donate_argnums=(0, 1, 2))
         lr = jnp.float32(1e-3)
         t0 = time.time()
-        compiled = fn.lower(params, other, opt_state, batch, jnp.int32(0), lr).compile(compiler_options=compiler_options)
+        lowered = fn.lower(params, other, opt_state, batch, jnp.int32(0), lr)
+        compiled = lowered.compile(compiler_options=compiler_options)
         ct = time.time() - t0
         carry = [params, other, opt_state]
 
@@ -688,7 +689,8 @@ def run_jax():
         # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?
         cb = "command_buffers=off"
         if "--xla_gpu_enable_command_buffer=" not in os.environ.get("XLA_FLAGS", ""):
-            raise SystemExit("--plan=train-cb-off wants XLA_FLAGS=--xla_gpu_enable_command_buffer= (the driver sets it)")
+            raise SystemExit("--plan=train-cb-off wants XLA_FLAGS=--xla_gpu_enable_command_buffer= "
+                             "(the driver sets it)")
         guarded(f"jax train bf16 b{t0} {cb}", lambda: train("bfloat16", t0, cb), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2 {cb}", lambda: train(
             "bfloat16", t0, f"frozen_stages=2 {cb}", frozen_stages=2), need_train)
