@@ -387,8 +387,8 @@ def test_frozen_stages_stop_gradients_below_and_keep_them_above():
 
 def test_trunk_backward_keeps_activations_not_pre_activation_masks(monkeypatch):
     """The trunk's residuals for the backward pass are the ReLU outputs themselves (jaxdet.ops.relu), so no
-    [B, H, W, C] mask of the pre-activations is kept (what jax.nn.relu keeps, and what stops XLA from fusing
-    the ReLU into cuDNN's conv + bias); the gradients are the same either way."""
+    [B, H, W, C] mask of the pre-activations is kept (jax.nn.relu keeps one per conv, so each pre-activation
+    must exist as an array in a train step); the gradients are the same either way."""
     from jaxdet.models.vgg import VGG16
     from jaxdet.ops import activations
 
