@@ -23,10 +23,10 @@ Usage:
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
   variants (the train step with the ReLUs' gradient from their input as jax.nn.relu's, with the pools' backward
-  by the min-rank reduction, with XLA's command buffers off by compiler option, inference with conv1_1 by XLA
-  instead of jaxdet's kernel, post-NMS 300, RoIAlign, hard NMS; session 19's rows with the RoI pool by the
-  range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone: settled), and last the
-  bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
+  by the min-rank reduction, the train step and inference with XLA's command buffers off by compiler option,
+  inference with conv1_1 by XLA instead of jaxdet's kernel, post-NMS 300, RoIAlign, hard NMS; session 19's rows
+  with the RoI pool by the range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone:
+  settled), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
@@ -217,10 +217,11 @@ def run_jax():
     peak = peak_for(card) or peak_for(dev.device_kind)
     rng = np.random.default_rng(0)
 
-    def infer(dtype, b, tag="default", weights_f32=False, **over):
+    def infer(dtype, b, tag="default", weights_f32=False, compiler_options=None, **over):
         """Inference as ``jaxdet.Detector`` runs it: a bfloat16 model's weights held in bfloat16
         (``jaxdet.cast_for_inference``; bitwise the same detections); ``weights_f32``: float32 weights cast
-        on every call instead (the state the model trains with)."""
+        on every call instead (the state the model trains with); ``compiler_options``: XLA options for this
+        executable."""
         cfg = base.replace(dtype=dtype, **over)
         gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
         st = state if weights_f32 else jaxdet.cast_for_inference(nnx.merge(gd, state))
@@ -234,7 +235,7 @@ def run_jax():
         x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32))
         hw = jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32))
         t0 = time.time()
-        compiled = fn.lower(st, x, hw).compile()
+        compiled = fn.lower(st, x, hw).compile(compiler_options=compiler_options)
         ct = time.time() - t0
         jax.block_until_ready(compiled(st, x, hw))
         jax.block_until_ready(compiled(st, x, hw))
@@ -711,6 +712,9 @@ def run_jax():
         co = "command_buffers=off_by_compiler_options"
         guarded(f"jax train bf16 b{t0} {co}", lambda: train(
             "bfloat16", t0, co, compiler_options={"xla_gpu_enable_command_buffer": ""}), need_train)
+        # and inference (its ~1 ms per call of host time around the GPU's work, session 19's H200 profile)
+        guarded(f"jax infer bf16 b{b0} {co}", lambda: infer(
+            "bfloat16", b0, co, compiler_options={"xla_gpu_enable_command_buffer": ""}), need_inf)
         # session 20's two train-step changes, each undone alone: the ReLUs' gradient from their input
         # (jax.nn.relu: the pre-activations kept, cuDNN's conv + bias + ReLU fusion lost) and the pools'
         # backward by the min-rank reduction
