@@ -3,15 +3,16 @@ the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny]
-      [--modes=infer,train[,train_pipelined]] [--set FIELD=VALUE ...] [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
-  (--switch sets a module constant read at trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or
-  jaxdet.ops.activations.GRAD_FROM=input: the forms they replaced, for A/B profiles.)
-  (--tiny: CPU check with the tiny preset at 96 x 128; train_pipelined: the train steps launched without waiting
-  for each, as bench_detector.py's pipelined rate.) Prints JSON lines: per mode the wall time per call, the
-  GPU busy time per call, and the top kernels (name, calls and ms per call, share of the busy time, the HLO op
-  XLA names for it when the trace carries one), the GPU's idle time between kernels and its largest gaps by
-  the kernels around them; the same lines go to $OUT/profile_detector.jsonl and the raw
-  trace (perfetto JSON) to $OUT/trace_<mode>.json.gz.
+      [--modes=infer,train[,infer_pipelined,train_pipelined]] [--set FIELD=VALUE ...]
+      [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
+  --tiny: CPU check with the tiny preset at 96 x 128. infer_pipelined / train_pipelined: the calls launched
+  without waiting for each, as bench_detector.py's pipelined rates. --switch sets a module constant read at
+  trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or jaxdet.ops.activations.GRAD_FROM=input (the forms they
+  replaced, for A/B profiles).
+  Prints JSON lines: per mode the wall time per call, the GPU busy time per call, the top kernels (name, calls
+  and ms per call, share of the busy time, the HLO op XLA names for it when the trace carries one), the GPU's
+  idle time between kernels and its largest gaps by the kernels around them; the same lines go to
+  $OUT/profile_detector.jsonl and the raw trace (perfetto JSON) to $OUT/trace_<mode>.json.gz.
 """
 from __future__ import annotations
 
@@ -182,6 +183,8 @@ def main():
             return m.detect_batch(x, hw)
 
         profile("infer", lambda: jax.block_until_ready(fwd(st, x, hw)))
+        if "infer_pipelined" in MODES:  # calls launched back to back: the host's time per call hidden or not
+            profile("infer_pipelined", lambda: fwd(st, x, hw), jax.block_until_ready)
     if "train" in MODES:
         import dataclasses
 
