@@ -491,6 +491,12 @@ def run_jax():
         import importlib
 
         pool_mod = importlib.import_module("jaxdet.ops.pool")
+        compiled = {}
+
+        def build(f, x):  # traced and compiled while BACKWARD is patched: the form is read at trace time
+            compiled["fn"] = jax.jit(lambda v: jax.vjp(f, v)[1](jnp.ones_like(f(v)))[0])
+            jax.block_until_ready(compiled["fn"](x))
+
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
@@ -502,13 +508,8 @@ def run_jax():
                                  ("ops_relu+slices", "slices", lambda v: jaxdet.ops.max_pool_2x2(jaxdet.ops.relu(v)))):
                 if left() < 8:
                     return
-                keep = pool_mod.BACKWARD
-                pool_mod.BACKWARD = form or keep
-                try:
-                    fn = jax.jit(lambda x, _f=f: jax.vjp(_f, x)[1](jnp.ones_like(_f(x)))[0])
-                    jax.block_until_ready(fn(x))
-                finally:
-                    pool_mod.BACKWARD = keep
+                patched(pool_mod, "BACKWARD", form or pool_mod.BACKWARD, lambda: build(f, x))
+                fn = compiled["fn"]
                 rec[tag] = round(pipelined(lambda: fn(x), jax.block_until_ready, 20) * 1e3, 3)
             emit(kind="trunk_op", dtype=jnp.dtype(dt).name, batch=b, op=f"pool{st} @{h}x{w}x{ch} fwd+bwd pipelined ms",
                  **rec)
@@ -709,12 +710,12 @@ def run_jax():
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
         # command buffers (CUDA graphs) off for this one executable, the way a fix in jaxdet.train would be
         # made (the driver's third process does the same through XLA_FLAGS: the two should agree)
-        co = "command_buffers=off_by_compiler_options"
-        guarded(f"jax train bf16 b{t0} {co}", lambda: train(
-            "bfloat16", t0, co, compiler_options={"xla_gpu_enable_command_buffer": ""}), need_train)
+        co, no_cb = "command_buffers=off_by_compiler_options", {"xla_gpu_enable_command_buffer": ""}
+        guarded(f"jax train bf16 b{t0} {co}", lambda: train("bfloat16", t0, co, compiler_options=no_cb),
+                need_train)
         # and inference (its ~1 ms per call of host time around the GPU's work, session 19's H200 profile)
-        guarded(f"jax infer bf16 b{b0} {co}", lambda: infer(
-            "bfloat16", b0, co, compiler_options={"xla_gpu_enable_command_buffer": ""}), need_inf)
+        guarded(f"jax infer bf16 b{b0} {co}", lambda: infer("bfloat16", b0, co, compiler_options=no_cb),
+                need_inf)
         # session 20's two train-step changes, each undone alone: the ReLUs' gradient from their input
         # (jax.nn.relu: the pre-activations kept, cuDNN's conv + bias + ReLU fusion lost) and the pools'
         # backward by the min-rank reduction

@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from jaxdet.ops import activations
+
 MAX_CIN = 4  # a thin input (RGB, RGB-D): K = 9 x Cin <= 36 fits one patch tile; wider inputs are cuDNN's case
 VARIANT = "dot"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2col tile + tensor-core product
 TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
@@ -53,7 +55,7 @@ def _conv(x, kernel):
 
 def _conv_xla(x, kernel, bias, relu: bool):
     y = _conv(x, kernel) + bias.reshape(1, 1, 1, -1)
-    return jax.nn.relu(y) if relu else y
+    return activations.relu(y) if relu else y  # the trunk's ReLU: its gradient from the output
 
 
 def _conv_kernel(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool):
