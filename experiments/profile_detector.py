@@ -3,10 +3,15 @@ the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny]
-      [--modes=infer,train[,infer_pipelined,train_pipelined]] [--set FIELD=VALUE ...]
-      [--switch MODULE.CONSTANT=VALUE ...] [--top=40]
+      [--modes=infer,train[,infer_pipelined,train_pipelined,train_pipelined_devargs,
+      train_pipelined_nodonate,train_inflight1]]
+      [--set FIELD=VALUE ...]
+      [--switch MODULE.CONSTANT=VALUE ...] [--top=40] [--reps=3]
   --tiny: CPU check with the tiny preset at 96 x 128. infer_pipelined / train_pipelined: the calls launched
-  without waiting for each, as bench_detector.py's pipelined rates. --switch sets a module constant read at
+  without waiting for each, as bench_detector.py's pipelined rates; train_pipelined_devargs: the same with the
+  step index and learning rate made on the device beforehand (no host-to-device copy per call);
+  train_pipelined_nodonate: with nothing donated;
+  train_inflight1: jaxdet.train's loop (launch step i, then fetch step i - 1's metrics). --switch sets a module constant read at
   trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or jaxdet.ops.activations.GRAD_FROM=input (the forms they
   replaced, for A/B profiles).
   Prints JSON lines: per mode the wall time per call, the GPU busy time per call, the top kernels (name, calls
@@ -46,7 +51,7 @@ K = 3 if TINY else 80
 H, W = (96, 128) if TINY else (600, 1000)
 HP, WP = (96, 128) if TINY else (608, 1024)
 B = 2 if TINY else 8
-REPS = 3
+REPS = int(ARGS.get("reps", 3))
 
 
 def emit(**kw):
@@ -137,17 +142,23 @@ def main():
     def profile(mode, call, finish=None):
         """``call()`` REPS times, timed and traced; ``finish`` (pipelined modes): ``call()`` returns without
         waiting and ``finish(last result)`` waits once at the end, as a training loop that does not block."""
+        returns = []  # host seconds until each call() returned (pipelined: the dispatch alone, if it is async)
+
         def run():
             out = None
             for _ in range(REPS):
+                t = time.perf_counter()
                 out = call()
+                returns.append(time.perf_counter() - t)
             if finish is not None:
                 finish(out)
 
         run()
+        returns.clear()
         t0 = time.perf_counter()
         run()
         wall = (time.perf_counter() - t0) / REPS
+        ret_ms = [round(r * 1e3, 2) for r in returns]
         tmp = tempfile.mkdtemp()
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
             run()
@@ -160,7 +171,7 @@ def main():
         ks, busy, gaps = kernels(path[0])
         emit(kind="profile", mode=mode, batch=B, wall_ms=round(wall * 1e3, 3),
              gpu_busy_ms=round(busy / REPS / 1e3, 3), kernels=len(ks),
-             launches=int(sum(v[1] for v in ks.values()) / REPS))
+             launches=int(sum(v[1] for v in ks.values()) / REPS), call_return_ms=ret_ms)
         total = sum(v[0] for v in ks.values()) or 1.0
         for name, (us, calls, hlo) in sorted(ks.items(), key=lambda kv: -kv[1][0])[:TOP]:
             emit(kind="kernel", mode=mode, name=name[:120], ms_per_call=round(us / REPS / 1e3, 4),
@@ -212,6 +223,40 @@ def main():
         profile("train", lambda: jax.block_until_ready(launch()))
         if "train_pipelined" in MODES:  # the same steps launched back to back (bench_detector's pipelined rate)
             profile("train_pipelined", launch, jax.block_until_ready)
+        if "train_pipelined_devargs" in MODES:  # the same, step index and learning rate already on the device
+            idx = [jnp.int32(i) for i in range(10**4, 10**4 + 4 * REPS)]
+            lr = jnp.float32(1e-3)
+            jax.block_until_ready((idx, lr))
+            it = iter(idx)
+
+            def launch_dev():
+                p, o, s, m = step_fn(carry[0], carry[1], carry[2], batch, next(it), lr)
+                carry[:] = [p, o, s]
+                return m
+
+            profile("train_pipelined_devargs", launch_dev, jax.block_until_ready)
+        if "train_pipelined_nodonate" in MODES:  # the same without donating params / state / optimizer state
+            step_nd = jax.jit(jtrain.make_train_step(gd, rng_state, tc, tx, 0))
+
+            def launch_nd():
+                p, o, s, m = step_nd(carry[0], carry[1], carry[2], batch, jnp.int32(next(counter)),
+                                     jnp.float32(1e-3))
+                carry[:] = [p, o, s]
+                return m
+
+            jax.block_until_ready(launch_nd())
+            profile("train_pipelined_nodonate", launch_nd, jax.block_until_ready)
+        if "train_inflight1" in MODES:  # jaxdet.train's loop: launch step i, then wait for step i - 1's metrics
+            prev = [None]
+
+            def launch_one():
+                m = launch()
+                if prev[0] is not None:
+                    jax.device_get(prev[0])
+                prev[0] = m
+                return m
+
+            profile("train_inflight1", launch_one, jax.block_until_ready)
 
 
 def parse_value_pair(s):
