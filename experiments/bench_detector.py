@@ -28,7 +28,8 @@ Usage:
   with the RoI pool by the range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone:
   settled), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
-  ...); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
+  ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone, with the RPN NMS's FAST_SWEEPS
+  8, 16 and 32; --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
   conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools; --trunk-ops=pools: the pools
@@ -254,7 +255,8 @@ def run_jax():
             rec["bf16_roofline_fraction"] = round(flops * ips / peak, 3)
         emit(**rec)
 
-    def train(dtype, b, tag="default", compiler_options=None, **over):
+    def train_setup(dtype, b, compiler_options=None, **over):
+        """The compiled train step and its state: (step(i) -> metrics, compile seconds, which step)."""
         cfg = base.replace(dtype=dtype, **over)
         model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
         model.train()
@@ -289,18 +291,38 @@ def run_jax():
             carry[:] = [p, o, s]
             return m
 
+        return step, ct, which
+
+    def train(dtype, b, tag="default", compiler_options=None, **over):
+        step, ct, which = train_setup(dtype, b, compiler_options, **over)
         jax.block_until_ready(step(0))
         jax.block_until_ready(step(1))
         reps = 2 if TINY else (8 if b >= 8 else 10)
         counter = iter(range(2, 1000))
         t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
         tp0, tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps, both=True)
+        # the per-call rate again after the pipelined rounds: a step that got slower as the model trained
+        # (data-dependent work such as the RPN NMS's extra windows) reads apart from a pipelining cost
+        t_after = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
         m = jax.device_get(step(99))
         emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
              ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
-             img_per_s_pipelined_first_round=round(b / tp0, 2), compile_s=round(ct, 1),
+             img_per_s_pipelined_first_round=round(b / tp0, 2), img_per_s_after=round(b / t_after, 2),
+             compile_s=round(ct, 1),
              train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
+
+    def train_drift(dtype, b, tag, steps, **over):
+        """``steps`` train steps one at a time from the same start: each step's milliseconds, in order (does the
+        step get slower as the random-weight model trains on the fixed batch?)."""
+        step, ct, which = train_setup(dtype, b, **over)
+        ms = []
+        for i in range(steps):
+            t0 = time.perf_counter()
+            m = jax.block_until_ready(step(i))
+            ms.append(round((time.perf_counter() - t0) * 1e3, 2))
+        emit(kind="train_drift", impl="jaxdet", dtype=dtype, batch=b, variant=tag, ms_per_step=ms[1:],
+             loss_last=float(m["loss"]), compile_s=round(ct, 1))
 
     def stages(dtype, b):
         """Cumulative prefixes of detect_batch, each jitted alone: their differences are the stage costs."""
@@ -686,6 +708,12 @@ def run_jax():
         for b in TRAIN_BATCHES:
             for dt in DTYPES:
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
+        return
+    if PLAN == "train-drift":  # bf16 batch-8 step times over 60 steps, FAST_SWEEPS 8 (default), 16, 32
+        for fs in (8, 16, 32):
+            guarded(f"jax train drift fast_sweeps={fs}", lambda: with_switch(
+                "jaxdet.ops.nms", "FAST_SWEEPS", fs, lambda: train_drift(
+                    "bfloat16", t0, f"nms_fast_sweeps={fs}", 5 if TINY else 60)), need_train)
         return
     if PLAN == "train-cb-off":  # the final plan's last part: its bf16 train rows in a process whose XLA_FLAGS
         # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?

@@ -6,7 +6,7 @@ Usage:
       [--modes=infer,train[,infer_pipelined,train_pipelined,train_pipelined_devargs,
       train_pipelined_nodonate,train_inflight1]]
       [--set FIELD=VALUE ...]
-      [--switch MODULE.CONSTANT=VALUE ...] [--top=40] [--reps=3]
+      [--switch MODULE.CONSTANT=VALUE ...] [--top=40] [--reps=3] [--hlo]
   --tiny: CPU check with the tiny preset at 96 x 128. infer_pipelined / train_pipelined: the calls launched
   without waiting for each, as bench_detector.py's pipelined rates; train_pipelined_devargs: the same with the
   step index and learning rate made on the device beforehand (no host-to-device copy per call);
@@ -17,7 +17,8 @@ Usage:
   Prints JSON lines: per mode the wall time per call, the GPU busy time per call, the top kernels (name, calls
   and ms per call, share of the busy time, the HLO op XLA names for it when the trace carries one), the GPU's
   idle time between kernels and its largest gaps by the kernels around them; the same lines go to
-  $OUT/profile_detector.jsonl and the raw trace (perfetto JSON) to $OUT/trace_<mode>.json.gz.
+  $OUT/profile_detector.jsonl and the raw trace (perfetto JSON) to $OUT/trace_<mode>.json.gz; --hlo writes the
+  train step's optimized HLO to $OUT/train_step_hlo.txt.
 """
 from __future__ import annotations
 
@@ -220,6 +221,10 @@ def main():
             carry[:] = [p, o, s]
             return m
 
+        if "hlo" in ARGS and out_dir:  # the optimized HLO of the train step, to name the fusions of the profile
+            text = step_fn.lower(carry[0], carry[1], carry[2], batch, jnp.int32(0), jnp.float32(1e-3)).compile().as_text()
+            with open(os.path.join(out_dir, "train_step_hlo.txt"), "w") as fh:
+                fh.write(text)
         profile("train", lambda: jax.block_until_ready(launch()))
         if "train_pipelined" in MODES:  # the same steps launched back to back (bench_detector's pipelined rate)
             profile("train_pipelined", launch, jax.block_until_ready)
