@@ -28,8 +28,8 @@ Usage:
   with the RoI pool by the range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone:
   settled), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
-  ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone, with the RPN NMS's FAST_SWEEPS
-  8, 16 and 32; --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
+  ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64: the RPN NMS's
+  FAST_SWEEPS:REMAINDER_SWEEPS pairs to run; default the module's); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
   conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools; --trunk-ops=pools: the pools
@@ -709,11 +709,15 @@ def run_jax():
             for dt in DTYPES:
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
-    if PLAN == "train-drift":  # bf16 batch-8 step times over 60 steps, FAST_SWEEPS 8 (default), 16, 32
-        for fs in (8, 16, 32):
-            guarded(f"jax train drift fast_sweeps={fs}", lambda: with_switch(
-                "jaxdet.ops.nms", "FAST_SWEEPS", fs, lambda: train_drift(
-                    "bfloat16", t0, f"nms_fast_sweeps={fs}", 5 if TINY else 60)), need_train)
+    if PLAN == "train-drift":  # bf16 batch-8 step times over 60 steps for each RPN NMS sweep setting
+        # --sweeps=FAST:REMAINDER,... (jaxdet.ops.nms.FAST_SWEEPS, REMAINDER_SWEEPS); default: the module's
+        from jaxdet.ops import nms as nms_mod
+        pairs = [tuple(int(v) for v in p.split(":")) for p in ARGS["sweeps"].split(",")] if "sweeps" in ARGS else [
+            (nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS)]
+        for fs, rs in pairs:
+            guarded(f"jax train drift sweeps={fs}:{rs}", lambda: patched(nms_mod, "FAST_SWEEPS", fs, lambda: patched(
+                nms_mod, "REMAINDER_SWEEPS", rs, lambda: train_drift(
+                    "bfloat16", t0, f"nms_sweeps={fs}:{rs}", 5 if TINY else 60))), need_train)
         return
     if PLAN == "train-cb-off":  # the final plan's last part: its bf16 train rows in a process whose XLA_FLAGS
         # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?
@@ -1014,7 +1018,7 @@ def main():
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={plan}"] + (["--tiny"] if TINY else []) + [
                f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl",
-                                     "conv-kernel")
+                                     "conv-kernel", "sweeps")
                if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60), env=env)

@@ -174,18 +174,20 @@ def _gpu_path(b, s, thr, max_output, valid=None, classes=None):
     return jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1), num
 
 
-@pytest.mark.parametrize("block, sweeps", [(40, 2), (16, 3), (7, 1), (16, 16)])
-def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps):
+@pytest.mark.parametrize("block, sweeps, remainder", [(40, 2, 2), (16, 3, 7), (7, 1, 1), (16, 16, 16), (16, 2, 5)])
+def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps, remainder):
     # The GPU path keeps of each window only the lanes its last sweep settled and starts the next window after
-    # them, so it is exact whatever FAST_SWEEPS is: a chain of 40 boxes, each suppressing the next, needs ~40
-    # sweeps in one window; with 1-3 sweeps nearly every window stops short and the while loop after the
-    # known-trip-count pass runs the rest. Random boxes, validity, NaN scores, classes, max_output, vmap.
+    # them, so it is exact whatever FAST_SWEEPS and REMAINDER_SWEEPS are: a chain of 40 boxes, each suppressing
+    # the next, needs ~40 sweeps in one window; with 1-3 sweeps nearly every window stops short and the while
+    # loop after the known-trip-count pass runs the rest (with REMAINDER_SWEEPS sweeps per window). Random
+    # boxes, validity, NaN scores, classes, max_output, vmap.
     import importlib
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
     monkeypatch.setattr(nms_mod, "BLOCK", block)
     monkeypatch.setattr(nms_mod, "FAST_SWEEPS", sweeps)
-    rng = np.random.default_rng(61908 + block + sweeps)
+    monkeypatch.setattr(nms_mod, "REMAINDER_SWEEPS", remainder)
+    rng = np.random.default_rng(61908 + block + sweeps + remainder)
     x = np.arange(N, dtype=np.float32) * 2.0
     chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
     chain_s = np.linspace(1.0, 0.5, N).astype(np.float32)
@@ -208,24 +210,25 @@ def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps):
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), block=st.sampled_from([3, 40]), sweeps=st.sampled_from([1, 2, 4]),
-       thr=st.floats(0.2, 0.8))
-def test_blocked_gpu_windows_property(seed, block, sweeps, thr):
-    # any window size and sweep count: the same kept list as the float64 greedy reference
+       remainder=st.sampled_from([1, 3]), thr=st.floats(0.2, 0.8))
+def test_blocked_gpu_windows_property(seed, block, sweeps, remainder, thr):
+    # any window size and sweep counts: the same kept list as the float64 greedy reference
     import importlib
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
-    old = nms_mod.BLOCK, nms_mod.FAST_SWEEPS
-    nms_mod.BLOCK, nms_mod.FAST_SWEEPS = block, sweeps
+    old = nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS
+    nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS = block, sweeps, remainder
     try:
         rng = np.random.default_rng(seed)
         b, s = rand_case(rng, scale=float(rng.choice([20.0, 60.0])))
-        check(_gpu_window_fn(block, sweeps)(b, s, np.float32(thr)), ref_nms(b, s, float(np.float32(thr))))
+        check(_gpu_window_fn(block, sweeps, remainder)(b, s, np.float32(thr)),
+              ref_nms(b, s, float(np.float32(thr))))
     finally:
-        nms_mod.BLOCK, nms_mod.FAST_SWEEPS = old
+        nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS = old
 
 
 @functools.lru_cache(maxsize=None)
-def _gpu_window_fn(block, sweeps):  # one compile per (block, sweeps) across examples; the threshold is traced
+def _gpu_window_fn(block, sweeps, remainder):  # one compile per setting across examples; the threshold is traced
     return jax.jit(lambda b, s, thr: _gpu_path(b, s, thr, N))
 
 

@@ -63,6 +63,10 @@ BLOCK = 1024
 # needed no window beyond one per block (the deferred lanes fit before the 2000th kept box). Timed on an H200
 # (session 19, BENCHMARKS.md), 8 against 16: inference 10.67 vs 10.79 ms, train step 24.60 vs 24.87 ms.
 FAST_SWEEPS = 8
+# Sweeps per window of the GPU pass's remainder loop (the windows after a window stopped short): a block that
+# stopped short has a suppression chain longer than FAST_SWEEPS, so the windows after it get more sweeps each
+# (fewer windows, each costing a host read-back and its IoUs). Exact whatever the value.
+REMAINDER_SWEEPS = 8
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -193,7 +197,7 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     lane = lax.iota(jnp.int32, t)
     slot_ids = lax.iota(jnp.int32, max_output)
 
-    def window(c):
+    def window(c, sweeps):
         start, m, kept_b, kept_c, pos = c
         cur = lax.dynamic_slice_in_dim(bp, start, t)
         okc = lax.dynamic_slice_in_dim(okp, start, t)
@@ -205,7 +209,7 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
         base = okc & ~jnp.any(hit, axis=0)
         same = None if cc is None else cc[:, None] == cc[None, :]
         if fast:
-            keep, prev = _swept_keep(cur, base, iou_threshold, same, tri, FAST_SWEEPS)
+            keep, prev = _swept_keep(cur, base, iou_threshold, same, tri, sweeps)
             changed = keep != prev
             unsettled = jnp.any(changed)
             p = jnp.argmax(changed).astype(jnp.int32)  # the first lane the last sweep changed
@@ -225,8 +229,9 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     state = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
              jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
     if fast:  # one window per block with a known trip count: no condition read back
-        state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c), state)
-    state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), window, state)
+        state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c, FAST_SWEEPS), state)
+    state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), lambda c: window(c, REMAINDER_SWEEPS),
+                           state)
     return state[4], jnp.minimum(state[1], max_output)
 
 
