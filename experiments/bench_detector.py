@@ -28,8 +28,9 @@ Usage:
   with the RoI pool by the range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone:
   settled), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
-  ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64: the RPN NMS's
-  FAST_SWEEPS:REMAINDER_SWEEPS pairs to run; default the module's); --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
+  ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64,8:64:frozen: the
+  RPN NMS's FAST_SWEEPS:REMAINDER_SWEEPS pairs to run, ":frozen" with conv1-2 frozen; default the module's),
+  torchvision's bf16 batch-8 train steps as the reference; --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
   conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools; --trunk-ops=pools: the pools
@@ -321,8 +322,10 @@ def run_jax():
             t0 = time.perf_counter()
             m = jax.block_until_ready(step(i))
             ms.append(round((time.perf_counter() - t0) * 1e3, 2))
-        emit(kind="train_drift", impl="jaxdet", dtype=dtype, batch=b, variant=tag, ms_per_step=ms[1:],
-             loss_last=float(m["loss"]), compile_s=round(ct, 1))
+        mean = float(np.mean(ms[1:]))
+        emit(kind="train_drift", impl="jaxdet", dtype=dtype, batch=b, variant=tag, ms_mean=round(mean, 2),
+             img_per_s_mean=round(b / mean * 1e3, 2), ms_first10=round(float(np.mean(ms[1:11])), 2),
+             ms_max=max(ms[1:]), ms_per_step=ms[1:], loss_last=float(m["loss"]), compile_s=round(ct, 1))
 
     def stages(dtype, b):
         """Cumulative prefixes of detect_batch, each jitted alone: their differences are the stage costs."""
@@ -711,13 +714,18 @@ def run_jax():
         return
     if PLAN == "train-drift":  # bf16 batch-8 step times over 60 steps for each RPN NMS sweep setting
         # --sweeps=FAST:REMAINDER,... (jaxdet.ops.nms.FAST_SWEEPS, REMAINDER_SWEEPS); default: the module's
-        from jaxdet.ops import nms as nms_mod
-        pairs = [tuple(int(v) for v in p.split(":")) for p in ARGS["sweeps"].split(",")] if "sweeps" in ARGS else [
-            (nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS)]
-        for fs, rs in pairs:
-            guarded(f"jax train drift sweeps={fs}:{rs}", lambda: patched(nms_mod, "FAST_SWEEPS", fs, lambda: patched(
-                nms_mod, "REMAINDER_SWEEPS", rs, lambda: train_drift(
-                    "bfloat16", t0, f"nms_sweeps={fs}:{rs}", 5 if TINY else 60))), need_train)
+        import importlib
+
+        nms_mod = importlib.import_module("jaxdet.ops.nms")  # the module (jaxdet.ops.nms is also the function)
+        # (a third field "frozen": conv1-2 frozen, frozen_stages=2)
+        sets = [p.split(":") for p in ARGS["sweeps"].split(",")] if "sweeps" in ARGS else [
+            [str(nms_mod.FAST_SWEEPS), str(nms_mod.REMAINDER_SWEEPS)]]
+        for fs, rs, *fr in sets:
+            over = dict(frozen_stages=2) if fr == ["frozen"] else {}
+            tag = f"nms_sweeps={fs}:{rs}" + (" frozen_stages=2" if over else "")
+            guarded(f"jax train drift {tag}", lambda: patched(nms_mod, "FAST_SWEEPS", int(fs), lambda: patched(
+                nms_mod, "REMAINDER_SWEEPS", int(rs), lambda: train_drift(
+                    "bfloat16", t0, tag, 5 if TINY else 60, **over))), need_train)
         return
     if PLAN == "train-cb-off":  # the final plan's last part: its bf16 train rows in a process whose XLA_FLAGS
         # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?
@@ -951,6 +959,11 @@ def run_torch():
             model.rpn._post_nms_top_n["testing"] = 1000
 
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
+    if PLAN == "train-drift":  # the references of the drift rows: bf16 batch 8, every layer and conv1-2 frozen
+        guarded(f"torch train bfloat16 b{t0}", lambda: train("bfloat16", t0), 10)
+        guarded(f"torch train bfloat16 b{t0} frozen_stages=2",
+                lambda: train("bfloat16", t0, "frozen_stages=2", frozen_stages=2), 10)
+        return
     if PLAN in ("train", "train-stages"):
         for b in (TRAIN_BATCHES if PLAN == "train" else TRAIN_BATCHES[:1]):
             for dt in DTYPES:
