@@ -4,9 +4,10 @@ Algorithm: build the suppression matrix ``S[j, i] = (j ranks above i) & IoU(j, i
 O(N^2) kernel, bit-packed 32 suppressors per word: 4.5 MB at N = 6000), then iterate
 ``keep <- valid & ~any_j(S[j, :] & keep[j])`` from ``keep = valid`` to its fixed point. The greedy answer is
 the unique fixed point (entry i depends only on boxes ranking above it), and after n sweeps the n top-ranked
-entries are final, so the loop is exact; it stops as soon as a sweep changes nothing, which takes a handful of
-sweeps on detector output (the length of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain:
-6-9 on RPN-like proposals at 2000-6000 boxes) rather than N.
+entries are final, so the loop is exact; it stops as soon as a sweep changes nothing, which takes the length
+of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain rather than N sweeps: 6-9 on the RPN-like
+proposals of bench_ops at 2000-6000 boxes, 13-15 per 1024-box block for an untrained RPN's 12000, and up to 70
+once the RPN has trained a few steps (its proposals pile up on the objects; experiments/nms_sweeps.py).
 
 * ``method="auto"`` (default): ``"blocked"`` when ``max_output <= N / 2`` (the RPN's 12000 -> 2000 and
   6000 -> 1000), otherwise ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU and
@@ -34,7 +35,7 @@ sweeps on detector output (the length of the longest "suppressed-by-a-box-that-i
   NVIDIA GPU it runs without host round trips (a GPU while loop of unknown trip count reads its condition back
   every iteration): one window per block, a fixed number of sweeps each, each window keeping the lanes those
   sweeps settled; only windows left over after that (a block whose suppression chain was longer) run in a
-  while loop (see :func:`_blocked_nms`). Exact either way.
+  while loop, with more sweeps each (see :func:`_blocked_nms`). Exact either way.
 * ``method="greedy"``: the textbook loop: up to max_output steps, each taking the best live box and computing
   its IoU against all N (O(N) memory, O(N * max_output) work), faster when max_output is small.
 """
@@ -63,10 +64,15 @@ BLOCK = 1024
 # needed no window beyond one per block (the deferred lanes fit before the 2000th kept box). Timed on an H200
 # (session 19, BENCHMARKS.md), 8 against 16: inference 10.67 vs 10.79 ms, train step 24.60 vs 24.87 ms.
 FAST_SWEEPS = 8
-# Sweeps per window of the GPU pass's remainder loop (the windows after a window stopped short): a block that
-# stopped short has a suppression chain longer than FAST_SWEEPS, so the windows after it get more sweeps each
-# (fewer windows, each costing a host read-back and its IoUs). Exact whatever the value.
-REMAINDER_SWEEPS = 8
+# Sweeps per window of the GPU pass's remainder loop (the windows after a window stopped short): a window that
+# stopped short met a suppression chain longer than FAST_SWEEPS, so the windows after it get more sweeps each
+# (fewer windows, each costing a host read-back, its IoUs and its sweeps). Exact whatever the value. The chains
+# grow as the RPN learns: experiments/nms_sweeps.py on an H100 (bench_detector's bf16 batch-8 train step) saw
+# blocks needing 13-15 sweeps at step 0 and up to 70 by step 16, and the windowed pass with 8 sweeps per window
+# needed up to 87 windows for 12 blocks. Over the first 60 train steps (bench_detector --plan=train-drift,
+# session 21, H100) the step took 37.3 ms on average with 8 remainder sweeps (54.6 ms at worst), 28.6 ms with
+# 64 (30.2 at worst), 30.1 with 128, 30.3 with 32; FAST_SWEEPS 16 or 4 instead of 8 did not help.
+REMAINDER_SWEEPS = 64
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -186,7 +192,8 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     starts after p (or after the whole window when nothing changed, the usual case). That is exact for any
     input. One loop of known trip count runs as many windows as there are blocks (the same work as one
     FAST_SWEEPS-sweep pass over every block); only if some window stopped short does a while loop run the
-    remaining windows, reading its condition back once per window (once in all when nothing is left).
+    remaining windows with :data:`REMAINDER_SWEEPS` sweeps each, reading its condition back once per window
+    (once in all when nothing is left).
     Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
     n = b.shape[0]
     t = min(block, n)
