@@ -16,6 +16,9 @@ soft-NMS over the best 2000 (box, class) candidates).
 Both detectors are untrained (random weights). So that post-processing sees a realistic load, the class
 predictor of both is set to a fixed, input-independent distribution: background and 3 classes at 0.25 each,
 the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 threshold (3000 per image).
+A train row's images/s is the mean over 58 steps taken one at a time after the first two (both frameworks, the
+same fixed batch; ``img_per_s_first8``: the median of the first 8, what rows before session 21 reported),
+because the step changes as the model trains (see train_stretch).
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
@@ -164,13 +167,31 @@ def timeit(fn, reps):
     return float(np.median(ts))
 
 
+TRAIN_STEPS = 3 if TINY else 58
+
+
+def train_stretch(step):
+    """Seconds of each of ``TRAIN_STEPS`` calls of ``step()`` (which waits for its step), one at a time, run
+    right after the model's first two steps: a train row's rate is the mean over this stretch of training, not
+    over a few early steps, because a step's work can change as the model trains (jaxdet's RPN NMS needs more
+    sweeps once the RPN's proposals pile up on the objects: session 21 measured the step at 25.6 ms over its
+    first steps and 37.3 ms on average over 60 on an H100, before REMAINDER_SWEEPS = 64)."""
+    ts = []
+    for _ in range(TRAIN_STEPS):
+        t0 = time.perf_counter()
+        step()
+        ts.append(time.perf_counter() - t0)
+    return ts
+
+
 def pipelined(launch, wait, reps, both=False):
     """Seconds per call of ``reps`` calls of ``launch()`` back to back, then one ``wait(last result)``: the rate
     of a loop that does not wait for each step (a training loop; a stream of batches), where the host's
     dispatch of call i + 1 overlaps the device's work on call i. One untimed round of ``reps`` such calls goes
     first: a cost paid once when calls first overlap (more buffers in flight than the calls one at a time had
-    used) stays out of the rate (session 19's pipelined train steps ran ~10 ms per step slower than one at a
-    time, for reasons not known then). ``both``: (first round's seconds per call, the timed round's)."""
+    used) stays out of the rate. Session 19's pipelined train steps ran ~10 ms per step slower than one at a
+    time: session 21 found the steps slower, not the pipelining (they came after the timed ones, and the step
+    slows as the model trains; see train_stretch). ``both``: (first round's seconds per call, the timed round's)."""
     wait(launch())
     rounds = []
     for _ in range(2):
@@ -300,16 +321,14 @@ def run_jax():
         jax.block_until_ready(step(1))
         reps = 2 if TINY else (8 if b >= 8 else 10)
         counter = iter(range(2, 1000))
-        t = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
+        ts = train_stretch(lambda: jax.block_until_ready(step(next(counter))))
+        t = float(np.mean(ts))
         tp0, tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps, both=True)
-        # the per-call rate again after the pipelined rounds: a step that got slower as the model trained
-        # (data-dependent work such as the RPN NMS's extra windows) reads apart from a pipelining cost
-        t_after = timeit(lambda: jax.block_until_ready(step(next(counter))), reps)
-        m = jax.device_get(step(99))
+        m = jax.device_get(step(999))
         emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
-             ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
-             img_per_s_pipelined_first_round=round(b / tp0, 2), img_per_s_after=round(b / t_after, 2),
-             compile_s=round(ct, 1),
+             ms_per_step=round(t * 1e3, 2), ms_max=round(max(ts) * 1e3, 2),
+             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_pipelined=round(b / tp, 2),
+             img_per_s_pipelined_first_round=round(b / tp0, 2), compile_s=round(ct, 1),
              train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
 
@@ -942,13 +961,15 @@ def run_torch():
             step()
             step()
             reps = 2 if TINY else (8 if b >= 8 else 10)
-            t = timeit(step, reps)
+            ts = train_stretch(step)
+            t = float(np.mean(ts))
             tp = pipelined(launch, lambda _: sync(), reps)
         finally:
             for p in frozen:
                 p.requires_grad_(True)
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
-             img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
+             img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), ms_max=round(max(ts) * 1e3, 2),
+             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_pipelined=round(b / tp, 2),
              loss=loss_box[0])
 
     def infer_post(dtype, b, post):
