@@ -389,9 +389,11 @@ def test_trunk_backward_keeps_activations_not_pre_activation_masks(monkeypatch):
     """The trunk's residuals for the backward pass are the ReLU outputs themselves (jaxdet.ops.relu), so no
     [B, H, W, C] mask of the pre-activations is kept (jax.nn.relu keeps one per conv, so each pre-activation
     must exist as an array in a train step); the gradients are the same either way."""
+    from jaxdet.models import vgg
     from jaxdet.models.vgg import VGG16
     from jaxdet.ops import activations
 
+    monkeypatch.setattr(vgg, "RELU_POOL", "separate")  # every conv's ReLU by jaxdet.ops.relu (the next test: fused)
     x = jnp.asarray(np.random.default_rng(6).normal(size=(1, 16, 32, 3)).astype(np.float32))
     gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(7)))
 
@@ -408,6 +410,45 @@ def test_trunk_backward_keeps_activations_not_pre_activation_masks(monkeypatch):
     assert len(masks_ref) == 13  # one per conv
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients(monkeypatch):
+    """With jaxdet.models.vgg.RELU_POOL = "fused" each stage's last ReLU runs inside the pool after it
+    (jaxdet.ops.relu_max_pool_2x2), so the backward keeps an int8 per pooled output instead of that conv's
+    full-resolution output; the values and gradients are those of the separate ops (the weight gradients bit
+    for bit; the bias sums may round differently in the last place). conv4_3 also feeds the loss directly, as
+    the c4c5 fusion reads it."""
+    from jaxdet.models import vgg
+    from jaxdet.models.vgg import VGG16
+
+    x = jnp.asarray(np.random.default_rng(8).normal(size=(2, 32, 48, 3)).astype(np.float32))
+    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(9)))
+
+    def run():
+        def f(s):
+            out = nnx.merge(gd, s)(x)
+            return jnp.sum(out["conv5_3"] ** 2) + jnp.sum(out["conv4_3"])
+
+        y, vjp_fn = jax.jit(lambda s: jax.vjp(f, s))(st)
+        res = [(r.dtype, r.shape) for r in jax.tree.leaves(vjp_fn) if r.ndim == 4]
+        return y, jax.jit(lambda v, t: v(t)[0])(vjp_fn, jnp.ones_like(y)), res
+
+    y, g, res = run()
+    monkeypatch.setattr(vgg, "RELU_POOL", "separate")
+    y_ref, g_ref, res_ref = run()
+    assert float(y) == float(y_ref)
+    full = (jnp.float32, (2, 32, 48, 4))   # stage 1's outputs: conv1_1's (conv1_2's weight gradient reads it)
+    assert res.count(full) == 1 and res_ref.count(full) == 2
+    assert sorted(r[1] for r in res if r[0] == jnp.int8) == [(2, 2, 3, 32), (2, 4, 6, 16), (2, 8, 12, 8),
+                                                             (2, 16, 24, 4)]
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(g), jax.tree.leaves(g_ref)):
+        if "kernel" in jax.tree_util.keystr(path):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        else:
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
+    monkeypatch.setattr(vgg, "RELU_POOL", "both")
+    with pytest.raises(ValueError, match="RELU_POOL"):
+        nnx.merge(gd, st)(x)
 
 
 def test_bad_shapes_raise():

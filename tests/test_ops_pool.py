@@ -122,3 +122,67 @@ def test_unknown_backward_form_is_named(monkeypatch):
     monkeypatch.setattr(pool, "BACKWARD", "scatter")
     with pytest.raises(ValueError, match="BACKWARD"):
         jax.vjp(ops.max_pool_2x2, jnp.ones((1, 2, 2, 1)))[1](jnp.ones((1, 1, 1, 1)))
+
+
+# relu_max_pool_2x2: the ReLU before the pool as one op (the trunk's conv1_2 / conv2_2 / conv3_3 -> pool)
+def ref_relu_pool_grad(x, g):
+    """float64: the cotangent to each window's first maximum when that maximum is positive (the ReLU's
+    gradient there is 1), else nowhere; a window holding NaN gets none."""
+    xr = np.maximum(x.astype(np.float64), 0)
+    y, arg = ref_pool(xr)
+    dx = np.zeros(x.shape)
+    b, h2, w2, c = g.shape
+    for n in range(b):
+        for i in range(h2):
+            for j in range(w2):
+                for k in range(c):
+                    win = x[n, 2 * i:2 * i + 2, 2 * j:2 * j + 2, k]
+                    if np.isnan(win).any() or not y[n, i, j, k] > 0:
+                        continue
+                    r, s = arg[n, i, j, k]
+                    dx[n, r, s, k] += g[n, i, j, k]
+    return dx
+
+
+_rp_vjp = jax.jit(lambda x, g: jax.vjp(ops.relu_max_pool_2x2, x)[1](g)[0])
+_sep_vjp = jax.jit(lambda x, g: jax.vjp(lambda v: ops.max_pool_2x2(ops.relu(v)), x)[1](g)[0])
+
+
+@pytest.mark.parametrize("shape", [(2, 6, 8, 3), (1, 5, 7, 2), (1, 4, 4, 1)])
+def test_relu_pool_matches_the_reference_and_the_separate_ops(shape):
+    rng = np.random.default_rng(4)
+    x = rng.integers(-2, 3, size=shape).astype(np.float32)        # ties, zeros and all-negative windows
+    x[0, 0, :2, 0] = x[0, 1, :2, 0] = 5.0                         # four equal positive maxima
+    x[0, -2:, -2:, -1] = -1.0                                     # a window of negatives: no gradient
+    b, h, w, c = shape
+    g = rng.normal(size=(b, h // 2, w // 2, c)).astype(np.float32)
+    y_ref, _ = ref_pool(np.maximum(x, 0))
+    np.testing.assert_array_equal(np.asarray(jax.jit(ops.relu_max_pool_2x2)(x)), y_ref.astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(_rp_vjp(x, g)), ref_relu_pool_grad(x, g))
+    np.testing.assert_array_equal(np.asarray(_rp_vjp(x, g)), np.asarray(_sep_vjp(x, g)))
+    xb, gb = jnp.asarray(x, jnp.bfloat16), jnp.asarray(g, jnp.bfloat16)
+    assert ops.relu_max_pool_2x2(xb).dtype == jnp.bfloat16 and _rp_vjp(xb, gb).dtype == jnp.bfloat16
+    np.testing.assert_array_equal(np.asarray(_rp_vjp(xb, gb), np.float32), np.asarray(_sep_vjp(xb, gb), np.float32))
+
+
+def test_relu_pool_nan_torch_gradcheck_and_vmap():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(2, 6, 8, 3)).astype(np.float32)
+    x[0, 0, 1, 0] = np.nan
+    g = rng.normal(size=(2, 3, 4, 3)).astype(np.float32)
+    y = np.asarray(ops.relu_max_pool_2x2(x))
+    assert np.isnan(y[0, 0, 0, 0]) and np.isfinite(np.delete(y.ravel(), 0)).all()
+    dx = np.asarray(_rp_vjp(x, g))
+    assert not dx[0, :2, :2, 0].any()                             # the NaN's window: nothing routed
+    np.testing.assert_array_equal(dx, ref_relu_pool_grad(x, g))
+    torch = pytest.importorskip("torch")
+    xc = np.nan_to_num(x)
+    xt = torch.tensor(xc.transpose(0, 3, 1, 2), requires_grad=True)
+    torch.nn.functional.max_pool2d(torch.relu(xt), 2, 2).backward(torch.tensor(g.transpose(0, 3, 1, 2)))
+    np.testing.assert_array_equal(np.asarray(_rp_vjp(xc, g)), xt.grad.numpy().transpose(0, 2, 3, 1))
+    xp = jnp.asarray(rng.permutation(2 * 6 * 8 * 3).reshape(2, 6, 8, 3).astype(np.float32) / 9 - 8)  # no ties
+    jax.test_util.check_grads(ops.relu_max_pool_2x2, (xp,), order=1, modes=("rev",), eps=1e-3)
+    per = jax.vmap(lambda v, u: jax.vjp(ops.relu_max_pool_2x2, v[None])[1](u[None])[0][0])(xc, g)
+    np.testing.assert_array_equal(np.asarray(per), np.asarray(_rp_vjp(xc, g)))
+    with pytest.raises(ValueError, match="relu_max_pool_2x2"):
+        ops.relu_max_pool_2x2(jnp.zeros((1, 1, 4, 3)))

@@ -20,6 +20,12 @@ _CHANNELS = {1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
 # How conv + bias + ReLU runs without a norm layer: "auto" = jaxdet.ops.conv3x3_relu (its Pallas kernel for
 # conv1_1 on an NVIDIA GPU, XLA's convolution for every other layer and backend), "xla" = nnx.Conv + ReLU.
 CONV_IMPL = "auto"
+# How a stage's last ReLU and the pool after it run: "fused" = jaxdet.ops.relu_max_pool_2x2 on the conv's
+# pre-activation (the backward keeps one int8 per pooled output instead of the full-resolution ReLU output,
+# and reads no full-resolution array: on session 21's H100 profile pool1's backward was a 0.39 ms mask pass plus
+# a 0.98 ms select-and-bias-reduce pass reading conv1_2's output, its mask and the cotangent), "separate" =
+# jaxdet.ops.relu then jaxdet.ops.max_pool_2x2 (the same values and gradients, bit for bit). Read at trace time.
+RELU_POOL = "fused"
 
 
 def compute_dtype(cfg: ModelConfig):
@@ -55,7 +61,14 @@ class ConvBlock(nnx.Module):
             self.norm = None
         self.dtype = dt
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def fuses_relu(self, x_shape) -> bool:
+        """Whether ``__call__(x, relu=False)`` can return the pre-activation (not for the fused conv kernel,
+        whose ReLU is inside it)."""
+        return not (self.norm is None and CONV_IMPL == "auto"
+                    and ops.conv3x3_kernel_applies(x_shape, self.conv.out_features))
+
+    def __call__(self, x: jax.Array, relu: bool = True) -> jax.Array:
+        """``relu=False``: the pre-activation (for a ReLU fused into the op after it; see fuses_relu)."""
         cout = self.conv.out_features
         if self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x.shape, cout):
             # thin input (conv1_1 on RGB): the fused kernel (jaxdet.ops.conv: cuDNN takes ~6x the time writing
@@ -66,7 +79,7 @@ class ConvBlock(nnx.Module):
         y = self.conv(x)
         if self.norm is not None:
             y = self.norm(y).astype(self.dtype)
-        return ops.relu(y)
+        return ops.relu(y) if relu else y
 
 
 class VGG16(nnx.Module):
@@ -97,18 +110,33 @@ class VGG16(nnx.Module):
     def __call__(self, images: jax.Array, *, upto: str | None = None) -> dict[str, jax.Array]:
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"VGG16 expects images [B,H,W,3] NHWC, got shape {images.shape}")
+        if RELU_POOL not in ("fused", "separate"):
+            raise ValueError(f"jaxdet.models.vgg.RELU_POOL must be 'fused' or 'separate', got {RELU_POOL!r}")
         x = images.astype(self.dtype)
         out: dict[str, jax.Array] = {}
         stage = 1
-        for name in self.layer_names:
+        pre = None  # the last conv's pre-activation when its ReLU is left to the pool after it (RELU_POOL)
+        names = self.layer_names
+        for i, name in enumerate(names):
             s = int(name[4])
             while stage < s:  # pool between stages
                 if stage >= 3:
                     out[f"conv{stage}_3"] = x
-                x = max_pool_2x2(x)
+                x = max_pool_2x2(x) if pre is None else ops.relu_max_pool_2x2(pre)
+                pre = None
                 out[f"pool{stage}"] = x
                 stage += 1
-            x = self.layers[name](x)
+            layer = self.layers[name]
+            pool_next = i + 1 < len(names) and int(names[i + 1][4]) > s and upto != name
+            if RELU_POOL == "fused" and pool_next and layer.fuses_relu(x.shape):
+                pre = layer(x, relu=False)
+                if s <= self.frozen_stages:
+                    pre = jax.lax.stop_gradient(pre)
+                # the ReLU output itself, for the dict (conv4_3 feeds the fusion; the others are unused, and
+                # XLA drops what nothing reads)
+                x = ops.relu(pre)
+            else:
+                x = layer(x)
             if s <= self.frozen_stages:
                 # A constant for differentiation: the backward pass of the frozen stages (convs and pools) is
                 # never computed, rather than computed and discarded.

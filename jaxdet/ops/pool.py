@@ -1,4 +1,5 @@
-"""2x2 / stride-2 max pooling (VGG's pool1-pool4) with a fused, elementwise backward pass.
+"""2x2 / stride-2 max pooling (VGG's pool1-pool4) with a fused, elementwise backward pass, alone
+(:func:`max_pool_2x2`) or with the ReLU before it (:func:`relu_max_pool_2x2`).
 
 The forward is torchvision's ``MaxPool2d(2, 2)`` (floor mode: an odd last row or column is dropped). The
 gradient of ``lax.reduce_window``'s max is XLA's ``select_and_scatter``, a generic windowed scatter that is
@@ -78,3 +79,58 @@ def _bwd(res, g):
 
 
 max_pool_2x2.defvjp(_fwd, _bwd)
+
+
+def _quarters(x: jax.Array) -> tuple[jax.Array, ...]:
+    """A 2 x 2 window's four elements in row-major order, each [B, H // 2, W // 2, C] (floor mode)."""
+    win = _windows(x)
+    return win[:, :, 0, :, 0], win[:, :, 0, :, 1], win[:, :, 1, :, 0], win[:, :, 1, :, 1]
+
+
+def _check(x, name):
+    if x.ndim != 4 or x.shape[1] < 2 or x.shape[2] < 2:
+        raise ValueError(f"{name} expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
+
+
+@jax.custom_vjp
+def relu_max_pool_2x2(x: jax.Array) -> jax.Array:
+    """``max_pool_2x2(relu(x))`` as one op: ``x [B, H, W, C]`` (a conv's pre-activation) ``-> [B, H // 2,
+    W // 2, C]``, any float dtype (kept); floor mode, NHWC.
+
+    The same values and the same gradient, bit for bit, as :func:`jaxdet.ops.relu` followed by
+    :func:`max_pool_2x2` (ties and NaN included: each window's cotangent goes to the first maximum of its
+    window in row-major order if that maximum is positive, else nowhere), with a cheaper backward: the
+    separate ops keep the ReLU's output (a full-resolution array) and the backward reads it twice (the pool's
+    comparisons, then the ReLU's mask); this op keeps one int8 per output (which window element takes the
+    cotangent, 4 for none), so its backward reads a quarter-size byte array and the cotangent, and writes dx.
+    ReLU and max commute (both monotone), so the forward pools first. Raises ValueError unless ``x`` is 4-D
+    with H, W >= 2."""
+    _check(x, "relu_max_pool_2x2")
+    a, b, c, d = _quarters(x)
+    return jnp.maximum(jnp.maximum(jnp.maximum(a, b), jnp.maximum(c, d)), jnp.zeros((), x.dtype))
+
+
+def _relu_pool_fwd(x):
+    _check(x, "relu_max_pool_2x2")
+    q = _quarters(x)
+    m = jnp.maximum(jnp.maximum(q[0], q[1]), jnp.maximum(q[2], q[3]))
+    # the first element equal to the window's max (elementwise selects over the four quarters: one loop fusion
+    # with the max, no reduction); a NaN window matches none of its elements, a max <= 0 passes no gradient
+    first = jnp.full(m.shape, 4, jnp.int8)
+    for k in (3, 2, 1, 0):
+        first = jnp.where(q[k] == m, jnp.int8(k), first)
+    first = jnp.where(m > 0, first, jnp.int8(4))
+    return jnp.maximum(m, jnp.zeros((), x.dtype)), (first, x.shape)
+
+
+def _relu_pool_bwd(res, g):
+    first, shape = res
+    rank = jnp.asarray(_RANK)
+    dwin = jnp.where(rank == first[:, :, None, :, None, :], g[:, :, None, :, None, :], jnp.zeros((), g.dtype))
+    b, h2, _, w2, _, c = dwin.shape
+    dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
+    dx = jnp.pad(dx, ((0, 0), (0, shape[1] - 2 * h2), (0, shape[2] - 2 * w2), (0, 0)))
+    return (dx,)
+
+
+relu_max_pool_2x2.defvjp(_relu_pool_fwd, _relu_pool_bwd)
