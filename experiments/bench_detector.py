@@ -24,12 +24,11 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
-  jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), per-stage costs and
-  variants (the train step with the ReLUs' gradient from their input as jax.nn.relu's, with the pools' backward
-  by the min-rank reduction, the train step and inference with XLA's command buffers off by compiler option,
-  inference with conv1_1 by XLA instead of jaxdet's kernel, post-NMS 300, RoIAlign, hard NMS; session 19's rows
-  with the RoI pool by the range-max table, soft-NMS by the XLA loop and float32 weights cast per call are gone:
-  settled), and last the bf16 train rows again with XLA's command buffers off (a third process, XLA_FLAGS
+  jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), the train step with
+  each stage's last ReLU and its pool as two ops (relu_pool=separate, session 21's A/B), inference with conv1_1
+  by XLA instead of jaxdet's kernel, per-stage costs, fp32, post-NMS 300, RoIAlign, hard NMS (session 20's
+  relu_grad / pool_bwd / command-buffer rows are gone: within noise in session 21); --plan=train-cb-off: the
+  bf16 train rows with XLA's command buffers off (XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64,8:64:frozen: the
   RPN NMS's FAST_SWEEPS:REMAINDER_SWEEPS pairs to run, ":frozen" with conv1-2 frozen; default the module's),
@@ -531,7 +530,8 @@ def run_jax():
         # The pools' forward + backward: XLA's select_and_scatter ("lax"), jaxdet's mask by its two backward
         # forms (jaxdet.ops.pool.BACKWARD), and ReLU + pool as the trunk runs them (conv output -> ReLU -> pool,
         # differentiated back to the conv output) with the ReLU's gradient from its input (jax.nn.relu, before
-        # session 20) or from its output (jaxdet.ops.relu); each timed pipelined (the GPU's time).
+        # session 20) or from its output (jaxdet.ops.relu), and as one op (jaxdet.ops.relu_max_pool_2x2, session
+        # 21); each timed pipelined (the GPU's time).
         import importlib
 
         pool_mod = importlib.import_module("jaxdet.ops.pool")
@@ -549,7 +549,8 @@ def run_jax():
             for tag, form, f in (("lax", None, lax_pool), ("mask_reduce", "reduce", jaxdet.ops.max_pool_2x2),
                                  ("mask_slices", "slices", jaxdet.ops.max_pool_2x2),
                                  ("nn_relu+reduce", "reduce", lambda v: jaxdet.ops.max_pool_2x2(jax.nn.relu(v))),
-                                 ("ops_relu+slices", "slices", lambda v: jaxdet.ops.max_pool_2x2(jaxdet.ops.relu(v)))):
+                                 ("ops_relu+slices", "slices", lambda v: jaxdet.ops.max_pool_2x2(jaxdet.ops.relu(v))),
+                                 ("relu_max_pool", None, jaxdet.ops.relu_max_pool_2x2)):
                 if left() < 8:
                     return
                 patched(pool_mod, "BACKWARD", form or pool_mod.BACKWARD, lambda: build(f, x))
@@ -746,8 +747,8 @@ def run_jax():
                 nms_mod, "REMAINDER_SWEEPS", int(rs), lambda: train_drift(
                     "bfloat16", t0, tag, 5 if TINY else 60, **over))), need_train)
         return
-    if PLAN == "train-cb-off":  # the final plan's last part: its bf16 train rows in a process whose XLA_FLAGS
-        # turn command buffers (CUDA graphs) off (the driver sets them); is the pipelined rate's deficit theirs?
+    if PLAN == "train-cb-off":  # the bf16 train rows in a process whose XLA_FLAGS turn command buffers (CUDA
+        # graphs) off (the driver adds the flag; session 21: they made no difference)
         cb = "command_buffers=off"
         if "--xla_gpu_enable_command_buffer=" not in os.environ.get("XLA_FLAGS", ""):
             raise SystemExit("--plan=train-cb-off wants XLA_FLAGS=--xla_gpu_enable_command_buffer= "
@@ -767,26 +768,14 @@ def run_jax():
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
-        # command buffers (CUDA graphs) off for this one executable, the way a fix in jaxdet.train would be
-        # made (the driver's third process does the same through XLA_FLAGS: the two should agree)
-        co, no_cb = "command_buffers=off_by_compiler_options", {"xla_gpu_enable_command_buffer": ""}
-        guarded(f"jax train bf16 b{t0} {co}", lambda: train("bfloat16", t0, co, compiler_options=no_cb),
-                need_train)
-        # and inference (its ~1 ms per call of host time around the GPU's work, session 19's H200 profile)
-        guarded(f"jax infer bf16 b{b0} {co}", lambda: infer("bfloat16", b0, co, compiler_options=no_cb),
-                need_inf)
-        # session 20's two train-step changes, each undone alone: the ReLUs' gradient from their input
-        # (jax.nn.relu: the pre-activations kept, cuDNN's conv + bias + ReLU fusion lost) and the pools'
-        # backward by the min-rank reduction
-        rg = "relu_grad=input"
-        guarded(f"jax train bf16 b{t0} {rg}", lambda: with_switch(
-            "jaxdet.ops.activations", "GRAD_FROM", "input", lambda: train("bfloat16", t0, rg)), need_train)
-        guarded(f"jax train bf16 b{t0} frozen_stages=2 {rg}", lambda: with_switch(
-            "jaxdet.ops.activations", "GRAD_FROM", "input", lambda: train(
-                "bfloat16", t0, f"frozen_stages=2 {rg}", frozen_stages=2)), need_train)
-        pb = "pool_bwd=reduce"
-        guarded(f"jax train bf16 b{t0} {pb}", lambda: with_switch(
-            "jaxdet.ops.pool", "BACKWARD", "reduce", lambda: train("bfloat16", t0, pb)), need_train)
+        # session 21's train-step change undone: each stage's last ReLU and its pool as two ops
+        # (jaxdet.models.vgg.RELU_POOL = "separate") instead of jaxdet.ops.relu_max_pool_2x2
+        rp = "relu_pool=separate"
+        guarded(f"jax train bf16 b{t0} {rp}", lambda: with_switch(
+            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train("bfloat16", t0, rp)), need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2 {rp}", lambda: with_switch(
+            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train(
+                "bfloat16", t0, f"frozen_stages=2 {rp}", frozen_stages=2)), need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
@@ -1016,10 +1005,10 @@ def summarize(lines):
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
         jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=",
-                       "command_buffers=")
+                       "command_buffers=", "relu_pool=")
         if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
-        for only in (" conv_impl=", " relu_grad=", " command_buffers="):  # jaxdet-only, on a shared variant
+        for only in (" conv_impl=", " relu_grad=", " command_buffers=", " relu_pool="):  # jaxdet-only variants
             if ref is None and only in v:
                 ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:
@@ -1039,13 +1028,11 @@ def main():
     lines = []
     # torchvision first (no compiles: fast), then jaxdet; separate processes so neither holds the other's
     # GPU memory and each framework's allocator starts clean.
-    # The final plan ends with its bf16 train rows again in a third process without XLA's command buffers
-    # (XLA_FLAGS are read when the backend starts), 110 s kept for it.
-    parts = [("torch", 0.4, PLAN), ("jax", 1.0, PLAN)] + ([("jax", 1.0, "train-cb-off")] if PLAN == "final" else [])
+    # (--plan=train-cb-off, the bf16 train rows in a process without XLA's command buffers, runs alone now:
+    # session 21 found command buffers no part of the train step's time)
+    parts = [("torch", 0.4, PLAN), ("jax", 1.0, PLAN)]
     for part, share, plan in parts:
         budget = max(10.0, left() * share) if part == "torch" else left()
-        if PLAN == "final" and plan == "final" and part == "jax":
-            budget = max(10.0, budget - (40 if TINY else 110))
         env = dict(os.environ)
         if plan == "train-cb-off":
             env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_gpu_enable_command_buffer=").strip()
