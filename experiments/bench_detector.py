@@ -18,7 +18,10 @@ predictor of both is set to a fixed, input-independent distribution: background 
 the other 77 classes at ~1e-5, i.e. 3 candidate boxes per RoI pass the 0.001 threshold (3000 per image).
 A train row's images/s is the mean over 58 steps taken one at a time after the first two (both frameworks, the
 same fixed batch; ``img_per_s_first8``: the median of the first 8, what rows before session 21 reported),
-because the step changes as the model trains (see train_stretch).
+because the step changes as the model trains (see train_stretch). ``img_per_s_loop`` beside it: the same 58
+steps again from the same state, run the way a training loop runs them (step i launched before step i - 1's
+loss is read: ``jaxdet.train``'s loop; torchvision the same way), so the host's dispatch overlaps the device's
+work (see train_loop_stretch); its ratio is the ``speedup_loop`` of the summary lines.
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
@@ -45,6 +48,7 @@ Usage:
 """
 from __future__ import annotations
 
+import copy
 import json
 import os
 import subprocess
@@ -183,6 +187,25 @@ def train_stretch(step):
     return ts
 
 
+def train_loop_stretch(launch, fetch):
+    """Seconds per step of ``TRAIN_STEPS`` steps run as a training loop runs them: step i is launched, then step
+    i - 1's loss is fetched to the host (``fetch``), so one step is in flight while the host logs the last
+    (``jaxdet.train``'s loop; the same pattern for torchvision, whose reference loop reads ``loss.item()`` every
+    step). The host's dispatch of a step overlaps the device's work on the one before, which the steps one at a
+    time (train_stretch) leave on the device's clock: session 21's H100 profile put 1.9-3.1 ms of the
+    jaxdet step's 26 ms one at a time there (0.8-0.9 ms with a step in flight). Callers run it over the same
+    steps as train_stretch (from the same state), so both rates see the same drift."""
+    t0 = time.perf_counter()
+    prev = None
+    for _ in range(TRAIN_STEPS):
+        out = launch()
+        if prev is not None:
+            fetch(prev)
+        prev = out
+    fetch(prev)
+    return (time.perf_counter() - t0) / TRAIN_STEPS
+
+
 def pipelined(launch, wait, reps, both=False):
     """Seconds per call of ``reps`` calls of ``launch()`` back to back, then one ``wait(last result)``: the rate
     of a loop that does not wait for each step (a training loop; a stream of batches), where the host's
@@ -312,6 +335,10 @@ def run_jax():
             carry[:] = [p, o, s]
             return m
 
+        # a copy of the train state now, and a function that makes the next step start from it again (the
+        # step donates its state, so the copy is taken fresh and used once)
+        step.snapshot = lambda: jax.block_until_ready(jax.tree.map(jnp.copy, list(carry)))
+        step.restore = lambda snap: carry.__setitem__(slice(None), snap)
         return step, ct, which
 
     def train(dtype, b, tag="default", compiler_options=None, **over):
@@ -319,14 +346,19 @@ def run_jax():
         jax.block_until_ready(step(0))
         jax.block_until_ready(step(1))
         reps = 2 if TINY else (8 if b >= 8 else 10)
+        snap = step.snapshot()
         counter = iter(range(2, 1000))
         ts = train_stretch(lambda: jax.block_until_ready(step(next(counter))))
         t = float(np.mean(ts))
+        step.restore(snap)  # the same steps again (same state, same step indices), as jaxdet.train runs them
+        counter = iter(range(2, 1000))
+        tl = train_loop_stretch(lambda: step(next(counter)), lambda m: float(m["loss"]))
         tp0, tp = pipelined(lambda: step(next(counter)), jax.block_until_ready, reps, both=True)
         m = jax.device_get(step(999))
         emit(kind="result", impl="jaxdet", mode="train", dtype=dtype, batch=b, variant=tag, img_per_s=round(b / t, 2),
              ms_per_step=round(t * 1e3, 2), ms_max=round(max(ts) * 1e3, 2),
-             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_pipelined=round(b / tp, 2),
+             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_loop=round(b / tl, 2),
+             ms_per_step_loop=round(tl * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
              img_per_s_pipelined_first_round=round(b / tp0, 2), compile_s=round(ct, 1),
              train_step=which,
              loss=float(m["loss"]), finite=bool(np.isfinite(float(m["loss"]))))
@@ -950,15 +982,23 @@ def run_torch():
             step()
             step()
             reps = 2 if TINY else (8 if b >= 8 else 10)
+            # the state now, so the loop stretch below runs the same steps (the samplers' draws too: seeded)
+            snap = (copy.deepcopy(model.state_dict()), copy.deepcopy(opt.state_dict()))
+            torch.manual_seed(0)
             ts = train_stretch(step)
             t = float(np.mean(ts))
+            model.load_state_dict(snap[0])
+            opt.load_state_dict(snap[1])
+            torch.manual_seed(0)
+            tl = train_loop_stretch(launch, lambda loss: loss_box.__setitem__(slice(None), [float(loss)]))
             tp = pipelined(launch, lambda _: sync(), reps)
         finally:
             for p in frozen:
                 p.requires_grad_(True)
         emit(kind="result", impl="torchvision", mode="train", dtype=dtype, batch=b, variant=tag,
              img_per_s=round(b / t, 2), ms_per_step=round(t * 1e3, 2), ms_max=round(max(ts) * 1e3, 2),
-             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_pipelined=round(b / tp, 2),
+             img_per_s_first8=round(b / float(np.median(ts[:8])), 2), img_per_s_loop=round(b / tl, 2),
+             ms_per_step_loop=round(tl * 1e3, 2), img_per_s_pipelined=round(b / tp, 2),
              loss=loss_box[0])
 
     def infer_post(dtype, b, post):
@@ -1013,8 +1053,11 @@ def summarize(lines):
                 ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:
             extra = {}
+            if r.get("img_per_s_loop") and ref.get("img_per_s_loop"):
+                extra.update(jaxdet_loop=r["img_per_s_loop"], torchvision_loop=ref["img_per_s_loop"],
+                             speedup_loop=round(r["img_per_s_loop"] / ref["img_per_s_loop"], 2))
             if r.get("img_per_s_pipelined") and ref.get("img_per_s_pipelined"):
-                extra = dict(jaxdet_pipelined=r["img_per_s_pipelined"], torchvision_pipelined=ref["img_per_s_pipelined"],
+                extra.update(jaxdet_pipelined=r["img_per_s_pipelined"], torchvision_pipelined=ref["img_per_s_pipelined"],
                              speedup_pipelined=round(r["img_per_s_pipelined"] / ref["img_per_s_pipelined"], 2))
             emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],
                  torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2), **extra)
