@@ -28,7 +28,8 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), the train step with
-  each stage's last ReLU and its pool as two ops (relu_pool=separate, session 21's A/B), inference with conv1_1
+  each stage's last ReLU and its pool as two ops (relu_pool=separate, session 21's A/B), the train step with
+  conv1_1's weight gradient by jaxdet's Pallas kernel (conv1_1_bwd=kernel, session 22), inference with conv1_1
   by XLA instead of jaxdet's kernel, per-stage costs, fp32, post-NMS 300, RoIAlign, hard NMS (session 20's
   relu_grad / pool_bwd / command-buffer rows are gone: within noise in session 21); --plan=train-cb-off: the
   bf16 train rows with XLA's command buffers off (XLA_FLAGS
@@ -38,7 +39,8 @@ Usage:
   torchvision's bf16 batch-8 train steps as the reference; --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
   train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
   temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
-  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, and the pools; --trunk-ops=pools: the pools
+  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, its weight-gradient kernel's launch shapes
+  against XLA's, and the pools; --trunk-ops=pools: the pools
   alone), --proposals the proposal stage
   with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
@@ -556,6 +558,31 @@ def run_jax():
                         continue
                     emit(kind="conv1_sweep", dtype=dtype, batch=b, variant=variant, tile=tile, warps=warps,
                          ms=round(t, 3), vs_cudnn=round(t_direct / t, 2), max_abs_diff_to_direct=err)
+        # conv1_1's kernel + bias gradients (the train step's, ReLU mask included): XLA's mask pass and cuDNN's
+        # transposed convolution (jaxdet.ops.conv.BACKWARD = "xla") against the Pallas weight-gradient kernel
+        # ("kernel") at each launch shape, pipelined
+        y = jax.jit(lambda x, k: conv3x3_relu(x, k, zb))(x, k)
+        gy = jnp.asarray(rng.normal(size=y.shape), dt)
+        wx = jax.jit(lambda x, y, g: conv_mod._wgrad_xla(x, y, g, True))
+        want = wx(x, y, gy)
+        t_x = pipelined(lambda: wx(x, y, gy), jax.block_until_ready, 30) * 1e3
+        emit(kind="conv1_wgrad_sweep", dtype=dtype, batch=b, variant="xla", ms=round(t_x, 3))
+        for tile in (64, 128, 256):
+            for warps in (2, 4, 8):
+                if left() < 12:
+                    return
+                fn = jax.jit(lambda x, y, g, _t=tile, _w=warps: conv_mod._wgrad_pallas(x, y, g, True, tile=_t,
+                                                                                        warps=_w))
+                try:
+                    got = fn(x, y, gy)
+                    err = max(float(jnp.max(jnp.abs(a.astype(jnp.float32) - w.astype(jnp.float32))))
+                              for a, w in zip(got, want))
+                    t = pipelined(lambda: fn(x, y, gy), jax.block_until_ready, 30) * 1e3
+                except Exception as e:  # noqa: BLE001 - a launch shape Triton rejects is a result too
+                    emit(kind="conv1_wgrad_sweep", tile=tile, warps=warps, error=repr(e)[:300])
+                    continue
+                emit(kind="conv1_wgrad_sweep", dtype=dtype, batch=b, variant="kernel", tile=tile, warps=warps,
+                     ms=round(t, 3), vs_xla=round(t_x / t, 2), max_abs_diff_to_xla=err)
         pools(dt, b, hw)
 
     def pools(dt, b, hw):
@@ -808,6 +835,11 @@ def run_jax():
         guarded(f"jax train bf16 b{t0} frozen_stages=2 {rp}", lambda: with_switch(
             "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train(
                 "bfloat16", t0, f"frozen_stages=2 {rp}", frozen_stages=2)), need_train)
+        # conv1_1's kernel and bias gradients by jaxdet's Pallas weight-gradient kernel (session 22, untimed
+        # when written: jaxdet.ops.conv.BACKWARD, default "xla"); conv1 is frozen in the frozen rows
+        wk = "conv1_1_bwd=kernel"
+        guarded(f"jax train bf16 b{t0} {wk}", lambda: with_switch(
+            "jaxdet.ops.conv", "BACKWARD", "kernel", lambda: train("bfloat16", t0, wk)), need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)
@@ -1045,10 +1077,10 @@ def summarize(lines):
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
         jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=",
-                       "command_buffers=", "relu_pool=")
+                       "command_buffers=", "relu_pool=", "conv1_1_bwd=")
         if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
-        for only in (" conv_impl=", " relu_grad=", " command_buffers=", " relu_pool="):  # jaxdet-only variants
+        for only in (" conv_impl=", " relu_grad=", " command_buffers=", " relu_pool=", " conv1_1_bwd="):  # jaxdet-only variants
             if ref is None and only in v:
                 ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:

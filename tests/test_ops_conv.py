@@ -99,14 +99,59 @@ def test_bfloat16_rounds_once_from_float32_accumulation():
     np.testing.assert_allclose(np.asarray(y.astype(jnp.float32)), want, rtol=2 ** -8, atol=1e-6)
 
 
-@pytest.mark.parametrize("impl", ["interpret", "xla"])
-def test_gradients_match_float64_reference(impl):
+@pytest.mark.parametrize("impl,backward", [("interpret", "xla"), ("interpret", "kernel"), ("xla", "xla")])
+def test_gradients_match_float64_reference(monkeypatch, impl, backward):
+    from jaxdet.ops import conv
+
+    monkeypatch.setattr(conv, "BACKWARD", backward)
     x, k, b = _data((2, 4, 32, 3), 16, seed=3)
     g = np.random.default_rng(4).normal(size=(2, 4, 32, 16)).astype(np.float32)
     f = lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, impl=impl) * g)  # noqa: E731
     got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(x, k, b)
     for a, want in zip(got, ref_grads(x, k, b, g)):
         np.testing.assert_allclose(np.asarray(a), want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("relu", [True, False])
+@pytest.mark.parametrize("shape,cout,tile", [((2, 4, 64, 3), 16, 32),   # 2 tiles per row, borders everywhere
+                                             ((1, 3, 96, 4), 64, None),  # RGB-D, 3 tiles of 32
+                                             ((1, 2, 128, 1), 32, 64)])  # one channel
+def test_weight_gradient_kernel_matches_float64_reference(relu, shape, cout, tile):
+    """conv1_1's kernel and bias gradients by the Pallas weight-gradient kernel (BACKWARD = "kernel"): float32
+    against the float64 reference, bfloat16 against XLA's transposed convolution of the same masked cotangent."""
+    from jaxdet.ops import conv
+
+    x, k, b = _data(shape, cout, seed=11)
+    g = np.random.default_rng(12).normal(size=shape[:3] + (cout,)).astype(np.float32)
+    y = ops.conv3x3_relu(x, k, b, relu=relu, impl="xla")
+    dk, db = jax.jit(lambda *a: conv._wgrad_pallas(*a, relu, interpret=True, tile=tile))(x, y, g)
+    assert dk.shape == k.shape and db.shape == b.shape and dk.dtype == db.dtype == jnp.float32
+    if relu:
+        _, dk_ref, db_ref = ref_grads(x, k, b, g)
+    else:  # no mask: the reference's gradients of the linear map
+        x64, g64 = np.asarray(x, np.float64), np.asarray(g, np.float64)
+        xp = np.pad(x64, ((0, 0), (1, 1), (1, 1), (0, 0)))
+        h, w = shape[1:3]
+        dk_ref = np.stack([np.stack([np.einsum("nhwc,nhwo->co", xp[:, dy:dy + h, dx:dx + w], g64)
+                                     for dx in range(3)]) for dy in range(3)])
+        db_ref = g64.sum(axis=(0, 1, 2))
+    np.testing.assert_allclose(np.asarray(dk), dk_ref, rtol=1e-5, atol=2e-5)
+    np.testing.assert_allclose(np.asarray(db), db_ref, rtol=1e-5, atol=2e-5)
+    xb, yb, gb = (jnp.asarray(a, jnp.bfloat16) for a in (x, y, g))
+    dkb, dbb = conv._wgrad_pallas(xb, yb, gb, relu, interpret=True, tile=tile)
+    dkx, dbx = conv._wgrad_xla(xb, yb, gb, relu)
+    assert dkb.dtype == dbb.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(dkb, np.float32), np.asarray(dkx, np.float32), rtol=2e-2, atol=2e-2)
+    np.testing.assert_allclose(np.asarray(dbb, np.float32), np.asarray(dbx, np.float32), rtol=2e-2, atol=2e-2)
+
+
+def test_unknown_backward_is_named(monkeypatch):
+    from jaxdet.ops import conv
+
+    monkeypatch.setattr(conv, "BACKWARD", "cudnn")
+    x, k, b = _data((1, 2, 32, 3), 16)
+    with pytest.raises(ValueError, match="BACKWARD"):
+        jax.grad(lambda k: jnp.sum(ops.conv3x3_relu(x, k, b, impl="interpret")))(k)
 
 
 def test_gradients_match_torch_conv2d_backward():
@@ -173,10 +218,12 @@ def test_vgg_conv1_1_by_the_kernel_equals_nnx_conv(monkeypatch):
     np.testing.assert_allclose(np.asarray(block(x)), want, rtol=1e-5, atol=1e-5)
 
 
-def test_auto_lowers_to_the_kernel_on_gpu_only():
+def test_auto_lowers_to_the_kernel_on_gpu_only(monkeypatch):
     # Lowered for a GPU (no GPU needed: Pallas lowers the kernel to Triton here), the forward and the weight
     # gradient run the kernel; lowered for a CPU they are XLA's convolution, as is impl="xla" on a GPU.
     from jax import export
+
+    from jaxdet.ops import conv
 
     unsafe = [export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")]
     x = jnp.zeros((2, 16, 64, 3), jnp.bfloat16)
@@ -186,7 +233,15 @@ def test_auto_lowers_to_the_kernel_on_gpu_only():
     lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(x, k, b).mlir_module()  # noqa
     assert lower(fwd, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
-    from jaxdet.ops import conv
+    assert "jaxdet_conv3x3_wgrad" not in lower(grad, "cuda", disabled_checks=unsafe)
+    # with BACKWARD = "kernel" the kernel's gradient is the weight-gradient kernel on a GPU (no convolution
+    # left: the input's gradient is dead), XLA's transposed convolution on a CPU
+    monkeypatch.setattr(conv, "BACKWARD", "kernel")
+    gk = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)  # a fresh trace
+    text = lower(gk, "cuda", disabled_checks=unsafe)
+    assert "jaxdet_conv3x3_wgrad" in text and "stablehlo.convolution" not in text
+    text = lower(gk, "cpu")
+    assert "xla.gpu.triton" not in text and text.count("stablehlo.convolution") == 2
     for variant, tile, warps in (("dot", 64, 4), ("dot", 32, 2), ("rank1", 64, 8)):  # the other forms lower too
         f = lambda x, k, b, _a=(variant, tile, warps): conv._conv_pallas(  # noqa: E731
             x, k, b, True, variant=_a[0], tile=_a[1], warps=_a[2])

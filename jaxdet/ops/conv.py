@@ -19,7 +19,12 @@ otherwise, and on other backends, ``lax.conv_general_dilated`` as flax's ``nnx.C
 products are exact (bfloat16 / float16 operands on the tensor cores; float32 ones by IEEE FMAs), its sums
 float32, and it rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient
 (custom VJP): the ReLU mask from the saved output, then XLA's transposed convolutions for the input and kernel,
-on every backend.
+on every backend; with ``BACKWARD = "kernel"`` the kernel and bias gradients on an NVIDIA GPU come from one more
+Pallas kernel instead (:func:`_wgrad_pallas`), which reads the cotangent and the saved output once and never
+writes the masked cotangent (on session 21's H100 profile of the bf16 batch-8 train step, conv1_1's backward was
+a 0.68 ms mask-and-bias pass writing that 637 MB array plus cuDNN's 0.36 ms weight gradient reading it back;
+the kernel's floor is its 1.27 GB of reads, ~0.4 ms). The input's gradient stays XLA's (the trunk never needs
+it: the images are not differentiated, so XLA drops it).
 """
 from __future__ import annotations
 
@@ -36,6 +41,11 @@ VARIANT = "dot"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2
 TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
 WARPS = 4  # the best of 2 / 4 / 8 at tile 128 on an H100 (session 19's sweep: 0.29-0.30 ms for all)
 _DIMS = ("NHWC", "HWIO", "NHWC")
+# The kernel and bias gradients: "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU) or
+# "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel runs; XLA elsewhere). Not yet timed
+# on a GPU (session 22 had no device time): "xla" until a bench row says otherwise
+# (experiments/bench_detector.py --plan=final times the train step with "kernel" beside it). Read at trace time.
+BACKWARD = "xla"
 
 
 def conv3x3_kernel_applies(x_shape, cout: int) -> bool:
@@ -130,6 +140,72 @@ def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, varian
                           **kw)(xp, wk, bias.astype(jnp.float32))
 
 
+def _wgrad_kernel(x_ref, y_ref, g_ref, dk_ref, db_ref, *, cin: int, tile: int, relu: bool, hp: int, wp: int,
+                  tiles: int):
+    """Weight-gradient program (n, h): output row h of image n, all ``tiles`` column tiles of ``tile`` pixels
+    in turn. Each tile's cotangent ``g [tile, Cout]`` is masked by the saved output (``y > 0``: the ReLU's
+    gradient) in registers, and its transposed im2col patch ``[KP, tile]`` (gathered from the channel planes
+    ``x_ref [B, Cin * (H + 2) * (W + 2)]`` as the forward's) times it adds to the row's kernel gradient
+    ``[KP, Cout]`` (tensor cores for bfloat16 / float16, float32 sums); the masked cotangent's column sums
+    add to its bias gradient. Writes the row's partial sums ``dk_ref [B, H, KP, Cout]``, ``db_ref [B, H,
+    Cout]`` (float32), which XLA adds up."""
+    from jax.experimental import pallas as pl
+
+    n, h = pl.program_id(0), pl.program_id(1)
+    kp, cout = dk_ref.shape[-2], dk_ref.shape[-1]
+    k = jnp.minimum(lax.broadcasted_iota(jnp.int32, (kp, tile), 0), 9 * cin - 1)  # padded rows: dropped later
+    px = lax.broadcasted_iota(jnp.int32, (kp, tile), 1)
+    dy, dx, c = k // (3 * cin), (k // cin) % 3, k % cin
+    base = c * (hp * wp) + (h + dy) * wp + px + dx
+
+    def body(j, acc):
+        ak, ab = acc
+        gv = g_ref[n, h, pl.ds(j * tile, tile), :]
+        if relu:
+            gv = jnp.where(y_ref[n, h, pl.ds(j * tile, tile), :] > 0, gv, jnp.zeros_like(gv))
+        patch = x_ref[n, base + j * tile]
+        ak = ak + jnp.dot(patch, gv, preferred_element_type=jnp.float32)
+        return ak, ab + jnp.sum(gv.astype(jnp.float32), axis=0)
+
+    ak, ab = lax.fori_loop(0, tiles, body, (jnp.zeros((kp, cout), jnp.float32), jnp.zeros((cout,), jnp.float32)))
+    dk_ref[n, h, :, :] = ak
+    db_ref[n, h, :] = ab
+
+
+def _wgrad_pallas(x, y, g, relu: bool, interpret: bool = False, *, tile: int | None = None,
+                  warps: int | None = None):
+    """(dkernel [3, 3, Cin, Cout], dbias [Cout]) of ``conv3x3_relu`` from its input ``x``, saved output ``y``
+    and the cotangent ``g`` (both [B, H, W, Cout]), in x's dtype: the kernel of :func:`_wgrad_kernel` over a
+    (B, H) grid, then the sum of its per-row partials (float32) by XLA."""
+    from jax.experimental import pallas as pl
+
+    b, h, w, cin = x.shape
+    cout = g.shape[-1]
+    tile = tile or _tile(w)
+    if w % tile:
+        raise ValueError(f"tile {tile} does not divide W = {w}")
+    kp = max(16, 1 << (9 * cin - 1).bit_length())
+    xp = jnp.pad(jnp.transpose(x, (0, 3, 1, 2)), ((0, 0), (0, 0), (1, 1), (1, 1))).reshape(b, -1)
+    body = functools.partial(_wgrad_kernel, cin=cin, tile=tile, relu=relu, hp=h + 2, wp=w + 2, tiles=w // tile)
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps or WARPS, num_stages=1)
+    dk, db = pl.pallas_call(
+        body, out_shape=(jax.ShapeDtypeStruct((b, h, kp, cout), jnp.float32),
+                         jax.ShapeDtypeStruct((b, h, cout), jnp.float32)),
+        grid=(b, h), interpret=interpret, name="jaxdet_conv3x3_wgrad", **kw)(xp, y, g.astype(x.dtype))
+    dk = jnp.sum(dk, axis=(0, 1))[:9 * cin].reshape(3, 3, cin, cout)
+    return dk.astype(x.dtype), jnp.sum(db, axis=(0, 1)).astype(x.dtype)
+
+
+def _wgrad_xla(x, y, g, relu: bool):
+    """The same gradients as :func:`_wgrad_pallas` by the ReLU mask and XLA's transposed convolution."""
+    gz = (jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g).astype(x.dtype)
+    (dk,) = jax.linear_transpose(lambda k: _conv(x, k), jnp.zeros((3, 3, x.shape[-1], g.shape[-1]), x.dtype))(gz)
+    return dk.astype(x.dtype), jnp.sum(gz.astype(jnp.float32), axis=(0, 1, 2)).astype(x.dtype)
+
+
 @functools.lru_cache(maxsize=None)
 def _fused(relu: bool, impl: str):
     """The custom-VJP op for one (relu, impl): impl "auto" (kernel on CUDA, XLA elsewhere) or "interpret"
@@ -151,11 +227,18 @@ def _fused(relu: bool, impl: str):
 
     def bwd(res, g):
         x, kernel, y = res
+        if BACKWARD not in ("xla", "kernel"):
+            raise ValueError(f"jaxdet.ops.conv.BACKWARD must be 'xla' or 'kernel', got {BACKWARD!r}")
         gz = jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g
         gz = gz.astype(x.dtype)
-        db = jnp.sum(gz.astype(jnp.float32), axis=(0, 1, 2))
-        (dk,) = jax.linear_transpose(lambda k: _conv(x, k), kernel)(gz)
         (dx,) = jax.linear_transpose(lambda a: _conv(a, kernel), x)(gz)
+        if BACKWARD == "xla":
+            dk, db = _wgrad_xla(x, y, g, relu)
+        elif impl == "interpret":
+            dk, db = _wgrad_pallas(x, y, g, relu, interpret=True)
+        else:
+            dk, db = lax.platform_dependent(x, y, g, cuda=lambda a, o, c: _wgrad_pallas(a, o, c, relu),
+                                            default=lambda a, o, c: _wgrad_xla(a, o, c, relu))
         return dx.astype(x.dtype), dk.astype(kernel.dtype), db.astype(x.dtype)
 
     op.defvjp(fwd, bwd)
