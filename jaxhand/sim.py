@@ -59,8 +59,11 @@ sensor, so only the C variant of the XML has it; sensors do not change the dynam
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import math
+import sys
 from typing import Optional
 
 import jax
@@ -430,6 +433,22 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         f"<actuator>\n{chr(10).join(p.actuator for p in all_parts)}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
 
 
+def _mjx():
+    """``mujoco.mjx``, imported without the lines its optional Warp backend prints to stdout when NVIDIA Warp is
+    not installed ("Failed to import warp: ..."): jaxhand runs MJX's JAX backend only, so they are noise in a
+    user's output. Anything else the import prints is passed on."""
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    rest = [ln for ln in buf.getvalue().splitlines()
+            if not ln.startswith(("Failed to import warp:", "Failed to import mujoco_warp:"))]
+    if rest:
+        print("\n".join(rest))
+    return mjx
+
+
 def _cpu_device():
     """The host CPU device (the C path's JAX helpers run there), or the default device if JAX hides it."""
     try:
@@ -639,8 +658,7 @@ class GraspValidator:
 
         Raises: RuntimeError if the build still produced tracers (nothing is cached then)."""
         if self._mjx_model is None:
-            from mujoco import mjx
-
+            mjx = _mjx()
             with jax.ensure_compile_time_eval():
                 mx = mjx.put_model(self.model)
             if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(mx)):
@@ -652,8 +670,7 @@ class GraspValidator:
     def _rollout_one(self, mx, c1, qpos_object=None, force=None):
         """One candidate's MJX rollout; ``qpos_object`` ``[7]`` (optional): the object's initial free-joint
         pose instead of the model's; ``force``: the disturbance magnitude instead of this object's."""
-        from mujoco import mjx
-
+        mjx = _mjx()
         ck = jnp.asarray(self.config.checkpoints, jnp.int32)
         obj_g = jnp.asarray(self.object_geoms)
         hand_g = jnp.asarray(self.hand_geoms)

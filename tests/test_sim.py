@@ -377,3 +377,17 @@ def test_neighbour_shift_and_tilt_match_mujoco(cube_validation):
     assert (alone["neighbour_shift"] == 0).all() and (alone["neighbour_tilt"] == 0).all()
     far = sim.GraspValidator(cv["hand"], cv["spec"], obstacles=at(1.0)).validate_c(good, nthread=2).numpy()
     assert (far["neighbour_shift"] < 1e-3).all() and (far["neighbour_tilt"] < 1e-2).all()
+
+
+def test_mjx_import_prints_no_warp_noise():
+    """MJX's optional Warp backend prints "Failed to import warp" when NVIDIA Warp is absent; jaxhand's import
+    of MJX keeps that out of a user's output (and passes anything else on)."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import jaxhand.sim as s; m = s._mjx(); assert m.__name__ == 'mujoco.mjx'; print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
