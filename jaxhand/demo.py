@@ -155,7 +155,8 @@ def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False
             if t is not None:
                 d["localization_error_mm"] = float(1000 * np.linalg.norm(np.asarray(d["position"]) - t[1]))
     out = Path(out_dir)
-    files = report.write_report(res, out, frame.rgb, extra={"ground_truth": gt, "scene": "default"})
+    files = report.write_report(res, out, frame.rgb, extra={"ground_truth": gt, "scene": "default"},
+                                score_threshold=cfg.score_threshold)
     cv2.imwrite(str(out / "scene.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     if say:
         say(f"done: status {res.status}, executed grasp success {res.success}; wrote {', '.join(files)} to {out}")
@@ -172,7 +173,7 @@ def run_on_files(rgb_path, depth_path, camera_path, out_dir="out", *, checkpoint
     say = _progress(quiet)
     det = _detector(checkpoint)
     res = pipeline.run(rgb, depth, intr, T, det, cfg, table_z=table_z, progress=say)
-    files = report.write_report(res, out_dir, rgb)
+    files = report.write_report(res, out_dir, rgb, score_threshold=cfg.score_threshold)
     if say:
         say(f"done: status {res.status} ({res.message or 'grasp executed'}); wrote {', '.join(files)}")
     return json.loads((Path(out_dir) / "report.json").read_text())

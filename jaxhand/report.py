@@ -16,17 +16,36 @@ __all__ = ["write_report", "draw_detections"]
 _PHASES = ("approach", "close", "lift", "hold", "disturb", "end")
 
 
-def draw_detections(rgb: np.ndarray, detections: list, target: Optional[int]) -> np.ndarray:
-    """RGB uint8 copy of ``rgb`` with every detection's box, class and score; the target drawn thicker."""
+def draw_detections(rgb: np.ndarray, detections: list, target: Optional[int], score_threshold: float = 0.3
+                    ) -> np.ndarray:
+    """RGB uint8 copy of ``rgb`` with the detections at ``score_threshold`` or above (the ones the pipeline
+    considers; :class:`jaxhand.pipeline.PipelineConfig.score_threshold`) and the target, each box in a colour
+    of its class with "class score"; the target thick and red. The detector returns up to 100 boxes down to
+    score 0.001 (soft-NMS keeps the overlapping ones at lowered scores, as evaluation wants), which would bury
+    the picture, so the rest are left out and counted in the corner. Lower scores are drawn first, so the best
+    box of a cluster ends up on top."""
+    from jaxdet.visualize import class_color
+
     img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
-    for i, d in enumerate(detections):
+    names = sorted({d["class_name"] for d in detections})
+    shown = [i for i, d in enumerate(detections) if d["score"] >= score_threshold or i == target]
+    for i in sorted(shown, key=lambda i: (i == target, detections[i]["score"])):
+        d = detections[i]
         x0, y0, x1, y1 = (int(round(v)) for v in d["box"])
-        colour = (0, 0, 255) if i == target else (0, 200, 0)
-        cv2.rectangle(img, (x0, y0), (x1, y1), colour, 3 if i == target else 1)
-        label = f"{d['class_name']} {d['score']:.2f}"
+        r, g, b = class_color(names.index(d["class_name"]))
+        colour = (0, 0, 255) if i == target else (b, g, r)
+        cv2.rectangle(img, (x0, y0), (x1, y1), colour, 3 if i == target else 2)
+        label = f"{d['class_name']} {d['score']:.2f}" + (" (target)" if i == target else "")
         (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
         cv2.rectangle(img, (x0, max(y0 - th - 4, 0)), (x0 + tw + 2, max(y0, th + 4)), colour, -1)
         cv2.putText(img, label, (x0 + 1, max(y0 - 3, th + 1)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+    left_out = len(detections) - len(shown)
+    if left_out:
+        note = f"{left_out} detections below {score_threshold:.2f} not drawn"
+        (tw, th), _ = cv2.getTextSize(note, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        cv2.rectangle(img, (0, img.shape[0] - th - 8), (tw + 8, img.shape[0]), (0, 0, 0), -1)
+        cv2.putText(img, note, (4, img.shape[0] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
                     cv2.LINE_AA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
@@ -97,12 +116,15 @@ def _md(report: dict, pictures: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_report(result, out_dir, rgb: Optional[np.ndarray] = None, *, extra: Optional[dict] = None) -> dict:
+def write_report(result, out_dir, rgb: Optional[np.ndarray] = None, *, extra: Optional[dict] = None,
+                 score_threshold: float = 0.3) -> dict:
     """Writes the pictures, ``report.json`` and ``report.md`` of a :class:`jaxhand.pipeline.PipelineResult`.
 
     Args:
       result: the pipeline's result. out_dir: directory (created). rgb: the input image for
         ``detections.png``. extra: more keys merged into the JSON report (e.g. ground truth).
+        score_threshold: the lowest score drawn in ``detections.png`` (pass the run's
+        ``PipelineConfig.score_threshold``; the target is drawn whatever its score).
 
     Returns: dict of the files written (name -> path).
     """
@@ -111,7 +133,8 @@ def write_report(result, out_dir, rgb: Optional[np.ndarray] = None, *, extra: Op
     files = {}
     if rgb is not None:
         p = out / "detections.png"
-        cv2.imwrite(str(p), cv2.cvtColor(draw_detections(rgb, result.detections, result.target), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(p), cv2.cvtColor(draw_detections(rgb, result.detections, result.target, score_threshold),
+                                           cv2.COLOR_RGB2BGR))
         files["detections.png"] = str(p)
     if result.frames:
         p = out / "grasp.png"

@@ -220,6 +220,23 @@ def test_unknown_target_class_rejected():
         pipeline.default_config(target="giraffe")
 
 
+def test_detections_picture_draws_what_the_pipeline_considers():
+    """detections.png: boxes at the score threshold or above and the target (whatever its score); the
+    detector's many low-score soft-NMS leftovers are not drawn (they buried the demo's picture)."""
+    rgb = np.full((120, 160, 3), 128, np.uint8)
+    dets = [{"box": [10.0, 60.0, 50.0, 100.0], "score": 0.9, "class_name": "cup"},
+            {"box": [100.0, 60.0, 140.0, 100.0], "score": 0.05, "class_name": "bowl"},
+            {"box": [60.0, 70.0, 90.0, 110.0], "score": 0.02, "class_name": "cube"}]
+    img = report.draw_detections(rgb, dets, target=None, score_threshold=0.3)
+    changed = np.any(img != rgb, axis=-1)
+    assert changed[80, 10] and not changed[80, 100] and not changed[80, 140] and not changed[90, 60]
+    assert changed[-3:, :40].any()  # the note of what was left out
+    img = report.draw_detections(rgb, dets, target=2, score_threshold=0.3)
+    changed = np.any(img != rgb, axis=-1)
+    assert changed[90, 60] and tuple(img[90, 60]) == (255, 0, 0) and not changed[80, 100]  # target: red
+    assert np.any(report.draw_detections(rgb, dets, None, 0.0) != rgb, axis=-1)[80, 100]  # threshold 0: all
+
+
 def test_report_files_and_fields(frame, tmp_path):
     s, f, dets = frame
     r = pipeline.PipelineResult(status="out_of_reach", message="far", detections=[
