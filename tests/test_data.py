@@ -73,6 +73,30 @@ def test_coco_reader_errors(coco_files, tmp_path):
         coco.load_coco(str(tmp_path / "nope.json"), root)
 
 
+def test_missing_images_error_names_the_folder_that_holds_them(tmp_path):
+    """The usual slip (the dataset's folder given for its images folder, as jaxhand render-dataset lays
+    out DIR/images + DIR/annotations): the error says where every file is."""
+    (tmp_path / "images").mkdir()
+    (tmp_path / "annotations").mkdir()
+    for name in ("a.png", "b.png"):
+        cv2.imwrite(str(tmp_path / "images" / name), np.zeros((8, 8, 3), np.uint8))
+    ann = {"images": [{"id": 1, "file_name": "a.png", "width": 8, "height": 8},
+                      {"id": 2, "file_name": "b.png", "width": 8, "height": 8}],
+           "annotations": [], "categories": [{"id": 1, "name": "cube"}]}
+    path = tmp_path / "annotations" / "train.json"
+    path.write_text(json.dumps(ann))
+    want = f"2 of 2 image files are missing under {tmp_path}.*all 2 are under {tmp_path / 'images'}"
+    with pytest.raises(FileNotFoundError, match=want):
+        coco.load_coco(str(path), str(tmp_path))
+    with pytest.raises(FileNotFoundError, match=want):  # found from the annotation file's place too
+        coco.load_coco(str(path), str(tmp_path / "elsewhere"))
+    assert len(coco.load_coco(str(path), str(tmp_path / "images")).records) == 2
+    os.remove(tmp_path / "images" / "b.png")
+    with pytest.raises(FileNotFoundError) as e:  # not all there: no hint
+        coco.load_coco(str(path), str(tmp_path))
+    assert "pass that" not in str(e.value)
+
+
 def _voc_xml(fname, w, h, objs):
     o = "".join(
         f"<object><name>{n}</name><difficult>{int(d)}</difficult><bndbox><xmin>{b[0]}</xmin><ymin>{b[1]}</ymin>"

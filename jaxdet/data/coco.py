@@ -187,9 +187,27 @@ def load_coco(
         ))
     if missing:
         shown = ", ".join(missing[:5])
+        hint = _images_root_hint(images_root, ann_path, [f for f, _, _ in images.values()])
         raise FileNotFoundError(f"{ann_path}: {len(missing)} of {len(images)} image files are missing under "
-                                f"{images_root}: {shown}{' ...' if len(missing) > 5 else ''}")
+                                f"{images_root}: {shown}{' ...' if len(missing) > 5 else ''}{hint}")
     return DetectionDataset(records, names, cat_ids, source=str(ann_path))
+
+
+def _images_root_hint(images_root, ann_path, fnames) -> str:
+    """", all found under D: pass --images-root D" when a usual place for the images (a subfolder ``images``,
+    ``JPEGImages``, ``train2017`` / ``val2017`` of the given root or of the annotation file's dataset folder)
+    holds every file; else "" (the common slip: the dataset's folder given for its images folder)."""
+    roots = [str(images_root)] + [os.path.dirname(os.path.dirname(os.path.abspath(ann_path)))]
+    seen = set()
+    for root in roots:
+        for sub in ("images", "JPEGImages", "train2017", "val2017"):
+            cand = os.path.join(root, sub)
+            if cand in seen or os.path.abspath(cand) == os.path.abspath(images_root) or not os.path.isdir(cand):
+                continue
+            seen.add(cand)
+            if all(os.path.isfile(os.path.join(cand, f)) for f in fnames):
+                return f"; all {len(fnames)} are under {cand}: pass that as the images root (--images-root)"
+    return ""
 
 
 def dataset_to_coco(ds: DetectionDataset) -> dict:

@@ -63,7 +63,9 @@ def choose_bucket(hw: tuple[int, int], buckets: Sequence[tuple[int, int]]) -> tu
     """Smallest-area bucket (H, W) with H >= h and W >= w. Raises ValueError if none holds hw."""
     fits = [tuple(b) for b in buckets if b[0] >= hw[0] and b[1] >= hw[1]]
     if not fits:
-        raise ValueError(f"no shape bucket holds a resized image of {hw}; buckets {list(buckets)}")
+        raise ValueError(f"no shape bucket holds a resized image of {hw}; buckets {list(buckets)} (ModelConfig."
+                         f"buckets: set shapes that hold min_size x max_size both ways, or buckets= (empty) for "
+                         f"the default buckets of min_size / max_size)")
     return min(fits, key=lambda b: (b[0] * b[1], b))
 
 
