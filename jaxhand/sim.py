@@ -71,7 +71,12 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from . import cpu_cholesky as _cpu_cholesky
 from . import mjcf as _mjcf
+
+# MJX's batched Choleskys on the CPU: a loop of single-matrix LAPACK calls, not jaxlib 0.10's pool fan-out,
+# which deadlocked a 2-core machine's validation (jaxhand.cpu_cholesky)
+_cpu_cholesky.install()
 
 __all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "BimanualCandidates",
            "ValidationResult",
