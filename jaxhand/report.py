@@ -27,6 +27,7 @@ def draw_detections(rgb: np.ndarray, detections: list, target: Optional[int], sc
     from jaxdet.visualize import class_color
 
     img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
+    fs = 0.4 * min(1.0, max(0.6, min(img.shape[:2]) / 424))  # the label size of a Kinect v2 frame, less on small ones
     names = sorted({d["class_name"] for d in detections})
     shown = [i for i, d in enumerate(detections) if d["score"] >= score_threshold or i == target]
     for i in sorted(shown, key=lambda i: (i == target, detections[i]["score"])):
@@ -36,16 +37,16 @@ def draw_detections(rgb: np.ndarray, detections: list, target: Optional[int], sc
         colour = (0, 0, 255) if i == target else (b, g, r)
         cv2.rectangle(img, (x0, y0), (x1, y1), colour, 3 if i == target else 2)
         label = f"{d['class_name']} {d['score']:.2f}" + (" (target)" if i == target else "")
-        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        (tw, th), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, fs, 1)
         cv2.rectangle(img, (x0, max(y0 - th - 4, 0)), (x0 + tw + 2, max(y0, th + 4)), colour, -1)
-        cv2.putText(img, label, (x0 + 1, max(y0 - 3, th + 1)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
+        cv2.putText(img, label, (x0 + 1, max(y0 - 3, th + 1)), cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 1,
                     cv2.LINE_AA)
     left_out = len(detections) - len(shown)
     if left_out:
-        note = f"{left_out} detections below {score_threshold:.2f} not drawn"
-        (tw, th), _ = cv2.getTextSize(note, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+        note = f"{left_out} below {score_threshold:.2f} not drawn"
+        (tw, th), _ = cv2.getTextSize(note, cv2.FONT_HERSHEY_SIMPLEX, fs, 1)
         cv2.rectangle(img, (0, img.shape[0] - th - 8), (tw + 8, img.shape[0]), (0, 0, 0), -1)
-        cv2.putText(img, note, (4, img.shape[0] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
+        cv2.putText(img, note, (4, img.shape[0] - 5), cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), 1,
                     cv2.LINE_AA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
