@@ -19,7 +19,8 @@ Times are medians in milliseconds per call (after two warm-up calls).
 
 Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--budget-s=S] [--only=roi_pool,nms,...]
   [--n=2000,6000] [--roi-variants] [--channels=C]
-  --quick: small CPU smoke run (tiny maps, 2000 boxes, few repetitions).
+  --quick: small CPU smoke run (tiny maps, 2000 boxes, few repetitions); the default where JAX has no GPU
+  (--full: the GPU-sized workload on the CPU anyway).
   --budget-s: stop starting new measurements after S seconds (a "skipped" line names each one left out).
   --only: comma-separated sections among roi_pool, nms, soft_nms, roi_align (default: all, in that order).
   --roi-only: the old flag, = --only=roi_pool,roi_align.
@@ -44,6 +45,12 @@ import numpy as np
 from jaxdet import ops
 
 QUICK = "--quick" in sys.argv
+if not QUICK and "--full" not in sys.argv and jax.default_backend() == "cpu":
+    # the full workload is sized for a GPU (8 x 38 x 63 x 512 RoI maps, 6000-box NMS, 30 repetitions): over 10
+    # minutes on a 2-core CPU before its first half is done
+    print("bench_ops: no GPU, so the quick CPU run (--quick); --full runs the GPU-sized workload here anyway",
+          file=sys.stderr, flush=True)
+    QUICK = True
 LINES = []
 T_START = time.perf_counter()
 
