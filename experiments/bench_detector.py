@@ -21,7 +21,9 @@ same fixed batch; ``img_per_s_first8``: the median of the first 8, what rows bef
 because the step changes as the model trains (see train_stretch). ``img_per_s_loop`` beside it: the same 58
 steps again from the same state, run the way a training loop runs them (step i launched before step i - 1's
 loss is read: ``jaxdet.train``'s loop; torchvision the same way), so the host's dispatch overlaps the device's
-work (see train_loop_stretch); its ratio is the ``speedup_loop`` of the summary lines.
+work (see train_loop_stretch); its ratio is the ``speedup_loop`` of the summary lines. jaxdet's step index is a
+device array made before the timing, as torchvision's inputs are (``--train-args=host``: made per call, as every
+train row before session 22; the final plan's ``train_args=host`` row times that once).
 
 Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
@@ -173,6 +175,7 @@ def timeit(fn, reps):
 
 
 TRAIN_STEPS = 3 if TINY else 58
+TRAIN_ARGS = ARGS.get("train-args", "device")  # jaxdet's step index: made on the device beforehand, or per call
 
 
 def train_stretch(step):
@@ -331,9 +334,14 @@ def run_jax():
         compiled = lowered.compile(compiler_options=compiler_options)
         ct = time.time() - t0
         carry = [params, other, opt_state]
+        # Every step's index already on the device, as torchvision's inputs are (TRAIN_ARGS = "device"); "host":
+        # jnp.int32(i) made per call, a host-to-device copy the step waits for when steps run one at a time (session
+        # 21's profile: ~1-2.5 ms of the 3.1 ms the GPU sat idle per step were gaps around that copy and the
+        # executable's first copies, 0.6 ms with the index on the device even when pipelined)
+        idx = jax.block_until_ready([jnp.int32(i) for i in range(1001)]) if TRAIN_ARGS == "device" else None
 
         def step(i):
-            p, o, s, m = compiled(carry[0], carry[1], carry[2], batch, jnp.int32(i), lr)
+            p, o, s, m = compiled(carry[0], carry[1], carry[2], batch, idx[i] if idx else jnp.int32(i), lr)
             carry[:] = [p, o, s]
             return m
 
@@ -456,6 +464,15 @@ def run_jax():
             fn()
         finally:
             setattr(module, name, keep)
+
+    def with_global(name, value, fn):
+        """Runs ``fn()`` with this script's global ``name`` set to ``value``."""
+        old = globals()[name]
+        globals()[name] = value
+        try:
+            return fn()
+        finally:
+            globals()[name] = old
 
     def with_switch(module, name, value, fn):
         """Runs ``fn()`` with the constant ``name`` of the module named ``module`` set to ``value``."""
@@ -827,6 +844,9 @@ def run_jax():
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
+        # the step index made per call on the host, as every train row before session 22 did
+        guarded(f"jax train bf16 b{t0} train_args=host", lambda: with_global(
+            "TRAIN_ARGS", "host", lambda: train("bfloat16", t0, "train_args=host")), need_train)
         # session 21's train-step change undone: each stage's last ReLU and its pool as two ops
         # (jaxdet.models.vgg.RELU_POOL = "separate") instead of jaxdet.ops.relu_max_pool_2x2
         rp = "relu_pool=separate"
@@ -1077,10 +1097,11 @@ def summarize(lines):
             continue
         ref = by.get(("torchvision", mode, dt, b, v))
         jaxdet_only = ("roi_pool=", "weights_", "soft_nms=", "conv_impl=", "relu_grad=", "pool_bwd=",
-                       "command_buffers=", "relu_pool=", "conv1_1_bwd=")
+                       "command_buffers=", "relu_pool=", "conv1_1_bwd=", "train_args=")
         if ref is None and v.startswith(jaxdet_only):
             ref = by.get(("torchvision", mode, dt, b, "default"))
-        for only in (" conv_impl=", " relu_grad=", " command_buffers=", " relu_pool=", " conv1_1_bwd="):  # jaxdet-only variants
+        for only in (" conv_impl=", " relu_grad=", " command_buffers=", " relu_pool=", " conv1_1_bwd=",
+                     " train_args="):  # jaxdet-only variants
             if ref is None and only in v:
                 ref = by.get(("torchvision", mode, dt, b, v.split(only)[0]))
         if ref:
@@ -1114,7 +1135,7 @@ def main():
         cmd = [sys.executable, os.path.abspath(__file__), f"--part={part}", f"--budget-s={budget:.0f}",
                f"--t0={time.time():.3f}", f"--plan={plan}"] + (["--tiny"] if TINY else []) + [
                f"--{k}={ARGS[k]}" for k in ("trunk-ops", "pool-ab", "only", "proposals", "nms-ab", "conv-impl",
-                                     "conv-kernel", "sweeps")
+                                     "train-args", "conv-kernel", "sweeps")
                if k in ARGS]
         try:
             p = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget + 120, 60), env=env)
