@@ -37,21 +37,29 @@ def install() -> bool:
     global _INSTALLED
     if _INSTALLED or not needed():
         return _INSTALLED
-    from jax._src.interpreters import mlir
-    from jax._src.lax import linalg as _linalg
+    try:  # JAX internals of the pinned 0.10 line; another version without them keeps JAX's lowering, and a warning
+        from jax._src.interpreters import mlir
+        from jax._src.lax import linalg as _linalg
 
-    single = _linalg._cholesky_cpu_lowering  # jaxlib's rule: the LAPACK potrf FFI call
+        single = _linalg._cholesky_cpu_lowering  # jaxlib's rule: the LAPACK potrf FFI call
+        prim = _linalg.cholesky_p
+    except (ImportError, AttributeError) as e:
+        import warnings
+
+        warnings.warn(f"jaxhand.cpu_cholesky not installed ({e}): batched CPU Choleskys (MJX) may deadlock XLA's "
+                      f"thread pool on a machine with few cores", RuntimeWarning, stacklevel=2)
+        return False
 
     def looped(x):
         flat = x.reshape((-1,) + x.shape[-2:])
-        return lax.map(_linalg.cholesky_p.bind, flat).reshape(x.shape)
+        return lax.map(prim.bind, flat).reshape(x.shape)
 
     def rule(ctx, operand):
         if len(ctx.avals_in[0].shape) == 2:  # one matrix: jaxlib runs it inline already
             return single(ctx, operand)
         return mlir.lower_fun(looped, multiple_results=False)(ctx, operand)
 
-    mlir.register_lowering(_linalg.cholesky_p, rule, platform="cpu")
+    mlir.register_lowering(prim, rule, platform="cpu")
     _INSTALLED = True
     return True
 
