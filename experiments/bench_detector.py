@@ -1110,7 +1110,8 @@ def summarize(lines):
                 extra.update(jaxdet_loop=r["img_per_s_loop"], torchvision_loop=ref["img_per_s_loop"],
                              speedup_loop=round(r["img_per_s_loop"] / ref["img_per_s_loop"], 2))
             if r.get("img_per_s_pipelined") and ref.get("img_per_s_pipelined"):
-                extra.update(jaxdet_pipelined=r["img_per_s_pipelined"], torchvision_pipelined=ref["img_per_s_pipelined"],
+                extra.update(jaxdet_pipelined=r["img_per_s_pipelined"],
+                             torchvision_pipelined=ref["img_per_s_pipelined"],
                              speedup_pipelined=round(r["img_per_s_pipelined"] / ref["img_per_s_pipelined"], 2))
             emit(kind="ratio", mode=mode, dtype=dt, batch=b, variant=v, jaxdet=r["img_per_s"],
                  torchvision=ref["img_per_s"], speedup=round(r["img_per_s"] / ref["img_per_s"], 2), **extra)

@@ -194,9 +194,10 @@ def load_coco(
 
 
 def _images_root_hint(images_root, ann_path, fnames) -> str:
-    """", all found under D: pass --images-root D" when a usual place for the images (a subfolder ``images``,
-    ``JPEGImages``, ``train2017`` / ``val2017`` of the given root or of the annotation file's dataset folder)
-    holds every file; else "" (the common slip: the dataset's folder given for its images folder)."""
+    """The tail of a missing-images error naming the folder to pass instead, when a usual place for the images
+    (a subfolder ``images``, ``JPEGImages``, ``train2017`` or ``val2017`` of the given root or of the annotation
+    file's dataset folder) holds every file; else "". The common slip: the dataset's folder given for its
+    images folder (``jaxhand render-dataset`` writes DIR/images and DIR/annotations)."""
     roots = [str(images_root)] + [os.path.dirname(os.path.dirname(os.path.abspath(ann_path)))]
     seen = set()
     for root in roots:
