@@ -129,19 +129,10 @@ def ref_relu_pool_grad(x, g):
     """float64: the cotangent to each window's first maximum when that maximum is positive (the ReLU's
     gradient there is 1), else nowhere; a window holding NaN gets none."""
     xr = np.maximum(x.astype(np.float64), 0)
-    y, arg = ref_pool(xr)
-    dx = np.zeros(x.shape)
-    b, h2, w2, c = g.shape
-    for n in range(b):
-        for i in range(h2):
-            for j in range(w2):
-                for k in range(c):
-                    win = x[n, 2 * i:2 * i + 2, 2 * j:2 * j + 2, k]
-                    if np.isnan(win).any() or not y[n, i, j, k] > 0:
-                        continue
-                    r, s = arg[n, i, j, k]
-                    dx[n, r, s, k] += g[n, i, j, k]
-    return dx
+    y, _ = ref_pool(xr)
+    b, h, w, c = x.shape
+    nan = np.isnan(x[:, :h // 2 * 2, :w // 2 * 2]).reshape(b, h // 2, 2, w // 2, 2, c).any(axis=(2, 4))
+    return ref_grad(xr, np.where((y > 0) & ~nan, g, 0.0))
 
 
 _rp_vjp = jax.jit(lambda x, g: jax.vjp(ops.relu_max_pool_2x2, x)[1](g)[0])
