@@ -23,13 +23,25 @@ def _windows(x: jax.Array) -> jax.Array:
     return x[:, : 2 * h2, : 2 * w2].reshape(b, h2, 2, w2, 2, c)
 
 
+def _unwindow(dwin: jax.Array, shape) -> jax.Array:
+    """The inverse of :func:`_windows` for a gradient: [B, H // 2, 2, W // 2, 2, C] -> ``shape`` [B, H, W, C],
+    zero in the odd last row / column that floor mode dropped."""
+    b, h2, _, w2, _, c = dwin.shape
+    dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
+    return jnp.pad(dx, ((0, 0), (0, shape[1] - 2 * h2), (0, shape[2] - 2 * w2), (0, 0)))
+
+
+def _check(x, name):
+    if x.ndim != 4 or x.shape[1] < 2 or x.shape[2] < 2:
+        raise ValueError(f"{name} expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
+
+
 @jax.custom_vjp
 def max_pool_2x2(x: jax.Array) -> jax.Array:
     """2x2 max pool, stride 2, floor mode, NHWC: ``x [B, H, W, C] -> [B, H // 2, W // 2, C]``, any float
     dtype (kept). Gradient: to the first maximum of each window (torch's choice). Raises ValueError unless
     ``x`` is 4-D with H, W >= 2."""
-    if x.ndim != 4 or x.shape[1] < 2 or x.shape[2] < 2:
-        raise ValueError(f"max_pool_2x2 expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
+    _check(x, "max_pool_2x2")
     return jnp.max(_windows(x), axis=(2, 4))
 
 
@@ -72,10 +84,7 @@ def _bwd(res, g):
         dwin = jnp.where(eq & ~before, gb, jnp.zeros((), g.dtype))
     else:
         raise ValueError(f"jaxdet.ops.pool.BACKWARD must be 'slices' or 'reduce', got {BACKWARD!r}")
-    b, h2, _, w2, _, c = dwin.shape
-    dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
-    dx = jnp.pad(dx, ((0, 0), (0, x.shape[1] - 2 * h2), (0, x.shape[2] - 2 * w2), (0, 0)))
-    return (dx.astype(x.dtype),)
+    return (_unwindow(dwin, x.shape).astype(x.dtype),)
 
 
 max_pool_2x2.defvjp(_fwd, _bwd)
@@ -85,11 +94,6 @@ def _quarters(x: jax.Array) -> tuple[jax.Array, ...]:
     """A 2 x 2 window's four elements in row-major order, each [B, H // 2, W // 2, C] (floor mode)."""
     win = _windows(x)
     return win[:, :, 0, :, 0], win[:, :, 0, :, 1], win[:, :, 1, :, 0], win[:, :, 1, :, 1]
-
-
-def _check(x, name):
-    if x.ndim != 4 or x.shape[1] < 2 or x.shape[2] < 2:
-        raise ValueError(f"{name} expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
 
 
 @jax.custom_vjp
@@ -105,9 +109,7 @@ def relu_max_pool_2x2(x: jax.Array) -> jax.Array:
     cotangent, 4 for none), so its backward reads a quarter-size byte array and the cotangent, and writes dx.
     ReLU and max commute (both monotone), so the forward pools first. Raises ValueError unless ``x`` is 4-D
     with H, W >= 2."""
-    _check(x, "relu_max_pool_2x2")
-    a, b, c, d = _quarters(x)
-    return jnp.maximum(jnp.maximum(jnp.maximum(a, b), jnp.maximum(c, d)), jnp.zeros((), x.dtype))
+    return _relu_pool_fwd(x)[0]  # (XLA drops the index where no gradient is taken)
 
 
 def _relu_pool_fwd(x):
@@ -127,10 +129,7 @@ def _relu_pool_bwd(res, g):
     first, shape = res
     rank = jnp.asarray(_RANK)
     dwin = jnp.where(rank == first[:, :, None, :, None, :], g[:, :, None, :, None, :], jnp.zeros((), g.dtype))
-    b, h2, _, w2, _, c = dwin.shape
-    dx = dwin.reshape(b, 2 * h2, 2 * w2, c)
-    dx = jnp.pad(dx, ((0, 0), (0, shape[1] - 2 * h2), (0, shape[2] - 2 * w2), (0, 0)))
-    return (dx,)
+    return (_unwindow(dwin, shape),)
 
 
 relu_max_pool_2x2.defvjp(_relu_pool_fwd, _relu_pool_bwd)
