@@ -199,9 +199,14 @@ def _wgrad_pallas(x, y, g, relu: bool, interpret: bool = False, *, tile: int | N
     return dk.astype(x.dtype), jnp.sum(db, axis=(0, 1)).astype(x.dtype)
 
 
+def _masked(y, g, relu: bool, dtype):
+    """The cotangent of the convolution's output: ``g`` where the ReLU passed (``y > 0``), in ``dtype``."""
+    return (jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g).astype(dtype)
+
+
 def _wgrad_xla(x, y, g, relu: bool):
     """The same gradients as :func:`_wgrad_pallas` by the ReLU mask and XLA's transposed convolution."""
-    gz = (jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g).astype(x.dtype)
+    gz = _masked(y, g, relu, x.dtype)
     (dk,) = jax.linear_transpose(lambda k: _conv(x, k), jnp.zeros((3, 3, x.shape[-1], g.shape[-1]), x.dtype))(gz)
     return dk.astype(x.dtype), jnp.sum(gz.astype(jnp.float32), axis=(0, 1, 2)).astype(x.dtype)
 
@@ -229,9 +234,7 @@ def _fused(relu: bool, impl: str):
         x, kernel, y = res
         if BACKWARD not in ("xla", "kernel"):
             raise ValueError(f"jaxdet.ops.conv.BACKWARD must be 'xla' or 'kernel', got {BACKWARD!r}")
-        gz = jnp.where(y > 0, g, jnp.zeros_like(g)) if relu else g
-        gz = gz.astype(x.dtype)
-        (dx,) = jax.linear_transpose(lambda a: _conv(a, kernel), x)(gz)
+        (dx,) = jax.linear_transpose(lambda a: _conv(a, kernel), x)(_masked(y, g, relu, x.dtype))
         if BACKWARD == "xla":
             dk, db = _wgrad_xla(x, y, g, relu)
         elif impl == "interpret":
