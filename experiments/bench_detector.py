@@ -30,21 +30,21 @@ Usage:
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), the train step with
-  each stage's last ReLU and its pool as two ops (relu_pool=separate, session 21's A/B), the train step with
-  conv1_1's weight gradient by jaxdet's Pallas kernel (conv1_1_bwd=kernel, session 22), inference with conv1_1
-  by XLA instead of jaxdet's kernel, per-stage costs, fp32, post-NMS 300, RoIAlign, hard NMS (session 20's
-  relu_grad / pool_bwd / command-buffer rows are gone: within noise in session 21); --plan=train-cb-off: the
-  bf16 train rows with XLA's command buffers off (XLA_FLAGS
+  each stage's last ReLU and its pool as two ops (relu_pool=separate, session 22's A/B), the train step with
+  conv1_1's weight gradient by XLA / cuDNN instead of jaxdet's Pallas kernel (conv1_1_bwd=xla, session 23),
+  inference with conv1_1 by XLA instead of jaxdet's kernel, per-stage costs, fp32, post-NMS 300, RoIAlign, hard
+  NMS (session 20's relu_grad / pool_bwd / command-buffer rows are gone: within noise in session 21);
+  --plan=train-cb-off: the bf16 train rows with XLA's command buffers off (XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64,8:64:frozen: the
   RPN NMS's FAST_SWEEPS:REMAINDER_SWEEPS pairs to run, ":frozen" with conv1-2 frozen; default the module's),
-  torchvision's bf16 batch-8 train steps as the reference; --plan=train: the training steps alone, batch 8 and 2, bf16 and fp32; --plan=train-stages: the batch-8
-  train step cut into parts (trunk + RPN, head on fixed RoIs, proposals, optimizer; each part's time and XLA
-  temp memory; --trunk-ops adds each VGG conv's and pool's forward + backward alone (--trunk-ops=conv1: only
-  conv1_1's forms, among them jaxdet.ops.conv3x3_relu's kernel, its weight-gradient kernel's launch shapes
-  against XLA's, and the pools; --trunk-ops=pools: the pools
-  alone), --proposals the proposal stage
-  with each NMS method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
+  torchvision's bf16 batch-8 train steps as the reference; --plan=train: the training steps alone, batch 8 and 2,
+  bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk + RPN, head on fixed RoIs,
+  proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG conv's and pool's
+  forward + backward alone (--trunk-ops=conv1: only conv1_1's forms, among them jaxdet.ops.conv3x3_relu's
+  kernel, its weight-gradient kernel's launch shapes against XLA's, and the pools; --trunk-ops=conv1_wgrad: the
+  weight-gradient sweep alone; --trunk-ops=pools: the pools alone), --proposals the proposal stage with each NMS
+  method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
   the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. rank1:128:4) sets conv1_1's
   kernel form for every row (--trunk-ops=conv1 sweeps them); JSON lines on stdout and in $OUT/bench_detector.jsonl;
@@ -499,7 +499,7 @@ def run_jax():
         for n, (st, ci, co) in enumerate(convs):
             if left() < 20:
                 return
-            if ARGS.get("trunk-ops") in ("conv1", "pools"):   # conv1_1's forms and the pools / the pools alone
+            if ARGS.get("trunk-ops") in ("conv1", "conv1_wgrad", "pools"):   # conv1_1 and / or the pools alone
                 break
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ci)), dt)
@@ -520,6 +520,7 @@ def run_jax():
         # (what a train step needs: the image gets no gradient)
         if ARGS.get("trunk-ops") == "pools":
             return pools(dt, b, hw)
+        wgrad_only = ARGS.get("trunk-ops") == "conv1_wgrad"
         x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)), dt)
         k = jnp.asarray(rng.normal(size=(3, 3, 3, 64)) * 0.1, dt)
 
@@ -540,8 +541,8 @@ def run_jax():
             return conv3x3_relu(x, k, jnp.zeros((k.shape[-1],), k.dtype), relu=False)
 
         ref = jax.jit(conv)(x, k)
-        for tag, f in (("direct", conv), ("pallas", fused), ("pad4", padc(4)), ("pad8", padc(8)),
-                       ("pad16", padc(16)), ("im2col32", im2col)):
+        for tag, f in () if wgrad_only else (("direct", conv), ("pallas", fused), ("pad4", padc(4)),
+                                             ("pad8", padc(8)), ("pad16", padc(16)), ("im2col32", im2col)):
             if left() < 15:
                 return
             fwd = jax.jit(f)
@@ -560,7 +561,7 @@ def run_jax():
         jax.block_until_ready(direct(x, k))
         t_direct = pipelined(lambda: direct(x, k), jax.block_until_ready, 30) * 1e3
         emit(kind="conv1_sweep", dtype=dtype, batch=b, variant="cudnn", ms=round(t_direct, 3))
-        for variant in ("rank1", "dot"):
+        for variant in () if wgrad_only else ("rank1", "dot"):
             for tile in (64, 128, 256):
                 for warps in (2, 4, 8):
                     if left() < 12:
@@ -600,7 +601,8 @@ def run_jax():
                     continue
                 emit(kind="conv1_wgrad_sweep", dtype=dtype, batch=b, variant="kernel", tile=tile, warps=warps,
                      ms=round(t, 3), vs_xla=round(t_x / t, 2), max_abs_diff_to_xla=err)
-        pools(dt, b, hw)
+        if not wgrad_only:
+            pools(dt, b, hw)
 
     def pools(dt, b, hw):
         # The pools' forward + backward: XLA's select_and_scatter ("lax"), jaxdet's mask by its two backward
@@ -855,11 +857,12 @@ def run_jax():
         guarded(f"jax train bf16 b{t0} frozen_stages=2 {rp}", lambda: with_switch(
             "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train(
                 "bfloat16", t0, f"frozen_stages=2 {rp}", frozen_stages=2)), need_train)
-        # conv1_1's kernel and bias gradients by jaxdet's Pallas weight-gradient kernel (session 22, untimed
-        # when written: jaxdet.ops.conv.BACKWARD, default "xla"); conv1 is frozen in the frozen rows
-        wk = "conv1_1_bwd=kernel"
+        # conv1_1's kernel and bias gradients by XLA's mask pass and cuDNN's transposed convolution
+        # (jaxdet.ops.conv.BACKWARD = "xla") instead of jaxdet's Pallas weight-gradient kernel (the default since
+        # session 23); conv1 is frozen in the frozen rows
+        wk = "conv1_1_bwd=xla"
         guarded(f"jax train bf16 b{t0} {wk}", lambda: with_switch(
-            "jaxdet.ops.conv", "BACKWARD", "kernel", lambda: train("bfloat16", t0, wk)), need_train)
+            "jaxdet.ops.conv", "BACKWARD", "xla", lambda: train("bfloat16", t0, wk)), need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)

@@ -232,10 +232,12 @@ def test_auto_lowers_to_the_kernel_on_gpu_only(monkeypatch):
     grad = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)
     lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(x, k, b).mlir_module()  # noqa
     assert lower(fwd, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
+    # with BACKWARD = "xla" the kernel's gradient is XLA's transposed convolution after the forward kernel
+    monkeypatch.setattr(conv, "BACKWARD", "xla")
     assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
     assert "jaxdet_conv3x3_wgrad" not in lower(grad, "cuda", disabled_checks=unsafe)
-    # with BACKWARD = "kernel" the kernel's gradient is the weight-gradient kernel on a GPU (no convolution
-    # left: the input's gradient is dead), XLA's transposed convolution on a CPU
+    # with BACKWARD = "kernel" (the default) the kernel's gradient is the weight-gradient kernel on a GPU (no
+    # convolution left: the input's gradient is dead), XLA's transposed convolution on a CPU
     monkeypatch.setattr(conv, "BACKWARD", "kernel")
     gk = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)  # a fresh trace
     text = lower(gk, "cuda", disabled_checks=unsafe)

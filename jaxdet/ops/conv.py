@@ -18,13 +18,16 @@ kernel runs when :func:`conv3x3_kernel_applies` (Cin <= 4, Cout a power of two i
 otherwise, and on other backends, ``lax.conv_general_dilated`` as flax's ``nnx.Conv`` calls it. The kernel's
 products are exact (bfloat16 / float16 operands on the tensor cores; float32 ones by IEEE FMAs), its sums
 float32, and it rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient
-(custom VJP): the ReLU mask from the saved output, then XLA's transposed convolutions for the input and kernel,
-on every backend; with ``BACKWARD = "kernel"`` the kernel and bias gradients on an NVIDIA GPU come from one more
-Pallas kernel instead (:func:`_wgrad_pallas`), which reads the cotangent and the saved output once and never
-writes the masked cotangent (on session 21's H100 profile of the bf16 batch-8 train step, conv1_1's backward was
-a 0.68 ms mask-and-bias pass writing that 637 MB array plus cuDNN's 0.36 ms weight gradient reading it back;
-the kernel's floor is its 1.27 GB of reads, ~0.4 ms). The input's gradient stays XLA's (the trunk never needs
-it: the images are not differentiated, so XLA drops it).
+(custom VJP): the input's gradient by XLA's transposed convolution of the ReLU-masked cotangent (the trunk never
+needs it: the images are not differentiated, so XLA drops it); the kernel and bias gradients, on an NVIDIA GPU
+where the forward kernel runs, by one more Pallas kernel (:func:`_wgrad_pallas`, ``BACKWARD = "kernel"``, the
+default), which masks the cotangent by the saved output in registers and multiplies each tile's transposed im2col
+patch by it on the tensor cores, reading the cotangent and the saved output once and never writing the masked
+cotangent. On session 21's H100 profile of the bf16 batch-8 train step, XLA's form (``BACKWARD = "xla"``, used on
+every other backend) was a 0.68 ms mask-and-bias pass writing that 637 MB array plus cuDNN's 0.36 ms weight
+gradient reading it back; the kernel's floor is its 1.27 GB of reads, ~0.4 ms. Session 23's H100 run: the train
+step 26.26 ms with the kernel against 26.60 with XLA's form, one step at a time (24.69 against 28.71 as a
+training loop runs them).
 """
 from __future__ import annotations
 
@@ -41,11 +44,10 @@ VARIANT = "dot"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2
 TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
 WARPS = 4  # the best of 2 / 4 / 8 at tile 128 on an H100 (session 19's sweep: 0.29-0.30 ms for all)
 _DIMS = ("NHWC", "HWIO", "NHWC")
-# The kernel and bias gradients: "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU) or
-# "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel runs; XLA elsewhere). Not yet timed
-# on a GPU (session 22 had no device time): "xla" until a bench row says otherwise
-# (experiments/bench_detector.py --plan=final times the train step with "kernel" beside it). Read at trace time.
-BACKWARD = "xla"
+# The kernel and bias gradients: "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel runs;
+# XLA elsewhere) or "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU). "kernel" since
+# session 23's H100 run (experiments/bench_detector.py --plan=final keeps "xla" as its A/B row). Read at trace time.
+BACKWARD = "kernel"
 
 
 def conv3x3_kernel_applies(x_shape, cout: int) -> bool:
