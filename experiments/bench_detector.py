@@ -802,6 +802,19 @@ def run_jax():
         for dt in DTYPES:
             guarded(f"jax train stages {dt} b{t0}", lambda: train_stages(dt, t0), 60)
         return
+    if PLAN == "infer-relu-pool":  # inference with the trunk's ReLU + pool fused and separate, twice, interleaved
+        rp = "relu_pool=separate"
+        for rnd in (1, 2):
+            guarded(f"jax infer bf16 b{b0} round {rnd}", lambda: infer("bfloat16", b0, f"round={rnd}"), need_inf)
+            guarded(f"jax infer bf16 b{b0} {rp} round {rnd}", lambda: with_switch(
+                "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: infer("bfloat16", b0, f"{rp} round={rnd}")),
+                need_inf)
+        emit(kind="marker", what="stages, RELU_POOL fused")
+        guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
+        emit(kind="marker", what=f"stages, {rp}")
+        guarded(f"jax stages bf16 {rp}", lambda: with_switch(
+            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: stages("bfloat16", b0)), need_inf)
+        return
     if PLAN == "stages":  # inference's cumulative stage cut alone (bf16, batch 8)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         return

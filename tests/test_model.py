@@ -451,6 +451,30 @@ def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients(monkeypa
         nnx.merge(gd, st)(x)
 
 
+def test_trunk_relu_pool_fused_compiles_as_the_separate_ops_in_inference(monkeypatch):
+    """Undifferentiated, relu_max_pool_2x2 is the separate ReLU and pool, so the inference trunk compiles to
+    the same program either way (XLA keeps its conv + bias + ReLU fusion; session 23's H100 timed the
+    pool-first form 4% slower in inference). Compared as XLA's optimized HLO instructions, names and source
+    locations stripped."""
+    import re
+
+    from jaxdet.models import vgg
+    from jaxdet.models.vgg import VGG16
+
+    x = jnp.zeros((1, 32, 48, 3), jnp.float32)
+    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(9)))
+
+    def hlo():
+        f = jax.jit(lambda s: {k: v for k, v in nnx.merge(gd, s)(x).items() if k in ("conv4_3", "conv5_3")})
+        lines = [ln for ln in f.lower(st).compile().as_text().splitlines() if " = " in ln]  # instructions only
+        return [re.sub(r", metadata=\{[^}]*\}", "", re.sub(r"\.\d+", "", ln)) for ln in lines]
+
+    fused = hlo()
+    monkeypatch.setattr(vgg, "RELU_POOL", "separate")
+    assert fused == hlo()
+    assert sum(" convolution(" in ln for ln in fused) == 13  # a real program was compared: 13 convolutions
+
+
 def test_bad_shapes_raise():
     m, _, _ = get_model("tiny")
     with pytest.raises(ValueError, match=r"\[B,H,W,3\]"):

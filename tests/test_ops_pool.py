@@ -149,6 +149,9 @@ def test_relu_pool_matches_the_reference_and_the_separate_ops(shape):
     g = rng.normal(size=(b, h // 2, w // 2, c)).astype(np.float32)
     y_ref, _ = ref_pool(np.maximum(x, 0))
     np.testing.assert_array_equal(np.asarray(jax.jit(ops.relu_max_pool_2x2)(x)), y_ref.astype(np.float32))
+    # the differentiated forward (the training path: custom_vjp's fwd, not the primal) gives the same values
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda v: jax.vjp(ops.relu_max_pool_2x2, v)[0])(x)),
+                                  y_ref.astype(np.float32))
     np.testing.assert_array_equal(np.asarray(_rp_vjp(x, g)), ref_relu_pool_grad(x, g))
     np.testing.assert_array_equal(np.asarray(_rp_vjp(x, g)), np.asarray(_sep_vjp(x, g)))
     xb, gb = jnp.asarray(x, jnp.bfloat16), jnp.asarray(g, jnp.bfloat16)
@@ -163,6 +166,7 @@ def test_relu_pool_nan_torch_gradcheck_and_vmap():
     g = rng.normal(size=(2, 3, 4, 3)).astype(np.float32)
     y = np.asarray(ops.relu_max_pool_2x2(x))
     assert np.isnan(y[0, 0, 0, 0]) and np.isfinite(np.delete(y.ravel(), 0)).all()
+    np.testing.assert_array_equal(np.asarray(jax.vjp(ops.relu_max_pool_2x2, x)[0]), y)  # the training path's
     dx = np.asarray(_rp_vjp(x, g))
     assert not dx[0, :2, :2, 0].any()                             # the NaN's window: nothing routed
     np.testing.assert_array_equal(dx, ref_relu_pool_grad(x, g))

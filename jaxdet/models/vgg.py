@@ -24,7 +24,9 @@ CONV_IMPL = "auto"
 # pre-activation (the backward keeps one int8 per pooled output instead of the full-resolution ReLU output,
 # and reads no full-resolution array: on session 21's H100 profile pool1's backward was a 0.39 ms mask pass plus
 # a 0.98 ms select-and-bias-reduce pass reading conv1_2's output, its mask and the cotangent), "separate" =
-# jaxdet.ops.relu then jaxdet.ops.max_pool_2x2 (the same values and gradients, bit for bit). Read at trace time.
+# jaxdet.ops.relu then jaxdet.ops.max_pool_2x2 (the same values and gradients, bit for bit). Only training differs:
+# undifferentiated, the fused op is the separate ops (the same compiled inference). Session 23's H100: the bf16
+# batch-8 train step 26.0 ms fused against 27.6 separate. Read at trace time.
 RELU_POOL = "fused"
 
 

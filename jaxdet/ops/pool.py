@@ -15,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdet.ops.activations import relu
+
 
 def _windows(x: jax.Array) -> jax.Array:
     """[B, H, W, C] -> [B, H // 2, 2, W // 2, 2, C] (floor mode: the odd last row / column dropped)."""
@@ -107,9 +109,12 @@ def relu_max_pool_2x2(x: jax.Array) -> jax.Array:
     separate ops keep the ReLU's output (a full-resolution array) and the backward reads it twice (the pool's
     comparisons, then the ReLU's mask); this op keeps one int8 per output (which window element takes the
     cotangent, 4 for none), so its backward reads a quarter-size byte array and the cotangent, and writes dx.
-    ReLU and max commute (both monotone), so the forward pools first. Raises ValueError unless ``x`` is 4-D
-    with H, W >= 2."""
-    return _relu_pool_fwd(x)[0]  # (XLA drops the index where no gradient is taken)
+    ReLU and max commute (both monotone), so the differentiated forward pools first. Undifferentiated
+    (inference) it is the separate ops themselves, so XLA sees what it sees without this op and fuses the ReLU
+    into the convolution before it (session 23, H100, the detector's bf16 batch-8 inference: 10.18 ms with the
+    pool-first form here, 9.79 with the separate ops). Raises ValueError unless ``x`` is 4-D with H, W >= 2."""
+    _check(x, "relu_max_pool_2x2")
+    return max_pool_2x2(relu(x))
 
 
 def _relu_pool_fwd(x):
