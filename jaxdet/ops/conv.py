@@ -25,9 +25,9 @@ default), which masks the cotangent by the saved output in registers and multipl
 patch by it on the tensor cores, reading the cotangent and the saved output once and never writing the masked
 cotangent. On session 21's H100 profile of the bf16 batch-8 train step, XLA's form (``BACKWARD = "xla"``, used on
 every other backend) was a 0.68 ms mask-and-bias pass writing that 637 MB array plus cuDNN's 0.36 ms weight
-gradient reading it back; the kernel's floor is its 1.27 GB of reads, ~0.4 ms. Session 23's H100 run: the train
-step 26.26 ms with the kernel against 26.60 with XLA's form, one step at a time (24.69 against 28.71 as a
-training loop runs them).
+gradient reading it back; the kernel's floor is its 1.27 GB of reads, ~0.4 ms. Session 23's H100 runs: 0.641 ms
+alone against XLA's 1.183 (batch 8, bf16); the train step 25.83 ms with the kernel against 26.69 with XLA's form
+(the mean of 58 steps; 0.34-0.97 ms apart over three runs).
 """
 from __future__ import annotations
 
