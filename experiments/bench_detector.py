@@ -609,7 +609,7 @@ def run_jax():
         # forms (jaxdet.ops.pool.BACKWARD), and ReLU + pool as the trunk runs them (conv output -> ReLU -> pool,
         # differentiated back to the conv output) with the ReLU's gradient from its input (jax.nn.relu, before
         # session 20) or from its output (jaxdet.ops.relu), and as one op (jaxdet.ops.relu_max_pool_2x2, session
-        # 21); each timed pipelined (the GPU's time).
+        # 22); each timed pipelined (the GPU's time).
         import importlib
 
         pool_mod = importlib.import_module("jaxdet.ops.pool")
@@ -862,7 +862,7 @@ def run_jax():
         # the step index made per call on the host, as every train row before session 22 did
         guarded(f"jax train bf16 b{t0} train_args=host", lambda: with_global(
             "TRAIN_ARGS", "host", lambda: train("bfloat16", t0, "train_args=host")), need_train)
-        # session 21's train-step change undone: each stage's last ReLU and its pool as two ops
+        # session 22's train-step change undone: each stage's last ReLU and its pool as two ops
         # (jaxdet.models.vgg.RELU_POOL = "separate") instead of jaxdet.ops.relu_max_pool_2x2
         rp = "relu_pool=separate"
         guarded(f"jax train bf16 b{t0} {rp}", lambda: with_switch(

@@ -63,16 +63,19 @@ class ConvBlock(nnx.Module):
             self.norm = None
         self.dtype = dt
 
+    def _uses_kernel(self, x_shape) -> bool:
+        """Whether this layer runs as jaxdet.ops.conv3x3_relu (conv + bias + ReLU in one op) for this input."""
+        return self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x_shape,
+                                                                                      self.conv.out_features)
+
     def fuses_relu(self, x_shape) -> bool:
         """Whether ``__call__(x, relu=False)`` can return the pre-activation (not for the fused conv kernel,
         whose ReLU is inside it)."""
-        return not (self.norm is None and CONV_IMPL == "auto"
-                    and ops.conv3x3_kernel_applies(x_shape, self.conv.out_features))
+        return not self._uses_kernel(x_shape)
 
     def __call__(self, x: jax.Array, relu: bool = True) -> jax.Array:
         """``relu=False``: the pre-activation (for a ReLU fused into the op after it; see fuses_relu)."""
-        cout = self.conv.out_features
-        if self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x.shape, cout):
+        if self._uses_kernel(x.shape):
             # thin input (conv1_1 on RGB): the fused kernel (jaxdet.ops.conv: cuDNN takes ~6x the time writing
             # its output needs); the same numbers as nnx.Conv's path below up to float32 rounding
             dt = self.dtype
