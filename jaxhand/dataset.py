@@ -11,8 +11,9 @@ Layout under the output directory ``DIR``::
     annotations/test.json
     meta.json                the config used and counts
 
-Boxes are the visible projection of each object (segmentation render, geoms -> object), xyxy turned into
-COCO ``[x, y, w, h]`` pixels; ``area`` is the visible pixel count and ``segmentation`` its RLE; ``iscrowd``
+Boxes are the visible projection of each object (segmentation render, geoms -> object, confined to the
+projection of the object's own geometry so that stray labels of an OpenGL implementation cannot stretch a
+box: :func:`confine_to_projection`), xyxy turned into COCO ``[x, y, w, h]`` pixels; ``area`` is the visible pixel count and ``segmentation`` its RLE; ``iscrowd``
 is 0; categories are :data:`jaxhand.objects.CLASSES` with ids 1..K. Objects with fewer than ``min_area``
 visible pixels get no annotation (they stay in the camera JSON with ``annotated: false``).
 
@@ -112,6 +113,33 @@ def _rle(mask: np.ndarray) -> dict:
     return {"size": [int(v) for v in r["size"]], "counts": r["counts"].decode("ascii")}
 
 
+def confine_to_projection(segmentation: np.ndarray, projected: np.ndarray, margin: float = 1.0) -> np.ndarray:
+    """The segmentation with every object label outside that object's projected-geometry box set to
+    background.
+
+    An object's pixels cannot lie outside the projection of its own geometry (:func:`jaxhand.scene.
+    projected_boxes`), so a label there is an artefact of the renderer, not of the scene. Confining the
+    labels makes the annotations a function of the scene alone, whichever OpenGL implementation renders it.
+
+    Args:
+      segmentation: [H, W] int labels (object index >= 0, negatives kept as they are).
+      projected: [N, 4] xyxy pixels (NaN rows leave that object's labels alone).
+      margin: pixels of slack around each box (a pixel is kept if any part of it is within the box).
+
+    Returns: [H, W] int32, a new array.
+    """
+    seg = np.array(segmentation, dtype=np.int32, copy=True)
+    h, w = seg.shape
+    cols, rows = np.arange(w) + 0.5, np.arange(h) + 0.5
+    for i, b in enumerate(np.asarray(projected, dtype=np.float64)):
+        if not np.all(np.isfinite(b)):
+            continue
+        inside = ((rows[:, None] >= b[1] - margin) & (rows[:, None] <= b[3] + margin)
+                  & (cols[None, :] >= b[0] - margin) & (cols[None, :] <= b[2] + margin))
+        seg[(seg == i) & ~inside] = S.SEG_BACKGROUND
+    return seg
+
+
 def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
     """Renders scene ``index`` and writes its image, depth and camera files.
 
@@ -120,7 +148,10 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
     import cv2
 
     sc = S.sample_scene(np.random.default_rng([cfg.seed, index]), cfg.scene_config())
-    out = S.render(sc)
+    with S.SceneRenderer(sc) as r:
+        out = r.render()
+        projected = S.projected_boxes(r.model, r.data, sc, out.intrinsics, out.T_world_cam)
+    segmentation = confine_to_projection(out.segmentation, projected)
     stem = f"{index:06d}"
     ok = cv2.imwrite(os.path.join(out_dir, "images", stem + ".png"), out.rgb[:, :, ::-1])
     if cfg.depth_format == "png16":
@@ -132,18 +163,19 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
         np.save(os.path.join(out_dir, depth_file), out.depth.astype(np.float32))
     if not ok:
         raise OSError(f"could not write image files for index {index} under {out_dir}")
-    boxes, areas = S.visible_boxes(out.segmentation, len(sc.objects), cfg.min_area)
+    boxes, areas = S.visible_boxes(segmentation, len(sc.objects), cfg.min_area)
     anns, objects = [], []
     for i, o in enumerate(sc.objects):
         annotated = bool(areas[i] > 0)
         x0, y0, x1, y1 = (float(v) for v in boxes[i])
         objects.append({"name": o.name, "kind": o.spec.kind, "category_id": o.category + 1,
                         "position": list(o.pos), "yaw": o.yaw, "size": list(o.spec.size),
-                        "mass": o.spec.mass, "visible_area": int((out.segmentation == i).sum()),
-                        "annotated": annotated, "bbox_xyxy": [x0, y0, x1, y1] if annotated else None})
+                        "mass": o.spec.mass, "visible_area": int((segmentation == i).sum()),
+                        "annotated": annotated, "bbox_xyxy": [x0, y0, x1, y1] if annotated else None,
+                        "projected_bbox_xyxy": [float(v) for v in projected[i]]})
         if annotated:
             anns.append({"category_id": o.category + 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
-                         "area": float(areas[i]), "iscrowd": 0, "segmentation": _rle(out.segmentation == i),
+                         "area": float(areas[i]), "iscrowd": 0, "segmentation": _rle(segmentation == i),
                          "object_index": i})
     camera = {"image": f"images/{stem}.png", "depth": depth_file,
               "depth_unit": "mm" if cfg.depth_format == "png16" else "m",

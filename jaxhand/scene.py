@@ -615,6 +615,75 @@ def render(scene: Scene, data=None) -> RenderOutput:
         return r.render(data)
 
 
+def _geom_surface_points(model, g: int, n: int = 48) -> np.ndarray:
+    """[P, 3] points on the surface of geom ``g`` in its own frame (metres): a mesh's vertices, a box's
+    corners, or a dense parametric sampling of a sphere / ellipsoid / cylinder / capsule (``n`` azimuths;
+    the projected outline is then within ~1e-3 of a radius of the true one)."""
+    import mujoco
+
+    t, size = int(model.geom_type[g]), np.asarray(model.geom_size[g], dtype=np.float64)
+    T = mujoco.mjtGeom
+    if t == T.mjGEOM_MESH:
+        m = int(model.geom_dataid[g])
+        a, k = int(model.mesh_vertadr[m]), int(model.mesh_vertnum[m])
+        return np.asarray(model.mesh_vert[a:a + k], dtype=np.float64)
+    if t == T.mjGEOM_BOX:
+        return np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * size
+    az = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    el = np.linspace(-np.pi / 2, np.pi / 2, n // 2 + 1)
+    A, E = np.meshgrid(az, el)
+    unit = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    if t == T.mjGEOM_SPHERE:
+        return unit * size[0]
+    if t == T.mjGEOM_ELLIPSOID:
+        return unit * size
+    ring = np.stack([np.cos(az), np.sin(az), np.zeros_like(az)], -1) * size[0]
+    if t == T.mjGEOM_CYLINDER:
+        return np.concatenate([ring + [0, 0, -size[1]], ring + [0, 0, size[1]]])
+    if t == T.mjGEOM_CAPSULE:
+        cap = unit * size[0]
+        return np.concatenate([cap + [0, 0, -size[1]], cap + [0, 0, size[1]]])
+    raise ValueError(f"geom {g}: type {t} has no surface sampling")
+
+
+def projected_boxes(model, data, scene: "Scene", intrinsics: cam.Intrinsics, T_world_cam) -> np.ndarray:
+    """Boxes of each object's whole rendered geometry projected into the camera, ignoring occlusion.
+
+    An independent reference for the segmentation render: an object's visible pixels (its box from
+    :func:`visible_boxes`) always lie inside this box, and an object that nothing hides and the image does
+    not cut off fills it to within a pixel. Only the rendered geoms count (MuJoCo's default visible groups,
+    ``rgba`` alpha > 0), posed by ``data`` (after ``mj_forward``).
+
+    Args:
+      model, data: the scene's compiled ``mujoco.MjModel`` and ``mujoco.MjData``.
+      scene: the scene (object ``i`` is ``scene.objects[i]``).
+      intrinsics, T_world_cam: the camera ([4, 4] OpenCV axes, camera to world).
+
+    Returns:
+      [N, 4] float64 xyxy pixels (continuous coordinates, not clipped to the image); NaN rows for objects
+      with a point at or behind the camera plane.
+    """
+    import mujoco
+
+    labels = geom_labels(model, scene)
+    visible_group = np.asarray(mujoco.MjvOption().geomgroup, dtype=bool)
+    T_cam_world = cam.invert_pose(np.asarray(T_world_cam, dtype=np.float64))
+    out = np.full((len(scene.objects), 4), np.nan)
+    for i in range(len(scene.objects)):
+        pts = []
+        for g in np.nonzero(labels == i)[0]:
+            if not visible_group[min(int(model.geom_group[g]), len(visible_group) - 1)] or model.geom_rgba[g][3] <= 0:
+                continue
+            local = _geom_surface_points(model, int(g))
+            pts.append(local @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
+        if not pts:
+            continue
+        uv, z = cam.project(cam.transform_points(T_cam_world, np.concatenate(pts)), intrinsics)
+        if np.all(z > 1e-6):
+            out[i] = (uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max())
+    return out
+
+
 def visible_boxes(segmentation, num_objects: int, min_area: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Boxes of the visible pixels of each object.
 

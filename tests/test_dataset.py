@@ -143,3 +143,34 @@ def test_depth_formats_and_config_errors(tmp_path):
         dataset.render_dataset(str(tmp_path), cfg, workers=0)
     with pytest.raises(ValueError, match="unknown depth file"):
         dataset.load_depth(str(tmp_path / "meta.json"))
+
+
+def test_confine_to_projection_removes_stray_labels_only():
+    """A label outside its object's projected box (what a multisampled ID render can leave at another
+    object's edge) becomes background; labels inside, other objects' and negative labels stay."""
+    seg = np.full((20, 30), -1, np.int32)
+    seg[5:10, 5:12] = 0            # object 0, inside its box
+    seg[2:4, 20:25] = 1            # object 1, inside its box
+    seg[15, 25] = 0                # a stray label 0, far outside box 0
+    seg[10, 12] = 0                # touching box 0's edge: within the one-pixel margin
+    seg[18, 2] = -2                # the hand
+    proj = np.array([[5.2, 5.1, 11.9, 9.8], [19.5, 1.5, 25.5, 4.5], [np.nan] * 4])
+    out = dataset.confine_to_projection(seg, proj)
+    expect = seg.copy()
+    expect[15, 25] = -1
+    np.testing.assert_array_equal(out, expect)
+    assert seg[15, 25] == 0  # input untouched
+    out0 = dataset.confine_to_projection(seg, proj, margin=0.0)
+    assert out0[10, 12] == -1 and out0[9, 11] == 0
+
+
+def test_camera_files_hold_projected_boxes_that_bound_the_annotations(ds_dir):
+    out, _, _ = ds_dir
+    for c in _cocos(out).values():
+        for img in c.loadImgs(c.getImgIds()):
+            with open(os.path.join(out, img["camera_file"])) as f:
+                objs = json.load(f)["objects"]
+            for a in c.loadAnns(c.getAnnIds(imgIds=[img["id"]])):
+                p = np.asarray(objs[a["object_index"]]["projected_bbox_xyxy"])
+                x, y, w, h = a["bbox"]
+                assert p[0] - 1 <= x and p[1] - 1 <= y and x + w <= p[2] + 1 and y + h <= p[3] + 1

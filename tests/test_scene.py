@@ -182,3 +182,37 @@ def test_paper_hand_in_scene_compiles_and_mjx_accepts_it():
     with S.SceneRenderer(sc, m) as r:
         out = r.render()
     assert (out.segmentation == S.SEG_HAND).sum() > 10
+
+
+def test_projected_boxes_bound_the_visible_pixels():
+    """The segmentation render against the geometry: every object's visible box lies inside the projection
+    of its rendered geoms (within the pixel grid's half pixel), the projection lies inside the projected
+    corners of the object's visual bounding box (an outer bound computed from the spec alone), and objects
+    that nothing hides and the image does not cut off fill their projection to within a pixel."""
+    cfg = S.small_config(120, 160)
+    tight = 0
+    for sc in _scenes(10, seed=4, cfg=cfg):
+        with S.SceneRenderer(sc) as r:
+            out = r.render()
+            proj = S.projected_boxes(r.model, r.data, sc, out.intrinsics, out.T_world_cam)
+        boxes, areas = S.visible_boxes(out.segmentation, len(sc.objects))
+        T_cam_world = C.invert_pose(out.T_world_cam)
+        for i, o in enumerate(sc.objects):
+            e = S.object_half_extents(o.spec, visual=True)
+            corners = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T * e
+            c, s = math.cos(o.yaw), math.sin(o.yaw)
+            world = np.asarray(o.pos) + corners @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+            uv, _ = C.project(C.transform_points(T_cam_world, world), out.intrinsics)
+            outer = np.r_[uv.min(0), uv.max(0)]
+            assert np.all(proj[i, :2] >= outer[:2] - 1e-6) and np.all(proj[i, 2:] <= outer[2:] + 1e-6)
+            if not areas[i]:
+                continue
+            assert np.all(boxes[i, :2] >= np.floor(proj[i, :2])) and np.all(boxes[i, 2:] <= np.ceil(proj[i, 2:]))
+            inside_image = proj[i, 0] > 1 and proj[i, 1] > 1 and proj[i, 2] < 159 and proj[i, 3] < 119
+            others = [j for j in range(len(sc.objects)) if j != i and areas[j]]
+            alone = all(min(proj[i, 2], proj[j, 2]) < max(proj[i, 0], proj[j, 0])
+                        or min(proj[i, 3], proj[j, 3]) < max(proj[i, 1], proj[j, 1]) for j in others)
+            if inside_image and alone:
+                np.testing.assert_allclose(boxes[i], proj[i], atol=1.0)
+                tight += 1
+    assert tight >= 3
