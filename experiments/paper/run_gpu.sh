@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# One time-boxed piece of the paper study on a GPU machine: render tabletop-v1 (once; kept in .paper/data),
+# run the cells of the given seeds (finished ones are skipped, cut ones resume from their checkpoints) and
+# pack every cell's result.json and train log into OUT/cells.tgz.
+# usage: LIMIT_S=560 PARALLEL=8 bash experiments/paper/run_gpu.sh OUT SEED...
+set -uo pipefail
+out=${1:?usage: run_gpu.sh OUT SEED...}; shift
+t0=$(date +%s)
+limit=${LIMIT_S:-560}
+root=${ROOT:-.paper}
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
+mkdir -p "$root" "$out"
+out=$(cd "$out" && pwd)
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/hardware.txt"
+nproc >> "$out/hardware.txt"
+python3 experiments/paper/benchmark.py --root "$root/data" --workers "$(nproc)" > "$out/benchmark.json" 2> "$out/render.log"
+echo "render done at $(( $(date +%s) - t0 )) s"
+left=$(( limit - ($(date +%s) - t0) - 25 ))
+timeout "$left" python3 experiments/paper/study.py --data "$root/data" --runs "$root/runs" --seeds "$@" \
+  --parallel "${PARALLEL:-8}" 2>&1 | tee "$out/study.log"
+echo "study stopped at $(( $(date +%s) - t0 )) s"
+(cd "$root/runs" && find . -name result.json -o -name train.log | tar czf "$out/cells.tgz" -T -)
+ls -la "$out"
