@@ -23,7 +23,7 @@ demo: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(VENV)/bin/python -m jaxhand demo --out out
 
 bench-ops: $(STAMP)
-	$(VENV)/bin/python experiments/bench_ops.py
+	$(VENV)/bin/python experiments/ops/bench_ops.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

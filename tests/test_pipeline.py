@@ -678,13 +678,13 @@ def test_choose_target_leaves_an_explained_object_alone():
 
 
 def test_pipeline_eval_set_overrides():
-    """``experiments/pipeline_eval.py --set``: PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
+    """``experiments/pipeline/pipeline_eval.py --set``: PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
     fields from Python literals;
     unknown names, wrong types and missing '=' are errors that name the field."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "pipeline_eval.py"
+    path = Path(__file__).resolve().parents[1] / "experiments" / "pipeline" / "pipeline_eval.py"
     spec = importlib.util.spec_from_file_location("pipeline_eval_under_test", path)
     pe = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(pe)

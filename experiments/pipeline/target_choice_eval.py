@@ -11,15 +11,14 @@ prints the detector's COCO AP50 per target class on the same frames (pycocotools
 boxes of the target-class objects with at least 30 pixels, as ``pipeline_eval.py`` scores them), so a new
 checkpoint (``--checkpoint``) can be judged on the pipeline's own scenes.
 
-    python experiments/target_choice_eval.py --seeds 777,4242,9001,5150 --scenes 100 \\
-        [--cache /tmp/dets] [--out experiments/results/target_choice.json]
+    python experiments/pipeline/target_choice_eval.py --seeds 777,4242,9001,5150 --scenes 100 \\
+        [--cache /tmp/dets] [--out target_choice.json]
 
 ``--cache DIR`` keeps each seed's detections (JSON), so a second run (or the same script in another checkout,
 to compare two versions of the choice) skips the detector.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -28,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from pipeline_eval import (TARGETS, scene_and_target, target_annotations,  # noqa: E402  (the evaluation's
@@ -105,7 +105,7 @@ def evaluate(s, f, target, d, radius: float) -> dict:
 def main(argv=None) -> int:
     from jaxhand import demo
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = common.parser(__doc__)
     ap.add_argument("--seeds", default="777,4242,9001,5150")
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--radius", type=float, default=0.03, help="metres: on target within this distance")

@@ -1,8 +1,8 @@
 """Training throughput of the full detector through ``python -m jaxdet train``, on a synthetic COCO-format set.
 
-    PYTHONPATH=$PWD python3 experiments/bench_train.py --out $OUT [--preset vgg16_c4c5_2fc] [--steps 150]
+    PYTHONPATH=$PWD python3 experiments/detector/bench_train.py --out $OUT [--preset vgg16_c4c5_2fc] [--steps 150]
 
-1. Generates ``--num-images`` 480x640 shape images (experiments/make_shapes_coco.py) on the machine; they are
+1. Generates ``--num-images`` 480x640 shape images (experiments/detector/make_shapes_coco.py) on the machine; they are
    resized to 600x800 (shorter side 600) and padded into the (608, 800) bucket, one compile.
 2. Runs the train command's code (``jaxdet.cli.main(["train", ...])``, what ``python -m jaxdet train`` runs)
    for ``--steps`` steps at the recipe's batch of 2 and reads its summary: steady-state images/s (steps that
@@ -19,10 +19,14 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--out", default=".")
     ap.add_argument("--preset", default="vgg16_c4c5_2fc")
     ap.add_argument("--num-images", type=int, default=200)

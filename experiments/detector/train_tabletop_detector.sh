@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Trains the detector shipped in jaxhand/assets/tabletop_detector: render the synthetic tabletop set, train a
 # reduced-width vgg16_c4c5_2fc from scratch (GroupNorm), evaluate on the held-out test split.
-# usage: [BATCH=4] [SEED=2026] [EXTRA="key=value ..."] bash experiments/train_tabletop_detector.sh RUN_DIR [N_IMAGES]
+# usage: [BATCH=4] [SEED=2026] [EXTRA="key=value ..."] bash experiments/detector/train_tabletop_detector.sh RUN_DIR [N_IMAGES]
 #        [STEPS] [WORKERS]      (EXTRA: more `jaxdet train --set` overrides; they win over the ones below)
 # The shipped model (jaxhand/assets/tabletop_detector/README.md), on one H100:
 #   SEED=2028 BATCH=8 EXTRA="min_size=320 max_size=400 anchor_sizes=24,48,96" bash ... RUN_DIR 2400 5000 16

@@ -26,7 +26,7 @@ device array made before the timing, as torchvision's inputs are (``--train-args
 train row before session 22; the final plan's ``train_args=host`` row times that once).
 
 Usage:
-  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_detector.py [--tiny] [--budget-s=380]
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/detector/bench_detector.py [--tiny] [--budget-s=380]
   (--tiny: CPU check at 96 x 128 with the tiny preset; --part=jax|torch runs one half; --plan=final: batch-8
   inference and train ratios, the train step with conv1-2 frozen in both frameworks (frozen_stages=2: what
   jaxdet's training does by default from ImageNet weights, the paper's fine-tuning recipe), the train step with
@@ -59,10 +59,14 @@ import subprocess
 import sys
 import time
 import traceback
+from pathlib import Path
 
 import numpy as np
 
-ARGS = dict(a.lstrip("-").split("=", 1) if "=" in a else (a.lstrip("-"), "1") for a in sys.argv[1:])
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
+
+ARGS = common.flags()
 TINY = "tiny" in ARGS
 PART = ARGS.get("part", "all")
 PLAN = ARGS.get("plan", "full")  # full: the whole matrix; final: batch-8 ratios, stage costs, variants

@@ -2,7 +2,7 @@
 the train step (the setup of bench_detector.py), summed per kernel name.
 
 Usage:
-  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny]
+  PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/detector/profile_detector.py [--tiny]
       [--modes=infer,train[,infer_pipelined,train_pipelined,train_pipelined_devargs,
       train_pipelined_nodonate,train_inflight1]]
       [--set FIELD=VALUE ...]

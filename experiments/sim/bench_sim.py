@@ -8,44 +8,29 @@ to the batch size and jittered (wrist position sigma 1 cm, yaw sigma 0.15 rad, c
 
 Prints one JSON line per (object, config, batch size) and a final summary line; --out writes them as JSON.
 
-  python experiments/bench_sim.py                       # sizes 1024 4096 16384, configs default
-  python experiments/bench_sim.py --configs default,fast --sizes 4096,16384
-  python experiments/bench_sim.py --configs 'default,it2:iterations=2;ls_iterations=4' --sizes 4096
-  python experiments/bench_sim.py --hands 2            # both hands clamping the cube (jaxhand.bimanual)
-  JAX_PLATFORMS=cpu python experiments/bench_sim.py --quick     # CPU smoke test (tiny batch)
+  python experiments/sim/bench_sim.py                   # sizes 1024 4096 16384, configs default
+  python experiments/sim/bench_sim.py --configs default,fast --sizes 4096,16384
+  python experiments/sim/bench_sim.py --configs 'default,it2:iterations=2;ls_iterations=4' --sizes 4096
+  python experiments/sim/bench_sim.py --hands 2        # both hands clamping the cube (jaxhand.bimanual)
+  JAX_PLATFORMS=cpu python experiments/sim/bench_sim.py --quick # CPU smoke test (tiny batch)
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 from jaxhand import bimanual, grasp, objects, sim  # noqa: E402
 from jaxhand import hand as H  # noqa: E402
-
-
-def card_name() -> str:
-    d = jax.devices()[0]
-    name = getattr(d, "device_kind", str(d))
-    if d.platform == "gpu":
-        try:
-            out = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
-                                 capture_output=True, text=True, timeout=20).stdout.strip()
-            name = out.splitlines()[0] if out else name
-        except Exception:  # noqa: BLE001 - best effort description
-            pass
-    return name
 
 
 def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
@@ -97,7 +82,7 @@ def make_object(kind: str):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = common.parser(__doc__)
     ap.add_argument("--sizes", default="1024,4096,16384")
     ap.add_argument("--configs", default="default",
                     help="comma list of presets (default, fast) or NAME:key=value;key=value variants of default")
@@ -113,8 +98,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     sizes = [16] if args.quick else [int(s) for s in args.sizes.split(",")]
     threads = args.threads or os.cpu_count() or 1
-    env = dict(bench="sim", jax=jax.__version__, backend=jax.default_backend(), devices=str(jax.devices()),
-               card=card_name(), cpu_count=os.cpu_count(), c_threads=threads, python=platform.python_version())
+    env = dict(bench="sim", **common.hardware(), devices=str(jax.devices()), c_threads=threads)
     import mujoco
 
     env["mujoco"] = mujoco.__version__
@@ -158,15 +142,12 @@ def main(argv=None):
                            ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
                            max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
                            planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))
-                t0 = time.perf_counter()
-                _, res_m = jax.block_until_ready(v.run_mjx(cands))
-                row["mjx_compile_and_first_s"] = round(time.perf_counter() - t0, 2)
-                times = []
-                for _ in range(max(args.repeat, 1)):
-                    t0 = time.perf_counter()
-                    _, res_m = jax.block_until_ready(v.run_mjx(cands))
-                    times.append(time.perf_counter() - t0)
-                t_m = min(times)
+                last = {}
+                tm = common.time_calls(lambda: v.run_mjx(cands), sync=lambda r: last.update(r=common.block(r)),
+                                       warmup=1, reps=max(args.repeat, 1))
+                row["mjx_compile_and_first_s"] = round(tm.warmup_s, 2)
+                _, res_m = last["r"]
+                t_m = tm.min
                 row.update(mjx_s=round(t_m, 4), mjx_grasps_per_s=round(n / t_m, 1),
                            mjx_env_steps_per_s=round(n * cfg.total_steps / t_m),
                            mjx_success=float(np.mean(np.asarray(res_m.success))),

@@ -5,7 +5,7 @@ On an NVIDIA GPU the blocked NMS gives each window of ``BLOCK`` score-sorted box
 and keeps the lanes they settled, starting the next window after them (see ``jaxdet.ops.nms._blocked_nms``):
 one window per block when every block settles, more (each costing a window and a host read-back) when a block's
 longest suppression chain is FAST_SWEEPS or longer. A block needs ``s`` sweeps when its s-th sweep is the first
-that changes nothing. This script trains the model of ``experiments/bench_detector.py``'s train step (the full
+that changes nothing. This script trains the model of ``experiments/detector/bench_detector.py``'s train step (the full
 ``vgg16_c4c5_2fc`` at 608 x 1024 unless ``--tiny``, random weights, random-normal images, the same synthetic
 ground truth every step, SGD lr 1e-3), records the RPN's NMS inputs inside each jitted step
 (``jax.debug.callback``: a host copy, so this is a measurement tool, not a benchmark) and replays them on the
@@ -15,7 +15,7 @@ sweeps each (checked against the replayed kept lists); jaxdet's own windowed pas
 on this backend and compared with the greedy loop.
 
 Usage:
-  PYTHONPATH=$PWD python3 experiments/nms_sweeps.py [--steps=20] [--batch=2] [--dtype=float32] [--tiny]
+  PYTHONPATH=$PWD python3 experiments/detector/nms_sweeps.py [--steps=20] [--batch=2] [--dtype=float32] [--tiny]
       [--fast-sweeps=16] [--block=1024]
 Prints one JSON line per step (max sweeps over the batch, per block; the most windows any image needed) and a
 summary line.
@@ -26,10 +26,14 @@ import importlib
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-ARGS = dict(a.lstrip("-").split("=", 1) if "=" in a else (a.lstrip("-"), "1") for a in sys.argv[1:])
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
+
+ARGS = common.flags()
 
 
 def iou_pairs(a, b):

@@ -1,7 +1,7 @@
 """Why did an executed grasp fail? Re-runs chosen scenes of ``pipeline_eval.py`` and executes the chosen grasp
 again on variants of the object that mix perceived and true properties (MuJoCo C, one rollout each).
 
-    python experiments/diagnose_runs.py --seed 777 --only 11,40,52 [--out experiments/results]
+    python experiments/pipeline/diagnose_runs.py --seed 777 --only 11,40,52 [--out DIR]
 
 Per scene it prints (and writes ``diagnosis.json``): the target's localization error (position, yaw, sizes),
 then the chosen candidate's verdict (lift, displacement, penetration, success) on
@@ -21,7 +21,6 @@ perceived value turns a failure into a hold is one the validation's model got wr
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -32,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -123,7 +123,7 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = common.parser(__doc__)
     ap.add_argument("--seed", type=int, default=777)
     ap.add_argument("--only", required=True, help="comma-separated scene indices")
     ap.add_argument("--checkpoint", default=None)

@@ -9,14 +9,13 @@ Each box is localized as the object's true class with the true table height. Pri
 JSON) per class and box kind: count, median / 90th / 95th percentile / max of the 3D position error and of the
 absolute height error (millimetres), and the share within 5 mm.
 
-    python experiments/localization_eval.py --seed 4242 --scenes 60 [--out experiments/results/loc.json]
+    python experiments/pipeline/localization_eval.py --seed 4242 --scenes 60 [--out loc.json]
 
 Use it before and after a change to ``jaxhand.camera.estimate_from_box`` or ``jaxhand.localize``; keep the
 pipeline's fresh evaluation seeds out of it.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -25,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from pipeline_eval import TARGETS, _iou  # noqa: E402  (the evaluation's classes and box overlap)
@@ -48,7 +48,7 @@ def main(argv=None) -> int:
     from jaxhand import scene as sc
     from jaxhand.localize import _pad_box
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = common.parser(__doc__)
     ap.add_argument("--seed", type=int, default=4242)
     ap.add_argument("--scenes", type=int, default=60)
     ap.add_argument("--checkpoint", default=None)

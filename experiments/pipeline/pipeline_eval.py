@@ -5,7 +5,7 @@ detector was trained on seed 2026) the script renders the RGB-D frame, runs the 
 pipeline for one target: the scene's classes among cube, cup, bowl, bottle taken in turn (scene i targets the
 (i mod 4)-th of them that the scene holds), with the chosen grasp executed on the true object.
 
-Reported (``experiments/results/pipeline.md`` and ``.json``):
+Reported (``OUT/pipeline.md`` and ``OUT/pipeline.json``; the record of every run: experiments/results/pipeline/):
   detection AP50 (pycocotools, visible-pixel boxes as ground truth) of the target classes over all scenes;
   3D localization error of every detected target-class object (IoU >= 0.5 with its ground truth, same class):
     median and 95th percentile, millimetres;
@@ -13,8 +13,8 @@ Reported (``experiments/results/pipeline.md`` and ``.json``):
   executed-grasp success per class (a run whose target was not detected, or had no valid grasp, counts as a
     failure of that class).
 
-usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
-       [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out experiments/results]
+usage: python experiments/pipeline/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
+       [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out out/pipeline_eval]
 """
 from __future__ import annotations
 
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "out" / "pipeline_eval"))
     ap.add_argument("--from-partial", default=None,
                     help="write the report from a pipeline_partial.json of an interrupted run (its scenes only)")
     args = ap.parse_args(argv)

@@ -2,7 +2,7 @@
 
 Prints one JSON line per measurement and writes them all to $OUT/bench_kinematics.json (if $OUT is set).
 
-    PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/bench_kinematics.py [--quick] [--budget-s 250]
+    PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/hand/bench_kinematics.py [--quick] [--budget-s 250]
 
 JAX: ``hand.fk(q, method=m).frames`` ``[N, 21, 4, 4]`` for every method (``auto`` = the Pallas kernel on CUDA,
 ``staged`` on CPU; ``--fk-variants`` also sweeps the kernel's hands-per-program / warps) and ``jaxhand.ik.solve`` (wrist held at 0, five fingertip targets per
@@ -17,15 +17,17 @@ Sizes: CPU 1k and 64k; GPU 1k, 64k, 1M (pk IK at most 64k).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 import types
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 # Nothing here renders. jaxhand (its simulator module) and pytorch_kinematics (its MJCF loader) both import mujoco,
 # whose GL set-up runs at import time and on a headless box with MUJOCO_GL=egl can raise an error that is not an
@@ -47,28 +49,10 @@ def emit(**kw):
             json.dump(RESULTS, f, indent=1)
 
 
-def card_name():
-    try:
-        return subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"], capture_output=True,
-                              text=True, timeout=20).stdout.strip()
-    except Exception:
-        return "none"
-
-
 def timeit(fn, sync, reps=5, min_time=0.5):
-    t = time.perf_counter()
-    fn()
-    sync()
-    if time.perf_counter() - t > 3.0:      # slow (CPU) case: one more timed call is enough
-        reps = 1
-    times = []
-    t_start = time.perf_counter()
-    while len(times) < reps and (len(times) < min(2, reps) or time.perf_counter() - t_start < min_time * 4):
-        t = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    """Median seconds of ``fn()`` then ``sync()``: one warm-up call; one timed call if that took > 3 s (CPU);
+    else up to ``reps``, stopping after ``4 * min_time`` s once two are done."""
+    return common.time_calls(fn, sync=lambda _: sync(), warmup=1, reps=reps, max_s=min_time * 4, slow_s=3.0).median
 
 
 def rand_q(lo, hi, n, rng, wrist=0.0):
@@ -289,7 +273,7 @@ def bench_pk(device_name, sizes, ik_sizes, budget):
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = common.parser(__doc__)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (CPU smoke test)")
     ap.add_argument("--budget-s", type=float, default=250.0)
     ap.add_argument("--skip-pk", action="store_true")
@@ -307,8 +291,7 @@ def main():
     args = ap.parse_args()
     import jax
     gpu = [d for d in jax.devices() if d.platform == "gpu"]
-    emit(kind="env", jax=jax.__version__, devices=[str(d) for d in jax.devices()], card=card_name(),
-         device_kind=gpu[0].device_kind if gpu else "cpu", date=time.strftime("%Y-%m-%d"))
+    emit(kind="env", **common.hardware(), devices=[str(d) for d in jax.devices()])
     if args.quick:
         cpu_sizes, cpu_ik, gpu_sizes, gpu_ik, pk_ik = [1000], [256], [1000], [1000], [256]
     else:

@@ -17,7 +17,7 @@ order (the RoI pool first: it is the open lever):
 * roi_align: previous / default flat / default per image (more variants with --roi-variants).
 Times are medians in milliseconds per call (after two warm-up calls).
 
-Usage: PYTHONPATH=$PWD python3 experiments/bench_ops.py [--quick] [--budget-s=S] [--only=roi_pool,nms,...]
+Usage: PYTHONPATH=$PWD python3 experiments/ops/bench_ops.py [--quick] [--budget-s=S] [--only=roi_pool,nms,...]
   [--n=2000,6000] [--roi-variants] [--channels=C]
   --quick: small CPU smoke run (tiny maps, 2000 boxes, few repetitions); the default where JAX has no GPU
   (--full: the GPU-sized workload on the CPU anyway).
@@ -37,15 +37,19 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdet import ops
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
+from jaxdet import ops  # noqa: E402
 
-QUICK = "--quick" in sys.argv
-if not QUICK and "--full" not in sys.argv and jax.default_backend() == "cpu":
+ARGS = common.flags()
+QUICK = "quick" in ARGS
+if not QUICK and "full" not in ARGS and jax.default_backend() == "cpu":
     # the full workload is sized for a GPU (8 x 38 x 63 x 512 RoI maps, 6000-box NMS, 30 repetitions): over 10
     # minutes on a 2-core CPU before its first half is done
     print("bench_ops: no GPU, so the quick CPU run (--quick); --full runs the GPU-sized workload here anyway",
@@ -56,18 +60,15 @@ T_START = time.perf_counter()
 
 
 def flag(name, default=None):
-    for arg in sys.argv[1:]:
-        if arg.startswith(f"--{name}="):
-            return arg.split("=", 1)[1]
-    return default
+    return ARGS.get(name, default)
 
 
 BUDGET_S = float(flag("budget-s", "inf"))
 SECTIONS = ("roi_pool", "nms", "soft_nms", "roi_align")
 ONLY = tuple(v for v in flag("only", ",".join(SECTIONS)).split(",") if v)
-if "--roi-only" in sys.argv:
+if "roi-only" in ARGS:
     ONLY = ("roi_pool", "roi_align")
-VARIANTS = "--roi-variants" in sys.argv
+VARIANTS = "roi-variants" in ARGS
 REPS = 5 if QUICK else 30
 
 

@@ -8,35 +8,33 @@ For each device count n (the subsets of ``jax.devices()`` that exist among --dev
   ``n * --per-device-batch`` synthetic images (uint8, the preset's padded bucket for a 480x640 image, three
   random boxes each). Time: --steps steps after --warmup (the first compiles), ``block_until_ready`` at the end;
 * validation: ``jaxhand.sharding.run_sharded`` (``shard_map`` of ``GraspValidator.run_mjx``) on
-  ``n * --candidates-per-device`` jittered planner grasps of a 5 cm cube (``experiments/bench_sim.py``'s
+  ``n * --candidates-per-device`` jittered planner grasps of a 5 cm cube (``experiments/sim/bench_sim.py``'s
   candidates), the best of --repeat timed runs after the compiling one.
 
 Efficiency (weak scaling) = (throughput_n / n) / throughput_1: 1.0 is perfect. One JSON line per measurement
 (hardware first, a summary last); --out writes them all to a JSON file.
 
-  python experiments/bench_scaling.py --out results.json                       # GPUs: 1, 2, 4, 8 of them
+  python experiments/sim/bench_scaling.py --out results.json                   # GPUs: 1, 2, 4, 8 of them
   XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu \\
-      python experiments/bench_scaling.py --quick                               # CPU smoke run (4 fake devices)
+      python experiments/sim/bench_scaling.py --quick                           # CPU smoke run (4 fake devices)
 
 Forced host devices share the same CPU cores, so a CPU smoke run checks the script end to end; its efficiency
 says nothing about GPUs.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import platform
 import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path.insert(0, os.path.dirname(_HERE))
-sys.path.insert(0, _HERE)
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 # The tests' tiny detector (64x64 images): the --quick training model.
 QUICK_SET = ["min_size=64", "max_size=64", "buckets=[[64,64]]", "fusion_stride=8", "width=0.125", "norm=batch",
@@ -44,13 +42,9 @@ QUICK_SET = ["min_size=64", "max_size=64", "buckets=[[64,64]]", "fusion_stride=8
 
 
 def hardware() -> dict:
-    from bench_sim import card_name
-
     devs = jax.devices()
-    return dict(bench="scaling", jax=jax.__version__, backend=jax.default_backend(), device_count=len(devs),
-                process_count=jax.process_count(), device_kinds=sorted({d.device_kind for d in devs}),
-                card=card_name(), cpu_count=os.cpu_count(), python=platform.python_version(),
-                xla_flags=os.environ.get("XLA_FLAGS", ""), date=time.strftime("%Y-%m-%d"))
+    return dict(bench="scaling", **common.hardware(), process_count=jax.process_count(),
+                device_kinds=sorted({d.device_kind for d in devs}))
 
 
 def synthetic_batch(n: int, hw, num_classes: int, max_gt: int, seed: int = 0) -> dict:
@@ -146,15 +140,11 @@ def bench_sim(a, counts, emit) -> list[dict]:
         mesh = batch_mesh(jax.devices()[:n])
         b = n * a.candidates_per_device
         cands = jitter(plan.candidates, b, seed=0)
-        t0 = time.perf_counter()
-        _, res = jax.block_until_ready(run_sharded(v, cands, mesh=mesh))
-        t_first = time.perf_counter() - t0
-        times = []
-        for _ in range(max(a.repeat, 1)):
-            t0 = time.perf_counter()
-            jax.block_until_ready(run_sharded(v, cands, mesh=mesh))
-            times.append(time.perf_counter() - t0)
-        t = min(times)
+        last = {}
+        tm = common.time_calls(lambda: run_sharded(v, cands, mesh=mesh), sync=lambda r: last.update(r=common.block(r)),
+                               warmup=1, reps=max(a.repeat, 1))
+        _, res = last["r"]
+        t_first, t = tm.warmup_s, tm.min
         gps = b / t
         base = gps if n == counts[0] and counts[0] == 1 else base
         row = dict(what="validation", engine="mjx", devices=n, candidates=b,
@@ -169,7 +159,7 @@ def bench_sim(a, counts, emit) -> list[dict]:
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = common.parser(__doc__)
     ap.add_argument("--devices", default="1,2,4,8", help="device counts to try (those that exist are run)")
     ap.add_argument("--preset", default="vgg16_c4c5_2fc")
     ap.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE", help="TrainConfig overrides")

@@ -1,6 +1,6 @@
 """Generate a synthetic COCO-format detection set of simple shapes (filled rectangles, discs, triangles).
 
-    python experiments/make_shapes_coco.py OUT_DIR --num-images 200 --height 480 --width 640 [--seed 0]
+    python experiments/detector/make_shapes_coco.py OUT_DIR --num-images 200 --height 480 --width 640 [--seed 0]
 
 Writes OUT_DIR/images/*.jpg (or .png) and OUT_DIR/annotations.json (COCO: images, annotations with
 ``bbox`` [x, y, w, h] in pixels, categories). Objects are big, high-contrast shapes on a noisy background,
@@ -9,12 +9,16 @@ training benchmark (jaxdet train on the device) and mirrored by tests/test_train
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
+import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 CLASSES = ("rectangle", "disc", "triangle")
 
@@ -69,7 +73,7 @@ def make_shapes_coco(out_dir, num_images, height, width, *, seed=0, max_objects=
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = common.parser(__doc__)
     ap.add_argument("out_dir")
     ap.add_argument("--num-images", type=int, default=200)
     ap.add_argument("--height", type=int, default=480)
