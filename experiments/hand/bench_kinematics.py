@@ -31,7 +31,7 @@ from experiments import common  # noqa: E402
 
 # Nothing here renders. jaxhand (its simulator module) and pytorch_kinematics (its MJCF loader) both import mujoco,
 # whose GL set-up runs at import time and on a headless box with MUJOCO_GL=egl can raise an error that is not an
-# ImportError (last session's failure); "disable" skips the GL set-up entirely.
+# ImportError; "disable" skips the GL set-up entirely.
 os.environ["MUJOCO_GL"] = "disable"
 
 T0 = time.time()

@@ -37,7 +37,7 @@ def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
     """``n`` candidates: ``base`` tiled, wrist position / yaw / closing targets perturbed (fixed seed)."""
     rng = np.random.default_rng(seed)
     idx = np.arange(n) % base.batch_size
-    dpos = rng.normal(0, 0.01, (n, 3))                   # draws in this order: the sessions' runs repeat exactly
+    dpos = rng.normal(0, 0.01, (n, 3))                   # draws in this order: runs of one seed repeat exactly
     yaw = rng.normal(0, 0.15, n)
     return _perturbed(base[idx], yaw, dpos, rng.normal(0, 0.1, (n, 21)))
 
