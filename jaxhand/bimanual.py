@@ -29,7 +29,7 @@ first, then by the palm's height (a lower palm covers more of the face), then by
 (largest first), so a pipeline that validates the first few takes these.
 
 What it does not do: clamps need room on both sides of the cube (on seed 2323's cluttered tables they disturbed a
-neighbour twice as often as one hand's top grasps, ``experiments/results/pipeline.md``), and other kinds than cubes
+neighbour twice as often as one hand's top grasps, ``experiments/results/pipeline/pipeline.md``), and other kinds than cubes
 have no flat faces for the palms (a tall object would also meet the opposed thumbs).
 """
 from __future__ import annotations

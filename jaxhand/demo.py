@@ -23,7 +23,7 @@ from jaxhand import objects as obj
 __all__ = ["DEFAULT_DETECTOR", "default_scene", "run_demo", "run_on_files", "load_frame"]
 
 DEFAULT_DETECTOR = Path(__file__).resolve().parent / "assets" / "tabletop_detector"
-"""The shipped detector (trained by experiments/train_tabletop_detector.sh; see its README.md)."""
+"""The shipped detector (trained by experiments/detector/train_tabletop_detector.sh; see its README.md)."""
 
 
 def default_scene(height: int = 424, width: int = 512):

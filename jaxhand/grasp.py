@@ -89,7 +89,7 @@ class GraspConfig:
         chord, the palm ``standoff_grid`` off the body). Why bottles (the heaviest class, up to 0.8 kg): on the
         53 bottle runs of seeds 6868 and 7979 (pipeline_eval, everything else equal) the wrap held 53 executed
         grasps against 50 with plain power grasps, and the validation chose a power grasp in 47 runs against 38
-        (``experiments/results/pipeline.md``, session 13).
+        (``experiments/results/pipeline/pipeline.md``, session 13).
       wrap_kinds: kinds whose side power grasps wrap (of "cup", "can", "bottle").
       wrap_standoff_grid: palm stand-offs of the wrapping grasps, one per ``standoff_grid`` entry (the
         placement grid keeps one shape for every candidate).

@@ -524,7 +524,7 @@ class HandModel:
 # Hands per program (a power of 2: Triton tensors are) and warps: at batch 1M on H100s, 32 hands / 1 warp was the
 # fastest or tied in all three samples of two machines (1.00e9, 1.19e9, 1.18e9 hands/s; 128 / 4: 7.2e8, 1.16e9,
 # 1.15e9), and tied at 4M (1.36e9 / 1.30e9 vs 1.35e9 / 1.37e9); 256 / 4 and 128 / 2 ran ~7e8
-# (experiments/results/bench_kinematics_h100_s5.json, fk_variants_h100_s6.log): fewer hands per program means
+# (experiments/results/hand/bench_kinematics_h100_s5.json, fk_variants_h100_s6.log): fewer hands per program means
 # fewer registers per thread and more programs in flight.
 PALLAS_BLOCK = 32
 PALLAS_WARPS = 1

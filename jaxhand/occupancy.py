@@ -3,7 +3,7 @@
 The validation models the target and its localized neighbours as objects of their classes. A neighbour the
 detector missed, labelled with a wrong class or localized off (an occluded bowl whose visible rim is half its
 own) is then absent or misplaced in the validation, and grasps pass there that hit it on the table (the
-diagnosis of experiments/results/pipeline.md: on the seed-4242 scenes, 4 of 18 failed runs held the perceived
+diagnosis of experiments/results/pipeline/pipeline.md: on the seed-4242 scenes, 4 of 18 failed runs held the perceived
 target among the true neighbours' stand-ins and failed among the true neighbours).
 
 :func:`unexplained_boxes` turns the depth readings above the table, around the target, that lie outside

@@ -124,7 +124,7 @@ class PipelineConfig:
         as without (a grasp that knocks a neighbour still beats none). On by default: on seed 2323's 100
         scenes the executed grasps knocked a neighbour over in 2 runs of 93 against 8 without, pushed one
         more than 2 cm in 5 against 14, and held 92 of 96 targets against 91 (no run lost;
-        ``experiments/results/pipeline.md``). Every candidate record carries ``neighbours_spared``.
+        ``experiments/results/pipeline/pipeline.md``). Every candidate record carries ``neighbours_spared``.
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
@@ -396,7 +396,7 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
             pool = as_target([i for i in low if dets[i]["class_name"] != target and not _fits_own(i)],
                              relabelled_as=target, low_score_target=True)
         # A named box whose depth contradicts the class is not taken: on 479 scenes of five seeds
-        # (experiments/target_choice_eval.py) all 8 such choices lay 3.6-19 cm from any true object of the class.
+        # (experiments/pipeline/target_choice_eval.py) all 8 such choices lay 3.6-19 cm from any true object of the class.
     if not pool:
         return None, fits
     strict = {i: _loc.plausible(located[i], tol=0.0) for i in pool}
@@ -651,7 +651,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         M = min(M_req, int(np.sum(succ.sum(axis=0) > 0)))
         if M > 0 and cfg.refine_hypotheses > 0:
             # Second look at the M best: with 42 candidates judged on 6 hypotheses, a fragile grasp reaches 6 of
-            # 6 by luck often enough to win (experiments/results/pipeline.md). Fresh draws, the same perception.
+            # 6 by luck often enough to win (experiments/results/pipeline/pipeline.md). Fresh draws, the same perception.
             keys = (plan.ik_error[order], -worst, -succ.sum(axis=0))
             if prefer is not None:
                 keys += (-(succ & prefer).sum(axis=0),)
@@ -755,7 +755,7 @@ def margin_choice(success, margin, ik_error, prefer=None) -> int:
 
     Why the margin: the executed object differs from every hypothesis (its friction, mass and exact shape
     are unseen), and grasps at a bound's edge on the hypotheses pass or fail on the true object by chance
-    (experiments/results/pipeline.md: cups pressed to 10.2 mm against the 10 mm penetration bound).
+    (experiments/results/pipeline/pipeline.md: cups pressed to 10.2 mm against the 10 mm penetration bound).
 
     Args:
       success: ``[K, B]`` bool. margin: ``[K, B]`` float. ik_error: ``[B]`` metres.

@@ -124,7 +124,7 @@ class ValidationConfig:
         the nearest candidate pairs per collision function. They change MJX's dynamics slightly, not C's.
         Default 24 / 12: on an H100 at batch 16k, 1.32x MJX's throughput on a cube with the same verdict
         agreement with C (98.2%), 1.32x on a cup with 90.4% against 90.75% unculled; 16 / 8 ran 12% faster
-        still but agreed on 88.5% of the cup candidates (``experiments/results/bench_sim_h100_s6_*.json``).
+        still but agreed on 88.5% of the cup candidates (``experiments/results/sim/bench_sim_h100_s6_cup.json``).
       table_z: m, height of the table plane.
     """
 

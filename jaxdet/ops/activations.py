@@ -12,7 +12,7 @@ The gradient is the same as ``jax.nn.relu``'s everywhere: 1 where x > 0; 0 where
 NaN (NaN > 0 is false; the value itself is NaN, as ``jnp.maximum`` gives). A ``custom_vjp``: reverse mode
 (``jax.grad``, ``jax.vjp``) only; ``jax.jvp`` / ``jax.jacfwd`` through it raise, as through any custom VJP.
 
-``GRAD_FROM = "input"`` makes :func:`relu` ``jax.nn.relu`` itself (experiments/bench_detector.py's A/B rows;
+``GRAD_FROM = "input"`` makes :func:`relu` ``jax.nn.relu`` itself (experiments/detector/bench_detector.py's A/B rows;
 read when a function is traced). Not timed on a GPU yet (session 20 had no device time; the bench's
 ``relu_grad=input`` rows are the A/B).
 """

@@ -46,7 +46,7 @@ WARPS = 4  # the best of 2 / 4 / 8 at tile 128 on an H100 (session 19's sweep: 0
 _DIMS = ("NHWC", "HWIO", "NHWC")
 # The kernel and bias gradients: "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel runs;
 # XLA elsewhere) or "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU). "kernel" since
-# session 23's H100 run (experiments/bench_detector.py --plan=final keeps "xla" as its A/B row). Read at trace time.
+# session 23's H100 run (experiments/detector/bench_detector.py --plan=final keeps "xla" as its A/B row). Read at trace time.
 BACKWARD = "kernel"
 
 
@@ -111,7 +111,7 @@ def _conv_kernel_dot(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: b
 def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, variant: str | None = None,
                  tile: int | None = None, warps: int | None = None):
     """The kernel call; ``variant`` ("rank1" / "dot"), ``tile`` (must divide W) and ``warps`` default to the
-    module's VARIANT, the first of TILES that divides W, and WARPS (experiments/bench_detector.py sweeps them)."""
+    module's VARIANT, the first of TILES that divides W, and WARPS (experiments/detector/bench_detector.py sweeps them)."""
     from jax.experimental import pallas as pl
 
     b, h, w, cin = x.shape

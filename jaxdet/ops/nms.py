@@ -7,7 +7,7 @@ the unique fixed point (entry i depends only on boxes ranking above it), and aft
 entries are final, so the loop is exact; it stops as soon as a sweep changes nothing, which takes the length
 of the longest "suppressed-by-a-box-that-is-itself-suppressed" chain rather than N sweeps: 6-9 on the RPN-like
 proposals of bench_ops at 2000-6000 boxes, 13-15 per 1024-box block for an untrained RPN's 12000, and up to 70
-once the RPN has trained a few steps (its proposals pile up on the objects; experiments/nms_sweeps.py).
+once the RPN has trained a few steps (its proposals pile up on the objects; experiments/detector/nms_sweeps.py).
 
 * ``method="auto"`` (default): ``"blocked"`` when ``max_output <= N / 2`` (the RPN's 12000 -> 2000 and
   6000 -> 1000), otherwise ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU and
@@ -58,7 +58,7 @@ SWEEPS_PER_ITER = 8
 BLOCK = 1024
 # Sweeps per window in "blocked"'s GPU pass (see _blocked_nms): a window is settled at once when its longest
 # suppression chain is shorter than this, else only up to the first lane its last sweep changed (the rest goes
-# to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py replays the
+# to the next window, which costs one more window and one host read-back). experiments/detector/nms_sweeps.py replays the
 # benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU, float32) needed
 # 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others; with 8 its windowed pass
 # needed no window beyond one per block (the deferred lanes fit before the 2000th kept box). Timed on an H200
@@ -67,7 +67,7 @@ FAST_SWEEPS = 8
 # Sweeps per window of the GPU pass's remainder loop (the windows after a window stopped short): a window that
 # stopped short met a suppression chain longer than FAST_SWEEPS, so the windows after it get more sweeps each
 # (fewer windows, each costing a host read-back, its IoUs and its sweeps). Exact whatever the value. The chains
-# grow as the RPN learns: experiments/nms_sweeps.py on an H100 (bench_detector's bf16 batch-8 train step) saw
+# grow as the RPN learns: experiments/detector/nms_sweeps.py on an H100 (bench_detector's bf16 batch-8 train step) saw
 # blocks needing 13-15 sweeps at step 0 and up to 70 by step 16, and the windowed pass with 8 sweeps per window
 # needed up to 87 windows for 12 blocks. Over the first 60 train steps (bench_detector --plan=train-drift,
 # session 21, H100) the step took 37.3 ms on average with 8 remainder sweeps (54.6 ms at worst), 28.6 ms with
