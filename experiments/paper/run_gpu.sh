@@ -19,5 +19,5 @@ left=$(( limit - ($(date +%s) - t0) - 25 ))
 timeout "$left" python3 experiments/paper/study.py --data "$root/data" --runs "$root/runs" --seeds "$@" \
   --parallel "${PARALLEL:-8}" 2>&1 | tee "$out/study.log"
 echo "study stopped at $(( $(date +%s) - t0 )) s"
-(cd "$root/runs" && find . -name result.json -o -name train.log | tar czf "$out/cells.tgz" -T -)
+(cd "$root/runs" && find . -name result.json -o -name train.log -o -name 'dense_*.png' | tar czf "$out/cells.tgz" -T -)
 ls -la "$out"

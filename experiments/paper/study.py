@@ -205,10 +205,38 @@ def _time_forward(model, prepared, reps: int = 20) -> float:
     return float(np.median(ts) * 1e3)
 
 
+def _draw_pairs(d: str, ds, gt: dict, dense_ids, kept: dict, names, n: int = 3, min_score: float = 0.3) -> None:
+    """``d/dense_soft_vs_hard_{k}.png``: hard NMS (left) and soft-NMS (right) on the first ``n`` dense test
+    images with the most ground-truth objects (detections scoring >= ``min_score``), the seed's Figures 6-7."""
+    import cv2
+    import numpy as np
+
+    from jaxdet.visualize import draw_detections
+
+    count = {i: 0 for i in dense_ids}
+    for a in gt["annotations"]:
+        if a["image_id"] in count:
+            count[a["image_id"]] += 1
+    cat = {c["id"]: k for k, c in enumerate(gt["categories"])}
+    by_id = {r.image_id: r for r in ds.records}
+    for k, iid in enumerate(sorted(count, key=lambda i: (-count[i], i))[:n]):
+        im = cv2.cvtColor(cv2.imread(by_id[iid].path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        panels = []
+        for name in (HARD_REF, DEFAULT_NMS):
+            rs = [r for r in kept[name] if r["image_id"] == iid and r["score"] >= min_score]
+            boxes = np.array([[r["bbox"][0], r["bbox"][1], r["bbox"][0] + r["bbox"][2], r["bbox"][1] + r["bbox"][3]]
+                              for r in rs], np.float32).reshape(-1, 4)
+            panel = draw_detections(im, boxes, [r["score"] for r in rs], [cat[r["category_id"]] for r in rs], names)
+            cv2.putText(panel, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 2, cv2.LINE_AA)
+            panels.append(panel)
+        cv2.imwrite(os.path.join(d, f"dense_soft_vs_hard_{k}.png"), cv2.cvtColor(np.hstack(panels), cv2.COLOR_RGB2BGR))
+
+
 def evaluate_cell(d: str, data: str, scale: str, variant: str) -> dict:
     """Writes ``d/result.json`` (see the module docstring) and returns it."""
     import jax
     import numpy as np
+    from flax import nnx
 
     from jaxdet import bootstrap
     from jaxdet.checkpoint import load_model
@@ -250,16 +278,16 @@ def evaluate_cell(d: str, data: str, scale: str, variant: str) -> dict:
             if name in (DEFAULT_NMS, HARD_REF):
                 kept[name] = res
         result["by_proposals"][str(n)] = result["nms"][DEFAULT_NMS]["all"]["coco"]
+        if variant == PAPER_VARIANT and d.rstrip("/").endswith("seed0"):
+            _draw_pairs(d, ds, gt, subsets["dense"], kept, names)
         gt_named = dict(gt, info={}, licenses=[])
         for s in ("all", "dense"):
             result["bootstrap"][s] = bootstrap.paired_bootstrap(gt_named, kept[DEFAULT_NMS], kept[HARD_REF],
                                                                 n_boot=500, seed=0, image_ids=subsets[s])
     result["ms_per_image_batch1"] = _time_forward(model, prepared)
-    result["params"] = int(sum(np.size(x) for x in jax.tree.leaves(__import__("flax").nnx.state(model, __import__("flax").nnx.Param))))
+    result["params"] = int(sum(np.size(x) for x in jax.tree.leaves(nnx.state(model, nnx.Param))))
     result["model_bytes"] = sum(os.path.getsize(os.path.join(r, f)) for r, _, fs in
                                 os.walk(os.path.join(d, "work", "model")) for f in fs)
-    with open(os.path.join(d, "train_summary_path.txt"), "w") as f:
-        f.write(os.path.join(d, "work"))
     tmp = os.path.join(d, "result.json.tmp")
     with open(tmp, "w") as f:
         json.dump(result, f)
