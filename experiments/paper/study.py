@@ -295,12 +295,42 @@ def evaluate_cell(d: str, data: str, scale: str, variant: str) -> dict:
     return result
 
 
+def time_variants_here(scale: str, variants, reps: int = 10) -> dict:
+    """ms per image (batch 1, whole detector, median of ``reps``) of every variant's architecture with random
+    weights on this machine's default JAX device; the input is one Kinect-sized frame (424 x 512) resized by
+    the recipe, as the cells' test images are. Weights do not change the work, except the number of boxes
+    that reach NMS, which is capped by the recipe's proposal and detection counts."""
+    import platform
+
+    import jax
+    import numpy as np
+    from flax import nnx
+
+    import jaxdet
+    from jaxdet.data import transforms as T
+    from jaxdet.train_config import apply_overrides, default_config
+
+    frame = np.random.default_rng(0).integers(0, 256, (424, 512, 3), dtype=np.uint8)
+    out = {"device": jax.devices()[0].device_kind, "cpu": platform.processor() or platform.machine(),
+           "cores": os.cpu_count(), "ms_per_image": {}}
+    for v in variants:
+        preset, sets = train_overrides(v, 0, scale)
+        cfg = apply_overrides(default_config(preset), [x for x in sets if not x.startswith(("progress", "log_every"))]).model
+        model = jaxdet.build(cfg, 6, nnx.Rngs(0))
+        model.eval()
+        padded, _, hw = T.resize_to_bucket(frame, cfg.min_size, cfg.max_size, cfg.shape_buckets)
+        prepared = [(padded, 1.0, hw, frame.shape[:2])]
+        out["ms_per_image"][v] = _time_forward(model, prepared, reps)
+        print(v, f"{out['ms_per_image'][v]:.1f} ms", flush=True)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------------
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--data", required=True, help="benchmark directory (experiments/paper/benchmark.py)")
+    ap.add_argument("--data", help="benchmark directory (experiments/paper/benchmark.py)")
     ap.add_argument("--runs", help="directory of the cells")
     ap.add_argument("--scale", choices=sorted(RECIPES), default="gpu")
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
@@ -310,14 +340,21 @@ def main(argv=None) -> int:
     ap.add_argument("--cell-s", type=float, default=0.0, help="expected seconds per cell, for --deadline-s")
     ap.add_argument("--extra", nargs="*", default=[], metavar="KEY=VALUE",
                     help="more jaxdet train --set items, winning over the recipe (quick checks only)")
+    ap.add_argument("--time-here", metavar="OUT.json",
+                    help="only time every variant's detector (random weights) on this machine and write OUT.json")
     ap.add_argument("--eval-cell", help=argparse.SUPPRESS)
     ap.add_argument("--variant", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.time_here:
+        res = time_variants_here(a.scale, a.variants)
+        with open(a.time_here, "w") as f:
+            json.dump(res, f, indent=1)
+        return 0
     if a.eval_cell:
         evaluate_cell(a.eval_cell, a.data, a.scale, a.variant)
         return 0
-    if not a.runs:
-        ap.error("--runs is required")
+    if not a.runs or not a.data:
+        ap.error("--data and --runs are required")
     cells = [(v, s) for s in a.seeds for v in a.variants
              if not os.path.isfile(os.path.join(cell_dir(a.runs, v, s), "result.json"))]
     env = dict(os.environ)
