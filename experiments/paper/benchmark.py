@@ -26,8 +26,12 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402,F401
 
 SCALES = {
     "gpu": {"name": "tabletop-v1", "seed": 2029, "n": 2400, "height": 424, "width": 512},
