@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
 from experiments import common  # noqa: E402,F401
-import study as S  # noqa: E402
+from experiments.paper import study as S  # noqa: E402
 
 # The paper's own numbers (Xiao et al. 2020): Table 4 on MS COCO (AP@0.5, AP, "mAP", test s/img) and Table 3.
 PAPER_TABLE4 = {

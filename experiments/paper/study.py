@@ -33,7 +33,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
 from experiments import common  # noqa: E402,F401
-import benchmark as B  # noqa: E402
+from experiments.paper import benchmark as B  # noqa: E402
 
 PAPER_VARIANT = "c4c5_2fc_s8"
 VARIANTS = {

@@ -1,0 +1,59 @@
+"""experiments/paper: the benchmark's subsets (against a direct reading of their definitions), every Table 4
+variant's recipe as a valid training config that differs from the paper variant only where its row says,
+and the report's verdict rule."""
+import numpy as np
+import pytest
+
+from experiments.paper import benchmark, report, study
+from jaxdet.train_config import apply_overrides, default_config
+
+
+def _coco(images):
+    out = {"images": [], "annotations": []}
+    for iid, boxes in images.items():
+        out["images"].append({"id": iid})
+        for b in boxes:
+            out["annotations"].append({"image_id": iid, "bbox": list(b), "area": float(b[2] * b[3])})
+    return out
+
+
+def test_subsets():
+    coco = _coco({
+        1: [(0, 0, 40, 40), (30, 30, 40, 40)],      # overlap 100 / (1600 + 1600 - 100) = 0.032: not dense
+        2: [(0, 0, 40, 40), (20, 0, 40, 40)],       # IoU 800 / 2400 = 0.33: dense
+        3: [(0, 0, 31, 33)],                        # area 1023 < 32^2: small
+        4: [(0, 0, 32, 32), (100, 100, 50, 50)],    # area exactly 32^2: not small; disjoint: not dense
+    })
+    ids = benchmark.subset_image_ids(coco)
+    assert ids == {"all": [1, 2, 3, 4], "dense": [2], "small": [3]}
+
+
+@pytest.mark.parametrize("scale", sorted(study.RECIPES))
+def test_variants_are_valid_configs_that_differ_where_their_row_says(scale):
+    def model(v):
+        preset, sets = study.train_overrides(v, 1, scale)
+        cfg = apply_overrides(default_config(preset), sets)
+        assert cfg.seed == 1 and cfg.batch_size == study.RECIPES[scale]["batch_size"]
+        return cfg.model.to_dict()
+
+    ref = model(study.PAPER_VARIANT)
+    assert ref["features"] == "c4c5" and ref["fusion_stride"] == 8 and ref["head"] == "2fc"
+    assert ref["rpn_post_nms_top_n_train"] == 2000
+    expect = {"c4_2fc": {"features": "c4", "fusion_stride": 16}, "c5_2fc": {"features": "c5", "fusion_stride": 16},
+              "c4c5_2fc_s16": {"fusion_stride": 16}, "c4c5_1fc_s8": {"head": "1fc"},
+              "c4c5_fullyconv_s8": {"head": "fullyconv"},
+              "c4c5_2fc_s8_half_width": {"width": ref["width"] / 2},
+              "c4c5_2fc_s8_no_conv5_3": {"drop_convs": ["conv5_3"]}}
+    assert set(expect) | {study.PAPER_VARIANT} == set(study.VARIANTS)
+    for v, diff in expect.items():
+        m = model(v)
+        assert {k: m[k] for k in m if m[k] != ref[k]} == diff, v
+
+
+def test_verdict_rule():
+    assert report._verdict([0.5, 0.52, 0.51], [0.4, 0.41, 0.39])[0] == "holds"
+    assert report._verdict([0.4, 0.41, 0.39], [0.5, 0.52, 0.51])[0] == "does not hold"
+    assert report._verdict([0.5, 0.4, 0.6], [0.45, 0.55, 0.5])[0] == "cannot tell"
+    v, d, se = report._verdict([0.5, 0.52, 0.51], [0.4, 0.41, 0.39])
+    assert d == pytest.approx(0.11) and se == pytest.approx(np.sqrt(1e-4 / 3 + 1e-4 / 3))
+    assert report._verdict([0.5], [0.4])[0].startswith("cannot tell")
