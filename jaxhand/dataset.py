@@ -172,7 +172,8 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
                         "position": list(o.pos), "yaw": o.yaw, "size": list(o.spec.size),
                         "mass": o.spec.mass, "visible_area": int((segmentation == i).sum()),
                         "annotated": annotated, "bbox_xyxy": [x0, y0, x1, y1] if annotated else None,
-                        "projected_bbox_xyxy": [float(v) for v in projected[i]]})
+                        "projected_bbox_xyxy": [float(v) for v in projected[i]],
+                        "stray_pixels": int((out.segmentation == i).sum() - (segmentation == i).sum())})
         if annotated:
             anns.append({"category_id": o.category + 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
                          "area": float(areas[i]), "iscrowd": 0, "segmentation": _rle(segmentation == i),

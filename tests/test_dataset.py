@@ -172,5 +172,6 @@ def test_camera_files_hold_projected_boxes_that_bound_the_annotations(ds_dir):
                 objs = json.load(f)["objects"]
             for a in c.loadAnns(c.getAnnIds(imgIds=[img["id"]])):
                 p = np.asarray(objs[a["object_index"]]["projected_bbox_xyxy"])
+                assert objs[a["object_index"]]["stray_pixels"] == 0  # this machine's OpenGL leaves none
                 x, y, w, h = a["bbox"]
                 assert p[0] - 1 <= x and p[1] - 1 <= y and x + w <= p[2] + 1 and y + h <= p[3] + 1

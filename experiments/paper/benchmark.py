@@ -21,6 +21,7 @@ own seed), for checking the scripts, never for quoting against the paper.
 from __future__ import annotations
 
 import argparse
+import glob
 import hashlib
 import json
 import os
@@ -113,6 +114,22 @@ def checksums(root: str) -> dict[str, str]:
     return out
 
 
+def stray_label_stats(root: str) -> dict:
+    """How many rendered object labels fell outside their object's projected geometry (and were removed
+    from the annotations), over every camera file: a measure of the renderer, 0 on Mesa's llvmpipe."""
+    files = sorted(glob.glob(os.path.join(root, "camera", "*.json")))
+    objects = affected = pixels = 0
+    for p in files:
+        with open(p) as f:
+            for o in json.load(f)["objects"]:
+                objects += 1
+                n = int(o.get("stray_pixels", 0))
+                affected += n > 0
+                pixels += n
+    return {"images": len(files), "objects": objects, "objects_with_stray_labels": affected,
+            "stray_pixels": pixels}
+
+
 def describe(root: str, scale: str) -> dict:
     """The benchmark record of summary.json: definition, split sizes, subset sizes, checksums."""
     with open(os.path.join(root, "meta.json")) as f:
@@ -121,7 +138,7 @@ def describe(root: str, scale: str) -> dict:
         ids = subset_image_ids(json.load(f))
     return {**SCALES[scale], "scale": scale, "splits": meta["summary"]["splits"],
             "test_subsets": {s: len(v) for s, v in ids.items()}, "dense_iou": DENSE_IOU,
-            "small_area": SMALL_AREA, "sha256": checksums(root)}
+            "small_area": SMALL_AREA, "sha256": checksums(root), "renderer": stray_label_stats(root)}
 
 
 def main(argv=None) -> int:
