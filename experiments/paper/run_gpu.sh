@@ -15,9 +15,12 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/hardw
 nproc >> "$out/hardware.txt"
 python3 experiments/paper/benchmark.py --root "$root/data" --workers "$(nproc)" > "$out/benchmark.json" 2> "$out/render.log"
 echo "render done at $(( $(date +%s) - t0 )) s"
-left=$(( limit - ($(date +%s) - t0) - 25 ))
+left=$(( limit - ($(date +%s) - t0) - 85 ))
 timeout "$left" python3 experiments/paper/study.py --data "$root/data" --runs "$root/runs" --seeds "$@" \
   --parallel "${PARALLEL:-8}" 2>&1 | tee "$out/study.log"
 echo "study stopped at $(( $(date +%s) - t0 )) s"
+# The shipped detector on the benchmark's own test split.
+timeout 55 python3 -m jaxdet eval --checkpoint jaxhand/assets/tabletop_detector --val "$root/data/annotations/test.json" \
+  --images-root "$root/data/images" --out "$out/shipped_eval_test.json" > "$out/shipped_eval.log" 2>&1
 (cd "$root/runs" && find . -name result.json -o -name train.log -o -name 'dense_*.png' | tar czf "$out/cells.tgz" -T -)
 ls -la "$out"
