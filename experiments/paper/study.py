@@ -47,6 +47,7 @@ VARIANTS = {
     "c4c5_2fc_s8_half_width": {"preset": "vgg16_c4c5_2fc", "fusion_stride": 8, "width_factor": 0.5},
     "c4c5_2fc_s8_no_conv5_3": {"preset": "vgg16_c4c5_2fc", "fusion_stride": 8, "drop_convs": "conv5_3"},
 }
+CORE_VARIANTS = ("c4_2fc", "c5_2fc", "c4c5_2fc_s16", "c4c5_2fc_s8")
 RECIPES = {
     # One recipe for every variant: from scratch (GroupNorm), reduced width, 2000 post-NMS training
     # proposals (the paper's), SGD with warm-up and two decays.
@@ -358,7 +359,10 @@ def main(argv=None) -> int:
         return 0
     if not a.runs or not a.data:
         ap.error("--data and --runs are required")
-    cells = [(v, s) for s in a.seeds for v in a.variants
+    # The feature-map variants first (every seed), then the head / size variants: a study cut short still
+    # answers the paper's main claims with every seed.
+    groups = ([v for v in a.variants if v in CORE_VARIANTS], [v for v in a.variants if v not in CORE_VARIANTS])
+    cells = [(v, s) for g in groups for s in a.seeds for v in g
              if not os.path.isfile(os.path.join(cell_dir(a.runs, v, s), "result.json"))]
     env = dict(os.environ)
     if a.parallel > 1:
