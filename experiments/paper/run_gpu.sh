@@ -15,6 +15,10 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/hardw
 nproc >> "$out/hardware.txt"
 python3 experiments/paper/benchmark.py --root "$root/data" --workers "$(nproc)" > "$out/benchmark.json" 2> "$out/render.log"
 echo "render done at $(( $(date +%s) - t0 )) s"
+pack() { (cd "$root/runs" 2>/dev/null && find . -name result.json -o -name train.log -o -name 'dense_*.png' | tar czf "$out/cells.tgz.tmp" -T - && mv "$out/cells.tgz.tmp" "$out/cells.tgz"); }
+# Pack what is finished every 20 s, so a call cut at the device's limit still brings back every finished cell.
+(while sleep 20; do pack; done) &
+packer=$!
 left=$(( limit - ($(date +%s) - t0) - 85 ))
 timeout "$left" python3 experiments/paper/study.py --data "$root/data" --runs "$root/runs" --seeds "$@" \
   --parallel "${PARALLEL:-8}" 2>&1 | tee "$out/study.log"
@@ -22,5 +26,5 @@ echo "study stopped at $(( $(date +%s) - t0 )) s"
 # The shipped detector on the benchmark's own test split.
 timeout 55 python3 -m jaxdet eval --checkpoint jaxhand/assets/tabletop_detector --val "$root/data/annotations/test.json" \
   --images-root "$root/data/images" --out "$out/shipped_eval_test.json" > "$out/shipped_eval.log" 2>&1
-(cd "$root/runs" && find . -name result.json -o -name train.log -o -name 'dense_*.png' | tar czf "$out/cells.tgz" -T -)
+kill $packer 2>/dev/null; pack
 ls -la "$out"
