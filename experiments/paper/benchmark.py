@@ -55,7 +55,7 @@ def render(root: str, scale: str = "gpu", workers: int = 1) -> None:
     cmd = [sys.executable, "-m", "jaxhand", "render-dataset", "--out", root, "--n", str(b["n"]), "--seed",
            str(b["seed"]), "--height", str(b["height"]), "--width", str(b["width"]), "--workers", str(workers),
            "--quiet"]
-    subprocess.run(cmd, check=True)
+    subprocess.run(cmd, check=True, stdout=sys.stderr)  # stdout is this script's JSON
 
 
 def _iou_matrix(boxes: np.ndarray) -> np.ndarray:
@@ -118,16 +118,18 @@ def stray_label_stats(root: str) -> dict:
     """How many rendered object labels fell outside their object's projected geometry (and were removed
     from the annotations), over every camera file: a measure of the renderer, 0 on Mesa's llvmpipe."""
     files = sorted(glob.glob(os.path.join(root, "camera", "*.json")))
-    objects = affected = pixels = 0
+    objects = affected = pixels = unrecorded = 0
     for p in files:
         with open(p) as f:
             for o in json.load(f)["objects"]:
                 objects += 1
-                n = int(o.get("stray_pixels", 0))
-                affected += n > 0
-                pixels += n
+                if "stray_pixels" not in o:
+                    unrecorded += 1
+                    continue
+                affected += o["stray_pixels"] > 0
+                pixels += o["stray_pixels"]
     return {"images": len(files), "objects": objects, "objects_with_stray_labels": affected,
-            "stray_pixels": pixels}
+            "stray_pixels": pixels, "objects_unrecorded": unrecorded}
 
 
 def describe(root: str, scale: str) -> dict:
