@@ -54,7 +54,7 @@ RECIPES = {
     "gpu": {"width": 0.25, "norm": "group", "head_dim": 256, "roi_op": "align", "min_size": 320,
             "max_size": 400, "anchor_sizes": "24,48,96", "rpn_pre_nms_top_n_train": 4000,
             "rpn_post_nms_top_n_train": 2000, "rpn_pre_nms_top_n_test": 4000, "rpn_post_nms_top_n_test": 300,
-            "batch_size": 8, "steps": 2000, "lr": 0.02, "warmup_steps": 200},
+            "batch_size": 8, "steps": 1500, "lr": 0.02, "warmup_steps": 150},
     "cpu": {"width": 0.125, "norm": "group", "head_dim": 128, "roi_op": "align", "min_size": 160,
             "max_size": 200, "anchor_sizes": "12,24,48", "rpn_pre_nms_top_n_train": 2000,
             "rpn_post_nms_top_n_train": 2000, "rpn_pre_nms_top_n_test": 2000, "rpn_post_nms_top_n_test": 300,
