@@ -181,7 +181,8 @@ DIFFERENCES = """- **Data.** The paper trains and tests on MS COCO, PASCAL VOC 2
   are.
 - **Initialisation.** The paper fine-tunes an ImageNet-pretrained VGG16 (lr 1e-3, 11 epochs). No pretrained
   weights may be downloaded here, so every variant trains from scratch with GroupNorm, which needs a larger
-  learning rate (0.02, 150 warm-up steps; 1500 steps of 8 images, 6.25 epochs) and more epochs relative to the data size.
+  learning rate (0.02 after 150 warm-up steps); each run is 1500 steps of 8 images (6.25 epochs of the 1920
+  training images), decayed by 10 at 7/11 and 10/11 of the run as the paper's schedule.
 - **Width and input size.** The trunk runs at a quarter of VGG16's width (16 ... 128 channels), a 256-wide
   head, and 320-pixel inputs, so that 24 training runs fit into the GPU time of one session.
 - **Seeds.** Each variant is trained with several seeds (the table lists them); the paper reports one run.
