@@ -268,8 +268,10 @@ def evaluate_cell(d: str, data: str, scale: str, variant: str) -> dict:
         return coco_metrics(sub_gt, [r for r in res if r["image_id"] in keep], class_names=names)
 
     for n in counts:
+        # The pre-NMS count is raised with the post-NMS one so that it never caps the proposals kept.
         model_n, _ = (model, None) if n == base_cfg.rpn_post_nms_top_n_test else \
-            load_model(os.path.join(d, "work", "model"), rpn_post_nms_top_n_test=int(n))
+            load_model(os.path.join(d, "work", "model"), rpn_post_nms_top_n_test=int(n),
+                       rpn_pre_nms_top_n_test=max(base_cfg.rpn_pre_nms_top_n_test, 2 * int(n)))
         heads = _head_outputs(model_n, prepared)
         if n != base_cfg.rpn_post_nms_top_n_test:
             res = detections_to_coco_results(ds, _postprocess_all(model_n.config, heads, prepared))
