@@ -6,7 +6,7 @@
     python -m jaxdet train ... --coordinator HOST0:1234 --num-processes 2 --process-id 0   # on host 0
     python -m jaxdet train ... --coordinator HOST0:1234 --num-processes 2 --process-id 1   # on host 1
     python -m jaxdet eval --checkpoint runs/x/model --val ANN.json --images-root DIR --out report.json \\
-        [--proposals 2000 1800 1000 300] [--voc-metric]
+        [--proposals 2000 1800 1000 300 100] [--voc-metric] [--set nms=hard nms_threshold=0.5 ...]
     python -m jaxdet detect --checkpoint runs/x/model IMAGE... --out DIR
 
 Errors in the input (missing files, bad annotations, bad --set values) print ``error: ...`` and exit with
@@ -86,6 +86,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="test-time proposal counts to sweep (the seed's Table 3: 2000 1800 1000 300)")
     e.add_argument("--voc-metric", action="store_true", help="also VOC mAP (2007 11-point and area)")
     e.add_argument("--batch-size", type=int, default=4)
+    e.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="override a test-time model field (nms=hard, soft_nms_method=gaussian, "
+                        "soft_nms_threshold=0.5, nms_threshold=0.7, rpn_post_nms_top_n_test=300, "
+                        "score_threshold=0.05, ...; jaxdet.train_config.EVAL_FIELDS); recorded in the report")
 
     d = sub.add_parser("detect", help="detect objects in images; writes JSON and drawn images")
     d.add_argument("--checkpoint", required=True, help="model directory (WORKDIR/model) or a workdir")
@@ -187,12 +191,19 @@ def _cmd_train(a) -> int:
 
 def _cmd_eval(a) -> int:
     from jaxdet.checkpoint import read_meta
+    from jaxdet.config import ModelConfig
     from jaxdet.data.coco import load_coco
     from jaxdet.data.voc import load_voc
     from jaxdet.evaluate import evaluate_detector, write_report
+    from jaxdet.train_config import EVAL_FIELDS, apply_eval_overrides
 
     path = _model_dir(a.checkpoint)
-    names = tuple(read_meta(path)["class_names"])
+    meta = read_meta(path)
+    names = tuple(meta["class_names"])
+    base, overrides = apply_eval_overrides(ModelConfig.from_dict(meta["config"]), a.overrides)
+    if a.proposals and "rpn_post_nms_top_n_test" in overrides:
+        raise ValueError("give test proposal counts either by --proposals or by --set rpn_post_nms_top_n_test, "
+                         "not both")
     if a.voc:
         ds, gt, voc = load_voc(a.voc, a.voc_split, class_names=names), None, True
     else:
@@ -202,14 +213,25 @@ def _cmd_eval(a) -> int:
     counts = list(a.proposals) or [None]
     dets = {}
     for n in counts:
-        over = {"rpn_post_nms_top_n_test": int(n)} if n else None
+        over = dict(overrides, **({"rpn_post_nms_top_n_test": int(n)} if n else {}))
         dets[n] = _load_detector(path, config_overrides=over, batch_size=a.batch_size)
     report = evaluate_detector(lambda imgs, n: dets[n].detect(list(imgs)), ds, proposals=a.proposals, voc=voc,
                                gt=gt, batch_size=8, progress=True)
     report["model"] = path
+    # What a rerun needs: the --set values as parsed, and every test-time field as evaluated (before a
+    # --proposals sweep, which replaces rpn_post_nms_top_n_test per column).
+    report["overrides"] = _jsonable(overrides)
+    report["test_config"] = {k: v for k, v in base.to_dict().items() if k in EVAL_FIELDS}
     paths = write_report(report, a.out)
     print(json.dumps({"coco": report["coco"], **paths}), flush=True)
     return 0
+
+
+def _jsonable(d: dict) -> dict:
+    """Tuples (e.g. buckets) as lists, for the report's JSON."""
+    def conv(v):
+        return [conv(x) for x in v] if isinstance(v, (tuple, list)) else v
+    return {k: conv(v) for k, v in d.items()}
 
 
 def _cmd_detect(a) -> int:

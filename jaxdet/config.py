@@ -87,7 +87,8 @@ class ModelConfig:
       head_conv_dim: channels of the fullyconv head's two 3x3 convs (default: the feature channels).
     Post-processing
       nms: "soft" (linear soft-NMS, eq. (8)) or "hard"; soft_nms_method "linear"|"gaussian";
-      soft_nms_threshold T=0.3; soft_nms_sigma (gaussian); nms_threshold (hard NMS IoU, 0.5);
+      soft_nms_threshold T=0.3 (linear rescales at IoU >= T, as eq. (8)); soft_nms_sigma (gaussian);
+      nms_threshold (hard NMS suppresses at IoU > 0.5, strictly, as torchvision; eq. (7) writes >=);
       score_threshold: 0.001 (soft-NMS drops rescored boxes below it; hard NMS drops inputs below it);
       pre_nms_detections: (box, class) candidates kept by score before the per-class NMS;
       max_detections: 100 per image.

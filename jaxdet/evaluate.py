@@ -318,6 +318,9 @@ def markdown_summary(report: dict, title: str = "Detection results") -> str:
     lines = [f"# {title}", ""]
     if "num_images" in report:
         lines += [f"{report['num_images']} images.", ""]
+    if report.get("overrides"):
+        lines += ["Test-time overrides: " + ", ".join(f"`{k}={v}`" for k, v in report["overrides"].items()) + ".",
+                  ""]
     by = report.get("by_proposals") or {"default": report}
     cols = list(by)
     header = "| Metric | " + " | ".join(f"{c} proposals" if c != "default" else "value" for c in cols) + " |"

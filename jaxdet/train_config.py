@@ -26,7 +26,8 @@ from typing import Any
 from jaxdet.config import ModelConfig, get_preset
 from jaxdet.targets import TargetConfig
 
-__all__ = ["TrainConfig", "default_config", "apply_overrides", "schedule_steps", "make_optimizer", "frozen_param",
+__all__ = ["TrainConfig", "default_config", "apply_overrides", "apply_eval_overrides", "EVAL_FIELDS",
+           "schedule_steps", "make_optimizer", "frozen_param",
            "resolve_frozen_stages",
            "config_to_dict", "config_from_dict"]
 
@@ -269,21 +270,26 @@ def _owners(cfg: TrainConfig):
             "targets": {f.name for f in fields(TargetConfig)}}
 
 
+def _items(overrides: list[str] | dict[str, Any]) -> list[tuple[str, Any]]:
+    """(key, value) pairs of ``KEY=VALUE`` strings or a dict. Raises ValueError for an item without ``=``."""
+    if isinstance(overrides, dict):
+        return [(k, v) for k, v in overrides.items()]
+    items = []
+    for s in overrides:
+        if "=" not in s:
+            raise ValueError(f"--set expects KEY=VALUE, got {s!r}")
+        k, v = s.split("=", 1)
+        items.append((k.strip(), v))
+    return items
+
+
 def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> TrainConfig:
     """A new TrainConfig with ``key=value`` overrides resolved by field name (see the module docstring).
 
     ``preset=NAME`` (applied first) restarts ``model`` from that preset. Raises ValueError for a malformed
     item, an unknown or ambiguous name, an unparsable value or a value the configs reject.
     """
-    items = []
-    if isinstance(overrides, dict):
-        items = [(k, v) for k, v in overrides.items()]
-    else:
-        for s in overrides:
-            if "=" not in s:
-                raise ValueError(f"--set expects KEY=VALUE, got {s!r}")
-            k, v = s.split("=", 1)
-            items.append((k.strip(), v))
+    items = _items(overrides)
     owners = _owners(cfg)
     top, model_kw, target_kw = {}, {}, {}
     for k, v in items:
@@ -313,6 +319,46 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
     model = cfg.model.replace(**model_kw) if model_kw else cfg.model
     targets = dataclasses.replace(cfg.targets, **target_kw) if target_kw else cfg.targets
     return dataclasses.replace(cfg, model=model, targets=targets, **top)
+
+
+EVAL_FIELDS: tuple[str, ...] = (
+    "nms", "soft_nms_method", "soft_nms_threshold", "soft_nms_sigma", "nms_threshold", "score_threshold",
+    "pre_nms_detections", "max_detections", "rpn_pre_nms_top_n_test", "rpn_post_nms_top_n_test",
+    "rpn_nms_threshold", "rpn_min_size", "dtype", "min_size", "max_size", "buckets",
+)
+"""ModelConfig fields ``jaxdet eval --set`` may change: they act at test time only and leave the parameters'
+shapes as trained (post-processing, test-time proposals, compute dtype, preprocessing)."""
+
+
+def apply_eval_overrides(model: ModelConfig, overrides: list[str] | dict[str, Any]) -> tuple[ModelConfig, dict]:
+    """A trained model's config with test-time ``key=value`` overrides (``jaxdet eval --set``).
+
+    Keys are :data:`EVAL_FIELDS` names, bare or as ``model.NAME``; values are parsed as in
+    :func:`apply_overrides`. Returns (the new ModelConfig, {name: parsed value} of the overrides applied).
+    Raises ValueError for a malformed item, a training-only field (TrainConfig, TargetConfig, the
+    ``*_train`` fields), a field that changes the model's architecture, an unknown name, an unparsable value
+    or a value ModelConfig rejects, each naming the key.
+    """
+    train_only = {f.name for f in fields(TrainConfig)} - {"model", "targets"}
+    train_only |= {f.name for f in fields(TargetConfig)}
+    model_fields = {f.name for f in fields(ModelConfig)}
+    allowed = ", ".join(EVAL_FIELDS)
+    applied: dict[str, Any] = {}
+    for k, v in _items(overrides):
+        scope, _, name = k.rpartition(".")
+        if scope not in ("", "model", "train", "targets"):
+            raise ValueError(f"unknown config field {k!r}; eval takes test-time model fields: {allowed}")
+        if scope in ("train", "targets") or (scope == "" and name in train_only - model_fields):
+            raise ValueError(f"config field {k!r} is a training setting; eval takes test-time model fields: "
+                             f"{allowed}")
+        if name not in model_fields:
+            raise ValueError(f"unknown config field {k!r}; eval takes test-time model fields: {allowed}")
+        if name not in EVAL_FIELDS:
+            why = ("is used in training only" if name.endswith("_train") or name in ("head_dropout", "frozen_stages")
+                   else "fixes the trained model's architecture or parameters")
+            raise ValueError(f"ModelConfig.{name} {why}; eval takes test-time model fields: {allowed}")
+        applied[name] = _parse(v, getattr(model, name), k) if isinstance(v, str) else v
+    return (model.replace(**applied) if applied else model), applied
 
 
 def config_to_dict(cfg: TrainConfig) -> dict:

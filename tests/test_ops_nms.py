@@ -319,3 +319,45 @@ def test_bad_inputs_raise():
         ops.batched_nms(b, np.zeros(4), np.zeros(2, np.int32), 0.5, 4)
     with pytest.raises(ValueError, match="method"):
         ops.nms(b, np.zeros(4), 0.5, 4, method="magic")
+
+
+# Two pairs at exactly IoU 0.5 in float32 and float64 (inter 4 / union 8, inter 8 / union 16), one pair above
+# it (0.538) and one below (0.463), each pair far from the others.
+BOUNDARY_BOXES = np.array([[0, 0, 3, 2], [1, 0, 4, 2],
+                           [20, 0, 24, 4], [20, 0, 24, 2],
+                           [40, 0, 43, 2], [40.9, 0, 43.9, 2],
+                           [60, 0, 63, 2], [61.1, 0, 64.1, 2]], np.float32)
+BOUNDARY_SCORES = np.array([0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2], np.float32)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_iou_exactly_at_threshold_is_kept(method):
+    """Hard NMS suppresses at IoU > T, strictly (torchvision), not IoU >= T (the seed's eq. (7)): a pair at
+    exactly IoU == T keeps both boxes."""
+    b, s = BOUNDARY_BOXES, BOUNDARY_SCORES
+    assert [iou64(b[i], b[i + 1]) for i in (0, 2)] == [0.5, 0.5]  # float64, exact
+    iou32 = np.asarray(ops.box_iou(jnp.asarray(b), jnp.asarray(b)))
+    assert iou32[0, 1] == 0.5 and iou32[2, 3] == 0.5 and iou32[4, 5] > 0.5 and iou32[6, 7] < 0.5
+    want = ref_nms(b, s, 0.5)
+    assert want == [0, 1, 2, 3, 4, 6, 7]  # eq. (7)'s ">=" would also drop 1 and 3
+    check(ops.nms(jnp.asarray(b), jnp.asarray(s), 0.5, len(s), method=method), want, len(s))
+    check(ops.batched_nms(jnp.asarray(b), jnp.asarray(s), jnp.zeros(len(s), jnp.int32), 0.5, len(s),
+                          method=method), want, len(s))
+
+
+def test_iou_exactly_at_threshold_torch():
+    """torch computes the same float32 IoU of 0.5 for the boundary pairs, and torchvision's nms (where it is
+    installed; the test extra has torch only) keeps both boxes of each, as jaxdet.ops.nms does."""
+    torch = pytest.importorskip("torch")
+    b = torch.from_numpy(BOUNDARY_BOXES)
+    lt, rb = torch.maximum(b[:, None, :2], b[None, :, :2]), torch.minimum(b[:, None, 2:], b[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)
+    area = (b[:, 2:] - b[:, :2]).prod(-1)
+    iou = inter / (area[:, None] + area[None, :] - inter)
+    assert iou[0, 1].item() == 0.5 and iou[2, 3].item() == 0.5
+    try:
+        import torchvision
+    except ImportError:
+        return
+    keep = torchvision.ops.nms(b, torch.from_numpy(BOUNDARY_SCORES), 0.5).tolist()
+    assert keep == ref_nms(BOUNDARY_BOXES, BOUNDARY_SCORES, 0.5)

@@ -222,3 +222,22 @@ def test_bad_inputs_raise():
         ops.batched_soft_nms(b, np.zeros(4), np.zeros(3, np.int32), max_output=3)
     with pytest.raises(ValueError, match="impl"):
         ops.soft_nms(b, np.zeros(4), max_output=3, impl="cuda")
+
+
+@pytest.mark.parametrize("impl", ["loop", "pallas"])
+def test_linear_rescales_at_iou_exactly_threshold(impl):
+    """Linear soft-NMS rescales at IoU >= T, inclusively (the seed's eq. (8)): a box at exactly IoU == T = 0.5
+    of a selected box is rescaled by 1 - 0.5 (hard NMS, strict, keeps it untouched: test_ops_nms.py)."""
+    from test_ops_nms import BOUNDARY_BOXES as b, BOUNDARY_SCORES as s
+
+    assert iou64(b[0], b[1]) == 0.5 and iou64(b[2], b[3]) == 0.5
+    want = ref_soft_nms(b, s, "linear", 0.5, 0.5, 0.001, len(s))
+    got = {i: v for i, v in want}
+    assert got[1] == s[1] * 0.5 and got[3] == s[3] * 0.5  # float64: rescaled on the boundary
+    assert got[7] == s[7]  # below T: untouched
+    run = functools.partial(ops.soft_nms, method="linear", iou_threshold=0.5, score_threshold=0.001,
+                            max_output=len(s), impl=impl)
+    check(jax.jit(run)(jnp.asarray(b), jnp.asarray(s)), want, len(s))
+    check(jax.jit(functools.partial(ops.batched_soft_nms, method="linear", iou_threshold=0.5, score_threshold=0.001,
+                                    max_output=len(s), impl=impl))(jnp.asarray(b), jnp.asarray(s),
+                                                                   jnp.zeros(len(s), jnp.int32)), want, len(s))

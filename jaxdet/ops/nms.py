@@ -323,7 +323,9 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
 def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "auto"):
     """Greedy hard NMS with torchvision's semantics.
 
-    A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold``.
+    A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold`` (strictly, as
+    torchvision: a pair at exactly IoU == iou_threshold is kept; the seed's eq. (7) writes ">= T", which
+    differs only on that boundary).
     NaN scores and boxes with ``valid == False`` are never kept and never suppress others. Equal scores are
     ranked by lower index first (torchvision leaves that order unspecified). Boxes with zero area have IoU 0
     with everything (see :func:`box_iou`), so they are kept unless another rule drops them.

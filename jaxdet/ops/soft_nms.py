@@ -213,7 +213,9 @@ def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=
     """Soft-NMS: decay the scores of boxes overlapping each selected box instead of dropping them.
 
     Repeatedly select the live box M with the highest current score, then rescale every other live box i:
-    ``linear`` (seed eq. (8)): ``s_i * (1 - IoU(M, i))`` if ``IoU >= iou_threshold``, else unchanged;
+    ``linear`` (seed eq. (8)): ``s_i * (1 - IoU(M, i))`` if ``IoU >= iou_threshold`` (inclusive, as eq. (8):
+    a box at exactly IoU == iou_threshold is rescaled; hard :func:`jaxdet.ops.nms` is strict, IoU > T), else
+    unchanged;
     ``gaussian`` (Bodla et al. 2017): ``s_i * exp(-IoU(M, i)^2 / sigma)``. A box whose score is (or falls)
     below ``score_threshold`` is dropped. NaN scores and ``valid == False`` boxes are never selected and never
     rescale others. Equal scores select the lower index first. Scores are expected non-negative (e.g.
