@@ -212,8 +212,11 @@ def _cmd_eval(a) -> int:
         ds, gt, voc = load_coco(a.val, a.images_root, class_names=names), a.val, a.voc_metric
     counts = list(a.proposals) or [None]
     dets = {}
+    model_over = {k: v for k, v in overrides.items() if not k.startswith("impl.")}
+    if len(model_over) < len(overrides):
+        model_over["impl"] = base.impl
     for n in counts:
-        over = dict(overrides, **({"rpn_post_nms_top_n_test": int(n)} if n else {}))
+        over = dict(model_over, **({"rpn_post_nms_top_n_test": int(n)} if n else {}))
         dets[n] = _load_detector(path, config_overrides=over, batch_size=a.batch_size)
     report = evaluate_detector(lambda imgs, n: dets[n].detect(list(imgs)), ds, proposals=a.proposals, voc=voc,
                                gt=gt, batch_size=8, progress=True)
@@ -221,7 +224,7 @@ def _cmd_eval(a) -> int:
     # What a rerun needs: the --set values as parsed, and every test-time field as evaluated (before a
     # --proposals sweep, which replaces rpn_post_nms_top_n_test per column).
     report["overrides"] = _jsonable(overrides)
-    report["test_config"] = {k: v for k, v in base.to_dict().items() if k in EVAL_FIELDS}
+    report["test_config"] = {k: v for k, v in base.to_dict().items() if k in EVAL_FIELDS + ("impl",)}
     paths = write_report(report, a.out)
     print(json.dumps({"coco": report["coco"], **paths}), flush=True)
     return 0

@@ -13,7 +13,8 @@ preset                            features   head        Table 4 row
 ``tiny``                          fusion     2fc         width 1/16, 256-wide head, 128 px: CPU tests
 ================================  =========  ==========  ==========================================
 
-Any field can be overridden: ``get_preset(name, width=0.5)`` or ``jaxdet.build(name, K, rngs, width=0.5)``.
+Any field can be overridden: ``get_preset(name, width=0.5)`` or ``jaxdet.build(name, K, rngs, width=0.5)``;
+the implementation section too: ``get_preset(name, impl={"relu_pool": "separate"})``.
 """
 from __future__ import annotations
 
@@ -50,6 +51,92 @@ def default_buckets(min_size: int, max_size: int, multiple: int = 32) -> tuple[t
     if long_ > short:
         out += [(short, long_), (long_, short)]
     return tuple(out)
+
+
+@dataclass(frozen=True)
+class ImplConfig:
+    """How the detector's ops run: implementation choices that leave the numbers as they are (up to float
+    rounding where noted) and change speed or memory. A section of :class:`ModelConfig` (``cfg.impl``),
+    hashable, so it is part of every jit cache key the config is static in, and saved with the model.
+
+      conv1: conv + bias + ReLU of a thin-input layer without norm (VGG's conv1_1 on RGB): "auto"
+        (:func:`jaxdet.ops.conv3x3_relu`, a Pallas kernel on an NVIDIA GPU, XLA's convolution elsewhere) or
+        "xla" (``nnx.Conv`` then ReLU; the same numbers up to float32 rounding).
+      conv1_variant: the kernel's form, "dot" (im2col tile + tensor-core product) or "rank1" (9 x Cin rank-1
+        updates on the CUDA cores; slower, kept for comparison).
+      conv1_tile: output pixels per kernel program along W: 0 (the first of 128 / 64 / 32 that divides W) or
+        one of 32, 64, 128 (the kernel applies only where it divides W).
+      conv1_warps: Triton warps per program of the kernel and its weight-gradient kernel (4).
+      conv1_bwd: conv1_1's kernel and bias gradients where the kernel runs: "kernel" (a Pallas kernel) or "xla"
+        (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU).
+      relu_pool: a stage's last ReLU and the pool after it: "fused" (:func:`jaxdet.ops.relu_max_pool_2x2`:
+        the backward keeps one int8 per pooled output, not the full-resolution ReLU output) or "separate"
+        (:func:`jaxdet.ops.relu` then :func:`jaxdet.ops.max_pool_2x2`); the same values and gradients bit for
+        bit, and the same compiled inference (undifferentiated, the fused op is the separate ops). H100, bf16
+        batch-8 train step: 26.0 ms fused, 27.6 separate.
+      pool_bwd: how :func:`jaxdet.ops.max_pool_2x2`'s backward finds each window's first maximum: "slices",
+        "reduce" (the same gradient bit for bit) or "xla" (``lax.reduce_window``: XLA's select_and_scatter).
+      relu_grad: :func:`jaxdet.ops.relu`'s gradient from its "output" (a train step keeps no pre-activations)
+        or its "input" (``jax.nn.relu``); the same gradient.
+      rpn_nms_method: the RPN's NMS method (:func:`jaxdet.ops.nms`'s ``method``: "auto", "blocked",
+        "fixpoint", "fixpoint_unrolled", "fixpoint_bool", "rank", "greedy"); all give the same proposals.
+      nms_block, nms_fast_sweeps, nms_remainder_sweeps: the "blocked" hard NMS's block size and sweeps per
+        window on a GPU (:func:`jaxdet.ops.nms`; the RPN's NMS and hard post-processing NMS); exact whatever
+        the values.
+    """
+
+    conv1: str = "auto"
+    conv1_variant: str = "dot"
+    conv1_tile: int = 0
+    conv1_warps: int = 4
+    conv1_bwd: str = "kernel"
+    relu_pool: str = "fused"
+    pool_bwd: str = "slices"
+    relu_grad: str = "output"
+    rpn_nms_method: str = "auto"
+    nms_block: int = 1024
+    nms_fast_sweeps: int = 8
+    nms_remainder_sweeps: int = 64
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad field (``ModelConfig.impl.<name>``)."""
+        choices = {"conv1": ("auto", "xla"), "conv1_variant": ("dot", "rank1"), "conv1_tile": (0, 32, 64, 128),
+                   "conv1_warps": (1, 2, 4, 8, 16), "conv1_bwd": ("kernel", "xla"),
+                   "relu_pool": ("fused", "separate"), "pool_bwd": ("slices", "reduce", "xla"),
+                   "relu_grad": ("output", "input"),
+                   "rpn_nms_method": ("auto", "blocked", "fixpoint", "fixpoint_unrolled", "fixpoint_bool", "rank",
+                                      "greedy")}
+        for name, options in choices.items():
+            v = getattr(self, name)
+            if v not in options or isinstance(v, bool):
+                raise ValueError(f"ModelConfig.impl.{name}={v!r}; expected one of {options}")
+        for name in ("nms_block", "nms_fast_sweeps", "nms_remainder_sweeps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"ModelConfig.impl.{name}={v!r} must be an int >= 1")
+
+    def replace(self, **overrides: Any) -> "ImplConfig":
+        """A copy with fields replaced; unknown names raise ValueError."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(overrides) - known)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig.impl field(s) {unknown}; known: {sorted(known)}")
+        return dataclasses.replace(self, **overrides)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "ImplConfig":
+        """Inverse of ``dataclasses.asdict``; missing fields take their defaults. Raises ValueError on
+        unknown fields."""
+        if not isinstance(d, dict):
+            raise ValueError(f"ModelConfig.impl must be a dict of fields, got {type(d).__name__}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown ModelConfig.impl field(s) {unknown}; known: {sorted(known)}")
+        return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -97,6 +184,9 @@ class ModelConfig:
         L2 normalisation, logits, softmax and box decoding.
     Inference preprocessing (jaxdet.data.transforms / jaxdet.Detector)
       min_size 600, max_size 1000; buckets: padded (H, W) shapes; empty = default_buckets(min, max).
+    Implementation
+      impl: :class:`ImplConfig`, how the ops run (kernels, backward forms, NMS sweeps); a dict is converted.
+        A model saved without it (an older meta.json) loads with the defaults.
     """
 
     # backbone
@@ -144,8 +234,14 @@ class ModelConfig:
     min_size: int = 600
     max_size: int = 1000
     buckets: tuple[tuple[int, int], ...] = field(default=())
+    # implementation
+    impl: ImplConfig = field(default_factory=ImplConfig)
 
     def __post_init__(self):
+        if isinstance(self.impl, dict):
+            object.__setattr__(self, "impl", ImplConfig.from_dict(self.impl))
+        elif not isinstance(self.impl, ImplConfig):
+            raise ValueError(f"ModelConfig.impl must be an ImplConfig or a dict, got {type(self.impl).__name__}")
         # Lists from JSON (checkpoints) become tuples so the config stays hashable (it is static under jit).
         for name in ("drop_convs", "anchor_sizes", "anchor_ratios"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
@@ -218,7 +314,10 @@ class ModelConfig:
                 raise ValueError(f"ModelConfig.buckets entry {b!r} must be (H, W) with sides >= 16")
 
     def replace(self, **overrides: Any) -> "ModelConfig":
-        """A copy with fields replaced; unknown names raise ValueError."""
+        """A copy with fields replaced; unknown names raise ValueError. ``impl`` may be an ImplConfig or a dict
+        of ImplConfig fields to replace (``cfg.replace(impl={"relu_pool": "separate"})``)."""
+        if isinstance(overrides.get("impl"), dict):
+            overrides = dict(overrides, impl=self.impl.replace(**overrides["impl"]))
         known = {f.name for f in fields(self)}
         unknown = sorted(set(overrides) - known)
         if unknown:
@@ -228,7 +327,7 @@ class ModelConfig:
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict (tuples become lists); ModelConfig.from_dict inverts it."""
         return {k: (list(map(list, v)) if k == "buckets" else list(v) if isinstance(v, tuple) else v)
-                for k, v in dataclasses.asdict(self).items()}
+                for k, v in dataclasses.asdict(self).items()}  # impl: a nested dict
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":

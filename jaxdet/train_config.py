@@ -6,8 +6,9 @@ the head (a model field), 256 anchors and 128 RoIs per image (target fields). Wa
 
 A :class:`TrainConfig` holds the detector's :class:`jaxdet.config.ModelConfig` (``model``) and the target
 assignment's :class:`jaxdet.targets.TargetConfig` (``targets``). :func:`apply_overrides` resolves each
-``key=value`` by field name across the three (``lr``, ``width``, ``rpn_batch`` ...); a dotted name
-(``model.width``) selects one explicitly. Values are parsed by the field's current type: bools accept
+``key=value`` by field name across the three and the model's implementation section
+(:class:`jaxdet.config.ImplConfig`, ``model.impl``): ``lr``, ``width``, ``rpn_batch``, ``relu_pool`` ...; a
+dotted name (``model.width``, ``impl.relu_pool`` or ``model.impl.relu_pool``) selects one explicitly. Values are parsed by the field's current type: bools accept
 true/false/1/0, tuples accept JSON (``[[96,128],[128,96]]``) or comma lists (``7,10``), ``frozen_stages``
 an integer or ``auto`` (None: decided by :func:`resolve_frozen_stages`).
 
@@ -23,7 +24,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from jaxdet.config import ModelConfig, get_preset
+from jaxdet.config import ImplConfig, ModelConfig, get_preset
 from jaxdet.targets import TargetConfig
 
 __all__ = ["TrainConfig", "default_config", "apply_overrides", "apply_eval_overrides", "EVAL_FIELDS",
@@ -266,8 +267,13 @@ def _parse(value: str, current: Any, name: str):
 
 def _owners(cfg: TrainConfig):
     top = {f.name for f in fields(TrainConfig)} - {"model", "targets"}
-    return {"train": top, "model": {f.name for f in fields(ModelConfig)},
-            "targets": {f.name for f in fields(TargetConfig)}}
+    return {"train": top, "model": {f.name for f in fields(ModelConfig)} - {"impl"},
+            "targets": {f.name for f in fields(TargetConfig)}, "impl": {f.name for f in fields(ImplConfig)}}
+
+
+def _scoped(k: str) -> str:
+    """``model.impl.NAME`` is ``impl.NAME``."""
+    return k[len("model."):] if k.startswith("model.impl.") else k
 
 
 def _items(overrides: list[str] | dict[str, Any]) -> list[tuple[str, Any]]:
@@ -291,7 +297,7 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
     """
     items = _items(overrides)
     owners = _owners(cfg)
-    top, model_kw, target_kw = {}, {}, {}
+    top, model_kw, target_kw, impl_kw = {}, {}, {}, {}
     for k, v in items:
         if k == "preset":
             cfg = dataclasses.replace(cfg, preset=str(v), model=get_preset(str(v)))
@@ -299,9 +305,9 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
         if k == "preset":
             continue
         if "." in k:
-            scope, name = k.split(".", 1)
+            scope, name = _scoped(k).split(".", 1)
             if scope not in owners or name not in owners[scope]:
-                raise ValueError(f"unknown config field {k!r}; scopes: train, model, targets")
+                raise ValueError(f"unknown config field {k!r}; scopes: train, model, targets, impl")
             hits = [scope]
         else:
             name = k
@@ -312,10 +318,12 @@ def apply_overrides(cfg: TrainConfig, overrides: list[str] | dict[str, Any]) -> 
         if len(hits) > 1:
             raise ValueError(f"config field {k!r} is ambiguous ({hits}); write e.g. {hits[0]}.{name}")
         scope = hits[0]
-        holder = cfg if scope == "train" else getattr(cfg, scope)
+        holder = {"train": cfg, "model": cfg.model, "targets": cfg.targets, "impl": cfg.model.impl}[scope]
         current = getattr(holder, name)
         val = _parse(v, current, k) if isinstance(v, str) else v
-        {"train": top, "model": model_kw, "targets": target_kw}[scope][name] = val
+        {"train": top, "model": model_kw, "targets": target_kw, "impl": impl_kw}[scope][name] = val
+    if impl_kw:
+        model_kw["impl"] = cfg.model.impl.replace(**impl_kw)
     model = cfg.model.replace(**model_kw) if model_kw else cfg.model
     targets = dataclasses.replace(cfg.targets, **target_kw) if target_kw else cfg.targets
     return dataclasses.replace(cfg, model=model, targets=targets, **top)
@@ -327,25 +335,35 @@ EVAL_FIELDS: tuple[str, ...] = (
     "rpn_nms_threshold", "rpn_min_size", "dtype", "min_size", "max_size", "buckets",
 )
 """ModelConfig fields ``jaxdet eval --set`` may change: they act at test time only and leave the parameters'
-shapes as trained (post-processing, test-time proposals, compute dtype, preprocessing)."""
+shapes as trained (post-processing, test-time proposals, compute dtype, preprocessing). Every
+:class:`jaxdet.config.ImplConfig` field (``impl.NAME``) may be set too."""
 
 
 def apply_eval_overrides(model: ModelConfig, overrides: list[str] | dict[str, Any]) -> tuple[ModelConfig, dict]:
     """A trained model's config with test-time ``key=value`` overrides (``jaxdet eval --set``).
 
-    Keys are :data:`EVAL_FIELDS` names, bare or as ``model.NAME``; values are parsed as in
-    :func:`apply_overrides`. Returns (the new ModelConfig, {name: parsed value} of the overrides applied).
+    Keys are :data:`EVAL_FIELDS` names, bare or as ``model.NAME``, and ImplConfig fields, bare or as
+    ``impl.NAME``; values are parsed as in :func:`apply_overrides`. Returns (the new ModelConfig, {name:
+    parsed value} of the overrides applied; implementation fields as ``impl.NAME``).
     Raises ValueError for a malformed item, a training-only field (TrainConfig, TargetConfig, the
     ``*_train`` fields), a field that changes the model's architecture, an unknown name, an unparsable value
     or a value ModelConfig rejects, each naming the key.
     """
     train_only = {f.name for f in fields(TrainConfig)} - {"model", "targets"}
     train_only |= {f.name for f in fields(TargetConfig)}
-    model_fields = {f.name for f in fields(ModelConfig)}
-    allowed = ", ".join(EVAL_FIELDS)
+    model_fields = {f.name for f in fields(ModelConfig)} - {"impl"}
+    impl_fields = {f.name for f in fields(ImplConfig)}
+    allowed = ", ".join(EVAL_FIELDS) + ", impl.*"
     applied: dict[str, Any] = {}
+    impl_kw: dict[str, Any] = {}
     for k, v in _items(overrides):
-        scope, _, name = k.rpartition(".")
+        scope, _, name = _scoped(k).rpartition(".")
+        if scope == "impl" or (scope == "" and name in impl_fields):
+            if name not in impl_fields:
+                raise ValueError(f"unknown config field {k!r}; ModelConfig.impl fields: {sorted(impl_fields)}")
+            impl_kw[name] = _parse(v, getattr(model.impl, name), k) if isinstance(v, str) else v
+            applied[f"impl.{name}"] = impl_kw[name]
+            continue
         if scope not in ("", "model", "train", "targets"):
             raise ValueError(f"unknown config field {k!r}; eval takes test-time model fields: {allowed}")
         if scope in ("train", "targets") or (scope == "" and name in train_only - model_fields):
@@ -358,7 +376,10 @@ def apply_eval_overrides(model: ModelConfig, overrides: list[str] | dict[str, An
                    else "fixes the trained model's architecture or parameters")
             raise ValueError(f"ModelConfig.{name} {why}; eval takes test-time model fields: {allowed}")
         applied[name] = _parse(v, getattr(model, name), k) if isinstance(v, str) else v
-    return (model.replace(**applied) if applied else model), applied
+    kw = {n: v for n, v in applied.items() if not n.startswith("impl.")}
+    if impl_kw:
+        kw["impl"] = model.impl.replace(**impl_kw)
+    return (model.replace(**kw) if kw else model), applied
 
 
 def config_to_dict(cfg: TrainConfig) -> dict:

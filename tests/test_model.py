@@ -9,7 +9,7 @@ import pytest
 from flax import nnx
 
 import jaxdet
-from jaxdet.config import ModelConfig
+from jaxdet.config import ImplConfig, ModelConfig
 from jaxdet.models.faster_rcnn import FasterRCNN, postprocess
 from jaxdet.models.rpn import propose
 
@@ -385,46 +385,48 @@ def test_frozen_stages_stop_gradients_below_and_keep_them_above():
         ModelConfig(frozen_stages=2, norm="batch")
 
 
-def test_trunk_backward_keeps_activations_not_pre_activation_masks(monkeypatch):
-    """The trunk's residuals for the backward pass are the ReLU outputs themselves (jaxdet.ops.relu), so no
-    [B, H, W, C] mask of the pre-activations is kept (jax.nn.relu keeps one per conv, so each pre-activation
-    must exist as an array in a train step); the gradients are the same either way."""
-    from jaxdet.models import vgg
+def _trunk_graph(impl: ImplConfig, seed: int, width=1 / 16):
+    """The VGG16 trunk's graphdef and state for one implementation section (the same parameters per seed)."""
     from jaxdet.models.vgg import VGG16
-    from jaxdet.ops import activations
 
-    monkeypatch.setattr(vgg, "RELU_POOL", "separate")  # every conv's ReLU by jaxdet.ops.relu (the next test: fused)
+    return nnx.split(VGG16(ModelConfig(width=width, impl=impl), rngs=rngs(seed)))
+
+
+def test_trunk_backward_keeps_activations_not_pre_activation_masks():
+    """The trunk's residuals for the backward pass are the ReLU outputs themselves (jaxdet.ops.relu), so no
+    [B, H, W, C] mask of the pre-activations is kept (jax.nn.relu, impl.relu_grad="input", keeps one per
+    conv, so each pre-activation must exist as an array in a train step); the gradients are the same either
+    way."""
     x = jnp.asarray(np.random.default_rng(6).normal(size=(1, 16, 32, 3)).astype(np.float32))
-    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(7)))
+    # every conv's ReLU by jaxdet.ops.relu (the next test: fused)
+    gd, st = _trunk_graph(ImplConfig(relu_pool="separate"), 7)
 
-    def residuals_and_grad():
+    def residuals_and_grad(gd):
         f = lambda s: jnp.sum(nnx.merge(gd, s)(x)["conv5_3"] ** 2)  # noqa: E731
         y, vjp_fn = jax.jit(lambda s: jax.vjp(f, s))(st)  # the residuals come back as the Partial's leaves
         masks = [r.shape for r in jax.tree.leaves(vjp_fn) if r.dtype == jnp.bool_ and r.ndim == 4]
         return masks, jax.jit(lambda v, t: v(t)[0])(vjp_fn, jnp.ones_like(y))
 
-    masks, g = residuals_and_grad()
+    masks, g = residuals_and_grad(gd)
     assert masks == []
-    monkeypatch.setattr(activations, "GRAD_FROM", "input")
-    masks_ref, g_ref = residuals_and_grad()
+    gd_ref, st_ref = _trunk_graph(ImplConfig(relu_pool="separate", relu_grad="input"), 7)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(st_ref)))
+    masks_ref, g_ref = residuals_and_grad(gd_ref)
     assert len(masks_ref) == 13  # one per conv
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients(monkeypatch):
-    """With jaxdet.models.vgg.RELU_POOL = "fused" each stage's last ReLU runs inside the pool after it
+def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients():
+    """With ModelConfig.impl.relu_pool = "fused" each stage's last ReLU runs inside the pool after it
     (jaxdet.ops.relu_max_pool_2x2), so the backward keeps an int8 per pooled output instead of that conv's
     full-resolution output; the values and gradients are those of the separate ops (the weight gradients bit
     for bit; the bias sums may round differently in the last place). conv4_3 also feeds the loss directly, as
     the c4c5 fusion reads it."""
-    from jaxdet.models import vgg
-    from jaxdet.models.vgg import VGG16
-
     x = jnp.asarray(np.random.default_rng(8).normal(size=(2, 32, 48, 3)).astype(np.float32))
-    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(9)))
+    gd, st = _trunk_graph(ImplConfig(), 9)
 
-    def run():
+    def run(gd):
         def f(s):
             out = nnx.merge(gd, s)(x)
             return jnp.sum(out["conv5_3"] ** 2) + jnp.sum(out["conv4_3"])
@@ -433,9 +435,8 @@ def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients(monkeypa
         res = [(r.dtype, r.shape) for r in jax.tree.leaves(vjp_fn) if r.ndim == 4]
         return y, jax.jit(lambda v, t: v(t)[0])(vjp_fn, jnp.ones_like(y)), res
 
-    y, g, res = run()
-    monkeypatch.setattr(vgg, "RELU_POOL", "separate")
-    y_ref, g_ref, res_ref = run()
+    y, g, res = run(gd)
+    y_ref, g_ref, res_ref = run(_trunk_graph(ImplConfig(relu_pool="separate"), 9)[0])
     assert float(y) == float(y_ref)
     full = (jnp.float32, (2, 32, 48, 4))   # stage 1's outputs: conv1_1's (conv1_2's weight gradient reads it)
     assert res.count(full) == 1 and res_ref.count(full) == 2
@@ -446,32 +447,27 @@ def test_trunk_relu_pool_fused_keeps_no_stage_output_and_same_gradients(monkeypa
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         else:
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)
-    monkeypatch.setattr(vgg, "RELU_POOL", "both")
-    with pytest.raises(ValueError, match="RELU_POOL"):
-        nnx.merge(gd, st)(x)
+    with pytest.raises(ValueError, match="impl.relu_pool"):
+        ImplConfig(relu_pool="both")
 
 
-def test_trunk_relu_pool_fused_compiles_as_the_separate_ops_in_inference(monkeypatch):
+def test_trunk_relu_pool_fused_compiles_as_the_separate_ops_in_inference():
     """Undifferentiated, relu_max_pool_2x2 is the separate ReLU and pool, so the inference trunk compiles to
-    the same program either way (XLA keeps its conv + bias + ReLU fusion; session 23's H100 timed the
-    pool-first form 4% slower in inference). Compared as XLA's optimized HLO instructions, names and source
-    locations stripped."""
+    the same program either way (XLA keeps its conv + bias + ReLU fusion; an H100 timed the pool-first form
+    4% slower in inference). Compared as XLA's optimized HLO instructions, names and source locations
+    stripped."""
     import re
 
-    from jaxdet.models import vgg
-    from jaxdet.models.vgg import VGG16
-
     x = jnp.zeros((1, 32, 48, 3), jnp.float32)
-    gd, st = nnx.split(VGG16(ModelConfig(width=1 / 16), rngs=rngs(9)))
+    gd, st = _trunk_graph(ImplConfig(), 9)
 
-    def hlo():
+    def hlo(gd):
         f = jax.jit(lambda s: {k: v for k, v in nnx.merge(gd, s)(x).items() if k in ("conv4_3", "conv5_3")})
         lines = [ln for ln in f.lower(st).compile().as_text().splitlines() if " = " in ln]  # instructions only
         return [re.sub(r", metadata=\{[^}]*\}", "", re.sub(r"\.\d+", "", ln)) for ln in lines]
 
-    fused = hlo()
-    monkeypatch.setattr(vgg, "RELU_POOL", "separate")
-    assert fused == hlo()
+    fused = hlo(gd)
+    assert fused == hlo(_trunk_graph(ImplConfig(relu_pool="separate"), 9)[0])
     assert sum(" convolution(" in ln for ln in fused) == 13  # a real program was compared: 13 convolutions
 
 

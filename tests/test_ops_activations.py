@@ -1,5 +1,7 @@
 """jaxdet.ops.relu against the published definition (max(x, 0), derivative 1 for x > 0 and 0 otherwise) in
 float64 NumPy, and the property it exists for: its backward keeps the output, not the input."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,14 +69,13 @@ def test_backward_keeps_the_output_not_the_input():
     assert any(leaf.dtype == jnp.bool_ for leaf in jax.tree_util.tree_leaves(vjp_ref))
 
 
-def test_grad_from_input_switch_and_errors(monkeypatch):
+def test_grad_from_input_argument_and_errors():
     x = jnp.array([-1.0, 1.0])
-    monkeypatch.setattr(activations, "GRAD_FROM", "input")
-    _, vjp_fn = jax.vjp(ops.relu, x)
+    _, vjp_fn = jax.vjp(functools.partial(ops.relu, grad_from="input"), x)
     assert any(leaf.dtype == jnp.bool_ for leaf in jax.tree_util.tree_leaves(vjp_fn))
-    monkeypatch.setattr(activations, "GRAD_FROM", "bogus")
-    with pytest.raises(ValueError, match="GRAD_FROM"):
-        ops.relu(x)
-    monkeypatch.setattr(activations, "GRAD_FROM", "output")
+    _, vjp_fn = jax.vjp(ops.relu, x)
+    assert not any(leaf.dtype == jnp.bool_ for leaf in jax.tree_util.tree_leaves(vjp_fn))
+    with pytest.raises(ValueError, match="grad_from"):
+        ops.relu(x, grad_from="bogus")
     with pytest.raises(TypeError, match="float"):
         ops.relu(jnp.array([1, 2], jnp.int32))

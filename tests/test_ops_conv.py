@@ -61,7 +61,7 @@ def test_forward_matches_float64_reference(impl, shape, cout):
 @pytest.mark.parametrize("shape,cout,tile", [((2, 5, 64, 3), 32, 32),   # RGB: K = 27 padded to 32
                                              ((1, 3, 64, 1), 16, 64),   # one channel: K = 9 padded to 16
                                              ((1, 4, 64, 4), 64, 32)])  # RGB-D: K = 36 padded to 64
-def test_each_kernel_form_matches_float64_reference(monkeypatch, variant, dtype, shape, cout, tile):
+def test_each_kernel_form_matches_float64_reference(variant, dtype, shape, cout, tile):
     """Both forms of the kernel (rank-1 updates; im2col gather + dot) and their launch shapes, against the
     float64 reference on the same (rounded) operands: float32 to float32 summation error, bfloat16 to its one
     final rounding."""
@@ -73,9 +73,13 @@ def test_each_kernel_form_matches_float64_reference(monkeypatch, variant, dtype,
     want = ref_conv(*(np.asarray(a.astype(jnp.float32)) for a in (x, k, b)))
     tol = dict(rtol=1e-5, atol=2e-5) if dtype == np.float32 else dict(rtol=2 ** -8, atol=1e-6)
     np.testing.assert_allclose(np.asarray(y.astype(jnp.float32)), want, **tol)
-    monkeypatch.setattr(conv, "VARIANT", variant)   # the module default routes conv3x3_relu the same way
-    np.testing.assert_array_equal(np.asarray(ops.conv3x3_relu(x, k, b, impl="interpret")),
+    # conv3x3_relu's variant argument routes it the same way
+    np.testing.assert_array_equal(np.asarray(ops.conv3x3_relu(x, k, b, impl="interpret", variant=variant)),
                                   np.asarray(conv._conv_pallas(x, k, b, True, interpret=True, variant=variant)))
+    np.testing.assert_array_equal(np.asarray(ops.conv3x3_relu(x, k, b, impl="interpret", variant=variant,
+                                                              tile=tile)),
+                                  np.asarray(conv._conv_pallas(x, k, b, True, interpret=True, variant=variant,
+                                                               tile=tile)))
     with pytest.raises(ValueError, match="does not divide"):
         conv._conv_pallas(x, k, b, True, interpret=True, variant=variant, tile=48)
     with pytest.raises(ValueError, match="variant"):
@@ -100,13 +104,10 @@ def test_bfloat16_rounds_once_from_float32_accumulation():
 
 
 @pytest.mark.parametrize("impl,backward", [("interpret", "xla"), ("interpret", "kernel"), ("xla", "xla")])
-def test_gradients_match_float64_reference(monkeypatch, impl, backward):
-    from jaxdet.ops import conv
-
-    monkeypatch.setattr(conv, "BACKWARD", backward)
+def test_gradients_match_float64_reference(impl, backward):
     x, k, b = _data((2, 4, 32, 3), 16, seed=3)
     g = np.random.default_rng(4).normal(size=(2, 4, 32, 16)).astype(np.float32)
-    f = lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, impl=impl) * g)  # noqa: E731
+    f = lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, impl=impl, backward=backward) * g)  # noqa: E731
     got = jax.jit(jax.grad(f, argnums=(0, 1, 2)))(x, k, b)
     for a, want in zip(got, ref_grads(x, k, b, g)):
         np.testing.assert_allclose(np.asarray(a), want, rtol=1e-4, atol=1e-4)
@@ -117,7 +118,7 @@ def test_gradients_match_float64_reference(monkeypatch, impl, backward):
                                              ((1, 3, 96, 4), 64, None),  # RGB-D, 3 tiles of 32
                                              ((1, 2, 128, 1), 32, 64)])  # one channel
 def test_weight_gradient_kernel_matches_float64_reference(relu, shape, cout, tile):
-    """conv1_1's kernel and bias gradients by the Pallas weight-gradient kernel (BACKWARD = "kernel"): float32
+    """conv1_1's kernel and bias gradients by the Pallas weight-gradient kernel (backward="kernel"): float32
     against the float64 reference, bfloat16 against XLA's transposed convolution of the same masked cotangent."""
     from jaxdet.ops import conv
 
@@ -145,13 +146,12 @@ def test_weight_gradient_kernel_matches_float64_reference(relu, shape, cout, til
     np.testing.assert_allclose(np.asarray(dbb, np.float32), np.asarray(dbx, np.float32), rtol=2e-2, atol=2e-2)
 
 
-def test_unknown_backward_is_named(monkeypatch):
-    from jaxdet.ops import conv
-
-    monkeypatch.setattr(conv, "BACKWARD", "cudnn")
+def test_unknown_options_are_named():
     x, k, b = _data((1, 2, 32, 3), 16)
-    with pytest.raises(ValueError, match="BACKWARD"):
-        jax.grad(lambda k: jnp.sum(ops.conv3x3_relu(x, k, b, impl="interpret")))(k)
+    for kw, name in ((dict(backward="cudnn"), "backward"), (dict(variant="winograd"), "variant"),
+                     (dict(tile=48), "tile"), (dict(grad_from="mask"), "grad_from")):
+        with pytest.raises(ValueError, match=name):
+            jax.grad(lambda k, kw=kw: jnp.sum(ops.conv3x3_relu(x, k, b, impl="interpret", **kw)))(k)
 
 
 def test_gradients_match_torch_conv2d_backward():
@@ -204,21 +204,27 @@ def test_bad_inputs_name_the_problem(bad, match):
 
 
 def test_vgg_conv1_1_by_the_kernel_equals_nnx_conv(monkeypatch):
-    """The trunk's first block through conv3x3_relu (the kernel, interpreted) and through nnx.Conv + ReLU."""
+    """The trunk's first block through conv3x3_relu (the kernel, interpreted) and through nnx.Conv + ReLU
+    (``impl.conv1 = "xla"``), with the same parameters."""
     from flax import nnx
 
-    from jaxdet.config import ModelConfig
+    from jaxdet.config import ImplConfig, ModelConfig
 
     block = vgg.ConvBlock(3, 16, ModelConfig(), rngs=nnx.Rngs(0))
+    xla_block = vgg.ConvBlock(3, 16, ModelConfig(impl=ImplConfig(conv1="xla")), rngs=nnx.Rngs(0))
     x = np.random.default_rng(8).normal(size=(1, 4, 32, 3)).astype(np.float32)
-    monkeypatch.setattr(vgg, "CONV_IMPL", "xla")
-    want = np.asarray(block(x))
-    monkeypatch.setattr(vgg, "CONV_IMPL", "auto")
-    monkeypatch.setattr(ops, "conv3x3_relu", lambda *a, **k: ops.conv.conv3x3_relu(*a, impl="interpret"))
+    want = np.asarray(xla_block(x))
+    # the kernel (interpreted: this runs on a CPU) with the options the block passes
+    calls = []
+    monkeypatch.setattr(ops, "conv3x3_relu", lambda *a, **k: calls.append(k) or ops.conv.conv3x3_relu(
+        *a, **dict(k, impl="interpret")))
     np.testing.assert_allclose(np.asarray(block(x)), want, rtol=1e-5, atol=1e-5)
+    assert calls == [dict(variant="dot", backward="kernel", tile=None, warps=4, grad_from="output")]
+    np.asarray(xla_block(x))
+    assert len(calls) == 1  # impl.conv1 = "xla": nnx.Conv, not the op
 
 
-def test_auto_lowers_to_the_kernel_on_gpu_only(monkeypatch):
+def test_auto_lowers_to_the_kernel_on_gpu_only():
     # Lowered for a GPU (no GPU needed: Pallas lowers the kernel to Triton here), the forward and the weight
     # gradient run the kernel; lowered for a CPU they are XLA's convolution, as is impl="xla" on a GPU.
     from jax import export
@@ -232,14 +238,13 @@ def test_auto_lowers_to_the_kernel_on_gpu_only(monkeypatch):
     grad = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)
     lower = lambda fn, p, **kw: export.export(jax.jit(fn), platforms=[p], **kw)(x, k, b).mlir_module()  # noqa
     assert lower(fwd, "cuda", disabled_checks=unsafe).count("xla.gpu.triton") == 1
-    # with BACKWARD = "xla" the kernel's gradient is XLA's transposed convolution after the forward kernel
-    monkeypatch.setattr(conv, "BACKWARD", "xla")
-    assert "xla.gpu.triton" in lower(grad, "cuda", disabled_checks=unsafe)
-    assert "jaxdet_conv3x3_wgrad" not in lower(grad, "cuda", disabled_checks=unsafe)
-    # with BACKWARD = "kernel" (the default) the kernel's gradient is the weight-gradient kernel on a GPU (no
+    # with backward="xla" the kernel's gradient is XLA's transposed convolution after the forward kernel
+    gx = jax.grad(lambda x, k, b: jnp.sum(ops.conv3x3_relu(x, k, b, backward="xla").astype(jnp.float32)), argnums=1)
+    assert "xla.gpu.triton" in lower(gx, "cuda", disabled_checks=unsafe)
+    assert "jaxdet_conv3x3_wgrad" not in lower(gx, "cuda", disabled_checks=unsafe)
+    # with backward="kernel" (the default) the kernel's gradient is the weight-gradient kernel on a GPU (no
     # convolution left: the input's gradient is dead), XLA's transposed convolution on a CPU
-    monkeypatch.setattr(conv, "BACKWARD", "kernel")
-    gk = jax.grad(lambda x, k, b: jnp.sum(fwd(x, k, b).astype(jnp.float32)), argnums=1)  # a fresh trace
+    gk = grad
     text = lower(gk, "cuda", disabled_checks=unsafe)
     assert "jaxdet_conv3x3_wgrad" in text and "stablehlo.convolution" not in text
     text = lower(gk, "cpu")
@@ -252,11 +257,11 @@ def test_auto_lowers_to_the_kernel_on_gpu_only(monkeypatch):
     assert "xla.gpu.triton" not in lower(lambda x, k, b: ops.conv3x3_relu(x, k, b, impl="xla"), "cuda")
 
 
-def test_vgg_trunk_lowered_for_gpu_runs_conv1_1_by_the_kernel(monkeypatch):
+def test_vgg_trunk_lowered_for_gpu_runs_conv1_1_by_the_kernel():
     from flax import nnx
     from jax import export
 
-    from jaxdet.config import ModelConfig
+    from jaxdet.config import ImplConfig, ModelConfig
 
     trunk = vgg.VGG16(ModelConfig(dtype="bfloat16"), stages=1, rngs=nnx.Rngs(0))
     graph, state = nnx.split(trunk)
@@ -266,7 +271,8 @@ def test_vgg_trunk_lowered_for_gpu_runs_conv1_1_by_the_kernel(monkeypatch):
     lower = lambda: export.export(fn, platforms=["cuda"], disabled_checks=unsafe)(state, x).mlir_module()  # noqa
     text = lower()
     assert text.count('name = "jaxdet_conv3x3"') == 1 and text.count("stablehlo.convolution") == 1  # conv1_2
-    monkeypatch.setattr(vgg, "CONV_IMPL", "xla")
+    graph = nnx.graphdef(vgg.VGG16(ModelConfig(dtype="bfloat16", impl=ImplConfig(conv1="xla")), stages=1,
+                                   rngs=nnx.Rngs(0)))
     fn = jax.jit(lambda s, x: nnx.merge(graph, s)(x)["conv1_2"])
     text = lower()
     assert "jaxdet_conv3x3" not in text and text.count("stablehlo.convolution") == 2

@@ -134,35 +134,33 @@ def test_long_suppression_chain_and_score_ties(method):
 
 
 @pytest.mark.parametrize("block", (1, 7, 16))
-def test_blocked_across_blocks(monkeypatch, block):
+def test_blocked_across_blocks(block):
     # N = 40 fits one default block: shrink the block so the kept list, the cross-block test, the last
     # partial block and the early stop at max_output are all exercised.
-    import importlib
-
-    nms_mod = importlib.import_module("jaxdet.ops.nms")
-    monkeypatch.setattr(nms_mod, "BLOCK", block)
     rng = np.random.default_rng(61907 + block)
-    one = lambda m: jax.jit(lambda b, s, v: ops.nms(b, s, 0.5, m, valid=v, method="blocked"))  # noqa: E731
+    one = lambda m: jax.jit(lambda b, s, v: ops.nms(b, s, 0.5, m, valid=v, method="blocked",  # noqa: E731
+                                                    block=block))
     b, s = rand_case(rng)
     valid = rng.random(N) > 0.2
     s[rng.integers(0, N, 3)] = np.nan
     for m in (N, 5, 1):
         check(one(m)(b, s, valid), ref_nms(b, s, 0.5, valid=valid), max_output=m)
     c = rng.integers(0, 3, N).astype(np.int32)
-    f = jax.jit(lambda b, s, c: ops.batched_nms(b, s, c, 0.4, N, method="blocked"))
+    f = jax.jit(lambda b, s, c: ops.batched_nms(b, s, c, 0.4, N, method="blocked", block=block))
     check(f(b, np.nan_to_num(s), c), ref_nms(b, np.nan_to_num(s), 0.4, classes=c))
     x = np.arange(N, dtype=np.float32) * 2.0
     chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
     check(one(N)(chain, np.linspace(1.0, 0.5, N).astype(np.float32), np.ones(N, bool)), list(range(0, N, 2)))
     bb = jnp.stack([rand_case(rng)[0] for _ in range(3)])
     ss = jnp.asarray(rng.random((3, N)), jnp.float32)
-    idx, num = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, 0.5, 10, method="blocked")))(bb, ss)
+    idx, num = jax.jit(jax.vmap(lambda b, s: ops.nms(b, s, 0.5, 10, method="blocked", block=block)))(bb, ss)
     for k in range(3):
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=10)
 
 
-def _gpu_path(b, s, thr, max_output, valid=None, classes=None):
-    """ops.nms(method="blocked") as an NVIDIA GPU runs it (fast=True; the CPU runs the exact loop)."""
+def _gpu_path(b, s, thr, max_output, valid=None, classes=None, block=1024, sweeps=8, remainder=64):
+    """ops.nms(method="blocked", block=, fast_sweeps=, remainder_sweeps=) as an NVIDIA GPU runs it (fast=True;
+    the CPU runs the exact loop)."""
     import importlib
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
@@ -170,28 +168,24 @@ def _gpu_path(b, s, thr, max_output, valid=None, classes=None):
     ok = nms_mod._valid_mask(s, valid)
     order = nms_mod._sort_desc(s, ok)
     cls = None if classes is None else classes[order]
-    pos, num = nms_mod._blocked_nms(b[order], ok[order], cls, thr, max_output, nms_mod.BLOCK, fast=True)
+    pos, num = nms_mod._blocked_nms(b[order], ok[order], cls, thr, max_output, block, fast=True,
+                                    fast_sweeps=sweeps, remainder_sweeps=remainder)
     return jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1), num
 
 
 @pytest.mark.parametrize("block, sweeps, remainder", [(40, 2, 2), (16, 3, 7), (7, 1, 1), (16, 16, 16), (16, 2, 5)])
-def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps, remainder):
+def test_blocked_gpu_windows_are_exact(block, sweeps, remainder):
     # The GPU path keeps of each window only the lanes its last sweep settled and starts the next window after
-    # them, so it is exact whatever FAST_SWEEPS and REMAINDER_SWEEPS are: a chain of 40 boxes, each suppressing
+    # them, so it is exact whatever fast_sweeps and remainder_sweeps are: a chain of 40 boxes, each suppressing
     # the next, needs ~40 sweeps in one window; with 1-3 sweeps nearly every window stops short and the while
-    # loop after the known-trip-count pass runs the rest (with REMAINDER_SWEEPS sweeps per window). Random
+    # loop after the known-trip-count pass runs the rest (with remainder_sweeps sweeps per window). Random
     # boxes, validity, NaN scores, classes, max_output, vmap.
-    import importlib
-
-    nms_mod = importlib.import_module("jaxdet.ops.nms")
-    monkeypatch.setattr(nms_mod, "BLOCK", block)
-    monkeypatch.setattr(nms_mod, "FAST_SWEEPS", sweeps)
-    monkeypatch.setattr(nms_mod, "REMAINDER_SWEEPS", remainder)
+    knobs = dict(block=block, sweeps=sweeps, remainder=remainder)
     rng = np.random.default_rng(61908 + block + sweeps + remainder)
     x = np.arange(N, dtype=np.float32) * 2.0
     chain = np.stack([x, np.zeros(N), x + 10.0, np.full(N, 10.0)], 1).astype(np.float32)
     chain_s = np.linspace(1.0, 0.5, N).astype(np.float32)
-    f = jax.jit(_gpu_path, static_argnums=(2, 3))
+    f = jax.jit(functools.partial(_gpu_path, **knobs), static_argnums=(2, 3))
     check(f(chain, chain_s, 0.6, N), list(range(0, N, 2)))
     for m in (N, 12, 1):
         b, s = rand_case(rng)
@@ -203,7 +197,7 @@ def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps, remainder):
         check(f(b, s, 0.4, m, None, c), ref_nms(b, s, 0.4, classes=c), max_output=m)
     bb = jnp.stack([rand_case(rng)[0], chain, rand_case(rng)[0]])
     ss = jnp.stack([rng.random(N).astype(np.float32), chain_s, rng.random(N).astype(np.float32)])
-    idx, num = jax.jit(jax.vmap(lambda b, s: _gpu_path(b, s, 0.5, 12)))(bb, ss)
+    idx, num = jax.jit(jax.vmap(lambda b, s: _gpu_path(b, s, 0.5, 12, **knobs)))(bb, ss)
     for k in range(3):
         check((idx[k], num[k]), ref_nms(np.asarray(bb[k]), np.asarray(ss[k]), 0.5), max_output=12)
 
@@ -213,26 +207,17 @@ def test_blocked_gpu_windows_are_exact(monkeypatch, block, sweeps, remainder):
        remainder=st.sampled_from([1, 3]), thr=st.floats(0.2, 0.8))
 def test_blocked_gpu_windows_property(seed, block, sweeps, remainder, thr):
     # any window size and sweep counts: the same kept list as the float64 greedy reference
-    import importlib
-
-    nms_mod = importlib.import_module("jaxdet.ops.nms")
-    old = nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS
-    nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS = block, sweeps, remainder
-    try:
-        rng = np.random.default_rng(seed)
-        b, s = rand_case(rng, scale=float(rng.choice([20.0, 60.0])))
-        check(_gpu_window_fn(block, sweeps, remainder)(b, s, np.float32(thr)),
-              ref_nms(b, s, float(np.float32(thr))))
-    finally:
-        nms_mod.BLOCK, nms_mod.FAST_SWEEPS, nms_mod.REMAINDER_SWEEPS = old
+    rng = np.random.default_rng(seed)
+    b, s = rand_case(rng, scale=float(rng.choice([20.0, 60.0])))
+    check(_gpu_window_fn(block, sweeps, remainder)(b, s, np.float32(thr)), ref_nms(b, s, float(np.float32(thr))))
 
 
 @functools.lru_cache(maxsize=None)
 def _gpu_window_fn(block, sweeps, remainder):  # one compile per setting across examples; the threshold is traced
-    return jax.jit(lambda b, s, thr: _gpu_path(b, s, thr, N))
+    return jax.jit(lambda b, s, thr: _gpu_path(b, s, thr, N, block=block, sweeps=sweeps, remainder=remainder))
 
 
-def test_blocked_gpu_path_loops_and_trip_counts(monkeypatch):
+def test_blocked_gpu_path_loops_and_trip_counts():
     # A GPU while loop of unknown trip count reads its condition back to the host every iteration. The
     # blocked method's GPU path is one scan (known trip count: one window per block) and then one while loop
     # that runs only the windows left over: walk the jaxpr, descending into calls but not into loop bodies;
@@ -251,12 +236,11 @@ def test_blocked_gpu_path_loops_and_trip_counts(monkeypatch):
 
     nms_mod = importlib.import_module("jaxdet.ops.nms")
     b, _ = rand_case(np.random.default_rng(61909), n=300)
-    def gpu_loops():  # a new function each time: make_jaxpr caches traces by function
+    def gpu_loops(block):
         return loops(jax.make_jaxpr(lambda b: nms_mod._blocked_nms(
-            b, jnp.ones(300, bool), None, 0.7, 100, nms_mod.BLOCK, fast=True))(b).jaxpr, [])
+            b, jnp.ones(300, bool), None, 0.7, 100, block, fast=True))(b).jaxpr, [])
 
-    monkeypatch.setattr(nms_mod, "BLOCK", 64)
-    top = gpu_loops()
+    top = gpu_loops(64)
     assert [name for name, _ in top] == ["scan", "while"]
     assert top[0][1].params["length"] == 5  # 300 boxes: 5 windows of 64
     assert loops(top[0][1].params["jaxpr"].jaxpr, []) == []
@@ -319,6 +303,11 @@ def test_bad_inputs_raise():
         ops.batched_nms(b, np.zeros(4), np.zeros(2, np.int32), 0.5, 4)
     with pytest.raises(ValueError, match="method"):
         ops.nms(b, np.zeros(4), 0.5, 4, method="magic")
+    for kw in ("block", "fast_sweeps", "remainder_sweeps"):
+        with pytest.raises(ValueError, match=kw):
+            ops.nms(b, np.zeros(4), 0.5, 4, **{kw: 0})
+        with pytest.raises(ValueError, match=kw):
+            ops.batched_nms(b, np.zeros(4), np.zeros(4, np.int32), 0.5, 4, **{kw: 2.0})
 
 
 # Two pairs at exactly IoU 0.5 in float32 and float64 (inter 4 / union 8, inter 8 / union 16), one pair above

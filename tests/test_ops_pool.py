@@ -1,4 +1,6 @@
 """max_pool_2x2 (VGG's pools) against a float64 NumPy transcription of MaxPool2d(2, 2) and torch's backward."""
+import functools
+
 import jax
 import jax.numpy as jnp
 import jax.test_util
@@ -99,29 +101,33 @@ def test_a_window_holding_nan_gets_no_gradient():
     assert dx[0, 1, 3, 0] == 1 and dx[1].sum() == 4     # every other window: its maximum, once
 
 
-@pytest.mark.parametrize("form", ["slices", "reduce"])
+@pytest.mark.parametrize("form", ["slices", "reduce", "xla"])
 @pytest.mark.parametrize("shape", [(2, 6, 8, 3), (1, 5, 7, 2), (1, 4, 4, 1)])
-def test_each_backward_form_matches_the_reference_with_ties(monkeypatch, form, shape):
-    from jaxdet.ops import pool
-
-    monkeypatch.setattr(pool, "BACKWARD", form)
+def test_each_backward_form_matches_the_reference_with_ties(form, shape):
     rng = np.random.default_rng(3)
     x = rng.integers(-1, 2, size=shape).astype(np.float32)        # values in {-1, 0, 1}: ties in most windows
     x[0, 0, :2, 0] = x[0, 1, :2, 0] = 5.0                         # a window of four equal maxima
     b, h, w, c = shape
     g = rng.normal(size=(b, h // 2, w // 2, c)).astype(np.float32)
-    vjp = jax.jit(lambda a, t: jax.vjp(ops.max_pool_2x2, a)[1](t)[0])  # traced afresh for this form
+    pool = functools.partial(ops.max_pool_2x2, backward=form)
+    vjp = jax.jit(lambda a, t: jax.vjp(pool, a)[1](t)[0])
     np.testing.assert_array_equal(np.asarray(vjp(x, g)), ref_grad(x, g))
     xb = jnp.asarray(x, jnp.bfloat16)
     assert vjp(xb, jnp.asarray(g, jnp.bfloat16)).dtype == jnp.bfloat16
 
 
-def test_unknown_backward_form_is_named(monkeypatch):
-    from jaxdet.ops import pool
+def test_unknown_backward_form_is_named():
+    with pytest.raises(ValueError, match="backward"):
+        ops.max_pool_2x2(jnp.ones((1, 2, 2, 1)), backward="scatter")
 
-    monkeypatch.setattr(pool, "BACKWARD", "scatter")
-    with pytest.raises(ValueError, match="BACKWARD"):
-        jax.vjp(ops.max_pool_2x2, jnp.ones((1, 2, 2, 1)))[1](jnp.ones((1, 1, 1, 1)))
+
+def test_backward_forms_differ_in_the_traced_gradient():
+    """The form is part of the traced function (a static argument), not a module switch read at trace time:
+    "reduce" takes a min over the window axes, "slices" none."""
+    x = jnp.ones((1, 4, 4, 2))
+    jaxprs = {form: str(jax.make_jaxpr(jax.grad(lambda a, f=form: jnp.sum(ops.max_pool_2x2(a, backward=f))))(x))
+              for form in ("slices", "reduce")}
+    assert "reduce_min" in jaxprs["reduce"] and "reduce_min" not in jaxprs["slices"]
 
 
 # relu_max_pool_2x2: the ReLU before the pool as one op (the trunk's conv1_2 / conv2_2 / conv3_3 -> pool)

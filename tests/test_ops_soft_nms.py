@@ -222,6 +222,8 @@ def test_bad_inputs_raise():
         ops.batched_soft_nms(b, np.zeros(4), np.zeros(3, np.int32), max_output=3)
     with pytest.raises(ValueError, match="impl"):
         ops.soft_nms(b, np.zeros(4), max_output=3, impl="cuda")
+    with pytest.raises(ValueError, match="warps"):
+        ops.soft_nms(b, np.zeros(4), max_output=3, warps=0)
 
 
 @pytest.mark.parametrize("impl", ["loop", "pallas"])

@@ -20,7 +20,7 @@ from jaxdet import ops
 from jaxdet.config import ModelConfig, get_preset
 from jaxdet.models.fusion import Fusion
 from jaxdet.models.heads import HEAD_BOX_WEIGHTS, BoxHead, roi_features
-from jaxdet.models.rpn import RPNHead, anchors_for, propose
+from jaxdet.models.rpn import RPNHead, anchors_for, nms_knobs, propose
 from jaxdet.models.vgg import VGG16, max_pool_2x2
 
 
@@ -60,7 +60,7 @@ class FasterRCNN(nnx.Module):
         cfg = self.config
         if cfg.features == "c4":
             x = self.backbone(images)["conv4_3"]
-            return max_pool_2x2(x) if cfg.fusion_stride == 16 else x
+            return max_pool_2x2(x, cfg.impl) if cfg.fusion_stride == 16 else x
         feats = self.backbone(images)
         if cfg.features == "c5":
             return feats["conv5_3"]
@@ -142,7 +142,7 @@ def postprocess(cfg: ModelConfig, cls_logits: jax.Array, box_deltas: jax.Array, 
                 boxes, s, labels, method=cfg.soft_nms_method, iou_threshold=cfg.soft_nms_threshold,
                 sigma=cfg.soft_nms_sigma, score_threshold=cfg.score_threshold, max_output=d, valid=valid)
         else:
-            keep, num = ops.batched_nms(boxes, s, labels, cfg.nms_threshold, d, valid=valid)
+            keep, num = ops.batched_nms(boxes, s, labels, cfg.nms_threshold, d, valid=valid, **nms_knobs(cfg))
             kscores = jnp.where(keep >= 0, s[jnp.maximum(keep, 0)], 0.0)
         m = keep >= 0
         kk = jnp.maximum(keep, 0)

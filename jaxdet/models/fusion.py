@@ -69,14 +69,15 @@ class Fusion(nnx.Module):
         self.conv = nnx.Conv(c4 + c5, self.out_channels, (1, 1), dtype=compute_dtype(cfg),
                              param_dtype=jnp.float32, rngs=rngs)
         self.dtype = compute_dtype(cfg)
+        self.impl = cfg.impl
 
     def __call__(self, conv4_3: jax.Array, conv5_3: jax.Array) -> jax.Array:
         a = self.norm4(conv4_3).astype(self.dtype)
         b = conv5_3.astype(self.dtype)
         if self.stride == 16:
-            a = max_pool_2x2(a)
+            a = max_pool_2x2(a, self.impl)
             if a.shape[1:3] != b.shape[1:3]:
                 raise ValueError(f"pooled conv4_3 {a.shape} and conv5_3 {b.shape} disagree")
         else:
             b = resize_bilinear(b, a.shape[1:3]).astype(self.dtype)
-        return ops.relu(self.conv(jnp.concatenate([a, b], axis=-1)))
+        return ops.relu(self.conv(jnp.concatenate([a, b], axis=-1)), grad_from=self.impl.relu_grad)

@@ -13,6 +13,8 @@ All end in two linear predictors: K+1 class logits (index 0 = background) and cl
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -67,19 +69,21 @@ class BoxHead(nnx.Module):
             self.conv2 = nnx.Conv(cd, cd, (3, 3), padding="VALID", **kw)
             rep = cd
         self.dropout = nnx.Dropout(cfg.head_dropout, rngs=rngs)
+        self.grad_from = cfg.impl.relu_grad
         # Predictor init as Faster R-CNN: std 0.01 for scores, 0.001 for deltas.
         self.cls = nnx.Linear(rep, num_classes + 1, kernel_init=nnx.initializers.normal(0.01), **kw)
         self.bbox = nnx.Linear(rep, 4 * (num_classes + 1), kernel_init=nnx.initializers.normal(0.001), **kw)
 
     def __call__(self, pooled: jax.Array) -> tuple[jax.Array, jax.Array]:
         m = pooled.shape[0]
+        relu = functools.partial(ops.relu, grad_from=self.grad_from)
         if self.kind in ("2fc", "1fc"):
             # (h, w, c) flatten order; jaxdet.weights permutes torch's (c, h, w) fc6 rows to it.
-            x = self.dropout(ops.relu(self.fc6(pooled.reshape(m, -1))))
+            x = self.dropout(relu(self.fc6(pooled.reshape(m, -1))))
             if self.fc7 is not None:
-                x = self.dropout(ops.relu(self.fc7(x)))
+                x = self.dropout(relu(self.fc7(x)))
         else:
-            x = ops.relu(self.conv2(ops.relu(self.conv1(pooled))))
+            x = relu(self.conv2(relu(self.conv1(pooled))))
             x = jnp.mean(x.astype(jnp.float32), axis=(1, 2)).astype(x.dtype)
         logits = self.cls(x).astype(jnp.float32)
         deltas = self.bbox(x).astype(jnp.float32).reshape(m, self.num_classes + 1, 4)

@@ -32,12 +32,13 @@ class RPNHead(nnx.Module):
         self.bbox = nnx.Conv(channels, 4 * num_anchors, (1, 1), dtype=dt, param_dtype=jnp.float32,
                              kernel_init=init, rngs=rngs)
         self.num_anchors = num_anchors
+        self.grad_from = cfg.impl.relu_grad
 
     def __call__(self, fmap: jax.Array) -> tuple[jax.Array, jax.Array]:
         if fmap.ndim != 4:
             raise ValueError(f"RPN expects a feature map [B,H,W,C], got shape {fmap.shape}")
         b, h, w, _ = fmap.shape
-        t = ops.relu(self.conv(fmap))
+        t = ops.relu(self.conv(fmap), grad_from=self.grad_from)
         obj = self.cls(t).astype(jnp.float32).reshape(b, h * w * self.num_anchors)
         deltas = self.bbox(t).astype(jnp.float32).reshape(b, h * w * self.num_anchors, 4)
         return obj, deltas
@@ -47,6 +48,12 @@ def anchors_for(cfg: ModelConfig, feature_hw: tuple[int, int]) -> jax.Array:
     """[H*W*A, 4] float32 anchors in input pixels for a feature map of ``feature_hw`` (static)."""
     return ops.generate_anchors(tuple(int(v) for v in feature_hw), cfg.feature_stride,
                                 tuple(cfg.anchor_sizes), tuple(cfg.anchor_ratios))
+
+
+def nms_knobs(cfg: ModelConfig) -> dict:
+    """The "blocked" hard NMS's speed knobs from ``cfg.impl`` as :func:`jaxdet.ops.nms` keyword arguments."""
+    im = cfg.impl
+    return dict(block=im.nms_block, fast_sweeps=im.nms_fast_sweeps, remainder_sweeps=im.nms_remainder_sweeps)
 
 
 def propose(cfg: ModelConfig, objectness: jax.Array, deltas: jax.Array, anchors: jax.Array,
@@ -82,7 +89,8 @@ def propose(cfg: ModelConfig, objectness: jax.Array, deltas: jax.Array, anchors:
         wh = boxes[:, 2:] - boxes[:, :2]
         ok = jnp.all(wh >= cfg.rpn_min_size, axis=-1) & jnp.isfinite(scores)
         scores = jnp.where(ok, scores, -jnp.inf)
-        keep, _ = ops.nms(boxes, scores, cfg.rpn_nms_threshold, post, valid=ok)
+        keep, _ = ops.nms(boxes, scores, cfg.rpn_nms_threshold, post, valid=ok, method=cfg.impl.rpn_nms_method,
+                          **nms_knobs(cfg))
         valid = keep >= 0
         out = jnp.where(valid[:, None], boxes[jnp.maximum(keep, 0)], 0.0)
         return out, valid

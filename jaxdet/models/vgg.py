@@ -14,30 +14,19 @@ import jax.numpy as jnp
 from flax import nnx
 
 from jaxdet import ops
-from jaxdet.config import VGG16_LAYERS, ModelConfig
+from jaxdet.config import VGG16_LAYERS, ImplConfig, ModelConfig
 
 _CHANNELS = {1: 64, 2: 128, 3: 256, 4: 512, 5: 512}
-# How conv + bias + ReLU runs without a norm layer: "auto" = jaxdet.ops.conv3x3_relu (its Pallas kernel for
-# conv1_1 on an NVIDIA GPU, XLA's convolution for every other layer and backend), "xla" = nnx.Conv + ReLU.
-CONV_IMPL = "auto"
-# How a stage's last ReLU and the pool after it run: "fused" = jaxdet.ops.relu_max_pool_2x2 on the conv's
-# pre-activation (the backward keeps one int8 per pooled output instead of the full-resolution ReLU output,
-# and reads no full-resolution array: on session 21's H100 profile pool1's backward was a 0.39 ms mask pass plus
-# a 0.98 ms select-and-bias-reduce pass reading conv1_2's output, its mask and the cotangent), "separate" =
-# jaxdet.ops.relu then jaxdet.ops.max_pool_2x2 (the same values and gradients, bit for bit). Only training differs:
-# undifferentiated, the fused op is the separate ops (the same compiled inference). Session 23's H100: the bf16
-# batch-8 train step 26.0 ms fused against 27.6 separate. Read at trace time.
-RELU_POOL = "fused"
 
 
 def compute_dtype(cfg: ModelConfig):
     return jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
 
 
-def max_pool_2x2(x: jax.Array) -> jax.Array:
+def max_pool_2x2(x: jax.Array, impl: ImplConfig = ImplConfig()) -> jax.Array:
     """2x2 max pool, stride 2, floor mode (torchvision's MaxPool2d(2, 2)); NHWC. :func:`jaxdet.ops.max_pool_2x2`:
-    its backward is an elementwise mask instead of XLA's select_and_scatter."""
-    return ops.max_pool_2x2(x)
+    its backward is an elementwise mask instead of XLA's select_and_scatter, in the form ``impl.pool_bwd``."""
+    return ops.max_pool_2x2(x, backward=impl.pool_bwd)
 
 
 def _groups(channels: int, want: int) -> int:
@@ -45,7 +34,7 @@ def _groups(channels: int, want: int) -> int:
 
 
 class ConvBlock(nnx.Module):
-    """3x3 conv (pad 1) -> optional BatchNorm/GroupNorm -> ReLU."""
+    """3x3 conv (pad 1) -> optional BatchNorm/GroupNorm -> ReLU, run as ``cfg.impl`` says (conv1*, relu_grad)."""
 
     def __init__(self, cin: int, cout: int, cfg: ModelConfig, *, rngs: nnx.Rngs):
         dt = compute_dtype(cfg)
@@ -62,11 +51,13 @@ class ConvBlock(nnx.Module):
         else:
             self.norm = None
         self.dtype = dt
+        self.impl = cfg.impl
 
     def _uses_kernel(self, x_shape) -> bool:
         """Whether this layer runs as jaxdet.ops.conv3x3_relu (conv + bias + ReLU in one op) for this input."""
-        return self.norm is None and CONV_IMPL == "auto" and ops.conv3x3_kernel_applies(x_shape,
-                                                                                      self.conv.out_features)
+        impl = self.impl
+        return (self.norm is None and impl.conv1 == "auto"
+                and ops.conv3x3_kernel_applies(x_shape, self.conv.out_features, impl.conv1_tile or None))
 
     def fuses_relu(self, x_shape) -> bool:
         """Whether ``__call__(x, relu=False)`` can return the pre-activation (not for the fused conv kernel,
@@ -80,11 +71,13 @@ class ConvBlock(nnx.Module):
             # its output needs); the same numbers as nnx.Conv's path below up to float32 rounding
             dt = self.dtype
             kernel, bias = self.conv.kernel[...].astype(dt), self.conv.bias[...].astype(dt)
-            return ops.conv3x3_relu(x.astype(dt), kernel, bias)
+            im = self.impl
+            return ops.conv3x3_relu(x.astype(dt), kernel, bias, variant=im.conv1_variant, backward=im.conv1_bwd,
+                                    tile=im.conv1_tile or None, warps=im.conv1_warps, grad_from=im.relu_grad)
         y = self.conv(x)
         if self.norm is not None:
             y = self.norm(y).astype(self.dtype)
-        return ops.relu(y) if relu else y
+        return ops.relu(y, grad_from=self.impl.relu_grad) if relu else y
 
 
 class VGG16(nnx.Module):
@@ -95,7 +88,10 @@ class VGG16(nnx.Module):
     the last conv of stage 4 / 5 (even when that conv was dropped, see ModelConfig.drop_convs), plus
     ``"pool4"`` (stride 16). Strides: stage s is at 2**(s-1) (floor division for odd sizes).
     ``cfg.frozen_stages = k`` (None: 0): every conv output of stages <= k is a constant for differentiation (at
-    k = 5 the whole trunk is), so no gradient reaches their parameters.
+    k = 5 the whole trunk is), so no gradient reaches their parameters. ``cfg.impl.relu_pool``: "fused" runs
+    each stage's last ReLU and its pool as :func:`jaxdet.ops.relu_max_pool_2x2` on the conv's pre-activation
+    (its backward keeps one int8 per pooled output, not the full-resolution ReLU output), "separate" as ReLU
+    then pool (the same values and gradients bit for bit; inference compiles the same either way).
     Raises ValueError if images are not rank-4 with 3 channels.
     """
 
@@ -111,35 +107,35 @@ class VGG16(nnx.Module):
             cin = cout
         self.out_channels = cin
         self.dtype = compute_dtype(cfg)
+        self.impl = cfg.impl
 
     def __call__(self, images: jax.Array, *, upto: str | None = None) -> dict[str, jax.Array]:
         if images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"VGG16 expects images [B,H,W,3] NHWC, got shape {images.shape}")
-        if RELU_POOL not in ("fused", "separate"):
-            raise ValueError(f"jaxdet.models.vgg.RELU_POOL must be 'fused' or 'separate', got {RELU_POOL!r}")
+        impl = self.impl
         x = images.astype(self.dtype)
         out: dict[str, jax.Array] = {}
         stage = 1
-        pre = None  # the last conv's pre-activation when its ReLU is left to the pool after it (RELU_POOL)
+        pre = None  # the last conv's pre-activation when its ReLU is left to the pool after it (relu_pool)
         names = self.layer_names
         for i, name in enumerate(names):
             s = int(name[4])
             while stage < s:  # pool between stages
                 if stage >= 3:
                     out[f"conv{stage}_3"] = x
-                x = max_pool_2x2(x) if pre is None else ops.relu_max_pool_2x2(pre)
+                x = max_pool_2x2(x, impl) if pre is None else ops.relu_max_pool_2x2(pre)
                 pre = None
                 out[f"pool{stage}"] = x
                 stage += 1
             layer = self.layers[name]
             pool_next = i + 1 < len(names) and int(names[i + 1][4]) > s and upto != name
-            if RELU_POOL == "fused" and pool_next and layer.fuses_relu(x.shape):
+            if impl.relu_pool == "fused" and pool_next and layer.fuses_relu(x.shape):
                 pre = layer(x, relu=False)
                 if s <= self.frozen_stages:
                     pre = jax.lax.stop_gradient(pre)
                 # the ReLU output itself, for the dict (conv4_3 feeds the fusion; the others are unused, and
                 # XLA drops what nothing reads)
-                x = ops.relu(pre)
+                x = ops.relu(pre, grad_from=impl.relu_grad)
             else:
                 x = layer(x)
             if s <= self.frozen_stages:
@@ -151,7 +147,7 @@ class VGG16(nnx.Module):
                 return out
         out[f"conv{stage}_3"] = x
         if stage == 4:
-            out["pool4"] = max_pool_2x2(x)
+            out["pool4"] = max_pool_2x2(x, impl)
         return out
 
 

@@ -2,15 +2,15 @@
 
 Why: conv1_1 reads 3 channels and writes 64, so it is bound by writing its output (8 x 608 x 1024 x 64 bfloat16
 = 637 MB per batch of 8: ~0.19 ms at an H100's 3.35 TB/s), yet cuDNN runs it as an implicit GEMM with K = 27
-padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding on an H200 (session 16's profile), 8% of
-the detector's inference. Session 9 had timed the XLA rewrites (channels zero-padded to 4 / 8 / 16, an im2col
-matrix product in HBM): none beat the direct convolution inside the detector. Each program here builds the
-im2col patch of 128 output pixels ([128, 32] for RGB: K = 27 padded) in registers by one gather from the input's
-channel planes (30 MB per batch, L2-resident), multiplies it by the [32, Cout] kernel on the tensor cores and
-writes its output tile once. Timed on an H100 (session 19, BENCHMARKS.md): 0.29 ms against cuDNN's 0.85 for
-conv1_1 at batch 8; the detector's inference 9.82 against 10.43 ms. The first form of session 18 ("rank1": 9 x
-Cin rank-1 updates on the CUDA cores) ran 0.82-1.0 ms, no better than cuDNN, and stays as ``VARIANT = "rank1"``
-for comparison; ``jaxdet.models.vgg.CONV_IMPL = "xla"`` takes the trunk back to nnx.Conv.
+padded for the tensor cores: 0.80 ms plus 0.07 ms of channel padding on an H200, 8% of the detector's
+inference. XLA rewrites (channels zero-padded to 4 / 8 / 16, an im2col matrix product in HBM) did not beat the
+direct convolution inside the detector. Each program here builds the im2col patch of 128 output pixels
+([128, 32] for RGB: K = 27 padded) in registers by one gather from the input's channel planes (30 MB per
+batch, L2-resident), multiplies it by the [32, Cout] kernel on the tensor cores and writes its output tile
+once. On an H100 (BENCHMARKS.md): 0.29 ms against cuDNN's 0.85 for conv1_1 at batch 8; the detector's
+inference 9.82 against 10.43 ms. A first form (``variant="rank1"``: 9 x Cin rank-1 updates on the CUDA cores)
+ran 0.82-1.0 ms, no better than cuDNN, and stays for comparison; the model's ``ModelConfig.impl.conv1 =
+"xla"`` takes the trunk back to nnx.Conv.
 
 ``conv3x3_relu(x, kernel, bias)``: ``y = relu(conv(x, kernel, stride 1, zero padding 1) + bias)``; NHWC
 ``x [B, H, W, Cin]``, HWIO ``kernel [3, 3, Cin, Cout]``, ``bias [Cout]``; the output has x's dtype. On an NVIDIA GPU the
@@ -20,12 +20,12 @@ products are exact (bfloat16 / float16 operands on the tensor cores; float32 one
 float32, and it rounds once to x's dtype; XLA's float32 convolution on a GPU uses TF32 instead. The gradient
 (custom VJP): the input's gradient by XLA's transposed convolution of the ReLU-masked cotangent (the trunk never
 needs it: the images are not differentiated, so XLA drops it); the kernel and bias gradients, on an NVIDIA GPU
-where the forward kernel runs, by one more Pallas kernel (:func:`_wgrad_pallas`, ``BACKWARD = "kernel"``, the
+where the forward kernel runs, by one more Pallas kernel (:func:`_wgrad_pallas`, ``backward="kernel"``, the
 default), which masks the cotangent by the saved output in registers and multiplies each tile's transposed im2col
 patch by it on the tensor cores, reading the cotangent and the saved output once and never writing the masked
-cotangent. On session 21's H100 profile of the bf16 batch-8 train step, XLA's form (``BACKWARD = "xla"``, used on
+cotangent. On an H100 profile of the bf16 batch-8 train step, XLA's form (``backward="xla"``, used on
 every other backend) was a 0.68 ms mask-and-bias pass writing that 637 MB array plus cuDNN's 0.36 ms weight
-gradient reading it back; the kernel's floor is its 1.27 GB of reads, ~0.4 ms. Session 23's H100 runs: 0.641 ms
+gradient reading it back; the kernel's floor is its 1.27 GB of reads, ~0.4 ms. On an H100: 0.641 ms
 alone against XLA's 1.183 (batch 8, bf16); the train step 25.83 ms with the kernel against 26.69 with XLA's form
 (the mean of 58 steps; 0.34-0.97 ms apart over three runs).
 """
@@ -40,24 +40,25 @@ from jax import lax
 from jaxdet.ops import activations
 
 MAX_CIN = 4  # a thin input (RGB, RGB-D): K = 9 x Cin <= 36 fits one patch tile; wider inputs are cuDNN's case
-VARIANT = "dot"  # "rank1": 9 x Cin rank-1 updates on the CUDA cores; "dot": im2col tile + tensor-core product
-TILES = (128, 64, 32)  # output pixels per program along W, the first that divides W
-WARPS = 4  # the best of 2 / 4 / 8 at tile 128 on an H100 (session 19's sweep: 0.29-0.30 ms for all)
+VARIANTS = ("dot", "rank1")  # "dot": im2col tile + tensor-core product; "rank1": 9 x Cin rank-1 updates
+BACKWARDS = ("kernel", "xla")
+"""The kernel and bias gradients: "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel
+runs; XLA elsewhere) or "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU)."""
+TILES = (128, 64, 32)  # output pixels per program along W: by default the first that divides W
 _DIMS = ("NHWC", "HWIO", "NHWC")
-# The kernel and bias gradients: "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel runs;
-# XLA elsewhere) or "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU). "kernel" since
-# session 23's H100 run (experiments/bench_detector.py --plan=final keeps "xla" as its A/B row). Read at trace time.
-BACKWARD = "kernel"
 
 
-def conv3x3_kernel_applies(x_shape, cout: int) -> bool:
+def conv3x3_kernel_applies(x_shape, cout: int, tile: int | None = None) -> bool:
     """Whether :func:`conv3x3_relu` can use the Pallas kernel for an input of ``x_shape`` ([B, H, W, Cin]) and
-    ``cout`` output channels (where it can, it does so on an NVIDIA GPU)."""
+    ``cout`` output channels with ``tile`` output pixels per program (None: the first of :data:`TILES` that
+    divides W); where it can, it does so on an NVIDIA GPU."""
     b, h, w, cin = x_shape
-    return cin <= MAX_CIN and 16 <= cout <= 256 and cout & (cout - 1) == 0 and _tile(w) is not None and h >= 1
+    return cin <= MAX_CIN and 16 <= cout <= 256 and cout & (cout - 1) == 0 and _tile(w, tile) is not None and h >= 1
 
 
-def _tile(w: int):
+def _tile(w: int, tile: int | None = None):
+    if tile:
+        return tile if w % tile == 0 else None
     return next((t for t in TILES if w % t == 0), None)
 
 
@@ -65,9 +66,9 @@ def _conv(x, kernel):
     return lax.conv_general_dilated(x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=_DIMS)
 
 
-def _conv_xla(x, kernel, bias, relu: bool):
+def _conv_xla(x, kernel, bias, relu: bool, grad_from: str = "output"):
     y = _conv(x, kernel) + bias.reshape(1, 1, 1, -1)
-    return activations.relu(y) if relu else y  # the trunk's ReLU: its gradient from the output
+    return activations.relu(y, grad_from=grad_from) if relu else y  # the trunk's ReLU
 
 
 def _conv_kernel(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: bool):
@@ -108,15 +109,14 @@ def _conv_kernel_dot(x_ref, w_ref, b_ref, o_ref, *, cin: int, tile: int, relu: b
     o_ref[n, h, pl.ds(j * tile, tile), :] = acc.astype(o_ref.dtype)
 
 
-def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, variant: str | None = None,
-                 tile: int | None = None, warps: int | None = None):
-    """The kernel call; ``variant`` ("rank1" / "dot"), ``tile`` (must divide W) and ``warps`` default to the
-    module's VARIANT, the first of TILES that divides W, and WARPS (experiments/bench_detector.py sweeps them)."""
+def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, variant: str = "dot",
+                 tile: int | None = None, warps: int = 4):
+    """The kernel call; ``variant`` ("dot" / "rank1"), ``tile`` (must divide W; None: the first of TILES that
+    divides W) and ``warps`` (4: the best of 2 / 4 / 8 at tile 128 on an H100, 0.29-0.30 ms for all)."""
     from jax.experimental import pallas as pl
 
     b, h, w, cin = x.shape
     cout = kernel.shape[-1]
-    variant = variant or VARIANT
     tile = tile or _tile(w)
     if w % tile:
         raise ValueError(f"tile {tile} does not divide W = {w}")
@@ -136,7 +136,7 @@ def _conv_pallas(x, kernel, bias, relu: bool, interpret: bool = False, *, varian
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps or WARPS, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=1)
     return pl.pallas_call(body, out_shape=jax.ShapeDtypeStruct((b, h, w, cout), x.dtype),
                           grid=(b, h, w // tile), interpret=interpret, name="jaxdet_conv3x3",
                           **kw)(xp, wk, bias.astype(jnp.float32))
@@ -175,7 +175,7 @@ def _wgrad_kernel(x_ref, y_ref, g_ref, dk_ref, db_ref, *, cin: int, tile: int, r
 
 
 def _wgrad_pallas(x, y, g, relu: bool, interpret: bool = False, *, tile: int | None = None,
-                  warps: int | None = None):
+                  warps: int = 4):
     """(dkernel [3, 3, Cin, Cout], dbias [Cout]) of ``conv3x3_relu`` from its input ``x``, saved output ``y``
     and the cotangent ``g`` (both [B, H, W, Cout]), in x's dtype: the kernel of :func:`_wgrad_kernel` over a
     (B, H) grid, then the sum of its per-row partials (float32) by XLA."""
@@ -192,7 +192,7 @@ def _wgrad_pallas(x, y, g, relu: bool, interpret: bool = False, *, tile: int | N
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps or WARPS, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=1)
     dk, db = pl.pallas_call(
         body, out_shape=(jax.ShapeDtypeStruct((b, h, kp, cout), jnp.float32),
                          jax.ShapeDtypeStruct((b, h, cout), jnp.float32)),
@@ -214,15 +214,17 @@ def _wgrad_xla(x, y, g, relu: bool):
 
 
 @functools.lru_cache(maxsize=None)
-def _fused(relu: bool, impl: str):
-    """The custom-VJP op for one (relu, impl): impl "auto" (kernel on CUDA, XLA elsewhere) or "interpret"
-    (the kernel in Pallas interpret mode on any backend: tests)."""
+def _fused(relu: bool, impl: str, variant: str = "dot", backward: str = "kernel", tile: int | None = None,
+           warps: int = 4, grad_from: str = "output"):
+    """The custom-VJP op for one static configuration: impl "auto" (kernel on CUDA, XLA elsewhere) or
+    "interpret" (the kernel in Pallas interpret mode on any backend: tests); the rest as :func:`conv3x3_relu`."""
+    kern_kw = dict(variant=variant, tile=tile, warps=warps)
+
     def forward(x, kernel, bias):
-        kern = lambda a, k, c: _conv_pallas(a, k, c, relu)  # noqa: E731
         if impl == "interpret":
-            return _conv_pallas(x, kernel, bias, relu, interpret=True)
-        return lax.platform_dependent(x, kernel, bias, cuda=kern,
-                                      default=lambda a, k, c: _conv_xla(a, k, c, relu))
+            return _conv_pallas(x, kernel, bias, relu, interpret=True, **kern_kw)
+        return lax.platform_dependent(x, kernel, bias, cuda=lambda a, k, c: _conv_pallas(a, k, c, relu, **kern_kw),
+                                      default=lambda a, k, c: _conv_xla(a, k, c, relu, grad_from))
 
     @jax.custom_vjp
     def op(x, kernel, bias):
@@ -234,15 +236,14 @@ def _fused(relu: bool, impl: str):
 
     def bwd(res, g):
         x, kernel, y = res
-        if BACKWARD not in ("xla", "kernel"):
-            raise ValueError(f"jaxdet.ops.conv.BACKWARD must be 'xla' or 'kernel', got {BACKWARD!r}")
         (dx,) = jax.linear_transpose(lambda a: _conv(a, kernel), x)(_masked(y, g, relu, x.dtype))
-        if BACKWARD == "xla":
+        wg_kw = dict(tile=tile, warps=warps)
+        if backward == "xla":
             dk, db = _wgrad_xla(x, y, g, relu)
         elif impl == "interpret":
-            dk, db = _wgrad_pallas(x, y, g, relu, interpret=True)
+            dk, db = _wgrad_pallas(x, y, g, relu, interpret=True, **wg_kw)
         else:
-            dk, db = lax.platform_dependent(x, y, g, cuda=lambda a, o, c: _wgrad_pallas(a, o, c, relu),
+            dk, db = lax.platform_dependent(x, y, g, cuda=lambda a, o, c: _wgrad_pallas(a, o, c, relu, **wg_kw),
                                             default=lambda a, o, c: _wgrad_xla(a, o, c, relu))
         return dx.astype(x.dtype), dk.astype(kernel.dtype), db.astype(x.dtype)
 
@@ -250,15 +251,23 @@ def _fused(relu: bool, impl: str):
     return op
 
 
-def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool = True,
-                 impl: str = "auto") -> jax.Array:
+def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool = True, impl: str = "auto",
+                 variant: str = "dot", backward: str = "kernel", tile: int | None = None, warps: int = 4,
+                 grad_from: str = "output") -> jax.Array:
     """``relu(conv3x3(x, kernel) + bias)`` (``relu=False``: without the ReLU), stride 1, zero padding 1.
 
     x [B, H, W, Cin] float (NHWC), kernel [3, 3, Cin, Cout] (HWIO), bias [Cout]; x, kernel and bias share one
     dtype (cast them first, as ``nnx.Conv(dtype=...)`` does). Returns [B, H, W, Cout] in that dtype.
-    ``impl``: "auto" (the Pallas kernel on an NVIDIA GPU where :func:`conv3x3_kernel_applies`, else XLA's
-    convolution), "xla", or "interpret" (the kernel in Pallas interpret mode on any backend: slow, for tests).
-    Raises ValueError on other shapes or mixed dtypes.
+    All options are static (part of the traced function):
+      impl: "auto" (the Pallas kernel on an NVIDIA GPU where :func:`conv3x3_kernel_applies`, else XLA's
+        convolution), "xla", or "interpret" (the kernel in Pallas interpret mode on any backend: slow, tests).
+      variant: the kernel's form, "dot" (default) or "rank1" (see the module docstring).
+      backward: the kernel and bias gradients where the kernel runs, "kernel" (default) or "xla"
+        (:data:`BACKWARDS`).
+      tile: output pixels per program along W (must divide W; None: the first of :data:`TILES` that does).
+      warps: Triton warps per program (4).
+      grad_from: the ReLU's gradient where XLA's convolution runs (:func:`jaxdet.ops.relu`).
+    Raises ValueError on other shapes, mixed dtypes or an unknown option.
     """
     if x.ndim != 4 or kernel.shape[:3] != (3, 3, x.shape[-1]) or bias.shape != kernel.shape[-1:]:
         raise ValueError(f"conv3x3_relu expects x [B,H,W,Cin], kernel [3,3,Cin,Cout], bias [Cout]; got "
@@ -267,10 +276,18 @@ def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool
         raise ValueError(f"conv3x3_relu expects one float dtype, got {x.dtype}, {kernel.dtype}, {bias.dtype}")
     if impl not in ("auto", "xla", "interpret"):
         raise ValueError(f"impl must be 'auto', 'xla' or 'interpret', got {impl!r}")
-    applies = conv3x3_kernel_applies(x.shape, kernel.shape[-1])
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+    if backward not in BACKWARDS:
+        raise ValueError(f"backward must be one of {BACKWARDS}, got {backward!r}")
+    if tile is not None and tile not in TILES:
+        raise ValueError(f"tile must be None or one of {TILES}, got {tile!r}")
+    if grad_from not in activations.GRAD_FROMS:
+        raise ValueError(f"grad_from must be one of {activations.GRAD_FROMS}, got {grad_from!r}")
+    applies = conv3x3_kernel_applies(x.shape, kernel.shape[-1], tile)
     if impl == "interpret" and not applies:
         raise ValueError(f"the conv3x3 kernel does not apply to x {x.shape} -> {kernel.shape[-1]} channels "
-                         f"(Cin <= {MAX_CIN}, Cout a power of two in 16..256, W a multiple of {TILES[-1]})")
+                         f"(Cin <= {MAX_CIN}, Cout a power of two in 16..256, W a multiple of {tile or TILES[-1]})")
     if impl == "xla" or not applies:
-        return _conv_xla(x, kernel, bias, relu)
-    return _fused(relu, impl)(x, kernel, bias)
+        return _conv_xla(x, kernel, bias, relu, grad_from)
+    return _fused(relu, impl, variant, backward, tile, int(warps), grad_from)(x, kernel, bias)

@@ -11,7 +11,7 @@ once the RPN has trained a few steps (its proposals pile up on the objects; expe
 
 * ``method="auto"`` (default): ``"blocked"`` when ``max_output <= N / 2`` (the RPN's 12000 -> 2000 and
   6000 -> 1000), otherwise ``"fixpoint_unrolled"`` where the computation runs on an NVIDIA GPU and
-  ``"fixpoint"`` elsewhere (``jax.lax.platform_dependent``). H100, 2026-12-13 (BENCHMARKS.md), ms at
+  ``"fixpoint"`` elsewhere (``jax.lax.platform_dependent``). H100 (BENCHMARKS.md), ms at
   2000 / 6000 boxes, one image: fixpoint_unrolled 0.337 / 0.633, fixpoint 0.460 / 0.705, rank 0.546 / 0.942,
   torchvision 0.460 / 1.126; 8 images under vmap: 0.623 / 1.79, 0.783 / 1.96, 0.660 / 2.52 (torchvision,
   8 calls: 3.54 / 9.00). On this project's 2-core CPU fixpoint_unrolled took 37 / 684 ms against fixpoint's
@@ -26,9 +26,9 @@ once the RPN has trained a few steps (its proposals pile up on the objects; expe
 * ``method="fixpoint_unrolled"``: sort by score first (triangular matrix), 8 sweeps per iteration (a GPU loop
   iteration costs a condition round trip, a sweep over the packed matrix little), ``nonzero`` compaction.
 * ``method="fixpoint_bool"``: ``fixpoint`` with an unpacked bool matrix.
-* ``method="blocked"``: boxes sorted, then taken ``BLOCK`` (1024) at a time: each block is tested against the
+* ``method="blocked"``: boxes sorted, then taken ``block`` (1024) at a time: each block is tested against the
   compact list of boxes kept so far (at most max_output) and resolved inside by the fixed point of its own
-  ``BLOCK x BLOCK`` matrix; the loop ends when max_output boxes are kept. No N x N matrix, and the work
+  ``block x block`` matrix; the loop ends when max_output boxes are kept. No N x N matrix, and the work
   stops early: 8 images x 12000 boxes -> 2000 on an H200 took 2.32 ms for the RPN's whole proposal stage
   against 4.07 with fixpoint_unrolled (blocks of 512 / 2048 / 4096: 2.63 / 2.37 / 3.33). With max_output = N
   it does about as much as fixpoint (2-core CPU, 6000 boxes: 122 vs 123 ms; 2000 boxes: 26 vs 19). On an
@@ -53,26 +53,27 @@ _METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "g
 # each of which costs a loop-condition round trip on a GPU; an extra sweep over a packed 2000 x 2000 matrix
 # reads 0.5 MB.
 SWEEPS_PER_ITER = 8
-# Boxes per block of the "blocked" method: each block's in-block matrix is BLOCK x BLOCK bools (1 MB), and its
-# test against the kept list is max_output x BLOCK IoUs computed and reduced in one fusion.
-BLOCK = 1024
-# Sweeps per window in "blocked"'s GPU pass (see _blocked_nms): a window is settled at once when its longest
-# suppression chain is shorter than this, else only up to the first lane its last sweep changed (the rest goes
-# to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py replays the
-# benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU, float32) needed
-# 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others; with 8 its windowed pass
-# needed no window beyond one per block (the deferred lanes fit before the 2000th kept box). Timed on an H200
-# (session 19, BENCHMARKS.md), 8 against 16: inference 10.67 vs 10.79 ms, train step 24.60 vs 24.87 ms.
-FAST_SWEEPS = 8
-# Sweeps per window of the GPU pass's remainder loop (the windows after a window stopped short): a window that
-# stopped short met a suppression chain longer than FAST_SWEEPS, so the windows after it get more sweeps each
-# (fewer windows, each costing a host read-back, its IoUs and its sweeps). Exact whatever the value. The chains
-# grow as the RPN learns: experiments/nms_sweeps.py on an H100 (bench_detector's bf16 batch-8 train step) saw
-# blocks needing 13-15 sweeps at step 0 and up to 70 by step 16, and the windowed pass with 8 sweeps per window
-# needed up to 87 windows for 12 blocks. Over the first 60 train steps (bench_detector --plan=train-drift,
-# session 21, H100) the step took 37.3 ms on average with 8 remainder sweeps (54.6 ms at worst), 28.6 ms with
-# 64 (30.2 at worst), 30.1 with 128, 30.3 with 32; FAST_SWEEPS 16 or 4 instead of 8 did not help.
-REMAINDER_SWEEPS = 64
+# Defaults of nms's ``block``, ``fast_sweeps`` and ``remainder_sweeps`` (the "blocked" method; the detector's
+# ModelConfig.impl.nms_block / nms_fast_sweeps / nms_remainder_sweeps).
+# block: boxes per block; each block's in-block matrix is block x block bools (1 MB), and its test against the
+# kept list is max_output x block IoUs computed and reduced in one fusion.
+# fast_sweeps: sweeps per window in the GPU pass (see _blocked_nms): a window is settled at once when its
+# longest suppression chain is shorter than this, else only up to the first lane its last sweep changed (the
+# rest goes to the next window, which costs one more window and one host read-back). experiments/nms_sweeps.py
+# replays the benchmark's train step: its RPN (vgg16_c4c5_2fc, 608 x 1024, 12000 -> 2000, 2 images, CPU,
+# float32) needed 8-16 sweeps in its first block over 20 SGD steps (16 once) and 2-11 in the others; with 8 its
+# windowed pass needed no window beyond one per block. On an H200 (BENCHMARKS.md), 8 against 16: inference
+# 10.67 vs 10.79 ms, train step 24.60 vs 24.87 ms.
+# remainder_sweeps: sweeps per window of the GPU pass's remainder loop (the windows after a window stopped
+# short): such a window met a suppression chain longer than fast_sweeps, so the windows after it get more
+# sweeps each (fewer windows, each costing a host read-back, its IoUs and its sweeps). Exact whatever the
+# value. The chains grow as the RPN learns: on an H100 (bench_detector's bf16 batch-8 train step) blocks needed
+# 13-15 sweeps at step 0 and up to 70 by step 16. Over the first 60 train steps (bench_detector
+# --plan=train-drift, H100) the step took 37.3 ms on average with 8 remainder sweeps (54.6 ms at worst), 28.6
+# ms with 64 (30.2 at worst), 30.1 with 128, 30.3 with 32; fast_sweeps 16 or 4 instead of 8 did not help.
+DEFAULT_BLOCK = 1024
+DEFAULT_FAST_SWEEPS = 8
+DEFAULT_REMAINDER_SWEEPS = 64
 
 
 def _check_inputs(boxes, scores, max_output, valid, classes=None):
@@ -172,7 +173,8 @@ def _greedy_keep(b, ok, iou_threshold, cls, max_output):
     return keep
 
 
-def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
+def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True, fast_sweeps=DEFAULT_FAST_SWEEPS,
+                 remainder_sweeps=DEFAULT_REMAINDER_SWEEPS):
     """``method="blocked"`` on score-sorted boxes: greedy NMS one window of ``block`` boxes at a time.
 
     The kept boxes so far are held compactly (at most ``max_output`` of them: ``[max_output, 4]``). A window's
@@ -186,13 +188,13 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
 
     ``fast=True`` (an NVIDIA GPU): no host round trip on the way. A GPU while loop whose trip count XLA
     cannot know copies its condition to the host every iteration (an H200 sat idle ~40 us each time, 20 times
-    per detector call: 0.8 of 11.2 ms). So each window gets :data:`FAST_SWEEPS` sweeps, unrolled, and keeps
+    per detector call: 0.8 of 11.2 ms). So each window gets ``fast_sweeps`` sweeps, unrolled, and keeps
     the part of it they settled: the sweep's boxes depend only on higher-ranked ones, so when the last sweep
     changed nothing before lane p (and changed lane p), lanes 0..p hold their final values; the next window
     starts after p (or after the whole window when nothing changed, the usual case). That is exact for any
     input. One loop of known trip count runs as many windows as there are blocks (the same work as one
-    FAST_SWEEPS-sweep pass over every block); only if some window stopped short does a while loop run the
-    remaining windows with :data:`REMAINDER_SWEEPS` sweeps each, reading its condition back once per window
+    fast_sweeps-sweep pass over every block); only if some window stopped short does a while loop run the
+    remaining windows with ``remainder_sweeps`` sweeps each, reading its condition back once per window
     (once in all when nothing is left).
     Returns (positions in sorted order ``int32[max_output]`` padded with N, number kept)."""
     n = b.shape[0]
@@ -236,8 +238,8 @@ def _blocked_nms(b, ok, cls, iou_threshold, max_output, block, fast=True):
     state = (jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((max_output, 4), b.dtype),
              jnp.zeros((max_output,), jnp.int32 if cp is None else cp.dtype), jnp.full((max_output,), n, jnp.int32))
     if fast:  # one window per block with a known trip count: no condition read back
-        state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c, FAST_SWEEPS), state)
-    state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), lambda c: window(c, REMAINDER_SWEEPS),
+        state = lax.fori_loop(0, -(-n // t), lambda _, c: window(c, fast_sweeps), state)
+    state = lax.while_loop(lambda c: (c[0] < n) & (c[1] < max_output), lambda c: window(c, remainder_sweeps),
                            state)
     return state[4], jnp.minimum(state[1], max_output)
 
@@ -275,7 +277,14 @@ def _rank_nms(boxes, scores, ok, classes, iou_threshold, max_output):
     return out, num
 
 
-def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
+def _check_blocked(block, fast_sweeps, remainder_sweeps):
+    for name, v in (("block", block), ("fast_sweeps", fast_sweeps), ("remainder_sweeps", remainder_sweeps)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise ValueError(f"{name} must be a static int >= 1, got {v!r}")
+
+
+def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method,
+              blocked=(DEFAULT_BLOCK, DEFAULT_FAST_SWEEPS, DEFAULT_REMAINDER_SWEEPS)):
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     boxes = jnp.asarray(boxes)
@@ -292,7 +301,7 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
         # One H100 run (BENCHMARKS.md): 8 sweeps per iteration beat 1 on the GPU at every size (2000 boxes:
         # 0.34 vs 0.46 ms, torchvision 0.46), while on the CPU the extra sweeps cost 2x at 6000 boxes.
         def pick(m):
-            return lambda b, s: _nms_impl(b, s, classes, iou_threshold, max_output, valid, m)
+            return lambda b, s: _nms_impl(b, s, classes, iou_threshold, max_output, valid, m, blocked)
 
         return jax.lax.platform_dependent(boxes, scores, cuda=pick("fixpoint_unrolled"), default=pick("fixpoint"))
     ok = _valid_mask(scores, valid)
@@ -304,7 +313,12 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     cls = None if classes is None else jnp.asarray(classes)[order]
     if method == "blocked":
         # The pass without host round trips where the computation runs on an NVIDIA GPU (see _blocked_nms).
-        run = lambda fast: lambda b_, ok_: _blocked_nms(b_, ok_, cls, iou_threshold, max_output, BLOCK, fast)  # noqa: E731
+        block, fast_sweeps, remainder_sweeps = blocked
+
+        def run(fast):
+            return lambda b_, ok_: _blocked_nms(b_, ok_, cls, iou_threshold, max_output, block, fast, fast_sweeps,
+                                                remainder_sweeps)
+
         pos, num = jax.lax.platform_dependent(b, ok_s, cuda=run(True), default=run(False))
         out = jnp.where(pos < n, order[jnp.minimum(pos, n - 1)], -1).astype(jnp.int32)
         return out, num
@@ -320,7 +334,9 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method):
     return out, num
 
 
-def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "auto"):
+def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: str = "auto",
+        block: int = DEFAULT_BLOCK, fast_sweeps: int = DEFAULT_FAST_SWEEPS,
+        remainder_sweeps: int = DEFAULT_REMAINDER_SWEEPS):
     """Greedy hard NMS with torchvision's semantics.
 
     A box is dropped when its IoU with an already kept, higher-scoring box is > ``iou_threshold`` (strictly, as
@@ -341,18 +357,23 @@ def nms(boxes, scores, iou_threshold, max_output: int, *, valid=None, method: st
         "fixpoint" (sorted, one sweep per iteration, bit-packed matrix), "rank" (no sort, 8 sweeps per loop
         iteration, slots by counting; see :func:`_rank_nms`), "fixpoint_unrolled" (sorted, 8 sweeps per loop
         iteration), "fixpoint_bool" (unpacked) or "greedy"; all return the same answer (see module docstring).
+      block, fast_sweeps, remainder_sweeps: static ints >= 1, the "blocked" method's block size and sweeps per
+        window on a GPU (see :func:`_blocked_nms`); speed knobs, the answer does not depend on them.
     Returns:
       ``(indices int32[max_output], num_valid int32[])``: indices into boxes of the kept boxes in descending
       score order, padded with -1; num_valid = min(number kept, max_output).
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output or method.
+      ValueError: wrong shapes or ranks, bad max_output, method, block or sweeps.
     """
     _check_inputs(boxes, scores, max_output, valid)
-    return _nms_impl(boxes, scores, None, iou_threshold, max_output, valid, method)
+    _check_blocked(block, fast_sweeps, remainder_sweeps)
+    return _nms_impl(boxes, scores, None, iou_threshold, max_output, valid, method,
+                     (block, fast_sweeps, remainder_sweeps))
 
 
 def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid=None,
-                method: str = "auto"):
+                method: str = "auto", block: int = DEFAULT_BLOCK, fast_sweeps: int = DEFAULT_FAST_SWEEPS,
+                remainder_sweeps: int = DEFAULT_REMAINDER_SWEEPS):
     """Class-aware NMS: boxes only suppress boxes of the same class, as torchvision's ``batched_nms``.
 
     torchvision gets there by offsetting each class's boxes by ``class * (max_coordinate + 1)``; this
@@ -361,11 +382,13 @@ def batched_nms(boxes, scores, classes, iou_threshold, max_output: int, *, valid
 
     Args:
       boxes: ``[N, 4]`` float xyxy; scores: ``[N]`` float; classes: ``[N]`` int class ids.
-      iou_threshold, max_output, valid, method: as :func:`nms`.
+      iou_threshold, max_output, valid, method, block, fast_sweeps, remainder_sweeps: as :func:`nms`.
     Returns:
       ``(indices int32[max_output], num_valid int32[])`` over all classes, descending score order, -1 padded.
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output or method.
+      ValueError: wrong shapes or ranks, bad max_output, method, block or sweeps.
     """
     _check_inputs(boxes, scores, max_output, valid, classes)
-    return _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method)
+    _check_blocked(block, fast_sweeps, remainder_sweeps)
+    return _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method,
+                     (block, fast_sweeps, remainder_sweeps))

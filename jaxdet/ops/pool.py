@@ -11,6 +11,8 @@ gradient (a NaN compares unequal to every value).
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,58 +40,74 @@ def _check(x, name):
         raise ValueError(f"{name} expects [B, H, W, C] with H, W >= 2, got shape {x.shape}")
 
 
-@jax.custom_vjp
-def max_pool_2x2(x: jax.Array) -> jax.Array:
-    """2x2 max pool, stride 2, floor mode, NHWC: ``x [B, H, W, C] -> [B, H // 2, W // 2, C]``, any float
-    dtype (kept). Gradient: to the first maximum of each window (torch's choice). Raises ValueError unless
-    ``x`` is 4-D with H, W >= 2."""
-    _check(x, "max_pool_2x2")
-    return jnp.max(_windows(x), axis=(2, 4))
-
-
-def _fwd(x):
-    # the pooled output is kept beside the input: in a network it is the next layer's input, which that layer
-    # keeps for its own backward anyway, and with it the backward reads x once
-    y = max_pool_2x2(x)
-    return y, (x, y)
-
+POOL_BACKWARDS = ("slices", "reduce", "xla")
+"""How :func:`max_pool_2x2`'s backward finds each window's first maximum (its ``backward`` argument; the
+model's ``ModelConfig.impl.pool_bwd``). "slices" (default) compares every element with the window's max and
+with the (at most three) window elements ranked before it, read as slices of the same [B, H/2, 2, W/2, 2, C]
+view: one loop fusion over dx with no reduction. "reduce" takes the min rank of the maxima first, a reduction
+over the two non-minor window axes that XLA's GPU emitter runs at a fraction of the bandwidth (H200: 0.59 +
+0.52 ms for pool1 at batch 8 against ~0.15 ms of memory traffic). Both give the same gradient bit for bit.
+"xla" is ``lax.reduce_window`` itself (``nnx.max_pool``), whose gradient is XLA's ``select_and_scatter``: the
+same values and, for ties, the same first-maximum choice; kept for comparison."""
 
 # position of each element in its 2 x 2 window, row-major: the first maximum is the lowest rank among the
 # elements equal to the window's max
 _RANK = np.array([[0, 1], [2, 3]], np.int8).reshape(1, 1, 2, 1, 2, 1)
 
 
-# How the backward finds each window's first maximum: "slices" (default since session 20) compares every
-# element with the window's max and with the (at most three) window elements ranked before it, read as slices
-# of the same [B, H/2, 2, W/2, 2, C] view: one loop fusion over dx with no reduction. "reduce" (session 18)
-# takes the min rank of the maxima first, a reduction over the two non-minor window axes that XLA's GPU
-# emitter runs at a fraction of the bandwidth (session 19, H200: 0.59 + 0.52 ms for pool1 at batch 8 against
-# ~0.15 ms of memory traffic). Both give the same gradient bit for bit; read at trace time. The slices form is
-# not timed on a GPU yet (session 20 had no device time; bench_detector.py's row pool_bwd=reduce is the A/B).
-BACKWARD = "slices"
+def _pool(x):
+    return jnp.max(_windows(x), axis=(2, 4))
 
 
-def _bwd(res, g):
-    x, y = res
-    win = _windows(x)
-    rank = jnp.asarray(_RANK)
-    gb = g[:, :, None, :, None, :]
-    if BACKWARD == "reduce":
-        first = jnp.min(jnp.where(win == y[:, :, None, :, None, :], rank, jnp.int8(4)), axis=(2, 4),
-                        keepdims=True)
-        dwin = jnp.where(rank == first, gb, jnp.zeros((), g.dtype))
-    elif BACKWARD == "slices":
-        eq = win == y[:, :, None, :, None, :]
-        # an earlier maximum in the window (row-major) takes the gradient instead
-        before = (((rank >= 1) & eq[:, :, :1, :, :1]) | ((rank >= 2) & eq[:, :, :1, :, 1:])
-                  | ((rank >= 3) & eq[:, :, 1:, :, :1]))
-        dwin = jnp.where(eq & ~before, gb, jnp.zeros((), g.dtype))
-    else:
-        raise ValueError(f"jaxdet.ops.pool.BACKWARD must be 'slices' or 'reduce', got {BACKWARD!r}")
-    return (_unwindow(dwin, x.shape).astype(x.dtype),)
+def _bwd_slices(x, y, g):
+    win, rank, gb = _windows(x), jnp.asarray(_RANK), g[:, :, None, :, None, :]
+    eq = win == y[:, :, None, :, None, :]
+    # an earlier maximum in the window (row-major) takes the gradient instead
+    before = (((rank >= 1) & eq[:, :, :1, :, :1]) | ((rank >= 2) & eq[:, :, :1, :, 1:])
+              | ((rank >= 3) & eq[:, :, 1:, :, :1]))
+    return jnp.where(eq & ~before, gb, jnp.zeros((), g.dtype))
 
 
-max_pool_2x2.defvjp(_fwd, _bwd)
+def _bwd_reduce(x, y, g):
+    win, rank, gb = _windows(x), jnp.asarray(_RANK), g[:, :, None, :, None, :]
+    first = jnp.min(jnp.where(win == y[:, :, None, :, None, :], rank, jnp.int8(4)), axis=(2, 4), keepdims=True)
+    return jnp.where(rank == first, gb, jnp.zeros((), g.dtype))
+
+
+@functools.lru_cache(maxsize=None)
+def _pool_op(backward: str):
+    """The custom-VJP pool whose backward is the ``backward`` form (one function per form, built once)."""
+    dwin_fn = {"slices": _bwd_slices, "reduce": _bwd_reduce}[backward]
+
+    @jax.custom_vjp
+    def op(x):
+        return _pool(x)
+
+    def fwd(x):
+        # the pooled output is kept beside the input: in a network it is the next layer's input, which that
+        # layer keeps for its own backward anyway, and with it the backward reads x once
+        y = _pool(x)
+        return y, (x, y)
+
+    def bwd(res, g):
+        x, y = res
+        return (_unwindow(dwin_fn(x, y, g), x.shape).astype(x.dtype),)
+
+    op.defvjp(fwd, bwd)
+    return op
+
+
+def max_pool_2x2(x: jax.Array, *, backward: str = "slices") -> jax.Array:
+    """2x2 max pool, stride 2, floor mode, NHWC: ``x [B, H, W, C] -> [B, H // 2, W // 2, C]``, any float
+    dtype (kept). Gradient: to the first maximum of each window (torch's choice), computed by the static
+    ``backward`` form (:data:`POOL_BACKWARDS`; the same gradient either way). Raises ValueError unless ``x``
+    is 4-D with H, W >= 2, or for another ``backward``."""
+    if backward not in POOL_BACKWARDS:
+        raise ValueError(f"max_pool_2x2: backward must be one of {POOL_BACKWARDS}, got {backward!r}")
+    _check(x, "max_pool_2x2")
+    if backward == "xla":
+        return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 2, 2, 1), (1, 2, 2, 1), "VALID")
+    return _pool_op(backward)(x)
 
 
 def _quarters(x: jax.Array) -> tuple[jax.Array, ...]:
@@ -111,7 +129,7 @@ def relu_max_pool_2x2(x: jax.Array) -> jax.Array:
     cotangent, 4 for none), so its backward reads a quarter-size byte array and the cotangent, and writes dx.
     ReLU and max commute (both monotone), so the differentiated forward pools first. Undifferentiated
     (inference) it is the separate ops themselves, so XLA sees what it sees without this op and fuses the ReLU
-    into the convolution before it (session 23, H100, the detector's bf16 batch-8 inference: 10.18 ms with the
+    into the convolution before it (H100, the detector's bf16 batch-8 inference: 10.18 ms with the
     pool-first form here, 9.79 with the separate ops). Raises ValueError unless ``x`` is 4-D with H, W >= 2."""
     _check(x, "relu_max_pool_2x2")
     return max_pool_2x2(relu(x))

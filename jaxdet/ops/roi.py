@@ -216,7 +216,6 @@ def _pool_table2d_max(feat, hs, lenh, ws, lenw, bidx, lh: int, lw: int, with_arg
 
 
 # ------------------------------------------------------------------------------------ direct (Pallas) pool
-DIRECT_WARPS = 4
 
 
 def _pool_direct_kernel(hs_ref, lh_ref, ws_ref, lw_ref, b_ref, f_ref, o_ref, *a_ref, w: int):
@@ -244,13 +243,14 @@ def _pool_direct_kernel(hs_ref, lh_ref, ws_ref, lw_ref, b_ref, f_ref, o_ref, *a_
         a_ref[0][r, p, q, :] = arg
 
 
-def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: bool = False):
+def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: bool = False, warps: int = 4):
     """``method="direct"``: per bin the max of its cells (and, with_arg, the flat index y * W + x of the first
     maximal cell), one Pallas (Triton) program per bin reading the bin's C-vectors straight from the map (it
     stays in a GPU's L2: 2.4 MB per bfloat16 image at 38 x 64 x 512); no table is built. Bins as
     :func:`_pool_table2d_max`'s (inside the map), except that a length may be 0: that bin is empty and its
     value 0 (its index 0, unused: the backward masks empty bins). Channels are zero-padded to a power of
-    two for Triton. ``interpret``: Pallas interpret mode (any backend; slow, for tests).
+    two for Triton. ``interpret``: Pallas interpret mode (any backend; slow, for tests). ``warps``: Triton
+    warps per program.
     Returns ``([R, ph, pw, C] in feat's dtype, int32 of the same shape or None)``."""
     from jax.experimental import pallas as pl
 
@@ -266,7 +266,7 @@ def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: 
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=DIRECT_WARPS, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=1)
     i32 = lambda x: jnp.asarray(x, jnp.int32)  # noqa: E731
     res = pl.pallas_call(functools.partial(_pool_direct_kernel, w=w), out_shape=outs, grid=(r, ph, pw),
                          interpret=interpret, name="jaxdet_roi_pool_direct", **kw)(
@@ -275,7 +275,8 @@ def _pool_direct_max(feat, hs, lenh, ws, lenw, bidx, with_arg: bool, interpret: 
     return v, (res[1][..., :c] if with_arg else None)
 
 
-def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, structure="table2d", fallback=True):
+def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, structure="table2d", fallback=True,
+                      warps=4):
     """max_bin: None (full table) or static (rows, cols): the capped structure answers bins up to that size;
     a call with a longer bin takes the full table instead (lax.cond; fallback=False skips that test and is
     wrong for such bins: benchmarks only)."""
@@ -330,7 +331,7 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
             return table(feat, bins, empty)
         # The kernel where the computation runs on an NVIDIA GPU (chosen at lowering time); elsewhere "auto"
         # takes the table and "direct" the same kernel in Pallas interpret mode.
-        cuda = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg)  # noqa: E731
+        cuda = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg, warps=warps)  # noqa: E731
         interpreted = lambda f, b, kb, e: _pool_direct_max(f, *kb, with_arg, interpret=True)  # noqa: E731
         other = interpreted if structure == "direct" else (lambda f, b, kb, e: table(f, b, e))
         return lax.platform_dependent(feat, bins, kbins, empty, cuda=cuda, default=other)
@@ -355,7 +356,7 @@ def _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin=None, struct
 
 
 def _roi_pool_table1d(features, boxes, bidx, ph, pw, scale):
-    """The previous implementation (a range-max table along W, then a masked max over all H rows per bin,
+    """A simpler form (a range-max table along W, then a masked max over all H rows per bin,
     gradient by autodiff of the argmax gather): O(R * ph * pw * H * C). Kept for benchmarks."""
     n, h, w, c = features.shape
     r = boxes.shape[0]
@@ -455,7 +456,7 @@ def roi_pool(features, boxes, box_batch_index, output_size, spatial_scale: float
     Cost (``method="table2d"``): range-max tables of ``bit_length(H) * bit_length(W)`` map-sized levels (e.g.
     36 x the map at 38 x 63), then 4 C-vector lookups per bin; under differentiation an int32 argmax table of
     the same size too, and the backward pass is a scatter-add of ``R * ph * pw * C`` values (as torchvision's
-    atomicAdd). ``method="table1d"`` is the previous O(R * ph * pw * H * C) form, kept for benchmarks.
+    atomicAdd). ``method="table1d"`` is a simpler O(R * ph * pw * H * C) form, kept for benchmarks.
 
     ``max_bin=(rows, cols)`` (static; an int means both) caps the table at the levels that bins of at most
     that size need: ``bit_length(rows - 1) x bit_length(cols - 1)`` levels (3 x 4 for (7, 11), the bound of
@@ -499,8 +500,9 @@ def _check_max_bin(max_bin):
 
 
 def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, *, method="auto",
-              max_bin=None, fallback=True):
-    """roi_pool with the benchmark-only knob ``fallback=False`` (no exactness test: wrong for longer bins)."""
+              max_bin=None, fallback=True, warps=4):
+    """roi_pool with the benchmark-only knobs ``fallback=False`` (no exactness test: wrong for longer bins)
+    and ``warps`` (Triton warps per program of the direct kernel)."""
     per_image = _check_roi_inputs(features, boxes, box_batch_index)
     ph, pw = _output_size(output_size)
     if method not in POOL_METHODS:
@@ -513,7 +515,7 @@ def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, 
     if per_image:
         nr = jnp.shape(boxes)[1]
         out = _roi_pool(features, *_flatten_per_image(boxes), (ph, pw), spatial_scale, method=method,
-                        max_bin=max_bin, fallback=fallback)
+                        max_bin=max_bin, fallback=fallback, warps=warps)
         return out.reshape(n, nr, ph, pw, c)
     if jnp.shape(boxes)[0] == 0:
         return jnp.zeros((0, ph, pw, c), features.dtype)
@@ -522,7 +524,7 @@ def _roi_pool(features, boxes, box_batch_index, output_size, spatial_scale=1.0, 
     scale = jnp.asarray(spatial_scale, jnp.float32)
     if method == "table1d":
         return _roi_pool_table1d(features, boxes, bidx, ph, pw, scale)
-    return _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin, method, fallback)
+    return _roi_pool_table2d(features, boxes, bidx, ph, pw, scale, max_bin, method, fallback, warps)
 
 
 # ------------------------------------------------------------------------------------------------ RoIAlign
@@ -610,7 +612,7 @@ def _align_gather(features, bidx, yl, yh, wyl, wyh, xl, xh, wxl, wxh, g: int):
 
 
 def _align_gather_old(features, bidx, yl, yh, wyl, wyh, xl, xh, wxl, wxh, g: int):
-    """The previous form: 4 corner gathers of [R, ph * g, pw * g, C], summed, then the g x g mean."""
+    """A simpler form, kept for benchmarks: 4 corner gathers of [R, ph * g, pw * g, C], summed, then the g x g mean."""
     r, c = bidx.shape[0], features.shape[3]
     ph, pw = yl.shape[1] // g, xl.shape[1] // g
     b = bidx[:, None, None]

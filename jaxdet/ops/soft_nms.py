@@ -29,20 +29,21 @@ from jaxdet.ops.nms import _check_inputs, _valid_mask
 
 _METHODS = ("linear", "gaussian")
 _IMPLS = ("auto", "loop", "pallas")
-PALLAS_WARPS = 4
 # Boxes per image held by one program (in registers); larger N takes the loop. Measured on a GPU at N = 2000
 # (the detector's pre_nms_detections); past a few thousand the vectors spill out of registers.
 PALLAS_MAX_N = 4096
 
 
 def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, score_threshold, max_output,
-                   unroll, impl="auto"):
+                   unroll, impl="auto", warps=4):
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
     if not isinstance(unroll, int) or unroll < 1:
         raise ValueError(f"unroll must be a static int >= 1, got {unroll!r}")
     if impl not in _IMPLS:
         raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
+    if not isinstance(warps, int) or isinstance(warps, bool) or warps < 1:
+        raise ValueError(f"warps must be a static int >= 1, got {warps!r}")
     n = jnp.shape(boxes)[0]
     if n == 0 or max_output == 0:
         return (jnp.full((max_output,), -1, jnp.int32), jnp.zeros((max_output,), jnp.float32),
@@ -58,7 +59,8 @@ def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, 
                               unroll=unroll)
     c = jnp.zeros((n,), jnp.int32) if cls is None else cls.astype(jnp.int32)
     params = jnp.stack([jnp.asarray(x, jnp.float32) for x in (iou_threshold, sigma, thr)])
-    idx, out_s = _pallas_fn(method, int(max_output), cls is not None, impl == "auto", unroll)(b, s0, c, params)
+    idx, out_s = _pallas_fn(method, int(max_output), cls is not None, impl == "auto", unroll, warps)(b, s0, c,
+                                                                                                     params)
     return idx, out_s, jnp.sum(idx >= 0).astype(jnp.int32)
 
 
@@ -152,7 +154,7 @@ def _soft_nms_kernel(p_ref, x1_ref, y1_ref, x2_ref, y2_ref, s_ref, c_ref, oi_ref
     os_ref[r, :] = out_s
 
 
-def _soft_nms_pallas(b, s0, c, params, *, method, max_output, use_cls, interpret=False):
+def _soft_nms_pallas(b, s0, c, params, *, method, max_output, use_cls, interpret=False, warps=4):
     """The kernel on a batch: b [B,N,4], s0 [B,N] (dead = -inf), c [B,N] int32, params [B,3] (T, sigma,
     threshold) -> (indices [B,max_output] int32, scores [B,max_output] float32). N and max_output are padded
     to powers of two (>= 16) for Triton: padded boxes are dead."""
@@ -169,7 +171,7 @@ def _soft_nms_pallas(b, s0, c, params, *, method, max_output, use_cls, interpret
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=PALLAS_WARPS, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=warps, num_stages=1)
     out_i, out_s = pl.pallas_call(
         functools.partial(_soft_nms_kernel, method=method, max_output=max_output, use_cls=use_cls),
         out_shape=[jax.ShapeDtypeStruct((bsz, d), jnp.int32), jax.ShapeDtypeStruct((bsz, d), jnp.float32)],
@@ -178,11 +180,11 @@ def _soft_nms_pallas(b, s0, c, params, *, method, max_output, use_cls, interpret
 
 
 @functools.lru_cache(maxsize=None)
-def _pallas_fn(method: str, max_output: int, use_cls: bool, auto: bool, unroll: int):
+def _pallas_fn(method: str, max_output: int, use_cls: bool, auto: bool, unroll: int, warps: int = 4):
     """Single-image entry ``f(b [N,4], s0 [N], c [N] int32, params [3]) -> (indices, scores)``: the kernel with
     B = 1 on CUDA; elsewhere the loop (``auto``) or the kernel in interpret mode. Under ``vmap`` the mapped
     axis becomes the kernel's batch (one launch for all images)."""
-    kern = functools.partial(_soft_nms_pallas, method=method, max_output=max_output, use_cls=use_cls)
+    kern = functools.partial(_soft_nms_pallas, method=method, max_output=max_output, use_cls=use_cls, warps=warps)
 
     def loop_one(b, s0, c, p):
         i, s, _ = _soft_nms_loop(b, s0, c if use_cls else None, p[0], p[1], p[2], method=method,
@@ -209,7 +211,7 @@ def _pallas_fn(method: str, max_output: int, use_cls: bool, auto: bool, unroll: 
 
 
 def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=0.5, score_threshold=0.001,
-             max_output: int, valid=None, unroll: int = 8, impl: str = "auto"):
+             max_output: int, valid=None, unroll: int = 8, impl: str = "auto", warps: int = 4):
     """Soft-NMS: decay the scores of boxes overlapping each selected box instead of dropping them.
 
     Repeatedly select the live box M with the highest current score, then rescale every other live box i:
@@ -232,19 +234,21 @@ def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=
         it; 8 was fastest on an H100, see BENCHMARKS.md).
       impl: static "auto" (the Pallas kernel on an NVIDIA GPU for N <= PALLAS_MAX_N, else the loop), "loop"
         or "pallas" (the kernel; Pallas interpret mode off a GPU). See the module docstring.
+      warps: static Triton warps per program of the kernel (4; a speed knob).
     Returns:
       ``(indices int32[max_output], scores float32[max_output], num_valid int32[])`` in selection order,
       each with its rescored score at selection; padded with -1 and 0.
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output, method, unroll or impl.
+      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps.
     """
     _check_inputs(boxes, scores, max_output, valid)
     return _soft_nms_impl(boxes, scores, None, valid, method, iou_threshold, sigma, score_threshold,
-                          max_output, unroll, impl)
+                          max_output, unroll, impl, warps)
 
 
 def batched_soft_nms(boxes, scores, classes, *, method: str = "linear", iou_threshold=0.3, sigma=0.5,
-                     score_threshold=0.001, max_output: int, valid=None, unroll: int = 8, impl: str = "auto"):
+                     score_threshold=0.001, max_output: int, valid=None, unroll: int = 8, impl: str = "auto",
+                     warps: int = 4):
     """Class-aware :func:`soft_nms`: a selected box rescales only boxes of its own class.
 
     Selections over all classes still come in descending current-score order, so this equals running
@@ -255,8 +259,8 @@ def batched_soft_nms(boxes, scores, classes, *, method: str = "linear", iou_thre
     Returns:
       ``(indices int32[max_output], scores float32[max_output], num_valid int32[])``.
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output, method, unroll or impl.
+      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps.
     """
     _check_inputs(boxes, scores, max_output, valid, classes)
     return _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, score_threshold,
-                          max_output, unroll, impl)
+                          max_output, unroll, impl, warps)
