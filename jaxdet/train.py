@@ -43,6 +43,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxdet import losses, targets
+from jaxdet.config import ModelConfig
 from jaxdet.data.coco import DetectionDataset
 from jaxdet.data.loader import TrainLoader, normalize_on_device
 from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer, resolve_frozen_stages
@@ -295,6 +296,10 @@ def _check_resume_config(workdir, cfg, log):
     if os.path.isfile(path):
         with open(path) as f:
             old = json.load(f)
+        try:  # a run started before a ModelConfig field existed: compare with that field's default
+            old["model"] = ModelConfig.from_dict(old["model"]).to_dict()
+        except (KeyError, TypeError, ValueError):
+            pass
         diff = sorted(k for k in set(old) | set(now) if k not in _RUN_ONLY and old.get(k) != now.get(k))
         if diff:
             warnings.warn(f"{workdir}: config differs from the run that started here in {diff}; the resumed "
@@ -338,23 +343,9 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
         different configuration.
     """
     import optax  # noqa: F401  (imported here so `import jaxdet` stays light)
-    from tqdm import tqdm
 
-    from jaxdet.checkpoint import save_model
-
-    devices = list(devices) if devices is not None else jax.devices()
-    ndev = len(devices)
-    if cfg.batch_size % ndev:
-        raise ValueError(f"batch_size={cfg.batch_size} is not a multiple of the {ndev} devices of the mesh; "
-                         f"use --set batch_size={ndev * max(1, cfg.batch_size // ndev)} or fewer devices")
-    mesh = make_mesh(devices)
-    repl = NamedSharding(mesh, P())
-    data_sh = NamedSharding(mesh, P("batch"))
-    nproc, lead = jax.process_count(), jax.process_index() == 0
-    if nproc > 1:
-        _process_block(mesh, cfg.batch_size)
-        if not lead:
-            log = lambda m: None  # noqa: E731  (process 0 reports for everyone)
+    mesh, lead, log = _mesh_for(cfg, devices, log)
+    repl, data_sh = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
     os.makedirs(workdir, exist_ok=True)
     ckpt = _Checkpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
     start = ckpt.latest_step() or 0
@@ -366,10 +357,64 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
     loader = TrainLoader(train_ds, batch_size=cfg.batch_size, min_size=mcfg.min_size, max_size=mcfg.max_size,
                          buckets=mcfg.shape_buckets, max_gt=cfg.max_gt, flip=cfg.flip, seed=cfg.seed,
                          threads=cfg.loader_threads, prefetch=cfg.prefetch, process_index=jax.process_index(),
-                         process_count=nproc)
+                         process_count=jax.process_count())
     tx, schedule, total = make_optimizer(cfg, loader.steps_per_epoch)
+    model, graphdef, rng_state, state = _initial_state(cfg, train_ds, tx, ckpt, start, repl, log)
+    if start:
+        log(f"resuming from step {start} (of {total}) in {workdir}")
+    jstep = _compiled_step(cfg, graphdef, rng_state, tx, train_ds.num_classes, mesh, repl, data_sh)
 
-    model = init_model(mcfg, train_ds.num_classes, cfg.seed)
+    end = total if not cfg.max_steps_this_run else min(total, start + cfg.max_steps_this_run)
+    progress = _Progress(cfg, start, end, total, loader.steps_per_epoch, os.path.join(workdir, "train_log.jsonl"),
+                         lead, ckpt, workdir)
+
+    def save(step, state):
+        ckpt.save(step, state, {"total_steps": total, "steps_per_epoch": loader.steps_per_epoch,
+                                "class_names": list(train_ds.class_names)})
+
+    state, step = _run_steps(jstep, state, loader, schedule, start, end, cfg, data_sh, progress, save, ckpt, log)
+    ckpt.close()
+
+    params, other, _ = state
+    if jax.process_count() > 1:
+        # The replicated global arrays span other processes' devices: keep this process's own copy, so the
+        # export and the evaluation below run on local devices only.
+        params, other = jax.tree.map(lambda x: x.addressable_data(0), (params, other))
+    nnx.update(model, params, other)
+    timing = progress.timing
+    steady = timing["steady_s"]
+    result = {"start_step": start, "step": step, "total_steps": total, "last": progress.last_metrics,
+              "img_per_s": timing["steady_steps"] * cfg.batch_size / steady if steady else None,
+              "data_share": timing["steady_wait"] / steady if steady else None,
+              "compile_s": timing["compile_s"], "devices": [str(d) for d in mesh.devices.flat],
+              "model_dir": os.path.join(workdir, "model"), "eval": None, "model": model}
+    if lead:
+        _export_and_evaluate(result, cfg, train_ds, workdir, val_ds, val_gt, log)
+    return result
+
+
+def _mesh_for(cfg: TrainConfig, devices, log):
+    """(mesh over ``devices``, whether this is process 0, the log function: silent on the other processes).
+    Raises ValueError when the batch does not divide over the devices."""
+    devices = list(devices) if devices is not None else jax.devices()
+    ndev = len(devices)
+    if cfg.batch_size % ndev:
+        raise ValueError(f"batch_size={cfg.batch_size} is not a multiple of the {ndev} devices of the mesh; "
+                         f"use --set batch_size={ndev * max(1, cfg.batch_size // ndev)} or fewer devices")
+    mesh = make_mesh(devices)
+    lead = jax.process_index() == 0
+    if jax.process_count() > 1:
+        _process_block(mesh, cfg.batch_size)
+        if not lead:
+            log = lambda m: None  # noqa: E731  (process 0 reports for everyone)
+    return mesh, lead, log
+
+
+def _initial_state(cfg: TrainConfig, train_ds: DetectionDataset, tx, ckpt, start: int, repl, log):
+    """The model (train mode; ImageNet / init weights loaded at step 0) and the train state ``(params, other,
+    opt_state)`` on the mesh: restored from checkpoint ``start`` when resuming. Returns (model, graphdef,
+    rng_state, state)."""
+    model = init_model(cfg.model, train_ds.num_classes, cfg.seed)
     model.train()
     if start == 0 and cfg.imagenet_weights:
         from jaxdet.weights import load_imagenet_vgg16
@@ -381,154 +426,174 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
         n = init_from_model(model, cfg.init_weights, train_ds.class_names)
         log(f"initialized {n} weight arrays from the model in {cfg.init_weights}")
     graphdef, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
-    opt_state = tx.init(params)
-    state = (params, other, opt_state)
+    state = (params, other, tx.init(params))
     if start:
-        state, meta = ckpt.restore(start, state, repl)
-        log(f"resuming from step {start} (of {total}) in {workdir}")
+        state, _ = ckpt.restore(start, state, repl)
     else:
         state = jax.device_put(state, repl)
+    return model, graphdef, rng_state, state
 
-    skey = _step_key(cfg, train_ds.num_classes, mesh)
+
+def _compiled_step(cfg: TrainConfig, graphdef, rng_state, tx, num_classes: int, mesh, repl, data_sh):
+    """The jitted train step for this configuration and mesh, built once per process (:func:`_step_key`)."""
+    skey = _step_key(cfg, num_classes, mesh)
     if skey not in _STEP_CACHE:
         step_fn = make_train_step(graphdef, rng_state, cfg, tx, cfg.seed)
         _STEP_CACHE[skey] = jax.jit(step_fn, in_shardings=(repl, repl, repl, data_sh, repl, repl),
                                     out_shardings=(repl, repl, repl, repl), donate_argnums=(0, 1, 2))
-    jstep = _STEP_CACHE[skey]
+    return _STEP_CACHE[skey]
 
-    end = total if not cfg.max_steps_this_run else min(total, start + cfg.max_steps_this_run)
-    log_path = os.path.join(workdir, "train_log.jsonl")
-    bar = tqdm(total=total, initial=start, desc="train", unit="step", disable=not (cfg.progress and lead),
-               dynamic_ncols=True)
-    seen_shapes: set = set()
-    timing = {"steady_s": 0.0, "steady_steps": 0, "steady_wait": 0.0, "compile_s": 0.0}
-    window = {"t": time.perf_counter(), "steps": 0, "wait": 0.0, "busy": 0.0, "busy_steps": 0}
-    last_metrics: dict[str, float] = {}
-    pending = None  # (step index, metrics on device, compiled?, wait seconds, t dispatch)
-    t_prev = time.perf_counter()
 
-    def handle(p):
-        nonlocal t_prev, last_metrics
+class _Progress:
+    """The loop's bookkeeping of each finished step: the divergence check, compile / steady-state timing, the
+    JSON-lines log every ``log_every`` steps and the progress bar. ``handle((step, metrics on device,
+    compiled?, wait seconds))`` is called one step late, so the host reads step i - 1's metrics while step i
+    runs."""
+
+    def __init__(self, cfg: TrainConfig, start: int, end: int, total: int, steps_per_epoch: int, log_path: str,
+                 lead: bool, ckpt, workdir: str):
+        from tqdm import tqdm
+
+        self.cfg, self.end, self.steps_per_epoch = cfg, end, steps_per_epoch
+        self.log_path, self.lead, self.ckpt, self.workdir = log_path, lead, ckpt, workdir
+        self.bar = tqdm(total=total, initial=start, desc="train", unit="step",
+                        disable=not (cfg.progress and lead), dynamic_ncols=True)
+        self.timing = {"steady_s": 0.0, "steady_steps": 0, "steady_wait": 0.0, "compile_s": 0.0}
+        self.window = {"t": time.perf_counter(), "steps": 0, "wait": 0.0, "busy": 0.0, "busy_steps": 0}
+        self.last_metrics: dict[str, float] = {}
+        self.t_prev = time.perf_counter()
+
+    def _check_finite(self, s: int, m: dict) -> None:
+        if math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"]):
+            return
+        self.ckpt.wait()
+        keep = self.ckpt.latest_step()
+        bad = "loss" if not math.isfinite(m["loss"]) else "gradient norm"
+        raise TrainingDiverged(
+            f"non-finite {bad} ({m['loss'] if bad == 'loss' else m['grad_norm']}) at step {s + 1}; training "
+            f"stopped. The last good checkpoint is "
+            f"{'step ' + str(keep) if keep else 'none (no checkpoint was written yet)'} in {self.workdir}/checkpoints; "
+            f"lower lr (--set lr=...), add warm-up (--set warmup_steps=...) or clip gradients "
+            f"(--set grad_clip_norm=10) and rerun to resume from it.", s + 1, keep)
+
+    def handle(self, p) -> None:
         s, m, compiled, wait = p
         m = _fmt_metrics(jax.device_get(m))
         now = time.perf_counter()
-        dt = now - t_prev
-        t_prev = now
-        if not (math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"])):
-            ckpt.wait()
-            keep = ckpt.latest_step()
-            bad = "loss" if not math.isfinite(m["loss"]) else "gradient norm"
-            raise TrainingDiverged(
-                f"non-finite {bad} ({m['loss'] if bad == 'loss' else m['grad_norm']}) at step {s + 1}; training "
-                f"stopped. The last good checkpoint is "
-                f"{'step ' + str(keep) if keep else 'none (no checkpoint was written yet)'} in {workdir}/checkpoints; "
-                f"lower lr (--set lr=...), add warm-up (--set warmup_steps=...) or clip gradients "
-                f"(--set grad_clip_norm=10) and rerun to resume from it.", s + 1, keep)
+        dt, self.t_prev = now - self.t_prev, now
+        self._check_finite(s, m)
+        timing, window = self.timing, self.window
         if compiled:
             timing["compile_s"] += dt
         else:
             timing["steady_s"] += dt
             timing["steady_steps"] += 1
             timing["steady_wait"] += wait
-        last_metrics = m
+        self.last_metrics = m
         window["steps"] += 1
         window["wait"] += wait
         if not compiled:
             window["busy"] += dt
             window["busy_steps"] += 1
-        bar.update(1)
-        if window["steps"] and ((s + 1) % cfg.log_every == 0 or s + 1 == end):
-            # Steady state only: steps that compiled a new shape bucket would swamp the rate.
-            busy = window["busy"]
-            rec = {"step": s + 1, "epoch": (s + 1) / loader.steps_per_epoch, "time": time.time(), **m,
-                   "img_per_s": window["busy_steps"] * cfg.batch_size / busy if busy > 0 else None,
-                   "data_share": window["wait"] / max(now - window["t"], 1e-9),
-                   "compiled_steps": window["steps"] - window["busy_steps"]}
-            if lead:
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
-            bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg")}
-                            | {"img/s": f"{rec['img_per_s'] or 0:.1f}"}, refresh=False)
-            window.update(t=now, steps=0, wait=0.0, busy=0.0, busy_steps=0)
+        self.bar.update(1)
+        if window["steps"] and ((s + 1) % self.cfg.log_every == 0 or s + 1 == self.end):
+            self._log_window(s, m, now)
 
-    def save(step):
-        ckpt.save(step, state, {"total_steps": total, "steps_per_epoch": loader.steps_per_epoch,
-                                "class_names": list(train_ds.class_names)})
+    def _log_window(self, s: int, m: dict, now: float) -> None:
+        """One train_log.jsonl record for the steps since the last one; the rate counts steady steps only
+        (steps that compiled a new shape bucket would swamp it)."""
+        window = self.window
+        busy = window["busy"]
+        rec = {"step": s + 1, "epoch": (s + 1) / self.steps_per_epoch, "time": time.time(), **m,
+               "img_per_s": window["busy_steps"] * self.cfg.batch_size / busy if busy > 0 else None,
+               "data_share": window["wait"] / max(now - window["t"], 1e-9),
+               "compiled_steps": window["steps"] - window["busy_steps"]}
+        if self.lead:
+            with open(self.log_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+        self.bar.set_postfix({k: f"{m[k]:.3f}" for k in ("loss", "rpn_cls", "rpn_reg", "head_cls", "head_reg")}
+                             | {"img/s": f"{rec['img_per_s'] or 0:.1f}"}, refresh=False)
+        window.update(t=now, steps=0, wait=0.0, busy=0.0, busy_steps=0)
 
-    step = start
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _global_batch(batch: dict, data_sh) -> dict:
+    """The loader's batch as arrays sharded over the mesh's batch axis (with several processes, each one's
+    rows go to its own devices)."""
+    arrays = {k: batch[k] for k in _BATCH_KEYS}
+    if jax.process_count() == 1:
+        return jax.device_put(arrays, data_sh)
+    return {k: jax.make_array_from_process_local_data(data_sh, v) for k, v in arrays.items()}
+
+
+def _run_steps(jstep, state, loader, schedule, start: int, end: int, cfg: TrainConfig, data_sh,
+               progress: _Progress, save, ckpt, log):
+    """Steps ``start .. end - 1``: each launched before the previous one's metrics are read; a checkpoint every
+    ``checkpoint_every`` steps and at the end (and at an interrupt, if the steps so far were sound).
+    Returns (state, steps done)."""
+    step, pending = start, None  # pending: (step index, metrics on device, compiled?, wait seconds)
+    seen_shapes: set = set()
     it = loader.iterate(start_step=start, num_steps=end - start)
     try:
-        if True:  # explicit NamedShardings everywhere: no ambient mesh needed
+        w0 = loader.wait_seconds
+        for batch in it:
+            wait = loader.wait_seconds - w0  # time the loop blocked for this batch
+            shape = batch["images"].shape
+            compiled = shape not in seen_shapes
+            seen_shapes.add(shape)
+            p, o, s_opt, metrics = jstep(*state, _global_batch(batch, data_sh), jnp.int32(step),
+                                         jnp.float32(schedule(step)))
+            state = (p, o, s_opt)
+            if pending is not None:
+                progress.handle(pending)
+            pending = (step, metrics, compiled, wait)
+            step += 1
+            if step % cfg.checkpoint_every == 0 or step == end:
+                progress.handle(pending)
+                pending = None
+                save(step, state)
             w0 = loader.wait_seconds
-            for batch in it:
-                wait = loader.wait_seconds - w0  # time the loop blocked for this batch
-                shape = batch["images"].shape
-                compiled = shape not in seen_shapes
-                seen_shapes.add(shape)
-                arrays = {k: batch[k] for k in _BATCH_KEYS}
-                if nproc == 1:
-                    arrays = jax.device_put(arrays, data_sh)
-                else:  # this process's rows -> the global batch (each process's devices get their rows)
-                    arrays = {k: jax.make_array_from_process_local_data(data_sh, v) for k, v in arrays.items()}
-                lr = jnp.float32(schedule(step))
-                p, o, s_opt, metrics = jstep(*state, arrays, jnp.int32(step), lr)
-                state = (p, o, s_opt)
-                if pending is not None:
-                    handle(pending)
-                pending = (step, metrics, compiled, wait)
-                step += 1
-                if step % cfg.checkpoint_every == 0 or step == end:
-                    handle(pending)
-                    pending = None
-                    save(step)
-                w0 = loader.wait_seconds
         if pending is not None:
-            handle(pending)
+            progress.handle(pending)
             pending = None
     except KeyboardInterrupt:
         # Keep what the interrupted steps earned, if they were sound.
         try:
             if pending is not None:
-                handle(pending)
-            save(step)
+                progress.handle(pending)
+            save(step, state)
             ckpt.wait()
             log(f"interrupted: checkpoint written at step {step}")
         finally:
             raise
     finally:
         it.close()
-        bar.close()
+        progress.close()
         ckpt.wait()
-    ckpt.close()
+    return state, step
 
-    params, other, _ = state
-    if nproc > 1:
-        # The replicated global arrays span other processes' devices: keep this process's own copy, so the
-        # export and the evaluation below run on local devices only.
-        params, other = jax.tree.map(lambda x: x.addressable_data(0), (params, other))
-    nnx.update(model, params, other)
-    result = {"start_step": start, "step": step, "total_steps": total, "last": last_metrics,
-              "img_per_s": timing["steady_steps"] * cfg.batch_size / timing["steady_s"] if timing["steady_s"] else None,
-              "data_share": timing["steady_wait"] / timing["steady_s"] if timing["steady_s"] else None,
-              "compile_s": timing["compile_s"], "devices": [str(d) for d in mesh.devices.flat],
-              "model_dir": None, "eval": None, "model": model}
-    model_dir = os.path.join(workdir, "model")
-    result["model_dir"] = model_dir
-    if not lead:
-        return result
+
+def _export_and_evaluate(result: dict, cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, val_ds, val_gt,
+                         log) -> None:
+    """Process 0's end of a run: export the model to ``result["model_dir"]``, log a summary and, when the run
+    reached its last step and has a validation set, evaluate it (``result["eval"]``)."""
+    from jaxdet.checkpoint import save_model
+
+    model, model_dir, step, total = result["model"], result["model_dir"], result["step"], result["total_steps"]
     save_model(model_dir, model, train_ds.class_names,
                extra={"step": step, "total_steps": total, "train_config": config_to_dict(cfg)})
-    if step == start:
+    if step == result["start_step"]:
         log(f"nothing to train: the checkpoint is at step {step} of {total}; model exported to {model_dir}")
     else:
-        log(f"step {step}/{total}: loss {last_metrics.get('loss', float('nan')):.4f}; "
+        log(f"step {step}/{total}: loss {result['last'].get('loss', float('nan')):.4f}; "
             f"{result['img_per_s'] or 0:.1f} img/s, input pipeline {100 * (result['data_share'] or 0):.1f}% of "
             f"step time; model exported to {model_dir}")
     if val_ds is not None and step == total:
         result["eval"] = evaluate_model(model, train_ds.class_names, val_ds, gt=val_gt,
                                         out_json=os.path.join(workdir, "eval.json"))
         log(f"validation AP {result['eval']['coco']['AP']:.4f}, AP50 {result['eval']['coco']['AP50']:.4f}")
-    return result
 
 
 def evaluate_model(model, class_names, ds: DetectionDataset, *, gt=None, out_json: str | None = None,
