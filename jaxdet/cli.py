@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--workdir", required=True)
     t.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="override any TrainConfig / ModelConfig / TargetConfig field (steps, epochs, batch_size, lr, "
-                        "width, norm, min_size, max_size, dtype, checkpoint_every, ...)")
+                        "width, norm, min_size, max_size, dtype, checkpoint_every, ...) or ModelConfig.impl field "
+                        "(impl.relu_pool=separate, ...)")
     g = t.add_argument_group("several processes (jax.distributed)")
     g.add_argument("--coordinator", metavar="HOST:PORT",
                    help="address of process 0's coordinator (default: $JAX_COORDINATOR_ADDRESS)")
@@ -89,7 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--set", dest="overrides", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="override a test-time model field (nms=hard, soft_nms_method=gaussian, "
                         "soft_nms_threshold=0.5, nms_threshold=0.7, rpn_post_nms_top_n_test=300, "
-                        "score_threshold=0.05, ...; jaxdet.train_config.EVAL_FIELDS); recorded in the report")
+                        "score_threshold=0.05, ...; jaxdet.train_config.EVAL_FIELDS) or an implementation field "
+                        "(impl.conv1=xla, ...); recorded in the report")
 
     d = sub.add_parser("detect", help="detect objects in images; writes JSON and drawn images")
     d.add_argument("--checkpoint", required=True, help="model directory (WORKDIR/model) or a workdir")

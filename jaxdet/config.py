@@ -65,7 +65,7 @@ class ImplConfig:
       conv1_variant: the kernel's form, "dot" (im2col tile + tensor-core product) or "rank1" (9 x Cin rank-1
         updates on the CUDA cores; slower, kept for comparison).
       conv1_tile: output pixels per kernel program along W: 0 (the first of 128 / 64 / 32 that divides W) or
-        one of 32, 64, 128 (the kernel applies only where it divides W).
+        one of 32, 64, 128, 256 (the kernel applies only where it divides W).
       conv1_warps: Triton warps per program of the kernel and its weight-gradient kernel (4).
       conv1_bwd: conv1_1's kernel and bias gradients where the kernel runs: "kernel" (a Pallas kernel) or "xla"
         (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU).
@@ -103,7 +103,7 @@ class ImplConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field (``ModelConfig.impl.<name>``)."""
-        choices = {"conv1": ("auto", "xla"), "conv1_variant": ("dot", "rank1"), "conv1_tile": (0, 32, 64, 128),
+        choices = {"conv1": ("auto", "xla"), "conv1_variant": ("dot", "rank1"), "conv1_tile": (0, 32, 64, 128, 256),
                    "conv1_warps": (1, 2, 4, 8, 16), "conv1_bwd": ("kernel", "xla"),
                    "relu_pool": ("fused", "separate"), "pool_bwd": ("slices", "reduce", "xla"),
                    "relu_grad": ("output", "input"),

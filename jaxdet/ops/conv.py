@@ -45,6 +45,7 @@ BACKWARDS = ("kernel", "xla")
 """The kernel and bias gradients: "kernel" (jaxdet's Pallas weight-gradient kernel where the forward kernel
 runs; XLA elsewhere) or "xla" (the ReLU mask, then XLA's transposed convolution: cuDNN on a GPU)."""
 TILES = (128, 64, 32)  # output pixels per program along W: by default the first that divides W
+TILE_CHOICES = (32, 64, 128, 256)  # what ``tile=`` accepts
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 
@@ -264,7 +265,8 @@ def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool
       variant: the kernel's form, "dot" (default) or "rank1" (see the module docstring).
       backward: the kernel and bias gradients where the kernel runs, "kernel" (default) or "xla"
         (:data:`BACKWARDS`).
-      tile: output pixels per program along W (must divide W; None: the first of :data:`TILES` that does).
+      tile: output pixels per program along W, one of :data:`TILE_CHOICES` (the kernel applies only where it
+        divides W; None: the first of :data:`TILES` that does).
       warps: Triton warps per program (4).
       grad_from: the ReLU's gradient where XLA's convolution runs (:func:`jaxdet.ops.relu`).
     Raises ValueError on other shapes, mixed dtypes or an unknown option.
@@ -280,8 +282,8 @@ def conv3x3_relu(x: jax.Array, kernel: jax.Array, bias: jax.Array, *, relu: bool
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     if backward not in BACKWARDS:
         raise ValueError(f"backward must be one of {BACKWARDS}, got {backward!r}")
-    if tile is not None and tile not in TILES:
-        raise ValueError(f"tile must be None or one of {TILES}, got {tile!r}")
+    if tile is not None and tile not in TILE_CHOICES:
+        raise ValueError(f"tile must be None or one of {TILE_CHOICES}, got {tile!r}")
     if grad_from not in activations.GRAD_FROMS:
         raise ValueError(f"grad_from must be one of {activations.GRAD_FROMS}, got {grad_from!r}")
     applies = conv3x3_kernel_applies(x.shape, kernel.shape[-1], tile)
