@@ -37,7 +37,8 @@ Usage:
   --plan=train-cb-off: the bf16 train rows with XLA's command buffers off (XLA_FLAGS
   --xla_gpu_enable_command_buffer=); --plan=stages: inference's stage cut alone (trunk, + fusion, + RPN,
   ...); --plan=train-drift: each of 60 bf16 batch-8 train steps timed alone (--sweeps=8:8,8:64,8:64:frozen: the
-  RPN NMS's FAST_SWEEPS:REMAINDER_SWEEPS pairs to run, ":frozen" with conv1-2 frozen; default the module's),
+  RPN NMS's impl.nms_fast_sweeps:nms_remainder_sweeps pairs to run, ":frozen" with conv1-2 frozen; default the
+  config's),
   torchvision's bf16 batch-8 train steps as the reference; --plan=train: the training steps alone, batch 8 and 2,
   bf16 and fp32; --plan=train-stages: the batch-8 train step cut into parts (trunk + RPN, head on fixed RoIs,
   proposals, optimizer; each part's time and XLA temp memory; --trunk-ops adds each VGG conv's and pool's
@@ -47,12 +48,15 @@ Usage:
   method (and none), --nms-ab the train step with the RPN's NMS forced to fixpoint_unrolled and to
   blocked; --only stops after those; --pool-ab times trunk+RPN and the step with the old reduce_window pool and
   the new one instead of the full cut); --conv-kernel=VARIANT:TILE:WARPS (e.g. rank1:128:4) sets conv1_1's
-  kernel form for every row (--trunk-ops=conv1 sweeps them); JSON lines on stdout and in $OUT/bench_detector.jsonl;
+  kernel form for every row (ModelConfig.impl.conv1_variant / conv1_tile / conv1_warps; --trunk-ops=conv1
+  sweeps them); --conv-impl=xla: every row with impl.conv1 = "xla". Variants are model configurations
+  (ModelConfig.impl, jaxdet.config.ImplConfig), never patched modules; JSON lines on stdout and in $OUT/bench_detector.jsonl;
   --budget-s: wall-clock budget, measurements past it are skipped)
 """
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import os
 import subprocess
@@ -78,7 +82,6 @@ G, NGT = 16, 6  # padded / valid ground-truth boxes per image in the train step
 PEAK_BF16 = {"H100": 989.4e12, "H200": 989.4e12, "H100 PCIe": 756.0e12, "A100": 312e12}
 
 
-POOL_NOW = ["mask"]  # which 2x2 max pool the trunk uses in this process (bench's --pool-ab switches it)
 
 
 def emit(**kw):
@@ -183,7 +186,7 @@ def train_stretch(step):
     right after the model's first two steps: a train row's rate is the mean over this stretch of training, not
     over a few early steps, because a step's work can change as the model trains (jaxdet's RPN NMS needs more
     sweeps once the RPN's proposals pile up on the objects: session 21 measured the step at 25.6 ms over its
-    first steps and 37.3 ms on average over 60 on an H100, before REMAINDER_SWEEPS = 64)."""
+    first steps and 37.3 ms on average over 60 on an H100, before impl.nms_remainder_sweeps = 64)."""
     ts = []
     for _ in range(TRAIN_STEPS):
         t0 = time.perf_counter()
@@ -238,21 +241,19 @@ def run_jax():
     from flax import nnx
 
     import jaxdet
-    from jaxdet.models import vgg
 
-    if "conv-impl" in ARGS:  # --conv-impl=xla: every row with conv1_1 by nnx.Conv (cuDNN), not the kernel
-        vgg.CONV_IMPL = ARGS["conv-impl"]
-    if "conv-kernel" in ARGS:  # --conv-kernel=dot:128:4: the kernel's form, tile and warps for every row
-        from jaxdet.ops import conv as conv_mod
-        v, t, w = ARGS["conv-kernel"].split(":")
-        conv_mod.VARIANT, conv_mod.TILES, conv_mod.WARPS = v, (int(t),), int(w)
-    dev = jax.devices()[0]
-    card = card_name()
-    emit(kind="env", part="jax", conv_impl=vgg.CONV_IMPL, conv_kernel=ARGS.get("conv-kernel", "default"),
-         jax=jax.__version__, devices=str(jax.devices()), xla_flags=os.environ.get("XLA_FLAGS", ""),
-         device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
     base = jaxdet.get_preset(preset)
+    if "conv-impl" in ARGS:  # --conv-impl=xla: every row with conv1_1 by nnx.Conv (cuDNN), not the kernel
+        base = base.replace(impl={"conv1": ARGS["conv-impl"]})
+    if "conv-kernel" in ARGS:  # --conv-kernel=dot:128:4: the kernel's form, tile and warps for every row
+        v, t, w = ARGS["conv-kernel"].split(":")
+        base = base.replace(impl={"conv1_variant": v, "conv1_tile": int(t), "conv1_warps": int(w)})
+    dev = jax.devices()[0]
+    card = card_name()
+    emit(kind="env", part="jax", conv_impl=base.impl.conv1, conv_kernel=ARGS.get("conv-kernel", "default"),
+         jax=jax.__version__, devices=str(jax.devices()), xla_flags=os.environ.get("XLA_FLAGS", ""),
+         device_kind=dev.device_kind, card=card, matmul_precision=str(jax.config.jax_default_matmul_precision))
     make = lambda cfg: jaxdet.build(cfg, K, rngs=nnx.Rngs(0))  # noqa: E731
     t0 = time.time()
     graphdef32, state = nnx.split(nnx.eval_shape(lambda: make(base)))
@@ -387,11 +388,11 @@ def run_jax():
              img_per_s_mean=round(b / mean * 1e3, 2), ms_first10=round(float(np.mean(ms[1:11])), 2),
              ms_max=max(ms[1:]), ms_per_step=ms[1:], loss_last=float(m["loss"]), compile_s=round(ct, 1))
 
-    def stages(dtype, b):
+    def stages(dtype, b, **over):
         """Cumulative prefixes of detect_batch, each jitted alone: their differences are the stage costs."""
         from jaxdet.models.heads import roi_features
 
-        cfg = base.replace(dtype=dtype)
+        cfg = base.replace(dtype=dtype, **over)
         gd = nnx.split(nnx.eval_shape(lambda: make(cfg)))[0]
         x = jnp.asarray(rng.normal(size=(b, HP, WP, 3)).astype(np.float32))
         hw = jnp.asarray(np.tile([[H, W]], (b, 1)).astype(np.float32))
@@ -439,31 +440,10 @@ def run_jax():
                  ms_stage=round((t - prev) * 1e3, 3), **extra)
             prev = t
 
-    def set_pool(kind):
-        """The trunk's 2x2 max pool: "mask" (jaxdet.ops.max_pool_2x2, the default) or "lax" (reduce_window,
-        whose gradient is XLA's select_and_scatter: what the trunk used before)."""
-        from jaxdet.models import faster_rcnn, fusion, vgg
-
-        fn = jaxdet.ops.max_pool_2x2 if kind == "mask" else (
-            lambda x: nnx.max_pool(x, window_shape=(2, 2), strides=(2, 2), padding="VALID"))
-        for mod in (vgg, fusion, faster_rcnn):
-            mod.max_pool_2x2 = fn
-
-    def force_nms(method):
-        """Make the model's ``jaxdet.ops.nms`` calls use ``method`` (callers restore ``jaxdet.ops.nms``)."""
-        from jaxdet import ops as jops
-        from jaxdet.ops.nms import nms as nms_fn
-
-        jops.nms = lambda *a, **k: nms_fn(*a, **{**k, "method": method})
-
-    def patched(module, name, value, fn):
-        """Runs ``fn()`` with ``module.name`` set to ``value`` (read when fn traces afresh), then restores it."""
-        keep = getattr(module, name)
-        setattr(module, name, value)
-        try:
-            fn()
-        finally:
-            setattr(module, name, keep)
+    # The trunk's 2x2 max pool for --pool-ab: "mask" (jaxdet.ops.max_pool_2x2's elementwise backward, the
+    # default) or "lax" (reduce_window, whose gradient is XLA's select_and_scatter: what the trunk used before),
+    # as model configurations
+    pool_impl = {"mask": {"pool_bwd": "slices"}, "lax": {"pool_bwd": "xla"}}
 
     def with_global(name, value, fn):
         """Runs ``fn()`` with this script's global ``name`` set to ``value``."""
@@ -473,17 +453,6 @@ def run_jax():
             return fn()
         finally:
             globals()[name] = old
-
-    def with_switch(module, name, value, fn):
-        """Runs ``fn()`` with the constant ``name`` of the module named ``module`` set to ``value``."""
-        import importlib
-
-        patched(importlib.import_module(module), name, value, fn)
-
-    def with_conv_impl(impl, fn):
-        """Runs ``fn()`` with the trunk's conv + bias + ReLU by ``impl`` (jaxdet.models.vgg.CONV_IMPL: "auto" =
-        the Pallas kernel for conv1_1 on a GPU, "xla" = nnx.Conv for every layer)."""
-        patched(vgg, "CONV_IMPL", impl, fn)
 
     def trunk_ops(dtype, b):
         """Forward + backward (input and weight gradients) of each VGG16 conv and pool at its batch-b shape."""
@@ -577,7 +546,7 @@ def run_jax():
                     emit(kind="conv1_sweep", dtype=dtype, batch=b, variant=variant, tile=tile, warps=warps,
                          ms=round(t, 3), vs_cudnn=round(t_direct / t, 2), max_abs_diff_to_direct=err)
         # conv1_1's kernel + bias gradients (the train step's, ReLU mask included): XLA's mask pass and cuDNN's
-        # transposed convolution (jaxdet.ops.conv.BACKWARD = "xla") against the Pallas weight-gradient kernel
+        # transposed convolution (conv3x3_relu backward="xla") against the Pallas weight-gradient kernel
         # ("kernel") at each launch shape, pipelined
         y = jax.jit(lambda x, k: conv3x3_relu(x, k, zb))(x, k)
         gy = jnp.asarray(rng.normal(size=y.shape), dt)
@@ -606,38 +575,30 @@ def run_jax():
 
     def pools(dt, b, hw):
         # The pools' forward + backward: XLA's select_and_scatter ("lax"), jaxdet's mask by its two backward
-        # forms (jaxdet.ops.pool.BACKWARD), and ReLU + pool as the trunk runs them (conv output -> ReLU -> pool,
-        # differentiated back to the conv output) with the ReLU's gradient from its input (jax.nn.relu, before
-        # session 20) or from its output (jaxdet.ops.relu), and as one op (jaxdet.ops.relu_max_pool_2x2, session
-        # 22); each timed pipelined (the GPU's time).
-        import importlib
-
-        pool_mod = importlib.import_module("jaxdet.ops.pool")
-        compiled = {}
-
-        def build(f, x):  # traced and compiled while BACKWARD is patched: the form is read at trace time
-            compiled["fn"] = jax.jit(lambda v: jax.vjp(f, v)[1](jnp.ones_like(f(v)))[0])
-            jax.block_until_ready(compiled["fn"](x))
-
+        # forms (jaxdet.ops.max_pool_2x2's backward="reduce" / "slices"), and ReLU + pool as the trunk runs them
+        # (conv output -> ReLU -> pool, differentiated back to the conv output) with the ReLU's gradient from its
+        # input (jax.nn.relu) or from its output (jaxdet.ops.relu), and as one op (jaxdet.ops.relu_max_pool_2x2);
+        # each timed pipelined (the GPU's time).
+        pool = jaxdet.ops.max_pool_2x2
         for st, ch in ((1, 64), (2, 128), (3, 256), (4, 512)):
             h, w = hw[st - 1]
             x = jnp.asarray(rng.normal(size=(b, h, w, ch)), dt)
             lax_pool = lambda v: nnx.max_pool(v, window_shape=(2, 2), strides=(2, 2), padding="VALID")  # noqa: E731
             rec = {}
-            for tag, form, f in (("lax", None, lax_pool), ("mask_reduce", "reduce", jaxdet.ops.max_pool_2x2),
-                                 ("mask_slices", "slices", jaxdet.ops.max_pool_2x2),
-                                 ("nn_relu+reduce", "reduce", lambda v: jaxdet.ops.max_pool_2x2(jax.nn.relu(v))),
-                                 ("ops_relu+slices", "slices", lambda v: jaxdet.ops.max_pool_2x2(jaxdet.ops.relu(v))),
-                                 ("relu_max_pool", None, jaxdet.ops.relu_max_pool_2x2)):
+            for tag, f in (("lax", lax_pool), ("mask_reduce", lambda v: pool(v, backward="reduce")),
+                           ("mask_slices", lambda v: pool(v, backward="slices")),
+                           ("nn_relu+reduce", lambda v: pool(jax.nn.relu(v), backward="reduce")),
+                           ("ops_relu+slices", lambda v: pool(jaxdet.ops.relu(v), backward="slices")),
+                           ("relu_max_pool", jaxdet.ops.relu_max_pool_2x2)):
                 if left() < 8:
                     return
-                patched(pool_mod, "BACKWARD", form or pool_mod.BACKWARD, lambda: build(f, x))
-                fn = compiled["fn"]
+                fn = jax.jit(lambda v, f=f: jax.vjp(f, v)[1](jnp.ones_like(f(v)))[0])
+                jax.block_until_ready(fn(x))
                 rec[tag] = round(pipelined(lambda: fn(x), jax.block_until_ready, 20) * 1e3, 3)
             emit(kind="trunk_op", dtype=jnp.dtype(dt).name, batch=b, op=f"pool{st} @{h}x{w}x{ch} fwd+bwd pipelined ms",
                  **rec)
 
-    def train_stages(dtype, b, only=None):
+    def train_stages(dtype, b, only=None, pool="mask"):
         """Where the train step's time goes: the step's loss cut into parts, each jitted alone (value_and_grad
         w.r.t. the params unless "fwd"), with XLA's temp-memory estimate of each. Parts:
           trunk+rpn          the RPN loss alone (trunk, fusion, RPN, anchor targets): forward + backward
@@ -657,7 +618,7 @@ def run_jax():
         from jaxdet import train_config as tcm
         from jaxdet.data.loader import normalize_on_device
 
-        cfg = base.replace(dtype=dtype)
+        cfg = base.replace(dtype=dtype, impl=pool_impl[pool])
         tc = dataclasses.replace(tcm.default_config(preset), model=cfg, batch_size=b)
         tcfg = tc.targets
         model = nnx.merge(nnx.split(nnx.eval_shape(lambda: make(cfg)))[0], jax.tree.map(jnp.copy, state))
@@ -699,7 +660,7 @@ def run_jax():
 
         _, obj0, dl0, anc0 = jax.jit(props_of)(params, batch)
 
-        def propose_alone(obj, dl, hw):
+        def propose_alone(obj, dl, hw, gd=gd):
             m = nnx.merge(gd, params, jtrain._reseed(rng_state, key), other)
             return m.propose(obj, dl, anc0, hw, training=True)
 
@@ -735,37 +696,44 @@ def run_jax():
             jax.block_until_ready(compiled(*args))
             t = timeit(lambda: jax.block_until_ready(compiled(*args)), 3 if TINY else 8)
             emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=name, ms=round(t * 1e3, 3),
-                 compile_s=round(ct, 1), temp_gib=temp_gib, pool=POOL_NOW[0])
+                 compile_s=round(ct, 1), temp_gib=temp_gib, pool=pool)
         if only is not None and "propose alone" not in only:
             return
-        # the proposals' NMS (12000 boxes per image under vmap) with each exact method; "none" = top-k, decode
-        # and clip without any NMS (the first 2000 boxes kept): what the NMS costs on top
-        from jaxdet import ops as jops
-        import importlib
-        nms_mod = importlib.import_module("jaxdet.ops.nms")  # the module (jaxdet.ops.nms is also the function)
-        nms0, block0 = jops.nms, nms_mod.BLOCK
+        # the proposals' NMS (12000 boxes per image under vmap) with each exact method (ModelConfig.impl's
+        # rpn_nms_method and nms_block); "none" = top-k, decode and clip without any NMS (the first 2000 boxes
+        # kept): what the NMS costs on top
+        from jaxdet.models.rpn import RPN_BOX_WEIGHTS
+
+        def propose_no_nms(obj, dl, hw):
+            pre, post = min(cfg.rpn_pre_nms_top_n_train, obj.shape[1]), cfg.rpn_post_nms_top_n_train
+
+            def one(o, d, hw1):
+                _, idx = jax.lax.top_k(o, pre)
+                boxes = jaxdet.ops.clip_boxes(jaxdet.ops.decode_boxes(d[idx], anc0[idx], RPN_BOX_WEIGHTS), hw1)
+                return boxes[jnp.arange(post)], jnp.ones((post,), bool)  # (a gather clamps past pre)
+
+            return jax.vmap(one)(obj, dl, hw)
+
         variants = [("fixpoint", None), ("fixpoint_unrolled", None), ("rank", None), ("none", None)] + [
             ("blocked", blk) for blk in (512, 1024, 2048, 4096)]
         for meth, blk in variants:
             if left() < 15:
                 break
-            if meth == "none":
-                jops.nms = lambda boxes, scores, thr, m, **k: (jnp.arange(m, dtype=jnp.int32), jnp.int32(m))
-            else:
-                force_nms(meth)
-            nms_mod.BLOCK = blk or block0
             tag = meth if blk is None else f"{meth}{blk}"
-            try:
-                fn = jax.jit(lambda o, d, hw: propose_alone(o, d, hw)).lower(obj0, dl0, batch["image_hw"]).compile()
-                out = fn(obj0, dl0, batch["image_hw"])
-                same = bool(np.array_equal(np.asarray(out[1]), np.asarray(fixed[1])))
-                t = timeit(lambda: jax.block_until_ready(fn(obj0, dl0, batch["image_hw"])), 3 if TINY else 10)
-                same_boxes = bool(np.array_equal(np.asarray(out[0]), np.asarray(fixed[0])))
-                emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=f"propose alone nms={tag}",
-                     ms=round(t * 1e3, 3), same_valid_as_default=same, same_boxes_as_default=same_boxes,
-                     kept=int(np.asarray(out[1]).sum()))
-            finally:
-                jops.nms, nms_mod.BLOCK = nms0, block0
+            if meth == "none":
+                f = propose_no_nms
+            else:
+                impl_v = {"rpn_nms_method": meth, **({"nms_block": blk} if blk else {})}
+                gd_v = nnx.graphdef(nnx.eval_shape(lambda: make(cfg.replace(impl=impl_v))))
+                f = functools.partial(propose_alone, gd=gd_v)
+            fn = jax.jit(f).lower(obj0, dl0, batch["image_hw"]).compile()
+            out = fn(obj0, dl0, batch["image_hw"])
+            same = bool(np.array_equal(np.asarray(out[1]), np.asarray(fixed[1])))
+            t = timeit(lambda: jax.block_until_ready(fn(obj0, dl0, batch["image_hw"])), 3 if TINY else 10)
+            same_boxes = bool(np.array_equal(np.asarray(out[0]), np.asarray(fixed[0])))
+            emit(kind="train_stage", impl="jaxdet", dtype=dtype, batch=b, part=f"propose alone nms={tag}",
+                 ms=round(t * 1e3, 3), same_valid_as_default=same, same_boxes_as_default=same_boxes,
+                 kept=int(np.asarray(out[1]).sum()))
 
     need_inf, need_train = (5, 5) if TINY else (14, 60)
     b0, t0 = INFER_BATCHES[0], TRAIN_BATCHES[0]
@@ -774,29 +742,20 @@ def run_jax():
             guarded(f"jax proposals bf16 b{t0}", lambda: train_stages("bfloat16", t0, ("propose alone",)), 30)
         if "trunk-ops" in ARGS:
             guarded(f"jax trunk ops bf16 b{t0}", lambda: trunk_ops("bfloat16", t0), 30)
-        if "nms-ab" in ARGS:   # the train step with the RPN's NMS forced to each method
-            from jaxdet import ops as jops
-            nms0 = jops.nms
+        if "nms-ab" in ARGS:   # the train step with the RPN's NMS set to each method (impl.rpn_nms_method)
             for meth in ("fixpoint_unrolled", "blocked"):
-                force_nms(meth)
-                try:
-                    guarded(f"jax train bf16 b{t0} nms={meth}", lambda: train("bfloat16", t0, f"nms={meth}"),
-                            need_train)
-                finally:
-                    jops.nms = nms0
+                guarded(f"jax train bf16 b{t0} nms={meth}", lambda: train(
+                    "bfloat16", t0, f"nms={meth}", impl={"rpn_nms_method": meth}), need_train)
         if "only" in ARGS:
             return
         if "pool-ab" in ARGS:   # the same parts with the old pool, then the new one, in this run
             only = ("trunk+rpn", "full step")
             for kind in ("lax", "mask"):   # inference: only the pool's forward differs
-                set_pool(kind)
-                guarded(f"jax infer bf16 b{b0} pool={kind}", lambda: infer("bfloat16", b0, f"pool={kind}"), need_inf)
+                guarded(f"jax infer bf16 b{b0} pool={kind}", lambda: infer(
+                    "bfloat16", b0, f"pool={kind}", impl=pool_impl[kind]), need_inf)
             for kind in ("lax", "mask"):
-                set_pool(kind)
-                POOL_NOW[0] = kind
-                guarded(f"jax train stages bf16 b{t0} pool={kind}", lambda: train_stages("bfloat16", t0, only), 60)
-            set_pool("mask")
-            POOL_NOW[0] = "mask"
+                guarded(f"jax train stages bf16 b{t0} pool={kind}", lambda: train_stages(
+                    "bfloat16", t0, only, pool=kind), 60)
             guarded(f"jax train stages float32 b{t0}", lambda: train_stages("float32", t0, ("full step",)), 60)
             return
         for dt in DTYPES:
@@ -806,14 +765,12 @@ def run_jax():
         rp = "relu_pool=separate"
         for rnd in (1, 2):
             guarded(f"jax infer bf16 b{b0} round {rnd}", lambda: infer("bfloat16", b0, f"round={rnd}"), need_inf)
-            guarded(f"jax infer bf16 b{b0} {rp} round {rnd}", lambda: with_switch(
-                "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: infer("bfloat16", b0, f"{rp} round={rnd}")),
-                need_inf)
-        emit(kind="marker", what="stages, RELU_POOL fused")
+            guarded(f"jax infer bf16 b{b0} {rp} round {rnd}", lambda: infer(
+                "bfloat16", b0, f"{rp} round={rnd}", impl={"relu_pool": "separate"}), need_inf)
+        emit(kind="marker", what="stages, relu_pool=fused")
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         emit(kind="marker", what=f"stages, {rp}")
-        guarded(f"jax stages bf16 {rp}", lambda: with_switch(
-            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: stages("bfloat16", b0)), need_inf)
+        guarded(f"jax stages bf16 {rp}", lambda: stages("bfloat16", b0, impl={"relu_pool": "separate"}), need_inf)
         return
     if PLAN == "stages":  # inference's cumulative stage cut alone (bf16, batch 8)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
@@ -824,19 +781,16 @@ def run_jax():
                 guarded(f"jax train {dt} b{b}", lambda: train(dt, b), need_train)
         return
     if PLAN == "train-drift":  # bf16 batch-8 step times over 60 steps for each RPN NMS sweep setting
-        # --sweeps=FAST:REMAINDER,... (jaxdet.ops.nms.FAST_SWEEPS, REMAINDER_SWEEPS); default: the module's
-        import importlib
-
-        nms_mod = importlib.import_module("jaxdet.ops.nms")  # the module (jaxdet.ops.nms is also the function)
-        # (a third field "frozen": conv1-2 frozen, frozen_stages=2)
+        # --sweeps=FAST:REMAINDER,... (ModelConfig.impl.nms_fast_sweeps, nms_remainder_sweeps); default: the
+        # config's (a third field "frozen": conv1-2 frozen, frozen_stages=2)
         sets = [p.split(":") for p in ARGS["sweeps"].split(",")] if "sweeps" in ARGS else [
-            [str(nms_mod.FAST_SWEEPS), str(nms_mod.REMAINDER_SWEEPS)]]
+            [str(base.impl.nms_fast_sweeps), str(base.impl.nms_remainder_sweeps)]]
         for fs, rs, *fr in sets:
             over = dict(frozen_stages=2) if fr == ["frozen"] else {}
             tag = f"nms_sweeps={fs}:{rs}" + (" frozen_stages=2" if over else "")
-            guarded(f"jax train drift {tag}", lambda: patched(nms_mod, "FAST_SWEEPS", int(fs), lambda: patched(
-                nms_mod, "REMAINDER_SWEEPS", int(rs), lambda: train_drift(
-                    "bfloat16", t0, tag, 5 if TINY else 60, **over))), need_train)
+            over["impl"] = {"nms_fast_sweeps": int(fs), "nms_remainder_sweeps": int(rs)}
+            guarded(f"jax train drift {tag}", lambda: train_drift("bfloat16", t0, tag, 5 if TINY else 60, **over),
+                    need_train)
         return
     if PLAN == "train-cb-off":  # the bf16 train rows in a process whose XLA_FLAGS turn command buffers (CUDA
         # graphs) off (the driver adds the flag; session 21: they made no difference)
@@ -854,28 +808,25 @@ def run_jax():
         # instead of jaxdet.ops.conv3x3_relu's Pallas kernel ("conv_impl=xla")
         ci = "conv_impl=xla"
         guarded(f"jax infer bfloat16 b{b0}", lambda: infer("bfloat16", b0), need_inf)
-        guarded(f"jax infer bf16 b{b0} {ci}", lambda: with_conv_impl("xla", lambda: infer("bfloat16", b0, ci)),
-                need_inf)
+        guarded(f"jax infer bf16 b{b0} {ci}", lambda: infer("bfloat16", b0, ci, impl={"conv1": "xla"}), need_inf)
         guarded(f"jax train bfloat16 b{t0}", lambda: train("bfloat16", t0), need_train)
         guarded(f"jax train bf16 b{t0} frozen_stages=2", lambda: train(
             "bfloat16", t0, "frozen_stages=2", frozen_stages=2), need_train)
         # the step index made per call on the host, as every train row before session 22 did
         guarded(f"jax train bf16 b{t0} train_args=host", lambda: with_global(
             "TRAIN_ARGS", "host", lambda: train("bfloat16", t0, "train_args=host")), need_train)
-        # session 22's train-step change undone: each stage's last ReLU and its pool as two ops
-        # (jaxdet.models.vgg.RELU_POOL = "separate") instead of jaxdet.ops.relu_max_pool_2x2
-        rp = "relu_pool=separate"
-        guarded(f"jax train bf16 b{t0} {rp}", lambda: with_switch(
-            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train("bfloat16", t0, rp)), need_train)
-        guarded(f"jax train bf16 b{t0} frozen_stages=2 {rp}", lambda: with_switch(
-            "jaxdet.models.vgg", "RELU_POOL", "separate", lambda: train(
-                "bfloat16", t0, f"frozen_stages=2 {rp}", frozen_stages=2)), need_train)
+        # each stage's last ReLU and its pool as two ops (ModelConfig.impl.relu_pool = "separate") instead of
+        # jaxdet.ops.relu_max_pool_2x2
+        rp, sep = "relu_pool=separate", {"relu_pool": "separate"}
+        guarded(f"jax train bf16 b{t0} {rp}", lambda: train("bfloat16", t0, rp, impl=sep), need_train)
+        guarded(f"jax train bf16 b{t0} frozen_stages=2 {rp}", lambda: train(
+            "bfloat16", t0, f"frozen_stages=2 {rp}", frozen_stages=2, impl=sep), need_train)
         # conv1_1's kernel and bias gradients by XLA's mask pass and cuDNN's transposed convolution
-        # (jaxdet.ops.conv.BACKWARD = "xla") instead of jaxdet's Pallas weight-gradient kernel (the default since
-        # session 23); conv1 is frozen in the frozen rows
+        # (ModelConfig.impl.conv1_bwd = "xla") instead of jaxdet's Pallas weight-gradient kernel; conv1 is
+        # frozen in the frozen rows
         wk = "conv1_1_bwd=xla"
-        guarded(f"jax train bf16 b{t0} {wk}", lambda: with_switch(
-            "jaxdet.ops.conv", "BACKWARD", "xla", lambda: train("bfloat16", t0, wk)), need_train)
+        guarded(f"jax train bf16 b{t0} {wk}", lambda: train("bfloat16", t0, wk, impl={"conv1_bwd": "xla"}),
+                need_train)
         guarded("jax stages bf16", lambda: stages("bfloat16", b0), need_inf)
         guarded(f"jax infer float32 b{b0}", lambda: infer("float32", b0), need_inf)
         guarded(f"jax train float32 b{t0}", lambda: train("float32", t0), need_train)

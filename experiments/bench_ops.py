@@ -349,12 +349,7 @@ def main():
                            dict(method="direct", per_image=True, warps=nw)))
             for name, kw in pv:
                 def one_pool(name=name, kw=dict(kw)):
-                    keep_warps = roi_mod.DIRECT_WARPS
-                    roi_mod.DIRECT_WARPS = kw.pop("warps", keep_warps)  # read when the kernel is traced
-                    try:
-                        pool_once(name, kw)
-                    finally:
-                        roi_mod.DIRECT_WARPS = keep_warps
+                    pool_once(name, kw)  # kw may hold warps=: _roi_pool's argument for the direct kernel
 
                 def pool_once(name, kw):
                     if kw.pop("per_image", False):
@@ -417,8 +412,6 @@ def main():
 
     # ---------------- soft-NMS ----------------
     def bench_soft_nms():
-        soft_mod = sys.modules["jaxdet.ops.soft_nms"]  # the module (jaxdet.ops.soft_nms is also the function)
-        warps0 = soft_mod.PALLAS_WARPS
         max_out = 300
         for n in sizes:
             cases = [make_boxes(rng, n) for _ in range(batch)]
@@ -445,9 +438,8 @@ def main():
                         continue
                     if impl == "pallas" and backend != "gpu":
                         continue  # interpret mode off a GPU: not a speed
-                    soft_mod.PALLAS_WARPS = knob if impl == "pallas" else soft_mod.PALLAS_WARPS
                     kw = dict(method=method, iou_threshold=0.3, sigma=0.5, score_threshold=0.001, max_output=max_out,
-                              unroll=knob if impl == "loop" else 8, impl=impl)
+                              unroll=knob if impl == "loop" else 8, impl=impl, warps=knob if impl == "pallas" else 4)
                     f1 = jax.jit(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw))
                     fb = jax.jit(jax.vmap(lambda b, s, kw=kw: ops.soft_nms(b, s, **kw)))
                     extra = {}
@@ -467,7 +459,6 @@ def main():
                     emit(kind="soft_nms", impl=f"jax-{method}", backend=backend, n=n, max_output=max_out,
                          batch=batch, ms=t8, ms_per_image=per, target_ms_per_image=1.0, numpy_stop300_ms=t_np,
                          numpy_full_ms=t_full, **tag, **ratios)
-            soft_mod.PALLAS_WARPS = warps0
         # The detector's post-processing case: 2000 (box, class) candidates of 80 classes per image, 100
         # selections, class-aware, 8 images; the kernel's selections against the loop's.
         if over_budget("soft_nms detector workload"):

@@ -1,16 +1,17 @@
 """How many fixed-point sweeps each block of the RPN's ``blocked`` NMS needs, step by step of the benchmark's train
-step: the number behind ``jaxdet.ops.nms.FAST_SWEEPS``, and how many windows the GPU pass then runs.
+step: the number behind ``ModelConfig.impl.nms_fast_sweeps`` (``jaxdet.ops.nms``'s ``fast_sweeps``), and how many
+windows the GPU pass then runs.
 
-On an NVIDIA GPU the blocked NMS gives each window of ``BLOCK`` score-sorted boxes ``FAST_SWEEPS`` unrolled sweeps
+On an NVIDIA GPU the blocked NMS gives each window of ``block`` score-sorted boxes ``fast_sweeps`` unrolled sweeps
 and keeps the lanes they settled, starting the next window after them (see ``jaxdet.ops.nms._blocked_nms``):
 one window per block when every block settles, more (each costing a window and a host read-back) when a block's
-longest suppression chain is FAST_SWEEPS or longer. A block needs ``s`` sweeps when its s-th sweep is the first
+longest suppression chain is fast_sweeps or longer. A block needs ``s`` sweeps when its s-th sweep is the first
 that changes nothing. This script trains the model of ``experiments/bench_detector.py``'s train step (the full
 ``vgg16_c4c5_2fc`` at 608 x 1024 unless ``--tiny``, random weights, random-normal images, the same synthetic
 ground truth every step, SGD lr 1e-3), records the RPN's NMS inputs inside each jitted step
 (``jax.debug.callback``: a host copy, so this is a measurement tool, not a benchmark) and replays them on the
 host in float32 NumPy: the exact blocked algorithm with each block's sweep count (checked against jaxdet's
-textbook NMS loop, ``method="greedy"``, on the first image of each step), and the GPU's windows with FAST_SWEEPS
+textbook NMS loop, ``method="greedy"``, on the first image of each step), and the GPU's windows with fast_sweeps
 sweeps each (checked against the replayed kept lists); jaxdet's own windowed pass is also run on the first image
 on this backend and compared with the greedy loop.
 
@@ -113,10 +114,10 @@ def main():
     hp, wp = (96, 128) if tiny else (608, 1024)
     k_cls = 3 if tiny else 80
     cfg = jaxdet.get_preset("tiny" if tiny else "vgg16_c4c5_2fc").replace(dtype=dtype)
-    block = int(ARGS.get("block", nms_mod.BLOCK))
-    fast = int(ARGS.get("fast-sweeps", nms_mod.FAST_SWEEPS))
-    # this process's blocked NMS uses these (the train step on a GPU, and gpu_pass below on any backend)
-    nms_mod.BLOCK, nms_mod.FAST_SWEEPS = block, fast
+    block = int(ARGS.get("block", cfg.impl.nms_block))
+    fast = int(ARGS.get("fast-sweeps", cfg.impl.nms_fast_sweeps))
+    # the model's blocked NMS uses these (the train step on a GPU), and gpu_pass below on any backend
+    cfg = cfg.replace(impl={"nms_block": block, "nms_fast_sweeps": fast})
     print(json.dumps(dict(kind="env", jax=jax.__version__, device=str(jax.devices()[0]), features=cfg.features,
                           size=[hp, wp], batch=b, dtype=dtype, block=block, fast_sweeps=fast,
                           pre=cfg.rpn_pre_nms_top_n_train, post=cfg.rpn_post_nms_top_n_train)), flush=True)
@@ -129,17 +130,18 @@ def main():
         ok = nms_mod._valid_mask(sc, va)
         order = nms_mod._sort_desc(sc, ok)
         pos, num = nms_mod._blocked_nms(bx[order].astype(jnp.float32), ok[order], None, cfg.rpn_nms_threshold,
-                                        cfg.rpn_post_nms_top_n_train, block, fast=True)
+                                        cfg.rpn_post_nms_top_n_train, block, fast=True, fast_sweeps=fast,
+                                        remainder_sweeps=cfg.impl.nms_remainder_sweeps)
         return jnp.where(pos < bx.shape[0], order[jnp.minimum(pos, bx.shape[0] - 1)], -1), num
 
     orig = ops.nms
 
-    def spy(boxes, scores, iou_threshold, max_output, *, valid=None, method="auto"):
+    def spy(boxes, scores, iou_threshold, max_output, *, valid=None, **kw):
         jax.debug.callback(lambda bx, sc, va: records.append((np.asarray(bx), np.asarray(sc), np.asarray(va))),
                            boxes, scores, valid)
-        return orig(boxes, scores, iou_threshold, max_output, valid=valid, method=method)
+        return orig(boxes, scores, iou_threshold, max_output, valid=valid, **kw)
 
-    ops.nms = spy  # the RPN calls jaxdet.ops.nms at trace time
+    ops.nms = spy  # instrumentation, not a switch: records the RPN's NMS inputs (it calls jaxdet.ops.nms when traced)
     model = jaxdet.build(cfg, k_cls, rngs=nnx.Rngs(0))
     model.train()
     gd, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)

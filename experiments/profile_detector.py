@@ -5,15 +5,14 @@ Usage:
   PYTHONUNBUFFERED=1 PYTHONPATH=$PWD python3 experiments/profile_detector.py [--tiny]
       [--modes=infer,train[,infer_pipelined,train_pipelined,train_pipelined_devargs,
       train_pipelined_nodonate,train_inflight1]]
-      [--set FIELD=VALUE ...]
-      [--switch MODULE.CONSTANT=VALUE ...] [--top=40] [--reps=3] [--hlo]
+      [--set=FIELD=VALUE ...] [--top=40] [--reps=3] [--hlo]
   --tiny: CPU check with the tiny preset at 96 x 128. infer_pipelined / train_pipelined: the calls launched
   without waiting for each, as bench_detector.py's pipelined rates; train_pipelined_devargs: the same with the
   step index and learning rate made on the device beforehand (no host-to-device copy per call);
   train_pipelined_nodonate: with nothing donated;
-  train_inflight1: jaxdet.train's loop (launch step i, then fetch step i - 1's metrics). --switch sets a module constant read at
-  trace time, e.g. jaxdet.ops.pool.BACKWARD=reduce or jaxdet.ops.activations.GRAD_FROM=input (the forms they
-  replaced, for A/B profiles).
+  train_inflight1: jaxdet.train's loop (launch step i, then fetch step i - 1's metrics). --set takes ModelConfig
+  fields as ``jaxdet train --set`` does, the implementation section included (``--set=impl.pool_bwd=reduce``,
+  ``--set=impl.relu_grad=input``: the forms they replaced, for A/B profiles).
   Prints JSON lines: per mode the wall time per call, the GPU busy time per call, the top kernels (name, calls
   and ms per call, share of the busy time, the HLO op XLA names for it when the trace carries one), the GPU's
   idle time between kernels and its largest gaps by the kernels around them; the same lines go to
@@ -36,13 +35,13 @@ import numpy as np
 
 ARGS = {}
 SETS = []
-SWITCHES = []
 for a in sys.argv[1:]:
     k, _, v = a.lstrip("-").partition("=")
     if k == "set":
         SETS.append(v)
     elif k == "switch":
-        SWITCHES.append(v)
+        raise SystemExit("--switch is gone: implementation choices are ModelConfig.impl fields, e.g. "
+                         "--set=impl.pool_bwd=reduce")
     else:
         ARGS[k] = v or "1"
 TINY = "tiny" in ARGS
@@ -61,15 +60,6 @@ def emit(**kw):
     if os.environ.get("OUT"):
         with open(os.path.join(os.environ["OUT"], "profile_detector.jsonl"), "a") as fh:
             fh.write(line + "\n")
-
-
-def parse_value(v):
-    for cast in (int, float):
-        try:
-            return cast(v)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(v.lower(), v)
 
 
 def kernels(trace_path):
@@ -120,20 +110,10 @@ def main():
     from jaxdet import train as jtrain
     from jaxdet import train_config as tcm
 
-    import importlib
-
-    for sw in SWITCHES:
-        target, _, value = sw.partition("=")
-        mod, _, const = target.rpartition(".")
-        module = importlib.import_module(mod)
-        if not hasattr(module, const):
-            raise SystemExit(f"--switch: {mod} has no constant {const}")
-        setattr(module, const, parse_value(value))
-    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS, switches=SWITCHES,
-         xla_flags=os.environ.get("XLA_FLAGS", ""))
-    over = dict(parse_value_pair(s) for s in SETS)
     preset = "tiny" if TINY else "vgg16_c4c5_2fc"
-    cfg = jaxdet.get_preset(preset).replace(dtype="bfloat16", **over)
+    cfg = tcm.apply_overrides(tcm.default_config(preset), ["dtype=bfloat16"] + SETS).model
+    emit(kind="env", jax=jax.__version__, device=jax.devices()[0].device_kind, sets=SETS,
+         impl=cfg.to_dict()["impl"], xla_flags=os.environ.get("XLA_FLAGS", ""))
     model = jaxdet.build(cfg, K, rngs=nnx.Rngs(0))
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(B, HP, WP, 3)).astype(np.float32))
@@ -262,11 +242,6 @@ def main():
                 return m
 
             profile("train_inflight1", launch_one, jax.block_until_ready)
-
-
-def parse_value_pair(s):
-    k, _, v = s.partition("=")
-    return k, parse_value(v)
 
 
 if __name__ == "__main__":
