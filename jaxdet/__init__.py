@@ -4,7 +4,7 @@ Knows nothing of robots. Conventions: boxes ``[N, 4]`` float32 xyxy in pixels (n
 fixed shapes with validity masks or counts, outputs padded with -1 (indices) and 0 (values).
 """
 from jaxdet import ops  # noqa: F401
-from jaxdet.config import ModelConfig, default_config, get_preset, presets  # noqa: F401
+from jaxdet.config import ImplConfig, ModelConfig, default_config, get_preset, presets  # noqa: F401
 from jaxdet.models.faster_rcnn import FasterRCNN, build, cast_for_inference  # noqa: F401
 from jaxdet.checkpoint import load_model, save_model  # noqa: F401
 from jaxdet.detector import Detector  # noqa: F401
@@ -16,6 +16,6 @@ from jaxdet import train  # noqa: F401,E402  (the module: jaxdet.train.train(cfg
 from jaxdet.train import TrainingDiverged  # noqa: F401,E402
 from jaxdet.train_config import TrainConfig  # noqa: F401,E402
 
-__all__ = ["ops", "ModelConfig", "default_config", "get_preset", "presets", "FasterRCNN", "build", "cast_for_inference",
-           "load_model", "save_model", "Detector", "draw_detections"]
+__all__ = ["ops", "ImplConfig", "ModelConfig", "default_config", "get_preset", "presets", "FasterRCNN", "build",
+           "cast_for_inference", "load_model", "save_model", "Detector", "draw_detections"]
 __all__ += ["evaluate", "losses", "targets", "load_coco", "load_voc", "TrainConfig", "train", "TrainingDiverged"]
