@@ -137,16 +137,18 @@ def soft_vs_hard(cells) -> list[dict]:
 
 
 def figure5(t4: list[dict], path: str) -> str | None:
-    """Per-class AP (mean over seeds) of the best variant beside the C5 baseline, as a grouped bar chart."""
+    """Per-class AP (mean over seeds) of the best variant beside the C5 baseline (when it was run), as a grouped
+    bar chart."""
     import cv2
 
     by = {r["variant"]: r for r in t4}
-    if not t4 or "c5_2fc" not in by:
+    if not t4:
         return None
     best = max(t4, key=lambda r: np.mean(r["ap"]))
     names = list(best["per_class_ap"])
-    series = [(best["variant"], [np.mean(best["per_class_ap"][n]) for n in names], (180, 110, 40)),
-              ("c5_2fc", [np.mean(by["c5_2fc"]["per_class_ap"][n]) for n in names], (60, 160, 60))]
+    series = [(best["variant"], [np.mean(best["per_class_ap"][n]) for n in names], (180, 110, 40))]
+    if "c5_2fc" in by and best["variant"] != "c5_2fc":
+        series.append(("c5_2fc", [np.mean(by["c5_2fc"]["per_class_ap"][n]) for n in names], (60, 160, 60)))
     top, left, right, bar, gap = 50, 90, 80, 16, 12
     h = top + len(names) * (2 * bar + gap) + 40
     w = 760
@@ -251,13 +253,14 @@ def write_doc(summary: dict, path: str, figure: str | None) -> None:
          "NMS (Figures 6 and 7) and Figure 5 (per-class AP). This page lays each out as the paper does, the",
          "paper's numbers beside ours, from `experiments/results/paper/summary.json`, which",
          "`python experiments/paper/report.py` writes from the cells of `experiments/paper/study.py`.", "",
+         *([summary["note"], ""] if summary.get("note") else []),
          f"**Benchmark:** `{b['name']}` ({b['scale']} scale): {b['n']} rendered scenes of {b['height']} x {b['width']}, "
          f"seed {b['seed']}, splits {b['splits']['train']['images']} / {b['splits']['val']['images']} / "
          f"{b['splits']['test']['images']} (train / val / test); test subsets `dense` "
          f"({b['test_subsets']['dense']} images: two boxes with IoU >= {b['dense_iou']}) and `small` "
          f"({b['test_subsets']['small']} images: an object under {int(math.sqrt(b['small_area']))}^2 px). Annotation SHA-256: "
          + ", ".join(f"{k} `{v[:16]}`" for k, v in b["sha256"].items()) + ". All numbers below are on its test split.",
-         "", f"**Recipe (every variant):** `{json.dumps(summary['recipe'])}`.", "",
+         "", f"**Recipe:** `{json.dumps(summary['recipe'])}`.", "",
          "## What differs from the paper", "", DIFFERENCES, "## Table 4: feature maps, heads, size, speed", "",
          "| variant | paper row | paper AP@0.5 / AP | seeds | AP50 | AP | AP75 | AP small | params | size MB | "
          "GPU ms/img | CPU ms/img |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -313,6 +316,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu-timing", help="cpu_timing.py's JSON output")
     ap.add_argument("--out", default="experiments/results/paper")
     ap.add_argument("--doc", default="docs/paper_results.md")
+    ap.add_argument("--note", default="", help="a paragraph under the title (what the cells are, what is missing)")
+    ap.add_argument("--recipe", help="JSON file of the recipe the cells were trained with (default: the study's)")
     a = ap.parse_args(argv)
     cells = load_cells(a.runs)
     with open(a.benchmark) as f:
@@ -322,7 +327,11 @@ def main(argv=None) -> int:
         with open(a.cpu_timing) as f:
             cpu = json.load(f)
     t4 = table4(cells, cpu.get("ms_per_image", {}))
-    summary = {"benchmark": bench, "recipe": S.RECIPES[bench.get("scale", "gpu")], "table4": t4,
+    recipe = S.RECIPES[bench.get("scale", "gpu")]
+    if a.recipe:
+        with open(a.recipe) as f:
+            recipe = json.load(f)
+    summary = {"benchmark": bench, "recipe": recipe, "note": a.note, "table4": t4,
                "table3": table3(cells), "nms": nms_rows(cells), "soft_vs_hard": soft_vs_hard(cells),
                "cpu_timing": cpu, "paper_variant": S.PAPER_VARIANT}
     if t4:
