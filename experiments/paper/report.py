@@ -168,10 +168,11 @@ def figure5(t4: list[dict], path: str) -> str | None:
         cv2.putText(img, n, (8, y0 + bar + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         for k, (_, vals, col) in enumerate(series):
             y = y0 + k * bar
-            x2 = int(left + float(np.clip(vals[i], 0, 1)) * span)
+            ok = not np.isnan(vals[i])  # NaN: the class has no ground truth in the test split
+            x2 = int(left + (float(np.clip(vals[i], 0, 1)) if ok else 0.0) * span)
             cv2.rectangle(img, (left, y), (max(x2, left + 1), y + bar - 2), col, -1)
-            cv2.putText(img, f"{vals[i]:.3f}", (x2 + 4, y + bar - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
-                        cv2.LINE_AA)
+            cv2.putText(img, f"{vals[i]:.3f}" if ok else "n/a", (x2 + 4, y + bar - 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
+                        (0, 0, 0), 1, cv2.LINE_AA)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     cv2.imwrite(path, img)
     return path
