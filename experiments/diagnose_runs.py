@@ -34,12 +34,11 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from jaxhand import demo, pipeline  # noqa: E402
-from jaxhand import objects as _obj  # noqa: E402
+from jaxhand import pipeline  # noqa: E402
 from jaxhand import sim as _sim  # noqa: E402
-from pipeline_eval import apply_overrides, scene_and_target, truth_for  # noqa: E402  (the evaluation's runs)
+from jaxhand.app import demo  # noqa: E402
+from jaxhand.app.evaluation import apply_overrides, scene_and_target, truth_for  # noqa: E402
+from jaxhand.world import objects as _obj  # noqa: E402
 
 
 def _yaw_err(kind, a, b):

@@ -1,6 +1,6 @@
-"""Localization accuracy of ``jaxhand.localize`` on rendered scenes, per class, from two kinds of boxes.
+"""Localization accuracy of ``jaxhand.perception.localize`` on rendered scenes, per class, from two kinds of boxes.
 
-For scene i of ``--seed`` (``jaxhand.scene.sample_scene(np.random.default_rng([SEED, i]))``) and every object of
+For scene i of ``--seed`` (``jaxhand.world.scene.sample_scene(np.random.default_rng([SEED, i]))``) and every object of
 a target class (cube, cup, bowl, bottle) with at least 30 visible pixels:
   gt   its visible-pixel box padded 5% on each side (``estimate_from_box``'s documented setting);
   det  every box of the shipped detector of the same class that scores >= the pipeline's threshold and overlaps
@@ -11,7 +11,7 @@ absolute height error (millimetres), and the share within 5 mm.
 
     python experiments/localization_eval.py --seed 4242 --scenes 60 [--out experiments/results/loc.json]
 
-Use it before and after a change to ``jaxhand.camera.estimate_from_box`` or ``jaxhand.localize``; keep the
+Use it before and after a change to ``jaxhand.perception.depth.estimate_from_box`` or ``jaxhand.perception.localize``; keep the
 pipeline's fresh evaluation seeds out of it.
 """
 from __future__ import annotations
@@ -26,9 +26,8 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline_eval import TARGETS, _iou  # noqa: E402  (the evaluation's classes and box overlap)
+from jaxhand.app.evaluation import TARGETS, iou  # noqa: E402
 
 
 def _summary(pos, height):
@@ -44,9 +43,11 @@ def _summary(pos, height):
 def main(argv=None) -> int:
     from tqdm import tqdm
 
-    from jaxhand import demo, localize, pipeline
-    from jaxhand import scene as sc
-    from jaxhand.localize import _pad_box
+    from jaxhand.app import demo
+    from jaxhand.perception import localize
+    from jaxhand import pipeline
+    from jaxhand.world import scene as sc
+    from jaxhand.perception.localize import _pad_box
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=4242)
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
             boxes = [("gt", _pad_box(gt[k], 0.05, f.intrinsics))]
             boxes += [("det", np.asarray(b, np.float64)) for b, sco, n in
                       zip(out["boxes"], out["scores"], out["class_names"])
-                      if n == o.spec.kind and sco >= thr and _iou(b, gt[k]) >= 0.5]
+                      if n == o.spec.kind and sco >= thr and iou(b, gt[k]) >= 0.5]
             true_h = 2 * (float(o.pos[2]) - s.table_z)
             for kind, b in boxes:
                 try:

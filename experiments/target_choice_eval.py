@@ -29,10 +29,8 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from pipeline_eval import (TARGETS, scene_and_target, target_annotations,  # noqa: E402  (the evaluation's
-                           target_results)  # scenes, targets and COCO scoring)
+from jaxhand.app.evaluation import TARGETS, scene_and_target, target_annotations, target_results  # noqa: E402
 
 
 def _detections(seed, n, det, cache: Path | None):
@@ -63,8 +61,8 @@ def detection_ap50(frames) -> dict:
     ``(scene, frame, target, detections)``), against the visible boxes of the target-class objects (segmentation
     render, at least 30 pixels), as ``pipeline_eval.py`` scores them."""
     from jaxdet.evaluate import coco_metrics
-    from jaxhand import scene as sc
-    from jaxhand.objects import CLASSES
+    from jaxhand.world import scene as sc
+    from jaxhand.world.objects import CLASSES
 
     images, anns, results = [], [], []
     for n, (s, f, _, d) in enumerate(frames):
@@ -81,7 +79,8 @@ def detection_ap50(frames) -> dict:
 def evaluate(s, f, target, d, radius: float) -> dict:
     """One scene's choice: ``{"class", "outcome", "error_mm"}`` (error: to the nearest true object of the
     class, horizontal, millimetres; None when nothing was chosen)."""
-    from jaxhand import localize, pipeline
+    from jaxhand.perception import localize
+    from jaxhand import pipeline
 
     thr = pipeline.default_config()
     boxes = np.asarray(d["boxes"], np.float32).reshape(-1, 4)
@@ -103,7 +102,7 @@ def evaluate(s, f, target, d, radius: float) -> dict:
 
 
 def main(argv=None) -> int:
-    from jaxhand import demo
+    from jaxhand.app import demo
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="777,4242,9001,5150")

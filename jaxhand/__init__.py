@@ -1,57 +1,68 @@
 """jaxhand: D-H kinematics of the paper's 21-DOF hand, batched IK, MuJoCo/MJX simulation, the robot pipeline.
 
-May import jaxdet; jaxdet never imports jaxhand. Angles in radians, lengths in metres, frames right-handed;
-a transform ``T_a_b`` maps points in frame b to frame a.
+Rooms, lowest first (each imports only the rooms before it; ``tests/test_layers.py`` checks it):
+
+  kinematics   D-H chains, the paper's hand and its FK, batched IK, URDF export
+  world        objects, camera geometry, the hand as MJCF, the rendered tabletop scene
+  perception   box + depth -> object, unexplained depth, target choice, synthetic training data
+  planning     grasp candidates, one-hand grasps, two-hand clamps (a peer of perception)
+  sim          batched grasp validation on MJX and MuJoCo C, over object hypotheses, over devices
+  pipeline     RGB-D frame -> detected, localized, planned, validated and executed grasp
+  app          command line, demo, report, evaluation
+
+The names below (``jaxhand.paper_hand``, ``jaxhand.GraspValidator``, ``jaxhand.pipeline``, ...) are imported on
+first use, so ``import jaxhand.kinematics`` loads neither MuJoCo nor the simulator. May import jaxdet; jaxdet
+never imports jaxhand. Angles in radians, lengths in metres, frames right-handed; a transform ``T_a_b`` maps
+points in frame b to frame a.
 """
 
+import importlib as _importlib
 import os as _os
+
+from jaxhand import _aliases
 
 # MuJoCo picks its OpenGL backend when it is first imported (jaxhand.sim imports it): without a display the
 # default (GLFW) cannot render, so headless machines get EGL unless the user chose a backend.
 if "MUJOCO_GL" not in _os.environ and not _os.environ.get("DISPLAY"):
     _os.environ["MUJOCO_GL"] = "egl"
 
-__all__: list[str] = []
+_aliases.install()
 
-# D-H kinematics and the paper's hand (helper B)
-from jaxhand.dh import DHChain, dh_matrix  # noqa: E402
-from jaxhand.hand import FKResult, HandModel, TwoHandRig, paper_hand, two_hand_rig  # noqa: E402
+_ROOMS = ("kinematics", "world", "perception", "planning", "sim", "pipeline", "app")
 
-from jaxhand import ik, urdf  # noqa: E402,F401  (submodules: jaxhand.ik.solve, jaxhand.urdf.hand_urdf)
+# public name -> the module it lives in
+_HOMES = {
+    **{n: "jaxhand.kinematics" for n in ("DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig",
+                                         "paper_hand", "two_hand_rig")},
+    **{n: "jaxhand.world" for n in ("CLASSES", "ObjectSpec", "sample_object", "Intrinsics", "kinect_v2_intrinsics",
+                                    "SceneConfig", "sample_scene", "hand_xml", "mounted_hand_xml")},
+    "object_position_from_box": "jaxhand.perception.depth",
+    **{n: "jaxhand.planning" for n in ("BimanualCandidates", "GraspCandidates", "plan_grasps", "BimanualConfig",
+                                       "BimanualPlan", "plan_bimanual")},
+    **{n: "jaxhand.sim" for n in ("GraspValidator", "RobustValidator", "ValidationConfig", "ValidationResult")},
+    **{n: "jaxhand.sim.sharding" for n in ("solve_sharded", "validate_sharded")},
+    **{n: "jaxhand.perception" for n in ("LocalizedObject", "unexplained_boxes")},
+    **{n: "jaxhand.pipeline" for n in ("PipelineConfig", "PipelineResult", "choose_target", "margin_choice",
+                                       "verdict_margins")},
+}
 
-__all__ += ["DHChain", "dh_matrix", "FKResult", "HandModel", "TwoHandRig", "paper_hand", "two_hand_rig"]
+__all__ = list(_ROOMS) + list(_HOMES)
 
-# objects / scene / camera / dataset (helper G)
-from jaxhand.objects import CLASSES, ObjectSpec, sample_object  # noqa: E402
-from jaxhand.camera import Intrinsics, kinect_v2_intrinsics, object_position_from_box  # noqa: E402
-from jaxhand.scene import SceneConfig, sample_scene  # noqa: E402
 
-__all__ += ["CLASSES", "ObjectSpec", "sample_object", "Intrinsics", "kinect_v2_intrinsics",
-            "object_position_from_box", "SceneConfig", "sample_scene"]
+def __getattr__(name: str):
+    """``jaxhand.<name>``: a room, an old flat module path (:mod:`jaxhand._aliases`) or a public name, imported
+    on first use."""
+    if name in _ROOMS:
+        value = _importlib.import_module(f"jaxhand.{name}")
+    elif name in _aliases.MOVED:
+        value = _importlib.import_module(f"jaxhand.{name}")
+    elif name in _HOMES:
+        value = getattr(_importlib.import_module(_HOMES[name]), name)
+    else:
+        raise AttributeError(f"module 'jaxhand' has no attribute {name!r}")
+    globals()[name] = value
+    return value
 
-# the hand as MJCF (helper D)
-from jaxhand.mjcf import hand_xml, mounted_hand_xml  # noqa: E402
 
-__all__ += ["hand_xml", "mounted_hand_xml"]
-
-# batched grasp validation (MJX + MuJoCo C) and grasp candidates (helper D)
-from jaxhand.sim import (BimanualCandidates, GraspCandidates, GraspValidator, RobustValidator,  # noqa: E402
-                         ValidationConfig, ValidationResult)
-from jaxhand.grasp import plan_grasps  # noqa: E402
-from jaxhand.bimanual import BimanualConfig, BimanualPlan, plan_bimanual  # noqa: E402  (both hands at once)
-# over the devices of a mesh (jax.sharding)
-from jaxhand.sharding import solve_sharded, validate_sharded  # noqa: E402
-
-__all__ += ["BimanualCandidates", "GraspCandidates", "GraspValidator", "RobustValidator", "ValidationConfig",
-            "ValidationResult", "plan_grasps", "BimanualConfig", "BimanualPlan", "plan_bimanual", "solve_sharded",
-            "validate_sharded"]
-
-# perception -> grasp: localization, the end-to-end pipeline, reports, the demo
-from jaxhand.localize import LocalizedObject  # noqa: E402  (the function stays jaxhand.localize.localize)
-from jaxhand.pipeline import (PipelineConfig, PipelineResult, choose_target, margin_choice,  # noqa: E402
-                              verdict_margins)
-from jaxhand import pipeline  # noqa: E402,F401  (jaxhand.pipeline.run)
-from jaxhand.occupancy import unexplained_boxes  # noqa: E402
-
-__all__ += ["LocalizedObject", "PipelineConfig", "PipelineResult", "choose_target", "margin_choice", "verdict_margins",
-            "pipeline", "unexplained_boxes"]
+def __dir__():
+    return sorted(set(globals()) | set(__all__) | set(_aliases.MOVED))

@@ -1,6 +1,6 @@
-"""``python -m jaxhand``: see :mod:`jaxhand.cli`."""
+"""``python -m jaxhand``: see :mod:`jaxhand.app.cli`."""
 import sys
 
-from jaxhand.cli import main
+from jaxhand.app.cli import main
 
 sys.exit(main())

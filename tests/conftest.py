@@ -45,15 +45,17 @@ def cheap_compiles():
 
 @pytest.fixture(scope="session")
 def cube_validation():
-    """The test cube (5 cm, 100 g) resting at the origin, its top-down grasp plan (jaxhand.grasp), a
+    """The test cube (5 cm, 100 g) resting at the origin, its top-down grasp plan (jaxhand.planning.grasp), a
     default-config GraspValidator, and a 5-row candidate batch: a known-good pinch and power grasp (rows 0, 1),
     the power grasp 25 cm away from the cube (2: an empty-handed lift), with NaN in its closing targets (3), and
     driven 6 cm too deep (4: through the table)."""
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxhand import grasp, objects, sim
-    from jaxhand import hand as H
+    from jaxhand.planning import grasp
+    from jaxhand.world import objects
+    from jaxhand import sim
+    from jaxhand.kinematics import hand as H
 
     hand = H.paper_hand()
     spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)

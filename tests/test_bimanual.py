@@ -1,12 +1,14 @@
-"""Grasps with both hands at once (jaxhand.bimanual + the two-hand validation model of jaxhand.sim): the
+"""Grasps with both hands at once (jaxhand.planning.bimanual + the two-hand validation model of jaxhand.sim): the
 model's layout and collision bits, the planned clamps against MuJoCo's own kinematics and distances, the
 clamp holding a cube in MuJoCo C and MJX, and failing with either hand alone."""
 import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import bimanual, mjcf, objects, sim
-from jaxhand.hand import paper_hand
+from jaxhand.planning import bimanual
+from jaxhand.world import mjcf, objects
+from jaxhand import sim
+from jaxhand.kinematics.hand import paper_hand
 
 RIGHT, LEFT = paper_hand("right"), paper_hand("left")
 CUBE = objects.ObjectSpec("cube", (0.05,), mass=0.12)

@@ -1,4 +1,4 @@
-"""jaxhand.camera: intrinsics, projection, MuJoCo pose conversion, rendered depth to world points, and the
+"""jaxhand.world.camera: intrinsics, projection, MuJoCo pose conversion, rendered depth to world points, and the
 object position from a box. References: float64 NumPy pinhole maths written here and MuJoCo's renderer."""
 import math
 
@@ -8,9 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxhand import camera as C
-from jaxhand import scene as S
-from jaxhand.objects import ObjectSpec, object_half_extents, object_rest_z, sample_object
+from jaxhand.perception import depth as D
+from jaxhand.world import camera as C
+from jaxhand.world import scene as S
+from jaxhand.world.objects import ObjectSpec, object_half_extents, object_rest_z, sample_object
 
 
 def _render_model(xml, height, width, cam="c"):
@@ -159,19 +160,19 @@ def test_object_position_from_box_all_kinds(kinect_scene):
         w, h = b[2] - b[0], b[3] - b[1]
         # A loose box: background table, floor and other objects leak in.
         loose = b + np.array([-0.1 * w, -0.1 * h, 0.1 * w, 0.1 * h])
-        p = C.object_position_from_box(loose, out.depth, out.intrinsics, out.T_world_cam, table_z=scene.table_z)
+        p = D.object_position_from_box(loose, out.depth, out.intrinsics, out.T_world_cam, table_z=scene.table_z)
         assert np.linalg.norm(p - np.asarray(o.pos)) < 5e-3, (o.spec.kind, p, o.pos)
 
 def test_support_plane_from_depth(kinect_scene):
     scene, out = kinect_scene
-    z = C.estimate_support_z(out.depth, out.intrinsics, out.T_world_cam)
+    z = D.estimate_support_z(out.depth, out.intrinsics, out.T_world_cam)
     assert abs(z - scene.table_z) < 2e-3
     # With the floor filling most of the view it is still the table that is found (the highest plane).
     floor_heavy = S.render(S.make_scene(scene.objects[:1], C.look_at((0.0, -1.0, 1.5), (0.0, -0.3, 0.45)), scene.config))
     pts, valid = C.depth_to_points(floor_heavy.depth, floor_heavy.intrinsics, floor_heavy.T_world_cam)
     zs = pts[..., 2][valid]
     assert (np.abs(zs) < 5e-3).mean() > 2 * (np.abs(zs - scene.table_z) < 5e-3).mean()
-    assert abs(C.estimate_support_z(floor_heavy.depth, floor_heavy.intrinsics, floor_heavy.T_world_cam)
+    assert abs(D.estimate_support_z(floor_heavy.depth, floor_heavy.intrinsics, floor_heavy.T_world_cam)
                - scene.table_z) < 2e-3
 
 
@@ -195,7 +196,7 @@ def test_object_position_with_touching_and_occluding_neighbours():
     full_can = S.render(S.make_scene([objs[2]], T, cfg))
     assert areas[2] < 0.9 * (full_can.segmentation == 0).sum()
     for i, o in enumerate(objs):
-        p = C.object_position_from_box(boxes[i], out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
+        p = D.object_position_from_box(boxes[i], out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
         assert np.linalg.norm(p - np.asarray(o.pos)) < 6e-3, (o.name, p, o.pos)
 
 
@@ -203,7 +204,7 @@ def test_tall_object_near_the_image_edge_keeps_its_top():
     """Perspective shifts a bottle's cap sideways near the image's edge (a third of its box width off the box
     centre): the band-column test takes the cap for a taller neighbour and measures a lower top; the foot test
     (the cap's axis where it meets the table) keeps it, and localize uses it for bottles."""
-    from jaxhand import localize as L
+    from jaxhand.perception import localize as L
 
     cfg = S.SceneConfig(camera=S.CameraConfig(height=212, width=256))
     tz = cfg.table_height
@@ -213,15 +214,15 @@ def test_tall_object_near_the_image_edge_keeps_its_top():
         o = S.PlacedObject("b", bottle, (*xy, object_rest_z(bottle, tz)), 0.0)
         out = S.render(S.make_scene([o], T, cfg))
         box = S.visible_boxes(out.segmentation, 1, 20)[0][0]
-        band = C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
-        foot = C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz, centre_test="foot")
+        band = D.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
+        foot = D.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz, centre_test="foot")
         assert band.top_z < tz + 0.21 - 0.005        # the failure the foot test exists for
         assert abs(foot.top_z - (tz + 0.21)) < 1e-3
         assert np.linalg.norm(foot.position - np.asarray(o.pos)) < 3e-3
         lo = L.localize("bottle", box, out.depth, out.intrinsics, out.T_world_cam, table_z=tz)
         assert np.linalg.norm(lo.position[:2] - np.asarray(o.pos)[:2]) < 3e-3 and abs(lo.height - 0.21) < 1e-3
     with pytest.raises(ValueError, match="centre_test"):
-        C.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, centre_test="middle")
+        D.estimate_from_box(box, out.depth, out.intrinsics, out.T_world_cam, centre_test="middle")
 
 
 def test_bad_inputs_raise():
@@ -235,21 +236,21 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="height"):
         C.Intrinsics(1, 1, 0, 0, 0, 10)
     with pytest.raises(ValueError, match="box"):
-        C.object_position_from_box([0, 0, 10], depth, k, T)
+        D.object_position_from_box([0, 0, 10], depth, k, T)
     with pytest.raises(ValueError, match="x1 > x0"):
-        C.object_position_from_box([10, 0, 5, 10], depth, k, T)
+        D.object_position_from_box([10, 0, 5, 10], depth, k, T)
     with pytest.raises(ValueError, match="finite"):
-        C.object_position_from_box([0, 0, np.nan, 10], depth, k, T)
+        D.object_position_from_box([0, 0, np.nan, 10], depth, k, T)
     with pytest.raises(ValueError, match="outside"):
-        C.object_position_from_box([100, 100, 120, 120], depth, k, T)
+        D.object_position_from_box([100, 100, 120, 120], depth, k, T)
     with pytest.raises(ValueError, match="does not match"):
-        C.object_position_from_box([0, 0, 10, 10], np.ones((10, 10), np.float32), k, T)
+        D.object_position_from_box([0, 0, 10, 10], np.ones((10, 10), np.float32), k, T)
     with pytest.raises(TypeError, match="float"):
-        C.object_position_from_box([0, 0, 10, 10], np.ones((48, 64), np.int32), k, T)
+        D.object_position_from_box([0, 0, 10, 10], np.ones((48, 64), np.int32), k, T)
     with pytest.raises(ValueError, match="usable"):
-        C.object_position_from_box([0, 0, 10, 10], np.zeros((48, 64), np.float32), k, T)
+        D.object_position_from_box([0, 0, 10, 10], np.zeros((48, 64), np.float32), k, T)
     with pytest.raises(ValueError, match="T_world_cam"):
-        C.object_position_from_box([0, 0, 10, 10], depth, k, np.eye(3))
+        D.object_position_from_box([0, 0, 10, 10], depth, k, np.eye(3))
     with pytest.raises(ValueError, match="cam_xmat"):
         C.pose_from_mujoco(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match="coincide"):
@@ -261,14 +262,14 @@ def test_cube_touching_a_taller_neighbour_is_measured_from_its_own_face():
     into one depth region whose top band still sits over the cube's box centre, so the plain band search
     measures the neighbour (position ~5 cm off, 2 cm too tall). ``localize`` for a cube accepts only a
     square face of a cube's size with the higher points beside it, and finds the cube's own top."""
-    from jaxhand import localize as L
+    from jaxhand.perception import localize as L
 
     s = S.sample_scene(np.random.default_rng([6161, 84]))
     out = S.render(s)
     boxes, _ = S.visible_boxes(out.segmentation, len(s.objects), 30)
     k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
     cube = s.objects[k]
-    plain = C.estimate_from_box(boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
+    plain = D.estimate_from_box(boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
     assert np.linalg.norm(plain.position[:2] - np.asarray(cube.pos)[:2]) > 0.02     # the failure
     lo = L.localize("cube", boxes[k], out.depth, out.intrinsics, out.T_world_cam, table_z=s.table_z)
     assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 3e-3
@@ -281,14 +282,14 @@ def test_xy_clusters_split_at_gaps_and_keep_rings_whole():
     g = np.arange(0.0, 0.03, 0.001)
     sq = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
     small = sq[sq[:, 0] < 0.02] + [0.05, 0.0]
-    parts = C._xy_clusters(np.concatenate([small, sq]), 0.003)
+    parts = D._xy_clusters(np.concatenate([small, sq]), 0.003)
     assert [len(p) for p in parts] == [len(sq), len(small)]
     assert parts[0].min() == len(small)          # indices into the input, the larger square second there
     t = np.arange(0.0, 2 * math.pi, 0.001 / 0.04)
     ring = 0.04 * np.stack([np.cos(t), np.sin(t)], -1)
-    assert len(C._xy_clusters(ring, 0.003)) == 1
+    assert len(D._xy_clusters(ring, 0.003)) == 1
     pair = np.array([[0.0, 0.0], [0.0095, 0.0]])
-    assert len(C._xy_clusters(pair, 0.003)) == 2
+    assert len(D._xy_clusters(pair, 0.003)) == 2
 
 
 @pytest.mark.parametrize("seed, scene", [(4646, 78), (5757, 6)])
@@ -298,7 +299,7 @@ def test_cube_sharing_its_top_height_with_a_neighbour_is_measured_from_its_own_f
     scene 6, a 5.1 cm cube's face and the far rim of a 5.8 cm bowl in front of it. Taken whole, the band (or a
     lower one) is measured 1-6 cm off the cube (the failure: ``split_cell`` = 1 m keeps every band whole);
     split into its clusters in world x, y, the cube's own face is found."""
-    from jaxhand import localize as L
+    from jaxhand.perception import localize as L
 
     s = S.sample_scene(np.random.default_rng([seed, scene]))
     out = S.render(s)
@@ -306,7 +307,7 @@ def test_cube_sharing_its_top_height_with_a_neighbour_is_measured_from_its_own_f
     k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "cube")
     cube = s.objects[k]
     args = (boxes[k], out.depth, out.intrinsics, out.T_world_cam)
-    whole = C.estimate_from_box(*args, table_z=s.table_z, accept=L._cube_face(s.table_z), split_cell=1.0)
+    whole = D.estimate_from_box(*args, table_z=s.table_z, accept=L._cube_face(s.table_z), split_cell=1.0)
     assert np.linalg.norm(whole.position[:2] - np.asarray(cube.pos)[:2]) > 0.01        # the failure
     lo = L.localize("cube", *args, table_z=s.table_z)
     assert np.linalg.norm(lo.position[:2] - np.asarray(cube.pos)[:2]) < 3e-3
@@ -319,7 +320,7 @@ def test_a_diagonal_piece_of_a_rim_is_not_taken_for_a_cube_face():
     axis-aligned extent is square (what the cube-face test measured) while its minimum-area rectangle is 1.7 x
     7.9 cm. It is no cube face; the scene's cube, half hidden behind a ball, is found in the detector's other
     cube box."""
-    from jaxhand import localize as L
+    from jaxhand.perception import localize as L
 
     s = S.sample_scene(np.random.default_rng([5757, 93]))
     out = S.render(s)

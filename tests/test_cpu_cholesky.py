@@ -1,4 +1,4 @@
-"""jaxhand.cpu_cholesky: MJX's batched CPU Choleskys as a loop of single-matrix LAPACK calls (jaxlib 0.10's
+"""jaxhand.sim.cpu_cholesky: MJX's batched CPU Choleskys as a loop of single-matrix LAPACK calls (jaxlib 0.10's
 batched kernel blocks XLA's pool threads on each other: two concurrent batched Choleskys hung a 2-core machine)."""
 import os
 import subprocess
@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxhand import cpu_cholesky, sim  # noqa: F401  (importing sim installs the lowering)
+from jaxhand.sim import cpu_cholesky  # noqa: F401  (importing sim installs the lowering)
+from jaxhand import sim
 
 
 def _spd(rng, shape, n):
@@ -42,7 +43,7 @@ def test_batched_factors_equal_single_matrix_lapack_and_float64(shape):
 
 _REPRO = """
 import os, numpy as np, jax, jax.numpy as jnp
-import jaxhand.sim  # installs jaxhand.cpu_cholesky
+import jaxhand.sim  # installs jaxhand.sim.cpu_cholesky
 rng = np.random.default_rng(0)
 def spd(b, n):
     a = rng.normal(size=(b, n, n)).astype(np.float32)

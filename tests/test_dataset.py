@@ -1,4 +1,4 @@
-"""jaxhand.dataset and ``python -m jaxhand render-dataset``: COCO files that pycocotools and jaxdet's reader
+"""jaxhand.perception.dataset and ``python -m jaxhand render-dataset``: COCO files that pycocotools and jaxdet's reader
 load, boxes that match the objects (checked against the objects' 3D geometry projected with the saved
 camera, and the saved depth), deterministic output independent of the worker count."""
 import json
@@ -11,9 +11,10 @@ import pytest
 from pycocotools import mask as mask_utils
 from pycocotools.coco import COCO
 
-from jaxhand import camera as C
-from jaxhand import cli, dataset
-from jaxhand.objects import CLASSES, ObjectSpec, object_half_extents
+from jaxhand.world import camera as C
+from jaxhand.app import cli
+from jaxhand.perception import dataset
+from jaxhand.world.objects import CLASSES, ObjectSpec, object_half_extents
 
 H, W, N = 96, 128, 6
 

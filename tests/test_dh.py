@@ -1,11 +1,11 @@
-"""jaxhand.dh against float64 NumPy references written from the D-H definitions (eq. (1) and Craig)."""
+"""jaxhand.kinematics.dh against float64 NumPy references written from the D-H definitions (eq. (1) and Craig)."""
 import numpy as np
 import jax
 import jax.numpy as jnp
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from jaxhand.dh import DHChain, dh_matrix
+from jaxhand.kinematics.dh import DHChain, dh_matrix
 
 
 def rz(t):

@@ -1,4 +1,4 @@
-"""jaxhand.grasp: candidates around an object. References: MuJoCo's kinematics of the mounted hand (float64)
+"""jaxhand.planning.grasp: candidates around an object. References: MuJoCo's kinematics of the mounted hand (float64)
 for where the fingertips really are, the object geometry written here, and the MuJoCo C engine (no MJX
 compile in this file) for whether planned grasps hold."""
 import dataclasses
@@ -7,9 +7,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import grasp, objects, sim
-from jaxhand import hand as H
-from jaxhand import mjcf
+from jaxhand.planning import grasp
+from jaxhand.world import objects
+from jaxhand import sim
+from jaxhand.kinematics import hand as H
+from jaxhand.world import mjcf
 
 _CACHE = {}
 

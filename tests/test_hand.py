@@ -1,10 +1,10 @@
-"""jaxhand.hand: the paper's hand against hand-computed poses and a float64 NumPy D-H implementation."""
+"""jaxhand.kinematics.hand: the paper's hand against hand-computed poses and a float64 NumPy D-H implementation."""
 import numpy as np
 import jax
 import jax.numpy as jnp
 import pytest
 
-from jaxhand.hand import paper_hand, two_hand_rig, HAND_LENGTH, SEGMENT_RATIOS, TABLE2_DEG
+from jaxhand.kinematics.hand import paper_hand, two_hand_rig, HAND_LENGTH, SEGMENT_RATIOS, TABLE2_DEG
 
 HL = HAND_LENGTH
 

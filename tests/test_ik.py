@@ -1,11 +1,11 @@
-"""jaxhand.ik: batched multi-seed LM fingertip IK (targets from FK of random in-limit poses)."""
+"""jaxhand.kinematics.ik: batched multi-seed LM fingertip IK (targets from FK of random in-limit poses)."""
 import numpy as np
 import jax
 import jax.numpy as jnp
 import pytest
 
-from jaxhand import ik
-from jaxhand.hand import paper_hand
+from jaxhand.kinematics import ik
+from jaxhand.kinematics.hand import paper_hand
 
 B, S, IT = 64, 8, 30
 

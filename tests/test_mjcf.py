@@ -1,4 +1,4 @@
-"""jaxhand.mjcf: the D-H hand as MJCF. References: eq. (1) of the seed paper in float64 NumPy (written here),
+"""jaxhand.world.mjcf: the D-H hand as MJCF. References: eq. (1) of the seed paper in float64 NumPy (written here),
 Table 2 of the seed paper, and MuJoCo's own kinematics (always float64)."""
 import math
 
@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from jaxhand import hand as H
-from jaxhand import mjcf
+from jaxhand.kinematics import hand as H
+from jaxhand.world import mjcf
 
 TABLE2_DEG = {  # seed paper, Table 2: knuckle -> (thumb, index, middle, ring, little) upper limits; lower = 0
     "base": (80, 40, 20, 20, 20),

@@ -1,10 +1,10 @@
-"""jaxhand.objects: sampled sizes, MJCF that MuJoCo compiles and MJX accepts, masses, extents, resting height."""
+"""jaxhand.world.objects: sampled sizes, MJCF that MuJoCo compiles and MJX accepts, masses, extents, resting height."""
 import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import objects
-from jaxhand.objects import CLASSES, ObjectSpec, object_body_xml, object_asset_xml, sample_object
+from jaxhand.world import objects
+from jaxhand.world.objects import CLASSES, ObjectSpec, object_body_xml, object_asset_xml, sample_object
 
 _ALLOWED_COLLISION = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_SPHERE),
                       int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_MESH)}

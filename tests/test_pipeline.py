@@ -8,8 +8,10 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from jaxhand import demo, pipeline, report  # noqa: E402
-from jaxhand import scene as sc  # noqa: E402
+from jaxhand.app import demo, report  # noqa: E402
+from jaxhand import pipeline
+from jaxhand.pipeline import runner
+from jaxhand.world import scene as sc  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -149,7 +151,7 @@ def test_both_hands_clamp_the_cube_when_neither_hand_alone_can(frame):
     import dataclasses
     import json
 
-    from jaxhand import grasp as _grasp
+    from jaxhand.planning import grasp as _grasp
 
     s, f, dets = frame
     cube = next(o for o in s.objects if o.spec.kind == "cube")
@@ -168,9 +170,9 @@ def test_both_hands_clamp_the_cube_when_neither_hand_alone_can(frame):
     g = json.loads(json.dumps(r.grasp))
     assert np.asarray(g["wrist_pos"]).shape == (2, 3) and np.asarray(g["q_close"]).shape == (2, 21)
     c1 = pipeline.grasp_candidates(g)
-    ex = pipeline.execute_grasp(pipeline._hand("both"), cube.spec, np.asarray(cube.pos), cube.yaw, c1,
+    ex = pipeline.execute_grasp(runner._hand("both"), cube.spec, np.asarray(cube.pos), cube.yaw, c1,
                                 dataclasses.replace(cfg.validation, table_z=s.table_z), frames=0,
-                                obstacles=[(sp, p, pipeline._yaw_quat(y)) for sp, p, y in others])
+                                obstacles=[(sp, p, runner._yaw_quat(y)) for sp, p, y in others])
     assert ex["verdict"] == {k: r.execution[k] for k in ex["verdict"]}
 
 
@@ -187,22 +189,22 @@ def test_both_hands_only_where_planned(frame):
 
 
 def test_jittered_neighbours_move_sideways_but_never_closer():
-    """pipeline._jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
+    """runner._jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
     and no neighbour ends closer to the target or to another neighbour than both their bounding cylinders
     allow or the perceived scene had them."""
-    from jaxhand import objects
+    from jaxhand.world import objects
 
     cube = objects.ObjectSpec("cube", (0.05,))
     cup = objects.sample_object("cup", np.random.default_rng(1))
     target = (cube, np.array([0.0, 0.0, objects.object_rest_z(cube)]))
     obs = [(cup, np.array([0.075, 0.0, objects.object_rest_z(cup)]), None),        # close to the cube
            (cube, np.array([-0.2, 0.1, objects.object_rest_z(cube)]), None)]       # far from everything
-    feet = [pipeline._footprint(sp, p) for sp, p, _ in obs]
-    t_xy, t_r, _ = pipeline._footprint(*target)
+    feet = [runner._footprint(sp, p) for sp, p, _ in obs]
+    t_xy, t_r, _ = runner._footprint(*target)
     rng = np.random.default_rng(0)
     moved = 0
     for _ in range(50):
-        out = pipeline._jittered(obs, 0.003, rng, target)
+        out = runner._jittered(obs, 0.003, rng, target)
         for (sp, p, _), (_, p0, _), (xy, r, _) in zip(out, obs, feet):
             d = p - p0
             assert d[2] == 0.0 and np.all(np.abs(d[:2]) <= 0.006 + 1e-12)
@@ -258,8 +260,9 @@ def test_report_files_and_fields(frame, tmp_path):
 
 
 def _cube_candidates():
-    from jaxhand import grasp, objects
-    from jaxhand.hand import paper_hand
+    from jaxhand.planning import grasp
+    from jaxhand.world import objects
+    from jaxhand.kinematics.hand import paper_hand
 
     hand = paper_hand()
     spec = objects.ObjectSpec("cube", (0.05,), mass=0.1)
@@ -271,7 +274,8 @@ def _cube_candidates():
 def test_execute_grasp_runs_once_and_matches_validation():
     """execute_grasp's verdict (one run, frames rendered along) equals validate_c's on the same model, with and
     without an obstacle (a can touching the cube) in the scene; its first frame is not black."""
-    from jaxhand import objects, sim
+    from jaxhand.world import objects
+    from jaxhand import sim
 
     hand, spec, pos, plan = _cube_candidates()
     j = int(np.flatnonzero(plan.feasible & (plan.approach_kind == "top"))[0])
@@ -303,7 +307,7 @@ def test_execute_grasp_runs_once_and_matches_validation():
 def test_no_ik_solution_is_told_apart_from_out_of_reach(frame):
     """No single-hand candidate IK-feasible: "no IK solution" naming both hands (a cup: no two-hand grasp
     follows; a cube's is test_both_hands_clamp_the_cube_when_neither_hand_alone_can)."""
-    from jaxhand import grasp
+    from jaxhand.planning import grasp
 
     s, f, dets = frame
     strict = grasp.GraspConfig(max_ik_error=0.0)
@@ -317,7 +321,8 @@ def test_no_ik_solution_is_told_apart_from_out_of_reach(frame):
 def test_geometry_tells_a_ball_boxed_as_a_cube_apart():
     """localize.plausible: a ball's narrow crown does not fit a cube (whose top face is as wide as it is
     tall); the true cube's measurements do."""
-    from jaxhand import localize, objects
+    from jaxhand.perception import localize
+    from jaxhand.world import objects
 
     def lo(kind, h, r):
         return localize.LocalizedObject(kind=kind, position=np.zeros(3), yaw=0.0,
@@ -342,7 +347,8 @@ def test_object_hypotheses_follow_the_class_and_the_measurements():
     """localize.hypotheses: hypothesis 0 is the perceived object; the others keep the class, sample mass and
     friction from the class's own ranges, keep measured sizes within
     the error, draw the unseen ones from the class, and rest on the same table within the position error."""
-    from jaxhand import localize, objects
+    from jaxhand.perception import localize
+    from jaxhand.world import objects
 
     spec = localize.spec_from_measurements("bottle", 0.2, 0.014)
     table_z = 0.75
@@ -391,10 +397,10 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
         with pytest.raises(ValueError, match="obstacle_margin"):
             pipeline.default_config(obstacle_margin=bad)
     # the padded validation obstacles stand on the same table as the perceived ones (objects.inflated)
-    from jaxhand import objects
+    from jaxhand.world import objects
     for kind in objects.CLASSES:
         sp = objects.sample_object(kind, np.random.default_rng(5))
-        (big, pos, quat), = pipeline._padded([(sp, np.array([0.1, 0.2, objects.object_rest_z(sp, 0.75)]), None)],
+        (big, pos, quat), = runner._padded([(sp, np.array([0.1, 0.2, objects.object_rest_z(sp, 0.75)]), None)],
                                              0.004)
         assert big == objects.inflated(sp, 0.004) and quat is None
         np.testing.assert_allclose(pos, [0.1, 0.2, objects.object_rest_z(big, 0.75)], atol=1e-12)
@@ -450,7 +456,7 @@ def test_bottle_box_that_cuts_the_cap_is_widened(frame, monkeypatch):
     """localize pads a bottle's box (BOTTLE_BOX_PAD) before localizing: a detector box that ends just short of
     the cap's far edge (seen on the shipped detector's boxes) otherwise leaves half of the cap's top band
     outside and moves the centre toward the camera by several millimetres."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     s, f, dets = frame
     k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bottle")
@@ -481,7 +487,7 @@ def test_bottle_body_circle_fit_recovers_centre_and_radius():
     neighbour's points mixed in: the exact centre and radius (float64 reference: the circle the points were
     drawn on); None when too few points fit, the centre lands too far from the cap's axis, or the radius is
     no bottle's."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     rng = np.random.default_rng(3)
     c, r = np.array([0.31, -0.12]), 0.0337
@@ -502,7 +508,7 @@ def test_bottle_body_is_fitted_from_its_visible_side(frame):
     from its visible box, the true radius within 0.3 mm and the true axis within 0.5 mm (the cap's axis alone
     is off by about a millimetre, toward the camera); the hypotheses then keep the body radius within half
     the size error of the fitted one instead of drawing it from the class's range."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     s, f, dets = frame
     k = next(i for i, o in enumerate(s.objects) if o.spec.kind == "bottle")
@@ -523,7 +529,7 @@ def test_open_and_closed_tops_are_told_apart(frame):
     the cube's a disc, and the cup measured as a can fits a can's sizes but not its closed top (plausible)."""
     import dataclasses
 
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     rng = np.random.default_rng(0)
     t, u = rng.uniform(0, 2 * np.pi, 4000), rng.uniform(0, 1, 4000)
@@ -605,7 +611,8 @@ def test_named_target_below_the_score_threshold_is_taken_when_the_depth_fits(fra
 
 def _lo(kind, height, half_xy, x=0.0):
     """A LocalizedObject with raw measurements ``height`` / ``half_xy`` (metres) at world ``(x, 0)``."""
-    from jaxhand import localize, objects
+    from jaxhand.perception import localize
+    from jaxhand.world import objects
 
     spec = localize.spec_from_measurements(kind, height, half_xy)
     return localize.LocalizedObject(kind=kind, position=np.array([x, 0.0, objects.object_half_height(spec)]),
@@ -619,7 +626,7 @@ def test_choose_target_prefers_a_geometry_inside_the_class_ranges():
     box whose geometry contradicts its class (a 20 cm "cup") gives way to a low-score box that fits (of the
     target class, else of another class whose geometry contradicts its own), which is marked; with neither, the
     target is absent (a contradicted box is not taken when a class is named)."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     can_as_cup, cup = _lo("cup", 0.108, 0.031, 0.1), _lo("cup", 0.085, 0.040, 0.2)
     assert localize.plausible(can_as_cup) and not localize.plausible(can_as_cup, tol=0.0)
@@ -658,7 +665,7 @@ def test_choose_target_leaves_an_explained_object_alone():
     """Seed 9494 scene 21's case: no "cup" box; a "can" box measured small (4.3 cm wide, fits a cup, not a can)
     on a can that a second "can" box explains as a can, and a "cube" box on the true cup. The can's small box
     is not relabelled as the cup even though it scores higher; without the second box it would be."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     can_small = _lo("can", 0.085, 0.043, 0.1)       # the can's box measured as a cup-sized object
     can_ok = _lo("can", 0.115, 0.033, 0.105)        # the same can measured right
@@ -678,16 +685,10 @@ def test_choose_target_leaves_an_explained_object_alone():
 
 
 def test_pipeline_eval_set_overrides():
-    """``experiments/pipeline_eval.py --set``: PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
+    """``experiments/pipeline_eval.py --set`` (``jaxhand.app.evaluation.apply_overrides``): PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
     fields from Python literals;
     unknown names, wrong types and missing '=' are errors that name the field."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "experiments" / "pipeline_eval.py"
-    spec = importlib.util.spec_from_file_location("pipeline_eval_under_test", path)
-    pe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(pe)
+    from jaxhand.app import evaluation as pe
     cfg = pipeline.default_config()
     got = pe.apply_overrides(cfg, ["obstacle_margin=0", "grasp.rim_pinch=('bowl', 'cup')", "grasp.squeeze=0.02",
                                    "hypotheses=3"])
@@ -716,7 +717,7 @@ def test_rim_circle_fit_on_a_partly_seen_ring():
     """_fit_rim_circle: a rim band (points on its 2 mm-wide upper surface, centre line radius 6 cm) seen over
     200 degrees gives the axis within 0.3 mm and the outer radius (centre line + RIM_OFFSET), from a midrange
     guess 9 mm off; the whole ring is left to the midrange (None); so is a fit farther than max_shift from it."""
-    from jaxhand import localize
+    from jaxhand.perception import localize
 
     rng = np.random.default_rng(0)
     c, top = np.array([0.11, -0.04]), 0.80
@@ -738,8 +739,8 @@ def test_partly_hidden_bowl_is_placed_from_its_rim_circle(seed, scene, box, monk
     """Bowls of ``pipeline_eval.py`` scenes, boxed by the shipped detector (boxes given here), whose rim is
     partly hidden: the top band's midrange lies 5-9 mm off the axis (the failure, with the fit switched off);
     the circle through the visible rim puts it within 3 mm and the rim radius within 2.5 mm."""
-    from jaxhand import localize
-    from jaxhand import scene as sc
+    from jaxhand.perception import localize
+    from jaxhand.world import scene as sc
 
     s = sc.sample_scene(np.random.default_rng([seed, scene]))
     f = sc.render(s)

@@ -1,4 +1,4 @@
-"""jaxhand.scene: randomized placements (no overlaps, resting on the table, touching and occluding pairs),
+"""jaxhand.world.scene: randomized placements (no overlaps, resting on the table, touching and occluding pairs),
 rendering outputs, visible boxes, the hand on the wrist mount. References: MuJoCo's own geometry and
 kinematics, NumPy loops written here."""
 import math
@@ -7,8 +7,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import camera as C
-from jaxhand import scene as S
+from jaxhand.world import camera as C
+from jaxhand.world import scene as S
 
 TOY_HAND = """<mujoco model="toyhand"><worldbody>
   <body name="palm"><geom name="palm_geom" type="box" size="0.04 0.05 0.01" rgba="0.9 0.7 0.6 1"/>
@@ -170,7 +170,8 @@ def test_config_validation():
 def test_paper_hand_in_scene_compiles_and_mjx_accepts_it():
     from mujoco import mjx
 
-    from jaxhand import mjcf, paper_hand
+    from jaxhand.world import mjcf
+    from jaxhand import paper_hand
 
     hand = paper_hand()
     sc = S.sample_scene(np.random.default_rng(7), S.small_config(), hand_xml=mjcf.hand_xml(hand),

@@ -29,8 +29,10 @@ SCRIPT = textwrap.dedent("""
     os.environ["JAX_PLATFORMS"] = "cpu"
     import jax, jax.numpy as jnp, numpy as np
     from jax.sharding import PartitionSpec as P
-    from jaxhand import ik, objects, paper_hand, sim
-    from jaxhand.sharding import batch_mesh, run_sharded, solve_sharded, validate_sharded
+    from jaxhand.kinematics import ik
+    from jaxhand.world import objects
+    from jaxhand import paper_hand, sim
+    from jaxhand.sim.sharding import batch_mesh, run_sharded, solve_sharded, validate_sharded
     assert len(jax.devices()) == 4, jax.devices()
     hand = paper_hand()
     mesh = batch_mesh()
@@ -146,7 +148,7 @@ def test_sharded_mjx_validation_equals_unsharded(sharded, cube_mjx):
 
 
 def test_validate_sharded_bad_axis():
-    from jaxhand.sharding import batch_mesh, validate_sharded
+    from jaxhand.sim.sharding import batch_mesh, validate_sharded
 
     with pytest.raises(ValueError, match="not an axis"):
         validate_sharded(object(), None, mesh=batch_mesh(), axis="nope")

@@ -2,7 +2,7 @@
 
 One MJX compile of GraspValidator.run_mjx for the whole file (the session fixture ``cube_mjx`` in
 conftest.py, shared with tests/test_sharding.py): a batch with a known-good top-down grasp of a 5 cm cube
-(tripod pinch and power pre-shapes from jaxhand.grasp), the same grasp 25 cm away from the cube (an
+(tripod pinch and power pre-shapes from jaxhand.planning.grasp), the same grasp 25 cm away from the cube (an
 empty-handed lift), one with NaN in its closing targets, and one driven 6 cm too deep (through the table).
 The C engine runs the same batch; a second MJX compile is RobustValidator's. References: NumPy re-implementations of the schedule and criteria written
 here from the module's documented definitions, and MuJoCo's own geometry for the hand's lowest point.
@@ -16,9 +16,10 @@ import mujoco
 import numpy as np
 import pytest
 
-from jaxhand import objects, sim
-from jaxhand import hand as H
-from jaxhand import mjcf
+from jaxhand.world import objects
+from jaxhand import sim
+from jaxhand.kinematics import hand as H
+from jaxhand.world import mjcf
 
 from conftest import cheap_compiles
 
@@ -386,7 +387,7 @@ def test_mjx_import_prints_no_warp_noise():
     import subprocess
     import sys
 
-    code = "import jaxhand.sim as s; m = s._mjx(); assert m.__name__ == 'mujoco.mjx'; print('ok')"
+    code = "import jaxhand.sim.validator as s; m = s._mjx(); assert m.__name__ == 'mujoco.mjx'; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert out.returncode == 0, out.stderr

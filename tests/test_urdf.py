@@ -1,12 +1,12 @@
-"""jaxhand.urdf: parse the exported URDF with xml.etree and recompute FK in float64 NumPy from joint origins/axes."""
+"""jaxhand.kinematics.urdf: parse the exported URDF with xml.etree and recompute FK in float64 NumPy from joint origins/axes."""
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import jax.numpy as jnp
 import pytest
 
-from jaxhand.hand import paper_hand, two_hand_rig
-from jaxhand.urdf import hand_urdf, matrix_to_rpy, rig_urdf
+from jaxhand.kinematics.hand import paper_hand, two_hand_rig
+from jaxhand.kinematics.urdf import hand_urdf, matrix_to_rpy, rig_urdf
 
 
 def rpy_matrix(r, p, y):

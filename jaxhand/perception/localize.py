@@ -1,8 +1,8 @@
 """From a detection box and a depth image to a graspable object model: 3D position, yaw and size.
 
-The detector gives a class and a box; :func:`jaxhand.camera.estimate_from_box` gives the object's centre, the
+The detector gives a class and a box; :func:`jaxhand.perception.depth.estimate_from_box` gives the object's centre, the
 height of its top and the extent of its top band. This module turns those into an
-:class:`jaxhand.objects.ObjectSpec` of the detected class with sizes measured from the depth (what the grasp
+:class:`jaxhand.world.objects.ObjectSpec` of the detected class with sizes measured from the depth (what the grasp
 planner and the physics validation need), plus a yaw for boxes, whose grasp axes follow their faces.
 
 Sizes per class (metres, ``h = top_z - table_z`` is the measured height, ``r`` the mean half extent of the top
@@ -15,7 +15,7 @@ band in world x and y):
   that fit fails (the body hidden behind a neighbour) the axis stays the cap's and the radius takes the
   class's typical 3.25 cm (clipped to exceed the neck). A bottle's box is first widened by
   ``BOTTLE_BOX_PAD`` (15%) on each side: detector boxes often cut the cap's far edge.
-Every size is clipped to the range that :func:`jaxhand.objects.sample_object` draws from, widened on each side
+Every size is clipped to the range that :func:`jaxhand.world.objects.sample_object` draws from, widened on each side
 by 30% of its span plus 15% of its lower end, so a noisy depth reading cannot make an absurd object. Masses are the class's mid-range (unknown from vision).
 
 Yaw (cubes only): the orientation of the minimum-area rectangle around the top band's points in world xy,
@@ -29,8 +29,9 @@ import math
 import cv2
 import numpy as np
 
-from jaxhand import camera as cam
-from jaxhand import objects as obj
+from jaxhand.perception import depth as _depth
+from jaxhand.world import camera as cam
+from jaxhand.world import objects as obj
 
 __all__ = ["LocalizedObject", "localize", "spec_from_measurements", "plausible", "relabel", "hypotheses"]
 
@@ -58,7 +59,7 @@ class LocalizedObject:
     """A detected object placed in the world.
 
     Attributes:
-      kind: class name (one of :data:`jaxhand.objects.CLASSES`).
+      kind: class name (one of :data:`jaxhand.world.objects.CLASSES`).
       position: [3] float64 world position of the body origin (centre of its bounding box), metres.
       yaw: radians about world +z.
       spec: ObjectSpec with the measured sizes.
@@ -96,7 +97,7 @@ def spec_from_measurements(kind: str, height: float, half_xy: float,
     """ObjectSpec of ``kind`` from a measured height and top half extent (metres), and for a bottle its body
     radius when measured (NaN: the class's typical one); see the module docstring.
 
-    Raises: ValueError for a kind outside :data:`jaxhand.objects.CLASSES`."""
+    Raises: ValueError for a kind outside :data:`jaxhand.world.objects.CLASSES`."""
     if kind not in obj.CLASSES:
         raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
     h, r = float(height), float(half_xy)
@@ -175,19 +176,19 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
     Returns: :class:`LocalizedObject`.
 
     Raises: ValueError (unknown class, bad box or depth, too few depth readings in the box), as
-    :func:`jaxhand.camera.estimate_from_box`.
+    :func:`jaxhand.perception.depth.estimate_from_box`.
     """
     if kind not in obj.CLASSES:
         raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
     if table_z is None:
-        table_z = cam.estimate_support_z(depth, intr, T_world_cam)
+        table_z = _depth.estimate_support_z(depth, intr, T_world_cam)
     kw = {}
     if kind == "bottle":
         box = _pad_box(box, BOTTLE_BOX_PAD, intr)
         kw["centre_test"] = "foot"
     if kind == "cube":
         kw["accept"] = _cube_face(float(table_z))
-    est = cam.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
+    est = _depth.estimate_from_box(box, depth, intr, T_world_cam, table_z=table_z, **kw)
     height = float(est.top_z - table_z)
     half = np.asarray(est.half_extents_xy, np.float64)
     pts = _box_points(box, depth, intr, T_world_cam)
@@ -339,7 +340,7 @@ def _cube_fits(h: float, r: float, tol: float = 0.25) -> bool:
 
 
 def _cube_face(table_z: float):
-    """``accept`` test of :func:`jaxhand.camera.estimate_from_box` for a cube: the band is a top face of a
+    """``accept`` test of :func:`jaxhand.perception.depth.estimate_from_box` for a cube: the band is a top face of a
     cube's size (its height within the class's edge range, its half extent 0.4-0.8 of it, as
     :func:`plausible`) and whatever the region holds above it lies beside the face, not over it (a taller
     touching neighbour merged into the cube's region, whose top would otherwise be measured as the cube's);
@@ -414,7 +415,7 @@ def hypotheses(lo: LocalizedObject, k: int, rng: np.random.Generator, *, size_er
     grasp validation (a grasp is chosen by how many hypotheses it holds).
 
     Hypothesis 0 is the perceived object itself. The others keep its class and sample what the top view does
-    not determine from the class's own distribution (:func:`jaxhand.objects.class_distribution`: the robot
+    not determine from the class's own distribution (:func:`jaxhand.world.objects.class_distribution`: the robot
     knows the class, not the instance), and what it measures within the localization error:
       mass, friction (sliding and torsional): uniform over the class's ranges (on six scenes where the
         perceived-object choice failed, a fixed heaviest-and-most-slippery hypothesis held almost no

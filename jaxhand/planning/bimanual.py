@@ -12,8 +12,8 @@ distal axis) or back (1.4 rad: 3.5 cm behind the base), chosen per hand from ``t
 
 Frames. For a clamp axis ``n`` (unit, horizontal, along a pair of face normals: the right hand presses from the
 ``-n`` side, palm normal ``+n``) and a distal direction ``g = +-(n x z)``, the right hand's base frame is
-``R = [g, n x g, n]`` (distal, lateral, palm normal; as :mod:`jaxhand.grasp`). The left hand (this project's
-left hand is the right one's mirror image, :func:`jaxhand.hand.paper_hand`) is the right hand's placement
+``R = [g, n x g, n]`` (distal, lateral, palm normal; as :mod:`jaxhand.planning.grasp`). The left hand (this project's
+left hand is the right one's mirror image, :func:`jaxhand.kinematics.hand.paper_hand`) is the right hand's placement
 reflected through the cube's mid-plane normal to ``n``: with ``S = I - 2 n n^T`` and ``M = diag(1, -1, 1)``,
 ``R_left = S R M``, ``p_left = c + S (p - c)``, the same joint values; then its fingertips, palm and thumb are the
 mirror images of the right hand's, so it presses from ``+n`` with its palm normal ``-n``. The two hands' distal
@@ -22,7 +22,7 @@ placements and thumb joints are chosen independently, so a pair can stagger its 
 Placement grid per axis and distal direction: the object's centre along each palm's distal axis (``distal_grid``,
 right and left independently), the palm centre's height above the cube's centre (``palm_heights``) and each
 thumb's base joint (``thumb_grid``). A candidate is feasible when both hands clear the table by
-``table_clearance`` (the D-H FK of every capsule end, as :mod:`jaxhand.grasp` checks) at the grasp and the two
+``table_clearance`` (the D-H FK of every capsule end, as :mod:`jaxhand.planning.grasp` checks) at the grasp and the two
 hands keep ``hand_clearance`` apart (capsules as chains of spheres, :func:`hand_spheres`). There is no fingertip
 IK to solve: the wrist poses follow from the faces, the fingers stay straight. The plan lists feasible candidates
 first, then by the palm's height (a lower palm covers more of the face), then by the gap between the hands
@@ -40,9 +40,9 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from . import mjcf as _mjcf
-from .grasp import is_mirror_image, rotation_quat
-from .sim import BimanualCandidates, GraspCandidates
+from jaxhand.world import mjcf as _mjcf
+from jaxhand.planning.grasp import is_mirror_image, rotation_quat
+from jaxhand.planning.candidates import BimanualCandidates, GraspCandidates
 
 __all__ = ["BimanualConfig", "default_config", "BimanualPlan", "plan_bimanual", "BIMANUAL_KINDS",
            "hand_spheres"]
@@ -95,7 +95,7 @@ def default_config() -> BimanualConfig:
 
 @dataclasses.dataclass(frozen=True)
 class BimanualPlan:
-    """Planned two-hand candidates (the fields the pipeline reads of a :class:`jaxhand.grasp.GraspPlan` too).
+    """Planned two-hand candidates (the fields the pipeline reads of a :class:`jaxhand.planning.grasp.GraspPlan` too).
 
     Attributes:
       candidates: :class:`jaxhand.sim.BimanualCandidates` ``[N]``.
@@ -154,7 +154,7 @@ def hand_spheres(hand, q, R, p, config=None, spacing: float = 0.75):
 
     for f in range(5):
         radii = cfg.thumb_radius if f == 0 else cfg.finger_radius
-        for k in range(3):                          # links MCP -> PIP -> DIP -> tip (as jaxhand.mjcf)
+        for k in range(3):                          # links MCP -> PIP -> DIP -> tip (as jaxhand.world.mjcf)
             along(pts[:, f, k], pts[:, f, k + 1], radii[k])
     ends, r_palm = _mjcf.palm_points(hand, cfg)
     palm = np.asarray(fk.palm, np.float64)

@@ -15,7 +15,7 @@ hand base frame = forearm-fixed frame at the wrist joint centre, x distal (towar
 the palm), y = z x x (toward the little finger for the right hand, toward the thumb for the left).
 The palm frame coincides with the base frame at ``q[0] = 0``.
 
-What an MJCF/URDF builder consumes (all attributes of ``HandModel``; ``jaxhand.dh`` documents ``DHChain``):
+What an MJCF/URDF builder consumes (all attributes of ``HandModel``; ``jaxhand.kinematics.dh`` documents ``DHChain``):
 
 * ``hand.mount``        ``[4, 4]`` parent (world / rig) <- hand base; identity for ``paper_hand``.
 * ``hand.wrist``        ``DHChain`` with 1 revolute joint: ``wrist.base`` = hand base <- wrist D-H frame 0,
@@ -71,7 +71,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dh import DHChain, _compose, _entries_from_matrix, _link_entries_cs, _matrix_from_entries, _stack_entries
+from jaxhand.kinematics.dh import DHChain, _compose, _entries_from_matrix, _link_entries_cs, _matrix_from_entries, _stack_entries
 
 __all__ = ["HandModel", "FKResult", "paper_hand", "TwoHandRig", "two_hand_rig", "FINGER_NAMES",
            "KNUCKLE_NAMES", "TABLE2_DEG", "HAND_LENGTH", "SEGMENT_RATIOS", "FK_METHODS"]

@@ -7,7 +7,7 @@ World frame: z up, the floor at z = 0, the table centred on the z axis with its 
 
 Rendering uses ``mujoco.Renderer``; set ``MUJOCO_GL=egl`` before importing mujoco (it runs with Mesa's
 llvmpipe on CPU-only machines, and on GPUs). Object geoms: collision in group 3 (hidden), visual in group 2
-(rendered), see :mod:`jaxhand.objects`.
+(rendered), see :mod:`jaxhand.world.objects`.
 """
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ import math
 
 import numpy as np
 
-from jaxhand import camera as cam
-from jaxhand.objects import (
+from jaxhand.world import camera as cam
+from jaxhand.world.objects import (
     CLASSES,
     N_SIDES,
     ObjectSpec,
@@ -150,7 +150,7 @@ class PlacedObject:
 
     @property
     def category(self) -> int:
-        """Index of the kind in :data:`jaxhand.objects.CLASSES`."""
+        """Index of the kind in :data:`jaxhand.world.objects.CLASSES`."""
         return CLASSES.index(self.spec.kind)
 
 
@@ -330,7 +330,7 @@ def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, ha
     Args:
       rng: NumPy generator; the scene is a deterministic function of its state.
       cfg: SceneConfig (``default_config()`` if None).
-      hand_xml: optional standalone hand MJCF (e.g. ``jaxhand.mjcf.hand_xml(hand)``) to attach to the
+      hand_xml: optional standalone hand MJCF (e.g. ``jaxhand.world.mjcf.hand_xml(hand)``) to attach to the
         wrist mount.
       arm_qpos: optional [6] wrist mount pose (:data:`ARM_JOINTS`); random above the table if None.
 

@@ -46,7 +46,8 @@ def _render_dataset_run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import dataclasses
 
-    from jaxhand import dataset, scene
+    from jaxhand.perception import dataset
+    from jaxhand.world import scene
 
     sc = scene.default_config()
     if args.objects is not None:
@@ -66,7 +67,7 @@ register("render-dataset", "render a synthetic tabletop detection dataset (COCO 
 
 
 def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
-    from jaxhand.objects import CLASSES
+    from jaxhand.world.objects import CLASSES
 
     p.add_argument("--out", default="out", help="output directory (pictures, report.json, report.md)")
     p.add_argument("--checkpoint", default=None, help="detector directory (default: the shipped detector)")
@@ -94,7 +95,8 @@ def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
 def _pipeline_config(args: argparse.Namespace):
     import dataclasses
 
-    from jaxhand import grasp, pipeline
+    from jaxhand.planning import grasp
+    from jaxhand import pipeline
 
     return pipeline.default_config(
         target=args.target, physics=args.physics, max_candidates=args.candidates, side=args.hand,
@@ -104,7 +106,7 @@ def _pipeline_config(args: argparse.Namespace):
 
 def _demo_run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from jaxhand import demo
+    from jaxhand.app import demo
 
     rep = demo.run_demo(args.out, checkpoint=args.checkpoint, config=_pipeline_config(args), quiet=args.quiet)
     return 0 if rep["status"] == "ok" else 1
@@ -119,7 +121,7 @@ def _grasp_args(p: argparse.ArgumentParser) -> None:
 
 def _grasp_run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from jaxhand import demo
+    from jaxhand.app import demo
 
     rep = demo.run_on_files(args.rgb, args.depth, args.camera, args.out, checkpoint=args.checkpoint,
                             config=_pipeline_config(args), quiet=args.quiet)

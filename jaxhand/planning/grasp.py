@@ -1,6 +1,6 @@
 """Grasp candidates for an object of known class, position and size: top and side approaches (the paper's
 Figure 9: the hand moves to the top of the detected cube and grasps it), two pre-shapes, wrist poses around
-the object, and finger pre-shape / closing targets from fingertip targets solved by ``jaxhand.ik.solve``.
+the object, and finger pre-shape / closing targets from fingertip targets solved by ``jaxhand.kinematics.ik.solve``.
 
 Grasp frame. Every candidate is an opposition grasp along a grasp axis ``g`` (unit, horizontal, from the thumb's
 contact to the fingers' contacts) through a grasp centre ``c`` on the object, approached along ``a`` (unit, the
@@ -26,7 +26,7 @@ relative to the grasp centre (distal, lateral, palm stand-off) is chosen per can
 IK error of both target sets plus penalties for hand points below the table (``table_clearance``); everything is
 batched: ``num_candidates x grid`` IK problems in one call.
 
-Object kinds (``jaxhand.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
+Object kinds (``jaxhand.world.objects``): cube (top and side, axes along the faces), ball (top), cup / can / bottle
 (top across the rim / neck, side across the body; a cup also by rim pinches when ``GraspConfig.rim_pinch`` lists
 it), bowl (top: a rim pinch, thumb inside the wall and fingers outside). Positions are the object body
 origin (centre of its collision bounding box) in the world; ``yaw`` its rotation about +z.
@@ -41,8 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import mjcf as _mjcf
-from .sim import GraspCandidates
+from jaxhand.world import mjcf as _mjcf
+from jaxhand.planning.candidates import GraspCandidates
 
 __all__ = ["GraspConfig", "default_config", "PRESHAPES", "plan_grasps", "grasp_frames", "GraspPlan",
            "rotation_quat", "is_mirror_image"]
@@ -98,7 +98,7 @@ class GraspConfig:
         of mass, so a grip that slips turns the bottle less and a brushing approach tips it less.
       distal_grid, lateral_grid, standoff_grid: placement grid: distal / lateral position of the grasp centre
         in the hand frame and the palm's stand-off (gap to the object along the approach).
-      ik_tol, ik_iters, ik_seeds: ``jaxhand.ik.solve`` settings.
+      ik_tol, ik_iters, ik_seeds: ``jaxhand.kinematics.ik.solve`` settings.
       max_ik_error: candidates whose best placement misses a target by more are marked infeasible.
       table_z: m.
     """
@@ -247,7 +247,7 @@ def _half_width(spec, z_local, lateral):
     horizontal direction, for a chord at ``lateral`` offset (both broadcast); NaN where the chord misses or the
     height lies within 4 mm of the object's top or bottom (or beyond). Boxes: along a face normal (yaw-aligned
     axes only)."""
-    from .objects import object_half_height
+    from jaxhand.world.objects import object_half_height
 
     p = spec.params
     lateral = np.asarray(lateral, np.float64)
@@ -259,15 +259,15 @@ def _half_width(spec, z_local, lateral):
     if spec.kind == "ball":
         r2 = p["radius"] ** 2 - z_local ** 2 - lateral ** 2
         return np.where(r2 > (0.004) ** 2, np.sqrt(np.maximum(r2, 0)), np.nan)
-    if spec.kind in ("cup", "bowl"):   # the collision wall's outer profile (jaxhand.objects), piecewise linear
-        from .objects import vessel_collision_profile
+    if spec.kind in ("cup", "bowl"):   # the collision wall's outer profile (jaxhand.world.objects), piecewise linear
+        from jaxhand.world.objects import vessel_collision_profile
 
         prof = vessel_collision_profile(spec.kind, p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
     elif spec.kind == "can":
         r = np.full_like(z_local, p["radius"])
-    else:  # bottle: the collision hull's body and shoulder (jaxhand.objects), the neck above
-        from .objects import bottle_collision_profile
+    else:  # bottle: the collision hull's body and shoulder (jaxhand.world.objects), the neck above
+        from jaxhand.world.objects import bottle_collision_profile
 
         prof = bottle_collision_profile(p)
         r = np.interp(z_local, prof[:, 1], prof[:, 0])
@@ -374,7 +374,7 @@ def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
     (along -axis), ``half_f`` to the outer surface at each finger's lateral offset and the fingers' height
     (along +axis; the wall narrows downward, so it may be negative), ``drop`` how much deeper along the
     approach the fingers' contacts lie."""
-    from .objects import VESSEL_WALL, object_half_height, vessel_collision_profile
+    from jaxhand.world.objects import VESSEL_WALL, object_half_height, vessel_collision_profile
 
     p = spec.params
     prof = vessel_collision_profile(spec.kind, p)
@@ -402,7 +402,7 @@ def _rim_rows(spec, pos, azimuths, cfg: GraspConfig) -> list:
 
 
 def _mjcf_half_height(spec):
-    from .objects import object_half_height
+    from jaxhand.world.objects import object_half_height
 
     return object_half_height(spec)
 
@@ -417,7 +417,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
         back (same joint targets; wrist ``R -> M R M``, positions ``p -> M p``, ``M = diag(1, -1, 1)``).
         Every object class is symmetric about its own x-z plane (a cup's handle points along +x), so the
         mirrored object is the same object at ``(x, -y, z)``, yaw ``-yaw``.
-      spec: ``jaxhand.objects.ObjectSpec``.
+      spec: ``jaxhand.world.objects.ObjectSpec``.
       pos: ``[3]`` object body origin in the world (metres); yaw: radians about +z.
       config: :class:`GraspConfig`. key: PRNG key for the IK seeds (default ``PRNGKey(0)``).
 
@@ -427,7 +427,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     Raises:
       ValueError: bad pose or config.
     """
-    from . import ik as _ik
+    from jaxhand.kinematics import ik as _ik
 
     cfg = default_config() if config is None else config
     key = jax.random.PRNGKey(0) if key is None else key
@@ -556,7 +556,7 @@ def is_mirror_image(left, right) -> bool:
 
 def _mirrored_plan(hand, spec, pos, yaw, cfg, key) -> GraspPlan:
     """A left hand's plan: the right twin's plan on the mirrored object, mirrored back (see plan_grasps)."""
-    from .hand import paper_hand
+    from jaxhand.kinematics.hand import paper_hand
 
     twin = paper_hand("right", hand_length=hand.hand_length)
     if not is_mirror_image(hand, twin):

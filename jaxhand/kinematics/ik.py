@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dh import _compose, _entries_from_matrix, _link_entries
-from .hand import HandModel
+from jaxhand.kinematics.dh import _compose, _entries_from_matrix, _link_entries
+from jaxhand.kinematics.hand import HandModel
 
 __all__ = ["IKResult", "solve", "halton", "default_num_seeds"]
 

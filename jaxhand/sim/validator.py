@@ -1,8 +1,8 @@
 """Batched grasp validation of the D-H hand on one object: MJX (``jit(vmap(scan(mjx.step)))``) and MuJoCo's C
 engine (``mujoco.rollout``, multi-threaded) on the same candidates, controls and steps.
 
-The validation model (:func:`validation_xml`) is the hand on its actuated arm mount (``jaxhand.mjcf``), ONE
-object (``jaxhand.objects.object_body_xml``) resting on a table plane at ``z = table_z``, and three force
+The validation model (:func:`validation_xml`) is the hand on its actuated arm mount (``jaxhand.world.mjcf``), ONE
+object (``jaxhand.world.objects.object_body_xml``) resting on a table plane at ``z = table_z``, and three force
 motors on the object's free joint (world x, y, z) that apply the disturbance. Contacts are pruned through
 contype/conaffinity to hand-object and object-table pairs only (hand geoms: contype 1, conaffinity 0; object:
 contype 2, conaffinity 1|4; table: contype 4, conaffinity 0; optional neighbours collide with hand, object
@@ -47,7 +47,7 @@ one model (names prefixed ``right_`` / ``left_``; qpos: right mount 6 + hand 21,
 obstacles; ctrl: right 28, left 28, disturbance 3), on the same schedule; the left hand's geoms carry contype 32,
 so the two hands collide with each other and never with themselves. Verdict as above with ``held`` taken in both
 hands' frames (the larger displacement), ``penetration`` the deepest of either hand's contacts and ``table`` over
-both hands. Used for the two-palm clamps of :mod:`jaxhand.bimanual` (the seed's Figure 9 b).
+both hands. Used for the two-palm clamps of :mod:`jaxhand.planning.bimanual` (the seed's Figure 9 b).
 
 Checkpoint ``i`` means "the state after ``i`` steps": MJX reads the qpos before scan iteration ``i`` and the
 contacts that iteration's ``mjx.step`` computes at that state; the C engine reads rollout state row ``i - 1``
@@ -71,16 +71,16 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from . import cpu_cholesky as _cpu_cholesky
-from . import mjcf as _mjcf
+from jaxhand.sim import cpu_cholesky as _cpu_cholesky
+from jaxhand.planning.candidates import BimanualCandidates, GraspCandidates
+from jaxhand.world import mjcf as _mjcf
 
 # MJX's batched Choleskys on the CPU: a loop of single-matrix LAPACK calls, not jaxlib 0.10's pool fan-out,
-# which deadlocked a 2-core machine's validation (jaxhand.cpu_cholesky)
+# which deadlocked a 2-core machine's validation (jaxhand.sim.cpu_cholesky)
 _cpu_cholesky.install()
 
-__all__ = ["ValidationConfig", "default_config", "fast_config", "GraspCandidates", "BimanualCandidates",
-           "ValidationResult",
-           "GraspValidator", "RobustValidator", "validation_xml", "agreement"]
+__all__ = ["ValidationConfig", "default_config", "fast_config", "ValidationResult", "GraspValidator",
+           "validation_xml", "agreement"]
 
 _DIRS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], np.float32)
 HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
@@ -201,101 +201,6 @@ def fast_config() -> ValidationConfig:
     return ValidationConfig(iterations=2, ls_iterations=4)
 
 
-class _Rows:
-    """Row indexing and concatenation of a candidate pytree (every leaf batched along axis 0)."""
-
-    def __getitem__(self, idx):
-        return jax.tree.map(lambda x: x[idx], self)
-
-    @staticmethod
-    def concatenate(parts):
-        return jax.tree.map(lambda *xs: jnp.concatenate(xs, 0), *parts)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class GraspCandidates(_Rows):
-    """B grasp candidates (float32 arrays; world frame; metres, radians).
-
-    Attributes:
-      wrist_pos: ``[B, 3]`` hand base frame origin at the grasp (end of approach).
-      wrist_quat: ``[B, 4]`` hand base orientation (w, x, y, z), normalized on use.
-      approach: ``[B, 3]`` direction the hand moves during the approach (normalized on use; e.g. the palm
-        normal in the world for a palm-first approach).
-      q_pre: ``[B, 21]`` pre-shape joint targets (``hand.joint_names`` order), held during the approach.
-      q_close: ``[B, 21]`` closing joint targets (reached by the end of the close phase unless blocked by
-        the object; beyond-contact targets set the squeeze through the servos' gain and torque limit).
-    """
-
-    wrist_pos: jax.Array
-    wrist_quat: jax.Array
-    approach: jax.Array
-    q_pre: jax.Array
-    q_close: jax.Array
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.wrist_pos.shape[0])
-
-    def checked(self) -> "GraspCandidates":
-        """Shapes and dtypes validated, arrays as float32.
-
-        Raises:
-          ValueError: a field is not ``[B, k]`` with the documented k, or the batch sizes differ.
-          TypeError: a non-numeric field.
-        """
-        want = dict(wrist_pos=3, wrist_quat=4, approach=3, q_pre=21, q_close=21)
-        out = {}
-        B = None
-        for name, k in want.items():
-            x = getattr(self, name)
-            x = jnp.asarray(x) if not isinstance(x, jax.Array) else x
-            if not (jnp.issubdtype(x.dtype, jnp.floating) or jnp.issubdtype(x.dtype, jnp.integer)):
-                raise TypeError(f"{name} must be numeric, got dtype {x.dtype}")
-            if x.ndim != 2 or x.shape[1] != k:
-                raise ValueError(f"{name} must have shape [B, {k}], got {tuple(x.shape)}")
-            if B is None:
-                B = x.shape[0]
-            elif x.shape[0] != B:
-                raise ValueError(f"{name} has batch size {x.shape[0]}, expected {B}")
-            out[name] = x.astype(jnp.float32)
-        if B == 0:
-            raise ValueError("need at least one candidate")
-        return GraspCandidates(**out)
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class BimanualCandidates(_Rows):
-    """B grasp candidates of two hands on one object at once: row b is ``right[b]`` and ``left[b]`` together
-    (each a :class:`GraspCandidates` ``[B]`` of that hand; world frame, metres, radians). Both hands follow the
-    same schedule (approach, close, lift, hold, disturbance) in the same steps."""
-
-    right: GraspCandidates
-    left: GraspCandidates
-
-    @property
-    def batch_size(self) -> int:
-        return int(self.right.wrist_pos.shape[0])
-
-    def checked(self) -> "BimanualCandidates":
-        """Both hands' candidates checked (:meth:`GraspCandidates.checked`), with one batch size.
-
-        Raises: ValueError / TypeError as :meth:`GraspCandidates.checked`, or when the batch sizes differ.
-        """
-        if not isinstance(self.right, GraspCandidates) or not isinstance(self.left, GraspCandidates):
-            raise TypeError("BimanualCandidates.right and .left must be GraspCandidates, got "
-                            f"{type(self.right).__name__}, {type(self.left).__name__}")
-        r, l = self.right.checked(), self.left.checked()
-        if r.batch_size != l.batch_size:
-            raise ValueError(f"the right hand has {r.batch_size} candidates and the left {l.batch_size}")
-        return BimanualCandidates(right=r, left=l)
-
-    def hands(self) -> tuple:
-        """(right, left) :class:`GraspCandidates`."""
-        return (self.right, self.left)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ValidationResult:
@@ -360,17 +265,17 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
       hand: ``HandModel`` with identity ``mount`` (``paper_hand(side)``), or ``(right, left)``: both hands on
         their own mounts (names prefixed :data:`HAND_PREFIXES`; the two hands collide with each other, the
         left through contype 32), for grasps with both hands at once (:class:`BimanualCandidates`).
-      spec: ``jaxhand.objects.ObjectSpec``.
+      spec: ``jaxhand.world.objects.ObjectSpec``.
       object_pos: ``[3]`` object body position (world, metres); e.g. ``(x, y, table_z + object_half_height)``.
       object_quat: optional ``[4]`` (w, x, y, z).
-      config: :class:`ValidationConfig`. mjcf_config: ``jaxhand.mjcf.MJCFConfig``.
+      config: :class:`ValidationConfig`. mjcf_config: ``jaxhand.world.mjcf.MJCFConfig``.
       engine: ``"mjx"`` or ``"c"`` (the C variant adds the hand-object contact sensor).
       obstacles: other objects on the table, a sequence of ``(ObjectSpec, pos [3], quat [4] | None)``: free
         bodies ``obstacle{i}`` that collide with the hand, the object and the table (contype 8, conaffinity
         1|2|4; not with each other), so a grasp that knocks into a neighbour shows.
       static_boxes: ``[M, 6]`` (centre xyz, half sizes xyz; world, metres): fixed boxes ``static{i}`` that
         collide with the hand only (contype 16, conaffinity 1), e.g. the unexplained depth of
-        :func:`jaxhand.occupancy.unexplained_boxes`: a hand that passes through them fails, while the object
+        :func:`jaxhand.perception.occupancy.unexplained_boxes`: a hand that passes through them fails, while the object
         cannot lean on what is in truth something movable.
 
     Returns:
@@ -382,7 +287,7 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
       ValueError: unknown engine, a hand with a non-identity mount, two hands not (right, left), bad object
         pose (via objects).
     """
-    from . import objects as _objects
+    from jaxhand.world import objects as _objects
 
     cfg = default_config() if config is None else config
     if engine not in ("mjx", "c"):
@@ -508,7 +413,7 @@ class GraspValidator:
 
     def __init__(self, hand, spec, object_pos=None, object_quat=None, config: ValidationConfig | None = None,
                  mjcf_config=None, obstacles=(), static_boxes=()):
-        from . import objects as _objects
+        from jaxhand.world import objects as _objects
 
         self.config = default_config() if config is None else config
         if not isinstance(self.config, ValidationConfig):
@@ -843,7 +748,7 @@ class GraspValidator:
     # -- verdict -----------------------------------------------------------------------------------------
     def hand_lowest_z(self, qpos):
         """``[...]`` lowest z (world) of the hands' capsules (fingers and palm) from joint values ``qpos [...,
-        nq]`` (or the hands' first ``27 * hands``: mount + hand each), by the D-H FK of ``jaxhand.hand``."""
+        nq]`` (or the hands' first ``27 * hands``: mount + hand each), by the D-H FK of ``jaxhand.kinematics.hand``."""
         qpos = jnp.asarray(qpos)
         low = None
         for h, hand in enumerate(self.hands):
@@ -913,199 +818,3 @@ class GraspValidator:
                                 displacement=clean(disp), penetration=clean(pen),
                                 table_penetration=clean(table_pen), neighbour_shift=clean(shift),
                                 neighbour_tilt=clean(tilt))
-
-
-# ------------------------------------------------------------------------------------------------------------
-class RobustValidator:
-    """Validation of B candidates on K hypotheses of the same object at once (``K * B`` rollouts in one
-    batched call), for choosing the grasp that holds across the perception's uncertainty.
-
-    Args:
-      hand: ``HandModel`` (identity mount), or ``(right, left)`` (:class:`GraspValidator`).
-      hypotheses: K >= 1 tuples ``(ObjectSpec, pos [3], quat [4] | None)`` of one object (same kind; e.g.
-        :func:`jaxhand.localize.hypotheses`); hypothesis 0 is the nominal one.
-      config, mjcf_config, obstacles, static_boxes: as :class:`GraspValidator` (the same for every
-        hypothesis).
-      hypothesis_obstacles: optional K obstacle lists, one per hypothesis, replacing ``obstacles`` (e.g. the
-        neighbours at jittered poses); MuJoCo C only (MJX runs every row on hypothesis 0's model).
-
-    Engines:
-      C (:meth:`run_c`): one ``mujoco.rollout`` call over ``K * B`` rows, row ``k * B + b`` on hypothesis
-        ``k``'s own MjModel (size, mass, friction and pose may all differ).
-      MJX (:meth:`run_mjx`): one ``jit(vmap(scan(mjx.step)))`` over the ``K * B`` rows on hypothesis 0's
-        compiled model, with the object's mass, inertia, friction, initial pose and disturbance force set per
-        row; so the hypotheses must share hypothesis 0's geometry (sizes), else ``ValueError``. It compiles
-        once per ``K * B``.
-
-    Attributes: ``validators`` (one :class:`GraspValidator` per hypothesis), ``K``.
-
-    Raises: ValueError for no hypotheses, mixed kinds, or models of different sizes.
-    """
-
-    def __init__(self, hand, hypotheses, config: ValidationConfig | None = None, mjcf_config=None,
-                 obstacles=(), static_boxes=(), hypothesis_obstacles=None):
-        hyps = [tuple(h) + (None,) * (3 - len(h)) for h in hypotheses]
-        if not hyps:
-            raise ValueError("need at least one object hypothesis")
-        kinds = {h[0].kind for h in hyps}
-        if len(kinds) != 1:
-            raise ValueError(f"hypotheses must be of one object kind, got {sorted(kinds)}")
-        if hypothesis_obstacles is not None and len(hypothesis_obstacles) != len(hyps):
-            raise ValueError(f"hypothesis_obstacles needs one obstacle list per hypothesis ({len(hyps)}), "
-                             f"got {len(hypothesis_obstacles)}")
-        per = [obstacles] * len(hyps) if hypothesis_obstacles is None else list(hypothesis_obstacles)
-        self.per_hypothesis_obstacles = hypothesis_obstacles is not None
-        self.validators = [GraspValidator(hand, s, p, q, config, mjcf_config, o, static_boxes)
-                           for (s, p, q), o in zip(hyps, per)]
-        self.K = len(self.validators)
-        v0 = self.validators[0]
-        self.config, self.T = v0.config, v0.T
-        for v in self.validators[1:]:
-            if (v.model_c.nq, v.model_c.nv, v.model_c.nu, v.model_c.nsensordata) != \
-                    (v0.model_c.nq, v0.model_c.nv, v0.model_c.nu, v0.model_c.nsensordata):
-                raise ValueError("object hypotheses give validation models of different sizes")
-        self.object_z0 = np.array([v.object_z0 for v in self.validators], np.float32)
-        self.force = np.array([v.force for v in self.validators], np.float32)
-        self._mjx_fn = None
-        self._eval_fn = None
-        self.last_c_timing = None
-
-    def _reshape(self, res: ValidationResult, B: int) -> ValidationResult:
-        return jax.tree.map(lambda x: jnp.reshape(x, (self.K, B)), res)
-
-    def _evaluate(self, records, z0, xy0):
-        if self._eval_fn is None:
-            self._eval_fn = jax.jit(self.validators[0].evaluate)
-        return self._eval_fn(records, z0, xy0)
-
-    def _obstacle_xy0(self, B: int) -> np.ndarray:
-        """``[K * B, n, 2]`` each row's initial obstacle positions (its hypothesis's obstacles)."""
-        return np.repeat(np.stack([np.asarray(v._obstacle_xy0) for v in self.validators]), B, axis=0)
-
-    def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None):
-        """All ``K * B`` rollouts in one ``mujoco.rollout`` call (threads: ``nthread``, default all CPUs).
-
-        Returns: ``(records, ValidationResult)``; records as :meth:`GraspValidator.run_c` with ``K * B`` rows
-        (hypothesis-major), verdict fields shaped ``[K, B]``.
-        """
-        import os
-        import time
-
-        from mujoco import rollout
-
-        t_start = time.perf_counter()
-        v0 = self.validators[0]
-        cpu = _cpu_device()
-        with jax.default_device(cpu):
-            c = jax.device_put(v0._checked(cands), cpu)
-            ctrl, qpos0, bad = v0._c_inputs(c)
-        B, K, T = c.batch_size, self.K, self.T
-        ctrl = np.asarray(ctrl, np.float64)
-        qpos0 = np.asarray(qpos0, np.float64)
-        m0 = v0.model_c
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        st0 = np.zeros(mujoco.mj_stateSize(m0, spec))
-        mujoco.mj_getState(m0, mujoco.MjData(m0), st0, spec)
-        nq, nv = m0.nq, m0.nv
-        ctrls, inits, models = [], [], []
-        for k, v in enumerate(self.validators):
-            ck_ = ctrl.copy()
-            # the disturbance is per kilogram of this hypothesis (the same float32 value its own controls have)
-            ck_[..., -3:] = np.sign(ck_[..., -3:]) * np.float64(np.float32(v.force))
-            q = qpos0.copy()
-            q[:, v0._o:] = v.model_c.qpos0[v0._o:]        # this hypothesis's object (and the obstacles) at rest
-            init = np.tile(st0, (B, 1))
-            init[:, 1:1 + nq] = q
-            ctrls.append(ck_)
-            inits.append(init)
-            models += [v.model_c] * B
-        ctrl_all, init_all = np.concatenate(ctrls), np.concatenate(inits)
-        nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
-        t1 = time.perf_counter()
-        with rollout.Rollout(nthread=nthread) as r:
-            st, se = r.rollout(models, [mujoco.MjData(m0) for _ in range(max(nthread, 1))], init_all, ctrl_all)
-        t2 = time.perf_counter()
-        ck = np.asarray(self.config.checkpoints)
-        expect = (np.arange(1, T + 1) * m0.opt.timestep)[None]
-        q, pen, vmax, reset = _c_records(st, se, ck, v0._sensor_adrs, nq, nv, expect, m0.opt.timestep)
-        records = dict(qpos=q.astype(np.float32), penetration=pen.astype(np.float32),
-                       max_speed=vmax.astype(np.float32), reset=reset, invalid=np.tile(np.asarray(bad), K))
-        z0 = np.repeat(self.object_z0, B)
-        with jax.default_device(cpu):
-            res = jax.block_until_ready(self._evaluate(jax.device_put(records, cpu), z0, self._obstacle_xy0(B)))
-        self.last_c_timing = dict(total=time.perf_counter() - t_start, rollout=t2 - t1)
-        return records, self._reshape(res, B)
-
-    def validate_c(self, cands: GraspCandidates, nthread: Optional[int] = None) -> ValidationResult:
-        """MuJoCo C verdicts ``[K, B]`` (see :meth:`run_c`)."""
-        return self.run_c(cands, nthread=nthread)[1]
-
-    # -- MJX ---------------------------------------------------------------------------------------------
-    def _mjx_rows(self):
-        """Per-hypothesis object parameters for MJX rows: (qpos of the object's free joint [K, 7], dict of the
-        object's model rows [K, ...] (mass, inertia, inverse weights, disturbance motor ranges, geom
-        friction), force [K], the free joint's dof slice)."""
-        v0 = self.validators[0]
-        m0 = v0.model
-        ob = v0.object_body
-        og = v0.object_geoms
-        for v in self.validators[1:]:
-            m = v.model
-            if not (np.allclose(m.geom_size[og], m0.geom_size[og]) and np.allclose(m.geom_pos[og], m0.geom_pos[og])
-                    and m.nmeshvert == m0.nmeshvert and np.allclose(m.mesh_vert, m0.mesh_vert)):
-                raise ValueError("MJX hypotheses must share the nominal object's geometry (sample them with "
-                                 "vary_size=False); only mass, friction and pose may differ")
-        qo = np.stack([v.model.qpos0[v0.q_object] for v in self.validators])
-        dofs = slice(int(m0.jnt_dofadr[m0.joint("object_free").id]), int(m0.jnt_dofadr[m0.joint("object_free").id]) + 6)
-        # mass-dependent model constants as well: the inverse weights set the contacts' softness (MuJoCo's
-        # constraint regularization), the disturbance motors' range scales with the mass
-        rows = dict(body_mass=np.array([v.model.body_mass[ob] for v in self.validators]),
-                    body_inertia=np.stack([v.model.body_inertia[ob] for v in self.validators]),
-                    body_invweight0=np.stack([v.model.body_invweight0[ob] for v in self.validators]),
-                    dof_invweight0=np.stack([v.model.dof_invweight0[dofs] for v in self.validators]),
-                    actuator_ctrlrange=np.stack([v.model.actuator_ctrlrange[-3:] for v in self.validators]),
-                    geom_friction=np.stack([v.model.geom_friction[og] for v in self.validators]))
-        return qo, rows, self.force, dofs
-
-    def _mjx_run(self, mx, c, qo, rows, force):
-        v0 = self.validators[0]
-        c, invalid = v0._sanitize(c)
-        ob, og = int(v0.object_body), jnp.asarray(v0.object_geoms)
-        dofs = self._dofs
-        nu = v0.model.nu
-        where = dict(body_mass=ob, body_inertia=ob, body_invweight0=ob, dof_invweight0=dofs,
-                     actuator_ctrlrange=slice(nu - 3, nu), geom_friction=og)
-
-        def one(c1, qo1, r1, force1):
-            mx1 = mx.replace(**{k: getattr(mx, k).at[where[k]].set(r1[k].astype(getattr(mx, k).dtype))
-                                for k in r1})
-            return v0._rollout_one(mx1, c1, qpos_object=qo1, force=force1)
-
-        rec_q, rec_p, vmax = jax.vmap(one)(c, qo, rows, force)
-        records = dict(qpos=rec_q, penetration=rec_p, max_speed=vmax,
-                       reset=jnp.zeros(rec_p.shape[0], bool), invalid=invalid)
-        return records
-
-    def run_mjx(self, cands: GraspCandidates):
-        """All ``K * B`` rollouts in one MJX call (see the class docstring).
-
-        Returns: ``(records, ValidationResult)`` as :meth:`run_c`.
-        Raises: ValueError when the hypotheses differ in geometry; as :meth:`GraspValidator.run_mjx`.
-        """
-        if self.per_hypothesis_obstacles:
-            raise ValueError("per-hypothesis obstacles need the C engine (MJX runs every row on hypothesis 0's "
-                             "model)")
-        c = self.validators[0]._checked(cands)
-        B, K = c.batch_size, self.K
-        qo, rows, force, self._dofs = self._mjx_rows()
-        rep = lambda x: jnp.asarray(np.repeat(x, B, axis=0), jnp.float32)
-        c_all = type(c).concatenate([c] * K)
-        if self._mjx_fn is None:
-            self._mjx_fn = jax.jit(self._mjx_run)
-        records = self._mjx_fn(self.validators[0].mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
-        res = self._evaluate(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))
-        return records, self._reshape(res, B)
-
-    def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
-        """MJX verdicts ``[K, B]`` (see :meth:`run_mjx`)."""
-        return self.run_mjx(cands)[1]

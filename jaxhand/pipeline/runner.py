@@ -2,13 +2,13 @@
 
 Stages (each timed; ``PipelineResult.timings`` in seconds):
   detect     ``jaxdet.Detector.detect`` on the RGB image (boxes in frame pixels, classes, scores);
-  localize   per detection, its 3D position, yaw and size from the depth image (:mod:`jaxhand.localize`);
+  localize   per detection, its 3D position, yaw and size from the depth image (:mod:`jaxhand.perception.localize`);
   plan       grasp candidates around the target (top and side approaches, pinch and power pre-shapes), with
-             pre-shape and closing joint targets from one batched IK call (:func:`jaxhand.grasp.plan_grasps`);
+             pre-shape and closing joint targets from one batched IK call (:func:`jaxhand.planning.grasp.plan_grasps`);
   validate   every IK-feasible candidate simulated at once on K object hypotheses (candidates x hypotheses in
              one batch: :class:`jaxhand.sim.RobustValidator`), on MJX (``jit(vmap(scan(mjx.step)))``) or
              MuJoCo's C engine (``mujoco.rollout``): the perceived object and objects of the same class
-             consistent with the perception (:func:`jaxhand.localize.hypotheses`); the grasp that held on
+             consistent with the perception (:func:`jaxhand.perception.localize.hypotheses`); the grasp that held on
              the most hypotheses, then with the largest worst-case margin to the success bounds over them,
              is chosen (:func:`margin_choice`);
   refine     the few best of them validated again on more, fresh hypotheses, and the choice made over all
@@ -29,12 +29,12 @@ Hands (``PipelineConfig.side``): "auto" (default) plans, validates and chooses w
 the target is beyond its reach or none of its candidates is IK-feasible or held in the validation, does the same
 with the left hand (the right hand's mirror image, homed across the robot's midline), and, for a cube within both
 hands' reach that neither holds alone, with both hands at once (the seed's Figure 9 b: a two-palm clamp,
-:mod:`jaxhand.bimanual`, validated with both hands in one model); "both" plans only those. The chosen grasp names
+:mod:`jaxhand.planning.bimanual`, validated with both hands in one model); "both" plans only those. The chosen grasp names
 its hand (``grasp["hand"]``: "right", "left" or "both"; a two-hand grasp's wrist poses and joint targets are
 ``[right, left]`` pairs) and every candidate record carries ``"hand"``.
 
 Target choice (:func:`choose_target`): among the detections of the target class, those whose measured height
-and top width fit that class (:func:`jaxhand.localize.plausible`) come first (the detector sometimes boxes a
+and top width fit that class (:func:`jaxhand.perception.localize.plausible`) come first (the detector sometimes boxes a
 ball as a cube), and among them one inside the class's own size ranges before one inside the widened ranges
 only, then the best score; if none fits, a detection of another class that fits the target and not its own
 label is taken, unless another box on the same object fits that box's own label (the object is then
@@ -47,7 +47,7 @@ Neighbours: the other localized objects are obstacles in the validation model (a
 fails there), one per physical object, each modelled with its best-scoring label whose geometry fits (the
 same check as the target's) and grown by ``obstacle_margin`` (4 mm: a collision padding for their measured
 size and position), and what the depth shows around the target that no perceived object explains
-becomes static boxes that stop the hand (:mod:`jaxhand.occupancy`: a neighbour missed, mislabelled or misplaced
+becomes static boxes that stop the hand (:mod:`jaxhand.perception.occupancy`: a neighbour missed, mislabelled or misplaced
 by perception; the object does not collide with them, since a fixed box would hold up what leans on it);
 the execution stage runs on the true scene objects when ``ground_truth`` gives them. Every verdict also says
 what the grasp did to the neighbours (``neighbour_shift``, ``neighbour_tilt``: reported, not part of success),
@@ -63,12 +63,13 @@ from typing import Any, Callable, Optional, Sequence
 import jax
 import numpy as np
 
-from jaxhand import bimanual as _bi
-from jaxhand import camera as cam
-from jaxhand import grasp as _grasp
-from jaxhand import localize as _loc
-from jaxhand import objects as _obj
-from jaxhand import occupancy as _occ
+from jaxhand.planning import bimanual as _bi
+from jaxhand.perception import depth as _depth
+from jaxhand.world import camera as cam
+from jaxhand.planning import grasp as _grasp
+from jaxhand.perception import localize as _loc
+from jaxhand.world import objects as _obj
+from jaxhand.perception import occupancy as _occ
 from jaxhand import sim as _sim
 
 __all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
@@ -88,7 +89,7 @@ class PipelineConfig:
     """Pipeline settings.
 
     Attributes:
-      target: class to grasp (one of :data:`jaxhand.objects.CLASSES`); None: the highest-scoring detection of a
+      target: class to grasp (one of :data:`jaxhand.world.objects.CLASSES`); None: the highest-scoring detection of a
         graspable class.
       score_threshold: detections below it are ignored (0.3: soft-NMS lowers the scores of overlapping boxes,
         and a target-driven search takes the best box of its class).
@@ -101,8 +102,8 @@ class PipelineConfig:
         the left one when the target is beyond the right hand's reach or the right hand finds no IK-feasible or
         validated grasp (seed 8080 scene 82, seed 9191 scene 29: targets 0.61-0.63 m from the right hand's
         home, 0.27-0.31 m from the left's), then both hands at once for a cube within both hands' reach. The
-        left hand plans as the right hand's mirror image (:func:`jaxhand.grasp.plan_grasps`). "both": only
-        two-hand clamps (:func:`jaxhand.bimanual.plan_bimanual`; cubes only, else "no IK solution").
+        left hand plans as the right hand's mirror image (:func:`jaxhand.planning.grasp.plan_grasps`). "both": only
+        two-hand clamps (:func:`jaxhand.planning.bimanual.plan_bimanual`; cubes only, else "no IK solution").
       physics: "mjx" or "c" (validation engine).
       max_candidates: at most this many candidates are validated in one batch (fixed batch: the MJX compile
         is reused across calls; the batch is padded by repeating candidates): the IK-feasible ones by IK
@@ -126,23 +127,23 @@ class PipelineConfig:
         more than 2 cm in 5 against 14, and held 92 of 96 targets against 91 (no run lost;
         ``experiments/results/pipeline.md``). Every candidate record carries ``neighbours_spared``.
       obstacle_margin: metres the perceived neighbours grow by in the validation model
-        (:func:`jaxhand.objects.inflated`), a collision padding for what perception gets wrong about them: a
+        (:func:`jaxhand.world.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
         simulated fingers do (seed 8383 scenes 45 and 95: grasps that held every hypothesis among the perceived
         neighbours and failed among the true ones). The execution stage never sees the padding.
       occupancy: also put the depth readings around the target that no modelled object explains into the
-        validation model, as static boxes (:func:`jaxhand.occupancy.unexplained_boxes`: missed, mislabelled
+        validation model, as static boxes (:func:`jaxhand.perception.occupancy.unexplained_boxes`: missed, mislabelled
         or misplaced neighbours); None (default): as ``obstacles``.
       reach: hand workspace (metres): the target's horizontal distance from the hand's home
         (``home_xy`` / ``left_home_xy``) must not exceed it, else the object is out of that hand's reach.
       home_xy, left_home_xy: the right / left hand mount's home position in the world xy (metres; the
         left is the right's mirror image across the robot's midline, y = 0).
-      grasp: :class:`jaxhand.grasp.GraspConfig` (its ``table_z`` is set from the frame).
-      bimanual: :class:`jaxhand.bimanual.BimanualConfig` of the two-hand clamps (``table_z`` set likewise).
+      grasp: :class:`jaxhand.planning.grasp.GraspConfig` (its ``table_z`` is set from the frame).
+      bimanual: :class:`jaxhand.planning.bimanual.BimanualConfig` of the two-hand clamps (``table_z`` set likewise).
       validation: :class:`jaxhand.sim.ValidationConfig` (its ``table_z`` is set from the frame).
       frames: number of execution frames rendered (0: none). frame_size: (H, W) of those renders.
       seed: PRNG seed of the IK seeds and of the object hypotheses.
-      hypotheses: K, object hypotheses every candidate is validated on (:func:`jaxhand.localize.hypotheses`:
+      hypotheses: K, object hypotheses every candidate is validated on (:func:`jaxhand.perception.localize.hypotheses`:
         the perceived object, then the class's unseen parameters and the measured ones within the
         localization error; 1 = the perceived object only). The chosen grasp is the one that held on the
         most hypotheses (ties: the larger worst-case margin, then the smaller IK error; :func:`margin_choice`).
@@ -240,7 +241,7 @@ class PipelineResult:
       execution: verdict of the executed grasp (dict) or None; frames: rendered RGB frames [h, w, 3] uint8.
       timings: seconds per stage.
       occupancy: the static boxes of unexplained depth put into the validation (rows ``[cx, cy, cz, hx, hy,
-        hz]``, metres; :mod:`jaxhand.occupancy`).
+        hz]``, metres; :mod:`jaxhand.perception.occupancy`).
     """
 
     status: str
@@ -347,7 +348,7 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
 
     Returns: ``(index or None, fits)``; ``fits[i]``: whether detection i's geometry fits its (new) label.
 
-    Ranking within the pool: a geometry inside the class's own size ranges (:func:`jaxhand.localize.plausible`
+    Ranking within the pool: a geometry inside the class's own size ranges (:func:`jaxhand.perception.localize.plausible`
     with ``tol=0``) before one that only fits the widened ranges, then the score. Why: the detector gives a can
     a high cup score when its height and width sit just outside a cup's (seed 5150 scene 89: a can boxed as
     cup 0.69 was grasped while a true cup scored 0.59).
@@ -405,7 +406,7 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
 
 def _hand(side: str):
     """The hand of ``side`` ("right" / "left"), or the (right, left) pair for "both"."""
-    from jaxhand.hand import paper_hand
+    from jaxhand.kinematics.hand import paper_hand
 
     return (paper_hand("right"), paper_hand("left")) if side == "both" else paper_hand(side)
 
@@ -509,7 +510,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         return result
 
     def localize_all():
-        tz = cam.estimate_support_z(depth, intr, T) if table_z is None else float(table_z)
+        tz = _depth.estimate_support_z(depth, intr, T) if table_z is None else float(table_z)
         return (tz,) + localize_detections(keep, dets, boxes, depth, intr, T, tz)
 
     tz, located, relabel_as = clock.stage("localize", localize_all)
@@ -814,12 +815,12 @@ def _perceived_obstacles(located: dict, target: int, dets: list, fits: dict, rel
     Detections are taken in score order; one whose centre lies within the larger of the two objects' radii of
     the target or of an object already found is another box on that object (soft-NMS leaves overlapping boxes
     of different classes on one object) and joins it. Each object is then modelled with its highest-scoring
-    label whose measured geometry fits that class (``fits``: :func:`jaxhand.localize.plausible`), as the
+    label whose measured geometry fits that class (``fits``: :func:`jaxhand.perception.localize.plausible`), as the
     target is: a wrong neighbour shape (a bowl modelled as a cup, a cube as a ball) lets grasps pass in the
     validation that hit the real neighbour. If no label of the object fits, ``relabel(i, kind)`` (a
-    :class:`jaxhand.localize.LocalizedObject` of detection ``i`` as ``kind``, or None) is tried for the other
-    classes in :data:`jaxhand.objects.CLASSES` order and the first that fits is used; else the top label."""
-    from jaxhand.objects import CLASSES
+    :class:`jaxhand.perception.localize.LocalizedObject` of detection ``i`` as ``kind``, or None) is tried for the other
+    classes in :data:`jaxhand.world.objects.CLASSES` order and the first that fits is used; else the top label."""
+    from jaxhand.world.objects import CLASSES
 
     leads, groups = [located[target]], [None]       # group None: boxes on the target itself
     for i in sorted(located, key=lambda i: -dets[i]["score"]):
@@ -875,7 +876,7 @@ def _jittered(obstacles: list, sigma: float, rng: np.random.Generator, target) -
 
 
 def _padded(obstacles: list, margin: float) -> list:
-    """Obstacles ``(spec, pos, quat)`` grown by ``margin`` (:func:`jaxhand.objects.inflated`), each body
+    """Obstacles ``(spec, pos, quat)`` grown by ``margin`` (:func:`jaxhand.world.objects.inflated`), each body
     raised by what its half height grew so that it still stands on the table."""
     out = []
     for spec, pos, quat in obstacles:

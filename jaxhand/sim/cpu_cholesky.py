@@ -46,7 +46,7 @@ def install() -> bool:
     except (ImportError, AttributeError) as e:
         import warnings
 
-        warnings.warn(f"jaxhand.cpu_cholesky not installed ({e}): batched CPU Choleskys (MJX) may deadlock XLA's "
+        warnings.warn(f"jaxhand.sim.cpu_cholesky not installed ({e}): batched CPU Choleskys (MJX) may deadlock XLA's "
                       f"thread pool on a machine with few cores", RuntimeWarning, stacklevel=2)
         return False
 

@@ -25,7 +25,7 @@ def draw_detections(rgb: np.ndarray, detections: list, target: Optional[int], sc
     the picture, so the rest are left out and counted in the corner. Lower scores are drawn first, so the best
     box of a cluster ends up on top."""
     from jaxdet.visualize import class_color
-    from jaxhand.objects import CLASSES
+    from jaxhand.world.objects import CLASSES
 
     img = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)
     fs = 0.4 * min(1.0, max(0.6, min(img.shape[:2]) / 424))  # the label size of a Kinect v2 frame, less on small ones

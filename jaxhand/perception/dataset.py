@@ -13,7 +13,7 @@ Layout under the output directory ``DIR``::
 
 Boxes are the visible projection of each object (segmentation render, geoms -> object), xyxy turned into
 COCO ``[x, y, w, h]`` pixels; ``area`` is the visible pixel count and ``segmentation`` its RLE; ``iscrowd``
-is 0; categories are :data:`jaxhand.objects.CLASSES` with ids 1..K. Objects with fewer than ``min_area``
+is 0; categories are :data:`jaxhand.world.objects.CLASSES` with ids 1..K. Objects with fewer than ``min_area``
 visible pixels get no annotation (they stay in the camera JSON with ``annotated: false``).
 
 Determinism: scene ``i`` is drawn from ``numpy.random.default_rng([seed, i])``, and the split of the
@@ -29,8 +29,8 @@ import os
 
 import numpy as np
 
-from jaxhand import scene as S
-from jaxhand.objects import CLASSES
+from jaxhand.world import scene as S
+from jaxhand.world.objects import CLASSES
 
 SPLITS = ("train", "val", "test")
 DEPTH_FORMATS = ("png16", "npy")

@@ -17,19 +17,19 @@ from typing import Optional
 
 import numpy as np
 
-from jaxhand import camera as cam
-from jaxhand import objects as obj
+from jaxhand.world import camera as cam
+from jaxhand.world import objects as obj
 
 __all__ = ["DEFAULT_DETECTOR", "default_scene", "run_demo", "run_on_files", "load_frame"]
 
-DEFAULT_DETECTOR = Path(__file__).resolve().parent / "assets" / "tabletop_detector"
+DEFAULT_DETECTOR = Path(__file__).resolve().parents[1] / "assets" / "tabletop_detector"
 """The shipped detector (trained by experiments/train_tabletop_detector.sh; see its README.md)."""
 
 
 def default_scene(height: int = 424, width: int = 512):
     """The embedded default scene (deterministic): cube, cup, bowl, bottle on a 0.75 m table, camera 0.5 m
-    above and 0.55 m in front of the table centre looking at it. Returns a :class:`jaxhand.scene.Scene`."""
-    from jaxhand import scene as sc
+    above and 0.55 m in front of the table centre looking at it. Returns a :class:`jaxhand.world.scene.Scene`."""
+    from jaxhand.world import scene as sc
 
     cfg = sc.SceneConfig(camera=sc.CameraConfig(height=height, width=width))
     table = cfg.table_height
@@ -116,8 +116,9 @@ def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False
     ``report.md`` to ``out_dir``. Returns the JSON report as a dict."""
     import cv2
 
-    from jaxhand import pipeline, report
-    from jaxhand import scene as sc
+    from jaxhand import pipeline
+    from jaxhand.app import report
+    from jaxhand.world import scene as sc
 
     cfg = pipeline.default_config(target="cube") if config is None else config
     say = _progress(quiet)
@@ -166,7 +167,8 @@ def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False
 def run_on_files(rgb_path, depth_path, camera_path, out_dir="out", *, checkpoint=None, config=None,
                  quiet: bool = False) -> dict:
     """The pipeline on a user's RGB-D frame (see :func:`load_frame`); executes on the perceived object."""
-    from jaxhand import pipeline, report
+    from jaxhand import pipeline
+    from jaxhand.app import report
 
     rgb, depth, intr, T, table_z = load_frame(rgb_path, depth_path, camera_path)
     cfg = pipeline.default_config() if config is None else config

@@ -14,7 +14,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from .hand import HandModel, TwoHandRig
+from jaxhand.kinematics.hand import HandModel, TwoHandRig
 
 __all__ = ["hand_urdf", "rig_urdf", "matrix_to_rpy"]
 

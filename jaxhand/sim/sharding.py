@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxhand import ik as _ik
+from jaxhand.kinematics import ik as _ik
 
 __all__ = ["batch_mesh", "shard_batch", "solve_sharded", "run_sharded", "validate_sharded"]
 
@@ -68,7 +68,7 @@ def shard_batch(tree, mesh: Mesh, axis: str | None = None):
 
 def solve_sharded(hand, fingertip_targets, key, *, mesh: Mesh | None = None, fingers=None, wrist_target=None,
                   **kwargs) -> _ik.IKResult:
-    """:func:`jaxhand.ik.solve` with the batch split over ``mesh`` (default: all local devices).
+    """:func:`jaxhand.kinematics.ik.solve` with the batch split over ``mesh`` (default: all local devices).
 
     ``fingers`` may be None, names/indices (shared by all rows) or a ``[B, 5]`` mask (sharded with the targets);
     ``wrist_target`` a scalar or ``[B]``; ``tip_directions`` ``[B, 5, 3]`` is sharded too. Other keyword arguments go to ``ik.solve``. Returns an ``IKResult``

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxhand import camera as cam
+from jaxhand.world import camera as cam
 
 __all__ = ["unexplained_boxes"]
 

@@ -26,7 +26,7 @@ geom-bearing ancestor (parent links, the palm against each first phalanx across 
 the thumb metacarpal against the palm it sits in). Other hand-hand pairs (finger against finger, fingertip
 against palm) collide in ``hand_xml`` with ``self_collision=True``; grasp validation prunes them away.
 
-Actuators: the 22 steering gears. B's ``jaxhand.hand`` docstring states the choice: the 21st DOF is the wrist
+Actuators: the 22 steering gears. B's ``jaxhand.kinematics.hand`` docstring states the choice: the 21st DOF is the wrist
 flexion joint and the 22nd gear is a second servo ganged on the same wrist axis. So there are 22 position
 actuators: ``{prefix}wrist_a`` and ``{prefix}wrist_b`` both on joint ``wrist`` (each half the wrist gain and half
 its torque limit, so together they act as one servo of twice the torque of either), then one per finger knuckle,
@@ -266,7 +266,7 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
     """The hand's MJCF pieces (see the module docstring for bodies, geoms, exclusions and gears).
 
     Args:
-      hand: a ``jaxhand.hand.HandModel`` (``paper_hand(side)``).
+      hand: a ``jaxhand.kinematics.hand.HandModel`` (``paper_hand(side)``).
       config: physical parameters (:func:`default_config` if None).
       prefix: prepended to every name (body, joint, geom, site, actuator), e.g. ``"right_"`` for two hands.
         The fingertip sites are then ``{prefix}thumb_tip`` etc.
