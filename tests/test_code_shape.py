@@ -14,9 +14,7 @@ KNOWN: dict[str, int] = {
     "jaxhand/planning/grasp.py:plan_grasps": 126,
     "jaxhand/kinematics/hand.py:HandModel": 319,
     "jaxhand/world/mjcf.py:hand_parts": 169,
-    "jaxhand/pipeline/runner.py:run": 245,
-    "jaxhand/pipeline/runner.py:run.attempt": 124,
-    "jaxhand/sim/validator.py:GraspValidator": 431,
+    "jaxhand/sim/validator.py:GraspValidator": 435,
 }
 
 

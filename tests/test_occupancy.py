@@ -10,8 +10,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from jaxhand.app import demo  # noqa: E402
 from jaxhand.world import objects
 from jaxhand.perception import occupancy
-from jaxhand import pipeline
-from jaxhand.pipeline import runner
+from jaxhand.perception import targets
+from jaxhand.pipeline import scene_model
 from jaxhand.world import scene as sc  # noqa: E402
 
 
@@ -22,7 +22,7 @@ def frame():
 
 
 def _footprints(objs):
-    return [runner._footprint(o.spec, np.asarray(o.pos, np.float64)) for o in objs]
+    return [scene_model.footprint(o.spec, np.asarray(o.pos, np.float64)) for o in objs]
 
 
 def test_everything_explained_gives_no_box(frame):
@@ -47,14 +47,14 @@ def test_unmodelled_neighbours_become_boxes_where_they_stand(frame, target):
     np.testing.assert_allclose(boxes[:, 2] - boxes[:, 5], s.table_z, atol=1e-9)
     owner = []
     for b in boxes:
-        d = [np.linalg.norm(b[:2] - np.asarray(o.pos[:2])) - runner._footprint(o.spec, np.asarray(o.pos))[1]
+        d = [np.linalg.norm(b[:2] - np.asarray(o.pos[:2])) - scene_model.footprint(o.spec, np.asarray(o.pos))[1]
              for o in others]
         k = int(np.argmin(d))
         assert d[k] <= 0.015 * np.sqrt(0.5) + 1e-9, (b, d)       # the cell centre within its object's footprint
-        assert b[2] + b[5] <= runner._footprint(others[k].spec, np.asarray(others[k].pos))[2] + 0.005
+        assert b[2] + b[5] <= scene_model.footprint(others[k].spec, np.asarray(others[k].pos))[2] + 0.005
         owner.append(k)
     for k, o in enumerate(others):
-        fp = runner._footprint(o.spec, np.asarray(o.pos))
+        fp = scene_model.footprint(o.spec, np.asarray(o.pos))
         if np.linalg.norm(np.asarray(o.pos[:2]) - t.pos[:2]) + fp[1] < radius:   # wholly within reach
             assert k in owner, f"no box on the {o.spec.kind}"
 
@@ -89,10 +89,10 @@ def test_neighbour_takes_the_label_that_fits_its_geometry(frame):
     dets = [{"score": 0.9}, {"score": 0.8}, {"score": 0.5}]
     fits = {i: localize.plausible(lo) for i, lo in located.items()}
     assert fits == {0: True, 1: False, 2: True}
-    obs = runner._perceived_obstacles(located, 0, dets, fits)
+    obs = targets.perceived_obstacles(located, 0, dets, fits)
     assert [o[0].kind for o in obs] == ["cube"]
     # with no fitting label at all, a relabelling that fits is used
-    obs = runner._perceived_obstacles({0: located[0], 1: located[1]}, 0, dets[:2], {0: True, 1: False},
+    obs = targets.perceived_obstacles({0: located[0], 1: located[1]}, 0, dets[:2], {0: True, 1: False},
                                         relabel=lambda i, kind: loc(kind, kc))
     assert [o[0].kind for o in obs] == ["cube"]
     assert objects.CLASSES.index("cube") == 0   # (the first class tried)

@@ -10,7 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from jaxhand.app import demo, report  # noqa: E402
 from jaxhand import pipeline
-from jaxhand.pipeline import runner
+from jaxhand.pipeline import scene_model, stages
 from jaxhand.world import scene as sc  # noqa: E402
 
 
@@ -152,6 +152,7 @@ def test_both_hands_clamp_the_cube_when_neither_hand_alone_can(frame):
     import json
 
     from jaxhand.planning import grasp as _grasp
+    from jaxhand.world import objects
 
     s, f, dets = frame
     cube = next(o for o in s.objects if o.spec.kind == "cube")
@@ -170,9 +171,9 @@ def test_both_hands_clamp_the_cube_when_neither_hand_alone_can(frame):
     g = json.loads(json.dumps(r.grasp))
     assert np.asarray(g["wrist_pos"]).shape == (2, 3) and np.asarray(g["q_close"]).shape == (2, 21)
     c1 = pipeline.grasp_candidates(g)
-    ex = pipeline.execute_grasp(runner._hand("both"), cube.spec, np.asarray(cube.pos), cube.yaw, c1,
+    ex = pipeline.execute_grasp(stages.hands_for("both"), cube.spec, np.asarray(cube.pos), cube.yaw, c1,
                                 dataclasses.replace(cfg.validation, table_z=s.table_z), frames=0,
-                                obstacles=[(sp, p, runner._yaw_quat(y)) for sp, p, y in others])
+                                obstacles=[(sp, p, objects.yaw_quat(y)) for sp, p, y in others])
     assert ex["verdict"] == {k: r.execution[k] for k in ex["verdict"]}
 
 
@@ -189,7 +190,7 @@ def test_both_hands_only_where_planned(frame):
 
 
 def test_jittered_neighbours_move_sideways_but_never_closer():
-    """runner._jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
+    """scene_model.jittered (PipelineConfig.obstacle_jitter): horizontal offsets within 2 sigma, heights kept,
     and no neighbour ends closer to the target or to another neighbour than both their bounding cylinders
     allow or the perceived scene had them."""
     from jaxhand.world import objects
@@ -199,12 +200,12 @@ def test_jittered_neighbours_move_sideways_but_never_closer():
     target = (cube, np.array([0.0, 0.0, objects.object_rest_z(cube)]))
     obs = [(cup, np.array([0.075, 0.0, objects.object_rest_z(cup)]), None),        # close to the cube
            (cube, np.array([-0.2, 0.1, objects.object_rest_z(cube)]), None)]       # far from everything
-    feet = [runner._footprint(sp, p) for sp, p, _ in obs]
-    t_xy, t_r, _ = runner._footprint(*target)
+    feet = [scene_model.footprint(sp, p) for sp, p, _ in obs]
+    t_xy, t_r, _ = scene_model.footprint(*target)
     rng = np.random.default_rng(0)
     moved = 0
     for _ in range(50):
-        out = runner._jittered(obs, 0.003, rng, target)
+        out = scene_model.jittered(obs, 0.003, rng, target)
         for (sp, p, _), (_, p0, _), (xy, r, _) in zip(out, obs, feet):
             d = p - p0
             assert d[2] == 0.0 and np.all(np.abs(d[:2]) <= 0.006 + 1e-12)
@@ -400,7 +401,7 @@ def test_one_hypothesis_is_the_perceived_object_only(frame):
     from jaxhand.world import objects
     for kind in objects.CLASSES:
         sp = objects.sample_object(kind, np.random.default_rng(5))
-        (big, pos, quat), = runner._padded([(sp, np.array([0.1, 0.2, objects.object_rest_z(sp, 0.75)]), None)],
+        (big, pos, quat), = scene_model.padded([(sp, np.array([0.1, 0.2, objects.object_rest_z(sp, 0.75)]), None)],
                                              0.004)
         assert big == objects.inflated(sp, 0.004) and quat is None
         np.testing.assert_allclose(pos, [0.1, 0.2, objects.object_rest_z(big, 0.75)], atol=1e-12)

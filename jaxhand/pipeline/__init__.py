@@ -1,14 +1,27 @@
 """The seed's Figure 1 system as one call, :func:`run`: an RGB-D frame in, a validated and executed grasp of
-the detected object out (:mod:`.runner` documents the stages).
+the detected object out, as a chain of named stages (:mod:`.stages`: perceive, plan, validate, select, refine,
+execute) over typed inputs and outputs.
+
+  config       PipelineConfig, the statuses, the settings resolved once per frame (FrameSettings)
+  stages       the stages and their dataclasses
+  scene_model  what the validation simulates around the target (hypotheses, padded neighbours, static boxes)
+  selection    margins to the success bounds, neighbours spared, the choice over hypotheses
+  execute      the chosen grasp run once more and rendered
+  result       PipelineResult and the chosen grasp's record
+  runner       run
 
 Imports every lower room (kinematics, world, perception, planning, sim); only :mod:`jaxhand.app` imports it.
 """
-from jaxhand.pipeline.runner import (STATUS_NO_GRASP, STATUS_NO_IK, STATUS_NO_TARGET, STATUS_NOTHING, STATUS_OK,
-                                     STATUS_UNREACHABLE, PipelineConfig, PipelineResult, check_frame,
-                                     choose_target, default_config, execute_grasp, grasp_candidates, listed,
-                                     localize_detections, margin_choice, run, spared, verdict_margins)
+from jaxhand.perception.targets import choose_target, listed, localize_detections
+from jaxhand.pipeline.config import (STATUS_NO_GRASP, STATUS_NO_IK, STATUS_NO_TARGET, STATUS_NOTHING, STATUS_OK,
+                                     STATUS_UNREACHABLE, FrameSettings, PipelineConfig, default_config, resolve)
+from jaxhand.pipeline.execute import execute_grasp
+from jaxhand.pipeline.result import PipelineResult, grasp_candidates
+from jaxhand.pipeline.runner import run
+from jaxhand.pipeline.selection import margin_choice, spared, verdict_margins
+from jaxhand.pipeline.stages import check_frame
 
-__all__ = ["PipelineConfig", "default_config", "PipelineResult", "check_frame", "run", "execute_grasp",
-           "grasp_candidates", "listed", "localize_detections", "choose_target", "STATUS_OK", "STATUS_NOTHING",
-           "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK", "STATUS_NO_GRASP", "verdict_margins",
-           "margin_choice", "spared"]
+__all__ = ["PipelineConfig", "default_config", "FrameSettings", "resolve", "PipelineResult", "check_frame", "run",
+           "execute_grasp", "grasp_candidates", "listed", "localize_detections", "choose_target", "STATUS_OK",
+           "STATUS_NOTHING", "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK", "STATUS_NO_GRASP",
+           "verdict_margins", "margin_choice", "spared"]

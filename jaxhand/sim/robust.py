@@ -11,7 +11,7 @@ import numpy as np
 
 from jaxhand.planning.candidates import GraspCandidates
 from jaxhand.sim.validator import (GraspValidator, ValidationConfig, ValidationResult, _c_records,
-                                   _cpu_device)
+                                   _check_engine, _cpu_device)
 
 __all__ = ["RobustValidator"]
 
@@ -209,3 +209,7 @@ class RobustValidator:
     def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
         """MJX verdicts ``[K, B]`` (see :meth:`run_mjx`)."""
         return self.run_mjx(cands)[1]
+
+    def validate(self, cands: GraspCandidates, engine: str = "mjx") -> ValidationResult:
+        """Verdicts ``[K, B]`` on ``engine``: "mjx" (:meth:`validate_mjx`) or "c" (:meth:`validate_c`)."""
+        return {"mjx": self.validate_mjx, "c": self.validate_c}[_check_engine(engine)](cands)

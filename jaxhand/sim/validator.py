@@ -343,6 +343,12 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         f"<actuator>\n{chr(10).join(p.actuator for p in all_parts)}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
 
 
+def _check_engine(engine: str) -> str:
+    if engine not in ("mjx", "c"):
+        raise ValueError(f"engine must be 'mjx' or 'c', got {engine!r}")
+    return engine
+
+
 def _mjx():
     """``mujoco.mjx``, imported without the lines its optional Warp backend prints to stdout when NVIDIA Warp is
     not installed ("Failed to import warp: ..."): jaxhand runs MJX's JAX backend only, so they are noise in a
@@ -744,6 +750,10 @@ class GraspValidator:
     def validate_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
         """MuJoCo C verdicts ``[B]`` (see :meth:`run_c`)."""
         return self.run_c(cands, nthread=nthread, chunk=chunk)[1]
+
+    def validate(self, cands, engine: str = "mjx") -> ValidationResult:
+        """Verdicts ``[B]`` on ``engine``: "mjx" (:meth:`validate_mjx`) or "c" (:meth:`validate_c`)."""
+        return {"mjx": self.validate_mjx, "c": self.validate_c}[_check_engine(engine)](cands)
 
     # -- verdict -----------------------------------------------------------------------------------------
     def hand_lowest_z(self, qpos):

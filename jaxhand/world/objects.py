@@ -640,3 +640,9 @@ def object_mjcf(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, 
     return (f'<mujoco model="{name}">\n<asset>\n{object_asset_xml(spec, name)}\n</asset>\n<worldbody>\n'
             '<light pos="0 0 2" dir="0 0 -1"/>\n'
             f'{floor_xml}\n{object_body_xml(spec, name, pos, quat, **body_kwargs)}\n</worldbody>\n</mujoco>\n')
+
+
+def yaw_quat(yaw: float) -> tuple:
+    """MuJoCo quaternion (w, x, y, z) of a rotation by ``yaw`` radians about the world z axis (how an object
+    stands on the table)."""
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
