@@ -308,7 +308,7 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
     with pytest.raises(ValueError, match="at least one"):
         sim.RobustValidator(r["hand"], [])
     with pytest.raises(ValueError, match="geometry"):
-        r["rv"]._mjx_rows()                                  # the heavy hypothesis is bigger
+        r["rv"].mjx_rows()                                  # the heavy hypothesis is bigger
     bspec = objects.ObjectSpec("ball", (0.03,))
     ball = (bspec, (0.12, 0.0, objects.object_rest_z(bspec)), None)
     with pytest.raises(ValueError, match="one obstacle list per hypothesis"):
@@ -387,7 +387,7 @@ def test_mjx_import_prints_no_warp_noise():
     import subprocess
     import sys
 
-    code = "import jaxhand.sim.validator as s; m = s._mjx(); assert m.__name__ == 'mujoco.mjx'; print('ok')"
+    code = "from jaxhand.sim import engines as s; m = s.import_mjx(); assert m.__name__ == 'mujoco.mjx'; print('ok')"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert out.returncode == 0, out.stderr

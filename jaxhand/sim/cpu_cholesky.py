@@ -7,7 +7,7 @@ XLA's intra-op thread pool and blocks the pool thread it runs on until they fini
 concurrently (the mass matrix's and the Hessian's factorizations of one step do not depend on each other) can
 each take a thread and then wait forever for the chunks queued behind them: on a 2-core machine (a pool of two
 threads) ``jaxhand grasp`` hung for good in its validation on a rendered 128 x 160 frame, every thread of the
-process asleep (session 22; ``tests/test_cpu_cholesky.py`` has a reproducer). ``--xla_cpu_multi_thread_eigen=false``
+process asleep (``tests/test_cpu_cholesky.py`` has a reproducer). ``--xla_cpu_multi_thread_eigen=false``
 does not help; jaxlib 0.11 runs the chunks inline in open-source builds, but Python 3.11 has no jaxlib 0.11.
 
 :func:`install` lowers a batched Cholesky on the CPU as a loop (``lax.map``) of single-matrix LAPACK calls,

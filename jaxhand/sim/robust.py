@@ -2,16 +2,18 @@
 call), for choosing the grasp that holds across what one view of the object cannot pin down."""
 from __future__ import annotations
 
+import time
 from typing import Optional
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from jaxhand.planning.candidates import GraspCandidates
-from jaxhand.sim.validator import (GraspValidator, ValidationConfig, ValidationResult, _c_records,
-                                   _check_engine, _cpu_device)
+from jaxhand.sim.config import ValidationConfig, check_engine
+from jaxhand.sim.engines import cpu_device
+from jaxhand.sim.validator import GraspValidator
+from jaxhand.sim.verdict import ValidationResult
 
 __all__ = ["RobustValidator"]
 
@@ -73,14 +75,9 @@ class RobustValidator:
     def _reshape(self, res: ValidationResult, B: int) -> ValidationResult:
         return jax.tree.map(lambda x: jnp.reshape(x, (self.K, B)), res)
 
-    def _evaluate(self, records, z0, xy0):
-        if self._eval_fn is None:
-            self._eval_fn = jax.jit(self.validators[0].evaluate)
-        return self._eval_fn(records, z0, xy0)
-
     def _obstacle_xy0(self, B: int) -> np.ndarray:
         """``[K * B, n, 2]`` each row's initial obstacle positions (its hypothesis's obstacles)."""
-        return np.repeat(np.stack([np.asarray(v._obstacle_xy0) for v in self.validators]), B, axis=0)
+        return np.repeat(np.stack([v.vm.obstacle_xy0 for v in self.validators]), B, axis=0)
 
     def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None):
         """All ``K * B`` rollouts in one ``mujoco.rollout`` call (threads: ``nthread``, default all CPUs).
@@ -88,51 +85,37 @@ class RobustValidator:
         Returns: ``(records, ValidationResult)``; records as :meth:`GraspValidator.run_c` with ``K * B`` rows
         (hypothesis-major), verdict fields shaped ``[K, B]``.
         """
-        import os
-        import time
-
-        from mujoco import rollout
-
         t_start = time.perf_counter()
         v0 = self.validators[0]
-        cpu = _cpu_device()
+        engine = v0.engines["c"]
+        cpu = cpu_device()
         with jax.default_device(cpu):
-            c = jax.device_put(v0._checked(cands), cpu)
-            ctrl, qpos0, bad = v0._c_inputs(c)
-        B, K, T = c.batch_size, self.K, self.T
-        ctrl = np.asarray(ctrl, np.float64)
-        qpos0 = np.asarray(qpos0, np.float64)
-        m0 = v0.model_c
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        st0 = np.zeros(mujoco.mj_stateSize(m0, spec))
-        mujoco.mj_getState(m0, mujoco.MjData(m0), st0, spec)
-        nq, nv = m0.nq, m0.nv
+            c = jax.device_put(v0.checked(cands), cpu)
+            ctrl, qpos0, bad = engine.inputs(c)
+        B, K = c.batch_size, self.K
+        ctrl, qpos0 = np.asarray(ctrl, np.float64), np.asarray(qpos0, np.float64)
+        st0 = engine.initial_state()
+        o, nq = v0.layout.object_qpos, v0.model_c.nq
         ctrls, inits, models = [], [], []
-        for k, v in enumerate(self.validators):
+        for v in self.validators:
             ck_ = ctrl.copy()
             # the disturbance is per kilogram of this hypothesis (the same float32 value its own controls have)
-            ck_[..., -3:] = np.sign(ck_[..., -3:]) * np.float64(np.float32(v.force))
+            d = v.layout.disturb_ctrl
+            ck_[..., d:d + 3] = np.sign(ck_[..., d:d + 3]) * np.float64(np.float32(v.force))
             q = qpos0.copy()
-            q[:, v0._o:] = v.model_c.qpos0[v0._o:]        # this hypothesis's object (and the obstacles) at rest
+            q[:, o:] = v.model_c.qpos0[o:]        # this hypothesis's object (and the obstacles) at rest
             init = np.tile(st0, (B, 1))
             init[:, 1:1 + nq] = q
             ctrls.append(ck_)
             inits.append(init)
             models += [v.model_c] * B
-        ctrl_all, init_all = np.concatenate(ctrls), np.concatenate(inits)
-        nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
         t1 = time.perf_counter()
-        with rollout.Rollout(nthread=nthread) as r:
-            st, se = r.rollout(models, [mujoco.MjData(m0) for _ in range(max(nthread, 1))], init_all, ctrl_all)
+        st, se = engine.rollout_models(models, np.concatenate(inits), np.concatenate(ctrls), nthread)
         t2 = time.perf_counter()
-        ck = np.asarray(self.config.checkpoints)
-        expect = (np.arange(1, T + 1) * m0.opt.timestep)[None]
-        q, pen, vmax, reset = _c_records(st, se, ck, v0._sensor_adrs, nq, nv, expect, m0.opt.timestep)
+        q, pen, vmax, reset = engine.records_of(st, se)
         records = dict(qpos=q.astype(np.float32), penetration=pen.astype(np.float32),
                        max_speed=vmax.astype(np.float32), reset=reset, invalid=np.tile(np.asarray(bad), K))
-        z0 = np.repeat(self.object_z0, B)
-        with jax.default_device(cpu):
-            res = jax.block_until_ready(self._evaluate(jax.device_put(records, cpu), z0, self._obstacle_xy0(B)))
+        res = v0.evaluate_on_cpu(records, np.repeat(self.object_z0, B), self._obstacle_xy0(B))
         self.last_c_timing = dict(total=time.perf_counter() - t_start, rollout=t2 - t1)
         return records, self._reshape(res, B)
 
@@ -141,14 +124,14 @@ class RobustValidator:
         return self.run_c(cands, nthread=nthread)[1]
 
     # -- MJX ---------------------------------------------------------------------------------------------
-    def _mjx_rows(self):
+    def mjx_rows(self):
         """Per-hypothesis object parameters for MJX rows: (qpos of the object's free joint [K, 7], dict of the
         object's model rows [K, ...] (mass, inertia, inverse weights, disturbance motor ranges, geom
-        friction), force [K], the free joint's dof slice)."""
+        friction), force [K]).
+
+        Raises: ValueError when a hypothesis's object geometry differs from hypothesis 0's."""
         v0 = self.validators[0]
-        m0 = v0.model
-        ob = v0.object_body
-        og = v0.object_geoms
+        m0, ob, og = v0.model, v0.object_body, v0.object_geoms
         for v in self.validators[1:]:
             m = v.model
             if not (np.allclose(m.geom_size[og], m0.geom_size[og]) and np.allclose(m.geom_pos[og], m0.geom_pos[og])
@@ -156,35 +139,31 @@ class RobustValidator:
                 raise ValueError("MJX hypotheses must share the nominal object's geometry (sample them with "
                                  "vary_size=False); only mass, friction and pose may differ")
         qo = np.stack([v.model.qpos0[v0.q_object] for v in self.validators])
-        dofs = slice(int(m0.jnt_dofadr[m0.joint("object_free").id]), int(m0.jnt_dofadr[m0.joint("object_free").id]) + 6)
+        dofs, d = v0.layout.object_dofs, v0.layout.disturb_ctrl
         # mass-dependent model constants as well: the inverse weights set the contacts' softness (MuJoCo's
         # constraint regularization), the disturbance motors' range scales with the mass
         rows = dict(body_mass=np.array([v.model.body_mass[ob] for v in self.validators]),
                     body_inertia=np.stack([v.model.body_inertia[ob] for v in self.validators]),
                     body_invweight0=np.stack([v.model.body_invweight0[ob] for v in self.validators]),
                     dof_invweight0=np.stack([v.model.dof_invweight0[dofs] for v in self.validators]),
-                    actuator_ctrlrange=np.stack([v.model.actuator_ctrlrange[-3:] for v in self.validators]),
+                    actuator_ctrlrange=np.stack([v.model.actuator_ctrlrange[d:d + 3] for v in self.validators]),
                     geom_friction=np.stack([v.model.geom_friction[og] for v in self.validators]))
-        return qo, rows, self.force, dofs
+        return qo, rows, self.force
 
     def _mjx_run(self, mx, c, qo, rows, force):
         v0 = self.validators[0]
-        c, invalid = v0._sanitize(c)
-        ob, og = int(v0.object_body), jnp.asarray(v0.object_geoms)
-        dofs = self._dofs
-        nu = v0.model.nu
-        where = dict(body_mass=ob, body_inertia=ob, body_invweight0=ob, dof_invweight0=dofs,
-                     actuator_ctrlrange=slice(nu - 3, nu), geom_friction=og)
+        engine = v0.engines["mjx"]
+        d = v0.layout.disturb_ctrl
+        where = dict(body_mass=v0.object_body, body_inertia=v0.object_body, body_invweight0=v0.object_body,
+                     dof_invweight0=v0.layout.object_dofs, actuator_ctrlrange=slice(d, d + 3),
+                     geom_friction=jnp.asarray(v0.object_geoms))
 
-        def one(c1, qo1, r1, force1):
+        def one(mx, c1, qo1, r1, force1):
             mx1 = mx.replace(**{k: getattr(mx, k).at[where[k]].set(r1[k].astype(getattr(mx, k).dtype))
                                 for k in r1})
-            return v0._rollout_one(mx1, c1, qpos_object=qo1, force=force1)
+            return engine.rollout_one(mx1, c1, qpos_object=qo1, force=force1)
 
-        rec_q, rec_p, vmax = jax.vmap(one)(c, qo, rows, force)
-        records = dict(qpos=rec_q, penetration=rec_p, max_speed=vmax,
-                       reset=jnp.zeros(rec_p.shape[0], bool), invalid=invalid)
-        return records
+        return engine.run(mx, c, per_row=(qo, rows, force), rollout=one)
 
     def run_mjx(self, cands: GraspCandidates):
         """All ``K * B`` rollouts in one MJX call (see the class docstring).
@@ -195,15 +174,18 @@ class RobustValidator:
         if self.per_hypothesis_obstacles:
             raise ValueError("per-hypothesis obstacles need the C engine (MJX runs every row on hypothesis 0's "
                              "model)")
-        c = self.validators[0]._checked(cands)
+        v0 = self.validators[0]
+        c = v0.checked(cands)
         B, K = c.batch_size, self.K
-        qo, rows, force, self._dofs = self._mjx_rows()
-        rep = lambda x: jnp.asarray(np.repeat(x, B, axis=0), jnp.float32)
+        qo, rows, force = self.mjx_rows()
+        rep = lambda x: jnp.asarray(np.repeat(x, B, axis=0), jnp.float32)  # noqa: E731
         c_all = type(c).concatenate([c] * K)
         if self._mjx_fn is None:
             self._mjx_fn = jax.jit(self._mjx_run)
-        records = self._mjx_fn(self.validators[0].mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
-        res = self._evaluate(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))
+        records = self._mjx_fn(v0.mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
+        if self._eval_fn is None:
+            self._eval_fn = jax.jit(v0.verdict)
+        res = self._eval_fn(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))
         return records, self._reshape(res, B)
 
     def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
@@ -212,4 +194,4 @@ class RobustValidator:
 
     def validate(self, cands: GraspCandidates, engine: str = "mjx") -> ValidationResult:
         """Verdicts ``[K, B]`` on ``engine``: "mjx" (:meth:`validate_mjx`) or "c" (:meth:`validate_c`)."""
-        return {"mjx": self.validate_mjx, "c": self.validate_c}[_check_engine(engine)](cands)
+        return {"mjx": self.validate_mjx, "c": self.validate_c}[check_engine(engine)](cands)

@@ -1,0 +1,266 @@
+"""The two engines a validation runs on, behind one interface: ``run(cands) -> records`` of the checkpoint
+states (``qpos [B, 3, nq]``, ``penetration [B, 3]``, ``max_speed [B]``, ``reset [B]``, ``invalid [B]``), the
+input of :class:`~jaxhand.sim.verdict.Verdict`.
+
+  :class:`MJXEngine`  ``jit(vmap(scan(mjx.step)))`` over the candidates, the schedule computed in-graph;
+  :class:`CEngine`    MuJoCo's C engine: ``mujoco.rollout`` over chunks of candidates on all CPU threads, the
+                      schedule precomputed (:func:`jaxhand.sim.schedule.controls`); or one candidate stepped
+                      in Python (:meth:`CEngine.step_through`), e.g. to render it.
+
+Both read checkpoint ``i`` as the state after ``i`` steps (see :mod:`jaxhand.sim.verdict`).
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import sys
+import time
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from jaxhand.sim import cpu_cholesky as _cpu_cholesky
+from jaxhand.sim import schedule as _schedule
+from jaxhand.sim.model import ValidationModel
+
+# MJX's batched Choleskys on the CPU: a loop of single-matrix LAPACK calls, not jaxlib 0.10's pool fan-out,
+# which deadlocked a 2-core machine's validation (jaxhand.sim.cpu_cholesky)
+_cpu_cholesky.install()
+
+__all__ = ["MJXEngine", "CEngine", "import_mjx", "cpu_device", "c_records"]
+
+
+def import_mjx():
+    """``mujoco.mjx``, imported without the lines its optional Warp backend prints to stdout when NVIDIA Warp is
+    not installed ("Failed to import warp: ..."): jaxhand runs MJX's JAX backend only, so they are noise in a
+    user's output. Anything else the import prints is passed on."""
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    rest = [ln for ln in buf.getvalue().splitlines()
+            if not ln.startswith(("Failed to import warp:", "Failed to import mujoco_warp:"))]
+    if rest:
+        print("\n".join(rest))
+    return mjx
+
+
+def cpu_device():
+    """The host CPU device (the C path's JAX helpers run there), or the default device if JAX hides it."""
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return jax.devices()[0]
+
+
+def c_records(st, se, ck, adrs, nq, nv, expect, dt):
+    """Checkpoint records of C rollouts: rollout ``state [n, T, nstate]`` and ``sensordata [n, T, ns]`` ->
+    (qpos at the checkpoints [n, K, nq], hand-object penetration [n, K] (the deepest over the contact sensors
+    at ``adrs``, one per hand), max |qvel| [n], reset [n])."""
+    q = st[:, ck - 1, 1:1 + nq]
+    pen = np.zeros(q.shape[:2])
+    for adr in adrs:
+        found = se[:, ck, adr] > 0
+        pen = np.maximum(pen, np.where(found, np.maximum(-se[:, ck, adr + 1], 0.0), 0.0))
+    vel = np.abs(st[:, :, 1 + nq:1 + nq + nv])
+    vmax = np.where(np.isfinite(vel).all(axis=(1, 2)), vel.max(axis=(1, 2)), np.inf)
+    reset = np.any(np.abs(st[:, :, 0] - expect) > 0.5 * dt, axis=1)
+    return q, pen, vmax, reset
+
+
+class MJXEngine:
+    """MJX runs of a :class:`~jaxhand.sim.model.ValidationModel`."""
+
+    name = "mjx"
+
+    def __init__(self, vm: ValidationModel):
+        self.vm = vm
+        self._model = None
+
+    @property
+    def model(self):
+        """The MJX model (built on first use, then cached). Built under ``jax.ensure_compile_time_eval`` so
+        that a first use inside a ``jit`` / ``shard_map`` trace still caches concrete device arrays, not that
+        trace's tracers (which would leak into every later call).
+
+        Raises: RuntimeError if the build still produced tracers (nothing is cached then)."""
+        if self._model is None:
+            mjx = import_mjx()
+            with jax.ensure_compile_time_eval():
+                mx = mjx.put_model(self.vm.model)
+            if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(mx)):
+                raise RuntimeError("GraspValidator.mjx_model was built inside a JAX trace and holds tracers; "
+                                   "touch validator.mjx_model once outside jit / shard_map first")
+            self._model = mx
+        return self._model
+
+    def rollout_one(self, mx, c1, qpos_object=None, force=None):
+        """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|)`` at the
+        checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial free-joint pose instead of the
+        model's; ``force``: the disturbance magnitude instead of this object's."""
+        mjx = import_mjx()
+        vm, lay = self.vm, self.vm.layout
+        ck = jnp.asarray(vm.config.checkpoints, jnp.int32)
+        obj_g, hand_g = jnp.asarray(vm.object_geoms), jnp.asarray(vm.hand_geoms)
+        force = vm.force if force is None else force
+        d = mjx.make_data(mx)
+        q0 = _schedule.initial_qpos(lay, vm.config, c1)
+        if qpos_object is not None:
+            q0 = q0.at[lay.q_object].set(qpos_object)
+        d = d.replace(qpos=q0.astype(d.qpos.dtype))
+        nq = d.qpos.shape[0]
+
+        def body(carry, i):
+            d, rec_q, rec_p, vmax = carry
+            qpre = d.qpos
+            ctrl = _schedule.controls_at(lay, vm.config, c1, i.astype(jnp.float32), force)
+            d = mjx.step(mx, d.replace(ctrl=ctrl.astype(d.ctrl.dtype)))
+            con = d._impl.contact
+            ho = ((jnp.isin(con.geom1, obj_g) & jnp.isin(con.geom2, hand_g))
+                  | (jnp.isin(con.geom2, obj_g) & jnp.isin(con.geom1, hand_g)))
+            pen = jnp.max(jnp.where(ho, -con.dist, 0.0), initial=0.0)
+            hit = i == ck                                           # [K]
+            rec_q = jnp.where(hit[:, None], qpre[None, :], rec_q)
+            rec_p = jnp.where(hit, pen, rec_p)
+            v = jnp.max(jnp.abs(d.qvel))
+            vmax = jnp.where(jnp.isfinite(v), jnp.maximum(vmax, v), jnp.inf)
+            return (d, rec_q, rec_p, vmax), None
+
+        K = len(vm.config.checkpoints)
+        init = (d, jnp.zeros((K, nq), d.qpos.dtype), jnp.zeros((K,), d.qpos.dtype), jnp.zeros((), d.qpos.dtype))
+        (d, rec_q, rec_p, vmax), _ = jax.lax.scan(body, init, jnp.arange(vm.T, dtype=jnp.int32))
+        return rec_q, rec_p, vmax
+
+    def run(self, mx, c, per_row=(), rollout=None):
+        """Records of checked candidates ``c`` ``[B]`` on MJX model ``mx`` (traceable; callers jit it).
+
+        ``rollout(mx, c1, *row)`` (default :meth:`rollout_one`) runs one candidate with its rows of the
+        ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object hypothesis."""
+        c, invalid = _schedule.sanitize(c)
+        fn = self.rollout_one if rollout is None else rollout
+        rec_q, rec_p, vmax = jax.vmap(fn, in_axes=(None, 0) + (0,) * len(per_row))(mx, c, *per_row)
+        return dict(qpos=rec_q, penetration=rec_p, max_speed=vmax, reset=jnp.zeros(rec_p.shape[0], bool),
+                    invalid=invalid)
+
+
+class CEngine:
+    """MuJoCo C runs of a :class:`~jaxhand.sim.model.ValidationModel` (its ``model_c``, with the contact
+    sensors); the schedule's controls come from one jitted JAX function on the host CPU."""
+
+    name = "c"
+
+    def __init__(self, vm: ValidationModel):
+        self.vm = vm
+        self._inputs_fn = None
+        self.last_timing = None
+
+    def inputs(self, c):
+        """``(controls [B, T, nu], initial qpos [B, nq], invalid [B])`` float32 / bool of checked candidates
+        ``c`` (:func:`jaxhand.sim.schedule.controls`; jitted once per batch size)."""
+        if self._inputs_fn is None:
+            vm = self.vm
+            self._inputs_fn = jax.jit(lambda c: _schedule.controls(vm.layout, vm.config, c, vm.force))
+        return self._inputs_fn(c)
+
+    def initial_state(self, m=None) -> np.ndarray:
+        """``[nstate]`` float64 full physics state of model ``m`` (default this model's) at rest."""
+        m = self.vm.model_c if m is None else m
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        st0 = np.zeros(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, mujoco.MjData(m), st0, spec)
+        return st0
+
+    def records_of(self, state, sensordata) -> tuple:
+        """``(qpos [n, K, nq], penetration [n, K], max |qvel| [n], reset [n])`` of rollout outputs
+        ``state [n, T, nstate]`` and ``sensordata [n, T, ns]`` (:func:`c_records`)."""
+        m = self.vm.model_c
+        expect = (np.arange(1, self.vm.T + 1) * m.opt.timestep)[None]
+        return c_records(state, sensordata, np.asarray(self.vm.config.checkpoints), self.vm.layout.sensors, m.nq,
+                         m.nv, expect, m.opt.timestep)
+
+    def run(self, c, nthread: Optional[int] = None, chunk: int = 1024) -> dict:
+        """Records of checked candidates ``c`` (on the CPU device) through ``mujoco.rollout`` with ``nthread``
+        threads (default: all CPUs), ``chunk`` candidates per rollout call (bounds the state buffers: chunk x T
+        x nstate float64; the last chunk is padded so the controls compile once). ``last_timing``: seconds of
+        the rollouts and of the rest."""
+        from mujoco import rollout
+
+        if chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        m, T, K = self.vm.model_c, self.vm.T, len(self.vm.config.checkpoints)
+        nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        B = c.batch_size
+        st0 = self.initial_state()
+        out_q, out_p = np.zeros((B, K, m.nq)), np.zeros((B, K))
+        vmax, reset, invalid = np.zeros(B), np.zeros(B, bool), np.zeros(B, bool)
+        datas = [mujoco.MjData(m) for _ in range(max(nthread, 1))]
+        n = min(chunk, B)
+        state, sens = np.empty((n, T, st0.size)), np.empty((n, T, m.nsensordata))
+        t_prep = t_sim = 0.0
+        with rollout.Rollout(nthread=nthread) as r:
+            for b0 in range(0, B, n):
+                t0 = time.perf_counter()
+                b1 = min(B, b0 + n)
+                k = b1 - b0
+                with jax.default_device(cpu_device()):
+                    ctrl, qpos0, bad = self.inputs(c[np.minimum(np.arange(b0, b0 + n), B - 1)])
+                invalid[b0:b1] = np.asarray(bad)[:k]
+                init = np.tile(st0, (k, 1))
+                init[:, 1:1 + m.nq] = np.asarray(qpos0, np.float64)[:k]
+                st, se = state[:k], sens[:k]
+                t1 = time.perf_counter()
+                r.rollout(m, datas, init, np.asarray(ctrl, np.float64)[:k], state=st, sensordata=se)
+                t2 = time.perf_counter()
+                out_q[b0:b1], out_p[b0:b1], vmax[b0:b1], reset[b0:b1] = self.records_of(st, se)
+                t_prep += (t1 - t0) + (time.perf_counter() - t2)
+                t_sim += t2 - t1
+        self.last_timing = dict(rollout=t_sim, io=t_prep)
+        return dict(qpos=out_q.astype(np.float32), penetration=out_p.astype(np.float32),
+                    max_speed=vmax.astype(np.float32), reset=reset, invalid=invalid)
+
+    def rollout_models(self, models, init, ctrl, nthread: Optional[int] = None) -> tuple:
+        """One ``mujoco.rollout`` call over rows on their own models (``models`` [n] MjModels of this model's
+        sizes, ``init`` [n, nstate], ``ctrl`` [n, T, nu] float64): ``(state, sensordata)``."""
+        from mujoco import rollout
+
+        nthread = (os.cpu_count() or 1) if nthread is None else int(nthread)
+        with rollout.Rollout(nthread=nthread) as r:
+            return r.rollout(models, [mujoco.MjData(self.vm.model_c) for _ in range(max(nthread, 1))], init, ctrl)
+
+    def step_through(self, c1, on_step: Optional[Callable] = None) -> dict:
+        """One checked candidate ``c1`` ``[1]`` stepped in Python with ``mj_step`` (bit-identical to its
+        rollout), calling ``on_step(t, data)`` before step ``t`` (e.g. to render it). Returns its records."""
+        vm = self.vm
+        m = vm.model_c
+        with jax.default_device(cpu_device()):
+            ctrl, qpos0, bad = (np.asarray(x) for x in self.inputs(c1))
+        d = mujoco.MjData(m)
+        d.qpos[:] = np.asarray(qpos0, np.float64)[0]
+        ctrl = np.asarray(ctrl, np.float64)[0]
+        ck = list(vm.config.checkpoints)
+        rec_q, rec_p = np.zeros((len(ck), m.nq)), np.zeros(len(ck))
+        vmax, reset = 0.0, False
+        for t in range(vm.T):
+            if on_step is not None:
+                on_step(t, d)
+            d.ctrl[:] = ctrl[t]
+            mujoco.mj_step(m, d)
+            # checkpoint k = state after k steps (recorded after step k); its contact sensor is computed by
+            # step k + 1 at that state (as the rollout's rows k - 1 and k)
+            for i, c in enumerate(ck):
+                if t + 1 == c:
+                    rec_q[i] = d.qpos
+                if t == c:     # the deepest of each hand's hand-object contacts
+                    rec_p[i] = max([max(-d.sensordata[a + 1], 0.0) if d.sensordata[a] > 0 else 0.0
+                                    for a in vm.layout.sensors])
+            vel = np.abs(d.qvel)
+            vmax = max(vmax, float(vel.max())) if np.all(np.isfinite(vel)) else math.inf
+            reset |= abs(d.time - (t + 1) * m.opt.timestep) > 0.5 * m.opt.timestep
+        return dict(qpos=rec_q[None].astype(np.float32), penetration=rec_p[None].astype(np.float32),
+                    max_speed=np.array([vmax], np.float32), reset=np.array([reset]), invalid=bad[:1])
