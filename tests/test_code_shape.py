@@ -9,14 +9,6 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("jaxhand",)
 MAX_FUNCTION, MAX_CLASS = 100, 300
 
-# oversize definitions still being taken apart: "path:qualified name" -> its length today (may only shrink)
-KNOWN: dict[str, int] = {
-    "jaxhand/planning/grasp.py:plan_grasps": 126,
-    "jaxhand/kinematics/hand.py:HandModel": 319,
-    "jaxhand/world/mjcf.py:hand_parts": 169,
-}
-
-
 def oversize(source: str, where: str) -> dict:
     """``{"where:qualified.name": lines}`` of the functions over MAX_FUNCTION and classes over MAX_CLASS."""
     out = {}
@@ -43,8 +35,7 @@ def test_no_long_functions_or_classes():
     for pkg in PACKAGES:
         for path in sorted((ROOT / pkg).rglob("*.py")):
             found.update(oversize(path.read_text(), str(path.relative_to(ROOT))))
-    new = {k: v for k, v in found.items() if k not in KNOWN or v > KNOWN[k]}
-    assert not new, "functions over 100 lines / classes over 300: " + ", ".join(f"{k} ({v})" for k, v in new.items())
+    assert not found, "functions over 100 lines / classes over 300: " + ", ".join(f"{k} ({v})" for k, v in found.items())
 
 
 def test_checker_counts_lines():

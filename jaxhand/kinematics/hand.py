@@ -65,7 +65,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -478,42 +477,47 @@ class HandModel:
 
     # -- tree form for URDF / MJCF ----------------------------------------------------------------------
     def body_tree(self, prefix: str = "") -> list[dict]:
-        """The hand as a kinematic tree (float64 NumPy), the form URDF and MJCF use.
+        """The hand as a kinematic tree (float64 NumPy), the form URDF and MJCF use (:func:`body_tree`)."""
+        return body_tree(self, prefix)
 
-        Returns a list of dicts in parent-before-child order with keys ``name`` (link/body), ``parent`` (``None``
-        for the base), ``T`` (``[4, 4]`` parent link <- this link's frame at q = 0; the joint, if any, sits at
-        this frame's origin), ``joint`` (joint name or ``None`` for fixed), ``axis`` ((0, 0, 1): joints move
-        about the local z axis), ``range`` ((lower, upper) radians or ``None``), ``q_index`` (index into q or
-        ``None``). Links: ``{prefix}base``, ``wrist_link``, ``palm``, ``{finger}_link{0..3}`` (the link after
-        each joint), ``{finger}_tip`` (fixed fingertip frame). Link frames: the link after joint i is D-H frame
-        i-1 rotated by ``q_i`` about its z (``pre``/``post`` of ``DHChain.split_transforms``).
-        """
-        P = prefix
-        lo = np.asarray(self.lower, np.float64)
-        hi = np.asarray(self.upper, np.float64)
-        wpre, wpost = self.wrist.split_transforms()
-        fpre, fpost = self.fingers.split_transforms()
-        mount = np.asarray(self.mount, np.float64)
-        wbase = np.asarray(self.wrist.base, np.float64)
-        wtool = np.asarray(self.wrist.tool, np.float64)
-        fbase = np.asarray(self.fingers.base, np.float64)
-        ftool = np.asarray(self.fingers.tool, np.float64)
-        out = [dict(name=f"{P}base", parent=None, T=mount, joint=None, axis=None, range=None, q_index=None)]
-        out.append(dict(name=f"{P}wrist_link", parent=f"{P}base", T=wbase @ wpre[0], joint=f"{P}wrist",
-                        axis=(0.0, 0.0, 1.0), range=(lo[0], hi[0]), q_index=0))
-        out.append(dict(name=f"{P}palm", parent=f"{P}wrist_link", T=wpost[0] @ wtool, joint=None, axis=None,
+
+def body_tree(hand, prefix: str = "") -> list[dict]:
+    """``hand`` as a kinematic tree (float64 NumPy), the form URDF and MJCF use.
+
+    Returns a list of dicts in parent-before-child order with keys ``name`` (link/body), ``parent`` (``None``
+    for the base), ``T`` (``[4, 4]`` parent link <- this link's frame at q = 0; the joint, if any, sits at
+    this frame's origin), ``joint`` (joint name or ``None`` for fixed), ``axis`` ((0, 0, 1): joints move
+    about the local z axis), ``range`` ((lower, upper) radians or ``None``), ``q_index`` (index into q or
+    ``None``). Links: ``{prefix}base``, ``wrist_link``, ``palm``, ``{finger}_link{0..3}`` (the link after
+    each joint), ``{finger}_tip`` (fixed fingertip frame). Link frames: the link after joint i is D-H frame
+    i-1 rotated by ``q_i`` about its z (``pre``/``post`` of ``DHChain.split_transforms``).
+    """
+    P = prefix
+    lo = np.asarray(hand.lower, np.float64)
+    hi = np.asarray(hand.upper, np.float64)
+    wpre, wpost = hand.wrist.split_transforms()
+    fpre, fpost = hand.fingers.split_transforms()
+    mount = np.asarray(hand.mount, np.float64)
+    wbase = np.asarray(hand.wrist.base, np.float64)
+    wtool = np.asarray(hand.wrist.tool, np.float64)
+    fbase = np.asarray(hand.fingers.base, np.float64)
+    ftool = np.asarray(hand.fingers.tool, np.float64)
+    out = [dict(name=f"{P}base", parent=None, T=mount, joint=None, axis=None, range=None, q_index=None)]
+    out.append(dict(name=f"{P}wrist_link", parent=f"{P}base", T=wbase @ wpre[0], joint=f"{P}wrist",
+                    axis=(0.0, 0.0, 1.0), range=(lo[0], hi[0]), q_index=0))
+    out.append(dict(name=f"{P}palm", parent=f"{P}wrist_link", T=wpost[0] @ wtool, joint=None, axis=None,
+                    range=None, q_index=None))
+    for f, fname in enumerate(FINGER_NAMES):
+        parent, prev = f"{P}palm", fbase[f]
+        for k, kname in enumerate(KNUCKLE_NAMES):
+            qi = 1 + 4 * f + k
+            link = f"{P}{fname}_link{k}"
+            out.append(dict(name=link, parent=parent, T=prev @ fpre[f, k], joint=f"{P}{fname}_{kname}",
+                            axis=(0.0, 0.0, 1.0), range=(lo[qi], hi[qi]), q_index=qi))
+            parent, prev = link, fpost[f, k]
+        out.append(dict(name=f"{P}{fname}_tip", parent=parent, T=prev @ ftool[f], joint=None, axis=None,
                         range=None, q_index=None))
-        for f, fname in enumerate(FINGER_NAMES):
-            parent, prev = f"{P}palm", fbase[f]
-            for k, kname in enumerate(KNUCKLE_NAMES):
-                qi = 1 + 4 * f + k
-                link = f"{P}{fname}_link{k}"
-                out.append(dict(name=link, parent=parent, T=prev @ fpre[f, k], joint=f"{P}{fname}_{kname}",
-                                axis=(0.0, 0.0, 1.0), range=(lo[qi], hi[qi]), q_index=qi))
-                parent, prev = link, fpost[f, k]
-            out.append(dict(name=f"{P}{fname}_tip", parent=parent, T=prev @ ftool[f], joint=None, axis=None,
-                            range=None, q_index=None))
-        return out
+    return out
 
 
 # -- Pallas (Triton) FK kernel --------------------------------------------------------------------------------

@@ -89,7 +89,7 @@ class GraspConfig:
         chord, the palm ``standoff_grid`` off the body). Why bottles (the heaviest class, up to 0.8 kg): on the
         53 bottle runs of seeds 6868 and 7979 (pipeline_eval, everything else equal) the wrap held 53 executed
         grasps against 50 with plain power grasps, and the validation chose a power grasp in 47 runs against 38
-        (``experiments/results/pipeline.md``, session 13).
+        (``experiments/results/pipeline.md``).
       wrap_kinds: kinds whose side power grasps wrap (of "cup", "can", "bottle").
       wrap_standoff_grid: palm stand-offs of the wrapping grasps, one per ``standoff_grid`` entry (the
         placement grid keeps one shape for every candidate).
@@ -407,6 +407,61 @@ def _mjcf_half_height(spec):
     return object_half_height(spec)
 
 
+def _placements(fr: GraspFrames, cfg: GraspConfig, face_z: float) -> np.ndarray:
+    """``[N, G, 3]`` grasp centres in the hand frame (distal, lateral, normal), per candidate and placement of
+    the grid (distal x lateral x stand-off, a wrapping grasp with its own stand-off), the normal offset from the
+    palm's volar face ``face_z``."""
+    grid = np.array([(d, l, s, sw) for d in cfg.distal_grid for l in cfg.lateral_grid
+                     for s, sw in zip(cfg.standoff_grid, cfg.wrap_standoff_grid)])
+    wrap = np.asarray(fr.wrap, np.float64)
+    c_h = np.zeros((fr.centre.shape[0], grid.shape[0], 3))
+    c_h[..., 0] = grid[None, :, 0]
+    c_h[..., 1] = grid[None, :, 1]
+    c_h[..., 2] = face_z + fr.extent[:, None] + np.where((wrap > 0)[:, None], grid[None, :, 3], grid[None, :, 2])
+    return c_h
+
+
+def _closing_error(hand, qc, t_close, u_close, used, squeeze: float, cfg: GraspConfig) -> np.ndarray:
+    """``[N, G]`` IK error (metres) of the closing joint values ``qc [N, G, 21]`` against the closing targets
+    ``t_close [N, G, 5, 3]`` (pressing directions ``u_close [N, 5, 3]``; unused fingers ``used [N, 5]`` skipped).
+
+    Closing targets lie ``squeeze`` inside the surface only to set the grip through the servos: a tip that stops
+    short along its pressing direction (the surface normal) still presses as long as it ends ``min_squeeze``
+    inside. So the error counts that miss only beyond the slack (and the rest in full)."""
+    N, G = qc.shape[:2]
+    tips_c = np.asarray(hand.fingertips(jnp.asarray(qc.reshape(-1, 21), jnp.float32)), np.float64)
+    d_c = tips_c.reshape(N, G, 5, 3) - t_close
+    ax = np.einsum("ngfk,nfk->ngf", d_c, u_close)
+    perp = np.linalg.norm(d_c - ax[..., None] * u_close[:, None], axis=-1)
+    slack = max(squeeze - cfg.min_squeeze, 0.0)
+    e_f = np.sqrt(perp ** 2 + np.maximum(np.abs(ax) - slack, 0.0) ** 2)
+    return np.max(np.where(used[:, None, :], e_f, 0.0), -1)
+
+
+def _openings(hand, q_all, e_all, err_c, R, p_base, cfg: GraspConfig):
+    """The pre-shape opening of each placement: the widest one that IK reaches and that keeps the hand above
+    the table (else the one with the smallest error and table violation).
+
+    Args: ``q_all [1 + L, N, G, 21]`` / ``e_all [1 + L, N, G]`` the joint values and IK errors of the closing
+    targets (row 0) and the L openings, ``err_c [N, G]`` the closing error, ``R [N, 3, 3]`` and ``p_base [N, G,
+    3]`` the wrist orientations and positions.
+
+    Returns: ``(level [N, G], pre-shape q [N, G, 21], IK error [N, G] (the worse of closing and opening),
+    table violation [N, G] metres, good [N, G])``."""
+    L1, N, G = e_all.shape
+    # lowest hand point (joint points minus radius, palm capsules) at the closing pose and each pre-shape
+    low_all = _lowest(hand, q_all.reshape(L1 * N, G, 21), np.tile(R, (L1, 1, 1)),
+                      np.tile(p_base, (L1, 1, 1))).reshape(L1, N, G)
+    tv_all = np.maximum(cfg.table_z + cfg.table_clearance - low_all, 0.0)
+    ok_p = (e_all[1:] <= cfg.max_ik_error) & (tv_all[1:] <= 1e-9)                     # [L, N, G]
+    lvl = np.where(ok_p.any(0), np.argmax(ok_p, 0), np.argmin(e_all[1:] + 10.0 * tv_all[1:], 0))
+    ng = np.ix_(np.arange(N), np.arange(G))
+    err = np.maximum(err_c, e_all[1:][(lvl,) + ng])
+    table_violation = np.maximum(tv_all[0], tv_all[1:][(lvl,) + ng])
+    good = (err <= cfg.max_ik_error) & (table_violation <= 1e-9)
+    return lvl, q_all[1:][(lvl,) + ng], err, table_violation, good
+
+
 def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = None, *,
                 key=None) -> GraspPlan:
     """Grasp candidates with IK-solved pre-shape and closing targets (module docstring).
@@ -437,10 +492,6 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     N = fr.centre.shape[0]
     palm = _mjcf.palm_frame(hand)
     face_z = float(palm["centre"][2])                      # palm's volar face (hand z) at q = 0
-    # placements (distal, lateral, stand-off, a wrapping grasp's stand-off)
-    grid = np.array([(d, l, s, sw) for d in cfg.distal_grid for l in cfg.lateral_grid
-                     for s, sw in zip(cfg.standoff_grid, cfg.wrap_standoff_grid)])
-    G = grid.shape[0]
     R = np.stack([fr.axis, np.cross(fr.approach, fr.axis), fr.approach], axis=-1)      # [N, 3, 3] world<-hand
     used = np.array([_USED[p] for p in fr.preshape])                                   # [N, 5]
     lat = np.array([_LATERAL[p] for p in fr.preshape])                                 # [N, 4]
@@ -449,12 +500,9 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     half_f = np.nan_to_num(half_f)
     half_t = np.nan_to_num(fr.half_t)
     drop = np.asarray(fr.finger_drop, np.float64)
-    # grasp centre in the hand frame, per (candidate, placement): (distal, lateral, normal)
     wrap = np.asarray(fr.wrap, np.float64)
-    c_h = np.zeros((N, G, 3))
-    c_h[..., 0] = grid[None, :, 0]
-    c_h[..., 1] = grid[None, :, 1]
-    c_h[..., 2] = face_z + fr.extent[:, None] + np.where((wrap > 0)[:, None], grid[None, :, 3], grid[None, :, 2])
+    c_h = _placements(fr, cfg, face_z)                                               # [N, G, 3]
+    G = c_h.shape[1]
 
     def directions(angle):
         """[N, 5, 3] unit directions (hand frame) from the object's axis to each contact: across the widest
@@ -489,31 +537,10 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     q_all = np.asarray(sol.q, np.float64).reshape(1 + L, N, G, 21)
     e_all = np.asarray(sol.error, np.float64).reshape(1 + L, N, G)
     qc = q_all[0]
-    # Closing targets lie ``squeeze`` inside the surface only to set the grip through the servos: a tip that
-    # stops short along its pressing direction (the surface normal) still presses as long as it ends
-    # ``min_squeeze`` inside. So the closing error counts that miss only beyond the slack (and the rest in full).
-    tips_c = np.asarray(hand.fingertips(jnp.asarray(qc.reshape(-1, 21), jnp.float32)), np.float64)
-    d_c = tips_c.reshape(N, G, 5, 3) - t_close
-    ax = np.einsum("ngfk,nfk->ngf", d_c, u_close)
-    perp = np.linalg.norm(d_c - ax[..., None] * u_close[:, None], axis=-1)
-    slack = max(squeeze - cfg.min_squeeze, 0.0)
-    e_f = np.sqrt(perp ** 2 + np.maximum(np.abs(ax) - slack, 0.0) ** 2)
-    err_c = np.max(np.where(used[:, None, :], e_f, 0.0), -1)
+    err_c = _closing_error(hand, qc, t_close, u_close, used, squeeze, cfg)
     # wrist base position in the world for each placement: centre - R c_h
     p_base = fr.centre[:, None, :] - np.einsum("nij,ngj->ngi", R, c_h)
-    # lowest hand point (joint points minus radius, palm capsules) at the closing pose and each pre-shape
-    low_all = _lowest(hand, q_all.reshape((1 + L) * N, G, 21), np.tile(R, (1 + L, 1, 1)),
-                      np.tile(p_base, (1 + L, 1, 1))).reshape(1 + L, N, G)
-    tv_all = np.maximum(cfg.table_z + cfg.table_clearance - low_all, 0.0)
-    ok_p = (e_all[1:] <= cfg.max_ik_error) & (tv_all[1:] <= 1e-9)                     # [L, N, G]
-    # widest feasible opening per placement (else the one with the smallest error)
-    lvl = np.where(ok_p.any(0), np.argmax(ok_p, 0), np.argmin(e_all[1:] + 10.0 * tv_all[1:], 0))
-    ng = np.ix_(np.arange(N), np.arange(G))
-    err_p = e_all[1:][(lvl,) + ng]
-    qp = q_all[1:][(lvl,) + ng]
-    table_violation = np.maximum(tv_all[0], tv_all[1:][(lvl,) + ng])
-    err = np.maximum(err_c, err_p)
-    good = (err <= cfg.max_ik_error) & (table_violation <= 1e-9)
+    lvl, qp, err, table_violation, good = _openings(hand, q_all, e_all, err_c, R, p_base, cfg)
     # feasible placements first, then the wider opening, then the smaller IK error
     score = np.where(good, 0.0, 1.0) + err + 10.0 * table_violation + 1e-3 * lvl
     best = np.argmin(score, axis=1)

@@ -291,98 +291,139 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
     P = prefix
     tree = hand.body_tree(prefix=P)
     by_name = {b["name"]: b for b in tree}
-    children: dict = {}
-    for b in tree:
-        children.setdefault(b["parent"], []).append(b)
-
-    arm, fa = cfg.armature
-    dmp, dw = cfg.damping
-    col = (f'contype="{int(contype)}" conaffinity="{int(conaffinity)}" condim="{cfg.condim}" '
-           f'friction="{_fmt(cfg.friction)}" density="{cfg.density:.10g}" rgba="{_fmt(cfg.rgba)}"')
-    gc = ' gravcomp="1"' if gravcomp else ""
-    geom_names: list[str] = []
-    has_geom: dict = {}
-    sites: dict = {}
-    joint_names = [None] * 21
-
-    def emit(b, indent) -> list[str]:
-        name = b["name"]
-        pad = " " * indent
-        lines = [f'{pad}<body name="{name}" {_pose_attr(b["T"])}{gc}>']
-        geoms = []
-        if b["joint"] is not None:
-            qi = b["q_index"]
-            if b["joint"] != P + hand.joint_names[qi]:
-                raise ValueError(f"body_tree joint {b['joint']!r} does not match joint_names[{qi}]")
-            joint_names[qi] = b["joint"]
-            lo, hi = b["range"]
-            is_wrist = qi == 0
-            lines.append(f'{pad}  <joint name="{b["joint"]}" type="hinge" axis="{_fmt(b["axis"])}" '
-                         f'range="{lo:.10g} {hi:.10g}" limited="true" armature="{fa if is_wrist else arm:.10g}" '
-                         f'damping="{dw if is_wrist else dmp:.10g}"/>')
-        kids = children.get(name, [])
-        # Fixed leaf children (fingertips) fold into this body as sites.
-        tips = [c for c in kids if c["joint"] is None and c["name"].endswith("_tip") and c["name"] not in children]
-        kids = [c for c in kids if c not in tips]
-        base_name = name[len(P):]
-        if base_name == "palm":
-            centre, half = _palm_box(tree, cfg)
-            for i, (p0, p1, r) in enumerate(_palm_capsules(tree, cfg)):
-                gname = f"{P}palm_col{i}"
-                geoms.append(f'{pad}  <geom name="{gname}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
-                             f'size="{r:.10g}" {col}/>')
-                geom_names.insert(i, gname)
-            geoms.append(f'{pad}  <geom name="{P}palm_vis" type="box" pos="{_fmt(centre)}" size="{_fmt(half)}" '
-                         f'contype="0" conaffinity="0" group="1" mass="0" rgba="{_fmt(cfg.rgba)}"/>')
-            sites[f"{P}palm"] = f'{pad}  <site name="{P}palm" pos="{_fmt(centre + [0, 0, half[2]])}" size="0.004"/>'
-            lines.append(sites[f"{P}palm"])
-        elif base_name.split("_link")[0] in _FINGERS and "_link" in base_name:
-            finger, k = base_name.split("_link")
-            k = int(k)
-            nxt = kids[0]["T"][:3, 3] if kids else tips[0]["T"][:3, 3]
-            if k >= 1 and np.linalg.norm(nxt) > 1e-6:
-                r = _link_radius(cfg, finger, k)
-                gname = f"{name}_col"
-                geoms.append(f'{pad}  <geom name="{gname}" type="capsule" fromto="0 0 0 {_fmt(nxt)}" '
-                             f'size="{r:.10g}" {col}/>')
-                geom_names.append(gname)
-        has_geom[name] = bool(geoms)
-        if b["joint"] is not None and not geoms:
-            m = cfg.geomless_mass
-            lines.append(f'{pad}  <inertial pos="0 0 0" mass="{m:.10g}" diaginertia="{_fmt([m * 1e-4] * 3)}"/>')
-        lines.extend(geoms)
-        for t in tips:
-            site = t["name"]
-            lines.append(f'{pad}  <site name="{site}" {_pose_attr(t["T"])} size="0.003" rgba="1 0 0 1"/>')
-            sites[site] = site
-        for c in kids:
-            lines.extend(emit(c, indent + 2))
-        lines.append(f"{pad}</body>")
-        return lines
-
     root = tree[0]
     if root["parent"] is not None:
         raise ValueError("body_tree must start with the hand base")
-    body_lines = emit(root, 2 if mount else 0)
-    if any(j is None for j in joint_names):
+    em = _BodyEmitter(hand, tree, cfg, P, contype, conaffinity, gravcomp)
+    body_lines = em.emit(root, 2 if mount else 0)
+    if any(j is None for j in em.joint_names):
         raise ValueError("body_tree does not cover all 21 joints")
     site_names = tuple(f"{P}{f}_tip" for f in _FINGERS)
     for s in site_names:
-        if s not in sites:
+        if s not in em.sites:
             raise ValueError(f"body_tree has no fingertip {s!r}")
+    excludes = _excludes(tree, by_name, em.has_geom) if self_collision else []
+    gear_lines, act_names = _gears(tree, by_name, em.joint_names, cfg, P)
+    mount_names: tuple = ()
+    if mount:
+        mount_names = tuple(P + n for n in MOUNT_JOINTS)
+        body_lines, mount_acts = _mount(body_lines, mount_names, cfg, P, em.gc)
+        gear_lines = mount_acts + gear_lines
+        act_names = list(mount_names) + act_names
+        root_name = f"{P}mount"
+    else:
+        root_name = root["name"]
+    folded = set(site_names)          # fingertip bodies of the tree became sites
+    body_names = tuple(([root_name] if mount else []) + [b["name"] for b in tree if b["name"] not in folded])
+    return HandMJCF(body="\n".join(body_lines), actuator="\n".join(gear_lines), contact="\n".join(excludes),
+                    joint_names=tuple(em.joint_names), mount_joint_names=mount_names, actuator_names=tuple(act_names),
+                    site_names=site_names, geom_names=tuple(em.geom_names), body_names=body_names, root=root_name,
+                    gear_joint=GEAR_JOINT.copy())
 
-    # Neighbouring links: each geom-bearing body against its nearest geom-bearing ancestor.
-    excludes = []
-    if self_collision:
+
+class _BodyEmitter:
+    """Writes the hand's ``<body>`` tree from ``HandModel.body_tree``, collecting the joint, geom and site names
+    and which bodies carry geoms (for the exclusions)."""
+
+    def __init__(self, hand, tree, cfg: MJCFConfig, prefix: str, contype: int, conaffinity: int, gravcomp: bool):
+        self.hand, self.tree, self.cfg, self.P = hand, tree, cfg, prefix
+        self.children: dict = {}
         for b in tree:
-            if not has_geom.get(b["name"]):
-                continue
-            p = b["parent"]
-            while p is not None and not has_geom.get(p):
-                p = by_name[p]["parent"]
-            if p is not None:
-                excludes.append(f'<exclude body1="{p}" body2="{b["name"]}"/>')
+            self.children.setdefault(b["parent"], []).append(b)
+        self.col = (f'contype="{int(contype)}" conaffinity="{int(conaffinity)}" condim="{cfg.condim}" '
+                    f'friction="{_fmt(cfg.friction)}" density="{cfg.density:.10g}" rgba="{_fmt(cfg.rgba)}"')
+        self.gc = ' gravcomp="1"' if gravcomp else ""
+        self.geom_names: list[str] = []
+        self.has_geom: dict = {}
+        self.sites: dict = {}
+        self.joint_names = [None] * 21
 
+    def _joint(self, b, pad: str) -> str:
+        qi = b["q_index"]
+        if b["joint"] != self.P + self.hand.joint_names[qi]:
+            raise ValueError(f"body_tree joint {b['joint']!r} does not match joint_names[{qi}]")
+        self.joint_names[qi] = b["joint"]
+        lo, hi = b["range"]
+        arm, fa = self.cfg.armature
+        dmp, dw = self.cfg.damping
+        is_wrist = qi == 0
+        return (f'{pad}  <joint name="{b["joint"]}" type="hinge" axis="{_fmt(b["axis"])}" '
+                f'range="{lo:.10g} {hi:.10g}" limited="true" armature="{fa if is_wrist else arm:.10g}" '
+                f'damping="{dw if is_wrist else dmp:.10g}"/>')
+
+    def _palm(self, pad: str, lines: list) -> list:
+        """The palm's collision capsules and visual box (geoms), its site appended to ``lines``."""
+        P, cfg, geoms = self.P, self.cfg, []
+        centre, half = _palm_box(self.tree, cfg)
+        for i, (p0, p1, r) in enumerate(_palm_capsules(self.tree, cfg)):
+            gname = f"{P}palm_col{i}"
+            geoms.append(f'{pad}  <geom name="{gname}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
+                         f'size="{r:.10g}" {self.col}/>')
+            self.geom_names.insert(i, gname)
+        geoms.append(f'{pad}  <geom name="{P}palm_vis" type="box" pos="{_fmt(centre)}" size="{_fmt(half)}" '
+                     f'contype="0" conaffinity="0" group="1" mass="0" rgba="{_fmt(cfg.rgba)}"/>')
+        self.sites[f"{P}palm"] = f'{pad}  <site name="{P}palm" pos="{_fmt(centre + [0, 0, half[2]])}" size="0.004"/>'
+        lines.append(self.sites[f"{P}palm"])
+        return geoms
+
+    def _link(self, name: str, base_name: str, kids, tips, pad: str) -> list:
+        """A finger link's capsule from its joint to the next joint (or fingertip); none for the first link."""
+        finger, k = base_name.split("_link")
+        k = int(k)
+        nxt = kids[0]["T"][:3, 3] if kids else tips[0]["T"][:3, 3]
+        if k < 1 or np.linalg.norm(nxt) <= 1e-6:
+            return []
+        gname = f"{name}_col"
+        self.geom_names.append(gname)
+        return [f'{pad}  <geom name="{gname}" type="capsule" fromto="0 0 0 {_fmt(nxt)}" '
+                f'size="{_link_radius(self.cfg, finger, k):.10g}" {self.col}/>']
+
+    def emit(self, b, indent: int) -> list[str]:
+        """The ``<body>`` lines of tree node ``b`` and its subtree."""
+        name, pad = b["name"], " " * indent
+        lines = [f'{pad}<body name="{name}" {_pose_attr(b["T"])}{self.gc}>']
+        if b["joint"] is not None:
+            lines.append(self._joint(b, pad))
+        kids = self.children.get(name, [])
+        # Fixed leaf children (fingertips) fold into this body as sites.
+        tips = [c for c in kids if c["joint"] is None and c["name"].endswith("_tip") and c["name"] not in self.children]
+        kids = [c for c in kids if c not in tips]
+        base_name = name[len(self.P):]
+        geoms = []
+        if base_name == "palm":
+            geoms = self._palm(pad, lines)
+        elif base_name.split("_link")[0] in _FINGERS and "_link" in base_name:
+            geoms = self._link(name, base_name, kids, tips, pad)
+        self.has_geom[name] = bool(geoms)
+        if b["joint"] is not None and not geoms:
+            m = self.cfg.geomless_mass
+            lines.append(f'{pad}  <inertial pos="0 0 0" mass="{m:.10g}" diaginertia="{_fmt([m * 1e-4] * 3)}"/>')
+        lines.extend(geoms)
+        for t in tips:
+            lines.append(f'{pad}  <site name="{t["name"]}" {_pose_attr(t["T"])} size="0.003" rgba="1 0 0 1"/>')
+            self.sites[t["name"]] = t["name"]
+        for c in kids:
+            lines.extend(self.emit(c, indent + 2))
+        lines.append(f"{pad}</body>")
+        return lines
+
+
+def _excludes(tree, by_name, has_geom) -> list:
+    """Neighbouring links: each geom-bearing body against its nearest geom-bearing ancestor."""
+    excludes = []
+    for b in tree:
+        if not has_geom.get(b["name"]):
+            continue
+        p = b["parent"]
+        while p is not None and not has_geom.get(p):
+            p = by_name[p]["parent"]
+        if p is not None:
+            excludes.append(f'<exclude body1="{p}" body2="{b["name"]}"/>')
+    return excludes
+
+
+def _gears(tree, by_name, joint_names, cfg: MJCFConfig, P: str) -> tuple:
+    """``(actuator lines, names)`` of the 22 gears (:data:`GEAR_JOINT`): position servos on their joints."""
     gear_lines, act_names = [], []
     for g, qi in enumerate(GEAR_JOINT):
         jn = joint_names[qi]
@@ -395,40 +436,30 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
         act_names.append(name)
         gear_lines.append(f'<position name="{name}" joint="{jn}" kp="{kp:.10g}" ctrlrange="{lo:.10g} {hi:.10g}" '
                           f'forcerange="{-fmax:.10g} {fmax:.10g}"/>')
+    return gear_lines, act_names
 
-    mount_names: tuple = ()
-    if mount:
-        mount_names = tuple(P + n for n in MOUNT_JOINTS)
-        (kpl, kpr), (dl, dr), (al, ar), (fl, fr) = cfg.mount_kp, cfg.mount_damping, cfg.mount_armature, \
-            cfg.mount_force
-        axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0")
-        mj = []
-        for i, (n, ax) in enumerate(zip(mount_names, axes)):
-            lin = i < 3
-            mj.append(f'  <joint name="{n}" type="{"slide" if lin else "hinge"}" axis="{ax}" limited="false" '
-                      f'damping="{dl if lin else dr:.10g}" armature="{al if lin else ar:.10g}"/>')
-        mass = cfg.geomless_mass
-        body_lines = ([f'<body name="{P}mount" pos="0 0 0"{gc}>',
-                       f'  <inertial pos="0 0 0" mass="{mass:.10g}" diaginertia="{_fmt([mass * 1e-4] * 3)}"/>']
-                      + mj + body_lines + ["</body>"])
-        mount_acts = []
-        for i, n in enumerate(mount_names):
-            lin = i < 3
-            kp, fmax = (kpl, fl) if lin else (kpr, fr)
-            mount_acts.append(f'<position name="{n}" joint="{n}" kp="{kp:.10g}" '
-                              f'forcerange="{-fmax:.10g} {fmax:.10g}"/>')
-        gear_lines = mount_acts + gear_lines
-        act_names = list(mount_names) + act_names
-        root_name = f"{P}mount"
-    else:
-        root_name = root["name"]
 
-    folded = set(site_names)          # fingertip bodies of the tree became sites
-    body_names = tuple(([root_name] if mount else []) + [b["name"] for b in tree if b["name"] not in folded])
-    return HandMJCF(body="\n".join(body_lines), actuator="\n".join(gear_lines), contact="\n".join(excludes),
-                    joint_names=tuple(joint_names), mount_joint_names=mount_names, actuator_names=tuple(act_names),
-                    site_names=site_names, geom_names=tuple(geom_names), body_names=body_names, root=root_name,
-                    gear_joint=GEAR_JOINT.copy())
+def _mount(body_lines: list, mount_names: tuple, cfg: MJCFConfig, P: str, gc: str) -> tuple:
+    """The hand's body lines wrapped in the 6-DOF arm mount body, and the mount's 6 position actuators."""
+    (kpl, kpr), (dl, dr), (al, ar), (fl, fr) = cfg.mount_kp, cfg.mount_damping, cfg.mount_armature, \
+        cfg.mount_force
+    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0")
+    mj = []
+    for i, (n, ax) in enumerate(zip(mount_names, axes)):
+        lin = i < 3
+        mj.append(f'  <joint name="{n}" type="{"slide" if lin else "hinge"}" axis="{ax}" limited="false" '
+                  f'damping="{dl if lin else dr:.10g}" armature="{al if lin else ar:.10g}"/>')
+    mass = cfg.geomless_mass
+    body_lines = ([f'<body name="{P}mount" pos="0 0 0"{gc}>',
+                   f'  <inertial pos="0 0 0" mass="{mass:.10g}" diaginertia="{_fmt([mass * 1e-4] * 3)}"/>']
+                  + mj + body_lines + ["</body>"])
+    mount_acts = []
+    for i, n in enumerate(mount_names):
+        lin = i < 3
+        kp, fmax = (kpl, fl) if lin else (kpr, fr)
+        mount_acts.append(f'<position name="{n}" joint="{n}" kp="{kp:.10g}" '
+                          f'forcerange="{-fmax:.10g} {fmax:.10g}"/>')
+    return body_lines, mount_acts
 
 
 def _standalone(parts: HandMJCF, model_name: str, timestep: float) -> str:
