@@ -1,4 +1,4 @@
-"""Evaluates the whole pipeline on seeded scenes never used in training (issue 7's "Measure").
+"""Evaluates the whole pipeline on seeded scenes never used in training.
 
 For scene i (``jaxhand.world.scene.sample_scene(np.random.default_rng([SEED, i]))``, seed 777 by default; the
 shipped detector was trained on seed 2026) the shipped detector and then the pipeline run for one target class,

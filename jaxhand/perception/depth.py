@@ -125,8 +125,8 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
       A band that ``accept`` rejects whole and that falls into several clusters in world x, y (``split_cell``
       grid, 8-connected: parts more than ~8 mm apart, each of at least ``min_points``) is then offered
       cluster by cluster (the largest first, each at its own top where lower): two objects whose tops lie at
-      the same height share a band (seed 4646 scene 78: a cube's face and a ball's crown; seed 5757 scene 6: a
-      cube's face and the rim of the bowl in front of it), and the band's midrange would sit between them.
+      the same height share a band (a cube's face and a ball's crown, or a cube's face and the rim of the bowl in
+      front of it), and the band's midrange would sit between them.
 
     Args:
       box: [4] xyxy pixels. depth: [H, W] float z-depth metres (0 / non-finite = no reading).

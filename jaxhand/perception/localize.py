@@ -146,7 +146,7 @@ def _cube_yaw(pts, position, top_z, half) -> float:
 # Bottle boxes are widened by this fraction of their width / height on each side before localization. Why: the
 # shipped detector's bottle boxes often end a few pixels below the far edge of the cap (the cap is a thin,
 # small part at the top of a tall box); the cap's top band then loses its far half and its midrange sits up
-# to 8 mm toward the camera (seed-777 scenes 46, 55, 80, 89, 95: 5.5-8.4 mm; padded by 10%: 0.5-1.9 mm), far
+# to 8 mm toward the camera (5.5-8.4 mm on the worst boxes; padded by 10%: 0.5-1.9 mm), far
 # beyond the hypotheses' +-3 mm, and side grasps validated there miss the true bottle.
 # (estimate_from_box's documented accuracy is for boxes padded 5%.) 15% rather than 10%: over the shipped
 # detector's 229 bottle boxes on the seed-777 and seed-4242 scenes, the horizontal error's 90th percentile is
@@ -356,8 +356,8 @@ def _cube_face(table_z: float):
         # its extent (2nd-98th percentile, so a few stray points of a touching neighbour do not count) is
         # square and about the cube's height. A slice of a round side (a can or cup seen below its rim) or a
         # piece of a neighbour's rim is a thin arc, whose axis-aligned box is square when it runs diagonally
-        # (seed 5757 scene 93: a bowl's rim, sides 0.2-0.3 of each other); a face merged with a neighbour's top
-        # at the same height is longer than the edge (seeds 4646 / 5757 scenes 78 / 6: 1.64 / 1.53 of it). Cube
+        # (a bowl's rim: sides 0.2-0.3 of each other); a face merged with a neighbour's top at the same height
+        # is longer than the edge (1.53-1.64 of it). Cube
         # faces of 30 scenes of seed 4242 (visible boxes): sides >= 0.78 of each other, the longer <= 1.23 of h.
         if not (_cube_fits(h, r) and half.min() >= 0.6 * half.max()):
             return False

@@ -72,8 +72,8 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
 
     Ranking within the pool: a geometry inside the class's own size ranges (:func:`jaxhand.perception.localize.plausible`
     with ``tol=0``) before one that only fits the widened ranges, then the score. Why: the detector gives a can
-    a high cup score when its height and width sit just outside a cup's (seed 5150 scene 89: a can boxed as
-    cup 0.69 was grasped while a true cup scored 0.59).
+    a high cup score when its height and width sit just outside a cup's (a can boxed as cup 0.69 would be
+    grasped while a true cup scored 0.59).
     """
     fits = {i: _loc.plausible(lo) for i, lo in located.items()}
 
@@ -101,11 +101,10 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
         if not pool:
             # another label whose geometry contradicts it but fits the target (e.g. a cube boxed as a ball),
             # unless another box on the same object fits its own label (not the target's): that object is
-            # explained, and one of its boxes measured small is not the target (seed 9494 scene 21: a can
-            # boxed twice as "can", once measured 4.3 cm wide, which fit a cup and outscored the true cup).
-            # target_choice_eval.py on the nine seeds used before (862 scenes): that scene fixed, no other
-            # choice changed; on fresh seed 1313 (97): one wrong choice fixed (scene 95), one right one lost
-            # (scene 7: a cup's "can" box, 7.3 cm wide and 9.4 cm tall, fits a can as well as a cup).
+            # explained, and one of its boxes measured small is not the target (a can boxed twice as "can",
+            # once measured 4.3 cm wide, fits a cup and would outscore the true cup). Checked with
+            # experiments/target_choice_eval.py; its cost: a cup's "can" box that fits a can as well as a cup
+            # (7.3 cm wide, 9.4 cm tall) is explained as a can.
             explained = {j for j in located if fits[j] and dets[j]["class_name"] != target}
             pool = as_target([i for i in located if i not in named and not fits[i]
                               and not any(j != i and same_object(located[i], located[j]) for j in explained)],

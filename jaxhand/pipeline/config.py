@@ -35,12 +35,12 @@ class PipelineConfig:
       target_score_threshold: when ``target`` is named and no detection at ``score_threshold`` is (or fits
         as) that class, its detections down to this score whose depth fits the class are taken, the best
         first (``low_score_target`` in their detection record): a score threshold decides what to list,
-        while a named class's best box that the depth confirms is the answer to "where is the cup". On seed
-        9001 scene 83 the cup's box scored 0.299 (and "can" 0.52 on the same cup). 1.0 turns it off.
+        while a named class's best box that the depth confirms is the answer to "where is the cup" (a cup's
+        box can score just under 0.3 while another label scores higher on the same cup). 1.0 turns it off.
       side: "right", "left", "both" or "auto" (default): which hand grasps. "auto" tries the right hand, then
         the left one when the target is beyond the right hand's reach or the right hand finds no IK-feasible or
-        validated grasp (seed 8080 scene 82, seed 9191 scene 29: targets 0.61-0.63 m from the right hand's
-        home, 0.27-0.31 m from the left's), then both hands at once for a cube within both hands' reach. The
+        validated grasp (targets 0.61-0.63 m from the right hand's home lie 0.27-0.31 m from the left's),
+        then both hands at once for a cube within both hands' reach. The
         left hand plans as the right hand's mirror image (:func:`jaxhand.planning.grasp.plan_grasps`). "both": only
         two-hand clamps (:func:`jaxhand.planning.bimanual.plan_bimanual`; cubes only, else "no IK solution").
       physics: "mjx" or "c" (validation engine).
@@ -68,8 +68,8 @@ class PipelineConfig:
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.world.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the
-        simulated fingers do (seed 8383 scenes 45 and 95: grasps that held every hypothesis among the perceived
-        neighbours and failed among the true ones). The execution stage never sees the padding.
+        simulated fingers do (grasps that held every hypothesis among the perceived neighbours failed among the
+        true ones). The execution stage never sees the padding.
       occupancy: also put the depth readings around the target that no modelled object explains into the
         validation model, as static boxes (:func:`jaxhand.perception.occupancy.unexplained_boxes`: missed, mislabelled
         or misplaced neighbours); None (default): as ``obstacles``.

@@ -37,8 +37,8 @@ N_SIDES = 12
 BOTTLE_SIDES = 20
 """Polygon sides of a bottle body's collision hull (MJX caps hull faces at 20 vertices). Why more than
 :data:`N_SIDES`: a side grasp closes on the body, and on a 12-gon its verdict turned on the polygon's yaw, which
-no view can see on a round bottle (seed 2424 scene 15 and seed 1313 scene 83: the true bottle at its exact
-position held or slipped as the hull turned by a fraction of a side)."""
+no view can see on a round bottle (the true bottle at its exact position held or slipped as the hull turned by
+a fraction of a side)."""
 
 
 def hull_sides(kind: str) -> int:
