@@ -686,7 +686,7 @@ def test_choose_target_leaves_an_explained_object_alone():
 
 
 def test_pipeline_eval_set_overrides():
-    """``experiments/pipeline_eval.py --set`` (``jaxhand.app.evaluation.apply_overrides``): PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
+    """``experiments/pipeline/pipeline_eval.py --set`` (``jaxhand.app.evaluation.apply_overrides``): PipelineConfig, grasp.GraspConfig and bimanual.BimanualConfig
     fields from Python literals;
     unknown names, wrong types and missing '=' are errors that name the field."""
     from jaxhand.app import evaluation as pe

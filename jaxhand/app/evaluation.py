@@ -1,4 +1,4 @@
-"""Evaluation of the whole pipeline on seeded rendered scenes (what ``experiments/pipeline_eval.py`` runs).
+"""Evaluation of the whole pipeline on seeded rendered scenes (what ``experiments/pipeline/pipeline_eval.py`` runs).
 
 For scene i (``jaxhand.world.scene.sample_scene(np.random.default_rng([SEED, i]))``) :func:`evaluate` renders
 the RGB-D frame, runs the detector, and then the pipeline for one target: the scene's classes among cube, cup,
@@ -259,7 +259,7 @@ def write_report(args, images, anns, results, loc_err, runs, wall, out) -> dict:
     le = summary["localization_error_mm"]
     lines = [
         "# Pipeline evaluation", "",
-        f"`python experiments/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics} "
+        f"`python experiments/pipeline/pipeline_eval.py --scenes {args.scenes} --seed {args.seed} --physics {args.physics} "
         f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}"
         + (f" --refine {args.refine}" if getattr(args, "refine", None) is not None else "")
         + "".join(f" --set {kv}" for kv in getattr(args, "set", None) or [])

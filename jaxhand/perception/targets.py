@@ -103,7 +103,7 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
             # unless another box on the same object fits its own label (not the target's): that object is
             # explained, and one of its boxes measured small is not the target (a can boxed twice as "can",
             # once measured 4.3 cm wide, fits a cup and would outscore the true cup). Checked with
-            # experiments/target_choice_eval.py; its cost: a cup's "can" box that fits a can as well as a cup
+            # experiments/pipeline/target_choice_eval.py; its cost: a cup's "can" box that fits a can as well as a cup
             # (7.3 cm wide, 9.4 cm tall) is explained as a can.
             explained = {j for j in located if fits[j] and dets[j]["class_name"] != target}
             pool = as_target([i for i in located if i not in named and not fits[i]
@@ -118,7 +118,7 @@ def choose_target(dets: list, located: dict, target: Optional[str], relabel_as, 
             pool = as_target([i for i in low if dets[i]["class_name"] != target and not _fits_own(i)],
                              relabelled_as=target, low_score_target=True)
         # A named box whose depth contradicts the class is not taken: on 479 scenes of five seeds
-        # (experiments/target_choice_eval.py) all 8 such choices lay 3.6-19 cm from any true object of the class.
+        # (experiments/pipeline/target_choice_eval.py) all 8 such choices lay 3.6-19 cm from any true object of the class.
     if not pool:
         return None, fits
     strict = {i: _loc.plausible(located[i], tol=0.0) for i in pool}

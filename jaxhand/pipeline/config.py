@@ -64,7 +64,7 @@ class PipelineConfig:
         as without (a grasp that knocks a neighbour still beats none). On by default: on seed 2323's 100
         scenes the executed grasps knocked a neighbour over in 2 runs of 93 against 8 without, pushed one
         more than 2 cm in 5 against 14, and held 92 of 96 targets against 91 (no run lost;
-        ``experiments/results/pipeline.md``). Every candidate record carries ``neighbours_spared``.
+        ``experiments/results/pipeline/pipeline.md``). Every candidate record carries ``neighbours_spared``.
       obstacle_margin: metres the perceived neighbours grow by in the validation model
         (:func:`jaxhand.world.objects.inflated`), a collision padding for what perception gets wrong about them: a
         neighbour's rim measured 2 mm small turns a 5 mm gap the real fingers cannot pass into a 7 mm one the

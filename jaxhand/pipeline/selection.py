@@ -50,7 +50,7 @@ def margin_choice(success, margin, ik_error, prefer=None) -> int:
 
     Why the margin: the executed object differs from every hypothesis (its friction, mass and exact shape
     are unseen), and grasps at a bound's edge on the hypotheses pass or fail on the true object by chance
-    (experiments/results/pipeline.md: cups pressed to 10.2 mm against the 10 mm penetration bound).
+    (experiments/results/pipeline/pipeline.md: cups pressed to 10.2 mm against the 10 mm penetration bound).
 
     Args:
       success: ``[K, B]`` bool. margin: ``[K, B]`` float. ik_error: ``[B]`` metres.

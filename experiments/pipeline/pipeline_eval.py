@@ -4,11 +4,12 @@ For scene i (``jaxhand.world.scene.sample_scene(np.random.default_rng([SEED, i])
 shipped detector was trained on seed 2026) the shipped detector and then the pipeline run for one target class,
 the chosen grasp executed on the true object; ``jaxhand.app.evaluation`` documents the runs and the measures.
 
-Reported (``experiments/results/pipeline.md`` and ``.json``): detection AP50 of the target classes, 3D
-localization error (median, 95th percentile), IK success, executed-grasp success per class.
+Reported (``OUT/pipeline.md`` and ``OUT/pipeline.json``; the record of every run: experiments/results/pipeline/):
+detection AP50 of the target classes, 3D localization error (median, 95th percentile), IK success, executed-grasp
+success per class.
 
-usage: python experiments/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
-       [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out experiments/results]
+usage: python experiments/pipeline/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
+       [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out out/pipeline_eval]
 """
 from __future__ import annotations
 
@@ -19,13 +20,14 @@ import sys
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 from jaxhand.app import evaluation  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = common.parser(__doc__)
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=777)
     ap.add_argument("--physics", choices=("mjx", "c"), default="c")
@@ -48,7 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--only", default=None,
                     help="comma-separated scene indices to run (quick loops on chosen scenes; the report then "
                          "covers those scenes only)")
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent / "results"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parents[2] / "out" / "pipeline_eval"))
     ap.add_argument("--from-partial", default=None,
                     help="write the report from a pipeline_partial.json of an interrupted run (its scenes only)")
     return ap.parse_args(argv)
