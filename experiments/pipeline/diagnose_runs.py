@@ -34,12 +34,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
 from experiments import common  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from jaxhand import demo, pipeline  # noqa: E402
-from jaxhand import objects as _obj  # noqa: E402
+from jaxhand import pipeline  # noqa: E402
 from jaxhand import sim as _sim  # noqa: E402
-from pipeline_eval import apply_overrides, scene_and_target, truth_for  # noqa: E402  (the evaluation's runs)
+from jaxhand.app import demo  # noqa: E402
+from jaxhand.app.evaluation import apply_overrides, scene_and_target, truth_for  # noqa: E402
+from jaxhand.pipeline import stages  # noqa: E402
+from jaxhand.world import objects as _obj  # noqa: E402
 
 
 def _yaw_err(kind, a, b):
@@ -69,9 +69,9 @@ def diagnose(seed: int, i: int, det, cfg0, sweep: int = 0, attribute: bool = Fal
                true_mass=o.spec.mass, true_friction=list(o.spec.friction),
                perceived_mass=lo.spec.mass, perceived_friction=list(lo.spec.friction))
     c1 = pipeline.grasp_candidates(g)
-    hand = pipeline._hand(g["hand"])
+    hand = stages.hands_for(g["hand"])
     vcfg = dataclasses.replace(cfg.validation, table_z=s.table_z)
-    quat = lambda yaw: pipeline._yaw_quat(yaw)
+    quat = lambda yaw: _obj.yaw_quat(yaw)
     obs_true = [(sp, p, quat(y)) for sp, p, y in others]
     phys = dict(mass=o.spec.mass, friction=o.spec.friction)
     variants = {

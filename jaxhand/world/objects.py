@@ -37,8 +37,8 @@ N_SIDES = 12
 BOTTLE_SIDES = 20
 """Polygon sides of a bottle body's collision hull (MJX caps hull faces at 20 vertices). Why more than
 :data:`N_SIDES`: a side grasp closes on the body, and on a 12-gon its verdict turned on the polygon's yaw, which
-no view can see on a round bottle (seed 2424 scene 15 and seed 1313 scene 83: the true bottle at its exact
-position held or slipped as the hull turned by a fraction of a side)."""
+no view can see on a round bottle (the true bottle at its exact position held or slipped as the hull turned by
+a fraction of a side)."""
 
 
 def hull_sides(kind: str) -> int:
@@ -640,3 +640,9 @@ def object_mjcf(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, 
     return (f'<mujoco model="{name}">\n<asset>\n{object_asset_xml(spec, name)}\n</asset>\n<worldbody>\n'
             '<light pos="0 0 2" dir="0 0 -1"/>\n'
             f'{floor_xml}\n{object_body_xml(spec, name, pos, quat, **body_kwargs)}\n</worldbody>\n</mujoco>\n')
+
+
+def yaw_quat(yaw: float) -> tuple:
+    """MuJoCo quaternion (w, x, y, z) of a rotation by ``yaw`` radians about the world z axis (how an object
+    stands on the table)."""
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
