@@ -1,4 +1,4 @@
-"""Shape of the code a newcomer reads: no function in jaxhand/ longer than 100 lines (docstring included) and
+"""Shape of the code a newcomer reads: no function in jaxdet/ or jaxhand/ longer than 100 lines (docstring included) and
 no class longer than 300, counted from the ``def`` / ``class`` line to the last line of its body (``ast``)."""
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("jaxhand",)
+PACKAGES = ("jaxdet", "jaxhand")
 MAX_FUNCTION, MAX_CLASS = 100, 300
 
 def oversize(source: str, where: str) -> dict:
