@@ -217,3 +217,15 @@ def test_projected_boxes_bound_the_visible_pixels():
                 np.testing.assert_allclose(boxes[i], proj[i], atol=1.0)
                 tight += 1
     assert tight >= 3
+
+
+def test_segmentation_pass_renders_without_multisampling():
+    """The ID render has its own context with offsamples 0 (a multisampled one blends two geoms' ID colours
+    into a third's at edges on GPUs that honour it); the colour render keeps the model's antialiasing, and
+    the model is left as it was."""
+    sc = _scenes(1, seed=2)[0]
+    with S.SceneRenderer(sc) as r:
+        assert r._seg_renderer._mjr_context.offSamples == 0
+        assert r._renderer._mjr_context.offSamples == r.model.vis.quality.offsamples == 4
+        out = r.render()
+    assert out.segmentation.max() >= 0

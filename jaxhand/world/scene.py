@@ -571,6 +571,17 @@ class SceneRenderer:
         self.data = initial_data(self.model, scene)
         c = scene.config.camera
         self._renderer = mujoco.Renderer(self.model, c.height, c.width)
+        # The segmentation pass gets its own context without multisampling: MuJoCo draws each geom's ID as a
+        # colour, and a multisampled buffer (NVIDIA's EGL honours offsamples, Mesa's llvmpipe did not for this
+        # pass) resolves an edge pixel to a blend of two IDs, i.e. a third geom's label, which stretched boxes
+        # by up to 207 px on an H100 (experiments/results/paper/segmentation_render_h100_vs_cpu.json). The
+        # context reads offsamples once, when it is made.
+        samples = int(self.model.vis.quality.offsamples)
+        self.model.vis.quality.offsamples = 0
+        try:
+            self._seg_renderer = mujoco.Renderer(self.model, c.height, c.width)
+        finally:
+            self.model.vis.quality.offsamples = samples
         self._labels = geom_labels(self.model, scene)
         self._cam_id = self.model.camera(CAMERA_NAME).id
         self._geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
@@ -585,10 +596,11 @@ class SceneRenderer:
         r.update_scene(data, CAMERA_NAME)
         depth = r.render().astype(np.float32)
         r.disable_depth_rendering()
-        r.enable_segmentation_rendering()
-        r.update_scene(data, CAMERA_NAME)
-        seg_raw = r.render()
-        r.disable_segmentation_rendering()
+        sr = self._seg_renderer
+        sr.enable_segmentation_rendering()
+        sr.update_scene(data, CAMERA_NAME)
+        seg_raw = sr.render()
+        sr.disable_segmentation_rendering()
         depth = np.where(np.isfinite(depth) & (depth > 0) & (depth <= c.max_range), depth, 0.0).astype(np.float32)
         ids, types = seg_raw[..., 0], seg_raw[..., 1]
         is_geom = (types == self._geom_type) & (ids >= 0)
@@ -598,9 +610,11 @@ class SceneRenderer:
         return RenderOutput(rgb=rgb, depth=depth, segmentation=seg, intrinsics=self.scene.intrinsics, T_world_cam=T)
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        for name in ("_renderer", "_seg_renderer"):
+            r = getattr(self, name, None)
+            if r is not None:
+                r.close()
+                setattr(self, name, None)
 
     def __enter__(self):
         return self
