@@ -96,7 +96,7 @@ def bench_jax(platform, sizes, ik_sizes, budget, methods):
     fks = {m: jax.jit(lambda h, q, m=m: h.fk(q, method=m).frames) for m in methods}
     tips = jax.jit(lambda h, q: h.fingertips(q))
     maxdiff = jax.jit(lambda a, b: jnp.max(jnp.abs(a - b)))
-    solve = jax.jit(lambda h, t, k: ik.solve(h, t, k, num_seeds=8, max_iters=30, tol=1e-3))
+    solve = jax.jit(lambda h, t, k: ik.solve(h, t, k, wrist_target=0.0, num_seeds=8, max_iters=30, tol=1e-3))
     for n in sizes:
         if time.time() - T0 > budget:
             emit(kind="skipped", what="jax fk", platform=platform, batch=n, reason="time budget")

@@ -89,7 +89,8 @@ def test_reachable_targets_solved(hand):
     rng = np.random.default_rng(0)
     q = rand_q(hand, rng, B)
     targets = ref_tips(hand, q)
-    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(0), num_seeds=S, max_iters=IT)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(0), wrist_target=0.0, num_seeds=S,
+                   max_iters=IT)
     assert res.q.shape == (B, 21) and res.error.shape == (B,) and res.success.shape == (B,)
     check_limits(hand, res.q)
     assert np.mean(np.asarray(res.success)) >= 0.99
@@ -106,7 +107,8 @@ def test_unreachable_targets_closest_pose_no_nan(hand):
     targets = ref_tips(hand, rand_q(hand, rng, B))
     targets[:8] += np.array([0.5, 0.0, 0.0])            # 50 cm beyond the hand: unreachable
     targets[8:16, 1] = np.array([0.0, 0.0, -0.3])        # index tip 30 cm behind the hand
-    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(1), num_seeds=S, max_iters=IT)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(1), wrist_target=0.0, num_seeds=S,
+                   max_iters=IT)
     check_limits(hand, res.q)
     assert not np.any(np.asarray(res.success[:16]))
     assert np.all(np.isfinite(np.asarray(res.error)))
@@ -149,8 +151,9 @@ def test_finger_subset_wrist_target_and_batch_equals_single(hand):
 def test_generic_dh_path_matches_closed_form(hand):
     rng = np.random.default_rng(3)
     targets = jnp.asarray(ref_tips(hand, rand_q(hand, rng, B)), jnp.float32)
-    a = ik.solve(hand, targets, jax.random.key(3), num_seeds=S, max_iters=IT)
-    b = ik.solve(hand, targets, jax.random.key(3), num_seeds=S, max_iters=IT, use_closed_form=False)
+    a = ik.solve(hand, targets, jax.random.key(3), wrist_target=0.0, num_seeds=S, max_iters=IT)
+    b = ik.solve(hand, targets, jax.random.key(3), wrist_target=0.0, num_seeds=S, max_iters=IT,
+                 use_closed_form=False)
     assert np.mean(np.asarray(b.success)) >= 0.99
     np.testing.assert_allclose(np.asarray(a.error), np.asarray(b.error), atol=2e-4)
 
@@ -160,7 +163,8 @@ def test_tip_directions(hand):
     q = rand_q(hand, rng, B)
     out = hand.fk(jnp.asarray(q, jnp.float32))
     targets, dirs = out.fingertips, out.tips[..., :3, 0]
-    res = ik.solve(hand, targets, jax.random.key(6), tip_directions=dirs, num_seeds=S, max_iters=IT)
+    res = ik.solve(hand, targets, jax.random.key(6), wrist_target=0.0, tip_directions=dirs, num_seeds=S,
+                   max_iters=IT)
     check_limits(hand, res.q)
     assert np.mean(np.asarray(res.success)) >= 0.99
     # The reported angle is the true one, and consistent position + direction targets are met.
@@ -168,12 +172,10 @@ def test_tip_directions(hand):
     ang = np.arccos(np.clip((xa * np.asarray(dirs)).sum(-1), -1, 1))
     np.testing.assert_allclose(np.asarray(res.direction_error), ang, atol=2e-3)
     assert np.median(ang) < 0.02
-    plain = ik.solve(hand, targets, jax.random.key(6), num_seeds=S, max_iters=IT)
+    plain = ik.solve(hand, targets, jax.random.key(6), wrist_target=0.0, num_seeds=S, max_iters=IT)
     assert np.all(np.asarray(plain.direction_error) == 0)
     xp = np.asarray(ref_tips_frames_x(hand, np.asarray(plain.q, np.float64)))
     assert np.mean(np.arccos(np.clip((xp * np.asarray(dirs)).sum(-1), -1, 1))) > np.mean(ang) + 0.05
-    with pytest.raises(ValueError, match="free_wrist"):
-        ik.solve(hand, targets, jax.random.key(6), tip_directions=dirs, free_wrist=True)
 
 
 def ref_tips_frames_x(hand, q):
@@ -181,27 +183,150 @@ def ref_tips_frames_x(hand, q):
     return ref_tip_frames(hand, q)[..., :3, 0]
 
 
-def test_free_wrist(hand):
-    rng = np.random.default_rng(4)
-    q = rand_q(hand, rng, 16, wrist=None)
+# ------------------------------------------------------------------------------------------------------------
+# The coupled 21-joint solve (the default, wrist_target=None). One batch shape (NC rows) where possible: each
+# new shape is one more compile of the coupled solver.
+NC = 256
+
+
+@pytest.fixture(scope="module")
+def coupled_case(hand):
+    """NC targets from FK of random in-limit 21-DOF poses (wrist included) and their default solve."""
+    rng = np.random.default_rng(40)
+    q = rand_q(hand, rng, NC, wrist=None)
     targets = ref_tips(hand, q)
-    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(4), free_wrist=True, num_seeds=32,
-                   max_iters=60)
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(4))
+    return q, targets, res
+
+
+def test_coupled_default_success_and_limits(hand, coupled_case):
+    q, targets, res = coupled_case
     check_limits(hand, res.q)
+    # >= 99.5% within 1 mm (the issue's bar) on poses that use the wrist's whole range.
+    assert np.ptp(q[:, 0]) > 1.5
+    assert np.mean(np.asarray(res.success)) >= 0.995
+    # The reported error is the true largest fingertip distance (float64 reference FK of the returned q).
     err = np.linalg.norm(ref_tips(hand, np.asarray(res.q, np.float64)) - targets, axis=-1).max(-1)
     np.testing.assert_allclose(np.asarray(res.error), err, atol=2e-6)
-    assert np.mean(np.asarray(res.success)) >= 0.9
-    # With the wrist held at 0 these targets (made with random wrists) are mostly out of reach.
-    fixed = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(4), num_seeds=S, max_iters=IT)
-    assert np.mean(np.asarray(fixed.error)) > np.mean(np.asarray(res.error))
+    assert np.all(np.asarray(res.success) == (np.asarray(res.error) < 1e-3))
+    assert np.all(np.asarray(res.iterations) >= 0)
+    # The wrist was solved: it moved away from 0 and follows the poses' wrists.
+    assert np.corrcoef(np.asarray(res.q)[:, 0], q[:, 0])[0, 1] > 0.9
+
+
+def test_default_means_all_21_joints(hand, coupled_case):
+    """wrist_target=None (the default) is the coupled solve (free_wrist=True); a wrist_target holds the wrist."""
+    _, targets, a = coupled_case
+    t = jnp.asarray(targets, jnp.float32)
+    key = jax.random.key(4)
+    b = ik.solve(hand, t, key, free_wrist=True)
+    np.testing.assert_array_equal(np.asarray(a.q), np.asarray(b.q))
+    held = ik.solve(hand, t, key, wrist_target=0.0)
+    old = ik.solve(hand, t, key, free_wrist=False)           # the pre-issue-30 default: wrist held at 0
+    np.testing.assert_array_equal(np.asarray(held.q), np.asarray(old.q))
+    assert np.all(np.asarray(held.q)[:, 0] == 0)
+    assert np.mean(np.asarray(a.success)) > np.mean(np.asarray(held.success))
+
+
+def test_coupled_batch_equals_one_by_one(hand, coupled_case):
+    """Each row's answer depends on that row only (same key): a row alone (padded to the batch's shape with
+    copies of itself, so the same compiled code runs) equals its row of the batch, and rows of the batch do not
+    change when others become unreachable (which sends them through the multi-start phase)."""
+    q, targets, res = coupled_case
+    key = jax.random.key(4)
+    worst = int(np.argmax(np.asarray(res.iterations)))         # a row that needed the multi-start phase
+    assert int(res.iterations[worst]) > ik._COUPLED["first_iters"]
+    for b in (0, 7, worst):
+        one = ik.solve(hand, jnp.asarray(np.repeat(targets[b:b + 1], NC, 0), jnp.float32), key)
+        np.testing.assert_allclose(np.asarray(one.q)[0], np.asarray(res.q)[b], atol=1e-6)
+        assert int(one.iterations[0]) == int(res.iterations[b])
+    far = targets.copy()
+    far[1::2] += 0.5                                          # half the rows unreachable, interleaved
+    r2 = ik.solve(hand, jnp.asarray(far, jnp.float32), key)
+    assert not np.any(np.asarray(r2.success[1::2]))
+    np.testing.assert_allclose(np.asarray(r2.q)[0::2], np.asarray(res.q)[0::2], atol=1e-6)
+
+
+def test_coupled_unreachable_flagged_finite(hand):
+    rng = np.random.default_rng(41)
+    targets = ref_tips(hand, rand_q(hand, rng, NC, wrist=None))
+    targets[:6] += np.array([0.5, 0.0, 0.0])                  # 50 cm beyond the hand
+    targets[6:10, 2] = np.array([0.0, 0.0, -0.3])              # middle tip 30 cm behind the wrist
+    targets[10:12, 0] = targets[10:12, 4]                       # thumb and little tip at one point
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(41))
+    check_limits(hand, res.q)
+    assert not np.any(np.asarray(res.success[:10]))
+    assert np.all(np.isfinite(np.asarray(res.error))) and np.all(np.isfinite(np.asarray(res.finger_error)))
+    # Targets beyond the hand: the closest pose found is no worse (sum of squared distances, the objective) than
+    # the best of 20k random in-limit 21-DOF poses. (For a tip asked to lie behind the wrist, rows 6-9, LM from 8
+    # starts can end in a worse local minimum than such a cloud; those rows are only required to be flagged.)
+    fe = np.asarray(res.finger_error, np.float64)
+    cloud = ref_tips_fast(hand, rand_q(hand, rng, 20000, wrist=None))                     # [N, 5, 3]
+    for b in range(6):
+        brute = (np.linalg.norm(cloud - targets[b][None], axis=-1) ** 2).sum(-1).min()
+        assert (fe[b] ** 2).sum() <= brute + 1e-6, (b, (fe[b] ** 2).sum(), brute)
+
+
+def test_coupled_mixed_finger_masks(hand, coupled_case):
+    q, targets, _ = coupled_case
+    rng = np.random.default_rng(42)
+    m = rng.random((NC, 5)) < 0.6
+    m[0] = False                                              # a row with no finger asked for
+    t = targets.copy()
+    t[~m] = np.nan                                            # unselected rows may hold anything
+    res = ik.solve(hand, jnp.asarray(t, jnp.float32), jax.random.key(42), fingers=m)
+    check_limits(hand, res.q)
+    assert np.mean(np.asarray(res.success)) >= 0.995
+    qf = np.asarray(res.q)[:, 1:].reshape(NC, 5, 4)
+    assert np.all(qf[~m] == 0.0)                               # unselected fingers at the (clipped) zero pose
+    assert np.all(np.asarray(res.finger_error)[~m] == 0)
+    assert bool(res.success[0]) and float(res.error[0]) == 0.0
+
+
+def test_coupled_tip_directions(hand):
+    rng = np.random.default_rng(43)
+    q = rand_q(hand, rng, NC, wrist=None)
+    out = hand.fk(jnp.asarray(q, jnp.float32))
+    targets, dirs = out.fingertips, out.tips[..., :3, 0]
+    res = ik.solve(hand, targets, jax.random.key(43), tip_directions=dirs)
+    check_limits(hand, res.q)
+    assert np.mean(np.asarray(res.success)) >= 0.99
+    xa = ref_tips_frames_x(hand, np.asarray(res.q, np.float64))
+    ang = np.arccos(np.clip((xa * np.asarray(dirs)).sum(-1), -1, 1))
+    np.testing.assert_allclose(np.asarray(res.direction_error), ang, atol=2e-3)
+    assert np.median(ang) < 0.02
+    plain = ik.solve(hand, targets, jax.random.key(43))
+    xp = ref_tips_frames_x(hand, np.asarray(plain.q, np.float64))
+    assert np.mean(np.arccos(np.clip((xp * np.asarray(dirs)).sum(-1), -1, 1))) > np.mean(ang) + 0.05
+
+
+def test_coupled_fk_agrees_with_mujoco(hand, coupled_case):
+    """The solved poses put MuJoCo's fingertip sites (mj_kinematics of the project's MJCF hand, an independent
+    implementation of the kinematics) on the targets."""
+    import mujoco
+    from jaxhand.world import mjcf
+
+    _, targets, res = coupled_case
+    model = mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand))
+    assert [model.joint(i).name for i in range(model.njnt)] == list(hand.joint_names)
+    data = mujoco.MjData(model)
+    sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in hand.finger_names]
+    qs = np.asarray(res.q, np.float64)
+    ok = np.asarray(res.success)
+    for b in range(0, NC, 4):
+        data.qpos[:] = qs[b]
+        mujoco.mj_kinematics(model, data)
+        d = np.linalg.norm(data.site_xpos[sites] - targets[b], axis=-1).max()
+        assert abs(d - float(res.error[b])) < 1e-5, (b, d, float(res.error[b]))
+        assert (d < 1e-3) == ok[b]
 
 
 def test_under_jit(hand):
     rng = np.random.default_rng(5)
     targets = jnp.asarray(ref_tips(hand, rand_q(hand, rng, B)), jnp.float32)
-    f = jax.jit(lambda t, k: ik.solve(hand, t, k, num_seeds=S, max_iters=IT))
+    f = jax.jit(lambda t, k: ik.solve(hand, t, k, wrist_target=0.0, num_seeds=S, max_iters=IT))
     res = f(targets, jax.random.key(5))
-    ref = ik.solve(hand, targets, jax.random.key(5), num_seeds=S, max_iters=IT)
+    ref = ik.solve(hand, targets, jax.random.key(5), wrist_target=0.0, num_seeds=S, max_iters=IT)
     np.testing.assert_allclose(np.asarray(res.q), np.asarray(ref.q), atol=1e-6)
 
 

@@ -42,6 +42,8 @@ from jaxhand.kinematics.hand import HandModel
 __all__ = ["IKResult", "solve", "halton", "default_num_seeds"]
 
 default_num_seeds = 8
+_LM = dict(lam0=1e-3, eps=1e-2, down=3.0, up=4.0)
+_COUPLED = dict(first_iters=10, capacity_div=16)
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
 
 
@@ -129,12 +131,14 @@ def _finger_params(hand: HandModel):
                 joint_types=F.joint_types)
 
 
-def _finger_local(qs, P, bshape):
-    """qs: list of 4 arrays [..., 5, S]; params broadcast as [5, 1]. Returns tip (3 arrays), J columns."""
+def _finger_local(qs, P, bshape, pad=1):
+    """qs: list of 4 arrays [..., 5, S] (or [5, S, B] with ``pad=2``); params broadcast as [5, 1] ([5, 1, 1]).
+    Returns tip (3 arrays), J columns, tip x axis, its J columns."""
     conv, jt = P["convention"], P["joint_types"]
+    ex = (slice(None),) + (None,) * pad
 
     def prm(name, i):
-        return P[name][:, i][:, None]
+        return P[name][:, i][ex]
 
     frames = [None]
     cur = None
@@ -147,7 +151,7 @@ def _finger_local(qs, P, bshape):
         A = _link_entries(th, d, prm("a", i), prm("alpha", i), conv)
         cur = A if cur is None else _compose(cur, A)
         frames.append(cur)
-    tool = tuple(e[:, None] for e in _entries_from_matrix(P["tool"]))
+    tool = tuple(e[ex] for e in _entries_from_matrix(P["tool"]))
     tip = _compose(cur, tool)
     p = (tip[3], tip[7], tip[11])
     xa = (tip[0], tip[4], tip[8])
@@ -182,17 +186,19 @@ def _is_planar(F) -> bool:
             and np.allclose(tool, np.eye(4), atol=1e-7))
 
 
-def _finger_local_planar(qs, P, bshape):
+def _finger_local_planar(qs, P, bshape, pad=1):
     """Closed-form FK + Jacobian for the abduction + planar-3R structure (same result as ``_finger_local``).
 
     Frame 1 = Rot_z(t1) Rot_x(+-90): the flexion plane is spanned by x1 = (c1, s1, 0) and y1 = (0, 0, sgn), so
     p = u x1 + v y1 with (u, v) the planar 3R position; about 20 flops and 4 sin/cos instead of three 3x4
     products, which matters because XLA recomputes the FK in every fusion that consumes it.
     """
-    def prm(name, i):
-        return P[name][:, i][:, None]
+    ex = (slice(None),) + (None,) * pad
 
-    sg = jnp.sign(jnp.sin(P["alpha"][:, 0]))[:, None]
+    def prm(name, i):
+        return P[name][:, i][ex]
+
+    sg = jnp.sign(jnp.sin(P["alpha"][:, 0]))[ex]
     t1 = qs[0] + prm("offset", 0)
     ph2 = qs[1] + prm("offset", 1)
     ph3 = ph2 + qs[2] + prm("offset", 2)
@@ -314,111 +320,200 @@ def _lm_fixed_wrist(hand, targets, mask, w, shift, num_seeds, max_iters, tol, pl
     return qf, err, jnp.max(iters, axis=-1)
 
 
-def _lm_free_wrist(hand, targets, mask, w0, shift, num_seeds, max_iters, tol, planar):
-    """Coupled wrist + 5 fingers LM; one seed = one whole hand (Schur complement on the wrist)."""
-    B = targets.shape[0]
-    S = num_seeds
-    dt = targets.dtype
+def _halton_seeds(hand, S, shift, dt):
+    """``S`` whole-hand seeds ``[S, 21]`` in the joint box (scrambled Halton, Cranley-Patterson ``shift [21]``)."""
+    lo, hi = hand.lower, hand.upper
+    u = (jnp.asarray(halton(S, 21), dt) + shift) % 1.0
+    return lo + (hi - lo) * u
+
+
+def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0):
+    """Coupled wrist + 5 fingers projected LM from ``S`` starts per target (Schur complement on the wrist).
+
+    Batch-minor layout (the batch is the innermost, vectorized axis on a CPU): ``tgt`` 3 arrays ``[5, 1, B]``,
+    ``mask [5, 1, B]`` bool, ``qw0 [S, B]``, ``qf0`` 4 arrays ``[5, S, B]`` (joint k of finger f), ``dtg`` None or
+    3 arrays ``[5, 1, B]`` (unit tip directions). Returns the end state of every start: ``qw [S, B]``, ``qf`` 4 x
+    ``[5, S, B]``, ``cost [S, B]`` (the objective), ``worst [S, B]`` (largest squared fingertip distance),
+    ``iters [B]`` (iterations until that target was frozen).
+    """
+    S, B = qw0.shape
+    dt = qw0.dtype
     P = _finger_params(hand)
     lo, hi = hand.lower, hand.upper
-    u = (jnp.asarray(halton(S, 21), dt) + shift) % 1.0                               # [S, 21]
-    seeds = lo + (hi - lo) * u
-    shape = (B, 5, S)
-    q0w = jnp.broadcast_to(seeds[None, :, 0], (B, S))
-    q0f = tuple(jnp.broadcast_to(jnp.swapaxes(seeds[:, 1:].reshape(S, 5, 4)[..., i], 0, 1)[None], shape)
-                for i in range(4))
-    flo = [hand.fingers.lower[:, i][:, None] for i in range(4)]
-    fhi = [hand.fingers.upper[:, i][:, None] for i in range(4)]
-    m = mask[..., None].astype(dt)                                                    # [B, 5, 1]
+    shape = (5, S, B)
+    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
+    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
+    m = mask.astype(dt)                                                               # [5, 1, B]
     freeze2 = (0.1 * tol) ** 2
-    tgt = tuple(targets[..., k][..., None] for k in range(3))                         # [B, 5, 1]
+    mount = _entries_from_matrix(hand.mount)
+    fbase = tuple(e[:, None, None] for e in _entries_from_matrix(hand.fingers.base))  # [5, 1, 1]
+    wtool = _entries_from_matrix(hand.wrist.tool)
+    local = _finger_local_planar if planar else _finger_local
+    lev = _LM["eps"]
+    cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    if dtg is not None:
+        wgt = dir_weight * m
 
     def residual(qw, qf):
-        # Finger FK in frame 0, then into the parent frame through the wrist-dependent finger base.
-        base, wf = _finger_base_entries(hand, qw.reshape(-1))
-        base = tuple(e.reshape(B, S, 5).swapaxes(1, 2) for e in base)                # [B, 5, S]
-        p, cols, _, _ = (_finger_local_planar if planar else _finger_local)(qf, P, shape)
-        pw = tuple(base[4 * k] * p[0] + base[4 * k + 1] * p[1] + base[4 * k + 2] * p[2] + base[4 * k + 3]
-                   for k in range(3))
-        colsw = [tuple(base[4 * k] * c[0] + base[4 * k + 1] * c[1] + base[4 * k + 2] * c[2] for k in range(3))
-                 for c in cols]
-        zw = tuple(jnp.broadcast_to(wf[0][4 * k + 2], (B * S,)).reshape(B, S)[:, None] for k in range(3))
-        ow = tuple(jnp.broadcast_to(wf[0][4 * k + 3], (B * S,)).reshape(B, S)[:, None] for k in range(3))
-        v = tuple(pw[k] - ow[k] for k in range(3))
-        cw = (zw[1] * v[2] - zw[2] * v[1], zw[2] * v[0] - zw[0] * v[2], zw[0] * v[1] - zw[1] * v[0])
+        # Finger FK in its frame 0, then into the parent frame through the wrist-dependent finger base.
+        wf = hand.wrist._frame_entries(qw[..., None], parent=mount)                   # 12-tuples [S, B]
+        palm = _compose(wf[1], wtool)
+        if _LM.get("barrier", 0) >= 2:
+            wf, palm = jax.lax.optimization_barrier((wf, palm))
+        base = _compose(tuple(e[None] for e in palm), fbase)                          # [5, S, B]
+        p, cols, xa, xcols = local(qf, P, shape, pad=2)
+        rot = lambda v: tuple(base[4 * k] * v[0] + base[4 * k + 1] * v[1] + base[4 * k + 2] * v[2]
+                              for k in range(3))
+        pw = tuple(x + base[4 * k + 3] for k, x in enumerate(rot(p)))
+        zw = tuple(wf[0][4 * k + 2][None] for k in range(3))                          # wrist axis [1, S, B]
+        ow = tuple(wf[0][4 * k + 3][None] for k in range(3))
         r = tuple((pw[k] - tgt[k]) * m for k in range(3))
-        cw = tuple(x * m for x in cw)
-        colsw = [tuple(x * m for x in c) for c in colsw]
-        cost = jnp.sum(r[0] ** 2 + r[1] ** 2 + r[2] ** 2, axis=1)                    # [B, S]
-        return r, colsw, cw, cost
-
-    _, _, _, c0 = residual(q0w, q0f)
-
-    def worst(cost_unused, qw, qf):
-        r, _, _, _ = residual(qw, qf)
-        return jnp.max(r[0] ** 2 + r[1] ** 2 + r[2] ** 2, axis=1)                    # [B, S]
-
-    def cond(state):
-        it, _, _, _, _, frozen, _ = state
-        return jnp.logical_and(it < max_iters, jnp.logical_not(jnp.all(frozen)))
+        cw = tuple(x * m for x in cross(zw, tuple(pw[k] - ow[k] for k in range(3))))
+        colsw = [tuple(x * m for x in rot(c)) for c in cols]
+        if _LM.get("barrier", 0) >= 1:
+            r, cw, colsw = jax.lax.optimization_barrier((r, cw, colsw))
+        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, B]
+        cost = jnp.sum(pos2, axis=0)                                                  # [S, B]
+        rows = [(r, colsw, cw)]
+        if dtg is not None:     # weighted direction residual w (x_tip - d): rotates with the wrist too
+            xw = rot(xa)
+            rd = tuple((xw[k] - dtg[k]) * wgt for k in range(3))
+            rows.append((rd, [tuple(x * wgt for x in rot(c)) for c in xcols], tuple(x * wgt for x in cross(zw, xw))))
+            cost = cost + jnp.sum(rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2], axis=0)
+        return rows, cost, jnp.max(pos2, axis=0)
 
     def body(state):
-        it, qw, qf, cost, lam, frozen, iters = state
-        r, cols, cw, _ = residual(qw, qf)
-        lam5 = lam[:, None]
-        for_f_A = {}
+        it, qw, qf, cost, worst, lam, frozen, iters = state
+        rows, _, _ = residual(qw, qf)
+        gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
+        gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
+        # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
+        # this iteration (its row and column dropped), so the others take the Gauss-Newton step of the free
+        # joints instead of a step that assumed the held joint would move and is clipped afterwards.
+        held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
+        fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
+        win = jnp.logical_not(held(qw, gw, lo[0], hi[0])).astype(dt)                 # [S, B]
+        A, bw, cww = {}, [0.0] * 4, 0.0
+        for r, cols, cw in rows:
+            for i in range(4):
+                for j in range(i + 1):
+                    A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
+                bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))             # coupling [5, S, B]
+            cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
+        # Levenberg damping lam * lev * I (lev in m^2 per rad^2; the Jacobian's columns are lengths).
         for i in range(4):
-            for j in range(i + 1):
-                for_f_A[(i, j)] = sum(cols[i][k] * cols[j][k] for k in range(3))
-        for i in range(4):
-            for_f_A[(i, i)] = for_f_A[(i, i)] * (1.0 + lam5) + lam5 * 1e-6
-        bw = [sum(cols[i][k] * cw[k] for k in range(3)) for i in range(4)]           # coupling [B, 5, S]
-        gf = [sum(cols[i][k] * r[k] for k in range(3)) for i in range(4)]
-        cww = jnp.sum(cw[0] ** 2 + cw[1] ** 2 + cw[2] ** 2, axis=1)
-        gw = jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=1)
-        cww = cww * (1.0 + lam) + lam * 1e-6
+            for j in range(i):
+                A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
+            A[(i, i)] = A[(i, i)] * fin[i] + lam * lev + (1.0 - fin[i])
+            bw[i] = bw[i] * fin[i] * win
+            gf[i] = gf[i] * fin[i]
+        gw = gw * win
+        cww = cww * win + lam * lev + (1.0 - win)
         # Schur complement on the wrist: (cww - sum b^T A^-1 b) dw = -gw + sum b^T A^-1 gf.
-        Ainv_b = _chol_solve(for_f_A, bw, 4)
-        Ainv_g = _chol_solve(for_f_A, gf, 4)
-        s = cww - jnp.sum(sum(bw[i] * Ainv_b[i] for i in range(4)), axis=1)
-        rhs = -gw + jnp.sum(sum(bw[i] * Ainv_g[i] for i in range(4)), axis=1)
+        Ainv_b = _chol_solve(A, bw, 4)
+        Ainv_g = _chol_solve(A, gf, 4)
+        s = cww - jnp.sum(sum(bw[i] * Ainv_b[i] for i in range(4)), axis=0)
+        rhs = -gw + jnp.sum(sum(bw[i] * Ainv_g[i] for i in range(4)), axis=0)
         dw = rhs / jnp.maximum(s, 1e-12)
-        dqf = [-(Ainv_g[i] + Ainv_b[i] * dw[:, None]) for i in range(4)]
         qwn = jnp.clip(qw + dw, lo[0], hi[0])
-        qfn = tuple(jnp.clip(qf[i] + dqf[i], flo[i], fhi[i]) for i in range(4))
-        _, _, _, cn = residual(qwn, qfn)
-        live = jnp.logical_not(frozen)[:, None]
-        acc = jnp.logical_and(cn < cost, live)
+        qfn = tuple(jnp.clip(qf[i] - (Ainv_g[i] + Ainv_b[i] * dw), flo[i], fhi[i]) for i in range(4))
+        _, cn, wn = residual(qwn, qfn)
+        live = jnp.logical_not(frozen)                                                # [B]
+        acc = jnp.logical_and(cn < cost, live)                                        # [S, B]
         qw = jnp.where(acc, qwn, qw)
-        qf = tuple(jnp.where(acc[:, None], qfn[i], qf[i]) for i in range(4))
+        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
         cost = jnp.where(acc, cn, cost)
-        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-7), jnp.minimum(lam * 4.0, 1e7)), lam)
-        iters = iters + jnp.logical_not(frozen).astype(jnp.int32)
-        frozen = jnp.logical_or(frozen, jnp.min(worst(cost, qw, qf), axis=-1) < freeze2)
-        return it + 1, qw, qf, cost, lam, frozen, iters
+        worst = jnp.where(acc, wn, worst)
+        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / _LM["down"], 1e-9),
+                                        jnp.minimum(lam * _LM["up"], 1e7)), lam)
+        iters = iters + live.astype(jnp.int32)
+        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
+        return it + 1, qw, qf, cost, worst, lam, frozen, iters
 
-    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=-1)), jnp.min(worst(c0, q0w, q0f), -1) < freeze2)
-    state = (jnp.int32(0), q0w, q0f, c0, jnp.full((B, S), 1e-2, dt), frozen0, jnp.zeros((B,), jnp.int32))
-    _, qw, qf, cost, _, _, iters = jax.lax.while_loop(cond, body, state)
-    # Best seed: smallest worst-finger error (ties broken by total cost).
-    wc = worst(cost, qw, qf)
-    best = jnp.argmin(wc + 1e-3 * cost, axis=-1)                                     # [B]
-    qwb = jnp.take_along_axis(qw, best[:, None], 1)[:, 0]
-    qfb = jnp.stack([jnp.take_along_axis(qf[i], best[:, None, None], 2)[..., 0] for i in range(4)], -1)
-    rest = jnp.clip(jnp.zeros_like(hand.fingers.lower), hand.fingers.lower, hand.fingers.upper)
-    qfb = jnp.where(mask[..., None], qfb, rest)
-    q = jnp.concatenate([qwb[:, None], qfb.reshape(B, 20)], -1)
-    tips = hand.fingertips(q)
-    err = jnp.where(mask, jnp.linalg.norm(tips - targets, axis=-1), 0.0)
-    return q, err, iters
+    def cond(state):
+        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[6])))
+
+    _, c0, w0 = residual(qw0, qf0)
+    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
+    state = (jnp.int32(0), qw0, tuple(qf0), c0, w0, jnp.full((S, B), _LM["lam0"], dt), frozen0,
+             jnp.zeros((B,), jnp.int32))
+    _, qw, qf, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
+    return qw, qf, cost, worst, iters
+
+
+def _pick_start(qw, qf, cost, worst, tol):
+    """The best start per target: ``qw [B]``, ``qf [B, 5, 4]``, ``worst [B]``, ``cost [B]``. Starts that reached
+    ``tol`` (every fingertip) first, then the smallest objective (for an unreachable target: the closest pose in
+    the least-squares sense, the objective LM minimized)."""
+    ok = worst < tol * tol
+    best = jnp.argmin(jnp.where(jnp.logical_or(ok, jnp.logical_not(jnp.any(ok, 0))), cost, jnp.inf), axis=0)
+    take = lambda x: jnp.take_along_axis(x, best[None], 0)[0]
+    qwb = take(qw)
+    qfb = jnp.stack([jnp.take_along_axis(qf[i], best[None, None], 1)[:, 0] for i in range(4)], -1)  # [5, B, 4]
+    return qwb, jnp.swapaxes(qfb, 0, 1), take(worst), take(cost)
+
+
+def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight):
+    """The coupled 21-joint solve (module docstring): one start for all targets, then the targets it left
+    unsolved again from ``num_seeds`` starts, ``capacity`` at a time. Returns ``q [B, 21]``, ``iters [B]``."""
+    B = targets.shape[0]
+    dt = targets.dtype
+    I_A = _COUPLED["first_iters"]
+    T = lambda x: jnp.moveaxis(x, 0, -1)                                               # [B, ...] -> [..., B]
+    tgt = tuple(T(targets[..., k])[:, None] for k in range(3))                        # [5, 1, B]
+    msk = T(mask)[:, None]
+    dtg = None if dirs is None else tuple(T(dirs[..., k])[:, None] for k in range(3))
+    # Phase 1: one start, the middle of the joint box (or the caller's), a few iterations.
+    qs = jnp.broadcast_to(start, (B, 21))
+    qw, qf, cost, worst, it1 = _lm_coupled(hand, tgt, msk, T(qs[:, :1]),
+                                           tuple(T(qs[:, 1 + i::4])[:, None] for i in range(4)),
+                                           I_A, tol, planar, dtg, dir_weight)
+    qw1, qf1, worst1, cost1 = _pick_start(qw, qf, cost, worst, tol)
+    q1 = jnp.concatenate([qw1[:, None], qf1.reshape(B, 20)], -1)
+    # Phase 2: the rows phase 1 left above tol / 10, in chunks of C rows (static shape; the number of chunks
+    # depends on the data). Each row's answer depends on that row only, so a batch equals its rows one by one.
+    freeze2 = (0.1 * tol) ** 2
+    todo = worst1 >= freeze2
+    n = jnp.sum(todo)
+    order = jnp.argsort(jnp.logical_not(todo), stable=True)                           # unsolved rows first
+    C = min(B, max(1, -(-B // _COUPLED["capacity_div"])))
+    Sb = num_seeds
+    seeds = _halton_seeds(hand, Sb - 1, shift, dt) if Sb > 1 else jnp.zeros((0, 21), dt)    # [Sb - 1, 21]
+    order = jnp.concatenate([order, jnp.zeros((C,), order.dtype)])                    # room for the last chunk
+
+    def chunk(carry):
+        k, q, iters = carry
+        rows = jax.lax.dynamic_slice(order, (k * C,), (C,))
+        valid = k * C + jnp.arange(C) < n
+        g = lambda x: T(x[rows])
+        q0 = jnp.concatenate([q[rows][:, None], jnp.broadcast_to(seeds[None], (C,) + seeds.shape)], 1)   # [C, Sb, 21]
+        q0 = jnp.moveaxis(q0, 0, -1)                                                  # [Sb, 21, C]
+        qw, qf, cost, worst, it2 = _lm_coupled(
+            hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
+            tuple(jnp.swapaxes(q0[:, 1 + i::4], 0, 1) for i in range(4)), max_iters, tol, planar,
+            None if dirs is None else tuple(g(dirs[..., j])[:, None] for j in range(3)), dir_weight)
+        qwb, qfb, _, _ = _pick_start(qw, qf, cost, worst, tol)
+        qn = jnp.concatenate([qwb[:, None], qfb.reshape(C, 20)], -1)
+        rows = jnp.where(valid, rows, B)                                              # padded slots: dropped
+        q = q.at[rows].set(qn, mode="drop")
+        iters = iters.at[rows].add(it2, mode="drop")
+        return k + 1, q, iters
+
+    _, q, iters = jax.lax.while_loop(lambda c: c[0] * C < n, chunk, (jnp.int32(0), q1, it1))
+    return q, iters
 
 
 @functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar"))
 def _solve_jit(hand, targets, key, mask, wrist, tol, dirs, dir_weight, num_seeds, max_iters, free_wrist, planar):
     dt = targets.dtype
     if free_wrist:
-        shift = jax.random.uniform(key, (21,), dt)
-        q, err, iters = _lm_free_wrist(hand, targets, mask, wrist, shift, num_seeds, max_iters, tol, planar)
+        start = (hand.lower + hand.upper) / 2
+        q, iters = _solve_coupled(hand, targets, mask, start, jax.random.uniform(key, (21,), dt), num_seeds,
+                                  max_iters, tol, planar, dirs, dir_weight)
+        # Fingers not asked for rest at the limit-clipped zero pose (open hand), as with the wrist held.
+        rest = jnp.clip(jnp.zeros((20,), dt), hand.fingers.lower.reshape(-1), hand.fingers.upper.reshape(-1))
+        q = jnp.concatenate([q[:, :1], jnp.where(jnp.repeat(mask, 4, axis=1), q[:, 1:], rest)], -1)
+        err = jnp.where(mask, jnp.linalg.norm(hand.fingertips(q) - targets, axis=-1), 0.0)
     else:
         shift = jax.random.uniform(key, (5, 4), dt)
         w = jnp.clip(wrist, hand.wrist.lower[0], hand.wrist.upper[0])
@@ -459,10 +554,19 @@ def _finger_mask(fingers, B):
     return jnp.broadcast_to(m, (B, 5))
 
 
-def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool = False,
+def _concrete(*xs) -> bool:
+    return not any(isinstance(x, jax.core.Tracer) for x in xs)
+
+
+def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool | None = None,
           num_seeds: int = default_num_seeds, max_iters: int = 30, tol: float = 1e-3,
           tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True) -> IKResult:
     """Fingertip IK for a batch of targets (module docstring: algorithm and why it is fast).
+
+    Two problems, chosen by ``wrist_target``::
+
+        solve(hand, tips, key)                     # all 21 joints: the wrist is solved with the fingers
+        solve(hand, tips, key, wrist_target=0.3)   # wrist held at 0.3 rad: five 4-joint problems (faster)
 
     Args:
       hand: ``HandModel`` (``paper_hand()``); targets are in its ``mount``'s parent frame (as ``hand.fk``).
@@ -470,30 +574,40 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
       key: JAX PRNG key (randomizes the quasi-random seeds; same key -> same result).
       fingers: which fingertips to place: ``None`` (all), a list of names/indices, or a bool mask ``[5]`` /
         ``[B, 5]``. Unselected fingers are returned at the (clipped) zero pose.
-      wrist_target: wrist angle(s) in radians, scalar or ``[B]`` (clipped to the wrist limits); default 0. Held
-        fixed unless ``free_wrist``, where it is ignored and the wrist is solved for as well.
-      free_wrist: solve the coupled 21-DOF problem (slower) instead of five 4-DOF problems.
-      num_seeds: seeds per (target, finger) (per target with ``free_wrist``); static.
-      max_iters: LM iteration cap; static.
+      wrist_target: ``None`` (default): the wrist is unknown and solved for together with the fingers (the
+        coupled 21-joint problem). A number or ``[B]`` array (radians, clipped to the wrist limits): the wrist is
+        held at that angle and only the 20 finger joints are solved (what grasp planning does: its wrist comes
+        from the approach direction).
+      free_wrist: ``None`` (default) follows ``wrist_target`` (free if it is None). ``True`` forces the coupled
+        solve (a ``wrist_target`` is then an error); ``False`` with ``wrist_target=None`` holds the wrist at 0,
+        the default before the coupled solve became reliable.
+      num_seeds: held wrist: seeds per (target, finger); coupled: whole-hand starts of the second phase (the
+        first starts every target from the middle of the joint box). Static.
+      max_iters: LM iteration cap (per phase in the coupled solve); static.
       tol: success threshold on the largest fingertip distance, metres.
       tip_directions: optional ``[B, 5, 3]`` unit vectors: desired fingertip orientation, as the direction of the
         tip frame's x axis (the distal segment's pointing direction), same frame as the targets. A soft
         objective: ``|p - t|^2 + direction_weight^2 |x_tip - d|^2`` (a 4-joint finger cannot meet 3 position
-        and 2 direction constraints at once in general); success is still judged on position. Fixed wrist only.
+        and 2 direction constraints at once in general); success is still judged on position. Both problems.
       direction_weight: metres per unit of direction error (default 0.01: 1 rad of pointing error weighs like
         1 cm of position error).
       use_closed_form: use the closed-form finger FK/Jacobian when the fingers have the paper hand's structure
         (abduction then planar 3R; checked statically); False forces the generic D-H path (same answer).
     Returns:
       ``IKResult`` (``.q [B, 21]``, ``.error [B]``, ``.success [B]``, ``.iterations [B]``, ``.finger_error``).
+      ``q`` is always finite and within the limits. Under ``jit`` (values not checkable here), a row whose
+      selected targets, tip directions or wrist angle hold NaN or inf comes back with ``success=False``,
+      ``error = inf`` (``finger_error`` inf for its selected fingers) and the rest pose (every joint at the
+      clipped zero); the other rows are unaffected.
     Raises:
-      ValueError: targets not ``[B, 5, 3]``, NaN/inf targets (checked when concrete), bad mask, bad sizes.
-      TypeError: non-float targets.
+      ValueError: targets not ``[B, 5, 3]``; NaN/inf in selected targets, tip directions or ``wrist_target``
+        (checked when concrete, i.e. not under ``jit``); ``wrist_target`` not a scalar or ``[B]``; a
+        ``wrist_target`` with ``free_wrist=True``; bad mask; bad sizes.
+      TypeError: non-float targets; ``hand`` not a ``HandModel``.
     """
     if not isinstance(hand, HandModel):
         raise TypeError(f"hand must be a HandModel, got {type(hand).__name__}")
-    t = fingertip_targets
-    t = jnp.asarray(t)
+    t = jnp.asarray(fingertip_targets)
     if t.ndim != 3 or t.shape[1:] != (5, 3):
         raise ValueError(f"fingertip_targets must have shape [B, 5, 3], got {tuple(t.shape)}")
     if not jnp.issubdtype(t.dtype, jnp.floating):
@@ -501,30 +615,58 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     t = t.astype(hand.wrist.d.dtype)
     B = t.shape[0]
     mask = _finger_mask(fingers, B)
-    if not isinstance(t, jax.core.Tracer) and not isinstance(mask, jax.core.Tracer):
-        sel = np.asarray(mask)[..., None] & np.ones((1, 1, 3), bool)
-        if not np.all(np.isfinite(np.asarray(t)[sel])):
-            raise ValueError("fingertip_targets contain NaN or inf for a selected finger")
-    # Unselected rows may hold anything (NaN included); replace them so no NaN can enter the arithmetic.
-    t = jnp.where(mask[..., None], t, 0.0)
     if num_seeds < 1 or max_iters < 1 or not tol > 0:
         raise ValueError(f"need num_seeds >= 1, max_iters >= 1, tol > 0; got {num_seeds}, {max_iters}, {tol}")
+    if free_wrist is None:
+        free_wrist = wrist_target is None
+    elif free_wrist and wrist_target is not None:
+        raise ValueError("free_wrist=True solves the wrist; it cannot also be held at wrist_target (pass one)")
+    free_wrist = bool(free_wrist)
+    sel3 = mask[..., None]
+    if _concrete(t, mask) and not np.all(np.isfinite(np.asarray(t)[np.asarray(sel3) & np.ones((1, 1, 3), bool)])):
+        raise ValueError("fingertip_targets contain NaN or inf for a selected finger")
+    bad_f = jnp.logical_and(mask, jnp.logical_not(jnp.all(jnp.isfinite(t), -1)))      # [B, 5]
+    # Unselected or non-finite rows may hold anything; replace them so no NaN can enter the arithmetic.
+    t = jnp.where(jnp.logical_and(mask, jnp.logical_not(bad_f))[..., None], t, 0.0)
     dirs = None
     if tip_directions is not None:
-        if free_wrist:
-            raise ValueError("tip_directions is supported with the wrist held (free_wrist=False)")
         dirs = jnp.asarray(tip_directions, t.dtype)
         if dirs.shape != t.shape:
             raise ValueError(f"tip_directions must have shape {tuple(t.shape)}, got {tuple(dirs.shape)}")
-        if not isinstance(dirs, jax.core.Tracer) and not isinstance(mask, jax.core.Tracer):
-            dsel = np.asarray(mask)[..., None] & np.ones((1, 1, 3), bool)
-            if not np.all(np.isfinite(np.asarray(dirs)[dsel])):
-                raise ValueError("tip_directions contain NaN or inf for a selected finger")
-        dirs = jnp.where(mask[..., None], dirs, jnp.array([1.0, 0.0, 0.0], t.dtype))
+        if _concrete(dirs, mask) and not np.all(
+                np.isfinite(np.asarray(dirs)[np.asarray(sel3) & np.ones((1, 1, 3), bool)])):
+            raise ValueError("tip_directions contain NaN or inf for a selected finger")
+        bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, jnp.logical_not(jnp.all(jnp.isfinite(dirs), -1))))
+        dirs = jnp.where(jnp.logical_and(mask, jnp.logical_not(bad_f))[..., None], dirs,
+                         jnp.array([1.0, 0.0, 0.0], t.dtype))
         dirs = dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
-    w = jnp.zeros((B,), t.dtype) if wrist_target is None else jnp.broadcast_to(
-        jnp.asarray(wrist_target, t.dtype), (B,))
-    return _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
-                      num_seeds=int(num_seeds),
-                      max_iters=int(max_iters), free_wrist=bool(free_wrist),
-                      planar=bool(_is_planar(hand.fingers)) if use_closed_form else False)
+    if wrist_target is None:
+        w = jnp.zeros((B,), t.dtype)
+    else:
+        w = jnp.asarray(wrist_target, t.dtype)
+        if w.ndim > 1 or (w.ndim == 1 and w.shape[0] != B):
+            raise ValueError(f"wrist_target must be a scalar or [B] = [{B}] radians, got shape {tuple(w.shape)}")
+        if _concrete(w) and not np.all(np.isfinite(np.asarray(w))):
+            raise ValueError("wrist_target contains NaN or inf")
+        w = jnp.broadcast_to(w, (B,))
+    bad_w = jnp.logical_not(jnp.isfinite(w))
+    w = jnp.where(bad_w, 0.0, w)
+    bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
+    res = _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
+                     num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist,
+                     planar=bool(_is_planar(hand.fingers)) if use_closed_form else False)
+    if _concrete(bad_f) and not np.any(np.asarray(bad_f)):
+        return res
+    return _flag_bad_rows(hand, res, mask, bad_f)
+
+
+@jax.jit
+def _flag_bad_rows(hand, res, mask, bad_f):
+    """Rows with non-finite input (only possible under jit): rest pose, success False, error inf."""
+    bad = jnp.any(bad_f, -1)
+    rest = jnp.clip(jnp.zeros((21,), res.q.dtype), hand.lower, hand.upper)
+    fe = jnp.where(bad[:, None], jnp.where(mask, jnp.inf, 0.0), res.finger_error)
+    return IKResult(q=jnp.where(bad[:, None], rest, res.q), error=jnp.where(bad, jnp.inf, res.error),
+                    success=jnp.logical_and(res.success, jnp.logical_not(bad)),
+                    iterations=jnp.where(bad, 0, res.iterations), finger_error=fe,
+                    direction_error=jnp.where(bad[:, None], 0.0, res.direction_error))

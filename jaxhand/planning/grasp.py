@@ -484,7 +484,7 @@ def plan_grasps(hand, spec, pos, yaw: float = 0.0, config: GraspConfig | None = 
     t_close, u_close = targets(-squeeze)
     t_all = np.stack([t_close] + [targets(o, wrapped=False)[0] for o in opens], 0)   # [1 + L, N, G, 5, 3]
     mask = np.broadcast_to(used[None, :, None, :], (1 + L, N, G, 5)).reshape(-1, 5)
-    sol = _ik.solve(hand, jnp.asarray(t_all.reshape(-1, 5, 3), jnp.float32), key, fingers=mask,
+    sol = _ik.solve(hand, jnp.asarray(t_all.reshape(-1, 5, 3), jnp.float32), key, fingers=mask, wrist_target=0.0,
                     num_seeds=cfg.ik_seeds, max_iters=cfg.ik_iters, tol=cfg.ik_tol)
     q_all = np.asarray(sol.q, np.float64).reshape(1 + L, N, G, 21)
     e_all = np.asarray(sol.error, np.float64).reshape(1 + L, N, G)
