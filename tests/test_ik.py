@@ -235,7 +235,7 @@ def test_coupled_batch_equals_one_by_one(hand, coupled_case):
     q, targets, res = coupled_case
     key = jax.random.key(4)
     worst = int(np.argmax(np.asarray(res.iterations)))         # a row that needed the multi-start phase
-    assert int(res.iterations[worst]) > ik._COUPLED["first_iters"]
+    assert int(res.iterations[worst]) > ik._PHASES[0][1] + ik._PHASES[1][1]
     for b in (0, 7, worst):
         one = ik.solve(hand, jnp.asarray(np.repeat(targets[b:b + 1], NC, 0), jnp.float32), key)
         np.testing.assert_allclose(np.asarray(one.q)[0], np.asarray(res.q)[b], atol=1e-6)

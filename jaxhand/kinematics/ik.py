@@ -36,14 +36,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand.kinematics.dh import _compose, _entries_from_matrix, _link_entries
+from jaxhand.kinematics.dh import _compose, _entries_from_matrix, _link_entries, _link_entries_cs
 from jaxhand.kinematics.hand import HandModel
 
 __all__ = ["IKResult", "solve", "halton", "default_num_seeds"]
 
 default_num_seeds = 8
 _LM = dict(lam0=1e-3, eps=1e-2, down=3.0, up=4.0)
-_COUPLED = dict(first_iters=10, capacity_div=16)
+# Coupled solve: (starts, LM iterations, a chunk is batch / divisor); None = num_seeds / max_iters.
+_PHASES = ((1, 8, 1), (1, 22, 4), (None, None, 32))
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
 
 
@@ -186,8 +187,21 @@ def _is_planar(F) -> bool:
             and np.allclose(tool, np.eye(4), atol=1e-7))
 
 
-def _finger_local_planar(qs, P, bshape, pad=1):
+def _planar_sincos(qs, P, pad=1):
+    """cos/sin of the abduction angle and of the three cumulative flexion angles: 8 arrays."""
+    ex = (slice(None),) + (None,) * pad
+    off = lambda i: P["offset"][:, i][ex]
+    t1 = qs[0] + off(0)
+    ph2 = qs[1] + off(1)
+    ph3 = ph2 + qs[2] + off(2)
+    ph4 = ph3 + qs[3] + off(3)
+    return (jnp.cos(t1), jnp.sin(t1), jnp.cos(ph2), jnp.sin(ph2), jnp.cos(ph3), jnp.sin(ph3), jnp.cos(ph4),
+            jnp.sin(ph4))
+
+
+def _finger_local_planar(qs, P, bshape, pad=1, sc=None):
     """Closed-form FK + Jacobian for the abduction + planar-3R structure (same result as ``_finger_local``).
+    ``sc``: the 8 arrays of ``_planar_sincos`` when the caller has them (then ``qs`` is not read).
 
     Frame 1 = Rot_z(t1) Rot_x(+-90): the flexion plane is spanned by x1 = (c1, s1, 0) and y1 = (0, 0, sgn), so
     p = u x1 + v y1 with (u, v) the planar 3R position; about 20 flops and 4 sin/cos instead of three 3x4
@@ -199,14 +213,10 @@ def _finger_local_planar(qs, P, bshape, pad=1):
         return P[name][:, i][ex]
 
     sg = jnp.sign(jnp.sin(P["alpha"][:, 0]))[ex]
-    t1 = qs[0] + prm("offset", 0)
-    ph2 = qs[1] + prm("offset", 1)
-    ph3 = ph2 + qs[2] + prm("offset", 2)
-    ph4 = ph3 + qs[3] + prm("offset", 3)
-    # Materialize the 8 sin/cos once: otherwise XLA re-evaluates them inside every consumer fusion.
-    c1, s1, c2, s2, c3, s3, c4, s4 = jax.lax.optimization_barrier(
-        (jnp.cos(t1), jnp.sin(t1), jnp.cos(ph2), jnp.sin(ph2), jnp.cos(ph3), jnp.sin(ph3), jnp.cos(ph4),
-         jnp.sin(ph4)))
+    if sc is None:
+        # Materialize the 8 sin/cos once: otherwise XLA re-evaluates them inside every consumer fusion.
+        sc = jax.lax.optimization_barrier(_planar_sincos(qs, P, pad))
+    c1, s1, c2, s2, c3, s3, c4, s4 = sc
     u4, v4 = prm("a", 3) * c4, prm("a", 3) * s4
     u3, v3 = prm("a", 2) * c3 + u4, prm("a", 2) * s3 + v4
     u, v = prm("a", 1) * c2 + u3, prm("a", 1) * s2 + v3
@@ -354,14 +364,27 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     if dtg is not None:
         wgt = dir_weight * m
 
-    def residual(qw, qf):
+    W = hand.wrist
+    wrev = W.joint_types[0] == "revolute"
+    f0 = _compose(mount, _entries_from_matrix(W.base))
+    ca, sa = jnp.cos(W.alpha[0]), jnp.sin(W.alpha[0])
+
+    def sincos(qw, qf):
+        """The transcendental part of the FK (wrist cos/sin, the fingers' 8 of ``_planar_sincos``): computed
+        once per trial point and carried in the loop state, so no XLA fusion recomputes it."""
+        th = qw + W.offset[0] if wrev else W.offset[0] + 0.0 * qw
+        return (jnp.cos(th), jnp.sin(th)) + (_planar_sincos(qf, P, pad=2) if planar else ())
+
+    def residual(qw, qf, sc):
         # Finger FK in its frame 0, then into the parent frame through the wrist-dependent finger base.
-        wf = hand.wrist._frame_entries(qw[..., None], parent=mount)                   # 12-tuples [S, B]
+        dw = W.d[0] + (0.0 if wrev else qw)
+        wf = (f0, _compose(f0, _link_entries_cs(sc[0], sc[1], dw, W.a[0], ca, sa, W.convention)))   # [S, B]
         palm = _compose(wf[1], wtool)
-        if _LM.get("barrier", 0) >= 2:
-            wf, palm = jax.lax.optimization_barrier((wf, palm))
         base = _compose(tuple(e[None] for e in palm), fbase)                          # [5, S, B]
-        p, cols, xa, xcols = local(qf, P, shape, pad=2)
+        if planar:
+            p, cols, xa, xcols = _finger_local_planar(None, P, shape, pad=2, sc=sc[2:])
+        else:
+            p, cols, xa, xcols = _finger_local(qf, P, shape, pad=2)
         rot = lambda v: tuple(base[4 * k] * v[0] + base[4 * k + 1] * v[1] + base[4 * k + 2] * v[2]
                               for k in range(3))
         pw = tuple(x + base[4 * k + 3] for k, x in enumerate(rot(p)))
@@ -370,8 +393,6 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
         r = tuple((pw[k] - tgt[k]) * m for k in range(3))
         cw = tuple(x * m for x in cross(zw, tuple(pw[k] - ow[k] for k in range(3))))
         colsw = [tuple(x * m for x in rot(c)) for c in cols]
-        if _LM.get("barrier", 0) >= 1:
-            r, cw, colsw = jax.lax.optimization_barrier((r, cw, colsw))
         pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, B]
         cost = jnp.sum(pos2, axis=0)                                                  # [S, B]
         rows = [(r, colsw, cw)]
@@ -383,8 +404,8 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
         return rows, cost, jnp.max(pos2, axis=0)
 
     def body(state):
-        it, qw, qf, cost, worst, lam, frozen, iters = state
-        rows, _, _ = residual(qw, qf)
+        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
+        rows, _, _ = residual(qw, qf, sc)
         gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
         gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
         # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
@@ -417,27 +438,30 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
         dw = rhs / jnp.maximum(s, 1e-12)
         qwn = jnp.clip(qw + dw, lo[0], hi[0])
         qfn = tuple(jnp.clip(qf[i] - (Ainv_g[i] + Ainv_b[i] * dw), flo[i], fhi[i]) for i in range(4))
-        _, cn, wn = residual(qwn, qfn)
+        scn = sincos(qwn, qfn)
+        _, cn, wn = residual(qwn, qfn, scn)
         live = jnp.logical_not(frozen)                                                # [B]
         acc = jnp.logical_and(cn < cost, live)                                        # [S, B]
         qw = jnp.where(acc, qwn, qw)
         qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
+        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
         cost = jnp.where(acc, cn, cost)
         worst = jnp.where(acc, wn, worst)
         lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / _LM["down"], 1e-9),
                                         jnp.minimum(lam * _LM["up"], 1e7)), lam)
         iters = iters + live.astype(jnp.int32)
         frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
-        return it + 1, qw, qf, cost, worst, lam, frozen, iters
+        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
 
     def cond(state):
-        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[6])))
+        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
 
-    _, c0, w0 = residual(qw0, qf0)
+    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
+    _, c0, w0 = residual(qw0, qf0, sc0)
     frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
-    state = (jnp.int32(0), qw0, tuple(qf0), c0, w0, jnp.full((S, B), _LM["lam0"], dt), frozen0,
+    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), _LM["lam0"], dt), frozen0,
              jnp.zeros((B,), jnp.int32))
-    _, qw, qf, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
+    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
     return qw, qf, cost, worst, iters
 
 
@@ -454,53 +478,58 @@ def _pick_start(qw, qf, cost, worst, tol):
 
 
 def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight):
-    """The coupled 21-joint solve (module docstring): one start for all targets, then the targets it left
-    unsolved again from ``num_seeds`` starts, ``capacity`` at a time. Returns ``q [B, 21]``, ``iters [B]``."""
+    """The coupled 21-joint solve (module docstring): a cascade of phases (``_PHASES``). Phase 1 runs every
+    target from one start; each later phase takes the targets still above ``tol / 10``, ``B / div`` at a time
+    (static shapes; the number of chunks depends on the data), and runs LM from their current pose plus
+    ``starts - 1`` whole-hand Halton seeds. Each row's answer depends on that row only, so a batch equals its
+    rows one by one. Returns ``q [B, 21]``, ``iters [B]`` (LM iterations, all phases)."""
     B = targets.shape[0]
     dt = targets.dtype
-    I_A = _COUPLED["first_iters"]
     T = lambda x: jnp.moveaxis(x, 0, -1)                                               # [B, ...] -> [..., B]
-    tgt = tuple(T(targets[..., k])[:, None] for k in range(3))                        # [5, 1, B]
-    msk = T(mask)[:, None]
-    dtg = None if dirs is None else tuple(T(dirs[..., k])[:, None] for k in range(3))
-    # Phase 1: one start, the middle of the joint box (or the caller's), a few iterations.
-    qs = jnp.broadcast_to(start, (B, 21))
-    qw, qf, cost, worst, it1 = _lm_coupled(hand, tgt, msk, T(qs[:, :1]),
-                                           tuple(T(qs[:, 1 + i::4])[:, None] for i in range(4)),
-                                           I_A, tol, planar, dtg, dir_weight)
-    qw1, qf1, worst1, cost1 = _pick_start(qw, qf, cost, worst, tol)
-    q1 = jnp.concatenate([qw1[:, None], qf1.reshape(B, 20)], -1)
-    # Phase 2: the rows phase 1 left above tol / 10, in chunks of C rows (static shape; the number of chunks
-    # depends on the data). Each row's answer depends on that row only, so a batch equals its rows one by one.
     freeze2 = (0.1 * tol) ** 2
-    todo = worst1 >= freeze2
-    n = jnp.sum(todo)
-    order = jnp.argsort(jnp.logical_not(todo), stable=True)                           # unsolved rows first
-    C = min(B, max(1, -(-B // _COUPLED["capacity_div"])))
-    Sb = num_seeds
-    seeds = _halton_seeds(hand, Sb - 1, shift, dt) if Sb > 1 else jnp.zeros((0, 21), dt)    # [Sb - 1, 21]
-    order = jnp.concatenate([order, jnp.zeros((C,), order.dtype)])                    # room for the last chunk
+    (_, it1, _), *later = _phases(num_seeds, max_iters)
+    # Phase 1: every target from the middle of the joint box.
+    qs = jnp.broadcast_to(start, (B, 21))
+    qw, qf, cost, worst, iters = _lm_coupled(
+        hand, tuple(T(targets[..., k])[:, None] for k in range(3)), T(mask)[:, None], T(qs[:, :1]),
+        tuple(T(qs[:, 1 + i::4])[:, None] for i in range(4)), it1, tol, planar,
+        None if dirs is None else tuple(T(dirs[..., k])[:, None] for k in range(3)), dir_weight)
+    qwb, qfb, worst, _ = _pick_start(qw, qf, cost, worst, tol)
+    q = jnp.concatenate([qwb[:, None], qfb.reshape(B, 20)], -1)
+    for starts, its, div in later:
+        C = min(B, max(1, -(-B // div)))
+        todo = worst >= freeze2
+        n = jnp.sum(todo)
+        order = jnp.argsort(jnp.logical_not(todo), stable=True)                       # unsolved rows first
+        order = jnp.concatenate([order, jnp.zeros((C,), order.dtype)])                # room for the last chunk
+        seeds = _halton_seeds(hand, starts - 1, shift, dt) if starts > 1 else jnp.zeros((0, 21), dt)
 
-    def chunk(carry):
-        k, q, iters = carry
-        rows = jax.lax.dynamic_slice(order, (k * C,), (C,))
-        valid = k * C + jnp.arange(C) < n
-        g = lambda x: T(x[rows])
-        q0 = jnp.concatenate([q[rows][:, None], jnp.broadcast_to(seeds[None], (C,) + seeds.shape)], 1)   # [C, Sb, 21]
-        q0 = jnp.moveaxis(q0, 0, -1)                                                  # [Sb, 21, C]
-        qw, qf, cost, worst, it2 = _lm_coupled(
-            hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
-            tuple(jnp.swapaxes(q0[:, 1 + i::4], 0, 1) for i in range(4)), max_iters, tol, planar,
-            None if dirs is None else tuple(g(dirs[..., j])[:, None] for j in range(3)), dir_weight)
-        qwb, qfb, _, _ = _pick_start(qw, qf, cost, worst, tol)
-        qn = jnp.concatenate([qwb[:, None], qfb.reshape(C, 20)], -1)
-        rows = jnp.where(valid, rows, B)                                              # padded slots: dropped
-        q = q.at[rows].set(qn, mode="drop")
-        iters = iters.at[rows].add(it2, mode="drop")
-        return k + 1, q, iters
+        def chunk(carry, C=C, order=order, n=n, seeds=seeds, its=its):
+            k, q, worst, iters = carry
+            rows = jax.lax.dynamic_slice(order, (k * C,), (C,))
+            valid = k * C + jnp.arange(C) < n
+            g = lambda x: T(x[rows])
+            q0 = jnp.concatenate([q[rows][:, None], jnp.broadcast_to(seeds[None], (C,) + seeds.shape)], 1)
+            q0 = jnp.moveaxis(q0, 0, -1)                                              # [starts, 21, C]
+            qw, qf, cost, wst, it2 = _lm_coupled(
+                hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
+                tuple(jnp.swapaxes(q0[:, 1 + i::4], 0, 1) for i in range(4)), its, tol, planar,
+                None if dirs is None else tuple(g(dirs[..., j])[:, None] for j in range(3)), dir_weight)
+            qwb, qfb, wb, _ = _pick_start(qw, qf, cost, wst, tol)
+            rows = jnp.where(valid, rows, B)                                          # padded slots: dropped
+            q = q.at[rows].set(jnp.concatenate([qwb[:, None], qfb.reshape(C, 20)], -1), mode="drop")
+            worst = worst.at[rows].set(wb, mode="drop")
+            iters = iters.at[rows].add(it2, mode="drop")
+            return k + 1, q, worst, iters
 
-    _, q, iters = jax.lax.while_loop(lambda c: c[0] * C < n, chunk, (jnp.int32(0), q1, it1))
+        _, q, worst, iters = jax.lax.while_loop(lambda c, C=C, n=n: c[0] * C < n, chunk,
+                                                (jnp.int32(0), q, worst, iters))
     return q, iters
+
+
+def _phases(num_seeds, max_iters):
+    """``(starts, iterations, batch divisor)`` of each phase of the coupled solve."""
+    return tuple((num_seeds if s is None else s, max_iters if i is None else i, d) for s, i, d in _PHASES)
 
 
 @functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar"))
