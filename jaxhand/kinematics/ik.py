@@ -1,30 +1,49 @@
-"""Batched inverse kinematics of the hand's fingertips: multi-seed Levenberg-Marquardt in one jit.
+"""Batched inverse kinematics of the hand's fingertips: Levenberg-Marquardt in one jit, two problems.
 
 ``solve(hand, fingertip_targets [B, 5, 3], key, ...)`` finds joint angles ``q [B, 21]`` within the limits that put
-the selected fingertips on their targets (metres, in the same frame as ``hand.fk(q).fingertips``).
+the selected fingertips on their targets (metres, in the same frame as ``hand.fk(q).fingertips``)::
 
-Why it is fast. With the wrist held (its angle given by ``wrist_target``, default 0, which is how grasp search
-uses it: the wrist pose comes from the approach direction), every finger is an independent 4-joint chain whose
-base frame is known. So the 21-DOF problem splits into 5 independent 4-DOF position problems: targets are
-moved into each finger's D-H frame 0 once, and all ``B x 5 x num_seeds`` little problems run as ONE elementwise
-LM iteration (structure of arrays: every quantity is a ``[B, 5, S]`` array, no matmuls). Each iteration does
-the finger's FK and analytic geometric Jacobian (``z_{i-1} x (p - o_{i-1})``), forms the 4x4 normal equations
-and solves them with an unrolled Cholesky factorization, then evaluates the trial point. XLA fuses this into a
-few kernels per iteration, so the cost is a few hundred flops per (target, finger, seed, iteration).
-``free_wrist=True`` solves the coupled 21-DOF problem instead (wrist shared by all fingers): the normal matrix is
-block-arrow shaped (five 4x4 finger blocks coupled only through the wrist column), solved exactly by the Schur
-complement on the wrist with the same unrolled 4x4 Cholesky factors; there a seed is a whole hand.
+    solve(hand, tips, key)                    # default (wrist_target=None): all 21 joints, the wrist included
+    solve(hand, tips, key, wrist_target=w)    # the wrist held at w (scalar or [B]): the 20 finger joints
 
-Algorithm (per problem): Levenberg-Marquardt with Marquardt scaling,
-``(J^T J + lam (diag(J^T J) + eps)) dq = -J^T r``; the step is projected onto the joint box (clip) so every
-iterate and the returned q are within ``[lower, upper]``; a step is accepted only if it lowers the squared
-error (then ``lam /= 3``), otherwise ``lam *= 4`` (adaptive damping). Seeds are a scrambled Halton sequence in the
-joint box (radical inverses in bases 2, 3, 5, 7, ..., randomly shifted modulo 1 by ``key``: a Cranley-Patterson
-rotation shared by the whole batch). Per (target, finger) the best seed is kept. A (target, finger) whose best
-error is below ``tol / 10`` is frozen (no further updates), and the loop ends when all are frozen or after
-``max_iters`` iterations; so solving a batch gives the same answer as solving each target alone (with the same
-key). Unreachable targets end at the closest pose found, with ``success=False``; the iteration never divides by
-zero (the damping keeps the system positive definite), so no NaN comes out of finite targets.
+**Wrist held** (grasp planning: the wrist pose comes from the approach direction). Every finger is then an
+independent 4-joint chain whose base frame is known, so the problem splits into 5 independent 4-DOF position
+problems: targets are moved into each finger's D-H frame 0 once, and all ``B x 5 x num_seeds`` little problems run
+as ONE elementwise LM iteration (structure of arrays: every quantity is a ``[B, 5, S]`` array, no matmuls). Each
+iteration does the finger's FK and analytic geometric Jacobian (``z_{i-1} x (p - o_{i-1})``), forms the 4x4
+normal equations and solves them with an unrolled Cholesky factorization, then evaluates the trial point. LM
+with Marquardt scaling, ``(J^T J + lam (diag(J^T J) + eps)) dq = -J^T r``, the step clipped to the joint box;
+seeds a scrambled Halton sequence in the joint box (radical inverses in bases 2, 3, 5, 7, ..., shifted modulo 1
+by ``key``: a Cranley-Patterson rotation shared by the batch); per (target, finger) the best seed is kept.
+
+**Coupled** (the default: the wrist shared by all five chains). The normal matrix is block-arrow shaped (five 4x4
+finger blocks coupled only through the wrist column), solved exactly by the Schur complement on the wrist with
+the same unrolled 4x4 Cholesky factors; a start is a whole hand. What made it reliable (measured on random
+21-DOF targets, this module's tests and ``experiments/hand/bench_full_ik.py``):
+
+* a projected Gauss-Newton step: a joint at a bound whose gradient points out of the box is held for that
+  iteration (row and column dropped), so the other joints take the Gauss-Newton step of the free set instead of
+  one computed as if the held joint moved and clipped afterwards. Without it LM crawled along the limits (from
+  decoupled solutions 0.2 rad off the wrist, 39% were polished to 1 mm; with it 91%);
+* Levenberg (identity) damping ``lam * 1e-2 * I`` rather than Marquardt scaling (97.5% vs 92.6% from one start);
+* a cascade of phases (``_PHASES``), since one start solves most targets in ~5 iterations: phase 1 runs every
+  target from the middle of the joint box for 8 iterations; phase 2 continues the targets still above
+  ``tol / 10`` for 22 more, ``B / 4`` rows at a time; phase 3 restarts what is left from its current pose plus
+  ``num_seeds - 1`` whole-hand Halton seeds (``max_iters`` iterations), ``B / 32`` rows at a time. A chunk has a
+  static shape; how many chunks run depends on the data (a ``while_loop``), so an all-unreachable batch costs
+  the full multi-start and an easy one little more than phase 1. A search over wrist candidates solved by the
+  fixed-wrist path, then a coupled polish, was tried first and lost: 98.5-99.3% within 1 mm at lower speed than
+  whole-hand starts (1000 targets, this CPU);
+* the FK's sin/cos carried in the loop state: XLA (CPU) otherwise re-evaluates them inside each of the ~20
+  fusions that read them (12 -> 1.5 us per target-iteration on 2 CPU cores).
+
+Both problems: a step is accepted only if it lowers the objective (then ``lam /= 3``), otherwise ``lam *= 4``;
+every iterate and the returned ``q`` are within ``[lower, upper]``. A target (or, wrist held, a (target, finger))
+whose largest fingertip error is below ``tol / 10`` is frozen, and a loop ends when all are frozen or after its
+iteration cap; so a row's answer depends on that row only (and the key): a batch equals its rows one by one.
+Unreachable targets end at the closest pose found (least squares; the start that reached ``tol``, else the
+smallest objective), with ``success=False``; the damping keeps every system positive definite, so no NaN comes
+out of finite targets. Optional ``tip_directions`` add ``direction_weight^2 |x_tip - d|^2`` in both problems.
 """
 from __future__ import annotations
 
@@ -42,7 +61,10 @@ from jaxhand.kinematics.hand import HandModel
 __all__ = ["IKResult", "solve", "halton", "default_num_seeds"]
 
 default_num_seeds = 8
-_LM = dict(lam0=1e-3, eps=1e-2, down=3.0, up=4.0)
+# Coupled LM damping: lam * _LEV * I with lam from 1e-3, /3 on an accepted step, *4 on a rejected one. Levenberg
+# (identity) damping, not the fixed-wrist path's Marquardt scaling: from the middle of the box it solved 97.5% of
+# 2000 random 21-DOF targets in 30 iterations against 92.6% with Marquardt scaling (this CPU, 2026-12-24).
+_LEV = 1e-2
 # Coupled solve: (starts, LM iterations, a chunk is batch / divisor); None = num_seeds / max_iters.
 _PHASES = ((1, 8, 1), (1, 22, 4), (None, None, 32))
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
@@ -359,7 +381,7 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     fbase = tuple(e[:, None, None] for e in _entries_from_matrix(hand.fingers.base))  # [5, 1, 1]
     wtool = _entries_from_matrix(hand.wrist.tool)
     local = _finger_local_planar if planar else _finger_local
-    lev = _LM["eps"]
+    lev = _LEV
     cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
     if dtg is not None:
         wgt = dir_weight * m
@@ -447,8 +469,7 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
         sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
         cost = jnp.where(acc, cn, cost)
         worst = jnp.where(acc, wn, worst)
-        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / _LM["down"], 1e-9),
-                                        jnp.minimum(lam * _LM["up"], 1e7)), lam)
+        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
         iters = iters + live.astype(jnp.int32)
         frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
         return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
@@ -459,7 +480,7 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
     _, c0, w0 = residual(qw0, qf0, sc0)
     frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
-    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), _LM["lam0"], dt), frozen0,
+    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
              jnp.zeros((B,), jnp.int32))
     _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
     return qw, qf, cost, worst, iters
