@@ -107,14 +107,18 @@ def bench_ours(out, hand, targets, device, reps):
     h = jax.device_put(hand, device)
     t = jax.device_put(targets, device)
     key = jax.device_put(jax.random.key(0), device)
-    solve = jax.jit(lambda h, t, k: ik.solve(h, t, k))
+    m = jax.device_put(np.ones((n, 5), bool), device)
+    # The hand is closed over, as a user's jit of ``ik.solve(hand, ...)`` would: a hand passed as a jit argument
+    # is traced, so solve cannot see that its fingers have the closed-form structure and takes the generic D-H
+    # path. The finger mask is an argument so that XLA does not constant-fold a [B, 5] array of ones.
+    solve = jax.jit(lambda t, m, k: ik.solve(h, t, k, fingers=m))
     tc = time.perf_counter()
-    res = jax.block_until_ready(solve(h, t, key))
+    res = jax.block_until_ready(solve(t, m, key))
     first = time.perf_counter() - tc
     times = []
     for _ in range(reps):
         tc = time.perf_counter()
-        res = jax.block_until_ready(solve(h, t, key))
+        res = jax.block_until_ready(solve(t, m, key))
         times.append(time.perf_counter() - tc)
     e = np.asarray(res.error)
     q = np.asarray(res.q)
