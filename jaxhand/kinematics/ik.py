@@ -381,7 +381,6 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     fbase = tuple(e[:, None, None] for e in _entries_from_matrix(hand.fingers.base))  # [5, 1, 1]
     wtool = _entries_from_matrix(hand.wrist.tool)
     local = _finger_local_planar if planar else _finger_local
-    lev = _LEV
     cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
     if dtg is not None:
         wgt = dir_weight * m
@@ -428,38 +427,7 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     def body(state):
         it, qw, qf, sc, cost, worst, lam, frozen, iters = state
         rows, _, _ = residual(qw, qf, sc)
-        gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
-        gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
-        # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
-        # this iteration (its row and column dropped), so the others take the Gauss-Newton step of the free
-        # joints instead of a step that assumed the held joint would move and is clipped afterwards.
-        held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
-        fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
-        win = jnp.logical_not(held(qw, gw, lo[0], hi[0])).astype(dt)                 # [S, B]
-        A, bw, cww = {}, [0.0] * 4, 0.0
-        for r, cols, cw in rows:
-            for i in range(4):
-                for j in range(i + 1):
-                    A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
-                bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))             # coupling [5, S, B]
-            cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
-        # Levenberg damping lam * lev * I (lev in m^2 per rad^2; the Jacobian's columns are lengths).
-        for i in range(4):
-            for j in range(i):
-                A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
-            A[(i, i)] = A[(i, i)] * fin[i] + lam * lev + (1.0 - fin[i])
-            bw[i] = bw[i] * fin[i] * win
-            gf[i] = gf[i] * fin[i]
-        gw = gw * win
-        cww = cww * win + lam * lev + (1.0 - win)
-        # Schur complement on the wrist: (cww - sum b^T A^-1 b) dw = -gw + sum b^T A^-1 gf.
-        Ainv_b = _chol_solve(A, bw, 4)
-        Ainv_g = _chol_solve(A, gf, 4)
-        s = cww - jnp.sum(sum(bw[i] * Ainv_b[i] for i in range(4)), axis=0)
-        rhs = -gw + jnp.sum(sum(bw[i] * Ainv_g[i] for i in range(4)), axis=0)
-        dw = rhs / jnp.maximum(s, 1e-12)
-        qwn = jnp.clip(qw + dw, lo[0], hi[0])
-        qfn = tuple(jnp.clip(qf[i] - (Ainv_g[i] + Ainv_b[i] * dw), flo[i], fhi[i]) for i in range(4))
+        qwn, qfn = _coupled_step(rows, qw, qf, lam, lo[0], hi[0], flo, fhi)
         scn = sincos(qwn, qfn)
         _, cn, wn = residual(qwn, qfn, scn)
         live = jnp.logical_not(frozen)                                                # [B]
@@ -484,6 +452,46 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
              jnp.zeros((B,), jnp.int32))
     _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
     return qw, qf, cost, worst, iters
+
+
+def _coupled_step(rows, qw, qf, lam, wlo, whi, flo, fhi):
+    """One damped projected Gauss-Newton step of the coupled problem, clipped to the box: ``qwn [S, B]``, 4 x
+    ``qfn [5, S, B]``. ``rows``: ``(residual, finger columns, wrist column)`` triples (position, then direction)."""
+    dt = qw.dtype
+    lev = _LEV
+    gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
+    gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
+    # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
+    # this iteration (its row and column dropped), so the others take the Gauss-Newton step of the free
+    # joints instead of a step that assumed the held joint would move and is clipped afterwards.
+    held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
+    fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
+    win = jnp.logical_not(held(qw, gw, wlo, whi)).astype(dt)                         # [S, B]
+    A, bw, cww = {}, [0.0] * 4, 0.0
+    for r, cols, cw in rows:
+        for i in range(4):
+            for j in range(i + 1):
+                A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
+            bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))             # coupling [5, S, B]
+        cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
+    # Levenberg damping lam * lev * I (lev in m^2 per rad^2; the Jacobian's columns are lengths).
+    for i in range(4):
+        for j in range(i):
+            A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
+        A[(i, i)] = A[(i, i)] * fin[i] + lam * lev + (1.0 - fin[i])
+        bw[i] = bw[i] * fin[i] * win
+        gf[i] = gf[i] * fin[i]
+    gw = gw * win
+    cww = cww * win + lam * lev + (1.0 - win)
+    # Schur complement on the wrist: (cww - sum b^T A^-1 b) dw = -gw + sum b^T A^-1 gf.
+    Ainv_b = _chol_solve(A, bw, 4)
+    Ainv_g = _chol_solve(A, gf, 4)
+    s = cww - jnp.sum(sum(bw[i] * Ainv_b[i] for i in range(4)), axis=0)
+    rhs = -gw + jnp.sum(sum(bw[i] * Ainv_g[i] for i in range(4)), axis=0)
+    dw = rhs / jnp.maximum(s, 1e-12)
+    qwn = jnp.clip(qw + dw, wlo, whi)
+    qfn = tuple(jnp.clip(qf[i] - (Ainv_g[i] + Ainv_b[i] * dw), flo[i], fhi[i]) for i in range(4))
+    return qwn, qfn
 
 
 def _pick_start(qw, qf, cost, worst, tol):
