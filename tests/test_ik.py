@@ -3,6 +3,9 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 from jaxhand.kinematics import ik
 from jaxhand.kinematics.hand import paper_hand
@@ -319,6 +322,21 @@ def test_coupled_fk_agrees_with_mujoco(hand, coupled_case):
         d = np.linalg.norm(data.site_xpos[sites] - targets[b], axis=-1).max()
         assert abs(d - float(res.error[b])) < 1e-5, (b, d, float(res.error[b]))
         assert (d < 1e-3) == ok[b]
+
+
+@settings(max_examples=6, deadline=None)
+@given(hnp.arrays(np.float64, (4, 5, 3), elements=st.floats(-0.25, 0.25)))
+def test_coupled_any_finite_targets_property(hand, pts):
+    """Any finite targets (reachable or not, around the hand): q finite and within the limits, the reported error
+    is the true largest fingertip distance, success is exactly error < tol. Rows tiled to the NC batch shape (one
+    compile)."""
+    targets = np.tile(pts + np.array([0.12, 0.0, 0.0]), (NC // 4, 1, 1))
+    res = ik.solve(hand, jnp.asarray(targets, jnp.float32), jax.random.key(7))
+    check_limits(hand, res.q)
+    err = np.linalg.norm(ref_tips(hand, np.asarray(res.q[:4], np.float64)) - targets[:4], axis=-1).max(-1)
+    np.testing.assert_allclose(np.asarray(res.error[:4]), err, atol=2e-6)
+    assert np.all(np.asarray(res.success) == (np.asarray(res.error) < 1e-3))
+    np.testing.assert_allclose(np.asarray(res.q[:4]), np.asarray(res.q[4:8]), atol=1e-6)   # tiled rows agree
 
 
 def test_under_jit(hand):
