@@ -3,6 +3,10 @@
 # run the cells of the given seeds (finished ones are skipped, cut ones resume from their checkpoints) and
 # pack every cell's result.json and train log into OUT/cells.tgz.
 # usage: LIMIT_S=560 PARALLEL=8 bash experiments/paper/run_gpu.sh OUT SEED...
+# The GPU machine lacks MuJoCo and pycocotools: fetch their wheels here first with
+#   bash ../shared/tools/device-wheels.sh pycocotools==2.0.10
+# and start the device command with the pip line that script prints (carry .whl; for EGL also carry .gl, see
+# the device README), e.g. LIMIT_S=$((575 - SECONDS)) PARALLEL=12 bash experiments/paper/run_gpu.sh $OUT 0 1 2
 set -uo pipefail
 out=${1:?usage: run_gpu.sh OUT SEED...}; shift
 t0=$(date +%s)
