@@ -179,3 +179,18 @@ def hardware(jax_devices: bool = True) -> dict:
         info.update(backend=jax.default_backend(), device_count=len(devs),
                     device_kind=getattr(devs[0], "device_kind", str(devs[0])))
     return info
+
+
+def emitter(filename: str) -> Callable[..., None]:
+    """``emit(**fields)``: prints the fields as one JSON line and, when ``$OUT`` is set, appends the line to
+    ``$OUT/filename`` as it goes (a run cut short keeps what it measured)."""
+    import json
+
+    def emit(**kw) -> None:
+        line = json.dumps(kw)
+        print(line, flush=True)
+        if os.environ.get("OUT"):
+            with open(os.path.join(os.environ["OUT"], filename), "a") as fh:
+                fh.write(line + "\n")
+
+    return emit

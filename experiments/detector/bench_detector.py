@@ -88,12 +88,7 @@ PEAK_BF16 = {"H100": 989.4e12, "H200": 989.4e12, "H100 PCIe": 756.0e12, "A100": 
 
 
 
-def emit(**kw):
-    line = json.dumps(kw)
-    print(line, flush=True)
-    if os.environ.get("OUT"):
-        with open(os.path.join(os.environ["OUT"], "bench_detector.jsonl"), "a") as fh:
-            fh.write(line + "\n")
+emit = common.emitter("bench_detector.jsonl")
 
 
 def left() -> float:

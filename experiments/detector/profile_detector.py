@@ -32,6 +32,10 @@ import tempfile
 import time
 
 import numpy as np
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
+from experiments import common  # noqa: E402
 
 ARGS = {}
 SETS = []
@@ -54,12 +58,7 @@ B = 2 if TINY else 8
 REPS = int(ARGS.get("reps", 3))
 
 
-def emit(**kw):
-    line = json.dumps(kw)
-    print(line, flush=True)
-    if os.environ.get("OUT"):
-        with open(os.path.join(os.environ["OUT"], "profile_detector.jsonl"), "a") as fh:
-            fh.write(line + "\n")
+emit = common.emitter("profile_detector.jsonl")
 
 
 def kernels(trace_path):

@@ -223,10 +223,9 @@ def _claims(summary) -> list[tuple[str, str, str]]:
                         ("c4c5_2fc_s8_no_conv5_3", "conv5_3 removed")):
         if small in by and "c4c5_2fc_s8" in by:
             v, d, se = _verdict(by[small]["ap"], by["c4c5_2fc_s8"]["ap"], 1)
-            loss = "no loss" if v != "does not hold" else "a loss"
             rows.append((f"{what}: a smaller model (paper: the optimizations keep accuracy)",
                          f"params {by[small]['params']:,} vs {by['c4c5_2fc_s8']['params']:,}; AP {d:+.3f} (s.e. {se:.3f})",
-                         "holds" if v != "does not hold" else "does not hold"))
+                         "does not hold" if v == "does not hold" else "holds (no AP loss beyond 2 s.e.)"))
     t3 = {r["proposals"]: r for r in summary["table3"]}
     if 2000 in t3 and 1000 in t3:
         v, d, se = _verdict(t3[2000]["ap_per_seed"], t3[1000]["ap_per_seed"])
