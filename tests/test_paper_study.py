@@ -57,3 +57,32 @@ def test_verdict_rule():
     v, d, se = report._verdict([0.5, 0.52, 0.51], [0.4, 0.41, 0.39])
     assert d == pytest.approx(0.11) and se == pytest.approx(np.sqrt(1e-4 / 3 + 1e-4 / 3))
     assert report._verdict([0.5], [0.4])[0].startswith("cannot tell")
+
+
+def test_compare_annotations_against_numpy_masks():
+    """Two renders' labels of one object: box difference, area difference and mask IoU equal a NumPy count
+    of the masks' pixels; an object labelled in one render only is named."""
+    from pycocotools import mask as M
+
+    from experiments.paper import compare_annotations as C
+
+    a = np.zeros((20, 30), np.uint8)
+    a[4:10, 5:15] = 1
+    b = a.copy()
+    b[10, 5:8] = 1                      # three more edge pixels, one row lower
+
+    def ann(m, k):
+        rle = M.encode(np.asfortranarray(m))
+        rle["counts"] = rle["counts"].decode()
+        ys, xs = np.nonzero(m)
+        box = [float(xs.min()), float(ys.min()), float(xs.max() - xs.min() + 1), float(ys.max() - ys.min() + 1)]
+        return {"object_index": k, "bbox": box, "area": float(m.sum()), "segmentation": rle}
+
+    res = C.compare({"0.png": {0: ann(a, 0), 1: ann(a, 1)}}, {"0.png": {0: ann(b, 0)}, "1.png": {}})
+    assert res["images"] == 1 and res["objects"] == 1
+    assert res["objects_in_one_render_only"] == [{"file": "0.png", "object_index": 1, "in": "a"}]
+    assert res["box_max_abs_diff_px"]["max"] == 1.0                     # the box grew by one row
+    assert res["area_rel_diff"]["max"] == pytest.approx(3 / 63)
+    assert res["mask_iou"]["min"] == pytest.approx((a & b).sum() / (a | b).sum())
+    with pytest.raises(ValueError, match="share no image"):
+        C.compare({"0.png": {}}, {"1.png": {}})

@@ -5,8 +5,10 @@
 renders the benchmark with ``python -m jaxhand render-dataset`` (skipped when its annotation files exist),
 writes the two named test subsets and prints the SHA-256 of every annotation file. Rendering is
 deterministic (scene ``i`` comes from ``default_rng([seed, i])``) and the annotations are confined to each
-object's projected geometry, so the same files come out of any machine's OpenGL; the checksums in
-``experiments/results/paper/summary.json`` say which files a result was measured on.
+object's projected geometry, so the labels agree across machines: on an H200's EGL and on Mesa's llvmpipe
+every box is equal and a mask differs by at most a few edge pixels (``compare_annotations.py``). Those pixels
+change the files' checksums, so the checksums in ``experiments/results/paper/summary.json`` name one render,
+the one a result was measured on.
 
 Subsets of the test split (whole images, all their annotations):
 - ``dense``: images in which two annotated objects' boxes overlap with IoU >= 0.1 (touching and occluding

@@ -6,12 +6,13 @@
 # The GPU machine lacks MuJoCo and pycocotools: fetch their wheels here first with
 #   bash ../shared/tools/device-wheels.sh pycocotools==2.0.10
 # and start the device command with the pip line that script prints (carry .whl; for EGL also carry .gl, see
-# the device README), e.g. LIMIT_S=$((575 - SECONDS)) PARALLEL=12 bash experiments/paper/run_gpu.sh $OUT 0 1 2
+# the device README), e.g. LIMIT_S=$((575 - SECONDS)) PARALLEL=8 bash experiments/paper/run_gpu.sh $OUT 0 1 2
 set -uo pipefail
 out=${1:?usage: run_gpu.sh OUT SEED...}; shift
 t0=$(date +%s)
 limit=${LIMIT_S:-560}
-root=${ROOT:-.paper}
+# Outside the checkout: each call replaces the checkout's copy on the device machine, a warm machine keeps /tmp.
+root=${ROOT:-/tmp/paper}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
 mkdir -p "$root" "$out"
 out=$(cd "$out" && pwd)

@@ -361,12 +361,16 @@ def main(argv=None) -> int:
         return 0
     if not a.runs or not a.data:
         ap.error("--data and --runs are required")
-    # The feature-map variants first (every seed), then the head / size variants: a study cut short still
-    # answers the paper's main claims with every seed.
-    groups = ([v for v in a.variants if v in CORE_VARIANTS], [v for v in a.variants if v not in CORE_VARIANTS])
-    cells = [(v, s) for g in groups for s in a.seeds for v in g
+    # Seed-major: every variant's first seed compiles its programs into the shared compilation cache, the
+    # later seeds of that variant (the same programs, other weights) load them. The feature-map variants
+    # lead each seed.
+    order = [v for v in a.variants if v in CORE_VARIANTS] + [v for v in a.variants if v not in CORE_VARIANTS]
+    cells = [(v, s) for s in a.seeds for v in order
              if not os.path.isfile(os.path.join(cell_dir(a.runs, v, s), "result.json"))]
     env = dict(os.environ)
+    # Compiling (with GPU autotuning) dominates a short cell when several processes share the card.
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.abspath(a.runs), ".jax_cache"))
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     if a.parallel > 1:
         env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     t0 = time.time()
@@ -374,6 +378,7 @@ def main(argv=None) -> int:
     def job(c):
         if a.deadline_s and time.time() - t0 + a.cell_s > a.deadline_s:
             return {"cell": f"{c[0]}/seed{c[1]}", "skipped": "deadline"}
+        print(json.dumps({"cell": f"{c[0]}/seed{c[1]}", "started_s": round(time.time() - t0, 1)}), flush=True)
         try:
             r = run_cell(a.data, a.runs, c[0], c[1], a.scale, env, a.extra)
         except subprocess.CalledProcessError as e:
