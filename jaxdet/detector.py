@@ -3,17 +3,30 @@
     det = jaxdet.Detector.load("runs/coco/model")           # a directory written by jaxdet.save_model
     out = det.detect(image)                                  # one [H,W,3] uint8 -> dict
     outs = det.detect([img_a, img_b, ...])                   # mixed sizes -> list of dicts, input order
+    for out in det.detect_stream(paths_or_images):           # many images: file paths or arrays, in order
+        ...
 
 Each image is resized (shorter side min_size, longer at most max_size) and padded into the smallest shape
 bucket that holds it (jaxdet.data.transforms); images of one bucket run together in fixed-size batches
 (the last batch padded), so the jit-compiled ``detect_batch`` is traced once per bucket: a stream of mixed
 sizes compiles at most ``len(buckets)`` times. ``Detector.traces`` counts traces per (batch, H, W).
 A bfloat16 model's weights are held in bfloat16 (:func:`jaxdet.models.faster_rcnn.cast_for_inference`).
+
+The host does only what must happen there, and overlaps it with the device, as training's input pipeline
+does (``jaxdet.data.loader``):
+- decoding (for paths) and the OpenCV resize run on uint8 in a pool of threads (OpenCV releases the GIL),
+  ahead of the batch that needs them;
+- the batch travels as uint8 (a quarter of float32's bytes) and is normalized on the device
+  (:func:`jaxdet.data.loader.normalize_on_device`, equal to the host's ``transforms.normalize``);
+- a batch is dispatched before the previous one's results are fetched (JAX dispatch is asynchronous), so the
+  device computes batch k while the host unpacks batch k - 1 and assembles batch k + 1.
 """
 from __future__ import annotations
 
-from collections import defaultdict
-from typing import Any, Sequence
+import concurrent.futures
+import os
+from collections import defaultdict, deque
+from typing import Any, Iterable, Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +34,20 @@ import numpy as np
 from flax import nnx
 
 from jaxdet.data import transforms as T
+from jaxdet.data.loader import load_image, normalize_on_device, resize_pad_uint8
 from jaxdet.models.faster_rcnn import cast_for_inference
+
+
+def _ordered_ahead(pool, fn, items: Iterable, depth: int) -> Iterator:
+    """``map(fn, items)`` on ``pool`` with up to ``depth`` calls in flight, results in input order; an
+    exception of ``fn`` re-raises here, at its item."""
+    pending: deque = deque()
+    for x in items:
+        pending.append(pool.submit(fn, x))
+        if len(pending) >= depth:
+            yield pending.popleft().result()
+    while pending:
+        yield pending.popleft().result()
 
 
 class Detector:
@@ -33,21 +59,26 @@ class Detector:
       batch_size: images per compiled call (fixed; the last batch of a bucket is padded).
       min_size, max_size, buckets: preprocessing; default: the model config's (``shape_buckets``).
       score_threshold: drop detections scoring below it in ``detect`` (default: keep all the model returns).
-    Raises ValueError for a class-name count that does not match the model, or a bad batch size.
+      threads: host threads that decode and resize images.
+      prefetch: batches prepared ahead of the one on the device.
+    Raises ValueError for a class-name count that does not match the model, a bad batch size, thread or
+    prefetch count.
     """
 
     def __init__(self, model, class_names: Sequence[str], *, batch_size: int = 1, min_size: int | None = None,
                  max_size: int | None = None, buckets: Sequence[tuple[int, int]] | None = None,
-                 score_threshold: float = 0.0):
+                 score_threshold: float = 0.0, threads: int = 4, prefetch: int = 2):
         names = [str(n) for n in class_names]
         if len(names) != model.num_classes:
             raise ValueError(f"{len(names)} class names for a model with num_classes={model.num_classes}")
-        if int(batch_size) < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        for key, v in (("batch_size", batch_size), ("threads", threads), ("prefetch", prefetch)):
+            if int(v) < 1:
+                raise ValueError(f"{key} must be >= 1, got {v}")
         cfg = model.config
         self.model = model
         self.class_names = names
         self.batch_size = int(batch_size)
+        self.threads, self.prefetch = int(threads), int(prefetch)
         self.min_size = int(min_size or cfg.min_size)
         self.max_size = int(max_size or cfg.max_size)
         self.buckets = tuple(tuple(int(v) for v in b) for b in (buckets or cfg.shape_buckets))
@@ -61,8 +92,9 @@ class Detector:
         self._graphdef = nnx.graphdef(model)
         self._state = cast_for_inference(model)
 
-        def run(state, images, image_hw):
-            self.traces[tuple(images.shape[:3])] += 1  # Python side effect: runs once per trace
+        def run(state, images_u8, image_hw):
+            self.traces[tuple(images_u8.shape[:3])] += 1  # Python side effect: runs once per trace
+            images = normalize_on_device(images_u8, image_hw)
             return nnx.merge(self._graphdef, state).detect_batch(images, image_hw)
 
         self._run = jax.jit(run)
@@ -83,7 +115,8 @@ class Detector:
         """Detect objects in one uint8 RGB [H,W,3] image (-> dict) or a list of them (-> list of dicts).
 
         Each dict: boxes float32 [n,4] xyxy in the image's own pixels, scores float32 [n] (descending),
-        labels int32 [n] (0..K-1), class_names list[str] [n].
+        labels int32 [n] (0..K-1), class_names list[str] [n]. The images of a list are grouped by bucket
+        (fewest padded batches) and returned in input order.
         Raises TypeError (not an array / not uint8) or ValueError (rank, channels, empty, NaN, empty list),
         naming the image index for lists.
         """
@@ -91,27 +124,105 @@ class Detector:
         items = [images] if single else list(images)
         if not items:
             raise ValueError("detect: empty list of images")
-        prepared, groups = [], defaultdict(list)
-        for i, im in enumerate(items):
-            name = "image" if single else f"images[{i}]"
-            im = T.check_image(im, name)
-            padded, scale, hw = T.resize_to_bucket(im, self.min_size, self.max_size, self.buckets)
-            prepared.append((padded, scale, hw, im.shape[:2]))
-            groups[padded.shape[:2]].append(i)
-        results: list[dict[str, Any] | None] = [None] * len(items)
-        bs = self.batch_size
-        for (bh, bw), idxs in groups.items():
-            for start in range(0, len(idxs), bs):
-                chunk = idxs[start:start + bs]
-                batch = np.zeros((bs, bh, bw, 3), np.float32)
-                hw = np.tile(np.asarray([[bh, bw]], np.float32), (bs, 1))
-                for j, i in enumerate(chunk):
-                    batch[j] = prepared[i][0]
-                    hw[j] = prepared[i][2]
-                out = jax.device_get(self._run(self._state, jnp.asarray(batch), jnp.asarray(hw)))
-                for j, i in enumerate(chunk):
-                    results[i] = self._unpack(out, j, prepared[i][1], prepared[i][3])
+        checked = [T.check_image(im, "image" if single else f"images[{i}]") for i, im in enumerate(items)]
+        bucket = [self._bucket_of(im.shape[:2]) for im in checked]
+        order = sorted(range(len(checked)), key=lambda i: (bucket[i], i))
+        results: list[dict[str, Any] | None] = [None] * len(checked)
+        for i, out in zip(order, self.detect_stream(checked[i] for i in order)):
+            results[i] = out
         return results[0] if single else results
+
+    def detect_stream(self, images: Iterable, *, progress: bool = False, total: int | None = None) -> Iterator[dict[str, Any]]:
+        """Detections of a stream of images, one dict (as :meth:`detect`) per image, in input order.
+
+        ``images``: uint8 RGB [H,W,3] arrays or image file paths (decoded with OpenCV on the host threads),
+        any iterable, consumed lazily. Images of one bucket share a batch, gathered within a window of
+        ``batch_size * len(buckets)`` images (see :meth:`_bucket_batches`), so an interleaved stream of
+        sizes still runs in full batches; results come back in input order. ``progress``: a tqdm bar (``total`` images, when known).
+        Raises as :meth:`detect` (naming ``images[i]``), FileNotFoundError for a path that cannot be read.
+        """
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc="detect", unit="img")
+        with concurrent.futures.ThreadPoolExecutor(self.threads) as pool:
+            prepared = _ordered_ahead(pool, self._prepare_one, enumerate(images), self.batch_size * self.prefetch)
+            inflight: deque = deque()
+            done: dict[int, dict[str, Any]] = {}
+            nxt = 0
+            for batch in self._bucket_batches(prepared):
+                inflight.append(self._dispatch(batch))
+                if len(inflight) > 1:
+                    done.update(self._finish(inflight.popleft(), bar))
+                while nxt in done:
+                    yield done.pop(nxt)
+                    nxt += 1
+            while inflight:
+                done.update(self._finish(inflight.popleft(), bar))
+            while nxt in done:
+                yield done.pop(nxt)
+                nxt += 1
+        if bar is not None:
+            bar.close()
+
+    # ------------------------------------------------------------------------------------------------
+    # The stream's stages
+
+    def _bucket_of(self, hw) -> tuple[int, int]:
+        s = T.resize_scale(hw[0], hw[1], self.min_size, self.max_size)
+        return T.choose_bucket(T.resized_hw(hw[0], hw[1], s), self.buckets)
+
+    def _prepare_one(self, item) -> tuple:
+        """(index, image or path) -> (uint8 [Hb, Wb, 3] padded, scale, valid (h, w), original (H, W), index);
+        runs on a host thread."""
+        i, im = item
+        if isinstance(im, (str, os.PathLike)):
+            im = load_image(os.fspath(im))
+        im = T.check_image(im, f"images[{i}]")
+        padded, scale, hw = resize_pad_uint8(im, self.min_size, self.max_size, self.buckets)
+        return padded, scale, hw, im.shape[:2], i
+
+    def _bucket_batches(self, prepared: Iterator[tuple]) -> Iterator[list[tuple]]:
+        """Groups prepared images by bucket into lists of at most ``batch_size``, within a window of
+        ``batch_size * len(buckets)`` images: a full bucket goes at once; when the window is full, the bucket
+        of its oldest image goes, partly filled, so that no image waits for more than a window of others."""
+        pending: dict[tuple, list[tuple]] = {}
+        window = self.batch_size * len(self.buckets)
+        waiting = 0
+        for p in prepared:
+            group = pending.setdefault(p[0].shape, [])
+            group.append(p)
+            waiting += 1
+            if len(group) == self.batch_size:
+                waiting -= len(group)
+                yield pending.pop(p[0].shape)
+            elif waiting >= window:
+                oldest = min(pending, key=lambda k: pending[k][0][4])
+                waiting -= len(pending[oldest])
+                yield pending.pop(oldest)
+        for key in sorted(pending, key=lambda k: pending[k][0][4]):
+            yield pending[key]
+
+    def _dispatch(self, batch: list[tuple]) -> tuple:
+        """Sends one padded uint8 batch to the device and starts the call; returns without waiting."""
+        bh, bw = batch[0][0].shape[:2]
+        images = np.zeros((self.batch_size, bh, bw, 3), np.uint8)
+        hw = np.tile(np.asarray([[bh, bw]], np.float32), (self.batch_size, 1))
+        for j, p in enumerate(batch):
+            images[j], hw[j] = p[0], p[2]
+        out = self._run(self._state, jnp.asarray(images), jnp.asarray(hw))
+        for leaf in jax.tree.leaves(out):
+            leaf.copy_to_host_async()
+        return out, batch
+
+    def _finish(self, dispatched: tuple, bar) -> dict[int, dict[str, Any]]:
+        """Waits for a dispatched batch; {stream index: detections} of its images."""
+        out, batch = dispatched
+        out = jax.device_get(out)
+        if bar is not None:
+            bar.update(len(batch))
+        return {p[4]: self._unpack(out, j, p[1], p[3]) for j, p in enumerate(batch)}
 
     def _unpack(self, out, j: int, scale: float, original_hw) -> dict[str, Any]:
         n = int(out["num"][j])

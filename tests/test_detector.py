@@ -9,6 +9,7 @@ from flax import nnx
 
 import jaxdet
 from jaxdet.data import transforms as T
+from jaxdet.data.loader import normalize_on_device, resize_pad_uint8
 
 NAMES = ["cube", "cup", "bowl"]
 
@@ -57,7 +58,8 @@ def test_single_image_and_batch_agree_with_direct_model_call(model, detector):
     # the same pipeline done by hand: resize into the bucket, run the model, scale boxes back
     padded, scale, hw = T.resize_to_bucket(im, 96, 128, detector.buckets)
     assert padded.shape == (96, 128, 3) and hw == (96, 128) and scale == pytest.approx(0.32)
-    ref = detector._run(detector._state, padded[None], np.asarray([hw], np.float32))  # already compiled
+    # (normalized on the host, the model called directly: the Detector sends uint8 and normalizes on device)
+    ref = nnx.jit(lambda mm, x, h: mm.detect_batch(x, h))(model, padded[None], np.asarray([hw], np.float32))
     n = int(ref["num"][0])
     np.testing.assert_allclose(one["boxes"], np.asarray(ref["boxes"][0, :n]) / scale, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(one["scores"], np.asarray(ref["scores"][0, :n]), rtol=1e-5, atol=1e-6)
@@ -82,12 +84,55 @@ def test_bf16_detector_holds_bf16_weights_with_bitwise_equal_detections():
     assert held.backbone.layers["conv1_1"].conv.kernel[...].dtype == np.dtype("bfloat16")
     assert held.box_head.fc6.bias[...].dtype == np.dtype("bfloat16")
     assert held.fusion.norm4.scale[...].dtype == np.float32  # float32 L2 normalization: left alone
-    padded, _, hw = T.resize_to_bucket(image(300, 400, 3), 96, 128, det.buckets)
+    padded, _, hw = resize_pad_uint8(image(300, 400, 3), 96, 128, det.buckets)
     hw = np.asarray([hw], np.float32)
-    want = nnx.jit(lambda mm, x, h: mm.detect_batch(x, h))(m, padded[None], hw)
+    want = nnx.jit(lambda mm, x, h: mm.detect_batch(normalize_on_device(x, h), h))(m, padded[None], hw)
     got = det._run(det._state, padded[None], hw)
     for k in want:
         np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)
+
+
+def test_stream_of_paths_and_arrays_equals_detect(model, tmp_path):
+    """detect_stream: file paths and arrays mixed, buckets changing mid-stream, a generator consumed lazily;
+    the same detections, in input order, as detect() of the decoded list; a bad path is named."""
+    import cv2
+
+    det = jaxdet.Detector(model, NAMES, batch_size=2, threads=2)
+    imgs = [image(300, 400, 10), image(400, 300, 11), image(240, 330, 12), image(200, 260, 13), image(500, 380, 14)]
+    paths = []
+    for k, im in enumerate(imgs[:3]):
+        paths.append(str(tmp_path / f"{k}.png"))
+        cv2.imwrite(paths[-1], cv2.cvtColor(im, cv2.COLOR_RGB2BGR))   # lossless: the same pixels come back
+    want = det.detect(imgs)
+    pulled = []
+
+    def source():
+        for k, x in enumerate(paths + imgs[3:]):
+            pulled.append(k)
+            yield x
+
+    got = list(det.detect_stream(source(), progress=True, total=len(imgs)))
+    assert len(got) == len(imgs)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g["boxes"], w["boxes"])
+        np.testing.assert_array_equal(g["scores"], w["scores"])
+        assert g["class_names"] == w["class_names"]
+    assert set(det.traces) == {(2, 96, 128), (2, 128, 96)}
+    pulled.clear()
+
+    def endless():
+        while True:
+            pulled.append(1)
+            yield imgs[0]
+
+    next(det.detect_stream(endless()))    # the first result needs a bounded read-ahead, not the whole stream
+    assert len(pulled) <= det.batch_size * (det.prefetch + 2) + 1
+    with pytest.raises(FileNotFoundError, match="nope.png"):
+        list(det.detect_stream([imgs[0], str(tmp_path / "nope.png")]))
+    with pytest.raises(ValueError, match=r"images\[1\]"):
+        list(det.detect_stream([imgs[0], np.zeros((8, 8, 4), np.uint8)]))
+    with pytest.raises(ValueError, match="prefetch"):
+        jaxdet.Detector(model, NAMES, prefetch=0)
 
 
 def test_bad_input_is_named(detector):

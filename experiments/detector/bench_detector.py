@@ -69,6 +69,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
 from experiments import common  # noqa: E402
+from experiments.detector import torch_reference  # noqa: E402
 
 ARGS = common.flags()
 TINY = "tiny" in ARGS
@@ -106,10 +107,7 @@ def guarded(name, fn, need_s):
         return None
 
 
-def class_bias(k):
-    b = np.full(k + 1, -10.0, np.float32)
-    b[:4] = 0.0  # background + 3 classes at 0.25 each
-    return b
+class_bias = torch_reference.class_bias  # background + 3 classes at 0.25 each
 
 
 def synthetic_gt(b, seed=0):
@@ -892,11 +890,6 @@ def run_torch():
     try:
         import torch
         import torchvision
-        from torch import nn
-        from torchvision.models.detection import FasterRCNN
-        from torchvision.models.detection.faster_rcnn import FastRCNNPredictor
-        from torchvision.models.detection.rpn import AnchorGenerator
-        from torchvision.ops import MultiScaleRoIAlign, roi_pool
     except ImportError as e:
         emit(kind="skipped", what="torchvision", reason=str(e))
         return
@@ -910,35 +903,7 @@ def run_torch():
     emit(kind="env", part="torch", torch=torch.__version__, torchvision=torchvision.__version__,
          card=torch.cuda.get_device_name(0) if dev.type == "cuda" else "cpu")
 
-    class Backbone(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.body = torchvision.models.vgg16().features[:-1]  # through conv5_3 + ReLU, stride 16
-            self.out_channels = 512
-
-        def forward(self, x):
-            return self.body(x)
-
-    class Pool(MultiScaleRoIAlign):  # FasterRCNN insists on this type; forward is RoIPool 7x7 (max)
-        def __init__(self):
-            super().__init__(["0"], 7, 2)
-
-        def forward(self, features, proposals, image_shapes):
-            return roi_pool(features["0"], proposals, (7, 7), 1.0 / 16)
-
-    head = nn.Sequential(nn.Flatten(), nn.Linear(512 * 49, 4096), nn.ReLU(True), nn.Dropout(0.5),
-                         nn.Linear(4096, 4096), nn.ReLU(True), nn.Dropout(0.5))
-    model = FasterRCNN(
-        Backbone(), num_classes=None, min_size=H, max_size=W,  # None: the predictor below sets K+1
-        rpn_anchor_generator=AnchorGenerator(((128, 256, 512),), ((0.5, 1.0, 2.0),)),
-        box_roi_pool=Pool(), box_head=head, box_predictor=FastRCNNPredictor(4096, K + 1),
-        rpn_pre_nms_top_n_train=12000, rpn_pre_nms_top_n_test=6000, rpn_post_nms_top_n_train=2000,
-        rpn_post_nms_top_n_test=1000, rpn_nms_thresh=0.7, rpn_batch_size_per_image=256,
-        box_batch_size_per_image=128, box_score_thresh=0.001, box_nms_thresh=0.5, box_detections_per_img=100,
-    ).to(dev)
-    with torch.no_grad():
-        model.roi_heads.box_predictor.cls_score.weight.zero_()
-        model.roi_heads.box_predictor.cls_score.bias.copy_(torch.from_numpy(class_bias(K)))
+    model = torch_reference.vgg16_faster_rcnn(K, H, W, dev)
     opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9, weight_decay=1e-4)
     g = torch.Generator().manual_seed(0)
 
