@@ -142,9 +142,10 @@ def test_no_module_level_switches_remain():
     raise AttributeError instead of being silently ignored or silently applied)."""
     from jaxdet.models import vgg
     from jaxdet.ops import activations, conv, nms, pool, roi, soft_nms
+    from jaxhand.kinematics import hand
 
     for mod, name in ((vgg, "CONV_IMPL"), (vgg, "RELU_POOL"), (conv, "VARIANT"), (conv, "BACKWARD"),
                       (conv, "WARPS"), (pool, "BACKWARD"), (activations, "GRAD_FROM"), (nms, "FAST_SWEEPS"),
                       (nms, "REMAINDER_SWEEPS"), (nms, "BLOCK"), (roi, "DIRECT_WARPS"),
-                      (soft_nms, "PALLAS_WARPS")):
+                      (soft_nms, "PALLAS_WARPS"), (hand, "PALLAS_BLOCK"), (hand, "PALLAS_WARPS")):
         assert not hasattr(mod, name), f"{mod.__name__}.{name}"

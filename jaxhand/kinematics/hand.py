@@ -529,9 +529,8 @@ def body_tree(hand, prefix: str = "") -> list[dict]:
 # fastest or tied in all three samples of two machines (1.00e9, 1.19e9, 1.18e9 hands/s; 128 / 4: 7.2e8, 1.16e9,
 # 1.15e9), and tied at 4M (1.36e9 / 1.30e9 vs 1.35e9 / 1.37e9); 256 / 4 and 128 / 2 ran ~7e8
 # (experiments/results/hand/bench_kinematics_h100_s5.json, fk_variants_h100_s6.log): fewer hands per program means
-# fewer registers per thread and more programs in flight.
-PALLAS_BLOCK = 32
-PALLAS_WARPS = 1
+# fewer registers per thread and more programs in flight. Hence the defaults of ``_fk_frames_pallas``'s ``block``
+# and ``num_warps`` (arguments, so that a benchmark sweeps them without patching the module).
 _P_WRIST, _P_TOOLBASE, _P_LINKS, _P_SIZE = 12, 17, 77, 177   # layout of the kernel's parameter vector
 
 
@@ -585,18 +584,18 @@ def _fk_kernel(p_ref, q_ref, o_ref, *, n, block, convention):
             store(1 + 4 * f + k, cur)
 
 
-def _fk_frames_pallas(hand, q, *, interpret=False, block=None, num_warps=None):
+def _fk_frames_pallas(hand, q, *, interpret: bool = False, block: int = 32, num_warps: int = 1):
     """``[..., 21, 4, 4]`` frames by the Pallas kernel (float32, revolute joints; see ``HandModel.fk``)."""
     from jax.experimental import pallas as pl
     lead = q.shape[:-1]
     n = math.prod(lead)
     if n == 0:
         return jnp.zeros(lead + (21, 4, 4), jnp.float32)
-    block = min(block or PALLAS_BLOCK, 1 << (n.bit_length() - 1))    # a power of 2 no larger than n
+    block = min(int(block), 1 << (n.bit_length() - 1))    # a power of 2 no larger than n
     kw = {}
     if not interpret:
         from jax.experimental.pallas import triton as plgpu
-        kw["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps or PALLAS_WARPS, num_stages=1)
+        kw["compiler_params"] = plgpu.CompilerParams(num_warps=int(num_warps), num_stages=1)
     out = pl.pallas_call(
         functools.partial(_fk_kernel, n=n, block=block, convention=hand.fingers.convention),
         out_shape=jax.ShapeDtypeStruct((n, 21, 16), jnp.float32), grid=(pl.cdiv(n, block),),
