@@ -166,11 +166,21 @@ def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False
 
 def run_on_files(rgb_path, depth_path, camera_path, out_dir="out", *, checkpoint=None, config=None,
                  quiet: bool = False) -> dict:
-    """The pipeline on a user's RGB-D frame (see :func:`load_frame`); executes on the perceived object."""
+    """The pipeline on a user's RGB-D frame (see :func:`load_frame`); executes on the perceived object.
+
+    Raises: ValueError for unreadable files and for a frame :func:`jaxhand.pipeline.run` refuses (a ``T_world_cam``
+    that is not rigid, depth not in metres, a ``table_z`` not below the camera, ...), checked before the detector
+    loads."""
     from jaxhand import pipeline
     from jaxhand.app import report
 
     rgb, depth, intr, T, table_z = load_frame(rgb_path, depth_path, camera_path)
+    try:
+        _, depth, T = pipeline.check_frame(rgb, depth, intr, T)       # fail before the detector loads
+        if table_z is not None:
+            table_z = pipeline.check_table_z(table_z, T)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{rgb_path}, {depth_path}, {camera_path}: {e}") from None
     cfg = pipeline.default_config() if config is None else config
     say = _progress(quiet)
     det = _detector(checkpoint)

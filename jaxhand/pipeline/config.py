@@ -13,7 +13,8 @@ from jaxhand.planning import grasp as _grasp
 from jaxhand.world import objects as _obj
 
 __all__ = ["PipelineConfig", "default_config", "FrameSettings", "resolve", "STATUS_OK", "STATUS_NOTHING",
-           "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK", "STATUS_NO_GRASP"]
+           "STATUS_NO_TARGET", "STATUS_UNREACHABLE", "STATUS_NO_IK", "STATUS_NO_GRASP",
+           "STATUS_IMPOSSIBLE"]
 
 STATUS_OK = "ok"
 STATUS_NOTHING = "nothing_detected"
@@ -21,6 +22,8 @@ STATUS_NO_TARGET = "target_absent"
 STATUS_UNREACHABLE = "out_of_reach"
 STATUS_NO_IK = "no_ik_solution"
 STATUS_NO_GRASP = "no_valid_grasp"
+STATUS_IMPOSSIBLE = "impossible_geometry"
+"""The perceived scene cannot be what the camera saw (:mod:`jaxhand.pipeline.checks`): never a success."""
 
 
 @dataclasses.dataclass(frozen=True)

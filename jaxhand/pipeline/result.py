@@ -17,8 +17,8 @@ class PipelineResult:
     """What the pipeline saw and did (everything JSON-serialisable through :meth:`to_dict`).
 
     Attributes:
-      status: "ok", "nothing_detected", "target_absent", "out_of_reach", "no_ik_solution" or "no_valid_grasp";
-        message: why.
+      status: "ok", "nothing_detected", "target_absent", "impossible_geometry", "out_of_reach", "no_ik_solution"
+        or "no_valid_grasp"; message: why.
       detections: list of dicts (box xyxy pixels, score, label, class_name, and when localized: position,
         yaw, size).
       target: index into ``detections`` of the object grasped (None if none was chosen).
@@ -44,6 +44,8 @@ class PipelineResult:
 
     @property
     def success(self) -> bool:
+        """True only when the run ended "ok" and the executed grasp held its object (``execution["success"]``,
+        the simulator's verdict); any other status, "impossible_geometry" among them, is never a success."""
         return self.status == STATUS_OK and bool(self.execution and self.execution.get("success"))
 
     def to_dict(self) -> dict:

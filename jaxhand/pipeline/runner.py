@@ -21,8 +21,11 @@ Stages (each timed under these names; ``PipelineResult.timings`` in seconds):
 Compiles: the detector once per image shape bucket, the IK once per candidate count, MJX once per object
 model (a new object spec is a new MuJoCo model). On a CPU, ``physics="c"`` avoids the MJX compile.
 
-Bad input never crashes or returns NaN silently: shape, dtype and depth mismatches raise ``ValueError`` at the
-entry; "nothing detected", "target class absent", "object out of reach" (beyond both arms' reach from their
+Bad input never crashes or returns NaN silently: shape, dtype and depth mismatches, a ``T_world_cam`` that is not
+a rigid transform, depth not in metres and a ``table_z`` not below the camera raise ``ValueError`` at the entry
+(:mod:`jaxhand.pipeline.checks`); a perceived scene that cannot be what the camera saw (the support plane not below
+the camera; the target behind it, far outside the image or off the table) ends with status "impossible_geometry",
+never a success; "nothing detected", "target class absent", "object out of reach" (beyond both arms' reach from their
 homes), "no IK solution" (within reach, but no grasp candidate's fingertip targets are reachable by the hand) and
 "no candidate held the object" come back as ``PipelineResult.status`` with a message.
 
@@ -50,6 +53,7 @@ from __future__ import annotations
 
 from typing import Callable, Optional
 
+from jaxhand.pipeline import checks as _checks
 from jaxhand.pipeline import stages as st
 from jaxhand.pipeline.config import STATUS_NO_GRASP, STATUS_NO_IK, STATUS_OK, PipelineConfig, default_config, resolve
 from jaxhand.pipeline.result import PipelineResult
@@ -70,7 +74,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
       config: :class:`jaxhand.pipeline.config.PipelineConfig`.
       detections: precomputed detections (dict with ``boxes [n, 4]``, ``scores [n]``, ``class_names [n]``),
         e.g. from another detector; used instead of ``detector``.
-      table_z: the table height (metres); estimated from the depth when None.
+      table_z: the table height (metres, world z; below the camera); estimated from the depth when None.
       ground_truth: optional callable ``(LocalizedObject) -> (ObjectSpec, pos [3], yaw[, others]) | None``
         giving the simulator's true object for the execution stage, and optionally ``others``, a list of
         ``(ObjectSpec, pos [3], yaw)`` of the other objects on the table (obstacles during the execution);
@@ -79,10 +83,12 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
 
     Returns: :class:`jaxhand.pipeline.result.PipelineResult`.
 
-    Raises: TypeError / ValueError for bad frames or arguments (see :func:`jaxhand.pipeline.stages.check_frame`).
+    Raises: TypeError / ValueError for bad frames or arguments (see :func:`jaxhand.pipeline.stages.check_frame`:
+      among them a ``T_world_cam`` that is not rigid and depth not in metres; a ``table_z`` not below the camera).
     """
     cfg = default_config() if config is None else config
     rgb, depth, T = st.check_frame(rgb, depth, intr, T_world_cam)
+    table_z = None if table_z is None else _checks.check_table_z(table_z, T)
     frame = st.Frame(rgb, depth, intr, T)
     if detector is None and detections is None:
         raise ValueError("pass a detector or precomputed detections")
@@ -95,6 +101,7 @@ def run(rgb, depth, intr: cam.Intrinsics, T_world_cam, detector=None, config: Pi
         seen = clock.stage("localize", st.perceive, frame, dets, cfg, table_z)
         st.require_target(seen, dets, cfg)
         result.target = seen.target
+        st.require_possible(seen, frame)
         sides = st.reachable_sides(seen.target_object, cfg)
     except st.StageFailure as f:
         result.status, result.message = f.status, f.message

@@ -25,10 +25,11 @@ from jaxhand.kinematics.hand import paper_hand
 from jaxhand.perception import depth as _depth
 from jaxhand.perception import localize as _loc
 from jaxhand.perception import targets as _targets
+from jaxhand.pipeline import checks as _checks
 from jaxhand.pipeline import scene_model as _scene
 from jaxhand.pipeline import selection as _sel
-from jaxhand.pipeline.config import (STATUS_NO_GRASP, STATUS_NO_IK, STATUS_NO_TARGET, STATUS_NOTHING, STATUS_OK,
-                                     STATUS_UNREACHABLE, FrameSettings, PipelineConfig)
+from jaxhand.pipeline.config import (STATUS_IMPOSSIBLE, STATUS_NO_GRASP, STATUS_NO_IK, STATUS_NO_TARGET,
+                                     STATUS_NOTHING, STATUS_OK, STATUS_UNREACHABLE, FrameSettings, PipelineConfig)
 from jaxhand.pipeline.execute import execute_grasp
 from jaxhand.pipeline.result import grasp_fields
 from jaxhand.planning import bimanual as _bi
@@ -79,13 +80,16 @@ def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarr
 
     Args:
       rgb: [H, W, 3] uint8. depth: [H, W] float (metres, z-depth; 0 or NaN = no reading) or None.
-      intr: intrinsics of both images (registered). T_world_cam: [4, 4] camera pose, OpenCV axes.
+      intr: intrinsics of both images (registered). T_world_cam: [4, 4] camera-to-world rigid pose, OpenCV
+        axes (x right, y down, z forward), world z up.
 
     Returns: (rgb, depth float32 with non-finite readings set to 0, T float64).
 
     Raises:
       TypeError: rgb not uint8. ValueError: wrong rank or channels, empty image, missing depth, depth or
-        intrinsics of another size than the image, depth with no valid reading, bad pose.
+        intrinsics of another size than the image, depth with no valid reading (all zero or non-finite),
+        depth not in metres (median valid reading over 20 m: :func:`jaxhand.pipeline.checks.check_depth_units`),
+        a pose that is not a rigid transform (:func:`jaxhand.pipeline.checks.check_pose`).
     """
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8:
@@ -106,10 +110,8 @@ def check_frame(rgb, depth, intr: cam.Intrinsics, T_world_cam) -> tuple[np.ndarr
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
     if not np.any(depth > 0):
         raise ValueError("depth has no valid reading (all zero or non-finite)")
-    T = np.asarray(T_world_cam, np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError(f"T_world_cam must be a finite [4, 4] matrix, got shape {T.shape}")
-    return rgb, depth, T
+    _checks.check_depth_units(depth)
+    return rgb, depth, _checks.check_pose(T_world_cam)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,8 +162,17 @@ class Perception:
 def perceive(frame: Frame, dets: Detections, cfg: PipelineConfig, table_z: Optional[float]) -> Perception:
     """Localizes the listed detections (the table height from the depth when ``table_z`` is None), writes each
     localization into its detection record, and chooses the target
-    (:func:`jaxhand.perception.targets.choose_target`)."""
-    tz = _depth.estimate_support_z(frame.depth, frame.intr, frame.T) if table_z is None else float(table_z)
+    (:func:`jaxhand.perception.targets.choose_target`).
+
+    Raises: StageFailure (impossible geometry) when the support plane found in the depth is not below the
+    camera (:func:`jaxhand.pipeline.checks.support_problem`)."""
+    if table_z is None:
+        tz = _depth.estimate_support_z(frame.depth, frame.intr, frame.T)
+        problem = _checks.support_problem(tz, frame.T)
+        if problem:
+            raise StageFailure(STATUS_IMPOSSIBLE, problem)
+    else:
+        tz = float(table_z)
     located, relabel_as = _targets.localize_detections(dets.listed, dets.records, dets.boxes, frame.depth,
                                                        frame.intr, frame.T, tz)
     for i, lo in located.items():
@@ -184,6 +195,15 @@ def require_target(seen: Perception, dets: Detections, cfg: PipelineConfig) -> N
         f"no {cfg.target} found: the {len(named)} detection(s) labelled {cfg.target!r} (best score "
         f"{max(recs[i]['score'] for i in named):.2f}) measure a size that does not fit a {cfg.target} "
         f"(height {', '.join(f'{located[i].height * 100:.1f}' for i in named)} cm), and no other box fits one"))
+
+
+def require_possible(seen: Perception, frame: Frame) -> None:
+    """Raises StageFailure (impossible geometry) when the chosen target cannot be what the camera saw
+    (:func:`jaxhand.pipeline.checks.target_problem`: behind the camera, far outside the image, off the table)
+    -- such a scene is never validated, executed or reported a success."""
+    problem = _checks.target_problem(seen.target_object, seen.table_z, frame.intr, frame.T)
+    if problem:
+        raise StageFailure(STATUS_IMPOSSIBLE, problem)
 
 
 def reachable_sides(lo, cfg: PipelineConfig) -> list:
