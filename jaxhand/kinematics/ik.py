@@ -705,7 +705,10 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
         if w.ndim > 1 or (w.ndim == 1 and w.shape[0] != B):
             raise ValueError(f"wrist_target must be a scalar or [B] = [{B}] radians, got shape {tuple(w.shape)}")
         if _concrete(w) and not np.all(np.isfinite(np.asarray(w))):
-            raise ValueError("wrist_target contains NaN or inf")
+            wn = np.asarray(w)
+            rows = np.flatnonzero(~np.isfinite(wn))
+            where = f"{float(wn)}" if wn.ndim == 0 else f"{wn[rows[0]]} at row(s) {rows[:8].tolist()}"
+            raise ValueError(f"wrist_target contains NaN or inf ({where}): it must be finite radians")
         w = jnp.broadcast_to(w, (B,))
     bad_w = jnp.logical_not(jnp.isfinite(w))
     w = jnp.where(bad_w, 0.0, w)
