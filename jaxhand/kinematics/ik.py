@@ -616,6 +616,23 @@ def _concrete(*xs) -> bool:
     return not any(isinstance(x, jax.core.Tracer) for x in xs)
 
 
+def _wrist_angles(wrist_target, B: int, dtype):
+    """``[B]`` wrist angles (radians) of ``solve``'s ``wrist_target`` (None: zeros). Raises ValueError for a shape
+    other than a scalar or ``[B]``, and, when the value is concrete (not under ``jit``), for NaN or inf, naming
+    the value and rows."""
+    if wrist_target is None:
+        return jnp.zeros((B,), dtype)
+    w = jnp.asarray(wrist_target, dtype)
+    if w.ndim > 1 or (w.ndim == 1 and w.shape[0] != B):
+        raise ValueError(f"wrist_target must be a scalar or [B] = [{B}] radians, got shape {tuple(w.shape)}")
+    if _concrete(w) and not np.all(np.isfinite(np.asarray(w))):
+        wn = np.asarray(w)
+        rows = np.flatnonzero(~np.isfinite(wn))
+        where = f"{float(wn)}" if wn.ndim == 0 else f"{wn[rows[0]]} at row(s) {rows[:8].tolist()}"
+        raise ValueError(f"wrist_target contains NaN or inf ({where}): it must be finite radians")
+    return jnp.broadcast_to(w, (B,))
+
+
 def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool | None = None,
           num_seeds: int = default_num_seeds, max_iters: int = 30, tol: float = 1e-3,
           tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True) -> IKResult:
@@ -698,18 +715,7 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
         dirs = jnp.where(jnp.logical_and(mask, jnp.logical_not(bad_f))[..., None], dirs,
                          jnp.array([1.0, 0.0, 0.0], t.dtype))
         dirs = dirs / jnp.maximum(jnp.linalg.norm(dirs, axis=-1, keepdims=True), 1e-12)
-    if wrist_target is None:
-        w = jnp.zeros((B,), t.dtype)
-    else:
-        w = jnp.asarray(wrist_target, t.dtype)
-        if w.ndim > 1 or (w.ndim == 1 and w.shape[0] != B):
-            raise ValueError(f"wrist_target must be a scalar or [B] = [{B}] radians, got shape {tuple(w.shape)}")
-        if _concrete(w) and not np.all(np.isfinite(np.asarray(w))):
-            wn = np.asarray(w)
-            rows = np.flatnonzero(~np.isfinite(wn))
-            where = f"{float(wn)}" if wn.ndim == 0 else f"{wn[rows[0]]} at row(s) {rows[:8].tolist()}"
-            raise ValueError(f"wrist_target contains NaN or inf ({where}): it must be finite radians")
-        w = jnp.broadcast_to(w, (B,))
+    w = _wrist_angles(wrist_target, B, t.dtype)
     bad_w = jnp.logical_not(jnp.isfinite(w))
     w = jnp.where(bad_w, 0.0, w)
     bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
