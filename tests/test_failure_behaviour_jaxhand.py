@@ -22,7 +22,6 @@ from jaxhand import pipeline  # noqa: E402
 from jaxhand.app import cli, demo  # noqa: E402
 from jaxhand.pipeline import checks, stages  # noqa: E402
 from jaxhand.pipeline.result import PipelineResult  # noqa: E402
-from jaxhand.world import camera as cam  # noqa: E402
 from jaxhand.world import scene as sc  # noqa: E402
 
 
