@@ -528,6 +528,9 @@ class RenderOutput:
       segmentation: [H, W] int32: object index i (``scene.objects[i]``) where its visual geoms are the
         nearest surface, :data:`SEG_HAND` on the hand or arm, :data:`SEG_BACKGROUND` elsewhere.
       intrinsics: camera intrinsics. T_world_cam: [4, 4] float64 pose (OpenCV axes) read from MuJoCo.
+      sensor: the sensor model that produced ``rgb`` and ``depth`` ("ideal": as rendered;
+        :func:`jaxhand.world.sensor.apply` sets it). registration_px: (dx, dy) the colour image's shift against
+        the depth (pixels). The segmentation is always the rendered truth, registered to the depth.
     """
 
     rgb: np.ndarray
@@ -535,6 +538,8 @@ class RenderOutput:
     segmentation: np.ndarray
     intrinsics: cam.Intrinsics
     T_world_cam: np.ndarray
+    sensor: str = "ideal"
+    registration_px: tuple[float, float] = (0.0, 0.0)
 
 
 def geom_labels(model, scene: Scene) -> np.ndarray:
