@@ -114,7 +114,7 @@ def test_cli_with_workers_is_deterministic(ds_dir, tmp_path, capsys):
     out, cfg, _ = ds_dir
     out2 = str(tmp_path / "ds2")
     rc = cli.main(["render-dataset", "--out", out2, "--n", str(N), "--seed", "3", "--height", str(H),
-                   "--width", str(W), "--workers", "2", "--min-area", "8", "--quiet"])
+                   "--width", str(W), "--workers", "2", "--min-area", "8", "--sensor", "ideal", "--quiet"])
     assert rc == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["n"] == N

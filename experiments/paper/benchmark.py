@@ -56,7 +56,7 @@ def render(root: str, scale: str = "gpu", workers: int = 1) -> None:
     b = SCALES[scale]
     cmd = [sys.executable, "-m", "jaxhand", "render-dataset", "--out", root, "--n", str(b["n"]), "--seed",
            str(b["seed"]), "--height", str(b["height"]), "--width", str(b["width"]), "--workers", str(workers),
-           "--quiet"]
+           "--sensor", "ideal", "--quiet"]  # tabletop-v1 (its checksums) is the ideal render
     subprocess.run(cmd, check=True, stdout=sys.stderr)  # stdout is this script's JSON
 
 

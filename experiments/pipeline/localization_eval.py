@@ -6,16 +6,22 @@ a target class (cube, cup, bowl, bottle) with at least 30 visible pixels:
   det  every box of the shipped detector of the same class that scores >= the pipeline's threshold and overlaps
        the visible box with IoU >= 0.5 (all of them, not only the best: the pipeline may pick any).
 Each box is localized as the object's true class with the true table height. Printed and written (``--out``,
-JSON) per class and box kind: count, median / 90th / 95th percentile / max of the 3D position error and of the
-absolute height error (millimetres), and the share within 5 mm.
+JSON) per sensor, class and box kind: count, median / 90th / 95th percentile / max of the 3D position error and of
+the absolute height error (millimetres), and the share within 5 mm.
 
-    python experiments/pipeline/localization_eval.py --seed 4242 --scenes 60 [--out loc.json]
+``--sensor`` names the sensor model (``jaxhand.world.sensor``) the frame passes through before detection and
+localization: kinect_v2 (the default), ideal (the perfect render, as every result before issue 32), or a comma
+list (``ideal,kinect_v2``): each scene is rendered once and every sensor sees the same scenes, the kinect_v2 frame
+seeded by ``frame_seed(SEED, i)``. The visible boxes are the rendered truth in every case.
+
+    python experiments/pipeline/localization_eval.py --seed 4242 --scenes 60 [--sensor ideal,kinect_v2] [--out loc.json]
 
 Use it before and after a change to ``jaxhand.perception.depth.estimate_from_box`` or ``jaxhand.perception.localize``; keep the
 pipeline's fresh evaluation seeds out of it.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -40,54 +46,75 @@ def _summary(pos, height):
             "height_median": q(h, 50), "height_p90": q(h, 90), "height_max": round(float(h.max()), 1)}
 
 
+def _scene_rows(i, s, f, det, thr, sensor_name):
+    """The rows of scene ``i`` (``s`` its Scene, ``f`` its frame as the sensor reports it)."""
+    from jaxhand.perception import localize
+    from jaxhand.perception.localize import _pad_box
+    from jaxhand.world import scene as sc
+
+    rows = []
+    gt, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
+    out = det.detect(f.rgb)
+    for k, o in enumerate(s.objects):
+        if o.spec.kind not in TARGETS or areas[k] < 30:
+            continue
+        boxes = [("gt", _pad_box(gt[k], 0.05, f.intrinsics))]
+        boxes += [("det", np.asarray(b, np.float64)) for b, sco, n in
+                  zip(out["boxes"], out["scores"], out["class_names"])
+                  if n == o.spec.kind and sco >= thr and iou(b, gt[k]) >= 0.5]
+        true_h = 2 * (float(o.pos[2]) - s.table_z)
+        for kind, b in boxes:
+            try:
+                lo = localize.localize(o.spec.kind, b, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
+            except ValueError:
+                continue
+            rows.append({"sensor": sensor_name, "scene": i, "object": k, "class": o.spec.kind, "box": kind,
+                         "error_mm": 1000 * float(np.linalg.norm(lo.position - np.asarray(o.pos))),
+                         "height_error_mm": 1000 * (float(lo.height) - true_h)})
+    return rows
+
+
 def main(argv=None) -> int:
     from tqdm import tqdm
 
     from jaxhand.app import demo
-    from jaxhand.perception import localize
     from jaxhand import pipeline
     from jaxhand.world import scene as sc
-    from jaxhand.perception.localize import _pad_box
+    from jaxhand.world import sensor as sensor_model
 
     ap = common.parser(__doc__)
     ap.add_argument("--seed", type=int, default=4242)
     ap.add_argument("--scenes", type=int, default=60)
+    ap.add_argument("--sensor", default="kinect_v2", help="sensor preset, or a comma list of them")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--out", default=None, help="JSON file for the summary and the per-box rows")
     args = ap.parse_args(argv)
+    sensors = [v.strip() for v in args.sensor.split(",") if v.strip()]
+    for name in sensors:
+        sensor_model.preset(name)  # an unknown name fails before any rendering
     det = demo._detector(args.checkpoint)
     thr = pipeline.default_config().score_threshold
     rows = []
     for i in tqdm(range(args.scenes), desc="scenes"):
         s = sc.sample_scene(np.random.default_rng([args.seed, i]))
-        f = sc.render(s)
-        gt, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
-        out = det.detect(f.rgb)
-        for k, o in enumerate(s.objects):
-            if o.spec.kind not in TARGETS or areas[k] < 30:
-                continue
-            boxes = [("gt", _pad_box(gt[k], 0.05, f.intrinsics))]
-            boxes += [("det", np.asarray(b, np.float64)) for b, sco, n in
-                      zip(out["boxes"], out["scores"], out["class_names"])
-                      if n == o.spec.kind and sco >= thr and iou(b, gt[k]) >= 0.5]
-            true_h = 2 * (float(o.pos[2]) - s.table_z)
-            for kind, b in boxes:
-                try:
-                    lo = localize.localize(o.spec.kind, b, f.depth, f.intrinsics, f.T_world_cam, table_z=s.table_z)
-                except ValueError:
-                    continue
-                rows.append({"scene": i, "object": k, "class": o.spec.kind, "box": kind,
-                             "error_mm": 1000 * float(np.linalg.norm(lo.position - np.asarray(o.pos))),
-                             "height_error_mm": 1000 * (float(lo.height) - true_h)})
-    summary = {}
-    for kind in ("gt", "det"):
-        for c in TARGETS + ("all",):
-            sel = [r for r in rows if r["box"] == kind and (c == "all" or r["class"] == c)]
-            summary[f"{kind} {c}"] = _summary([r["error_mm"] for r in sel], [r["height_error_mm"] for r in sel])
-            print(f"{kind:4s} {c:7s}", json.dumps(summary[f"{kind} {c}"]))
+        rendered = sc.render(s)
+        for name in sensors:
+            f = sensor_model.apply(rendered, name, sensor_model.frame_seed(args.seed, i))
+            rows += _scene_rows(i, s, f, det, thr, name)
+    by_sensor = {}
+    for name in sensors:
+        summary = by_sensor[name] = {}
+        for kind in ("gt", "det"):
+            for c in TARGETS + ("all",):
+                sel = [r for r in rows if r["sensor"] == name and r["box"] == kind and (c == "all" or r["class"] == c)]
+                summary[f"{kind} {c}"] = _summary([r["error_mm"] for r in sel], [r["height_error_mm"] for r in sel])
+                print(f"{name:9s} {kind:4s} {c:7s}", json.dumps(summary[f"{kind} {c}"]))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps({"seed": args.seed, "scenes": args.scenes, "summary": summary,
+        Path(args.out).write_text(json.dumps({"seed": args.seed, "scenes": args.scenes, "sensors": sensors,
+                                              "sensor_configs": {n: dataclasses.asdict(sensor_model.preset(n))
+                                                                 for n in sensors},
+                                              "hardware": common.hardware(), "summary": by_sensor,
                                               "rows": rows}, indent=1))
     return 0
 

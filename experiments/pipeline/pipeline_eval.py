@@ -6,9 +6,10 @@ the chosen grasp executed on the true object; ``jaxhand.app.evaluation`` documen
 
 Reported (``OUT/pipeline.md`` and ``OUT/pipeline.json``; the record of every run: experiments/results/pipeline/):
 detection AP50 of the target classes, 3D localization error (median, 95th percentile), IK success, executed-grasp
-success per class.
+success per class. Every frame passes through the sensor model ``--sensor`` (``jaxhand.world.sensor``; kinect_v2 by
+default, ideal = the perfect render of the results before issue 32); the report names it.
 
-usage: python experiments/pipeline/pipeline_eval.py [--scenes 100] [--seed 777] [--physics c] [--hypotheses 6]
+usage: python experiments/pipeline/pipeline_eval.py [--scenes 100] [--seed 777] [--sensor kinect_v2] [--physics c] [--hypotheses 6]
        [--rollouts 256] [--refine 8] [--set FIELD=VALUE ...] [--only 3,5,17] [--out out/pipeline_eval]
 """
 from __future__ import annotations
@@ -31,6 +32,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=777)
     ap.add_argument("--physics", choices=("mjx", "c"), default="c")
+    ap.add_argument("--sensor", choices=("ideal", "kinect_v2"), default="kinect_v2",
+                    help="sensor model of the frames (ideal: the perfect render, as every result before issue 32)")
     ap.add_argument("--checkpoint", default=None)
     ap.add_argument("--candidates", type=int, default=64)
     ap.add_argument("--hypotheses", type=int, default=6, help="object hypotheses per validation (1: perceived only)")
@@ -66,6 +69,7 @@ def main(argv=None) -> int:
     if args.from_partial:
         st = json.loads(Path(args.from_partial).read_text())
         args.scenes = st["scenes_done"]
+        args.sensor = st.get("sensor", "ideal")
     else:
         cfg = pipeline.default_config(physics=args.physics, frames=0, max_candidates=args.candidates,
                                       hypotheses=args.hypotheses, max_rollouts=args.rollouts, refine=args.refine)
@@ -74,7 +78,8 @@ def main(argv=None) -> int:
             [] if args.squeeze is None else [f"grasp.squeeze={args.squeeze!r}", f"grasp.bottle_squeeze={args.squeeze!r}"])
         cfg = evaluation.apply_overrides(cfg, shorthand + args.set)
         scene_ids = range(args.scenes) if args.only is None else [int(v) for v in args.only.split(",") if v.strip()]
-        st = evaluation.evaluate(args.seed, scene_ids, demo._detector(args.checkpoint), cfg, out_dir)
+        st = evaluation.evaluate(args.seed, scene_ids, demo._detector(args.checkpoint), cfg, out_dir,
+                                 sensor=args.sensor)
     evaluation.write_report(args, st["images"], st["anns"], st["results"], st["loc_err"], st["runs"], st["wall_s"],
                             out_dir)
     return 0

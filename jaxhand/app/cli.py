@@ -39,7 +39,16 @@ def _render_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=int, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="objects per scene (default 2 6)")
     p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
+    _sensor_arg(p, "kinect_v2")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _sensor_arg(p: argparse.ArgumentParser, default: str) -> None:
+    from jaxhand.world.sensor import PRESETS
+
+    p.add_argument("--sensor", choices=sorted(PRESETS), default=default,
+                   help="sensor model the rendered frames pass through (ideal: the perfect render; kinect_v2: "
+                        "noise, dropouts, flying pixels, misregistration; default %(default)s)")
 
 
 def _render_dataset_run(args: argparse.Namespace) -> int:
@@ -56,7 +65,7 @@ def _render_dataset_run(args: argparse.Namespace) -> int:
         sc = dataclasses.replace(sc, shadows=False)
     cfg = dataset.DatasetConfig(n=args.n, seed=args.seed, height=args.height, width=args.width,
                                 split_fractions=tuple(args.splits), min_area=args.min_area,
-                                depth_format=args.depth_format, scene=sc)
+                                depth_format=args.depth_format, scene=sc, sensor=args.sensor)
     summary = dataset.render_dataset(args.out, cfg, workers=args.workers, progress=not args.quiet)
     print(json.dumps(summary))
     return 0
@@ -108,7 +117,8 @@ def _demo_run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     from jaxhand.app import demo
 
-    rep = demo.run_demo(args.out, checkpoint=args.checkpoint, config=_pipeline_config(args), quiet=args.quiet)
+    rep = demo.run_demo(args.out, checkpoint=args.checkpoint, config=_pipeline_config(args), quiet=args.quiet,
+                        sensor=args.sensor)
     return 0 if rep["status"] == "ok" else 1
 
 
@@ -131,7 +141,7 @@ def _grasp_run(args: argparse.Namespace) -> int:
 
 
 register("demo", "the whole pipeline on the embedded default scene with the shipped detector (writes out/)",
-         lambda p: _pipeline_args(p, "cube"), _demo_run)
+         lambda p: (_pipeline_args(p, "cube"), _sensor_arg(p, "ideal")), _demo_run)
 register("grasp", "detect, localize, plan and validate a grasp on your own RGB-D frame",
          _grasp_args, _grasp_run)
 

@@ -110,23 +110,27 @@ def _progress(quiet: bool):
     return say
 
 
-def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False) -> dict:
-    """Renders the default scene, runs the pipeline with the shipped detector, executes the chosen grasp on
-    the true object and writes ``detections.png``, ``grasp.png``, ``scene.png``, ``report.json`` and
-    ``report.md`` to ``out_dir``. Returns the JSON report as a dict."""
+def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False, sensor: str = "ideal") -> dict:
+    """Renders the default scene, passes the frame through the ``sensor`` model (a preset name of
+    :mod:`jaxhand.world.sensor`, seeded by ``frame_seed(0, 0)``; "ideal" by default), runs the pipeline with the
+    shipped detector, executes the chosen grasp on the true object and writes ``detections.png``, ``grasp.png``,
+    ``scene.png``, ``report.json`` (its ``sensor`` names the sensor) and ``report.md`` to ``out_dir``. Returns
+    the JSON report as a dict. Raises ValueError on an unknown sensor."""
     import cv2
 
     from jaxhand import pipeline
     from jaxhand.app import report
     from jaxhand.world import scene as sc
+    from jaxhand.world import sensor as sensor_model
 
+    sensor_model.preset(sensor)
     cfg = pipeline.default_config(target="cube") if config is None else config
     say = _progress(quiet)
     t0 = time.perf_counter()
     if say:
         say("render")
     scene = default_scene()
-    frame = sc.render(scene)
+    frame = sensor_model.apply(sc.render(scene), sensor, sensor_model.frame_seed(0, 0))
     t_render = time.perf_counter() - t0
     if say:
         say("load detector")
@@ -156,7 +160,8 @@ def run_demo(out_dir="out", *, checkpoint=None, config=None, quiet: bool = False
             if t is not None:
                 d["localization_error_mm"] = float(1000 * np.linalg.norm(np.asarray(d["position"]) - t[1]))
     out = Path(out_dir)
-    files = report.write_report(res, out, frame.rgb, extra={"ground_truth": gt, "scene": "default"},
+    files = report.write_report(res, out, frame.rgb, extra={"ground_truth": gt, "scene": "default",
+                                                                   "sensor": frame.sensor},
                                 score_threshold=cfg.score_threshold)
     cv2.imwrite(str(out / "scene.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     if say:

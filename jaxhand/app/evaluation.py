@@ -43,13 +43,15 @@ def iou(a, b) -> float:
     return inter / ua if ua > 0 else 0.0
 
 
-def scene_and_target(seed: int, i: int):
-    """Scene ``i`` of ``seed``, its rendered frame, and its target class (the (i mod n)-th of the target
-    classes it holds; None when it holds none). Shared with ``diagnose_runs.py``, so both see the same runs."""
+def scene_and_target(seed: int, i: int, sensor: str = "ideal"):
+    """Scene ``i`` of ``seed``, its rendered frame as the ``sensor`` (a :mod:`jaxhand.world.sensor` preset name,
+    seeded by ``frame_seed(seed, i)``) reports it, and its target class (the (i mod n)-th of the target classes it
+    holds; None when it holds none). Shared with ``diagnose_runs.py``, so both see the same runs."""
     from jaxhand.world import scene as sc
+    from jaxhand.world import sensor as sensor_model
 
     s = sc.sample_scene(np.random.default_rng([seed, i]))
-    f = sc.render(s)
+    f = sensor_model.apply(sc.render(s), sensor, sensor_model.frame_seed(seed, i))
     present = [c for c in TARGETS if any(o.spec.kind == c for o in s.objects)]
     return s, f, (present[i % len(present)] if present else None)
 
@@ -170,9 +172,10 @@ def run_record(scene: int, target: str, r) -> dict:
             "occupancy_boxes": len(r.occupancy), "timings": r.timings}
 
 
-def evaluate(seed: int, scene_ids, detector, config, out_dir, *, progress: bool = True) -> dict:
-    """Runs the evaluation on scenes ``scene_ids`` of ``seed`` (module docstring) with ``detector`` (a
-    ``jaxdet.Detector``) and the pipeline ``config`` (its ``target`` and ``seed`` are set per scene: the scene's
+def evaluate(seed: int, scene_ids, detector, config, out_dir, *, progress: bool = True,
+             sensor: str = "ideal") -> dict:
+    """Runs the evaluation on scenes ``scene_ids`` of ``seed`` (module docstring), their frames as ``sensor``
+    reports them (:func:`scene_and_target`), with ``detector`` (a ``jaxdet.Detector``) and the pipeline ``config`` (its ``target`` and ``seed`` are set per scene: the scene's
     target class and its index). After every scene the state so far goes to ``out_dir/pipeline_partial.json``,
     so an interrupted run can still be reported.
 
@@ -185,10 +188,10 @@ def evaluate(seed: int, scene_ids, detector, config, out_dir, *, progress: bool 
     from jaxhand import pipeline
     from jaxhand.world import scene as sc
 
-    st = {"images": [], "anns": [], "results": [], "loc_err": [], "runs": []}
+    st = {"images": [], "anns": [], "results": [], "loc_err": [], "runs": [], "sensor": sensor}
     t_start = time.perf_counter()
     for n_done, i in enumerate(tqdm(scene_ids, desc="scenes", disable=not progress)):
-        s, f, target = scene_and_target(seed, i)
+        s, f, target = scene_and_target(seed, i, sensor)
         gt_boxes, areas = sc.visible_boxes(f.segmentation, len(s.objects), min_area=30)
         st["images"].append({"id": i + 1, "width": f.rgb.shape[1], "height": f.rgb.shape[0], "file_name": f"{i}.png"})
         st["anns"] += target_annotations(i + 1, s, gt_boxes, areas, len(st["anns"]) + 1)
@@ -223,7 +226,7 @@ def write_report(args, images, anns, results, loc_err, runs, wall, out) -> dict:
     the summary.
 
     Args: ``args`` with the run's settings (``scenes``, ``seed``, ``physics``, ``hypotheses``, ``rollouts``,
-    ``refine``, ``set``, ``only``: they name the command in the report); the COCO ``images``, ``anns`` and
+    ``refine``, ``set``, ``only``, ``sensor``: they name the command in the report); the COCO ``images``, ``anns`` and
     detection ``results`` of the target classes; ``loc_err`` millimetres; ``runs`` records of :func:`evaluate`;
     ``wall`` seconds; ``out`` a directory. Returns the summary dict.
     """
@@ -241,6 +244,7 @@ def write_report(args, images, anns, results, loc_err, runs, wall, out) -> dict:
     planned = [r for r in runs if r["candidates"] > 0]
     summary = {
         "scenes": args.scenes, "seed": args.seed, "physics": args.physics,
+        "sensor": getattr(args, "sensor", "ideal"),
         "hardware": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, jax {jax.__version__} "
                     f"on {jax.devices()[0].platform}",
         "wall_s": round(wall, 1),
@@ -263,7 +267,8 @@ def write_report(args, images, anns, results, loc_err, runs, wall, out) -> dict:
         f"--hypotheses {args.hypotheses} --rollouts {args.rollouts}"
         + (f" --refine {args.refine}" if getattr(args, "refine", None) is not None else "")
         + "".join(f" --set {kv}" for kv in getattr(args, "set", None) or [])
-        + (f" --only {args.only}" if getattr(args, "only", None) else "") + "` "
+        + (f" --only {args.only}" if getattr(args, "only", None) else "")
+        + f" --sensor {getattr(args, 'sensor', 'ideal')}` "
         f"on {summary['hardware']}; {wall / 60:.1f} min wall. Scenes drawn with seed {args.seed} (the shipped "
         "detector was trained on seed 2026 scenes); grasps executed on the true objects among the "
         "scene's other true objects (MuJoCo C).", "",

@@ -11,6 +11,10 @@ Layout under the output directory ``DIR``::
     annotations/test.json
     meta.json                the config used and counts
 
+Every frame passes through the sensor model ``DatasetConfig.sensor`` (:mod:`jaxhand.world.sensor`; seeded by
+``frame_seed(seed, i)``) before it is written: the images and depth are what that sensor reports, the boxes and
+masks the rendered truth (registered to the depth); each camera file and meta.json name the sensor.
+
 Boxes are the visible projection of each object (segmentation render, geoms -> object, confined to the
 projection of the object's own geometry so that stray labels of an OpenGL implementation cannot stretch a
 box: :func:`confine_to_projection`), xyxy turned into COCO ``[x, y, w, h]`` pixels; ``area`` is the visible pixel count and ``segmentation`` its RLE; ``iscrowd``
@@ -31,6 +35,7 @@ import os
 import numpy as np
 
 from jaxhand.world import scene as S
+from jaxhand.world import sensor as sensor_model
 from jaxhand.world.objects import CLASSES
 
 SPLITS = ("train", "val", "test")
@@ -48,6 +53,8 @@ class DatasetConfig:
       min_area: fewest visible pixels for an object to be annotated.
       depth_format: "png16" (uint16 millimetres) or "npy" (float32 metres).
       scene: SceneConfig the scenes are drawn from (its camera size is replaced by height / width).
+      sensor: name of the sensor preset (:data:`jaxhand.world.sensor.PRESETS`); "ideal" (the library's
+        default, today's frames bit for bit) or "kinect_v2" (``render-dataset``'s default).
     """
 
     n: int = 100
@@ -58,6 +65,7 @@ class DatasetConfig:
     min_area: int = 30
     depth_format: str = "png16"
     scene: S.SceneConfig = dataclasses.field(default_factory=S.default_config)
+    sensor: str = "ideal"
 
     def validate(self) -> None:
         """Raises ValueError on bad settings."""
@@ -72,6 +80,7 @@ class DatasetConfig:
             raise ValueError(f"depth_format must be one of {DEPTH_FORMATS}, got {self.depth_format!r}")
         if self.min_area < 1:
             raise ValueError(f"min_area must be >= 1, got {self.min_area}")
+        sensor_model.preset(self.sensor)
 
     def scene_config(self) -> S.SceneConfig:
         cam = dataclasses.replace(self.scene.camera, height=int(self.height), width=int(self.width))
@@ -151,6 +160,7 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
     with S.SceneRenderer(sc) as r:
         out = r.render()
         projected = S.projected_boxes(r.model, r.data, sc, out.intrinsics, out.T_world_cam)
+    out = sensor_model.apply(out, cfg.sensor, sensor_model.frame_seed(cfg.seed, index))
     segmentation = confine_to_projection(out.segmentation, projected)
     stem = f"{index:06d}"
     ok = cv2.imwrite(os.path.join(out_dir, "images", stem + ".png"), out.rgb[:, :, ::-1])
@@ -183,7 +193,8 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
               "depth_kind": "z-depth along the optical axis; 0 = no reading",
               "intrinsics": out.intrinsics.to_dict(), "T_world_cam": out.T_world_cam.tolist(),
               "camera_convention": "opencv (x right, y down, z forward); T_world_cam maps camera to world",
-              "table_z": sc.table_z, "seed": [int(cfg.seed), int(index)], "objects": objects}
+              "table_z": sc.table_z, "seed": [int(cfg.seed), int(index)], "sensor": out.sensor,
+              "registration_px": list(out.registration_px), "objects": objects}
     with open(os.path.join(out_dir, "camera", stem + ".json"), "w") as f:
         json.dump(camera, f, indent=1)
     return {"index": index, "file_name": stem + ".png", "width": int(cfg.width), "height": int(cfg.height),
@@ -264,7 +275,7 @@ def render_dataset(out_dir: str, cfg: DatasetConfig | None = None, *, workers: i
         summary["splits"][s] = {"images": len(coco[s]["images"]), "annotations": len(coco[s]["annotations"])}
         summary["annotation_files"][s] = path
     meta = {"config": _config_dict(cfg), "classes": list(CLASSES), "summary": summary,
-            "depth_format": cfg.depth_format}
+            "depth_format": cfg.depth_format, "sensor": dataclasses.asdict(sensor_model.preset(cfg.sensor))}
     with open(os.path.join(out_dir, "meta.json"), "w") as f:
         json.dump(meta, f, indent=1)
     return summary
