@@ -113,11 +113,12 @@ class SensorConfig:
 
     def axial_sigma_m(self, z, theta=0.0):
         """Axial standard deviation (metres) at z-depth ``z`` (metres) and incidence ``theta`` (radians) near the
-        image centre; NumPy broadcasting. theta is clipped below pi/2."""
+        image centre; NumPy broadcasting. theta is clipped to 85 degrees (the model's term diverges at 90; beyond
+        ``grazing_max_deg`` there is no reading anyway)."""
         import numpy as np
 
         z = np.asarray(z, np.float64)
-        th = np.minimum(np.asarray(theta, np.float64), math.pi / 2 - 1e-3)
+        th = np.minimum(np.asarray(theta, np.float64), math.radians(85.0))
         a0, a1, a2 = self.axial_sigma_mm
         s = a0 + a1 * z + a2 * z * z + self.axial_angle_mm * z ** 1.5 * th ** 2 / (math.pi / 2 - th) ** 2
         return np.maximum(s, 0.0) * 1e-3

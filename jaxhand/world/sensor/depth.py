@@ -20,22 +20,40 @@ from jaxhand.world.sensor.config import SensorConfig
 __all__ = ["corrupt_depth", "incidence_angle", "discontinuities", "dilate", "border_radius"]
 
 
+def _smooth_side(pts: np.ndarray, valid: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """The one-sided difference of ``pts`` [H, W, 3] along ``axis`` whose depth step is the smaller (the
+    smoother side: a pixel at the lip of a thin rim or at a silhouette takes the surface it belongs to, not the
+    jump), and where it exists (both pixels of that side have a reading)."""
+    n = pts.shape[axis]
+    fwd = np.full(pts.shape, np.inf)
+    bwd = np.full(pts.shape, np.inf)
+    sl = lambda a, b: tuple([slice(None)] * axis + [slice(a, b)])  # noqa: E731
+    fwd[sl(0, n - 1)] = pts[sl(1, n)] - pts[sl(0, n - 1)]
+    bwd[sl(1, n)] = pts[sl(1, n)] - pts[sl(0, n - 1)]
+    okf = np.zeros(valid.shape, bool)
+    okb = np.zeros(valid.shape, bool)
+    okf[sl(0, n - 1)] = valid[sl(1, n)] & valid[sl(0, n - 1)]
+    okb[sl(1, n)] = okf[sl(0, n - 1)]
+    sf = np.where(okf, np.abs(fwd[..., 2]), np.inf)
+    sb = np.where(okb, np.abs(bwd[..., 2]), np.inf)
+    use_f = sf <= sb
+    diff = np.where(use_f[..., None], fwd, bwd)
+    return np.where(np.isfinite(diff), diff, 0.0), okf | okb
+
+
 def incidence_angle(depth: np.ndarray, intr: cam.Intrinsics) -> np.ndarray:
-    """[H, W] float64 radians between each pixel's surface normal (from the central differences of its
-    back-projected neighbours) and its viewing ray; 0 where a neighbour has no reading (no normal)."""
+    """[H, W] float64 radians between each pixel's surface normal and its viewing ray; the normal from the
+    one-sided differences to the smoother neighbour along each image axis (:func:`_smooth_side`); 0 where the
+    pixel has no reading or no neighbour with one along an axis."""
     pts, valid = cam.depth_to_points(depth, intr)
-    du = np.zeros_like(pts)
-    dv = np.zeros_like(pts)
-    du[:, 1:-1] = pts[:, 2:] - pts[:, :-2]
-    dv[1:-1] = pts[2:] - pts[:-2]
-    ok = np.zeros_like(valid)
-    ok[1:-1, 1:-1] = (valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1])
+    du, oku = _smooth_side(pts, valid, 1)
+    dv, okv = _smooth_side(pts, valid, 0)
     n = np.cross(du, dv)
     nn = np.linalg.norm(n, axis=-1)
     rn = np.linalg.norm(pts, axis=-1)
     cos = np.abs(np.sum(n * pts, axis=-1)) / np.maximum(nn * rn, 1e-12)
     theta = np.arccos(np.clip(cos, 0.0, 1.0))
-    return np.where(ok & (nn > 0), theta, 0.0)
+    return np.where(valid & oku & okv & (nn > 0), theta, 0.0)
 
 
 def _miss(z: np.ndarray, pred_w: np.ndarray) -> np.ndarray:
@@ -127,7 +145,8 @@ def _edge_band(d: np.ndarray, cfg: SensorConfig, rng) -> tuple[np.ndarray, np.nd
         return band, d
     lo, hi = _neighbourhood_range(d, valid)
     flying = band & (rng.random(d.shape) < cfg.flying_fraction) & np.isfinite(lo) & (hi > lo)
-    mixed = lo + rng.random(d.shape) * (np.where(np.isfinite(hi), hi, lo) - lo)
+    span = np.where(np.isfinite(lo) & np.isfinite(hi), hi - lo, 0.0)
+    mixed = np.where(np.isfinite(lo), lo, 0.0) + rng.random(d.shape) * span
     return band & ~flying, np.where(flying, mixed, d)
 
 
