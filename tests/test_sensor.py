@@ -148,3 +148,23 @@ def test_presets_and_validation():
         sensor.preset("kinect_v3")
     with pytest.raises(ValueError, match="dropout_prob"):
         SensorConfig(dropout_prob=2.0).validate()
+
+
+def test_fill_holes_closes_thin_gaps_only():
+    """jaxhand.perception.depth.fill_holes: random dropouts and a 2-px gap in a box close with values the
+    neighbours hold (no blends across a step); a wide empty region and the depth outside the box stay."""
+    from jaxhand.perception.depth import fill_holes
+
+    d = _step()
+    assert fill_holes(d, [10, 10, 300, 200], INTR) is d
+    holes = d.copy()
+    holes[np.random.default_rng(0).random(d.shape) < 0.05] = 0
+    holes[:, W // 2 - 1:W // 2 + 1] = 0  # the band at the step
+    holes[100:140, 20:60] = 0  # a wide region without readings
+    out = fill_holes(holes, [10, 10, 300, 230], INTR)
+    box = out[10:230, 10:300]
+    assert set(np.unique(box).tolist()) <= {0.0, np.float32(1.0), np.float32(1.2)}
+    assert (out[120, 30:50] == 0).all() and (out[:9] == holes[:9]).all()  # the box and a 1-px margin
+    rest = out.copy()
+    rest[96:144, 16:64] = 1.0  # the wide region and what two passes may close of its border
+    assert (rest[10:230, 10:300] == 0).mean() < 0.012 < (holes[10:230, 10:300] == 0).mean()

@@ -14,7 +14,7 @@ import numpy as np
 from jaxhand.world.camera import (Intrinsics, _check_depth, depth_to_points, invert_pose, pixel_grid, project,
                                   transform_points, unproject)
 
-__all__ = ["BoxEstimate", "estimate_from_box", "estimate_support_z", "object_position_from_box"]
+__all__ = ["BoxEstimate", "estimate_from_box", "estimate_support_z", "object_position_from_box", "fill_holes"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,6 +157,42 @@ def estimate_from_box(box, depth, intr: Intrinsics, T_world_cam, *, table_z: flo
     column = _column_of(centre_test, pts, u, T, intr, table_z, trim)
     band, top = _top_band(pts, column, b, top_band, centre_tol, min_points, accept, split_cell)
     return _centre(pts, band, top, table_z, trim)
+
+
+def fill_holes(depth, box, intr: Intrinsics, *, passes: int = 2, min_neighbours: int = 4) -> np.ndarray:
+    """``depth`` with the thin gaps inside ``box`` (and a one-pixel margin) filled: a pixel without a reading that has at least
+    ``min_neighbours`` of its 8 neighbours with one takes their lower median (a value one of them holds, never a
+    blend of a foreground and a background depth); ``passes`` rounds, so gaps up to about 2 ``passes`` pixels
+    wide close. A real sensor drops pixels at silhouettes, thin rims and grazing walls and at random
+    (:mod:`jaxhand.world.sensor`); wide regions without readings stay empty. A depth without gaps in the box
+    is returned as it is (the same array).
+
+    Args: depth [H, W] float metres (0 / non-finite = no reading); box [4] xyxy pixels; intr its intrinsics.
+    Returns: [H, W] float32 (a copy when anything was filled).
+    Raises: ValueError / TypeError as :func:`estimate_from_box` on a bad box or depth.
+    """
+    b = _check_box(box, intr)
+    d = _check_depth(depth, intr)
+    j0, i0 = max(int(np.floor(b[0])) - 1, 0), max(int(np.floor(b[1])) - 1, 0)
+    j1, i1 = min(int(np.ceil(b[2])) + 1, intr.width), min(int(np.ceil(b[3])) + 1, intr.height)
+    crop = np.where(np.isfinite(d[i0:i1, j0:j1]) & (d[i0:i1, j0:j1] > 0), d[i0:i1, j0:j1], np.nan).astype(np.float64)
+    if not np.isnan(crop).any():
+        return depth
+    h, w = crop.shape
+    for _ in range(int(passes)):
+        p = np.pad(crop, 1, constant_values=np.nan)
+        nb = np.stack([p[1 + di:1 + di + h, 1 + dj:1 + dj + w] for di in (-1, 0, 1) for dj in (-1, 0, 1)
+                       if di or dj])
+        count = np.sum(~np.isnan(nb), axis=0)
+        hole = np.isnan(crop) & (count >= min_neighbours)
+        if not hole.any():
+            break
+        filled = np.sort(np.where(np.isnan(nb), np.inf, nb), axis=0)  # readings first, ascending
+        lower_median = np.take_along_axis(filled, ((count - 1) // 2)[None], axis=0)[0]
+        crop = np.where(hole, lower_median, crop)
+    out = np.array(d, np.float32, copy=True)
+    out[i0:i1, j0:j1] = np.where(np.isnan(crop), 0.0, crop)
+    return out
 
 
 def _check_pose(T_world_cam) -> np.ndarray:

@@ -173,6 +173,9 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
       intr: intrinsics of the depth image. T_world_cam: [4, 4] camera pose (OpenCV axes, world z up).
       table_z: the supporting plane's height (metres); estimated from the depth image when None.
 
+    Thin gaps in the box's depth (a real sensor's dropouts at silhouettes, rims and grazing walls) are filled
+    first (:func:`jaxhand.perception.depth.fill_holes`); a depth without gaps is used as it is.
+
     Returns: :class:`LocalizedObject`.
 
     Raises: ValueError (unknown class, bad box or depth, too few depth readings in the box), as
@@ -182,6 +185,7 @@ def localize(kind: str, box, depth, intr: cam.Intrinsics, T_world_cam, *, table_
         raise ValueError(f"unknown object class {kind!r}; expected one of {obj.CLASSES}")
     if table_z is None:
         table_z = _depth.estimate_support_z(depth, intr, T_world_cam)
+    depth = _depth.fill_holes(depth, _pad_box(box, BOTTLE_BOX_PAD, intr) if kind == "bottle" else box, intr)
     kw = {}
     if kind == "bottle":
         box = _pad_box(box, BOTTLE_BOX_PAD, intr)
