@@ -1,5 +1,7 @@
-"""Grasp validations per second: MJX (jit(vmap(scan(mjx.step))) on the default JAX device) vs MuJoCo's C
-engine (mujoco.rollout on all CPU cores), same candidates, same model, same 300 steps, with verdict agreement.
+"""Grasp validations per second: MJX (jit(vmap(scan(mjx.step))) on the default JAX device; its JAX backend, and
+with ``--engines mjx,warp`` also MuJoCo Warp's) vs MuJoCo's C engine (mujoco.rollout on all CPU cores), same
+candidates, same model, same 300 steps, with verdict agreement (each MJX backend against C, and Warp against
+MJX's JAX backend).
 
 Candidates: the planner's (jaxhand.grasp) top and side grasps of a 5 cm, 100 g cube (and optionally a cup), or
 with ``--hands 2`` the feasible two-palm clamps of the cube (jaxhand.bimanual; both hands in one model), tiled
@@ -12,6 +14,7 @@ Prints one JSON line per (object, config, batch size) and a final summary line; 
   python experiments/sim/bench_sim.py --configs default,fast --sizes 4096,16384
   python experiments/sim/bench_sim.py --configs 'default,it2:iterations=2;ls_iterations=4' --sizes 4096
   python experiments/sim/bench_sim.py --hands 2        # both hands clamping the cube (jaxhand.bimanual)
+  python experiments/sim/bench_sim.py --engines mjx,warp --objects cube,cup --sizes 4096,16384
   JAX_PLATFORMS=cpu python experiments/sim/bench_sim.py --quick # CPU smoke test (tiny batch)
 """
 from __future__ import annotations
@@ -93,10 +96,13 @@ def main(argv=None):
     ap.add_argument("--c-max", type=int, default=1 << 30, help="largest batch run on the C engine")
     ap.add_argument("--hands", type=int, choices=(1, 2), default=1,
                     help="2: both hands clamp the cube at once (cube only)")
+    ap.add_argument("--engines", default="mjx",
+                    help="comma list of MJX backends to time: mjx (JAX), warp (MuJoCo Warp, the warp extra)")
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
     sizes = [16] if args.quick else [int(s) for s in args.sizes.split(",")]
+    impls = [{"mjx": "jax", "warp": "warp"}[e] for e in args.engines.split(",")]
     threads = args.threads or os.cpu_count() or 1
     env = dict(bench="sim", **common.hardware(), devices=str(jax.devices()), c_threads=threads)
     import mujoco
@@ -142,17 +148,24 @@ def main(argv=None):
                            ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
                            max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
                            planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))
-                last = {}
-                tm = common.time_calls(lambda: v.run_mjx(cands), sync=lambda r: last.update(r=common.block(r)),
-                                       warmup=1, reps=max(args.repeat, 1))
-                row["mjx_compile_and_first_s"] = round(tm.warmup_s, 2)
-                _, res_m = last["r"]
-                t_m = tm.min
-                row.update(mjx_s=round(t_m, 4), mjx_grasps_per_s=round(n / t_m, 1),
-                           mjx_env_steps_per_s=round(n * cfg.total_steps / t_m),
-                           mjx_success=float(np.mean(np.asarray(res_m.success))),
-                           mjx_unstable=float(np.mean(np.asarray(res_m.unstable))))
-                print(json.dumps(dict(row, partial="mjx only so far")), flush=True)
+                mjx_res, mjx_t = {}, {}
+                for impl in impls:
+                    key = "mjx" if impl == "jax" else "warp"
+                    last = {}
+                    tm = common.time_calls(lambda: v.run_mjx(cands, impl=impl),
+                                           sync=lambda r: last.update(r=common.block(r)), warmup=1,
+                                           reps=max(args.repeat, 1))
+                    row[f"{key}_compile_and_first_s"] = round(tm.warmup_s, 2)
+                    _, res_m = last["r"]
+                    t_m = tm.min
+                    mjx_res[key], mjx_t[key] = res_m, t_m
+                    row.update({f"{key}_s": round(t_m, 4), f"{key}_grasps_per_s": round(n / t_m, 1),
+                                f"{key}_env_steps_per_s": round(n * cfg.total_steps / t_m),
+                                f"{key}_success": float(np.mean(np.asarray(res_m.success))),
+                                f"{key}_unstable": float(np.mean(np.asarray(res_m.unstable)))})
+                    print(json.dumps(dict(row, partial=f"{key} so far")), flush=True)
+                if "mjx" in mjx_res and "warp" in mjx_res:
+                    row["agreement_warp_mjx"] = round(sim.agreement(mjx_res["warp"], mjx_res["mjx"]), 4)
                 if not args.no_c and n <= args.c_max:
                     v.warm_c(n)          # compile the C path's JAX helpers outside the timed run
                     res_c = v.validate_c(cands, nthread=threads)
@@ -161,10 +174,12 @@ def main(argv=None):
                                c_grasps_per_s=round(n / tc["total"], 1),
                                c_rollout_grasps_per_s=round(n / tc["rollout"], 1),
                                c_env_steps_per_s=round(n * cfg.total_steps / tc["rollout"]),
-                               c_success=float(np.mean(np.asarray(res_c.success))),
-                               agreement=round(sim.agreement(res_m, res_c), 4),
-                               ratio_mjx_over_c=round(tc["total"] / t_m, 2),
-                               ratio_mjx_over_c_rollout_only=round(tc["rollout"] / t_m, 2))
+                               c_success=float(np.mean(np.asarray(res_c.success))))
+                    for key, res_m in mjx_res.items():
+                        name = "" if key == "mjx" else "_warp"
+                        row.update({f"agreement{name}": round(sim.agreement(res_m, res_c), 4),
+                                    f"ratio_{key}_over_c": round(tc["total"] / mjx_t[key], 2),
+                                    f"ratio_{key}_over_c_rollout_only": round(tc["rollout"] / mjx_t[key], 2)})
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 if args.out:

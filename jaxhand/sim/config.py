@@ -10,14 +10,15 @@ import numpy as np
 
 __all__ = ["ValidationConfig", "default_config", "fast_config", "ENGINES", "check_engine"]
 
-ENGINES = ("mjx", "c")
-"""The validation's engines: MJX (``jit(vmap(scan(mjx.step)))``) and MuJoCo's C engine (``mujoco.rollout``)."""
+ENGINES = ("mjx", "c", "warp")
+"""The validation's engines: MJX on its JAX backend (``jit(vmap(scan(mjx.step)))``), MuJoCo's C engine
+(``mujoco.rollout``) and MJX on MuJoCo Warp (the same program, Warp's kernels; needs the ``warp`` extra)."""
 
 
 def check_engine(engine: str) -> str:
     """``engine`` if it is one of :data:`ENGINES`, else ValueError."""
     if engine not in ENGINES:
-        raise ValueError(f"engine must be 'mjx' or 'c', got {engine!r}")
+        raise ValueError(f"engine must be one of {', '.join(repr(e) for e in ENGINES)}, got {engine!r}")
     return engine
 
 

@@ -2,7 +2,8 @@
 states (``qpos [B, 3, nq]``, ``penetration [B, 3]``, ``max_speed [B]``, ``reset [B]``, ``invalid [B]``), the
 input of :class:`~jaxhand.sim.verdict.Verdict`.
 
-  :class:`MJXEngine`  ``jit(vmap(scan(mjx.step)))`` over the candidates, the schedule computed in-graph;
+  :class:`MJXEngine`  ``jit(vmap(scan(mjx.step)))`` over the candidates, the schedule computed in-graph, on
+                      MJX's JAX backend (engine ``"mjx"``) or on MuJoCo Warp (``impl="warp"``, engine ``"warp"``);
   :class:`CEngine`    MuJoCo's C engine: ``mujoco.rollout`` over chunks of candidates on all CPU threads, the
                       schedule precomputed (:func:`jaxhand.sim.schedule.controls`); or one candidate stepped
                       in Python (:meth:`CEngine.step_through`), e.g. to render it.
@@ -12,6 +13,7 @@ Both read checkpoint ``i`` as the state after ``i`` steps (see :mod:`jaxhand.sim
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import math
 import os
@@ -32,7 +34,7 @@ from jaxhand.sim.model import ValidationModel
 # which deadlocked a 2-core machine's validation (jaxhand.sim.cpu_cholesky)
 _cpu_cholesky.install()
 
-__all__ = ["MJXEngine", "CEngine", "import_mjx", "cpu_device", "c_records"]
+__all__ = ["MJXEngine", "CEngine", "IMPLS", "import_mjx", "cpu_device", "c_records"]
 
 
 def import_mjx():
@@ -74,13 +76,43 @@ def c_records(st, se, ck, adrs, nq, nv, expect, dt):
     return q, pen, vmax, reset
 
 
+IMPLS = ("jax", "warp")
+
+
+def _quiet_iteration_limit(mx):
+    """The Warp model with the solver's "iterations limit reached" warning off: the validation runs a fixed,
+    small number of solver iterations by design (``ValidationConfig``), so Warp would print it every step.
+    Its other overflow warnings (constraint and contact buffers) stay on."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    o = mx.opt._impl
+    return mx.replace(opt=mx.opt.replace(_impl=o.replace(
+        warn_overflow=int(o.warn_overflow) & ~int(OverflowType.ITERATIONS))))
+
+
 class MJXEngine:
-    """MJX runs of a :class:`~jaxhand.sim.model.ValidationModel`."""
+    """MJX runs of a :class:`~jaxhand.sim.model.ValidationModel`.
 
-    name = "mjx"
+    Args:
+      vm: the validation model.
+      impl: MJX's backend: ``"jax"`` (XLA) or ``"warp"`` (MuJoCo Warp's kernels behind MJX's interface;
+        needs ``warp-lang``, the project's ``warp`` extra). The same controls, checkpoints and records.
+      contacts_per_world: Warp only: contact slots per candidate. MuJoCo Warp keeps one contact list for all
+        candidates of a call (``vmap`` rows are its worlds), sized ``rows * contacts_per_world``; a step that
+        finds more contacts than that drops some, so :meth:`run` returns ``contact_overflow`` and
+        :meth:`jaxhand.sim.validator.GraspValidator.run_mjx` raises on it.
+    Raises ValueError for an unknown ``impl`` or ``contacts_per_world < 1``.
+    """
 
-    def __init__(self, vm: ValidationModel):
+    def __init__(self, vm: ValidationModel, impl: str = "jax", contacts_per_world: int = 96):
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        if int(contacts_per_world) < 1:
+            raise ValueError(f"contacts_per_world must be >= 1, got {contacts_per_world}")
         self.vm = vm
+        self.impl = impl
+        self.name = "mjx" if impl == "jax" else "warp"
+        self.contacts_per_world = int(contacts_per_world)
         self._model = None
 
     @property
@@ -93,23 +125,42 @@ class MJXEngine:
         if self._model is None:
             mjx = import_mjx()
             with jax.ensure_compile_time_eval():
-                mx = mjx.put_model(self.vm.model)
+                mx = mjx.put_model(self.vm.model, impl=self.impl)
+                if self.impl == "warp":
+                    mx = _quiet_iteration_limit(mx)
             if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(mx)):
                 raise RuntimeError("GraspValidator.mjx_model was built inside a JAX trace and holds tracers; "
                                    "touch validator.mjx_model once outside jit / shard_map first")
             self._model = mx
         return self._model
 
-    def rollout_one(self, mx, c1, qpos_object=None, force=None):
-        """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|)`` at the
-        checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial free-joint pose instead of the
-        model's; ``force``: the disturbance magnitude instead of this object's."""
+    def _contacts(self, d, world, naconmax):
+        """``(geom1, geom2, dist, valid, overflow)`` of the contacts of the step just taken that belong to this
+        row: MJX's JAX backend keeps each row's own contacts; MuJoCo Warp one list for every world of the
+        call, of which this row owns the entries marked with its ``world`` index below ``nacon``."""
+        if self.impl == "jax":
+            con = d._impl.contact
+            return con.geom1, con.geom2, con.dist, jnp.ones(con.dist.shape, bool), jnp.zeros((), bool)
+        w = d._impl
+        n = jnp.reshape(w.nacon, ())
+        valid = (jnp.arange(w.contact__dist.shape[0]) < n) & (w.contact__worldid == world)
+        return w.contact__geom[:, 0], w.contact__geom[:, 1], w.contact__dist, valid, n > naconmax
+
+    def rollout_one(self, mx, c1, qpos_object=None, force=None, *, world=0, naconmax=None):
+        """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|,
+        contact overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial
+        free-joint pose instead of the model's; ``force``: the disturbance magnitude instead of this object's;
+        ``world`` and ``naconmax`` (Warp): this row's index and the call's contact slots (see the class)."""
         mjx = import_mjx()
         vm, lay = self.vm, self.vm.layout
         ck = jnp.asarray(vm.config.checkpoints, jnp.int32)
         obj_g, hand_g = jnp.asarray(vm.object_geoms), jnp.asarray(vm.hand_geoms)
         force = vm.force if force is None else force
-        d = mjx.make_data(mx)
+        if self.impl == "jax":
+            d = mjx.make_data(mx)
+        else:
+            naconmax = int(naconmax or self.contacts_per_world)
+            d = mjx.make_data(vm.model, impl="warp", naconmax=naconmax)
         q0 = _schedule.initial_qpos(lay, vm.config, c1)
         if qpos_object is not None:
             q0 = q0.at[lay.q_object].set(qpos_object)
@@ -117,25 +168,25 @@ class MJXEngine:
         nq = d.qpos.shape[0]
 
         def body(carry, i):
-            d, rec_q, rec_p, vmax = carry
+            d, rec_q, rec_p, vmax, over = carry
             qpre = d.qpos
             ctrl = _schedule.controls_at(lay, vm.config, c1, i.astype(jnp.float32), force)
             d = mjx.step(mx, d.replace(ctrl=ctrl.astype(d.ctrl.dtype)))
-            con = d._impl.contact
-            ho = ((jnp.isin(con.geom1, obj_g) & jnp.isin(con.geom2, hand_g))
-                  | (jnp.isin(con.geom2, obj_g) & jnp.isin(con.geom1, hand_g)))
-            pen = jnp.max(jnp.where(ho, -con.dist, 0.0), initial=0.0)
+            g1, g2, dist, valid, overflow = self._contacts(d, world, naconmax)
+            ho = valid & ((jnp.isin(g1, obj_g) & jnp.isin(g2, hand_g)) | (jnp.isin(g2, obj_g) & jnp.isin(g1, hand_g)))
+            pen = jnp.max(jnp.where(ho, -dist, 0.0), initial=0.0)
             hit = i == ck                                           # [K]
             rec_q = jnp.where(hit[:, None], qpre[None, :], rec_q)
             rec_p = jnp.where(hit, pen, rec_p)
             v = jnp.max(jnp.abs(d.qvel))
             vmax = jnp.where(jnp.isfinite(v), jnp.maximum(vmax, v), jnp.inf)
-            return (d, rec_q, rec_p, vmax), None
+            return (d, rec_q, rec_p, vmax, over | overflow), None
 
         K = len(vm.config.checkpoints)
-        init = (d, jnp.zeros((K, nq), d.qpos.dtype), jnp.zeros((K,), d.qpos.dtype), jnp.zeros((), d.qpos.dtype))
-        (d, rec_q, rec_p, vmax), _ = jax.lax.scan(body, init, jnp.arange(vm.T, dtype=jnp.int32))
-        return rec_q, rec_p, vmax
+        init = (d, jnp.zeros((K, nq), d.qpos.dtype), jnp.zeros((K,), d.qpos.dtype), jnp.zeros((), d.qpos.dtype),
+                jnp.zeros((), bool))
+        (d, rec_q, rec_p, vmax, over), _ = jax.lax.scan(body, init, jnp.arange(vm.T, dtype=jnp.int32))
+        return rec_q, rec_p, vmax, over
 
     def run(self, mx, c, per_row=(), rollout=None):
         """Records of checked candidates ``c`` ``[B]`` on MJX model ``mx`` (traceable; callers jit it).
@@ -143,10 +194,19 @@ class MJXEngine:
         ``rollout(mx, c1, *row)`` (default :meth:`rollout_one`) runs one candidate with its rows of the
         ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object hypothesis."""
         c, invalid = _schedule.sanitize(c)
-        fn = self.rollout_one if rollout is None else rollout
-        rec_q, rec_p, vmax = jax.vmap(fn, in_axes=(None, 0) + (0,) * len(per_row))(mx, c, *per_row)
+        if rollout is not None:
+            if self.impl != "jax":
+                raise NotImplementedError("per-row models (robust validation) run on MJX's JAX backend only")
+            rec_q, rec_p, vmax = jax.vmap(rollout, in_axes=(None, 0) + (0,) * len(per_row))(mx, c, *per_row)
+            over = jnp.zeros(rec_p.shape[0], bool)
+        else:
+            rows = c.batch_size
+            fn = functools.partial(self.rollout_one, naconmax=rows * self.contacts_per_world)
+            rec_q, rec_p, vmax, over = jax.vmap(
+                lambda mx, c1, w, *r: fn(mx, c1, *r, world=w), in_axes=(None, 0, 0) + (0,) * len(per_row))(
+                mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
         return dict(qpos=rec_q, penetration=rec_p, max_speed=vmax, reset=jnp.zeros(rec_p.shape[0], bool),
-                    invalid=invalid)
+                    invalid=invalid, contact_overflow=over)
 
 
 class CEngine:

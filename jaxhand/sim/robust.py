@@ -161,7 +161,7 @@ class RobustValidator:
         def one(mx, c1, qo1, r1, force1):
             mx1 = mx.replace(**{k: getattr(mx, k).at[where[k]].set(r1[k].astype(getattr(mx, k).dtype))
                                 for k in r1})
-            return engine.rollout_one(mx1, c1, qpos_object=qo1, force=force1)
+            return engine.rollout_one(mx1, c1, qpos_object=qo1, force=force1)[:3]
 
         return engine.run(mx, c, per_row=(qo, rows, force), rollout=one)
 

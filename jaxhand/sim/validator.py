@@ -14,6 +14,7 @@ ctrl: right 28, left 28, disturbance 3), on the same schedule. Used for the two-
 """
 from __future__ import annotations
 
+import functools
 import time
 from typing import Optional
 
@@ -68,8 +69,8 @@ class GraspValidator:
         self.object_body, self.object_geoms, self.hand_geoms = vm.object_body, vm.object_geoms, vm.hand_geoms
         self.object_mass, self.force, self.object_z0 = vm.object_mass, vm.force, vm.object_z0
         self.verdict = Verdict(vm)
-        self.engines = {"mjx": MJXEngine(vm), "c": CEngine(vm)}
-        self._mjx_fn = None
+        self.engines = {"mjx": MJXEngine(vm), "c": CEngine(vm), "warp": MJXEngine(vm, impl="warp")}
+        self._mjx_fn = {}
         self._eval_fn = None
         self.last_c_timing = None
 
@@ -97,23 +98,32 @@ class GraspValidator:
         return self.engines["mjx"].model
 
     # -- engines -----------------------------------------------------------------------------------------
-    def _mjx_run(self, mx, c):
-        records = self.engines["mjx"].run(mx, c)
+    def _mjx_run(self, mx, c, impl="jax"):
+        records = self.engines["mjx" if impl == "jax" else "warp"].run(mx, c)
         return records, self.verdict(records)
 
-    def run_mjx(self, cands):
-        """Simulate in MJX (one jit(vmap(scan)) per batch size, compiled once and cached).
+    def run_mjx(self, cands, impl: str = "jax"):
+        """Simulate in MJX (one jit(vmap(scan)) per batch size, compiled once and cached), on MJX's JAX backend
+        (``impl="jax"``) or on MuJoCo Warp (``"warp"``, what ``run(cands, "warp")`` calls).
 
         Returns:
           ``(records, ValidationResult)``; records: ``qpos [B, 3, nq]`` at the checkpoints, ``penetration
-          [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``.
+          [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``, ``contact_overflow [B]``
+          (False on the JAX backend; on Warp an overflow raises, outside a trace).
         Raises:
           ValueError / TypeError: bad candidate shapes or types (:class:`BimanualCandidates` for two hands).
+          RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``).
         """
         c = self.checked(cands)
-        if self._mjx_fn is None:
-            self._mjx_fn = jax.jit(self._mjx_run)
-        return self._mjx_fn(self.mjx_model, c)
+        engine = self.engines["mjx" if impl == "jax" else "warp"]
+        if impl not in self._mjx_fn:
+            self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
+        records, res = self._mjx_fn[impl](engine.model, c)
+        over = records["contact_overflow"]
+        if impl == "warp" and not isinstance(over, jax.core.Tracer) and bool(np.any(np.asarray(over))):
+            raise RuntimeError(f"MuJoCo Warp found more contacts than its {engine.contacts_per_world} slots per "
+                               f"candidate: raise GraspValidator.engines['warp'].contacts_per_world")
+        return records, res
 
     def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
         """Simulate on MuJoCo's C engine through ``mujoco.rollout`` with ``nthread`` threads (default: all
@@ -137,11 +147,13 @@ class GraspValidator:
         return records, res
 
     def run(self, cands, engine: str = "mjx"):
-        """``(records, ValidationResult)`` on ``engine``: "mjx" (:meth:`run_mjx`) or "c" (:meth:`run_c`)."""
-        return {"mjx": self.run_mjx, "c": self.run_c}[check_engine(engine)](cands)
+        """``(records, ValidationResult)`` on ``engine``: "mjx" (:meth:`run_mjx`), "c" (:meth:`run_c`) or
+        "warp" (:meth:`run_mjx` on MuJoCo Warp)."""
+        runs = {"mjx": self.run_mjx, "c": self.run_c, "warp": lambda c: self.run_mjx(c, impl="warp")}
+        return runs[check_engine(engine)](cands)
 
     def validate(self, cands, engine: str = "mjx") -> ValidationResult:
-        """Verdicts ``[B]`` on ``engine``: "mjx" or "c"."""
+        """Verdicts ``[B]`` on ``engine``: "mjx", "c" or "warp"."""
         return self.run(cands, engine)[1]
 
     def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
