@@ -7,7 +7,7 @@
     python -m jaxdet train ... --coordinator HOST0:1234 --num-processes 2 --process-id 1   # on host 1
     python -m jaxdet eval --checkpoint runs/x/model --val ANN.json --images-root DIR --out report.json \\
         [--proposals 2000 1800 1000 300 100] [--voc-metric] [--set nms=hard nms_threshold=0.5 ...]
-    python -m jaxdet detect --checkpoint runs/x/model IMAGE... --out DIR
+    python -m jaxdet detect --checkpoint runs/x/model IMAGE_OR_FOLDER... [--glob "*.png"] --out DIR
 
 Errors in the input (missing files, bad annotations, bad --set values) print ``error: ...`` and exit with
 status 2; a diverged training run (NaN/inf loss) exits with status 3 after naming the step.
@@ -95,7 +95,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("detect", help="detect objects in images; writes JSON and drawn images")
     d.add_argument("--checkpoint", required=True, help="model directory (WORKDIR/model) or a workdir")
-    d.add_argument("images", nargs="+", help="image files")
+    d.add_argument("images", nargs="+", help="image files or folders (a folder: its images matching --glob)")
+    d.add_argument("--glob", default="*.jpg,*.jpeg,*.png,*.bmp",
+                   help="comma list of patterns a folder's images match (default: %(default)s)")
     d.add_argument("--out", required=True, help="output directory")
     d.add_argument("--score-threshold", type=float, default=0.3, help="drawn and written above this score")
     return ap
@@ -220,8 +222,8 @@ def _cmd_eval(a) -> int:
     for n in counts:
         over = dict(model_over, **({"rpn_post_nms_top_n_test": int(n)} if n else {}))
         dets[n] = _load_detector(path, config_overrides=over, batch_size=a.batch_size)
-    report = evaluate_detector(lambda imgs, n: dets[n].detect(list(imgs)), ds, proposals=a.proposals, voc=voc,
-                               gt=gt, batch_size=8, progress=True)
+    report = evaluate_detector(lambda paths, n: dets[n].detect_stream(paths), ds, proposals=a.proposals, voc=voc,
+                               gt=gt, progress=True, stream=True)
     report["model"] = path
     # What a rerun needs: the --set values as parsed, and every test-time field as evaluated (before a
     # --proposals sweep, which replaces rpn_post_nms_top_n_test per column).
@@ -239,9 +241,33 @@ def _jsonable(d: dict) -> dict:
     return {k: conv(v) for k, v in d.items()}
 
 
+def _expand_images(items, patterns: str) -> list[str]:
+    """Image paths of ``items``: a file as given, a folder as its files matching any of the comma-separated
+    ``patterns`` (sorted by name, not recursive). ValueError for a folder with none, FileNotFoundError for a
+    path that does not exist."""
+    import fnmatch
+
+    pats = [p.strip() for p in patterns.split(",") if p.strip()]
+    out = []
+    for item in items:
+        if os.path.isdir(item):
+            found = sorted(f for f in os.listdir(item) if os.path.isfile(os.path.join(item, f))
+                           and any(fnmatch.fnmatch(f.lower(), p.lower()) for p in pats))
+            if not found:
+                raise ValueError(f"no image matching {patterns!r} in folder {item}")
+            out += [os.path.join(item, f) for f in found]
+        elif os.path.exists(item):
+            out.append(item)
+        else:
+            raise FileNotFoundError(f"no such image or folder: {item}")
+    return out
+
+
 def _cmd_detect(a) -> int:
     import cv2
     import numpy as np
+
+    a.images = _expand_images(a.images, a.glob)
 
     from jaxdet.data.loader import load_image
     from jaxdet.visualize import draw_detections

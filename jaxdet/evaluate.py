@@ -264,15 +264,19 @@ def evaluate_detections(ds: DetectionDataset, dets: Sequence[dict], *, gt=None, 
 
 
 def evaluate_detector(detect_fn, ds: DetectionDataset, *, proposals: Sequence[int] = (), voc: bool = False,
-                      gt=None, batch_size: int = 8, progress: bool = False) -> dict:
+                      gt=None, batch_size: int = 8, progress: bool = False, stream: bool = False) -> dict:
     """Run a detector over a dataset and evaluate, once per test proposal count.
 
     Args:
       detect_fn: ``detect_fn(images: list[uint8 HxWx3 RGB], num_proposals: int | None) -> list[dict]`` of
-        per-image ``boxes`` (original pixels), ``scores``, ``labels``.
+        per-image ``boxes`` (original pixels), ``scores``, ``labels``; with ``stream=True`` instead
+        ``detect_fn(paths: list[str], num_proposals) -> iterator of dicts`` in the paths' order
+        (:meth:`jaxdet.Detector.detect_stream`, which decodes the files on its own threads, ahead of the device).
       ds: dataset; images are read with OpenCV (BGR -> RGB).
       proposals: test post-NMS proposal counts to sweep (Table 3); empty = the detector's default only.
       voc, gt: see :func:`evaluate_detections`.
+      batch_size: images read per ``detect_fn`` call (list form).
+      progress: a tqdm bar per proposal count.
 
     Returns:
       dict: the first (or only) setting's metrics at top level (``coco``, ``per_class_ap``, ...), plus
@@ -281,24 +285,8 @@ def evaluate_detector(detect_fn, ds: DetectionDataset, *, proposals: Sequence[in
     Raises:
       FileNotFoundError / ValueError: an image that cannot be read.
     """
-    import cv2
-
     counts = list(proposals) if proposals else [None]
-    dets = {c: [] for c in counts}
-    it = range(0, len(ds.records), batch_size)
-    if progress:
-        from tqdm import tqdm
-
-        it = tqdm(it, desc="eval", unit="batch")
-    for start in it:
-        imgs = []
-        for rec in ds.records[start:start + batch_size]:
-            im = cv2.imread(rec.path, cv2.IMREAD_COLOR)
-            if im is None:
-                raise FileNotFoundError(f"cannot read image {rec.path}")
-            imgs.append(cv2.cvtColor(im, cv2.COLOR_BGR2RGB))
-        for c in counts:
-            dets[c].extend(detect_fn(imgs, c))
+    dets = {c: _run_over(detect_fn, ds, c, batch_size, progress, stream) for c in counts}
     results = {c: evaluate_detections(ds, dets[c], gt=gt, voc=voc) for c in counts}
     out = dict(results[counts[0]])
     if proposals:
@@ -306,6 +294,30 @@ def evaluate_detector(detect_fn, ds: DetectionDataset, *, proposals: Sequence[in
     out["num_images"] = len(ds.records)
     out["class_names"] = list(ds.class_names)
     return out
+
+
+def _run_over(detect_fn, ds: DetectionDataset, count, batch_size: int, progress: bool, stream: bool) -> list:
+    """Detections of every image of ``ds`` at one proposal count (see :func:`evaluate_detector`)."""
+    desc = "eval" if count is None else f"eval ({count} proposals)"
+    if stream:
+        paths = [rec.path for rec in ds.records]
+        it = detect_fn(paths, count)
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, total=len(paths), desc=desc, unit="img")
+        return list(it)
+    from jaxdet.data.loader import load_image
+
+    starts = range(0, len(ds.records), batch_size)
+    if progress:
+        from tqdm import tqdm
+
+        starts = tqdm(starts, desc=desc, unit="batch")
+    dets = []
+    for start in starts:
+        dets.extend(detect_fn([load_image(rec.path) for rec in ds.records[start:start + batch_size]], count))
+    return dets
 
 
 def _fmt(v):

@@ -68,3 +68,34 @@ def test_eval_proposals_and_set_proposals_conflict(model_and_val, capsys):
     model, va, root = model_and_val
     assert _eval(model, va, str(root / "bad.json"), "--proposals", "10", "--set", "rpn_post_nms_top_n_test=5") == 2
     assert "not both" in capsys.readouterr().err
+
+
+def test_eval_report_equals_the_list_path_and_detect_takes_a_folder(model_and_val, tmp_path, capsys):
+    """`jaxdet eval` (streamed: files decoded on the detector's threads) gives the same COCO numbers as the
+    list form of evaluate_detector on the same model; `jaxdet detect FOLDER --glob` finds the folder's images
+    by pattern, and a folder without any is an error naming it."""
+    from jaxdet.cli import _expand_images
+    from jaxdet.data.coco import load_coco
+    from jaxdet.evaluate import evaluate_detector
+
+    model, va, root = model_and_val
+    out = str(tmp_path / "r.json")
+    with cheap_compiles():
+        assert _eval(model, va, out) == 0
+        det = jaxdet.Detector.load(model, batch_size=4)
+        ds = load_coco(va[0], va[1], class_names=det.class_names)
+        listed = evaluate_detector(lambda ims, n: det.detect(list(ims)), ds, gt=va[0])
+    streamed = json.load(open(out))
+    for k, v in listed["coco"].items():
+        assert streamed["coco"][k] == pytest.approx(v, abs=1e-6), k
+    images = sorted(os.listdir(va[1]))
+    (tmp_path / "text").mkdir()
+    (tmp_path / "text" / "notes.txt").write_text("not an image")
+    assert _expand_images([va[1]], "*.png,*.jpg") == [os.path.join(va[1], f) for f in images]
+    with pytest.raises(ValueError, match="no image matching"):
+        _expand_images([str(tmp_path / "text")], "*.png")
+    with pytest.raises(FileNotFoundError, match="nope"):
+        _expand_images([str(tmp_path / "nope")], "*.png")
+    with cheap_compiles():
+        assert main(["detect", "--checkpoint", model, va[1], "--out", str(tmp_path / "det")]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["images"] == len(images)
