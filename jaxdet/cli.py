@@ -9,8 +9,10 @@
         [--proposals 2000 1800 1000 300 100] [--voc-metric] [--set nms=hard nms_threshold=0.5 ...]
     python -m jaxdet detect --checkpoint runs/x/model IMAGE... --out DIR
 
-Errors in the input (missing files, bad annotations, bad --set values) print ``error: ...`` and exit with
-status 2; a diverged training run (NaN/inf loss) exits with status 3 after naming the step.
+Errors in the input (missing files, bad annotations, unreadable or truncated images, an empty training set,
+bad --set values, a workdir another run holds) print ``error: ...`` and exit with status 2; a diverged training
+run (NaN/inf loss) exits with status 3 after naming the step; a training run stopped by SIGINT (Ctrl-C) or
+SIGTERM exits 130 / 143 after naming the checkpoint that holds its state (the same command resumes it).
 
 Several hosts: every host runs the same train command with ``--coordinator`` (process 0's address and a free
 port), ``--num-processes`` and its own ``--process-id`` (or ``--distributed`` alone where JAX detects the
@@ -98,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("images", nargs="+", help="image files")
     d.add_argument("--out", required=True, help="output directory")
     d.add_argument("--score-threshold", type=float, default=0.3, help="drawn and written above this score")
+    d.add_argument("--skip-unreadable", action="store_true",
+                   help="skip images that are missing, undecodable or truncated (counted and listed in "
+                        "detections.json) instead of failing on the first one")
     return ap
 
 
@@ -243,16 +248,16 @@ def _cmd_detect(a) -> int:
     import cv2
     import numpy as np
 
-    from jaxdet.data.loader import load_image
     from jaxdet.visualize import draw_detections
 
-    det = _load_detector(_model_dir(a.checkpoint), score_threshold=a.score_threshold)
+    model_dir = _model_dir(a.checkpoint)
+    paths, images, skipped = _read_images(a.images, a.skip_unreadable)  # all read first: fail before any work
+    det = _load_detector(model_dir, score_threshold=a.score_threshold)
     os.makedirs(a.out, exist_ok=True)
-    images = [load_image(p) for p in a.images]  # all read first: a missing file fails before any work
     outs = det.detect(images)
     index = []
     used = set()
-    for p, im, o in zip(a.images, images, outs):
+    for p, im, o in zip(paths, images, outs):
         stem = os.path.splitext(os.path.basename(p))[0]
         base, k = stem, 1
         while base in used:  # same file name from different folders
@@ -268,15 +273,41 @@ def _cmd_detect(a) -> int:
         index.append({"image": rec["image"], "json": base + ".json", "drawn": base + ".jpg",
                       "num_detections": len(rec["detections"])})
     with open(os.path.join(a.out, "detections.json"), "w") as f:
-        json.dump(index, f, indent=1)
-    print(json.dumps({"out": a.out, "images": len(index),
+        json.dump(index + [{"image": os.path.abspath(p), "skipped": why} for p, why in skipped], f, indent=1)
+    print(json.dumps({"out": a.out, "images": len(index), "skipped": len(skipped),
                       "detections": sum(i["num_detections"] for i in index)}), flush=True)
     return 0
 
 
+def _read_images(paths, skip: bool):
+    """Every image of ``paths`` read before any work (``load_image``: a missing, undecodable or truncated file
+    raises naming it). With ``skip`` such files are left out instead: returns (paths read, images, [(path,
+    reason)] skipped), reporting the count on stderr; ValueError when none is left."""
+    from jaxdet.data.loader import load_image
+
+    kept, images, skipped = [], [], []
+    for p in paths:
+        try:
+            images.append(load_image(p))
+            kept.append(p)
+        except (FileNotFoundError, ValueError) as e:
+            if not skip:
+                raise
+            skipped.append((p, str(e)))
+    if skipped:
+        print(f"warning: skipped {len(skipped)} of {len(paths)} images that could not be read: "
+              + "; ".join(why for _, why in skipped[:3]) + (" ..." if len(skipped) > 3 else ""),
+              file=sys.stderr, flush=True)
+    if not images:
+        raise ValueError(f"none of the {len(paths)} images could be read")
+    return kept, images, skipped
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 2 bad input, 3 training diverged)."""
+    """Entry point; returns the exit status (0 ok, 2 bad input, 3 training diverged, 130 / 143 training stopped by
+    SIGINT / SIGTERM with its state checkpointed)."""
     a = build_parser().parse_args(argv)
+    from jaxdet.runguard import EXIT_CODES, TrainingInterrupted, WorkdirInUse
     from jaxdet.train import TrainingDiverged
 
     try:
@@ -284,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     except TrainingDiverged as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         return 3
-    except (ValueError, FileNotFoundError) as e:
+    except TrainingInterrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr, flush=True)
+        return EXIT_CODES.get(e.signum, 130)
+    except (ValueError, FileNotFoundError, WorkdirInUse) as e:
         print(f"error: {e}", file=sys.stderr, flush=True)
         return 2

@@ -19,6 +19,7 @@ the implementation section too: ``get_preset(name, impl={"relu_pool": "separate"
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Callable
 
@@ -305,6 +306,9 @@ class ModelConfig:
             raise ValueError("ModelConfig.roi_size must be >= 5 for head='fullyconv' (two valid 3x3 convs)")
         if not (len(self.anchor_sizes) and len(self.anchor_ratios)):
             raise ValueError("ModelConfig.anchor_sizes and anchor_ratios must be non-empty")
+        if not (math.isfinite(float(self.soft_nms_sigma)) and float(self.soft_nms_sigma) > 0):
+            raise ValueError(f"ModelConfig.soft_nms_sigma={self.soft_nms_sigma!r} must be a finite number > 0 "
+                             f"(gaussian soft-NMS divides by it)")
         if not 0.0 <= self.head_dropout < 1.0:
             raise ValueError(f"ModelConfig.head_dropout={self.head_dropout!r} must be in [0, 1)")
         if self.min_size > self.max_size:

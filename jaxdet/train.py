@@ -18,8 +18,15 @@
   and flips are a function of ``(seed, epoch)``, so a resumed run repeats an uninterrupted one exactly.
 * Checkpoints: ``WORKDIR/checkpoints`` (orbax ``CheckpointManager``; each step is written to a temporary
   directory and renamed, so it is atomic) every ``checkpoint_every`` steps and at the end, keeping the last
-  ``keep_checkpoints``. Rerunning on the same workdir prints ``resuming from step N`` and continues with the
-  same data order and optimizer state.
+  ``keep_checkpoints``, each with a SHA-256 digest of every array (:mod:`jaxdet.train_checkpoints`). Rerunning
+  on the same workdir verifies the newest checkpoint (orbax metadata, digests, finite values), prints
+  ``resuming from step N`` and continues with the same data order and optimizer state; a damaged one is
+  reported by name, moved to ``WORKDIR/checkpoints.damaged/`` and the run resumes from the newest intact one.
+* Interrupts: SIGINT (Ctrl-C) and SIGTERM are polled between steps: the step in flight finishes, its state is
+  checkpointed under its own step number, and :class:`jaxdet.runguard.TrainingInterrupted` is raised (the CLI
+  exits 130 / 143); a second signal stops at once without a new checkpoint. Either way the same command resumes
+  to bitwise the weights of an uninterrupted run. One run per workdir: ``WORKDIR/run.lock``
+  (:class:`jaxdet.runguard.WorkdirLock`).
 * Monitoring: a tqdm bar (loss terms, img/s, ETA), ``WORKDIR/train_log.jsonl`` (one JSON object per
   ``log_every`` steps with losses, lr, img/s and the input pipeline's share of step time). A NaN/inf loss or
   gradient stops training with :class:`TrainingDiverged` naming the step; no checkpoint is written after it,
@@ -29,6 +36,7 @@
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -46,6 +54,7 @@ from jaxdet import losses, targets
 from jaxdet.config import ModelConfig
 from jaxdet.data.coco import DetectionDataset
 from jaxdet.data.loader import TrainLoader, normalize_on_device
+from jaxdet.train_checkpoints import TrainCheckpoints
 from jaxdet.train_config import TrainConfig, config_to_dict, make_optimizer, resolve_frozen_stages
 
 __all__ = ["TrainingDiverged", "train", "make_train_step", "make_mesh", "init_from_model"]
@@ -222,58 +231,6 @@ def init_model(mcfg, num_classes: int, seed: int):
     return nnx.merge(graphdef, jax.tree.map(jnp.copy, state))
 
 
-# -- checkpoints -------------------------------------------------------------------------------------
-
-def _leaf_paths(tree) -> list[str]:
-    return [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_flatten_with_path(tree)[0]]
-
-
-class _Checkpoints:
-    """Train state as a flat dict of arrays in an orbax CheckpointManager, with the tree's leaf paths in a JSON
-    item so a checkpoint from another model or optimizer is refused with a clear message."""
-
-    def __init__(self, directory, keep):
-        import orbax.checkpoint as ocp
-
-        self.ocp = ocp
-        self.mngr = ocp.CheckpointManager(
-            os.path.abspath(directory),
-            options=ocp.CheckpointManagerOptions(max_to_keep=int(keep), create=True),
-            item_names=("state", "meta"),
-        )
-
-    def latest_step(self):
-        return self.mngr.latest_step()
-
-    def save(self, step, tree, meta):
-        leaves = jax.tree.leaves(tree)
-        flat = {f"l{i:05d}": x for i, x in enumerate(leaves)}
-        meta = dict(meta, leaf_paths=_leaf_paths(tree), step=int(step))
-        self.mngr.save(int(step), args=self.ocp.args.Composite(
-            state=self.ocp.args.StandardSave(flat), meta=self.ocp.args.JsonSave(meta)), force=True)
-
-    def restore(self, step, template, sharding):
-        meta = self.mngr.restore(step, args=self.ocp.args.Composite(meta=self.ocp.args.JsonRestore()))["meta"]
-        want = _leaf_paths(template)
-        if meta.get("leaf_paths") != want:
-            raise ValueError(
-                f"checkpoint step {step} in {self.mngr.directory} holds a different model/optimizer state "
-                f"({len(meta.get('leaf_paths', []))} arrays vs {len(want)} expected); use a new --workdir or the "
-                f"same preset/config as the run that wrote it")
-        leaves, treedef = jax.tree.flatten(template)
-        abstract = {f"l{i:05d}": jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for i, x in enumerate(leaves)}
-        got = self.mngr.restore(step, args=self.ocp.args.Composite(
-            state=self.ocp.args.StandardRestore(abstract)))["state"]
-        return jax.tree.unflatten(treedef, [got[f"l{i:05d}"] for i in range(len(leaves))]), meta
-
-    def wait(self):
-        self.mngr.wait_until_finished()
-
-    def close(self):
-        self.mngr.wait_until_finished()
-        self.mngr.close()
-
-
 # -- the loop ----------------------------------------------------------------------------------------
 
 def _fmt_metrics(m):
@@ -309,18 +266,43 @@ def _check_resume_config(workdir, cfg, log):
     os.replace(path + ".tmp", path)
 
 
+def check_training_set(ds: DetectionDataset) -> None:
+    """Raises ValueError for a training set a detector cannot learn from: no images, or no boxes at all (every
+    image background: the RPN and the head would see no positive for the whole schedule)."""
+    if len(ds) == 0:
+        raise ValueError(f"the training set {ds.source or ''} has no images".replace("  ", " "))
+    n_boxes = sum(len(r.boxes) for r in ds.records)
+    if n_boxes == 0:
+        crowd = sum(len(r.crowd_boxes) for r in ds.records)
+        raise ValueError(f"the training set {ds.source or ''} has {len(ds)} images but no boxes to train on"
+                         + (f" (only {crowd} crowd / difficult regions, which are never targets)" if crowd else "")
+                         + "; check its annotations")
+
+
 def train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds: DetectionDataset | None = None,
           val_gt=None, log: Callable[[str], None] = print, devices=None) -> dict[str, Any]:
-    """Train (or resume training) a detector; see the module docstring and :func:`_train`."""
-    import contextlib
+    """Train (or resume training) a detector; see the module docstring and :func:`_train`.
 
+    Around the run: the training set is checked (:func:`check_training_set`); ``WORKDIR/run.lock`` is held
+    (:class:`jaxdet.runguard.WorkdirLock`: another live run on the workdir raises
+    :class:`jaxdet.runguard.WorkdirInUse`, a dead one's lock is taken over with a warning); SIGINT / SIGTERM
+    (single-process runs, main thread) finish the step in flight, checkpoint exactly its state and raise
+    :class:`jaxdet.runguard.TrainingInterrupted` (``checkpoint``: that step), so the same call resumes as if
+    never stopped. A signal before the first step or during the export stops at once, writing nothing new.
+    """
+    from jaxdet.runguard import StopSignals, WorkdirLock
+
+    check_training_set(train_ds)
+    os.makedirs(workdir, exist_ok=True)
     ctx = jax.default_prng_impl(cfg.prng_impl) if cfg.prng_impl else contextlib.nullcontext()
-    with ctx:
-        return _train(cfg, train_ds, workdir, val_ds=val_ds, val_gt=val_gt, log=log, devices=devices)
+    lock = WorkdirLock(workdir) if jax.process_index() == 0 else contextlib.nullcontext()
+    stop = StopSignals(log) if jax.process_count() == 1 else None
+    with ctx, lock, (stop or contextlib.nullcontext()):
+        return _train(cfg, train_ds, workdir, val_ds=val_ds, val_gt=val_gt, log=log, devices=devices, stop=stop)
 
 
 def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds: DetectionDataset | None = None,
-           val_gt=None, log: Callable[[str], None] = print, devices=None) -> dict[str, Any]:
+           val_gt=None, log: Callable[[str], None] = print, devices=None, stop=None) -> dict[str, Any]:
     """Train (or resume training) a detector; see the module docstring.
 
     Args:
@@ -330,6 +312,7 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
       val_ds, val_gt: optional validation set (and COCO ground truth, e.g. its json path) evaluated at the end.
       log: where messages go (``resuming from step N``, summaries).
       devices: devices of the mesh (default: ``jax.devices()``, all devices of all processes).
+      stop: the :class:`jaxdet.runguard.StopSignals` of the run (None: signals are not handled).
 
     Returns:
       dict: ``start_step``, ``step`` (steps done when the run ended), ``total_steps``, ``last`` (metrics of
@@ -347,8 +330,8 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
     mesh, lead, log = _mesh_for(cfg, devices, log)
     repl, data_sh = NamedSharding(mesh, P()), NamedSharding(mesh, P("batch"))
     os.makedirs(workdir, exist_ok=True)
-    ckpt = _Checkpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
-    start = ckpt.latest_step() or 0
+    ckpt = TrainCheckpoints(os.path.join(workdir, "checkpoints"), cfg.keep_checkpoints)
+    start = ckpt.latest_step() or 0  # provisional: the restore below falls back past damaged checkpoints
     cfg, why = resolve_frozen_stages(cfg, _saved_frozen_stages(workdir) if start else None)
     log(why)
     if lead:
@@ -359,7 +342,7 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
                          threads=cfg.loader_threads, prefetch=cfg.prefetch, process_index=jax.process_index(),
                          process_count=jax.process_count())
     tx, schedule, total = make_optimizer(cfg, loader.steps_per_epoch)
-    model, graphdef, rng_state, state = _initial_state(cfg, train_ds, tx, ckpt, start, repl, log)
+    model, graphdef, rng_state, state, start = _initial_state(cfg, train_ds, tx, ckpt, repl, log)
     if start:
         log(f"resuming from step {start} (of {total}) in {workdir}")
     jstep = _compiled_step(cfg, graphdef, rng_state, tx, train_ds.num_classes, mesh, repl, data_sh)
@@ -367,12 +350,14 @@ def _train(cfg: TrainConfig, train_ds: DetectionDataset, workdir: str, *, val_ds
     end = total if not cfg.max_steps_this_run else min(total, start + cfg.max_steps_this_run)
     progress = _Progress(cfg, start, end, total, loader.steps_per_epoch, os.path.join(workdir, "train_log.jsonl"),
                          lead, ckpt, workdir)
+    stop = stop if stop is not None else _NoSignals()
 
     def save(step, state):
         ckpt.save(step, state, {"total_steps": total, "steps_per_epoch": loader.steps_per_epoch,
                                 "class_names": list(train_ds.class_names)})
 
-    state, step = _run_steps(jstep, state, loader, schedule, start, end, cfg, data_sh, progress, save, ckpt, log)
+    state, step = _run_steps(jstep, state, (loader, schedule), (start, end), cfg, data_sh, progress, save, ckpt,
+                             stop)
     ckpt.close()
 
     params, other, _ = state
@@ -410,28 +395,32 @@ def _mesh_for(cfg: TrainConfig, devices, log):
     return mesh, lead, log
 
 
-def _initial_state(cfg: TrainConfig, train_ds: DetectionDataset, tx, ckpt, start: int, repl, log):
+def _initial_state(cfg: TrainConfig, train_ds: DetectionDataset, tx, ckpt, repl, log):
     """The model (train mode; ImageNet / init weights loaded at step 0) and the train state ``(params, other,
-    opt_state)`` on the mesh: restored from checkpoint ``start`` when resuming. Returns (model, graphdef,
-    rng_state, state)."""
+    opt_state)`` on the mesh: restored from the newest intact checkpoint when there is one (damaged ones are
+    reported and set aside: :meth:`jaxdet.train_checkpoints.TrainCheckpoints.restore_newest`). Returns (model,
+    graphdef, rng_state, state, start step)."""
     model = init_model(cfg.model, train_ds.num_classes, cfg.seed)
     model.train()
-    if start == 0 and cfg.imagenet_weights:
+    start = 0
+    if ckpt.latest_step():
+        graphdef, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
+        state, _, start = ckpt.restore_newest((params, other, tx.init(params)), repl, log)
+        if start:
+            return model, graphdef, rng_state, state, start
+        log(f"no intact checkpoint left in {ckpt.directory}: starting from step 0")
+    if cfg.imagenet_weights:
         from jaxdet.weights import load_imagenet_vgg16
 
         info = load_imagenet_vgg16(model, cfg.imagenet_weights)
         log(f"loaded ImageNet weights from {cfg.imagenet_weights}: {len(info['loaded'])} layers, "
             f"head {info.get('head', [])}")
-    if start == 0 and cfg.init_weights:
+    if cfg.init_weights:
         n = init_from_model(model, cfg.init_weights, train_ds.class_names)
         log(f"initialized {n} weight arrays from the model in {cfg.init_weights}")
     graphdef, params, rng_state, other = nnx.split(model, nnx.Param, nnx.RngState, ...)
-    state = (params, other, tx.init(params))
-    if start:
-        state, _ = ckpt.restore(start, state, repl)
-    else:
-        state = jax.device_put(state, repl)
-    return model, graphdef, rng_state, state
+    state = jax.device_put((params, other, tx.init(params)), repl)
+    return model, graphdef, rng_state, state, 0
 
 
 def _compiled_step(cfg: TrainConfig, graphdef, rng_state, tx, num_classes: int, mesh, repl, data_sh):
@@ -462,13 +451,25 @@ class _Progress:
         self.window = {"t": time.perf_counter(), "steps": 0, "wait": 0.0, "busy": 0.0, "busy_steps": 0}
         self.last_metrics: dict[str, float] = {}
         self.t_prev = time.perf_counter()
+        self.start = start
 
     def _check_finite(self, s: int, m: dict) -> None:
+        """Raises TrainingDiverged for a non-finite loss or gradient norm of step ``s`` (0-based). At the first
+        step after a resume the message names the checkpoint: its state passed its checks but diverges at once,
+        which the learning rate of an uninterrupted run's next step does not explain."""
         if math.isfinite(m["loss"]) and math.isfinite(m["grad_norm"]):
             return
         self.ckpt.wait()
         keep = self.ckpt.latest_step()
         bad = "loss" if not math.isfinite(m["loss"]) else "gradient norm"
+        value = m["loss"] if bad == "loss" else m["grad_norm"]
+        if self.start and s == self.start:
+            where = self.ckpt.path(self.start)
+            raise TrainingDiverged(
+                f"non-finite {bad} ({value}) at step {s + 1}, the first step after resuming from checkpoint "
+                f"{where}: that checkpoint's state diverges at once, so suspect the checkpoint (altered or written "
+                f"by another configuration), not the learning rate; move {where} away to resume from the one "
+                f"before it, or start a new --workdir", s + 1, keep)
         raise TrainingDiverged(
             f"non-finite {bad} ({m['loss'] if bad == 'loss' else m['grad_norm']}) at step {s + 1}; training "
             f"stopped. The last good checkpoint is "
@@ -528,50 +529,77 @@ def _global_batch(batch: dict, data_sh) -> dict:
     return {k: jax.make_array_from_process_local_data(data_sh, v) for k, v in arrays.items()}
 
 
-def _run_steps(jstep, state, loader, schedule, start: int, end: int, cfg: TrainConfig, data_sh,
-               progress: _Progress, save, ckpt, log):
-    """Steps ``start .. end - 1``: each launched before the previous one's metrics are read; a checkpoint every
-    ``checkpoint_every`` steps and at the end (and at an interrupt, if the steps so far were sound).
+class _NoSignals:
+    """StopSignals' interface for a run that handles no signals (several processes, or not the main thread)."""
+
+    requested = None
+    deferred = critical = staticmethod(contextlib.nullcontext)
+
+
+def _run_steps(jstep, state, data, span, cfg: TrainConfig, data_sh, progress: _Progress, save, ckpt, stop):
+    """Steps ``span = (start, end)``, ``start .. end - 1``, of ``data = (loader, lr schedule)``: each launched
+    before the previous one's metrics are read; a checkpoint every ``checkpoint_every`` steps and at the end.
+
+    A stop signal (``stop.requested``, polled between steps, where ``state`` is exactly the state after
+    ``step`` steps) ends the loop: the last launched step finishes, its metrics are checked, and its state is
+    checkpointed as ``step`` (unless that checkpoint exists); then :class:`TrainingInterrupted` names it.
     Returns (state, steps done)."""
-    step, pending = start, None  # pending: (step index, metrics on device, compiled?, wait seconds)
+    from jaxdet.runguard import TrainingInterrupted
+
+    loader, schedule = data
+    start, end = span
+    step, saved, pending = start, start, None  # pending: (step index, metrics on device, compiled?, wait s)
     seen_shapes: set = set()
     it = loader.iterate(start_step=start, num_steps=end - start)
     try:
-        w0 = loader.wait_seconds
-        for batch in it:
-            wait = loader.wait_seconds - w0  # time the loop blocked for this batch
-            shape = batch["images"].shape
-            compiled = shape not in seen_shapes
-            seen_shapes.add(shape)
-            p, o, s_opt, metrics = jstep(*state, _global_batch(batch, data_sh), jnp.int32(step),
-                                         jnp.float32(schedule(step)))
-            state = (p, o, s_opt)
+        with stop.deferred():
+            w0 = loader.wait_seconds
+            for batch in it:
+                if stop.requested:
+                    break
+                wait = loader.wait_seconds - w0  # time the loop blocked for this batch
+                shape = batch["images"].shape
+                compiled = shape not in seen_shapes
+                seen_shapes.add(shape)
+                p, o, s_opt, metrics = jstep(*state, _global_batch(batch, data_sh), jnp.int32(step),
+                                             jnp.float32(schedule(step)))
+                state = (p, o, s_opt)
+                if pending is not None:
+                    progress.handle(pending)
+                pending = (step, metrics, compiled, wait)
+                step += 1
+                if step % cfg.checkpoint_every == 0 or step == end:
+                    progress.handle(pending)
+                    pending = None
+                    with stop.critical():
+                        save(step, state)
+                    saved = step
+                w0 = loader.wait_seconds
             if pending is not None:
-                progress.handle(pending)
-            pending = (step, metrics, compiled, wait)
-            step += 1
-            if step % cfg.checkpoint_every == 0 or step == end:
                 progress.handle(pending)
                 pending = None
-                save(step, state)
-            w0 = loader.wait_seconds
-        if pending is not None:
-            progress.handle(pending)
-            pending = None
-    except KeyboardInterrupt:
-        # Keep what the interrupted steps earned, if they were sound.
-        try:
-            if pending is not None:
-                progress.handle(pending)
-            save(step, state)
-            ckpt.wait()
-            log(f"interrupted: checkpoint written at step {step}")
-        finally:
-            raise
+            if stop.requested and saved != step:
+                with stop.critical():
+                    save(step, state)
+                    ckpt.wait()
+                saved = step
+    except TrainingInterrupted as e:  # a second signal: stopped at once, the step in flight discarded
+        raise TrainingInterrupted(f"{e}; the newest checkpoint is step {saved or 'none'}", e.signum,
+                                  saved or None) from None
     finally:
         it.close()
         progress.close()
-        ckpt.wait()
+        with stop.critical():
+            ckpt.wait()
+    if stop.requested:
+        import signal
+
+        name = signal.Signals(stop.requested).name
+        if not saved:
+            raise TrainingInterrupted(f"{name}: stopped before the first step; nothing was written",
+                                      stop.requested, None)
+        raise TrainingInterrupted(f"{name}: stopped after step {step}; checkpoint {ckpt.path(saved)} holds its "
+                                  f"state; rerun the same command to resume", stop.requested, saved)
     return state, step
 
 

@@ -5,8 +5,8 @@ included) and one :class:`ImageRecord` per image with boxes ``[N, 4]`` float32 x
 labels. COCO's ``bbox`` is ``[x, y, w, h]`` in pixels; ``iscrowd`` regions are kept apart (``crowd_boxes``),
 never used as training targets, and marked crowd when the dataset is turned back into COCO ground truth.
 
-Bad data fails early: unreadable or malformed JSON and unknown category ids raise ``ValueError`` naming the
-file and the annotation; missing image files raise ``FileNotFoundError`` listing them. Boxes reaching outside
+Bad data fails early: unreadable or malformed JSON, unknown category ids and images of zero (or negative)
+width or height raise ``ValueError`` naming the file and the annotation or image; missing image files raise ``FileNotFoundError`` listing them. Boxes reaching outside
 the image are clipped to it and boxes with no area (after clipping) dropped; both are counted in one
 ``warnings.warn`` per file.
 """
@@ -114,8 +114,8 @@ def load_coco(
 
     Raises:
       FileNotFoundError: annotation file or image files missing.
-      ValueError: unreadable JSON, missing keys, an annotation with an unknown category id or image id,
-        a malformed bbox, or a category not in ``class_names``.
+      ValueError: unreadable JSON, missing keys, an image whose width or height is not positive, an annotation
+        with an unknown category id or image id, a malformed bbox, or a category not in ``class_names``.
     """
     data = _read_json(ann_path)
     if not isinstance(data, dict) or "images" not in data or "categories" not in data:
@@ -139,6 +139,10 @@ def load_coco(
             images[int(im["id"])] = (str(im["file_name"]), int(im["width"]), int(im["height"]))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{ann_path}: image entry {im!r} lacks id/file_name/width/height ({e})") from None
+        _, width, height = images[int(im["id"])]
+        if width <= 0 or height <= 0:
+            raise ValueError(f"{ann_path}: image {im['id']} ({im['file_name']}) has size {width} x {height}; "
+                             f"width and height must be positive pixel counts")
     per_image = {iid: ([], [], [], []) for iid in images}
     n_clipped = n_dropped = 0
     for ann in data.get("annotations", []):

@@ -37,11 +37,71 @@ from jaxdet.data.coco import DetectionDataset, ImageRecord
 __all__ = ["TrainLoader", "load_image", "prepare_example", "resize_pad_uint8", "normalize_on_device"]
 
 
+def _jpeg_complete(b: bytes) -> bool:
+    """Whether a JPEG stream reaches its end-of-image marker (bytes after it, e.g. an appended video, are
+    allowed). Segments are skipped by their length (an EXIF thumbnail's own markers stay inside its APP1),
+    entropy-coded data up to the next marker that is neither a stuffed ``FF00`` nor a restart marker."""
+    i, n = 2, len(b)
+    while i + 1 < n:
+        if b[i] != 0xFF:  # stray bytes between segments: libjpeg skips them, so do we
+            i = b.find(b"\xff", i)
+            if i < 0:
+                return False
+            continue
+        m = b[i + 1]
+        if m == 0xD9:
+            return True
+        if m == 0xFF or m == 0x01 or 0xD0 <= m <= 0xD7:  # fill byte, TEM, RSTn: no length field
+            i += 1 if m == 0xFF else 2
+            continue
+        if i + 4 > n:
+            return False
+        i += 2 + int.from_bytes(b[i + 2:i + 4], "big")
+        if m == 0xDA:  # start of scan: the entropy-coded data runs to the next real marker
+            while True:
+                j = b.find(b"\xff", i)
+                if j < 0 or j + 1 >= n:
+                    return False
+                if b[j + 1] == 0x00 or 0xD0 <= b[j + 1] <= 0xD7:
+                    i = j + 2
+                    continue
+                i = j
+                break
+    return False
+
+
+def _png_complete(b: bytes) -> bool:
+    """Whether a PNG stream's chunks run whole up to its IEND chunk."""
+    i, n = 8, len(b)
+    while i + 8 <= n:
+        length, kind = int.from_bytes(b[i:i + 4], "big"), b[i + 4:i + 8]
+        i += 12 + length
+        if kind == b"IEND":
+            return i <= n
+    return False
+
+
 def load_image(path: str) -> np.ndarray:
-    """Read an image file as uint8 RGB [H, W, 3]. Raises FileNotFoundError if missing or undecodable."""
-    im = cv2.imread(path, cv2.IMREAD_COLOR)
+    """Read an image file as uint8 RGB [H, W, 3].
+
+    Raises FileNotFoundError if the file is missing, ValueError naming the file if OpenCV cannot decode it or
+    if a JPEG or PNG is cut short (OpenCV would decode the part that is there and fill the rest with grey,
+    warning on stderr only): an image that is not all there is an error, not a half-grey input.
+    """
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"cannot read image {path}: no such file") from None
+    except OSError as e:
+        raise ValueError(f"cannot read image {path}: {e}") from None
+    if (data[:2] == b"\xff\xd8" and not _jpeg_complete(data)) or \
+            (data[:8] == b"\x89PNG\r\n\x1a\n" and not _png_complete(data)):
+        raise ValueError(f"image {path} is truncated: its data ends before the end-of-image marker "
+                         f"({len(data)} bytes); re-copy or re-encode it")
+    im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if im is None:
-        raise FileNotFoundError(f"cannot read image {path} (missing or not an image OpenCV can decode)")
+        raise ValueError(f"cannot read image {path}: not an image OpenCV can decode ({len(data)} bytes)")
     return cv2.cvtColor(im, cv2.COLOR_BGR2RGB)
 
 

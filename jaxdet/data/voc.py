@@ -35,7 +35,8 @@ def parse_voc_xml(path: str) -> dict:
       ``(name, [xmin-1, ymin-1, xmax, ymax] float, difficult bool)``.
 
     Raises:
-      FileNotFoundError: no such file. ValueError: unparsable XML or a missing/invalid field.
+      FileNotFoundError: no such file. ValueError: unparsable XML, a missing/invalid field or a size that is
+      not positive.
     """
     if not os.path.isfile(path):
         raise FileNotFoundError(f"VOC annotation not found: {path}")
@@ -58,6 +59,8 @@ def parse_voc_xml(path: str) -> dict:
     except (AttributeError, TypeError, ValueError) as e:
         raise ValueError(f"{path}: missing or invalid VOC field (size/width/height, object/name, "
                          f"bndbox/xmin..ymax): {e}") from None
+    if width <= 0 or height <= 0:
+        raise ValueError(f"{path}: image size {width} x {height}; width and height must be positive")
     return {"filename": filename, "width": width, "height": height, "objects": objects}
 
 

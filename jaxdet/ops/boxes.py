@@ -2,6 +2,12 @@
 
 Boxes are ``[..., 4]`` float xyxy in pixels with no "+1" convention: a box ``(x1, y1, x2, y2)`` has width
 ``x2 - x1`` and height ``y2 - y1``.
+
+Range: IoU (``box_iou``, and the NMS functions through :func:`fit_iou_range`) holds for any finite
+coordinates whose differences are finite (float32: ``|x| < 1.7e38``). Areas of boxes past about ``1e18``
+would overflow float32 (a 1e19-wide box's area is inf, inf / inf is NaN), so such inputs are first scaled by a
+power of two, which changes no IoU (exact in floating point); below that range nothing is scaled and the
+results are bitwise those of the plain formula.
 """
 from __future__ import annotations
 
@@ -27,6 +33,27 @@ def _check_weights(weights) -> tuple[float, float, float, float]:
     if len(w) != 4:
         raise ValueError(f"weights must be 4 numbers (wx, wy, ww, wh), got {weights!r}")
     return w
+
+
+def fit_iou_range(*arrays):
+    """``arrays`` (``[..., 4]`` xyxy boxes, one dtype) scaled together by one power of two so that no area, sum
+    of two areas or intersection overflows: scale 1 (the arrays unchanged) when every finite coordinate is
+    below ``2**t`` with ``8 * 4**t`` under the dtype's maximum (float32: ``t = 61``, about 2.3e18), else
+    ``2**(t - e)`` for the largest coordinate ``< 2**e``. IoU is scale invariant and a power-of-two scaling is
+    exact, so IoUs stay bitwise the same (barring underflow of boxes 2**60 times smaller than the largest).
+    Jit-able; returns a tuple."""
+    dt = jnp.result_type(*arrays)
+    if not jnp.issubdtype(dt, jnp.floating):
+        return arrays
+    t = int(math.floor(math.log2(math.sqrt(float(jnp.finfo(dt).max) / 8)))) - 1
+    big = jnp.zeros((), dt)
+    for a in arrays:
+        a = jnp.asarray(a, dt)
+        if a.size:
+            big = jnp.maximum(big, jnp.max(jnp.where(jnp.isfinite(a), jnp.abs(a), 0)))
+    e = jnp.frexp(big)[1]
+    scale = jnp.ldexp(jnp.ones((), dt), jnp.minimum(0, t - e))
+    return tuple(jnp.asarray(a, dt) * scale for a in arrays)
 
 
 def box_area(boxes):
@@ -55,14 +82,14 @@ def box_iou(a, b):
       b: ``[M, 4]`` float xyxy pixels.
     Returns:
       ``[N, M]`` float IoU in [0, 1]. Pairs with zero union (both boxes empty) get 0 instead of
-      torchvision's NaN, so degenerate boxes never suppress anything.
+      torchvision's NaN, so degenerate boxes never suppress anything. Coordinates past 1e18 are fine
+      (:func:`fit_iou_range`); they must be finite.
     Raises:
       ValueError: a or b is not ``[N, 4]``.
     """
     _check_boxes("a", a, ndim=2)
     _check_boxes("b", b, ndim=2)
-    a = jnp.asarray(a)
-    b = jnp.asarray(b)
+    a, b = fit_iou_range(jnp.asarray(a), jnp.asarray(b))
     return _iou_pairs(a[:, None, :], b[None, :, :])
 
 

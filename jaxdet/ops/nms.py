@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxdet.ops.boxes import _check_boxes, _iou_pairs
+from jaxdet.ops.boxes import _check_boxes, _iou_pairs, fit_iou_range
 
 _METHODS = ("auto", "rank", "fixpoint_unrolled", "fixpoint", "fixpoint_bool", "greedy", "blocked")
 # Sweeps per device-loop iteration of the "rank" / "fixpoint_unrolled" methods: RPN-like proposals converge in
@@ -290,6 +290,8 @@ def _nms_impl(boxes, scores, classes, iou_threshold, max_output, valid, method,
     boxes = jnp.asarray(boxes)
     scores = jnp.asarray(scores)
     n = boxes.shape[0]
+    if n:
+        (boxes,) = fit_iou_range(boxes)  # huge coordinates: IoU without overflow, the same IoUs otherwise
     if n == 0 or max_output == 0:
         return _empty(max_output)
     if method == "auto" and 2 * max_output <= n:

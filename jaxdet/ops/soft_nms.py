@@ -19,12 +19,13 @@ of the IoU (Triton may contract a multiply-add that XLA keeps apart).
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxdet.ops.boxes import _iou_pairs
+from jaxdet.ops.boxes import _iou_pairs, fit_iou_range
 from jaxdet.ops.nms import _check_inputs, _valid_mask
 
 _METHODS = ("linear", "gaussian")
@@ -32,6 +33,20 @@ _IMPLS = ("auto", "loop", "pallas")
 # Boxes per image held by one program (in registers); larger N takes the loop. Measured on a GPU at N = 2000
 # (the detector's pre_nms_detections); past a few thousand the vectors spill out of registers.
 PALLAS_MAX_N = 4096
+
+
+def _check_sigma(method, sigma) -> None:
+    """Gaussian soft-NMS divides by ``sigma``: a concrete sigma <= 0 (or NaN) raises ValueError here. A traced
+    sigma cannot be checked inside jit; the detector's comes from ``ModelConfig.soft_nms_sigma``, checked when
+    the config is built."""
+    if method != "gaussian":
+        return
+    try:
+        value = float(sigma)
+    except (TypeError, jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return  # traced
+    if not value > 0 or not math.isfinite(value):
+        raise ValueError(f"gaussian soft-NMS needs a finite sigma > 0, got {sigma!r}")
 
 
 def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, score_threshold, max_output,
@@ -44,11 +59,12 @@ def _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, 
         raise ValueError(f"impl must be one of {_IMPLS}, got {impl!r}")
     if not isinstance(warps, int) or isinstance(warps, bool) or warps < 1:
         raise ValueError(f"warps must be a static int >= 1, got {warps!r}")
+    _check_sigma(method, sigma)
     n = jnp.shape(boxes)[0]
     if n == 0 or max_output == 0:
         return (jnp.full((max_output,), -1, jnp.int32), jnp.zeros((max_output,), jnp.float32),
                 jnp.zeros((), jnp.int32))
-    b = jnp.asarray(boxes, jnp.float32)
+    (b,) = fit_iou_range(jnp.asarray(boxes, jnp.float32))  # huge coordinates: IoU without overflow
     s0 = jnp.asarray(scores, jnp.float32)
     thr = jnp.asarray(score_threshold, jnp.float32)
     # Dead boxes carry -inf; NaN fails every comparison, so it is dead from the start.
@@ -239,7 +255,8 @@ def soft_nms(boxes, scores, *, method: str = "linear", iou_threshold=0.3, sigma=
       ``(indices int32[max_output], scores float32[max_output], num_valid int32[])`` in selection order,
       each with its rescored score at selection; padded with -1 and 0.
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps.
+      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps; a concrete gaussian
+        sigma that is not a finite number > 0.
     """
     _check_inputs(boxes, scores, max_output, valid)
     return _soft_nms_impl(boxes, scores, None, valid, method, iou_threshold, sigma, score_threshold,
@@ -259,7 +276,8 @@ def batched_soft_nms(boxes, scores, classes, *, method: str = "linear", iou_thre
     Returns:
       ``(indices int32[max_output], scores float32[max_output], num_valid int32[])``.
     Raises:
-      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps.
+      ValueError: wrong shapes or ranks, bad max_output, method, unroll, impl or warps; a concrete gaussian
+        sigma that is not a finite number > 0.
     """
     _check_inputs(boxes, scores, max_output, valid, classes)
     return _soft_nms_impl(boxes, scores, classes, valid, method, iou_threshold, sigma, score_threshold,
