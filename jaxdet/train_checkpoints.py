@@ -83,7 +83,7 @@ class TrainCheckpoints:
         """Every array orbax recorded for ``state`` has the template's shape and dtype."""
         where = self.path(step)
         try:
-            md = self.mngr.item_metadata(step)["state"]
+            md = self.ocp.StandardCheckpointer().metadata(os.path.join(where, "state")).item_metadata
             md = dict(md.tree if hasattr(md, "tree") else md)
         except Exception as e:
             raise CheckpointDamaged(f"checkpoint {where}: orbax's metadata of the state is unreadable "
