@@ -133,16 +133,7 @@ def load_coco(
         cat_ids = tuple(by_name.get(n, -1) for n in names)
     label_of = {cid: i for i, cid in enumerate(cat_ids) if cid >= 0}
 
-    images = {}
-    for im in data["images"]:
-        try:
-            images[int(im["id"])] = (str(im["file_name"]), int(im["width"]), int(im["height"]))
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{ann_path}: image entry {im!r} lacks id/file_name/width/height ({e})") from None
-        _, width, height = images[int(im["id"])]
-        if width <= 0 or height <= 0:
-            raise ValueError(f"{ann_path}: image {im['id']} ({im['file_name']}) has size {width} x {height}; "
-                             f"width and height must be positive pixel counts")
+    images = _image_entries(data["images"], ann_path)
     per_image = {iid: ([], [], [], []) for iid in images}
     n_clipped = n_dropped = 0
     for ann in data.get("annotations", []):
@@ -195,6 +186,22 @@ def load_coco(
         raise FileNotFoundError(f"{ann_path}: {len(missing)} of {len(images)} image files are missing under "
                                 f"{images_root}: {shown}{' ...' if len(missing) > 5 else ''}{hint}")
     return DetectionDataset(records, names, cat_ids, source=str(ann_path))
+
+
+def _image_entries(entries, ann_path) -> dict[int, tuple[str, int, int]]:
+    """``{image id: (file_name, width, height)}`` of a COCO ``images`` list. Raises ValueError naming the entry
+    for a missing field or a width or height that is not positive (it would divide by zero in the loader)."""
+    images = {}
+    for im in entries:
+        try:
+            iid, fname, width, height = int(im["id"]), str(im["file_name"]), int(im["width"]), int(im["height"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{ann_path}: image entry {im!r} lacks id/file_name/width/height ({e})") from None
+        if width <= 0 or height <= 0:
+            raise ValueError(f"{ann_path}: image {iid} ({fname}) has size {width} x {height}; width and height "
+                             f"must be positive pixel counts")
+        images[iid] = (fname, width, height)
+    return images
 
 
 def _images_root_hint(images_root, ann_path, fnames) -> str:
