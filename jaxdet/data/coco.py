@@ -5,8 +5,8 @@ included) and one :class:`ImageRecord` per image with boxes ``[N, 4]`` float32 x
 labels. COCO's ``bbox`` is ``[x, y, w, h]`` in pixels; ``iscrowd`` regions are kept apart (``crowd_boxes``),
 never used as training targets, and marked crowd when the dataset is turned back into COCO ground truth.
 
-Bad data fails early: unreadable or malformed JSON and unknown category ids raise ``ValueError`` naming the
-file and the annotation; missing image files raise ``FileNotFoundError`` listing them. Boxes reaching outside
+Bad data fails early: unreadable or malformed JSON, unknown category ids and images of zero (or negative)
+width or height raise ``ValueError`` naming the file and the annotation or image; missing image files raise ``FileNotFoundError`` listing them. Boxes reaching outside
 the image are clipped to it and boxes with no area (after clipping) dropped; both are counted in one
 ``warnings.warn`` per file.
 """
@@ -114,8 +114,8 @@ def load_coco(
 
     Raises:
       FileNotFoundError: annotation file or image files missing.
-      ValueError: unreadable JSON, missing keys, an annotation with an unknown category id or image id,
-        a malformed bbox, or a category not in ``class_names``.
+      ValueError: unreadable JSON, missing keys, an image whose width or height is not positive, an annotation
+        with an unknown category id or image id, a malformed bbox, or a category not in ``class_names``.
     """
     data = _read_json(ann_path)
     if not isinstance(data, dict) or "images" not in data or "categories" not in data:
@@ -133,12 +133,7 @@ def load_coco(
         cat_ids = tuple(by_name.get(n, -1) for n in names)
     label_of = {cid: i for i, cid in enumerate(cat_ids) if cid >= 0}
 
-    images = {}
-    for im in data["images"]:
-        try:
-            images[int(im["id"])] = (str(im["file_name"]), int(im["width"]), int(im["height"]))
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{ann_path}: image entry {im!r} lacks id/file_name/width/height ({e})") from None
+    images = _image_entries(data["images"], ann_path)
     per_image = {iid: ([], [], [], []) for iid in images}
     n_clipped = n_dropped = 0
     for ann in data.get("annotations", []):
@@ -191,6 +186,22 @@ def load_coco(
         raise FileNotFoundError(f"{ann_path}: {len(missing)} of {len(images)} image files are missing under "
                                 f"{images_root}: {shown}{' ...' if len(missing) > 5 else ''}{hint}")
     return DetectionDataset(records, names, cat_ids, source=str(ann_path))
+
+
+def _image_entries(entries, ann_path) -> dict[int, tuple[str, int, int]]:
+    """``{image id: (file_name, width, height)}`` of a COCO ``images`` list. Raises ValueError naming the entry
+    for a missing field or a width or height that is not positive (it would divide by zero in the loader)."""
+    images = {}
+    for im in entries:
+        try:
+            iid, fname, width, height = int(im["id"]), str(im["file_name"]), int(im["width"]), int(im["height"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{ann_path}: image entry {im!r} lacks id/file_name/width/height ({e})") from None
+        if width <= 0 or height <= 0:
+            raise ValueError(f"{ann_path}: image {iid} ({fname}) has size {width} x {height}; width and height "
+                             f"must be positive pixel counts")
+        images[iid] = (fname, width, height)
+    return images
 
 
 def _images_root_hint(images_root, ann_path, fnames) -> str:
