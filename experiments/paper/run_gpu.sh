@@ -7,6 +7,8 @@
 #   bash ../shared/tools/device-wheels.sh pycocotools==2.0.10
 # and start the device command with the pip line that script prints (carry .whl; for EGL also carry .gl, see
 # the device README), e.g. LIMIT_S=$((575 - SECONDS)) PARALLEL=8 bash experiments/paper/run_gpu.sh $OUT 0 1 2
+# A later call on the same warm machine finds the render and the cut cells' checkpoints in /tmp/paper; on a
+# fresh machine it renders again (about 300 s on 16 cores) and skips the cells carried in .cells.
 set -uo pipefail
 out=${1:?usage: run_gpu.sh OUT SEED...}; shift
 t0=$(date +%s)
@@ -14,7 +16,10 @@ limit=${LIMIT_S:-560}
 # Outside the checkout: each call replaces the checkout's copy on the device machine, a warm machine keeps /tmp.
 root=${ROOT:-/tmp/paper}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYTHONUNBUFFERED=1
-mkdir -p "$root" "$out"
+mkdir -p "$root/runs" "$out"
+# Cells finished in an earlier call whose machine is gone: carry their unpacked cells.tgz as .cells (git-ignored)
+# and they are skipped here (study.py skips a cell with result.json).
+[ -d .cells ] && cp -rn .cells/. "$root/runs/"
 out=$(cd "$out" && pwd)
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$out/hardware.txt"
 nproc >> "$out/hardware.txt"
