@@ -24,22 +24,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository root (experiments/common.py)
 from experiments import common  # noqa: E402
 
-from jaxhand.app import evaluation  # noqa: E402
+from jaxhand.app import cli, evaluation  # noqa: E402
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     ap = common.parser(__doc__)
     ap.add_argument("--scenes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=777)
-    ap.add_argument("--physics", choices=("mjx", "c"), default="c")
-    ap.add_argument("--sensor", choices=("ideal", "kinect_v2"), default="kinect_v2",
-                    help="sensor model of the frames (ideal: the perfect render, as every result before issue 32)")
+    cli.add_validation_options(ap, physics="c", candidates=64, hypotheses=6)
+    cli.add_sensor_option(ap, "kinect_v2")  # ideal: the perfect render, as every result before issue 32
     ap.add_argument("--checkpoint", default=None)
-    ap.add_argument("--candidates", type=int, default=64)
-    ap.add_argument("--hypotheses", type=int, default=6, help="object hypotheses per validation (1: perceived only)")
     ap.add_argument("--rollouts", type=int, default=256, help="at most this many candidates x hypotheses per validation")
-    ap.add_argument("--refine", type=int, default=None,
-                    help="best candidates validated again on fresh hypotheses (default: the pipeline's, 8 on C)")
     ap.add_argument("--squeeze", type=float, default=None,
                     help="grasp.GraspConfig.squeeze and bottle_squeeze (metres the closing targets lie inside the "
                          "surface) for every class; an A/B knob")

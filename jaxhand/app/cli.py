@@ -39,11 +39,30 @@ def _render_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=int, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="objects per scene (default 2 6)")
     p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
-    _sensor_arg(p, "kinect_v2")
+    add_sensor_option(p, "kinect_v2")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def _sensor_arg(p: argparse.ArgumentParser, default: str) -> None:
+def add_validation_options(p: argparse.ArgumentParser, *, physics: str = "mjx", candidates: int = 32,
+                           hypotheses: int | None = None) -> None:
+    """``--physics``, ``--candidates``, ``--hypotheses`` and ``--refine``: how a pipeline run validates its grasp
+    candidates (``pipeline.default_config``'s arguments), shared by ``demo`` / ``grasp`` and
+    ``experiments/pipeline/pipeline_eval.py``, which differ only in the defaults given here."""
+    p.add_argument("--physics", choices=("mjx", "c"), default=physics,
+                   help="validation engine: MJX (batched on the accelerator) or MuJoCo C (mujoco.rollout); "
+                        "default %(default)s")
+    p.add_argument("--candidates", type=int, default=candidates,
+                   help="grasp candidates validated at once (default %(default)s)")
+    p.add_argument("--hypotheses", type=int, default=hypotheses,
+                   help="object hypotheses every candidate is validated on (1: the perceived object only; "
+                        + ("default: 6 with --physics c, 1 with mjx)" if hypotheses is None else "default %(default)s)"))
+    p.add_argument("--refine", type=int, default=None,
+                   help="best candidates validated again on 24 fresh hypotheses before the choice (default: 8 "
+                        "with --physics c and more than one hypothesis, else 0)")
+
+
+def add_sensor_option(p: argparse.ArgumentParser, default: str) -> None:
+    """``--sensor``: the sensor model frames pass through (``jaxhand.world.sensor`` presets)."""
     from jaxhand.world.sensor import PRESETS
 
     p.add_argument("--sensor", choices=sorted(PRESETS), default=default,
@@ -82,16 +101,8 @@ def _pipeline_args(p: argparse.ArgumentParser, target_default) -> None:
     p.add_argument("--checkpoint", default=None, help="detector directory (default: the shipped detector)")
     p.add_argument("--target", default=target_default, choices=CLASSES,
                    help="class to grasp (default: %(default)s; none = best-scoring graspable detection)")
-    p.add_argument("--physics", choices=("mjx", "c"), default="mjx",
-                   help="validation engine: MJX (batched on the accelerator) or MuJoCo C (mujoco.rollout)")
-    p.add_argument("--candidates", type=int, default=32, help="grasp candidates validated at once")
+    add_validation_options(p)
     p.add_argument("--seeds", type=int, default=8, help="IK seeds per grasp placement")
-    p.add_argument("--hypotheses", type=int, default=None,
-                   help="object hypotheses every candidate is validated on (1: the perceived object only; "
-                        "default: 6 with --physics c, 1 with mjx)")
-    p.add_argument("--refine", type=int, default=None,
-                   help="best candidates validated again on 24 fresh hypotheses before the choice (default: 8 "
-                        "with --physics c and more than one hypothesis, else 0)")
     p.add_argument("--hand", choices=("auto", "right", "left", "both"), default="auto",
                    help="which hand grasps (auto: the right, else the left when the right cannot, else both at "
                         "once for a cube; both: only two-hand clamps, as the seed's Figure 9 b)")
@@ -141,7 +152,7 @@ def _grasp_run(args: argparse.Namespace) -> int:
 
 
 register("demo", "the whole pipeline on the embedded default scene with the shipped detector (writes out/)",
-         lambda p: (_pipeline_args(p, "cube"), _sensor_arg(p, "ideal")), _demo_run)
+         lambda p: (_pipeline_args(p, "cube"), add_sensor_option(p, "ideal")), _demo_run)
 register("grasp", "detect, localize, plan and validate a grasp on your own RGB-D frame",
          _grasp_args, _grasp_run)
 
