@@ -14,6 +14,8 @@ def test_engine_arguments_are_checked(cube_validation):
         MJXEngine(vm, impl="cuda")
     with pytest.raises(ValueError, match="contacts_per_world"):
         MJXEngine(vm, impl="warp", contacts_per_world=0)
+    with pytest.raises(ValueError, match="impl must be one of"):
+        cube_validation["v"].run_mjx(cube_validation["batch"], impl="cuda")
     with pytest.raises(ValueError, match="'mjx', 'c', 'warp'"):
         cube_validation["v"].run(cube_validation["batch"], engine="warp_gpu")
 

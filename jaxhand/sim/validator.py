@@ -24,7 +24,7 @@ import numpy as np
 from jaxhand.planning.candidates import BimanualCandidates, GraspCandidates
 from jaxhand.sim import schedule as _schedule
 from jaxhand.sim.config import ValidationConfig, check_engine
-from jaxhand.sim.engines import CEngine, MJXEngine, cpu_device
+from jaxhand.sim.engines import IMPLS, CEngine, MJXEngine, cpu_device
 from jaxhand.sim.model import ValidationModel
 from jaxhand.sim.verdict import ValidationResult, Verdict
 
@@ -111,9 +111,12 @@ class GraspValidator:
           [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``, ``contact_overflow [B]``
           (False on the JAX backend; on Warp an overflow raises, outside a trace).
         Raises:
-          ValueError / TypeError: bad candidate shapes or types (:class:`BimanualCandidates` for two hands).
+          ValueError / TypeError: bad candidate shapes or types (:class:`BimanualCandidates` for two hands), an
+            unknown ``impl``.
           RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``).
         """
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
         c = self.checked(cands)
         engine = self.engines["mjx" if impl == "jax" else "warp"]
         if impl not in self._mjx_fn:
