@@ -274,9 +274,8 @@ def _cmd_detect(a) -> int:
 
     from jaxdet.visualize import draw_detections
 
-    a.images = _expand_images(a.images, a.glob)
-
     model_dir = _model_dir(a.checkpoint)
+    a.images = _expand_images(a.images, a.glob)
     paths, images, skipped = _read_images(a.images, a.skip_unreadable)  # all read first: fail before any work
     det = _load_detector(model_dir, score_threshold=a.score_threshold)
     os.makedirs(a.out, exist_ok=True)
