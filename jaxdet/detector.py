@@ -132,15 +132,17 @@ class Detector:
             results[i] = out
         return results[0] if single else results
 
-    def detect_stream(self, images: Iterable, *, progress: bool = False, total: int | None = None) -> Iterator[dict[str, Any]]:
+    def detect_stream(self, images: Iterable, *, progress: bool = False,
+                      total: int | None = None) -> Iterator[dict[str, Any]]:
         """Detections of a stream of images, one dict (as :meth:`detect`) per image, in input order.
 
         ``images``: uint8 RGB [H,W,3] arrays or image file paths (decoded with OpenCV on the host threads),
         any iterable, consumed lazily. Images of one bucket share a batch, gathered within a window of
         ``batch_size * len(buckets)`` images (see :meth:`_bucket_batches`), so an interleaved stream of
-        sizes still runs in full batches; results come back in input order. ``progress``: a tqdm bar (``total`` images, when known).
-        Raises as :meth:`detect` (naming ``images[i]``), FileNotFoundError for a path that cannot be read.
-        """
+        sizes still runs in full batches; results come back in input order. ``progress``: a tqdm bar
+        (``total`` images, when known).
+        Raises as :meth:`detect` (naming ``images[i]``); for a path, FileNotFoundError (missing) or ValueError
+        (undecodable or truncated), naming the file (:func:`jaxdet.data.loader.load_image`)."""
         bar = None
         if progress:
             from tqdm import tqdm
