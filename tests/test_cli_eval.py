@@ -12,6 +12,9 @@ from jaxdet.checkpoint import save_model
 from jaxdet.cli import main
 from test_train import CLASSES, make_shapes
 
+# one worker: the exported tiny model and its eval compiles, once
+pytestmark = pytest.mark.xdist_group("cli_eval")
+
 
 @pytest.fixture(scope="module")
 def model_and_val(tmp_path_factory):

@@ -22,6 +22,9 @@ import pytest
 
 from test_train import TINY, make_shapes
 
+# one worker: the driver subprocess and its reference run (a cold compile), once
+pytestmark = pytest.mark.xdist_group("failure_behaviour_jaxdet")
+
 STEPS = 24
 TRAIN_SET = ["lr=0.01", "batch_size=2", "log_every=1", f"steps={STEPS}"]
 

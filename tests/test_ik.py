@@ -10,6 +10,9 @@ from hypothesis.extra import numpy as hnp
 from jaxhand.kinematics import ik
 from jaxhand.kinematics.hand import paper_hand
 
+# one worker: the module's fixtures (the coupled solves) are computed once, not once per worker
+pytestmark = pytest.mark.xdist_group("coupled_ik")
+
 B, S, IT = 64, 8, 30
 
 
