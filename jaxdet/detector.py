@@ -24,6 +24,7 @@ does (``jaxdet.data.loader``):
 from __future__ import annotations
 
 import concurrent.futures
+import itertools
 import os
 from collections import defaultdict, deque
 from typing import Any, Iterable, Iterator, Sequence
@@ -153,18 +154,14 @@ class Detector:
             inflight: deque = deque()
             done: dict[int, dict[str, Any]] = {}
             nxt = 0
-            for batch in self._bucket_batches(prepared):
-                inflight.append(self._dispatch(batch))
-                if len(inflight) > 1:
+            for batch in itertools.chain(self._bucket_batches(prepared), [None]):  # None: the end, drain the rest
+                if batch is not None:
+                    inflight.append(self._dispatch(batch))
+                while len(inflight) > (1 if batch is not None else 0):
                     done.update(self._finish(inflight.popleft(), bar))
                 while nxt in done:
                     yield done.pop(nxt)
                     nxt += 1
-            while inflight:
-                done.update(self._finish(inflight.popleft(), bar))
-            while nxt in done:
-                yield done.pop(nxt)
-                nxt += 1
         if bar is not None:
             bar.close()
 

@@ -298,26 +298,19 @@ def evaluate_detector(detect_fn, ds: DetectionDataset, *, proposals: Sequence[in
 
 def _run_over(detect_fn, ds: DetectionDataset, count, batch_size: int, progress: bool, stream: bool) -> list:
     """Detections of every image of ``ds`` at one proposal count (see :func:`evaluate_detector`)."""
-    desc = "eval" if count is None else f"eval ({count} proposals)"
-    if stream:
-        paths = [rec.path for rec in ds.records]
-        it = detect_fn(paths, count)
-        if progress:
-            from tqdm import tqdm
-
-            it = tqdm(it, total=len(paths), desc=desc, unit="img")
-        return list(it)
     from jaxdet.data.loader import load_image
 
-    starts = range(0, len(ds.records), batch_size)
+    if stream:
+        it = detect_fn([rec.path for rec in ds.records], count)
+    else:
+        it = (d for s in range(0, len(ds.records), batch_size)
+              for d in detect_fn([load_image(rec.path) for rec in ds.records[s:s + batch_size]], count))
     if progress:
         from tqdm import tqdm
 
-        starts = tqdm(starts, desc=desc, unit="batch")
-    dets = []
-    for start in starts:
-        dets.extend(detect_fn([load_image(rec.path) for rec in ds.records[start:start + batch_size]], count))
-    return dets
+        it = tqdm(it, total=len(ds.records), desc="eval" if count is None else f"eval ({count} proposals)",
+                  unit="img")
+    return list(it)
 
 
 def _fmt(v):

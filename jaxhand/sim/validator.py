@@ -98,8 +98,14 @@ class GraspValidator:
         return self.engines["mjx"].model
 
     # -- engines -----------------------------------------------------------------------------------------
+    def _mjx_engine(self, impl: str) -> MJXEngine:
+        """The MJX engine of backend ``impl`` ("jax": ``engines["mjx"]``, "warp": ``engines["warp"]``)."""
+        if impl not in IMPLS:
+            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        return self.engines["mjx" if impl == "jax" else "warp"]
+
     def _mjx_run(self, mx, c, impl="jax"):
-        records = self.engines["mjx" if impl == "jax" else "warp"].run(mx, c)
+        records = self._mjx_engine(impl).run(mx, c)
         return records, self.verdict(records)
 
     def run_mjx(self, cands, impl: str = "jax"):
@@ -115,10 +121,8 @@ class GraspValidator:
             unknown ``impl``.
           RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``).
         """
-        if impl not in IMPLS:
-            raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
+        engine = self._mjx_engine(impl)
         c = self.checked(cands)
-        engine = self.engines["mjx" if impl == "jax" else "warp"]
         if impl not in self._mjx_fn:
             self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
         records, res = self._mjx_fn[impl](engine.model, c)
