@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # NVIDIA Warp (the `warp` extra, MJX's Warp backend) onto a GPU machine whose transfers hold 64 MiB: its wheel
-# (about 150 MB) travels in parts over consecutive device calls and is joined and installed there.
-#   here:      bash experiments/sim/warp_parts.sh split          # .warp/1 .warp/2 .warp/3 (each < 55 MB) + sha256
+# (about 150 MB) travels in parts over consecutive device calls and is joined and installed there. Four parts
+# of about 38 MB each leave room for the checkout (about 17 MB) in one call's 64 MiB.
+#   here:      bash experiments/sim/warp_parts.sh split          # .warp/1 .. .warp/4 + sha256
 #   each call: carry one part folder, e.g. carry [".warp/1"], and start the command with
 #              bash experiments/sim/warp_parts.sh collect && export PYTHONPATH=/tmp/site:$PWD
 # `collect` moves the carried parts to /tmp/warp_parts (outside the checkout, which each call replaces; a warm
@@ -17,7 +18,7 @@ split)
   python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
     --platform manylinux_2_28_x86_64 -d .warp/tmp "warp-lang==$version"
   whl=$(ls .warp/tmp/*.whl)
-  (cd .warp/tmp && split -b 52M -d -a 1 "$(basename "$whl")" part. && sha256sum "$(basename "$whl")" > SHA256)
+  (cd .warp/tmp && split -n 4 -d -a 1 "$(basename "$whl")" part. && sha256sum "$(basename "$whl")" > SHA256)
   i=1
   for p in .warp/tmp/part.*; do mkdir -p ".warp/$i"; mv "$p" ".warp/$i/"; cp .warp/tmp/SHA256 ".warp/$i/"; i=$((i+1)); done
   rm -rf .warp/tmp
