@@ -60,6 +60,14 @@ SIZE_FIELDS: dict[str, tuple[str, ...]] = {
 
 TEXTURES: tuple[str, ...] = ("none", "checker", "gradient", "noise")
 
+TEXTURE_P: tuple[float, ...] = (0.55, 0.15, 0.15, 0.15)
+"""Probabilities of :data:`TEXTURES`, in that order, with which :func:`sample_object` textures an object (most are
+plain coloured, like the paper's; some carry a pattern so that a detector sees texture)."""
+
+COLOUR_JITTER = 0.06
+"""Standard deviation of the Gaussian noise :func:`sample_object` adds to each RGB channel (in [0, 1]) of an
+object's palette colour."""
+
 _SIZE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "cube": {"edge": (0.04, 0.07)},
     "cup": {"radius_top": (0.035, 0.045), "height": (0.07, 0.10), "bottom_ratio": (0.70, 0.90)},
@@ -174,12 +182,18 @@ def _u(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
     return float(rng.uniform(lo_hi[0], lo_hi[1]))
 
 
-def sample_object(kind: str, rng: np.random.Generator) -> ObjectSpec:
+def sample_object(kind: str, rng: np.random.Generator, *, colour_jitter: float = COLOUR_JITTER,
+                  p_random_colour: float = 0.0, texture_p: tuple[float, ...] = TEXTURE_P) -> ObjectSpec:
     """Draws one object of ``kind`` with randomized size, colour, texture, mass and friction.
 
     Args:
       kind: one of :data:`CLASSES`.
       rng: NumPy generator; the draw is a deterministic function of its state.
+      colour_jitter: standard deviation of the Gaussian noise added to each RGB channel (in [0, 1]) of the base
+        colour, which is one of the class's palette colours.
+      p_random_colour: probability that the base colour is uniform in the RGB cube instead of a palette colour
+        (0: never, and no random number is drawn for it).
+      texture_p: probabilities of :data:`TEXTURES`, in that order.
 
     Returns:
       ObjectSpec. Sizes (metres): cube edge 4-7 cm; cup 7-10 cm tall, rim radius 3.5-4.5 cm; bowl 12-15 cm
@@ -187,12 +201,20 @@ def sample_object(kind: str, rng: np.random.Generator) -> ObjectSpec:
       9-12.5 cm tall. Sliding friction 0.5-1.2.
 
     Raises:
-      ValueError: unknown kind. TypeError: rng is not a numpy Generator.
+      ValueError: unknown kind, a negative or non-finite colour_jitter, p_random_colour outside [0, 1],
+        texture_p not one probability per texture summing to 1. TypeError: rng is not a numpy Generator.
     """
     if kind not in CLASSES:
         raise ValueError(f"unknown object kind {kind!r}; expected one of {CLASSES}")
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    if not (math.isfinite(colour_jitter) and colour_jitter >= 0):
+        raise ValueError(f"colour_jitter must be finite and >= 0, got {colour_jitter}")
+    if not 0.0 <= p_random_colour <= 1.0:
+        raise ValueError(f"p_random_colour must be in [0, 1], got {p_random_colour}")
+    tp = np.asarray(texture_p, dtype=np.float64)
+    if tp.shape != (len(TEXTURES),) or np.any(tp < 0) or not math.isclose(float(tp.sum()), 1.0, abs_tol=1e-9):
+        raise ValueError(f"texture_p must be {len(TEXTURES)} probabilities {TEXTURES} summing to 1, got {texture_p}")
     r = _SIZE_RANGES[kind]
     if kind == "cube":
         size = (_u(rng, r["edge"]),)
@@ -208,10 +230,11 @@ def sample_object(kind: str, rng: np.random.Generator) -> ObjectSpec:
         size = (_u(rng, r["radius"]), _u(rng, r["height"]))
     palette = _PALETTES[kind]
     base = np.asarray(palette[int(rng.integers(len(palette)))])
-    rgb = np.clip(base + rng.normal(0.0, 0.06, 3), 0.0, 1.0)
+    if p_random_colour > 0 and rng.random() < p_random_colour:
+        base = rng.uniform(0.0, 1.0, 3)
+    rgb = np.clip(base + rng.normal(0.0, colour_jitter, 3), 0.0, 1.0)
     rgb2 = np.clip(rgb * _u(rng, (0.3, 0.7)) + rng.normal(0.0, 0.05, 3), 0.0, 1.0)
-    # Most objects are plain coloured, like the paper's; some carry a pattern so the detector sees texture.
-    texture = TEXTURES[int(rng.choice(len(TEXTURES), p=(0.55, 0.15, 0.15, 0.15)))]
+    texture = TEXTURES[int(rng.choice(len(TEXTURES), p=tp))]
     return ObjectSpec(
         kind=kind,
         size=size,
@@ -437,15 +460,19 @@ def _cup_handle_reach(spec: ObjectSpec) -> float:
 # MJCF
 
 
-def _material_xml(spec: ObjectSpec, name: str) -> str:
-    rgba = _fmt(spec.rgba)
-    if spec.texture == "none":
-        return f'<material name="{name}_mat" rgba="{rgba}" specular="0.3" shininess="0.3"/>'
-    rgb1, rgb2 = _fmt(spec.rgba[:3]), _fmt(spec.rgba2[:3])
-    if spec.texture == "checker":
+def material_xml(name: str, rgba, rgba2, texture: str) -> str:
+    """MJCF ``<material name="{name}_mat">`` (and its ``<texture name="{name}_tex">`` unless ``texture`` is
+    "none") of a surface coloured ``rgba`` (4 floats in [0, 1]), with ``rgba2`` the second colour of a
+    ``texture`` from :data:`TEXTURES`: "checker" squares, a "gradient", or "noise" speckles on the flat colour."""
+    if texture not in TEXTURES:
+        raise ValueError(f"unknown texture {texture!r}; expected one of {TEXTURES}")
+    if texture == "none":
+        return f'<material name="{name}_mat" rgba="{_fmt(rgba)}" specular="0.3" shininess="0.3"/>'
+    rgb1, rgb2 = _fmt(tuple(rgba)[:3]), _fmt(tuple(rgba2)[:3])
+    if texture == "checker":
         tex = f'builtin="checker" rgb1="{rgb1}" rgb2="{rgb2}"'
         rep = "4 4"
-    elif spec.texture == "gradient":
+    elif texture == "gradient":
         tex = f'builtin="gradient" rgb1="{rgb1}" rgb2="{rgb2}"'
         rep = "1 1"
     else:  # noise: flat colour with random speckles of the second colour
@@ -505,7 +532,7 @@ def object_asset_xml(spec: ObjectSpec, name: str) -> str:
       ValueError: empty name or one with characters unsafe in MJCF names.
     """
     _check_name(name)
-    return "\n".join(_meshes(spec, name) + [_material_xml(spec, name)])
+    return "\n".join(_meshes(spec, name) + [material_xml(name, spec.rgba, spec.rgba2, spec.texture)])
 
 
 def _check_name(name: str) -> None:
