@@ -7,7 +7,13 @@ World frame: z up, the floor at z = 0, the table centred on the z axis with its 
 
 Rendering uses ``mujoco.Renderer``; set ``MUJOCO_GL=egl`` before importing mujoco (it runs with Mesa's
 llvmpipe on CPU-only machines, and on GPUs). Object geoms: collision in group 3 (hidden), visual in group 2
-(rendered), see :mod:`jaxhand.world.objects`.
+(rendered), see :mod:`jaxhand.world.objects`. Distractors (:mod:`jaxhand.world.distractors`) are fixed geoms in
+group 2 that collide and render but belong to no object: the segmentation labels them background.
+
+What the sampler varies and within which ranges: ``SceneConfig`` (objects, placements, lights' number),
+``CameraConfig`` (the camera's distance, elevation, azimuth and aim), ``SceneConfig.randomization``
+(:class:`jaxhand.world.randomization.Randomization`: colours, textures, lights, distractors). Presets:
+:data:`WORLDS`.
 """
 from __future__ import annotations
 
@@ -17,6 +23,8 @@ import math
 import numpy as np
 
 from jaxhand.world import camera as cam
+from jaxhand.world import randomization as rnd
+from jaxhand.world.distractors import Distractor, distractor_asset_xml, distractor_body_xml, sample_distractors
 from jaxhand.world.objects import (
     CLASSES,
     N_SIDES,
@@ -27,6 +35,7 @@ from jaxhand.world.objects import (
     object_rest_z,
     sample_object,
 )
+from jaxhand.world.randomization import Appearance, Randomization, sample_appearance
 
 CAMERA_NAME = "kinect"
 HAND_PREFIX = "hand/"
@@ -87,6 +96,7 @@ class SceneConfig:
       max_tries: placement attempts per object before it is dropped.
       num_lights: inclusive (min, max) extra lights. shadows: lights cast shadows.
       arm_base: world position (metres) of the wrist mount's base (used when a hand is attached).
+      randomization: ranges of the looks and the distractors (:class:`jaxhand.world.randomization.Randomization`).
     """
 
     camera: CameraConfig = dataclasses.field(default_factory=CameraConfig)
@@ -101,6 +111,7 @@ class SceneConfig:
     num_lights: tuple[int, int] = (1, 3)
     shadows: bool = True
     arm_base: tuple[float, float, float] = (0.0, -0.45, 1.1)
+    randomization: Randomization = dataclasses.field(default_factory=Randomization)
 
     def validate(self) -> None:
         """Raises ValueError on inconsistent settings."""
@@ -121,6 +132,12 @@ class SceneConfig:
             raise ValueError(f"camera size must be positive, got {c.height}x{c.width}")
         if not (0 < c.znear < c.zfar):
             raise ValueError(f"need 0 < znear < zfar, got {c.znear}, {c.zfar}")
+        lo, hi = self.num_lights
+        if not (int(lo) == lo and int(hi) == hi and 0 <= lo <= hi):
+            raise ValueError(f"num_lights must be integers 0 <= min <= max, got {self.num_lights}")
+        if not isinstance(self.randomization, Randomization):
+            raise ValueError(f"randomization must be a Randomization, got {type(self.randomization).__name__}")
+        self.randomization.validate()
 
 
 def default_config() -> SceneConfig:
@@ -131,6 +148,23 @@ def default_config() -> SceneConfig:
 def small_config(height: int = 96, width: int = 128) -> SceneConfig:
     """Preset for tests and previews: small images, otherwise the defaults."""
     return SceneConfig(camera=CameraConfig(height=height, width=width))
+
+
+def randomized_config() -> SceneConfig:
+    """The randomized world for training a detector: the default scene's objects, placements and camera ranges,
+    1 to 4 lights, and the looks and distractors of :data:`jaxhand.world.randomization.RANDOMIZED`."""
+    return SceneConfig(num_lights=(1, 4), randomization=rnd.RANDOMIZED)
+
+
+WORLDS = {"default": default_config, "randomized": randomized_config}
+"""Named scene presets (``render-dataset --world``): name -> function returning a SceneConfig."""
+
+
+def world_config(name: str) -> SceneConfig:
+    """The SceneConfig of the preset ``name`` (:data:`WORLDS`). Raises ValueError for an unknown name."""
+    if name not in WORLDS:
+        raise ValueError(f"unknown world {name!r}; expected one of {sorted(WORLDS)}")
+    return WORLDS[name]()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,21 +189,6 @@ class PlacedObject:
 
 
 @dataclasses.dataclass(frozen=True)
-class Appearance:
-    """Randomized looks: table and floor colours and textures, lights, headlight, sky."""
-
-    table_rgb: tuple[float, float, float]
-    table_rgb2: tuple[float, float, float]
-    table_texture: str
-    floor_rgb: tuple[float, float, float]
-    floor_rgb2: tuple[float, float, float]
-    wall_rgb: tuple[float, float, float]
-    lights: tuple[tuple[tuple[float, float, float], tuple[float, float, float], float], ...]  # (pos, dir, diffuse)
-    ambient: float
-    headlight: float
-
-
-@dataclasses.dataclass(frozen=True)
 class Scene:
     """A sampled scene: everything needed to build and render it.
 
@@ -182,6 +201,8 @@ class Scene:
       config: the SceneConfig used.
       hand_xml: optional standalone MJCF of a hand attached to the wrist mount (root = first worldbody body).
       arm_qpos: [6] wrist mount joint values (see :data:`ARM_JOINTS`) used when a hand is attached.
+      distractors: shapes on the table that are no object (:mod:`jaxhand.world.distractors`): rendered and
+        colliding, labelled background.
     """
 
     objects: tuple[PlacedObject, ...]
@@ -192,6 +213,7 @@ class Scene:
     config: SceneConfig
     hand_xml: str | None = None
     arm_qpos: tuple[float, ...] = (0.0,) * 6
+    distractors: tuple[Distractor, ...] = ()
 
     @property
     def xml(self) -> str:
@@ -254,9 +276,11 @@ def _camera_pose(rng: np.random.Generator, cfg: SceneConfig, view, objs) -> np.n
 def _place_objects(rng: np.random.Generator, cfg: SceneConfig, view_dir: np.ndarray) -> list[PlacedObject]:
     n = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
     wx, wy = cfg.workspace_half
+    r = cfg.randomization
     placed: list[PlacedObject] = []
     for i in range(n):
-        spec = sample_object(cfg.kinds[int(rng.integers(len(cfg.kinds)))], rng)
+        spec = sample_object(cfg.kinds[int(rng.integers(len(cfg.kinds)))], rng, colour_jitter=r.object_colour_jitter,
+                             p_random_colour=r.p_object_random_colour, texture_p=r.object_texture_p)
         mode = rng.choice(3, p=(cfg.p_touch, cfg.p_occlude, 1 - cfg.p_touch - cfg.p_occlude)) if placed else 2
         for _ in range(cfg.max_tries):
             yaw = _u(rng, (-math.pi, math.pi))
@@ -303,29 +327,9 @@ def _place_objects(rng: np.random.Generator, cfg: SceneConfig, view_dir: np.ndar
     return placed
 
 
-def _sample_appearance(rng: np.random.Generator, cfg: SceneConfig) -> Appearance:
-    woods = ((0.55, 0.38, 0.22), (0.75, 0.6, 0.42), (0.9, 0.9, 0.88), (0.35, 0.35, 0.38), (0.6, 0.65, 0.7))
-    base = np.clip(np.asarray(woods[int(rng.integers(len(woods)))]) + rng.normal(0, 0.04, 3), 0, 1)
-    table_texture = ("none", "gradient", "noise", "checker")[int(rng.choice(4, p=(0.4, 0.2, 0.3, 0.1)))]
-    floor = np.clip(rng.uniform(0.2, 0.6) + rng.normal(0, 0.06, 3), 0, 1)
-    wall = np.clip(rng.uniform(0.5, 0.95) + rng.normal(0, 0.05, 3), 0, 1)
-    n_lights = int(rng.integers(cfg.num_lights[0], cfg.num_lights[1] + 1))
-    lights = []
-    for _ in range(n_lights):
-        pos = np.array([_u(rng, (-1.2, 1.2)), _u(rng, (-1.2, 1.0)), _u(rng, (1.8, 2.8))])
-        target = np.array([_u(rng, (-0.2, 0.2)), _u(rng, (-0.2, 0.2)), cfg.table_height])
-        d = (target - pos) / np.linalg.norm(target - pos)
-        lights.append((tuple(pos.tolist()), tuple(d.tolist()), _u(rng, (0.35, 0.8))))
-    return Appearance(
-        table_rgb=tuple(base.tolist()), table_rgb2=tuple(np.clip(base * 0.75, 0, 1).tolist()),
-        table_texture=table_texture, floor_rgb=tuple(floor.tolist()),
-        floor_rgb2=tuple(np.clip(floor * 0.7, 0, 1).tolist()), wall_rgb=tuple(wall.tolist()),
-        lights=tuple(lights), ambient=_u(rng, (0.15, 0.35)), headlight=_u(rng, (0.1, 0.35)))
-
-
 def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, hand_xml: str | None = None,
                  arm_qpos=None) -> Scene:
-    """Draws a random scene (objects, camera, looks) from ``rng``.
+    """Draws a random scene (objects, camera, looks, distractors) from ``rng``.
 
     Args:
       rng: NumPy generator; the scene is a deterministic function of its state.
@@ -343,7 +347,9 @@ def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, ha
     view = _sample_view(rng, cfg)
     objs = _place_objects(rng, cfg, _view_dir(view[2]))
     T = _camera_pose(rng, cfg, view, objs)
-    app = _sample_appearance(rng, cfg)
+    app = sample_appearance(rng, cfg)
+    distractors = sample_distractors(rng, cfg.randomization, cfg.table_height, cfg.table_half_size,
+                                     cfg.workspace_half, [(o.pos[:2], _radius(o.spec)) for o in objs], cfg.max_tries)
     if arm_qpos is None:
         base = np.asarray(cfg.arm_base)
         goal = np.array([_u(rng, (-0.25, 0.25)), _u(rng, (-0.15, 0.2)), cfg.table_height + _u(rng, (0.15, 0.3))])
@@ -352,20 +358,23 @@ def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, ha
     if len(arm) != 6 or not all(math.isfinite(v) for v in arm):
         raise ValueError(f"arm_qpos must be 6 finite numbers, got {arm_qpos!r}")
     return Scene(objects=tuple(objs), camera_pose=T, intrinsics=cfg.camera.intrinsics(),
-                 table_z=cfg.table_height, appearance=app, config=cfg, hand_xml=hand_xml, arm_qpos=arm)
+                 table_z=cfg.table_height, appearance=app, config=cfg, hand_xml=hand_xml, arm_qpos=arm,
+                 distractors=distractors)
 
 
 def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearance: Appearance | None = None,
-               hand_xml: str | None = None, arm_qpos=(0.0,) * 6) -> Scene:
-    """A scene with given objects (PlacedObject sequence) and T_world_cam [4, 4] (OpenCV axes), e.g. for
-    tests or a fixed demo. Looks default to a plain grey table and one light.
-    Raises ValueError on duplicate object names or a bad pose."""
+               hand_xml: str | None = None, arm_qpos=(0.0,) * 6, distractors=()) -> Scene:
+    """A scene with given objects (PlacedObject sequence), T_world_cam [4, 4] (OpenCV axes) and optional
+    distractors (:class:`jaxhand.world.distractors.Distractor` sequence), e.g. for tests or a fixed demo. Looks
+    default to a plain grey table and one light.
+    Raises ValueError on duplicate object or distractor names or a bad pose."""
     cfg = default_config() if cfg is None else cfg
     cfg.validate()
     objects = tuple(objects)
-    names = [o.name for o in objects]
+    distractors = tuple(distractors)
+    names = [o.name for o in objects] + [d.name for d in distractors]
     if len(set(names)) != len(names):
-        raise ValueError(f"object names must be unique, got {names}")
+        raise ValueError(f"object and distractor names must be unique, got {names}")
     T = np.asarray(camera_pose, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"camera_pose must be a finite [4, 4], got shape {T.shape}")
@@ -375,7 +384,7 @@ def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearan
                                 lights=(((0.3, -0.6, 2.5), (-0.1, 0.25, -0.96), 0.6),), ambient=0.3, headlight=0.3)
     return Scene(objects=objects, camera_pose=T, intrinsics=cfg.camera.intrinsics(), table_z=cfg.table_height,
                  appearance=appearance, config=cfg, hand_xml=hand_xml,
-                 arm_qpos=tuple(float(v) for v in arm_qpos))
+                 arm_qpos=tuple(float(v) for v in arm_qpos), distractors=distractors)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -426,16 +435,20 @@ def scene_xml(scene: Scene) -> str:
     extent = 2.0
     W, H = c.width, c.height
     shadow = "true" if cfg.shadows else "false"
-    lights = "".join(f'<light name="light{i}" pos="{_f(p)}" dir="{_f(d)}" diffuse="{_f([df] * 3)}" '
-                     f'specular="0.1 0.1 0.1" castshadow="{shadow}"/>' for i, (p, d, df) in enumerate(app.lights))
+    tints = app.light_rgb or ((1.0, 1.0, 1.0),) * len(app.lights)
+    lights = "".join(f'<light name="light{i}" pos="{_f(p)}" dir="{_f(d)}" diffuse="{_f([df * k for k in rgb])}" '
+                     f'specular="0.1 0.1 0.1" castshadow="{shadow}"/>'
+                     for i, ((p, d, df), rgb) in enumerate(zip(app.lights, tints)))
     T = scene.camera_pose
     cam_xml = (f'<camera name="{CAMERA_NAME}" pos="{_f(T[:3, 3])}" xyaxes="{_f(cam.mujoco_xyaxes(T))}" '
                f'fovy="{c.fovy_deg:.6g}"/>')
     legs = "".join(f'<geom name="table_leg{k}" type="box" size="0.025 0.025 {(tz - 2 * th) / 2:.6g}" '
                    f'pos="{sx * (hx - 0.05):.6g} {sy * (hy - 0.05):.6g} {(tz - 2 * th) / 2:.6g}" material="table_mat" '
                    'contype="0" conaffinity="0"/>' for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))))
-    assets = "\n".join(object_asset_xml(o.spec, o.name) for o in scene.objects)
-    bodies = "\n".join(object_body_xml(o.spec, o.name, o.pos, o.quat) for o in scene.objects)
+    assets = "\n".join([object_asset_xml(o.spec, o.name) for o in scene.objects]
+                       + [distractor_asset_xml(d) for d in scene.distractors])
+    bodies = "\n".join([object_body_xml(o.spec, o.name, o.pos, o.quat) for o in scene.objects]
+                       + [distractor_body_xml(d) for d in scene.distractors])
     arm = _arm_xml(cfg) if scene.hand_xml is not None else ""
     actuators = f"<actuator>{_arm_actuators()}</actuator>" if scene.hand_xml is not None else ""
     return f"""<mujoco model="tabletop">
@@ -452,7 +465,7 @@ def scene_xml(scene: Scene) -> str:
   <texture name="sky" type="skybox" builtin="gradient" rgb1="{_f(app.wall_rgb)}" rgb2="{_f(np.asarray(app.wall_rgb) * 0.6)}" width="64" height="64"/>
   {_tex_xml("table_tex", app.table_texture, app.table_rgb, app.table_rgb2)}
   <material name="table_mat" texture="table_tex" texrepeat="3 3" specular="0.2" shininess="0.2"/>
-  {_tex_xml("floor_tex", "checker", app.floor_rgb, app.floor_rgb2, size=128)}
+  {_tex_xml("floor_tex", app.floor_texture, app.floor_rgb, app.floor_rgb2, size=128)}
   <material name="floor_mat" texture="floor_tex" texrepeat="8 8" specular="0.05"/>
   <material name="wall_mat" rgba="{_f(app.wall_rgb)} 1" specular="0"/>
 {assets}
