@@ -39,6 +39,15 @@ def _render_dataset_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=int, nargs=2, default=None, metavar=("MIN", "MAX"),
                    help="objects per scene (default 2 6)")
     p.add_argument("--no-shadows", action="store_true", help="render without shadows (faster)")
+    from jaxhand.world.scene import WORLDS
+
+    p.add_argument("--world", choices=sorted(WORLDS), default="default",
+                   help="scene preset (jaxhand.world.scene.WORLDS). default: the world of tabletop-v1. randomized: "
+                        "varies what a detector must not rely on: tables and objects of any colour a third of the "
+                        "time, textured and coloured floors and walls, 1-4 lights of 2700-9000 K over wider "
+                        "positions and intensities, 0-5 distractor shapes of no class (labelled background) on the "
+                        "table; its ranges: jaxhand.world.randomization.RANDOMIZED, README's table, meta.json "
+                        "(default: %(default)s)")
     add_sensor_option(p, "kinect_v2")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -77,7 +86,7 @@ def _render_dataset_run(args: argparse.Namespace) -> int:
     from jaxhand.perception import dataset
     from jaxhand.world import scene
 
-    sc = scene.default_config()
+    sc = scene.world_config(args.world)
     if args.objects is not None:
         sc = dataclasses.replace(sc, num_objects=tuple(args.objects))
     if args.no_shadows:

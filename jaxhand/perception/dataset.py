@@ -6,6 +6,7 @@ Layout under the output directory ``DIR``::
     depth/000123.png         uint16 z-depth in millimetres, 0 = no reading   (depth_format "png16", default)
     depth/000123.npy         float32 z-depth in metres, 0 = no reading      (depth_format "npy")
     camera/000123.json       intrinsics, T_world_cam (OpenCV axes), table height, the objects' ground truth
+                             (and ``distractors``, when the scene has any)
     annotations/train.json   COCO detection files; ``file_name`` is relative to DIR/images
     annotations/val.json
     annotations/test.json
@@ -19,7 +20,12 @@ Boxes are the visible projection of each object (segmentation render, geoms -> o
 projection of the object's own geometry so that stray labels of an OpenGL implementation cannot stretch a
 box: :func:`confine_to_projection`), xyxy turned into COCO ``[x, y, w, h]`` pixels; ``area`` is the visible pixel count and ``segmentation`` its RLE; ``iscrowd``
 is 0; categories are :data:`jaxhand.world.objects.CLASSES` with ids 1..K. Objects with fewer than ``min_area``
-visible pixels get no annotation (they stay in the camera JSON with ``annotated: false``).
+visible pixels get no annotation (they stay in the camera JSON with ``annotated: false``). Distractors
+(:mod:`jaxhand.world.distractors`, ``SceneConfig.randomization.num_distractors``) are background: no annotation,
+no object label, and the object pixels they hide are not the object's.
+
+What the scenes vary is ``DatasetConfig.scene`` (:mod:`jaxhand.world.scene`'s ``WORLDS``: ``default``, the world of
+``tabletop-v1``, or ``randomized``, for training a detector on what it must not rely on); meta.json records it whole.
 
 Determinism: scene ``i`` is drawn from ``numpy.random.default_rng([seed, i])``, and the split of the
 indices from ``default_rng([seed, 2**32 - 1])``; the files do not depend on the number of workers.
@@ -52,7 +58,8 @@ class DatasetConfig:
       split_fractions: (train, val, test) fractions, summing to 1.
       min_area: fewest visible pixels for an object to be annotated.
       depth_format: "png16" (uint16 millimetres) or "npy" (float32 metres).
-      scene: SceneConfig the scenes are drawn from (its camera size is replaced by height / width).
+      scene: SceneConfig the scenes are drawn from (its camera size is replaced by height / width); e.g.
+        ``jaxhand.world.scene.world_config("randomized")``.
       sensor: name of the sensor preset (:data:`jaxhand.world.sensor.PRESETS`); "ideal" (the library's
         default, today's frames bit for bit) or "kinect_v2" (``render-dataset``'s default).
     """
@@ -81,6 +88,7 @@ class DatasetConfig:
         if self.min_area < 1:
             raise ValueError(f"min_area must be >= 1, got {self.min_area}")
         sensor_model.preset(self.sensor)
+        self.scene_config().validate()
 
     def scene_config(self) -> S.SceneConfig:
         cam = dataclasses.replace(self.scene.camera, height=int(self.height), width=int(self.width))
@@ -195,6 +203,8 @@ def render_item(index: int, cfg: DatasetConfig, out_dir: str) -> dict:
               "camera_convention": "opencv (x right, y down, z forward); T_world_cam maps camera to world",
               "table_z": sc.table_z, "seed": [int(cfg.seed), int(index)], "sensor": out.sensor,
               "registration_px": list(out.registration_px), "objects": objects}
+    if sc.distractors:
+        camera["distractors"] = [d.to_dict() for d in sc.distractors]
     with open(os.path.join(out_dir, "camera", stem + ".json"), "w") as f:
         json.dump(camera, f, indent=1)
     return {"index": index, "file_name": stem + ".png", "width": int(cfg.width), "height": int(cfg.height),
