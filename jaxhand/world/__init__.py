@@ -1,6 +1,7 @@
 """The simulated world: objects on the table (:mod:`.objects`), pinhole RGB-D camera geometry (:mod:`.camera`),
-the hand as MJCF (:mod:`.mjcf`), the rendered tabletop scene (:mod:`.scene`) and the RGB-D sensor that
-reports it (:mod:`.sensor`: ideal or Kinect v2).
+the hand as MJCF (:mod:`.mjcf`), the rendered tabletop scene (:mod:`.scene`; its looks' ranges in
+:mod:`.randomization`, shapes of no class in :mod:`.distractors`) and the RGB-D sensor that reports it
+(:mod:`.sensor`: ideal or Kinect v2).
 
 Imports only :mod:`jaxhand.kinematics` of jaxhand.
 """
