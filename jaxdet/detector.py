@@ -16,8 +16,12 @@ The host does only what must happen there, and overlaps it with the device, as t
 does (``jaxdet.data.loader``):
 - decoding (for paths) and the OpenCV resize run on uint8 in a pool of threads (OpenCV releases the GIL),
   ahead of the batch that needs them;
-- the batch travels as uint8 (a quarter of float32's bytes) and is normalized on the device
+- the images travel as uint8 (a quarter of float32's bytes) and are normalized on the device
   (:func:`jaxdet.data.loader.normalize_on_device`, equal to the host's ``transforms.normalize``);
+- with ``upload="per_image"`` (the default) each padded image is copied to the device by the thread that
+  prepared it and the batch is stacked there, so neither the batch's host copy nor its host-to-device copy
+  runs on the thread that dispatches; ``upload="batch"`` assembles the uint8 batch on the host and copies it
+  once (the same detections: the device sees the same bytes);
 - a batch is dispatched before the previous one's results are fetched (JAX dispatch is asynchronous), so the
   device computes batch k while the host unpacks batch k - 1 and assembles batch k + 1.
 """
@@ -62,19 +66,25 @@ class Detector:
       score_threshold: drop detections scoring below it in ``detect`` (default: keep all the model returns).
       threads: host threads that decode and resize images.
       prefetch: batches prepared ahead of the one on the device.
+      upload: "per_image" (each prepared image copied to the device from its host thread, the batch stacked
+        on the device) or "batch" (the batch assembled on the host, one copy).
     Raises ValueError for a class-name count that does not match the model, a bad batch size, thread or
-    prefetch count.
+    prefetch count, or an unknown upload.
     """
 
     def __init__(self, model, class_names: Sequence[str], *, batch_size: int = 1, min_size: int | None = None,
                  max_size: int | None = None, buckets: Sequence[tuple[int, int]] | None = None,
-                 score_threshold: float = 0.0, threads: int = 4, prefetch: int = 2):
+                 score_threshold: float = 0.0, threads: int = 4, prefetch: int = 2, upload: str = "per_image"):
         names = [str(n) for n in class_names]
         if len(names) != model.num_classes:
             raise ValueError(f"{len(names)} class names for a model with num_classes={model.num_classes}")
         for key, v in (("batch_size", batch_size), ("threads", threads), ("prefetch", prefetch)):
             if int(v) < 1:
                 raise ValueError(f"{key} must be >= 1, got {v}")
+        if upload not in ("per_image", "batch"):
+            raise ValueError(f"upload must be 'per_image' or 'batch', got {upload!r}")
+        self.upload = upload
+        self._blanks: dict[tuple, jax.Array] = {}
         cfg = model.config
         self.model = model
         self.class_names = names
@@ -94,6 +104,8 @@ class Detector:
         self._state = cast_for_inference(model)
 
         def run(state, images_u8, image_hw):
+            if isinstance(images_u8, (tuple, list)):  # upload="per_image": B device images [Hb, Wb, 3]
+                images_u8 = jnp.stack(images_u8)
             self.traces[tuple(images_u8.shape[:3])] += 1  # Python side effect: runs once per trace
             images = normalize_on_device(images_u8, image_hw)
             return nnx.merge(self._graphdef, state).detect_batch(images, image_hw)
@@ -174,12 +186,14 @@ class Detector:
 
     def _prepare_one(self, item) -> tuple:
         """(index, image or path) -> (uint8 [Hb, Wb, 3] padded, scale, valid (h, w), original (H, W), index);
-        runs on a host thread."""
+        runs on a host thread. With ``upload="per_image"`` the padded image is already a device array."""
         i, im = item
         if isinstance(im, (str, os.PathLike)):
             im = load_image(os.fspath(im))
         im = T.check_image(im, f"images[{i}]")
         padded, scale, hw = resize_pad_uint8(im, self.min_size, self.max_size, self.buckets)
+        if self.upload == "per_image":
+            padded = jax.device_put(padded)
         return padded, scale, hw, im.shape[:2], i
 
     def _bucket_batches(self, prepared: Iterator[tuple]) -> Iterator[list[tuple]]:
@@ -204,13 +218,23 @@ class Detector:
             yield pending[key]
 
     def _dispatch(self, batch: list[tuple]) -> tuple:
-        """Sends one padded uint8 batch to the device and starts the call; returns without waiting."""
+        """Sends one padded uint8 batch to the device and starts the call; returns without waiting. A partial
+        batch is filled with zero images (their detections are dropped by ``_finish``)."""
         bh, bw = batch[0][0].shape[:2]
-        images = np.zeros((self.batch_size, bh, bw, 3), np.uint8)
         hw = np.tile(np.asarray([[bh, bw]], np.float32), (self.batch_size, 1))
         for j, p in enumerate(batch):
-            images[j], hw[j] = p[0], p[2]
-        out = self._run(self._state, jnp.asarray(images), jnp.asarray(hw))
+            hw[j] = p[2]
+        if self.upload == "per_image":
+            key = (bh, bw)
+            if key not in self._blanks:
+                self._blanks[key] = jax.device_put(np.zeros((bh, bw, 3), np.uint8))
+            images = tuple(p[0] for p in batch) + (self._blanks[key],) * (self.batch_size - len(batch))
+        else:
+            images = np.zeros((self.batch_size, bh, bw, 3), np.uint8)
+            for j, p in enumerate(batch):
+                images[j] = p[0]
+            images = jnp.asarray(images)
+        out = self._run(self._state, images, jnp.asarray(hw))
         for leaf in jax.tree.leaves(out):
             leaf.copy_to_host_async()
         return out, batch

@@ -71,6 +71,18 @@ def test_single_image_and_batch_agree_with_direct_model_call(model, detector):
         np.testing.assert_allclose(out["scores"], one["scores"], rtol=1e-4, atol=1e-5)
 
 
+def test_per_image_and_batch_upload_give_bitwise_equal_detections(model):
+    """upload="per_image" (the default: each image copied to the device by its host thread, stacked there) and
+    upload="batch" (one host-assembled copy) feed the model the same bytes, a partial last batch included."""
+    imgs = [image(300, 400, 20), image(400, 300, 21), image(240, 330, 22), image(90, 120, 23), image(200, 260, 24)]
+    got = {u: jaxdet.Detector(model, NAMES, batch_size=2, upload=u).detect(imgs) for u in ("per_image", "batch")}
+    for a, b in zip(got["per_image"], got["batch"]):
+        for k in ("boxes", "scores", "labels"):
+            np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(ValueError, match="upload must be"):
+        jaxdet.Detector(model, NAMES, upload="pinned")
+
+
 def test_bf16_detector_holds_bf16_weights_with_bitwise_equal_detections():
     """A bfloat16 model's Detector stores its conv / linear weights in bfloat16 (cast once, not per call) and
     returns exactly the float32-parameter model's detections; the caller's model keeps float32."""

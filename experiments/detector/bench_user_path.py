@@ -10,6 +10,8 @@ Rows (images/s unless named otherwise; random weights, the class predictor biase
   before the previous one is waited for (the headline rate of ``bench_detector.py``);
 - ``user_list``: ``Detector(batch_size=B).detect(list of n uint8 [H, W, 3] images)``, the images in host
   memory, results fetched to NumPy (the call a user makes);
+- ``user_list_batch_upload``: the same with ``upload="batch"`` (the uint8 batch assembled on the host and
+  copied once, on the dispatching thread) instead of the default ``upload="per_image"``;
 - ``user_stream_mixed``: ``Detector.detect_stream`` over n images of four sizes in an interleaved order
   (600 x 1000, 1000 x 600, 480 x 640, 600 x 800);
 - ``host_float_sync``: the form the user path had before: normalize to float32 on the host, copy, wait for
@@ -90,6 +92,9 @@ def run_jax(res):
     same = images([(H, W)] * N)
     res["user_list"] = rate(lambda: det.detect(same), N, reps)
     emit(kind="result", row="user_list", img_per_s=res["user_list"], image=[H, W])
+    det_batch = jaxdet.Detector(model, names, batch_size=B, upload="batch")
+    res["user_list_batch_upload"] = rate(lambda: det_batch.detect(same), N, reps)
+    emit(kind="result", row="user_list_batch_upload", img_per_s=res["user_list_batch_upload"], image=[H, W])
     mixed = images([MIXED[i % len(MIXED)] for i in range(N)], seed=1)
     res["user_stream_mixed"] = rate(lambda: list(det.detect_stream(mixed)), N, reps)
     emit(kind="result", row="user_stream_mixed", img_per_s=res["user_stream_mixed"], sizes=MIXED)
