@@ -59,6 +59,22 @@ def test_verdict_rule():
     assert report._verdict([0.5], [0.4])[0].startswith("cannot tell")
 
 
+def test_paired_verdict_uses_per_seed_differences():
+    # The same three models under two test settings: seeds differ by 0.1, the settings by 0.01 on each seed.
+    a, b = [0.5, 0.6, 0.7], [0.49, 0.59, 0.69]
+    assert report._verdict(a, b)[0] == "cannot tell"          # unpaired: the seed spread swamps the difference
+    v, d, se = report._paired_verdict(a, b)
+    assert v == "holds" and abs(d - 0.01) < 1e-12 and se < 1e-12
+    assert report._paired_verdict(b, a)[0] == "does not hold"
+    v, d, se = report._paired_verdict([0.61, 0.62, 0.60], [0.60, 0.615, 0.59])
+    diffs = [0.01, 0.005, 0.01]                                 # by hand: mean, sample sd / sqrt(3)
+    mean = sum(diffs) / 3
+    sd = (sum((x - mean) ** 2 for x in diffs) / 2) ** 0.5
+    assert v == "holds" and abs(d - mean) < 1e-12 and abs(se - sd / 3 ** 0.5) < 1e-12
+    assert report._paired_verdict([0.6, 0.6, 0.6], [0.61, 0.59, 0.6])[0] == "cannot tell"
+    assert report._paired_verdict([0.5], [0.4])[0].startswith("cannot tell")
+
+
 def test_compare_annotations_against_numpy_masks():
     """Two renders' labels of one object: box difference, area difference and mask IoU equal a NumPy count
     of the masks' pixels; an object labelled in one render only is named."""

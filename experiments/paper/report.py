@@ -1,13 +1,18 @@
 """Collects the paper study's cells into ``summary.json``, ``docs/paper_results.md`` and Figure 5.
 
-    python experiments/paper/report.py --runs RUNS --benchmark BENCHMARK.json [--cpu-timing CPU.json]
-        [--out experiments/results/paper] [--doc docs/paper_results.md]
+    python experiments/paper/report.py --runs RUNS --benchmark BENCHMARK.json [--gpu-timing GPU.json]
+        [--cpu-timing CPU.json] [--out experiments/results/paper] [--doc docs/paper_results.md]
+
+``--gpu-timing`` and ``--cpu-timing`` are ``study.py --time-here`` outputs (one process alone on the machine);
+without ``--gpu-timing`` the GPU column is each cell's own timing, taken while other cells shared the card.
 
 Every number is a mean +- standard deviation over the training seeds of a variant (the seeds are listed);
 a claim of the paper "holds" when our difference has the paper's sign and is at least twice its standard
 error over seeds (sqrt(s1^2/n1 + s2^2/n2)), "does not hold" when it is that large with the other sign, and
-"cannot tell" otherwise. The soft-NMS against hard-NMS claim is judged by the paired bootstrap over test
-images (95% interval excluding 0) on each seed's model.
+"cannot tell" otherwise. Comparisons of one trained model under two test settings (Table 3's proposal counts,
+AR@100 of soft against hard NMS) are paired by seed: the mean of the per-seed differences against twice its
+standard error. The soft-NMS against hard-NMS AP claim is judged by the paired bootstrap over test images (95%
+interval excluding 0) on each seed's model.
 """
 from __future__ import annotations
 
@@ -16,6 +21,7 @@ import glob
 import json
 import math
 import os
+import shutil
 import sys
 
 import numpy as np
@@ -75,7 +81,23 @@ def _verdict(a: list[float], b: list[float], sign: int = 1) -> tuple[str, float,
     return "cannot tell", d, se
 
 
-def table4(cells, cpu_timing: dict) -> list[dict]:
+def _paired_verdict(a: list[float], b: list[float], sign: int = 1) -> tuple[str, float, float]:
+    """(verdict, mean of a_i - b_i, its standard error) for the claim sign * (a - b) > 0, where a_i and b_i are
+    the same seed's model under two test settings."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    if d.size < 2:
+        return "cannot tell (fewer than 2 seeds)", float(d.mean()) if d.size else float("nan"), float("nan")
+    m, se = float(d.mean()), float(d.std(ddof=1) / math.sqrt(d.size))
+    if sign * m > 2 * se:
+        return "holds", m, se
+    if -sign * m > 2 * se:
+        return "does not hold", m, se
+    return "cannot tell", m, se
+
+
+def table4(cells, cpu_timing: dict, gpu_timing: dict | None = None) -> list[dict]:
+    """One row per variant; ``gpu_timing`` ({variant: ms}, one process alone on the card) replaces the cells'
+    own GPU timings (taken while other cells shared the card) when given."""
     rows = []
     for v in S.VARIANTS:
         if v not in cells:
@@ -88,7 +110,9 @@ def table4(cells, cpu_timing: dict) -> list[dict]:
                      "ap75": [x["AP75"] for x in m], "ap_small": [x["APS"] for x in m],
                      "ap_small_subset": [x["AP"] for x in small], "ar100": [x["AR100"] for x in m],
                      "params": rs[0]["params"], "model_mb": rs[0]["model_bytes"] / 2**20,
-                     "gpu_ms_per_image": [r["ms_per_image_batch1"] for r in rs], "gpu": rs[0]["device"],
+                     "gpu_ms_per_image": ([gpu_timing[v]] if gpu_timing and v in gpu_timing
+                                          else [r["ms_per_image_batch1"] for r in rs]),
+                     "gpu_ms_shared_card": [r["ms_per_image_batch1"] for r in rs], "gpu": rs[0]["device"],
                      "cpu_ms_per_image": cpu_timing.get(v), "per_class_ap": {
                          k: [r["nms"][S.DEFAULT_NMS]["all"]["per_class_ap"][k] for r in rs]
                          for k in rs[0]["nms"][S.DEFAULT_NMS]["all"]["per_class_ap"]}})
@@ -216,9 +240,15 @@ def _claims(summary) -> list[tuple[str, str, str]]:
     cmp("c4c5_2fc_s8", "c4c5_2fc_s16", "ap", "upsampling conv5_3 (stride 8, the paper) beats pooling conv4_3 (stride 16)")
     cmp("c4c5_fullyconv_s8", "c4c5_2fc_s8", "ap50", "a fully convolutional head matches 2fc (Table 4: AP50 53.8 vs 53.6)")
     if "c4c5_fullyconv_s8" in by and "c4c5_2fc_s8" in by:
-        v, d, se = _verdict(by["c4c5_2fc_s8"]["gpu_ms_per_image"], by["c4c5_fullyconv_s8"]["gpu_ms_per_image"])
-        rows.append(("the fully convolutional head is faster than 2fc (Table 4: 2.83 vs 3.02 s/img)",
-                     f"GPU ms/img 2fc - fullyconv = {d:+.2f} (s.e. {se:.2f})", v))
+        a, b = by["c4c5_2fc_s8"]["gpu_ms_per_image"], by["c4c5_fullyconv_s8"]["gpu_ms_per_image"]
+        if len(a) == 1 and len(b) == 1:  # one timing each (median of repeats, one process alone on the card)
+            d = a[0] - b[0]
+            v = "holds" if d > 0.05 * a[0] else ("does not hold" if d < -0.05 * a[0] else "cannot tell (within 5%)")
+            m = f"GPU ms/img 2fc {a[0]:.2f}, fullyconv {b[0]:.2f} (one process alone on the card)"
+        else:
+            v, d, se = _verdict(a, b)
+            m = f"GPU ms/img 2fc - fullyconv = {d:+.2f} (s.e. {se:.2f}; cells sharing the card)"
+        rows.append(("the fully convolutional head is faster than 2fc (Table 4: 2.83 vs 3.02 s/img)", m, v))
     for small, what in (("c4c5_1fc_s8", "one fc layer"), ("c4c5_2fc_s8_half_width", "half the width"),
                         ("c4c5_2fc_s8_no_conv5_3", "conv5_3 removed")):
         if small in by and "c4c5_2fc_s8" in by:
@@ -227,10 +257,19 @@ def _claims(summary) -> list[tuple[str, str, str]]:
                          f"params {by[small]['params']:,} vs {by['c4c5_2fc_s8']['params']:,}; AP {d:+.3f} (s.e. {se:.3f})",
                          "does not hold" if v == "does not hold" else "holds (no AP loss beyond 2 s.e.)"))
     t3 = {r["proposals"]: r for r in summary["table3"]}
-    if 2000 in t3 and 1000 in t3:
-        v, d, se = _verdict(t3[2000]["ap_per_seed"], t3[1000]["ap_per_seed"])
-        rows.append(("more test proposals give a higher AP (Table 3: 0.428 at 2000, 0.340 at 1000)",
-                     f"AP(2000) - AP(1000) = {d:+.4f} (s.e. {se:.4f})", v))
+    for lo in (1000, 100):
+        if 2000 in t3 and lo in t3:
+            v, d, se = _paired_verdict(t3[2000]["ap_per_seed"], t3[lo]["ap_per_seed"])
+            rows.append((f"more test proposals give a higher AP (Table 3: 0.428 at 2000, 0.340 at 1000; here 2000 "
+                         f"against {lo})", f"AP(2000) - AP({lo}) = {d:+.4f} (paired s.e. {se:.4f})", v))
+    nms = {(r["setting"], r["subset"]): r for r in summary["nms"]}
+    for subset in ("all", "dense"):
+        a, b = nms.get((S.DEFAULT_NMS, subset)), nms.get((S.HARD_REF, subset))
+        if a and b:
+            v, d, se = _paired_verdict(a["ar100_per_seed"], b["ar100_per_seed"])
+            rows.append((f"soft-NMS (T=0.3) recalls more objects than hard NMS (T=0.5) on `{subset}` images "
+                         "(the paper's Figures 6-7: neighbours no longer suppressed)",
+                         f"AR@100 soft - hard = {d:+.4f} (paired s.e. {se:.4f})", v))
     for sv in summary["soft_vs_hard"]:
         lo_all = all(b["ci95"][0] > 0 for b in sv["per_seed"])
         hi_all = all(b["ci95"][1] < 0 for b in sv["per_seed"])
@@ -273,8 +312,15 @@ def write_doc(summary: dict, path: str, figure: str | None) -> None:
                  f"{r['params']:,} | {r['model_mb']:.1f} | {_ms(r['gpu_ms_per_image'])} | "
                  f"{f'{cpu:.0f}' if cpu else '-'} |")
     gpu = summary["table4"][0]["gpu"] if summary["table4"] else "-"
-    L += ["", f"GPU times: one image (batch 1, the whole detector, median of 20) on a {gpu}, several cells sharing",
-          "the card; CPU times: the same detectors with random weights on the CPU named in `cpu_timing`.", ""]
+    gt, ct = summary.get("gpu_timing") or {}, summary.get("cpu_timing") or {}
+    if gt:
+        L += ["", f"GPU times: one Kinect-sized frame (batch 1, the whole detector, median of 10, random weights: "
+              f"`study.py --time-here`) on an {gt.get('device', gpu)}, one process alone on the card."]
+    else:
+        L += ["", f"GPU times: one image (batch 1, the whole detector, median of 20) on a {gpu}, several cells "
+              "sharing the card."]
+    L += [f"CPU times: the same, on {ct.get('cores', '?')} cores of a {ct.get('cpu', '?')} CPU (`study.py --time-here`"
+          f" with JAX on the CPU).{' ' + ct['note'] if ct.get('note') else ''}" if ct else "CPU times: not measured.", ""]
     L += ["## Table 3: test proposals (the paper variant, trained with 2000 post-NMS proposals)", "",
           "| metric | " + " | ".join(f"ours {r['proposals']}" for r in summary["table3"]) + " | paper 2000 | paper 1800 | paper 1000 |",
           "|---|" + "---|" * (len(summary["table3"]) + 3)]
@@ -313,7 +359,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True)
     ap.add_argument("--benchmark", required=True, help="benchmark.py's JSON output for the data the cells used")
-    ap.add_argument("--cpu-timing", help="cpu_timing.py's JSON output")
+    ap.add_argument("--gpu-timing", help="study.py --time-here's JSON output on the GPU (one process alone)")
+    ap.add_argument("--cpu-timing", help="study.py --time-here's JSON output on the CPU")
+    ap.add_argument("--pictures", type=int, default=3,
+                    help="dense soft-vs-hard pictures of the paper variant's first seed copied beside the doc")
     ap.add_argument("--out", default="experiments/results/paper")
     ap.add_argument("--doc", default="docs/paper_results.md")
     ap.add_argument("--note", default="", help="a paragraph under the title (what the cells are, what is missing)")
@@ -326,20 +375,31 @@ def main(argv=None) -> int:
     if a.cpu_timing:
         with open(a.cpu_timing) as f:
             cpu = json.load(f)
-    t4 = table4(cells, cpu.get("ms_per_image", {}))
+    gpu = {}
+    if a.gpu_timing:
+        with open(a.gpu_timing) as f:
+            gpu = json.load(f)
+    t4 = table4(cells, cpu.get("ms_per_image", {}), gpu.get("ms_per_image"))
     recipe = S.RECIPES[bench.get("scale", "gpu")]
     if a.recipe:
         with open(a.recipe) as f:
             recipe = json.load(f)
     summary = {"benchmark": bench, "recipe": recipe, "note": a.note, "table4": t4,
                "table3": table3(cells), "nms": nms_rows(cells), "soft_vs_hard": soft_vs_hard(cells),
-               "cpu_timing": cpu, "paper_variant": S.PAPER_VARIANT}
+               "cpu_timing": cpu, "gpu_timing": gpu, "paper_variant": S.PAPER_VARIANT}
     if t4:
         summary["best_variant"] = max(t4, key=lambda r: np.mean(r["ap"]))["variant"]
     os.makedirs(a.out, exist_ok=True)
     with open(os.path.join(a.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     fig = figure5(t4, os.path.join(a.out, "figure5_per_class_ap.png"))
+    seeds = sorted(cells.get(S.PAPER_VARIANT, {}))
+    if seeds:  # the seed's Figures 6-7: the same dense test images under hard and soft NMS
+        src = S.cell_dir(a.runs, S.PAPER_VARIANT, seeds[0])
+        for k in range(a.pictures):
+            p = os.path.join(src, f"dense_soft_vs_hard_{k}.png")
+            if os.path.isfile(p):
+                shutil.copyfile(p, os.path.join(os.path.dirname(os.path.abspath(a.doc)), f"paper_dense_soft_vs_hard_{k}.png"))
     write_doc(summary, a.doc, fig)
     print(json.dumps({"cells": {v: sorted(c) for v, c in cells.items()}, "figure5": fig}))
     return 0
