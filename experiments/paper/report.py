@@ -319,8 +319,8 @@ def write_doc(summary: dict, path: str, figure: str | None) -> None:
     else:
         L += ["", f"GPU times: one image (batch 1, the whole detector, median of 20) on a {gpu}, several cells "
               "sharing the card."]
-    L += [f"CPU times: the same, on {ct.get('cores', '?')} cores of a {ct.get('cpu', '?')} CPU (`study.py --time-here`"
-          f" with JAX on the CPU).{' ' + ct['note'] if ct.get('note') else ''}" if ct else "CPU times: not measured.", ""]
+    L += [f"CPU times: the same with JAX on the CPU ({ct.get('cores', '?')} cores; {ct.get('cpu', '?')})."
+          f"{' ' + ct['note'] if ct.get('note') else ''}" if ct else "CPU times: not measured.", ""]
     L += ["## Table 3: test proposals (the paper variant, trained with 2000 post-NMS proposals)", "",
           "| metric | " + " | ".join(f"ours {r['proposals']}" for r in summary["table3"]) + " | paper 2000 | paper 1800 | paper 1000 |",
           "|---|" + "---|" * (len(summary["table3"]) + 3)]
