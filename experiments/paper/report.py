@@ -46,7 +46,8 @@ PAPER_TABLE3 = {  # proposals -> metrics (AP, AP50, AP75, APS, APM, APL, ARS, AR
     1800: [0.420, 0.579, 0.453, 0.237, 0.421, 0.490, 0.438, 0.586, 0.647],
     1000: [0.340, 0.465, 0.380, 0.172, 0.290, 0.383, 0.391, 0.520, 0.578],
 }
-TABLE3_KEYS = ("AP", "AP50", "AP75", "APS", "APM", "APL", "ARS", "ARM", "ARL")
+TABLE3_KEYS = ("AP", "AP50", "AP75", "APS", "APM", "APL", "ARS", "ARM", "ARL")  # the paper's Table 3 columns
+COCO_KEYS = ("AP", "AP50", "AP75", "APS", "APM", "APL", "AR1", "AR10", "AR100", "ARS", "ARM", "ARL")
 
 
 def load_cells(runs: str) -> dict[str, dict[int, dict]]:
@@ -322,11 +323,14 @@ def write_doc(summary: dict, path: str, figure: str | None) -> None:
     L += [f"CPU times: the same with JAX on the CPU ({ct.get('cores', '?')} cores; {ct.get('cpu', '?')})."
           f"{' ' + ct['note'] if ct.get('note') else ''}" if ct else "CPU times: not measured.", ""]
     L += ["## Table 3: test proposals (the paper variant, trained with 2000 post-NMS proposals)", "",
+          f"The paper's variant (`{S.PAPER_VARIANT}`, fixed before the study), not the best one on our data; the 12 "
+          "COCO metrics (the paper's table has 9).", "",
           "| metric | " + " | ".join(f"ours {r['proposals']}" for r in summary["table3"]) + " | paper 2000 | paper 1800 | paper 1000 |",
           "|---|" + "---|" * (len(summary["table3"]) + 3)]
-    for i, k in enumerate(TABLE3_KEYS):
+    for k in COCO_KEYS:
+        paper = [f"{PAPER_TABLE3[n][TABLE3_KEYS.index(k)]:.3f}" if k in TABLE3_KEYS else "-" for n in (2000, 1800, 1000)]
         L.append(f"| {k} | " + " | ".join(_ms(r[k.lower() + "_per_seed"]) for r in summary["table3"]) + " | "
-                 + " | ".join(f"{PAPER_TABLE3[n][i]:.3f}" for n in (2000, 1800, 1000)) + " |")
+                 + " | ".join(paper) + " |")
     L += ["", "## Soft-NMS against NMS (the paper variant; only the post-processing changes)", "",
           "`jaxdet.ops.nms` suppresses a box whose IoU with a kept box is strictly greater than the threshold",
           "(torchvision's rule); eq. 7 writes `IoU >= T`. The two differ only for an IoU exactly equal to T.", "",
