@@ -18,13 +18,16 @@ from jaxhand.world import distractors as D
 from jaxhand.world import randomization as R
 from jaxhand.world import scene as S
 from jaxhand.world.objects import _PALETTES, CLASSES, ObjectSpec, object_rest_z, sample_object
+from model_fingerprint import fingerprint
 
 # Fingerprints of scenes and dataset items drawn by the code before Randomization existed (the sampler's
 # literals): sample_scene(default_rng([7, i]), small_config(48, 64)) for i < 4, with a hand (default_rng(11)),
-# and scene 0 of tabletop-v1 (seed 2029, 424 x 512); the MJCF fixes what every renderer draws.
-SCENE_PINS = ["c2c63cc4f77ceac4", "58fa03036d660e01", "b069a6bdb27ef043", "42a4de7393e765c7"]
-HAND_PIN = "df2bbe4465ef0605"
-BENCHMARK_PIN = "748611a53a9faa02"
+# and scene 0 of tabletop-v1 (seed 2029, 424 x 512); the compiled model (tests/model_fingerprint.py: every
+# numeric field of the MjModel, its names and render settings) fixes what every renderer draws. Recorded from
+# the models the XML-string builders compiled (d63f2bc).
+SCENE_PINS = ["00d6f6dcc08c98c3", "c55ab6ca84c3d856", "7897a0f3ead3b010", "b005ae86eb80cc26"]
+HAND_PIN = "9c93fc617eacd986"
+BENCHMARK_PIN = "87610271ed00e112"
 # Items 0-2 of DatasetConfig(seed=3, 48 x 64, min_area=8) and item 1 with the kinect_v2 sensor: image, depth,
 # camera file and annotations, as this renderer drew them.
 PIN_RENDERER = "llvmpipe (LLVM 15.0.6, 256 bits) | 4.5 (Compatibility Profile) Mesa 22.3.6"
@@ -40,7 +43,8 @@ def _sha(*parts) -> str:
 
 
 def _scene_pin(sc) -> str:
-    return _sha(sc.xml.encode(), repr(sc.arm_qpos).encode(), np.asarray(sc.camera_pose, np.float64))
+    return _sha(fingerprint(S.build_model(sc)).encode(), repr(sc.arm_qpos).encode(),
+                np.asarray(sc.camera_pose, np.float64))
 
 
 def _item_pin(i, cfg, out) -> str:
@@ -83,7 +87,8 @@ def _item_dir(tmp_path) -> str:
 
 
 def test_default_world_draws_the_recorded_scenes():
-    """Machine-independent: the MJCF, arm pose and camera pose of default-config scenes are the recorded ones."""
+    """Machine-independent: the compiled model, arm pose and camera pose of default-config scenes are the recorded
+    ones."""
     cfg = S.small_config(48, 64)
     assert [_scene_pin(S.sample_scene(np.random.default_rng([7, i]), cfg)) for i in range(4)] == SCENE_PINS
     sc = S.sample_scene(np.random.default_rng(11), cfg, hand_xml="<mujoco><worldbody/></mujoco>")
