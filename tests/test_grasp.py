@@ -27,7 +27,7 @@ def _cube_plan():
 
 def _mounted_tips(hand, cands):
     """World fingertip sites from MuJoCo kinematics of the mounted hand at the closing / pre-shape targets."""
-    m = mujoco.MjModel.from_xml_string(mjcf.mounted_hand_xml(hand))
+    m = mjcf.mounted_hand_spec(hand).compile()
     d = mujoco.MjData(m)
     q6 = np.asarray(mjcf.mount_qpos(cands.wrist_pos, cands.wrist_quat), np.float64)
     out = {}
@@ -236,7 +236,7 @@ def test_half_width_matches_the_collision_hull(kind):
     spec = objects.sample_object(kind, np.random.default_rng(3))
     from scipy.spatial import ConvexHull
 
-    m = mujoco.MjModel.from_xml_string(objects.object_mjcf(spec, pos=(0, 0, 0), floor=False))
+    m = objects.object_spec(spec, pos=(0, 0, 0), floor=False).compile()
     vs = []
     # every collision part (the bowl's wall is tiled by many); the outer surface is their union's hull
     for g in range(m.ngeom):
@@ -294,16 +294,14 @@ def test_vessel_collision_model_is_hollow(kind):
     the mass of a uniform-density shell (their volumes: the convex hulls of their vertices)."""
     from scipy.spatial import ConvexHull
 
-    import re
-
     if kind == "bowl":
         spec = objects.ObjectSpec("bowl", (0.03, 0.07, 0.06), mass=0.25)
         probe = np.array([[0.0, 0.0, 0.0], [0.045, 0.0, 0.02], [0.0, -0.05, 0.025]])   # inside the cavity
     else:
         spec = objects.ObjectSpec("cup", (0.03, 0.04, 0.08), mass=0.25)
         probe = np.array([[0.0, 0.0, -0.03], [0.028, 0.0, 0.03], [0.0, -0.024, -0.02]])
-    xml = objects.object_mjcf(spec, pos=(0, 0, 0), floor=False)
-    m = mujoco.MjModel.from_xml_string(xml)
+    mj = objects.object_spec(spec, pos=(0, 0, 0), floor=False)
+    m = mj.compile()
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     cols = [g for g in range(m.ngeom) if m.geom(g).name.startswith("object_col")]
@@ -317,7 +315,7 @@ def test_vessel_collision_model_is_hollow(kind):
         vols.append(hull.volume)
         inside = np.all(probe @ hull.equations[:, :3].T + hull.equations[:, 3] <= 1e-9, axis=1)
         assert not inside.any(), m.geom(g).name
-    masses = np.array([float(x) for x in re.findall(r'name="object_col\d+"[^>]* mass="([^"]+)"', xml)])
+    masses = np.array([g.mass for g in mj.geoms if g.name.startswith("object_col")])
     assert masses.shape == (len(cols),)
     np.testing.assert_allclose(m.body_mass[m.body("object").id], spec.mass, rtol=1e-5)
     np.testing.assert_allclose(masses / masses.sum(), np.array(vols) / np.sum(vols), rtol=1e-4)

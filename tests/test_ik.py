@@ -313,7 +313,7 @@ def test_coupled_fk_agrees_with_mujoco(hand, coupled_case):
     from jaxhand.world import mjcf
 
     _, targets, res = coupled_case
-    model = mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand))
+    model = mjcf.hand_spec(hand).compile()
     assert [model.joint(i).name for i in range(model.njnt)] == list(hand.joint_names)
     data = mujoco.MjData(model)
     sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in hand.finger_names]

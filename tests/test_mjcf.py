@@ -53,7 +53,7 @@ _MODELS = {}
 def _model(side):
     if side not in _MODELS:
         hand = H.paper_hand(side)
-        _MODELS[side] = (hand, mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand)))
+        _MODELS[side] = (hand, mjcf.hand_spec(hand).compile())
     return _MODELS[side]
 
 
@@ -147,7 +147,7 @@ def test_mounted_hand_pose_and_mjx():
     from mujoco import mjx
 
     hand = H.paper_hand("right")
-    m = mujoco.MjModel.from_xml_string(mjcf.mounted_hand_xml(hand))
+    m = mjcf.mounted_hand_spec(hand).compile()
     mjx.put_model(m)
     assert tuple(m.joint(i).name for i in range(6)) == mjcf.MOUNT_JOINTS
     assert m.nu == 6 + 22 and m.nq == 27
@@ -204,5 +204,5 @@ def test_bad_inputs():
     assert parts.site_names[0] == "r_thumb_tip" and parts.root == "r_mount"
     assert parts.joint_names[0] == "r_wrist" and len(parts.actuator_names) == 28
     # every body of the model is named (fingertips are sites, not bodies)
-    m = mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand, prefix="r_"))
+    m = mjcf.hand_spec(hand, prefix="r_").compile()
     assert set(mjcf.hand_parts(hand, prefix="r_").body_names) == {m.body(i).name for i in range(1, m.nbody)}

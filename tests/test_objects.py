@@ -4,10 +4,18 @@ import numpy as np
 import pytest
 
 from jaxhand.world import objects
-from jaxhand.world.objects import CLASSES, ObjectSpec, object_body_xml, object_asset_xml, sample_object
+from jaxhand.world.objects import CLASSES, ObjectSpec, add_object, add_object_body, sample_object
 
 _ALLOWED_COLLISION = {int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_SPHERE),
                       int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_MESH)}
+
+
+def _model(specs, names, poses, mj=None) -> mujoco.MjSpec:
+    """An MjSpec (``mj`` or a new one) holding the objects ``specs`` named ``names`` at ``poses``."""
+    mj = mujoco.MjSpec() if mj is None else mj
+    for s, n, p in zip(specs, names, poses):
+        add_object(mj, s, n, p)
+    return mj
 
 
 def _specs(seed=0, per_kind=3):
@@ -69,9 +77,7 @@ def test_mjcf_compiles_masses_geoms_and_extents():
     names = [f"obj{i}" for i in range(len(specs))]
     # Space them out on a grid so nothing touches.
     poses = [(0.3 * (i % 6), 0.3 * (i // 6), objects.object_rest_z(s)) for i, s in enumerate(specs)]
-    xml = ("<mujoco><asset>" + "".join(object_asset_xml(s, n) for s, n in zip(specs, names)) + "</asset><worldbody>"
-           + "".join(object_body_xml(s, n, p) for s, n, p in zip(specs, names, poses)) + "</worldbody></mujoco>")
-    m = mujoco.MjModel.from_xml_string(xml)
+    m = _model(specs, names, poses).compile()
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     for s, n, p in zip(specs, names, poses):
@@ -106,9 +112,7 @@ def test_bottle_body_hull_is_a_finer_polygon():
     polygon should matter little): MuJoCo's compiled hull keeps the body's vertex rings, each of n points at
     r / cos(pi / n) from the axis at n distinct angles."""
     s = sample_object("bottle", np.random.default_rng(5))
-    xml = ("<mujoco><asset>" + object_asset_xml(s, "b") + "</asset><worldbody>"
-           + object_body_xml(s, "b", (0.0, 0.0, objects.object_rest_z(s))) + "</worldbody></mujoco>")
-    m = mujoco.MjModel.from_xml_string(xml)
+    m = _model([s], ["b"], [(0.0, 0.0, objects.object_rest_z(s))]).compile()
     mid = m.mesh("b_hull").id
     v = m.mesh_vert[m.mesh_vertadr[mid]:m.mesh_vertadr[mid] + m.mesh_vertnum[mid]]
     r, n = s.params["radius"], objects.BOTTLE_SIDES
@@ -127,20 +131,22 @@ def test_mjx_accepts_objects_against_hand_primitives():
     names = [f"o{i}" for i in range(len(specs))]
     poses = [(0.0, 0.0, objects.object_rest_z(s)) for s in specs]
     # Hand-like primitives that collide with everything (MJX raises NotImplementedError for missing pairs).
-    hand = ('<body name="finger" pos="0 0 0.3"><freejoint/><geom type="capsule" size="0.01 0.02"/>'
-            '<geom type="box" size="0.02 0.02 0.01" pos="0 0 0.05"/><geom type="sphere" size="0.01" pos="0 0 0.1"/>'
-            '</body>')
-    xml = ("<mujoco><asset>" + "".join(object_asset_xml(s, n) for s, n in zip(specs, names)) + "</asset><worldbody>"
-           '<geom name="floor" type="plane" size="1 1 0.1"/>' + hand
-           + "".join(object_body_xml(s, n, p) for s, n, p in zip(specs, names, poses)) + "</worldbody></mujoco>")
-    m = mujoco.MjModel.from_xml_string(xml)
+    mj = mujoco.MjSpec()
+    G = mujoco.mjtGeom
+    mj.worldbody.add_geom(name="floor", type=G.mjGEOM_PLANE, size=[1, 1, 0.1])
+    finger = mj.worldbody.add_body(name="finger", pos=[0, 0, 0.3])
+    finger.add_freejoint()
+    finger.add_geom(type=G.mjGEOM_CAPSULE, size=[0.01, 0.02, 0])
+    finger.add_geom(type=G.mjGEOM_BOX, size=[0.02, 0.02, 0.01], pos=[0, 0, 0.05])
+    finger.add_geom(type=G.mjGEOM_SPHERE, size=[0.01, 0, 0], pos=[0, 0, 0.1])
+    m = _model(specs, names, poses, mj).compile()
     mjx.put_model(m)  # raises on any unsupported collision pair or mesh margin
 
 
 @pytest.mark.parametrize("kind", CLASSES)
 def test_rests_at_documented_height(kind):
     s = sample_object(kind, np.random.default_rng(11))
-    m = mujoco.MjModel.from_xml_string(objects.object_mjcf(s, pos=(0.0, 0.0, objects.object_rest_z(s) + 0.01)))
+    m = objects.object_spec(s, pos=(0.0, 0.0, objects.object_rest_z(s) + 0.01)).compile()
     d = mujoco.MjData(m)
     for _ in range(600):
         mujoco.mj_step(m, d)
@@ -172,14 +178,15 @@ def test_bad_inputs_raise():
     with pytest.raises(TypeError, match="Generator"):
         sample_object("cube", 0)
     s = sample_object("cube", np.random.default_rng(0))
+    wb = mujoco.MjSpec().worldbody
     with pytest.raises(ValueError, match="pos"):
-        object_body_xml(s, "a", (0, 0))
+        add_object_body(wb, s, "a", (0, 0))
     with pytest.raises(ValueError, match="quat"):
-        object_body_xml(s, "a", (0, 0, 0), quat=(0, 0, 0, 0))
+        add_object_body(wb, s, "a", (0, 0, 0), quat=(0, 0, 0, 0))
     with pytest.raises(ValueError, match="name"):
-        object_body_xml(s, 'a"b', (0, 0, 0))
+        add_object_body(wb, s, 'a"b', (0, 0, 0))
     with pytest.raises(ValueError, match="condim"):
-        object_body_xml(s, "a", (0, 0, 0), condim=2)
+        add_object_body(wb, s, "a", (0, 0, 0), condim=2)
 
 
 def test_class_distribution_bounds_the_sampler():
@@ -209,7 +216,7 @@ def test_inflated_grows_every_side_by_the_margin_and_stands_on_the_same_surface(
     assert big.kind == s.kind and big.mass == s.mass and big.friction == s.friction
     pts = {}
     for name, spec, p in (("small", s, (0.0, 0.0, objects.object_rest_z(s))), ("big", big, tuple(pos))):
-        m = mujoco.MjModel.from_xml_string(objects.object_mjcf(spec, pos=p, floor=False))
+        m = objects.object_spec(spec, pos=p, floor=False).compile()
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         b = m.body("object").id

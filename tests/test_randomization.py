@@ -284,7 +284,7 @@ def test_distractor_scene_with_a_hand_compiles_for_mjx():
     from jaxhand import paper_hand
     from jaxhand.world import mjcf
 
-    sc = S.sample_scene(np.random.default_rng(3), _with(num_distractors=(6, 6)), hand_xml=mjcf.hand_xml(paper_hand()),
+    sc = S.sample_scene(np.random.default_rng(3), _with(num_distractors=(6, 6)), hand_xml=mjcf.hand_spec(paper_hand()),
                         arm_qpos=(0.0, 0.45, -0.2, 0.0, 0.9, 0.0))
     m = S.build_model(sc)
     mjx.put_model(m)

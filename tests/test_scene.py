@@ -174,7 +174,7 @@ def test_paper_hand_in_scene_compiles_and_mjx_accepts_it():
     from jaxhand import paper_hand
 
     hand = paper_hand()
-    sc = S.sample_scene(np.random.default_rng(7), S.small_config(), hand_xml=mjcf.hand_xml(hand),
+    sc = S.sample_scene(np.random.default_rng(7), S.small_config(), hand_xml=mjcf.hand_spec(hand),
                         arm_qpos=(0.0, 0.45, -0.2, 0.0, 0.9, 0.0))
     m = S.build_model(sc)
     for n in hand.joint_names:

@@ -139,7 +139,7 @@ def bench_mink(out, hand, targets, max_iters=200, stop=1e-4):
     import mujoco
     from jaxhand.world import mjcf
 
-    model = mujoco.MjModel.from_xml_string(mjcf.hand_xml(hand))
+    model = mjcf.hand_spec(hand).compile()
     names = [model.joint(i).name for i in range(model.njnt)]
     assert names == list(hand.joint_names), names
     sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, f"{f}_tip") for f in hand.finger_names]

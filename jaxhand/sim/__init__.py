@@ -15,12 +15,12 @@ Imports :mod:`jaxhand.kinematics`, :mod:`jaxhand.world` and :mod:`jaxhand.planni
 from jaxhand.planning.candidates import BimanualCandidates, GraspCandidates
 from jaxhand.sim.config import ENGINES, ValidationConfig, default_config, fast_config
 from jaxhand.sim.model import (HAND_PREFIXES, OBJECT_CONAFFINITY, OBJECT_CONTYPE, OBSTACLE_CONAFFINITY,
-                               OBSTACLE_CONTYPE, STATIC_CONAFFINITY, STATIC_CONTYPE, validation_xml)
+                               OBSTACLE_CONTYPE, STATIC_CONAFFINITY, STATIC_CONTYPE, validation_spec, validation_xml)
 from jaxhand.sim.robust import RobustValidator
 from jaxhand.sim.validator import GraspValidator
 from jaxhand.sim.verdict import ValidationResult, agreement
 
 __all__ = ["ValidationConfig", "default_config", "fast_config", "ENGINES", "GraspCandidates", "BimanualCandidates",
-           "ValidationResult", "GraspValidator", "RobustValidator", "validation_xml", "agreement",
+           "ValidationResult", "GraspValidator", "RobustValidator", "validation_spec", "validation_xml", "agreement",
            "HAND_PREFIXES", "OBJECT_CONTYPE", "OBJECT_CONAFFINITY", "OBSTACLE_CONTYPE", "OBSTACLE_CONAFFINITY",
            "STATIC_CONTYPE", "STATIC_CONAFFINITY"]

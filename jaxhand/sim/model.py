@@ -1,8 +1,8 @@
-"""The validation model: the MJCF scene (:func:`validation_xml`), compiled for MJX and for MuJoCo C, and its
+"""The validation model: the scene (:func:`validation_spec`, a ``mujoco.MjSpec``), compiled for MJX and for MuJoCo C, and its
 layout (:class:`Layout`), every qpos, ctrl and sensor address looked up by name in the compiled model.
 
 The scene is the hand on its actuated arm mount (:mod:`jaxhand.world.mjcf`), ONE object
-(:func:`jaxhand.world.objects.object_body_xml`) resting on a table plane at ``z = table_z``, and three force
+(:func:`jaxhand.world.objects.add_object`) resting on a table plane at ``z = table_z``, and three force
 motors on the object's free joint (world x, y, z) that apply the disturbance. Contacts are pruned through
 contype/conaffinity to hand-object and object-table pairs only (hand geoms: contype 1, conaffinity 0; object:
 contype 2, conaffinity 1|4; table: contype 4, conaffinity 0; optional neighbours collide with hand, object
@@ -12,8 +12,8 @@ own mounts (names prefixed ``right_`` / ``left_``), the left hand's geoms with c
 collide with each other and never with themselves.
 
 Penetration: MJX reads ``Data``'s contact array (hand-object pairs); the C model carries one extra
-``<contact subtree1=mount body2=object data="found dist" reduce="mindist">`` sensor per hand (MJX has no subtree
-contact sensor, so only the C variant of the XML has it; sensors do not change the dynamics).
+contact sensor (subtree of the mount against the object body, data "found dist", reduce "mindist") per hand (MJX
+has no subtree contact sensor, so only the C variant of the model has it; sensors do not change the dynamics).
 """
 from __future__ import annotations
 
@@ -25,8 +25,9 @@ import numpy as np
 from jaxhand.sim.config import ValidationConfig, check_engine
 from jaxhand.world import mjcf as _mjcf
 from jaxhand.world import objects as _objects
+from jaxhand.world.spec_util import new_spec, rounded, rounded1
 
-__all__ = ["HAND_PREFIXES", "validation_xml", "hands_of", "Layout", "ValidationModel"]
+__all__ = ["HAND_PREFIXES", "validation_spec", "validation_xml", "hands_of", "Layout", "ValidationModel"]
 
 HAND_CONTYPE, HAND_CONAFFINITY = 1, 0
 # the second hand of a two-hand model: its own bit, so that the two hands collide with each other (neither
@@ -58,9 +59,10 @@ def hands_of(hand) -> tuple:
     return hands
 
 
-def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
-                   mjcf_config=None, *, engine: str = "mjx", obstacles=(), static_boxes=()) -> str:
-    """MJCF of the validation scene: hand on its mount + one object + table plane (+ disturbance motors).
+def validation_spec(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
+                    mjcf_config=None, *, engine: str = "mjx", obstacles=(), static_boxes=()):
+    """The validation scene as a ``mujoco.MjSpec``: hand on its mount + one object + table plane (+ disturbance
+    motors).
 
     Args:
       hand: ``HandModel`` with identity ``mount`` (``paper_hand(side)``), or ``(right, left)``: both hands on
@@ -80,9 +82,9 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
         cannot lean on what is in truth something movable.
 
     Returns:
-      str, a complete ``<mujoco>`` document. qpos: mount (6), hand (21) [, the left hand's mount (6) and hand
-      (21)], object free joint (7), then 7 per obstacle; ctrl: mount (6), gears (22) [, the left hand's mount
-      (6) and gears (22)], object force (3).
+      ``mujoco.MjSpec``. qpos: mount (6), hand (21) [, the left hand's mount (6) and hand (21)], object free
+      joint (7), then 7 per obstacle; ctrl: mount (6), gears (22) [, the left hand's mount (6) and gears (22)],
+      object force (3).
 
     Raises:
       ValueError: unknown engine, a hand with a non-identity mount, two hands not (right, left), bad object
@@ -91,54 +93,54 @@ def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationC
     cfg = ValidationConfig() if config is None else config
     check_engine(engine)
     hands = hands_of(hand)
-    masks = [(HAND_CONTYPE, HAND_CONAFFINITY), (SECOND_HAND_CONTYPE, SECOND_HAND_CONAFFINITY)]
-    prefixes = ("",) if len(hands) == 1 else HAND_PREFIXES
-    all_parts = [_mjcf.hand_parts(h, mjcf_config, prefix=pre, mount=True, self_collision=False, contype=ct,
-                                  conaffinity=ca) for h, pre, (ct, ca) in zip(hands, prefixes, masks)]
-    obj = _objects.object_body_xml(spec, "object", object_pos, object_quat, contype=OBJECT_CONTYPE,
-                                   conaffinity=OBJECT_CONAFFINITY, condim=cfg.object_condim)
-    obs_xml, obs_assets = [], []
-    for i, ob in enumerate(obstacles):
-        ospec, opos, oquat = (tuple(ob) + (None,))[:3]
-        obs_assets.append(_objects.object_asset_xml(ospec, f"obstacle{i}"))
-        obs_xml.append(_objects.object_body_xml(ospec, f"obstacle{i}", opos, oquat, contype=OBSTACLE_CONTYPE,
-                                                conaffinity=OBSTACLE_CONAFFINITY, condim=cfg.object_condim))
     sb = np.asarray(static_boxes, np.float64).reshape(-1, 6)
     if not np.all(np.isfinite(sb)) or np.any(sb[:, 3:] <= 0):
         raise ValueError("static_boxes must be finite [M, 6] rows (centre, positive half sizes)")
-    obs_xml.extend(f'<geom name="static{i}" type="box" pos="{_mjcf._fmt(b[:3])}" size="{_mjcf._fmt(b[3:])}" '
-                   f'contype="{STATIC_CONTYPE}" conaffinity="{STATIC_CONAFFINITY}" rgba="0.5 0.5 0.55 0.6"/>'
-                   for i, b in enumerate(sb))
-    fmax = max(4.0 * cfg.disturb_accel * spec.mass, 1e-3)
-    numerics = []
-    if cfg.max_contact_points is not None:
-        numerics.append(f'<numeric name="max_contact_points" data="{int(cfg.max_contact_points)}"/>')
-    if cfg.max_geom_pairs is not None:
-        numerics.append(f'<numeric name="max_geom_pairs" data="{int(cfg.max_geom_pairs)}"/>')
-    custom = f"<custom>\n{chr(10).join(numerics)}\n</custom>\n" if numerics else ""
-    sensor = ""
+    G = mujoco.mjtGeom
+    mj = new_spec("grasp_validation", rounded1(cfg.timestep, 10))
+    opt = mj.option
+    opt.solver, opt.iterations, opt.ls_iterations = mujoco.mjtSolver.mjSOL_NEWTON, cfg.iterations, cfg.ls_iterations
+    opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[cfg.cone]
+    for name in ("max_contact_points", "max_geom_pairs"):
+        if getattr(cfg, name) is not None:
+            mj.add_numeric(name=name, data=[float(int(getattr(cfg, name)))], size=1)
+    wb = mj.worldbody
+    wb.add_light(pos=[0, 0, 1.5], dir=[0, 0, -1])
+    wb.add_geom(name="table", type=G.mjGEOM_PLANE, size=[2, 2, 0.05], pos=[0, 0, rounded1(cfg.table_z, 10)],
+                contype=TABLE_CONTYPE, conaffinity=TABLE_CONAFFINITY, rgba=[0.6, 0.5, 0.4, 1])
+    masks = [(HAND_CONTYPE, HAND_CONAFFINITY), (SECOND_HAND_CONTYPE, SECOND_HAND_CONAFFINITY)]
+    prefixes = ("",) if len(hands) == 1 else HAND_PREFIXES
+    all_parts = [_mjcf.add_hand(mj, h, mjcf_config, prefix=pre, mount=True, self_collision=False, contype=ct,
+                                conaffinity=ca) for h, pre, (ct, ca) in zip(hands, prefixes, masks)]
+    _objects.add_object(mj, spec, "object", object_pos, object_quat, contype=OBJECT_CONTYPE,
+                        conaffinity=OBJECT_CONAFFINITY, condim=cfg.object_condim)
+    for i, ob in enumerate(obstacles):
+        ospec, opos, oquat = (tuple(ob) + (None,))[:3]
+        _objects.add_object(mj, ospec, f"obstacle{i}", opos, oquat, contype=OBSTACLE_CONTYPE,
+                            conaffinity=OBSTACLE_CONAFFINITY, condim=cfg.object_condim)
+    for i, b in enumerate(sb):
+        wb.add_geom(name=f"static{i}", type=G.mjGEOM_BOX, pos=rounded(b[:3], 10), size=rounded(b[3:], 10),
+                    contype=STATIC_CONTYPE, conaffinity=STATIC_CONAFFINITY, rgba=[0.5, 0.5, 0.55, 0.6])
+    fmax = rounded1(max(4.0 * cfg.disturb_accel * spec.mass, 1e-3), 6)
+    for ax, g in zip("xyz", np.eye(3, 6)):
+        mj.add_actuator(name=f"disturb_{ax}", target="object_free", trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                        gear=list(g), ctrlrange=[-fmax, fmax])
     if engine == "c":
-        sensor = "<sensor>\n" + "".join(
-            f'<contact name="{pre}hand_object" subtree1="{parts.root}" body2="object" '
-            'data="found dist" reduce="mindist" num="1"/>\n' for pre, parts in zip(prefixes, all_parts)) \
-            + "</sensor>\n"
-    motors = "\n".join(
-        f'<motor name="disturb_{ax}" joint="object_free" gear="{_mjcf._fmt(g)}" '
-        f'ctrlrange="{-fmax:.6g} {fmax:.6g}"/>'
-        for ax, g in zip("xyz", np.eye(3, 6)))
-    return (
-        '<mujoco model="grasp_validation">\n'
-        '<compiler angle="radian" autolimits="true"/>\n'
-        f'<option timestep="{cfg.timestep:.10g}" integrator="implicitfast" solver="Newton" '
-        f'iterations="{cfg.iterations}" ls_iterations="{cfg.ls_iterations}" cone="{cfg.cone}"/>\n'
-        f"{custom}"
-        f"<asset>\n{_objects.object_asset_xml(spec, 'object')}\n{chr(10).join(obs_assets)}\n</asset>\n"
-        "<worldbody>\n"
-        '<light pos="0 0 1.5" dir="0 0 -1"/>\n'
-        f'<geom name="table" type="plane" size="2 2 0.05" pos="0 0 {cfg.table_z:.10g}" '
-        f'contype="{TABLE_CONTYPE}" conaffinity="{TABLE_CONAFFINITY}" rgba="0.6 0.5 0.4 1"/>\n'
-        f"{chr(10).join(p.body for p in all_parts)}\n{obj}\n{chr(10).join(obs_xml)}\n</worldbody>\n"
-        f"<actuator>\n{chr(10).join(p.actuator for p in all_parts)}\n{motors}\n</actuator>\n{sensor}</mujoco>\n")
+        # found (bit 0) and dist (bit 3) of the nearest contact (reduce 1: mindist), one contact
+        data = (1 << int(mujoco.mjtConDataField.mjCONDATA_FOUND)) | (1 << int(mujoco.mjtConDataField.mjCONDATA_DIST))
+        for pre, parts in zip(prefixes, all_parts):
+            mj.add_sensor(name=f"{pre}hand_object", type=mujoco.mjtSensor.mjSENS_CONTACT,
+                          objtype=mujoco.mjtObj.mjOBJ_XBODY, objname=parts.root, reftype=mujoco.mjtObj.mjOBJ_BODY,
+                          refname="object", intprm=[data, 1, 1])
+    return mj
+
+
+def validation_xml(hand, spec, object_pos, object_quat=None, config: ValidationConfig | None = None,
+                   mjcf_config=None, *, engine: str = "mjx", obstacles=(), static_boxes=()) -> str:
+    """MJCF text of :func:`validation_spec` (MuJoCo's writer: numbers to 6 significant digits). Raises: as
+    :func:`validation_spec`."""
+    return validation_spec(hand, spec, object_pos, object_quat, config, mjcf_config, engine=engine,
+                           obstacles=obstacles, static_boxes=static_boxes).to_xml()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,12 +221,12 @@ class ValidationModel:
     Args: as :class:`jaxhand.sim.GraspValidator`.
 
     Attributes:
-      config, mjcf_config, hands, prefixes, spec, object_pos, obstacles, static_boxes; ``xml`` / ``xml_c``,
-      ``model`` / ``model_c``; ``layout``; ``T`` (steps); ``object_body`` (body id), ``object_geoms`` /
+      config, mjcf_config, hands, prefixes, spec, object_pos, obstacles, static_boxes; ``mjspec`` /
+      ``mjspec_c`` (the ``mujoco.MjSpec`` s), ``xml`` / ``xml_c`` (their MJCF text), ``model`` / ``model_c``; ``layout``; ``T`` (steps); ``object_body`` (body id), ``object_geoms`` /
       ``hand_geoms`` (colliding geom ids), ``object_mass`` (kg), ``force`` (newtons of the disturbance),
       ``object_z0`` (initial object height), ``obstacle_xy0`` (``[n, 2]`` float32 initial obstacle positions).
 
-    Raises: ValueError as :func:`validation_xml`; RuntimeError when the compiled layout is not the expected one.
+    Raises: ValueError as :func:`validation_spec`; RuntimeError when the compiled layout is not the expected one.
     """
 
     def __init__(self, hand, spec, object_pos=None, object_quat=None, config: ValidationConfig | None = None,
@@ -241,11 +243,11 @@ class ValidationModel:
         self.object_pos = np.asarray(object_pos, np.float64)
         self.obstacles = tuple(obstacles)
         self.static_boxes = np.asarray(static_boxes, np.float64).reshape(-1, 6)
-        self.xml, self.xml_c = (validation_xml(hand, spec, object_pos, object_quat, self.config, self.mjcf_config,
-                                               engine=e, obstacles=self.obstacles, static_boxes=self.static_boxes)
-                                for e in ("mjx", "c"))
-        self.model = mujoco.MjModel.from_xml_string(self.xml)
-        self.model_c = mujoco.MjModel.from_xml_string(self.xml_c)
+        self.mjspec, self.mjspec_c = (validation_spec(hand, spec, object_pos, object_quat, self.config,
+                                                      self.mjcf_config, engine=e, obstacles=self.obstacles,
+                                                      static_boxes=self.static_boxes) for e in ("mjx", "c"))
+        self.model = self.mjspec.compile()
+        self.model_c = self.mjspec_c.compile()
         m = self.model
         parts = [_mjcf.hand_parts(h, self.mjcf_config, prefix=pre, mount=True)
                  for h, pre in zip(self.hands, self.prefixes)]
@@ -260,6 +262,16 @@ class ValidationModel:
         self.object_z0 = float(m.qpos0[o + 2])
         self.obstacle_xy0 = np.asarray([m.qpos0[a:a + 2] for a in self.layout.obstacle_qpos],
                                        np.float32).reshape(-1, 2)
+
+    @property
+    def xml(self) -> str:
+        """MJCF text of ``mjspec`` (MuJoCo's writer: numbers to 6 significant digits)."""
+        return self.mjspec.to_xml()
+
+    @property
+    def xml_c(self) -> str:
+        """MJCF text of ``mjspec_c``."""
+        return self.mjspec_c.to_xml()
 
     def _colliding(self, bodies: set) -> np.ndarray:
         """``[n]`` int32 ids of the geoms of ``bodies`` that take part in collisions."""

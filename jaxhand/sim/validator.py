@@ -43,18 +43,18 @@ class GraspValidator:
       object_pos: ``[3]`` object position (world); default: resting upright on the table at the origin.
       object_quat: optional ``[4]`` (w, x, y, z).
       config: :class:`ValidationConfig`; mjcf_config: ``MJCFConfig`` of the hand.
-      obstacles: other objects on the table (see :func:`jaxhand.sim.model.validation_xml`); their free joints
+      obstacles: other objects on the table (see :func:`jaxhand.sim.model.validation_spec`); their free joints
         follow the object's in qpos. Default none. static_boxes: fixed boxes ``[M, 6]`` (ditto).
 
     Attributes:
       vm (the :class:`~jaxhand.sim.model.ValidationModel`), engines (``{"mjx": MJXEngine, "c": CEngine}``),
       verdict (:class:`~jaxhand.sim.verdict.Verdict`); from the model: config, hand (the first hand), hands
-      (all), spec, ``xml`` / ``xml_c`` (MJX / C variants), ``model`` / ``model_c`` (MjModel), ``layout``,
+      (all), spec, ``mjspec`` / ``mjspec_c`` (MJX / C variants), ``model`` / ``model_c`` (MjModel), ``layout``,
       ``T`` (steps), ``nu``, ``q_object`` (the object's qpos slice), object_body, object_geoms, hand_geoms,
       object_mass, force, object_z0; ``mjx_model`` (created on first MJX use); ``last_c_timing``.
 
     Raises:
-      ValueError: as :func:`jaxhand.sim.model.validation_xml`.
+      ValueError: as :func:`jaxhand.sim.model.validation_spec`.
     """
 
     def __init__(self, hand, spec, object_pos=None, object_quat=None, config: ValidationConfig | None = None,
@@ -64,7 +64,7 @@ class GraspValidator:
         self.config, self.hands, self.hand, self.spec = vm.config, vm.hands, vm.hands[0], vm.spec
         self.mjcf_config, self.prefixes, self.layout, self.T = vm.mjcf_config, vm.prefixes, vm.layout, vm.T
         self.object_pos, self.obstacles, self.static_boxes = vm.object_pos, vm.obstacles, vm.static_boxes
-        self.xml, self.xml_c, self.model, self.model_c = vm.xml, vm.xml_c, vm.model, vm.model_c
+        self.mjspec, self.mjspec_c, self.model, self.model_c = vm.mjspec, vm.mjspec_c, vm.model, vm.model_c
         self.nu, self.q_object = vm.model.nu, vm.layout.q_object
         self.object_body, self.object_geoms, self.hand_geoms = vm.object_body, vm.object_geoms, vm.hand_geoms
         self.object_mass, self.force, self.object_z0 = vm.object_mass, vm.force, vm.object_z0

@@ -29,10 +29,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 
-from jaxhand.world.objects import TEXTURES, material_xml
+from jaxhand.world.objects import TEXTURES, add_material
 from jaxhand.world.randomization import DISTRACTOR_SHAPES, Randomization, draw_choice
+from jaxhand.world.spec_util import rounded
 
 CLEARANCE = 0.01
 """Least gap (metres) between a distractor's footprint circle and an object's or another distractor's."""
@@ -173,29 +175,27 @@ def hull_vertices(d: Distractor) -> np.ndarray | None:
     return None
 
 
-def distractor_asset_xml(d: Distractor) -> str:
-    """MJCF children of ``<asset>`` the distractor's geoms refer to (material, texture, collision hull)."""
+def add_distractor(mjspec, d: Distractor):
+    """Adds the distractor to ``mjspec``: its material (and texture), its collision hull (cylinder, ellipsoid)
+    and a fixed body (no joint) under the world body at ``d.pos`` / ``d.quat``, holding the geom ``{name}_geom``
+    in group 2, colliding itself (box, pad) or beside the collision hull ``{name}_col`` in group 3. Contacts:
+    condim 3, friction (0.8, 0.01, 0.0001). Numbers are rounded to 9 significant digits. Returns the body."""
+    G = mujoco.mjtGeom
     hull = hull_vertices(d)
-    mesh = f'<mesh name="{d.name}_hull" vertex="{_fmt(hull)}"/>' if hull is not None else ""
-    return mesh + material_xml(d.name, d.rgba, d.rgba2, d.texture)
-
-
-def _fmt(a) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
-
-
-def distractor_body_xml(d: Distractor) -> str:
-    """MJCF ``<body>`` of the distractor for ``<worldbody>``: no joint (fixed); the geom ``{name}_geom`` in
-    group 2, colliding itself (box, pad) or beside the collision hull ``{name}_col`` in group 3."""
+    if hull is not None:
+        mjspec.add_mesh(name=f"{d.name}_hull", uservert=rounded(hull, 9))
+    add_material(mjspec, d.name, d.rgba, d.rgba2, d.texture)
     hx, hy, hz = d.half_extents
     kind = _GEOM_TYPE[d.shape]
-    size = (hx, hz) if kind == "cylinder" else (hx, hy, hz)
-    contact = 'condim="3" friction="0.8 0.01 0.0001"'
-    look = f'<geom name="{d.name}_geom" type="{kind}" size="{_fmt(size)}" material="{d.name}_mat" group="2"'
-    if hull_vertices(d) is None:
-        geoms = f"{look} {contact}/>"
+    size = rounded((hx, hz, 0.0) if kind == "cylinder" else (hx, hy, hz), 9)
+    contact = dict(condim=3, friction=[0.8, 0.01, 0.0001])
+    body = mjspec.worldbody.add_body(name=d.name, pos=rounded(d.pos, 9), quat=rounded(d.quat, 9))
+    geom_type = {"box": G.mjGEOM_BOX, "cylinder": G.mjGEOM_CYLINDER, "ellipsoid": G.mjGEOM_ELLIPSOID}[kind]
+    look = body.add_geom(name=f"{d.name}_geom", type=geom_type, size=size, material=f"{d.name}_mat", group=2)
+    if hull is None:
+        look.condim, look.friction = contact["condim"], contact["friction"]
     else:
-        geoms = (f'{look} contype="0" conaffinity="0"/>'
-                 f'<geom name="{d.name}_col" type="mesh" mesh="{d.name}_hull" group="3" rgba="{_fmt(d.rgba)}" '
-                 f'{contact}/>')
-    return f'<body name="{d.name}" pos="{_fmt(d.pos)}" quat="{_fmt(d.quat)}">{geoms}</body>'
+        look.contype, look.conaffinity = 0, 0
+        body.add_geom(name=f"{d.name}_col", type=G.mjGEOM_MESH, meshname=f"{d.name}_hull", group=3,
+                      rgba=rounded(d.rgba, 9), **contact)
+    return body

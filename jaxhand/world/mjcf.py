@@ -1,12 +1,14 @@
-"""The paper's 21-DOF hand as MuJoCo MJCF, built from the same ``HandModel`` as the D-H kinematics.
+"""The paper's 21-DOF hand as a MuJoCo model (``mujoco.MjSpec``), built from the same ``HandModel`` as the D-H
+kinematics.
 
-``hand_xml(hand)`` is a standalone model with the hand base fixed at ``hand.mount`` (the world origin for
-``paper_hand``); ``mounted_hand_xml(hand)`` puts the same hand on an actuated arm mount for grasping;
-``hand_parts(hand)`` returns the pieces (``<body>`` subtree, ``<actuator>``, ``<contact>`` children) for scenes
-and validation models that compose the hand with other things.
+``add_hand(mjspec, hand)`` adds the hand (bodies, actuators, contact exclusions) to a spec that composes it with
+other things (scenes, validation models) and returns the names it added (:class:`HandMJCF`);
+``hand_spec(hand)`` is a standalone model with the hand base fixed at ``hand.mount`` (the world origin for
+``paper_hand``); ``mounted_hand_spec(hand)`` puts the same hand on an actuated arm mount for grasping.
+``hand_xml`` / ``mounted_hand_xml`` are their MJCF text.
 
-Bodies and joints. Every body of ``hand.body_tree()`` with a joint becomes an MJCF ``<body>`` at its D-H frame
-(``T`` of the tree = parent body <- this body at q = 0) carrying one ``<joint type="hinge" axis="0 0 1">`` named
+Bodies and joints. Every body of ``hand.body_tree()`` with a joint becomes a body at its D-H frame
+(``T`` of the tree = parent body <- this body at q = 0) carrying one hinge joint (axis ``0 0 1``) named
 ``hand.joint_names[i]`` with ``range`` = Table 2 (the wrist: [-60, 60] degrees, B's choice). Fixed bodies of the
 tree (``palm``, ``{finger}_tip``) are kept: the palm as a body (it carries the palm geom), the fingertips folded
 into their parent as sites ``thumb_tip`` .. ``little_tip`` at the tree's tip transform, so MuJoCo's
@@ -24,7 +26,7 @@ cylinder-box pair).
 Contact exclusions between neighbouring links: every geom-bearing body is excluded against its nearest
 geom-bearing ancestor (parent links, the palm against each first phalanx across the zero-length abduction link,
 the thumb metacarpal against the palm it sits in). Other hand-hand pairs (finger against finger, fingertip
-against palm) collide in ``hand_xml`` with ``self_collision=True``; grasp validation prunes them away.
+against palm) collide in ``hand_spec`` with ``self_collision=True``; grasp validation prunes them away.
 
 Actuators: the 22 steering gears. B's ``jaxhand.kinematics.hand`` docstring states the choice: the 21st DOF is the wrist
 flexion joint and the 22nd gear is a second servo ganged on the same wrist axis. So there are 22 position
@@ -34,13 +36,13 @@ named as the joint. ``GEAR_JOINT`` ``[22]`` is each gear's index into ``q``: ``c
 (both wrist gears get the same target). Position actuators: force = kp (ctrl - q), clamped to ``forcerange``
 (servo stall torque), ``ctrlrange`` = the joint range.
 
-Arm mount (``mounted_hand_xml`` / ``hand_parts(..., mount=True)``): a body ``{prefix}mount`` at the world origin
+Arm mount (``mounted_hand_spec`` / ``add_hand(..., mount=True)``): a body ``{prefix}mount`` at the world origin
 with three slide joints ``mount_x``, ``mount_y``, ``mount_z`` along the world axes followed by three hinges
 ``mount_yaw`` (z), ``mount_pitch`` (y), ``mount_roll`` (x) about the moving frame (intrinsic Z-Y-X), all at the
 mount origin, then the hand base at ``hand.mount`` inside it. The hand base pose in the world is therefore
 ``Trans(x, y, z) Rot_z(yaw) Rot_y(pitch) Rot_x(roll) hand.mount`` (:func:`mount_pose`); :func:`mount_qpos`
 inverts it from a position and quaternion. Six stiff position actuators ``{prefix}mount_*`` hold / drive the
-mount; hand and mount bodies are gravity-compensated (``gravcomp="1"``) so the arm holds the hand without
+mount; hand and mount bodies are gravity-compensated (``gravcomp`` 1) so the arm holds the hand without
 steady-state sag, while the object still feels gravity. Mount qpos / ctrl come first in the model (indices
 0..5), then the wrist and finger joints in ``q`` order.
 
@@ -51,9 +53,13 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 
-__all__ = ["MJCFConfig", "default_config", "HandMJCF", "hand_parts", "hand_xml", "mounted_hand_xml",
+from jaxhand.world.spec_util import new_spec, rounded, rounded1
+
+__all__ = ["MJCFConfig", "default_config", "HandMJCF", "add_hand", "hand_parts", "hand_spec", "hand_xml",
+           "mounted_hand_spec", "mounted_hand_xml",
            "GEAR_JOINT", "NUM_GEARS", "MOUNT_JOINTS", "FINGERTIP_SITES", "mount_qpos", "mount_pose",
            "palm_frame", "gear_ctrl", "palm_points"]
 
@@ -149,15 +155,13 @@ def default_config() -> MJCFConfig:
 
 @dataclasses.dataclass(frozen=True)
 class HandMJCF:
-    """Pieces of the hand's MJCF for composing models.
+    """Names of what :func:`add_hand` put into a model.
 
     Attributes:
-      body: the ``<body>`` element (the mount body if ``mount``, else the hand base) for ``<worldbody>``.
-      actuator: children of ``<actuator>`` (6 mount actuators first if ``mount``, then the 22 gears).
-      contact: children of ``<contact>`` (the neighbouring-link exclusions; empty without self collision).
       joint_names: hinge joint names in ``q`` order (21), prefixed.
       mount_joint_names: the 6 mount joint names (empty tuple without mount), prefixed.
-      actuator_names: all actuator names in ``actuator`` order.
+      actuator_names: all actuator names in the order added (6 mount actuators first if ``mount``, then the 22
+        gears).
       site_names: the 5 fingertip site names (thumb..little), prefixed.
       geom_names: collision geom names of the hand (palm first), prefixed.
       body_names: hand body names (base first), prefixed; with a mount, ``root`` is the mount body.
@@ -165,9 +169,6 @@ class HandMJCF:
       gear_joint: ``[22]`` int32, :data:`GEAR_JOINT`.
     """
 
-    body: str
-    actuator: str
-    contact: str
     joint_names: tuple
     mount_joint_names: tuple
     actuator_names: tuple
@@ -179,8 +180,12 @@ class HandMJCF:
 
 
 # ------------------------------------------------------------------------------------------------------------
-def _fmt(a) -> str:
-    return " ".join(f"{float(x):.10g}" for x in np.ravel(a))
+def _r(a) -> list:
+    return rounded(a, 10)
+
+
+def _r1(x) -> float:
+    return rounded1(x, 10)
 
 
 def _quat(R) -> np.ndarray:
@@ -204,9 +209,10 @@ def _quat(R) -> np.ndarray:
     return -q if q[0] < 0 else q
 
 
-def _pose_attr(T) -> str:
+def _pose(T) -> tuple:
+    """``(pos, quat)`` of a 4 x 4 transform, rounded to 10 digits."""
     T = np.asarray(T, np.float64)
-    return f'pos="{_fmt(T[:3, 3])}" quat="{_fmt(_quat(T[:3, :3]))}"'
+    return _r(T[:3, 3]), _r(_quat(T[:3, :3]))
 
 
 def _check_hand(hand):
@@ -260,24 +266,28 @@ def palm_points(hand, config: MJCFConfig | None = None):
     return np.concatenate([[p0, p1] for p0, p1, _ in caps]), float(cfg.palm_half_thickness)
 
 
-def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", mount: bool = False,
-               self_collision: bool = True, contype: int = 1, conaffinity: int = 1,
-               gravcomp: bool | None = None) -> HandMJCF:
-    """The hand's MJCF pieces (see the module docstring for bodies, geoms, exclusions and gears).
+def add_hand(mjspec, hand, config: MJCFConfig | None = None, *, prefix: str = "", mount: bool = False,
+             self_collision: bool = True, contype: int = 1, conaffinity: int = 1,
+             gravcomp: bool | None = None, parent=None) -> HandMJCF:
+    """Adds the hand to ``mjspec`` (see the module docstring for bodies, geoms, exclusions and gears): its body
+    tree under ``parent`` (default the world body), its actuators (appended to the spec's) and, with
+    ``self_collision``, its contact exclusions. Numbers are rounded to 10 significant digits.
 
     Args:
+      mjspec: the ``mujoco.MjSpec`` to add to (angles in radians: ``compiler.degree`` False).
       hand: a ``jaxhand.kinematics.hand.HandModel`` (``paper_hand(side)``).
       config: physical parameters (:func:`default_config` if None).
       prefix: prepended to every name (body, joint, geom, site, actuator), e.g. ``"right_"`` for two hands.
         The fingertip sites are then ``{prefix}thumb_tip`` etc.
       mount: wrap the hand base in the 6-DOF arm mount (module docstring) with its 6 position actuators.
-      self_collision: emit the neighbouring-link ``<exclude>`` list (for models in which hand geoms collide
-        with each other); with False the contact section is empty.
+      self_collision: add the neighbouring-link exclusions (for models in which hand geoms collide with each
+        other); with False none.
       contype, conaffinity: collision bitmasks of every hand geom (prune pairs for MJX through these).
       gravcomp: gravity-compensate the hand bodies (default: True with a mount, False without).
+      parent: the ``mujoco.MjsBody`` the hand's root body goes into (default ``mjspec.worldbody``).
 
     Returns:
-      :class:`HandMJCF`.
+      :class:`HandMJCF`, the names of what was added.
 
     Raises:
       TypeError: ``hand`` is not a HandModel. ValueError: bad prefix or a hand with another finger layout.
@@ -294,51 +304,62 @@ def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", moun
     root = tree[0]
     if root["parent"] is not None:
         raise ValueError("body_tree must start with the hand base")
-    em = _BodyEmitter(hand, tree, cfg, P, contype, conaffinity, gravcomp)
-    body_lines = em.emit(root, 2 if mount else 0)
+    parent = mjspec.worldbody if parent is None else parent
+    mount_names: tuple = ()
+    if mount:
+        mount_names = tuple(P + n for n in MOUNT_JOINTS)
+        parent = _add_mount(parent, mount_names, cfg, P, gravcomp)
+    em = _BodyBuilder(hand, tree, cfg, P, contype, conaffinity, gravcomp)
+    em.add(parent, root)
     if any(j is None for j in em.joint_names):
         raise ValueError("body_tree does not cover all 21 joints")
     site_names = tuple(f"{P}{f}_tip" for f in _FINGERS)
     for s in site_names:
         if s not in em.sites:
             raise ValueError(f"body_tree has no fingertip {s!r}")
-    excludes = _excludes(tree, by_name, em.has_geom) if self_collision else []
-    gear_lines, act_names = _gears(tree, by_name, em.joint_names, cfg, P)
-    mount_names: tuple = ()
+    if self_collision:
+        for b1, b2 in _excludes(tree, by_name, em.has_geom):
+            mjspec.add_exclude(bodyname1=b1, bodyname2=b2)
+    act_names = []
     if mount:
-        mount_names = tuple(P + n for n in MOUNT_JOINTS)
-        body_lines, mount_acts = _mount(body_lines, mount_names, cfg, P, em.gc)
-        gear_lines = mount_acts + gear_lines
-        act_names = list(mount_names) + act_names
-        root_name = f"{P}mount"
-    else:
-        root_name = root["name"]
+        act_names += _add_mount_servos(mjspec, mount_names, cfg)
+    act_names += _add_gears(mjspec, tree, by_name, em.joint_names, cfg, P)
+    root_name = f"{P}mount" if mount else root["name"]
     folded = set(site_names)          # fingertip bodies of the tree became sites
     body_names = tuple(([root_name] if mount else []) + [b["name"] for b in tree if b["name"] not in folded])
-    return HandMJCF(body="\n".join(body_lines), actuator="\n".join(gear_lines), contact="\n".join(excludes),
-                    joint_names=tuple(em.joint_names), mount_joint_names=mount_names, actuator_names=tuple(act_names),
-                    site_names=site_names, geom_names=tuple(em.geom_names), body_names=body_names, root=root_name,
-                    gear_joint=GEAR_JOINT.copy())
+    return HandMJCF(joint_names=tuple(em.joint_names), mount_joint_names=mount_names,
+                    actuator_names=tuple(act_names), site_names=site_names, geom_names=tuple(em.geom_names),
+                    body_names=body_names, root=root_name, gear_joint=GEAR_JOINT.copy())
 
 
-class _BodyEmitter:
-    """Writes the hand's ``<body>`` tree from ``HandModel.body_tree``, collecting the joint, geom and site names
-    and which bodies carry geoms (for the exclusions)."""
+def hand_parts(hand, config: MJCFConfig | None = None, *, prefix: str = "", mount: bool = False,
+               self_collision: bool = True, contype: int = 1, conaffinity: int = 1,
+               gravcomp: bool | None = None) -> HandMJCF:
+    """The :class:`HandMJCF` names :func:`add_hand` with these arguments gives (built into a scratch spec).
+
+    Raises: as :func:`add_hand`."""
+    return add_hand(new_spec("scratch", 0.002), hand, config, prefix=prefix, mount=mount,
+                    self_collision=self_collision, contype=contype, conaffinity=conaffinity, gravcomp=gravcomp)
+
+
+class _BodyBuilder:
+    """Adds the hand's body tree from ``HandModel.body_tree`` to a spec, collecting the joint, geom and site
+    names and which bodies carry geoms (for the exclusions)."""
 
     def __init__(self, hand, tree, cfg: MJCFConfig, prefix: str, contype: int, conaffinity: int, gravcomp: bool):
         self.hand, self.tree, self.cfg, self.P = hand, tree, cfg, prefix
         self.children: dict = {}
         for b in tree:
             self.children.setdefault(b["parent"], []).append(b)
-        self.col = (f'contype="{int(contype)}" conaffinity="{int(conaffinity)}" condim="{cfg.condim}" '
-                    f'friction="{_fmt(cfg.friction)}" density="{cfg.density:.10g}" rgba="{_fmt(cfg.rgba)}"')
-        self.gc = ' gravcomp="1"' if gravcomp else ""
+        self.col = dict(contype=int(contype), conaffinity=int(conaffinity), condim=cfg.condim,
+                        friction=_r(cfg.friction), density=_r1(cfg.density), rgba=_r(cfg.rgba))
+        self.gravcomp = gravcomp
         self.geom_names: list[str] = []
         self.has_geom: dict = {}
         self.sites: dict = {}
         self.joint_names = [None] * 21
 
-    def _joint(self, b, pad: str) -> str:
+    def _joint(self, body, b) -> None:
         qi = b["q_index"]
         if b["joint"] != self.P + self.hand.joint_names[qi]:
             raise ValueError(f"body_tree joint {b['joint']!r} does not match joint_names[{qi}]")
@@ -347,69 +368,78 @@ class _BodyEmitter:
         arm, fa = self.cfg.armature
         dmp, dw = self.cfg.damping
         is_wrist = qi == 0
-        return (f'{pad}  <joint name="{b["joint"]}" type="hinge" axis="{_fmt(b["axis"])}" '
-                f'range="{lo:.10g} {hi:.10g}" limited="true" armature="{fa if is_wrist else arm:.10g}" '
-                f'damping="{dw if is_wrist else dmp:.10g}"/>')
+        body.add_joint(name=b["joint"], type=mujoco.mjtJoint.mjJNT_HINGE, axis=_r(b["axis"]), range=_r([lo, hi]),
+                       limited=mujoco.mjtLimited.mjLIMITED_TRUE, armature=_r1(fa if is_wrist else arm),
+                       damping=_r1(dw if is_wrist else dmp))
 
-    def _palm(self, pad: str, lines: list) -> list:
-        """The palm's collision capsules and visual box (geoms), its site appended to ``lines``."""
-        P, cfg, geoms = self.P, self.cfg, []
+    def _palm(self, body) -> bool:
+        """The palm's collision capsules, visual box and site ``{prefix}palm``."""
+        P, cfg, G = self.P, self.cfg, mujoco.mjtGeom
         centre, half = _palm_box(self.tree, cfg)
         for i, (p0, p1, r) in enumerate(_palm_capsules(self.tree, cfg)):
             gname = f"{P}palm_col{i}"
-            geoms.append(f'{pad}  <geom name="{gname}" type="capsule" fromto="{_fmt(p0)} {_fmt(p1)}" '
-                         f'size="{r:.10g}" {self.col}/>')
+            body.add_geom(name=gname, type=G.mjGEOM_CAPSULE, fromto=_r(np.concatenate([p0, p1])),
+                          size=[_r1(r), 0, 0], **self.col)
             self.geom_names.insert(i, gname)
-        geoms.append(f'{pad}  <geom name="{P}palm_vis" type="box" pos="{_fmt(centre)}" size="{_fmt(half)}" '
-                     f'contype="0" conaffinity="0" group="1" mass="0" rgba="{_fmt(cfg.rgba)}"/>')
-        self.sites[f"{P}palm"] = f'{pad}  <site name="{P}palm" pos="{_fmt(centre + [0, 0, half[2]])}" size="0.004"/>'
-        lines.append(self.sites[f"{P}palm"])
-        return geoms
+        body.add_geom(name=f"{P}palm_vis", type=G.mjGEOM_BOX, pos=_r(centre), size=_r(half), contype=0,
+                      conaffinity=0, group=1, mass=0.0, rgba=_r(cfg.rgba))
+        self.sites[f"{P}palm"] = body.add_site(name=f"{P}palm", pos=_r(centre + [0, 0, half[2]]))
+        self.sites[f"{P}palm"].size[0] = 0.004
+        return True
 
-    def _link(self, name: str, base_name: str, kids, tips, pad: str) -> list:
+    def _link(self, body, name: str, base_name: str, kids, tips) -> bool:
         """A finger link's capsule from its joint to the next joint (or fingertip); none for the first link."""
         finger, k = base_name.split("_link")
         k = int(k)
         nxt = kids[0]["T"][:3, 3] if kids else tips[0]["T"][:3, 3]
         if k < 1 or np.linalg.norm(nxt) <= 1e-6:
-            return []
+            return False
         gname = f"{name}_col"
         self.geom_names.append(gname)
-        return [f'{pad}  <geom name="{gname}" type="capsule" fromto="0 0 0 {_fmt(nxt)}" '
-                f'size="{_link_radius(self.cfg, finger, k):.10g}" {self.col}/>']
+        body.add_geom(name=gname, type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0.0, 0.0, 0.0] + _r(nxt),
+                      size=[_r1(_link_radius(self.cfg, finger, k)), 0, 0], **self.col)
+        return True
 
-    def emit(self, b, indent: int) -> list[str]:
-        """The ``<body>`` lines of tree node ``b`` and its subtree."""
-        name, pad = b["name"], " " * indent
-        lines = [f'{pad}<body name="{name}" {_pose_attr(b["T"])}{self.gc}>']
+    def add(self, parent, b) -> None:
+        """Adds tree node ``b`` and its subtree as a child body of ``parent``."""
+        name = b["name"]
+        pos, quat = _pose(b["T"])
+        body = parent.add_body(name=name, pos=pos, quat=quat)
+        if self.gravcomp:
+            body.gravcomp = 1.0
         if b["joint"] is not None:
-            lines.append(self._joint(b, pad))
+            self._joint(body, b)
         kids = self.children.get(name, [])
         # Fixed leaf children (fingertips) fold into this body as sites.
         tips = [c for c in kids if c["joint"] is None and c["name"].endswith("_tip") and c["name"] not in self.children]
         kids = [c for c in kids if c not in tips]
         base_name = name[len(self.P):]
-        geoms = []
+        has_geom = False
         if base_name == "palm":
-            geoms = self._palm(pad, lines)
+            has_geom = self._palm(body)
         elif base_name.split("_link")[0] in _FINGERS and "_link" in base_name:
-            geoms = self._link(name, base_name, kids, tips, pad)
-        self.has_geom[name] = bool(geoms)
-        if b["joint"] is not None and not geoms:
-            m = self.cfg.geomless_mass
-            lines.append(f'{pad}  <inertial pos="0 0 0" mass="{m:.10g}" diaginertia="{_fmt([m * 1e-4] * 3)}"/>')
-        lines.extend(geoms)
+            has_geom = self._link(body, name, base_name, kids, tips)
+        self.has_geom[name] = has_geom
+        if b["joint"] is not None and not has_geom:
+            _set_inertia(body, self.cfg.geomless_mass)
         for t in tips:
-            lines.append(f'{pad}  <site name="{t["name"]}" {_pose_attr(t["T"])} size="0.003" rgba="1 0 0 1"/>')
+            pos, quat = _pose(t["T"])
+            site = body.add_site(name=t["name"], pos=pos, quat=quat, rgba=[1, 0, 0, 1])
+            site.size[0] = 0.003
             self.sites[t["name"]] = t["name"]
         for c in kids:
-            lines.extend(self.emit(c, indent + 2))
-        lines.append(f"{pad}</body>")
-        return lines
+            self.add(body, c)
+
+
+def _set_inertia(body, mass: float) -> None:
+    """An explicit inertia of ``mass`` kg at the body origin, diagonal ``mass * 1e-4`` kg m^2."""
+    body.explicitinertial = True
+    body.ipos, body.mass, body.inertia = [0.0, 0.0, 0.0], _r1(mass), _r([mass * 1e-4] * 3)
 
 
 def _excludes(tree, by_name, has_geom) -> list:
-    """Neighbouring links: each geom-bearing body against its nearest geom-bearing ancestor."""
+    """Neighbouring links ``[(body1, body2)]``: each geom-bearing body against its nearest geom-bearing
+    ancestor."""
     excludes = []
     for b in tree:
         if not has_geom.get(b["name"]):
@@ -418,13 +448,21 @@ def _excludes(tree, by_name, has_geom) -> list:
         while p is not None and not has_geom.get(p):
             p = by_name[p]["parent"]
         if p is not None:
-            excludes.append(f'<exclude body1="{p}" body2="{b["name"]}"/>')
+            excludes.append((p, b["name"]))
     return excludes
 
 
-def _gears(tree, by_name, joint_names, cfg: MJCFConfig, P: str) -> tuple:
-    """``(actuator lines, names)`` of the 22 gears (:data:`GEAR_JOINT`): position servos on their joints."""
-    gear_lines, act_names = [], []
+def _position(mjspec, name: str, joint: str, kp: float, fmax: float, ctrlrange=None) -> None:
+    act = mjspec.add_actuator(name=name, target=joint, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                              forcerange=[_r1(-fmax), _r1(fmax)])
+    if ctrlrange is not None:
+        act.ctrlrange = _r(ctrlrange)
+    act.set_to_position(kp=_r1(kp))
+
+
+def _add_gears(mjspec, tree, by_name, joint_names, cfg: MJCFConfig, P: str) -> list:
+    """Adds the 22 gears (:data:`GEAR_JOINT`), position servos on their joints; returns their names."""
+    act_names = []
     for g, qi in enumerate(GEAR_JOINT):
         jn = joint_names[qi]
         lo, hi = by_name[[b["name"] for b in tree if b["joint"] == jn][0]]["range"]
@@ -434,47 +472,51 @@ def _gears(tree, by_name, joint_names, cfg: MJCFConfig, P: str) -> tuple:
         else:
             name, kp, fmax = jn, cfg.finger_kp, cfg.finger_force
         act_names.append(name)
-        gear_lines.append(f'<position name="{name}" joint="{jn}" kp="{kp:.10g}" ctrlrange="{lo:.10g} {hi:.10g}" '
-                          f'forcerange="{-fmax:.10g} {fmax:.10g}"/>')
-    return gear_lines, act_names
+        _position(mjspec, name, jn, kp, fmax, (lo, hi))
+    return act_names
 
 
-def _mount(body_lines: list, mount_names: tuple, cfg: MJCFConfig, P: str, gc: str) -> tuple:
-    """The hand's body lines wrapped in the 6-DOF arm mount body, and the mount's 6 position actuators."""
-    (kpl, kpr), (dl, dr), (al, ar), (fl, fr) = cfg.mount_kp, cfg.mount_damping, cfg.mount_armature, \
-        cfg.mount_force
-    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0")
-    mj = []
+def _add_mount(parent, mount_names: tuple, cfg: MJCFConfig, P: str, gravcomp: bool):
+    """Adds the 6-DOF arm mount body (at the parent's origin) and returns it (the hand base goes inside)."""
+    (dl, dr), (al, ar) = cfg.mount_damping, cfg.mount_armature
+    axes = ([1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1], [0, 1, 0], [1, 0, 0])
+    body = parent.add_body(name=f"{P}mount", pos=[0, 0, 0])
+    if gravcomp:
+        body.gravcomp = 1.0
+    _set_inertia(body, cfg.geomless_mass)
+    J = mujoco.mjtJoint
     for i, (n, ax) in enumerate(zip(mount_names, axes)):
         lin = i < 3
-        mj.append(f'  <joint name="{n}" type="{"slide" if lin else "hinge"}" axis="{ax}" limited="false" '
-                  f'damping="{dl if lin else dr:.10g}" armature="{al if lin else ar:.10g}"/>')
-    mass = cfg.geomless_mass
-    body_lines = ([f'<body name="{P}mount" pos="0 0 0"{gc}>',
-                   f'  <inertial pos="0 0 0" mass="{mass:.10g}" diaginertia="{_fmt([mass * 1e-4] * 3)}"/>']
-                  + mj + body_lines + ["</body>"])
-    mount_acts = []
+        body.add_joint(name=n, type=J.mjJNT_SLIDE if lin else J.mjJNT_HINGE, axis=ax,
+                       limited=mujoco.mjtLimited.mjLIMITED_FALSE, damping=_r1(dl if lin else dr),
+                       armature=_r1(al if lin else ar))
+    return body
+
+
+def _add_mount_servos(mjspec, mount_names: tuple, cfg: MJCFConfig) -> list:
+    """Adds the mount's 6 position actuators; returns their names."""
+    (kpl, kpr), (fl, fr) = cfg.mount_kp, cfg.mount_force
     for i, n in enumerate(mount_names):
         lin = i < 3
-        kp, fmax = (kpl, fl) if lin else (kpr, fr)
-        mount_acts.append(f'<position name="{n}" joint="{n}" kp="{kp:.10g}" '
-                          f'forcerange="{-fmax:.10g} {fmax:.10g}"/>')
-    return body_lines, mount_acts
+        _position(mjspec, n, n, kpl if lin else kpr, fl if lin else fr)
+    return list(mount_names)
 
 
-def _standalone(parts: HandMJCF, model_name: str, timestep: float) -> str:
-    contact = f"<contact>\n{parts.contact}\n</contact>\n" if parts.contact else ""
-    return (f'<mujoco model="{model_name}">\n'
-            '<compiler angle="radian" autolimits="true"/>\n'
-            f'<option timestep="{timestep:.10g}" integrator="implicitfast"/>\n'
-            '<worldbody>\n<light pos="0 0 1.5" dir="0 0 -1"/>\n'
-            f"{parts.body}\n</worldbody>\n{contact}"
-            f"<actuator>\n{parts.actuator}\n</actuator>\n</mujoco>\n")
+def _standalone(hand, config, prefix: str, mount: bool, self_collision: bool, contype: int, conaffinity: int,
+                model_name: str, timestep: float):
+    if not (timestep > 0 and math.isfinite(timestep)):
+        raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
+    mjspec = new_spec(model_name, _r1(timestep))
+    mjspec.worldbody.add_light(pos=[0, 0, 1.5], dir=[0, 0, -1])
+    add_hand(mjspec, hand, config, prefix=prefix, mount=mount, self_collision=self_collision, contype=contype,
+             conaffinity=conaffinity)
+    return mjspec
 
 
-def hand_xml(hand, config: MJCFConfig | None = None, *, prefix: str = "", self_collision: bool = True,
-             timestep: float = 0.002) -> str:
-    """Standalone MJCF of the hand, base fixed at ``hand.mount`` (world origin for ``paper_hand``).
+def hand_spec(hand, config: MJCFConfig | None = None, *, prefix: str = "", self_collision: bool = True,
+              timestep: float = 0.002):
+    """Standalone ``mujoco.MjSpec`` of the hand, base fixed at ``hand.mount`` (world origin for ``paper_hand``),
+    lit from 1.5 m above; implicitfast integrator, ``timestep`` seconds.
 
     Joints ``hand.joint_names`` with Table 2 ranges, fingertip sites ``thumb_tip``..``little_tip``, capsule/box
     collision geoms, neighbouring-link exclusions, 22 position actuators (``GEAR_JOINT``). MuJoCo's
@@ -483,36 +525,41 @@ def hand_xml(hand, config: MJCFConfig | None = None, *, prefix: str = "", self_c
 
     Args:
       hand: ``HandModel``. config: :class:`MJCFConfig` (defaults if None). prefix: name prefix.
-      self_collision: hand geoms collide with each other except neighbouring links (else no hand-hand pairs).
+      self_collision: hand geoms collide with each other except neighbouring links (else no hand-hand pairs:
+        conaffinity 0).
       timestep: seconds.
 
-    Returns:
-      str, a complete ``<mujoco>`` document.
+    Raises:
+      TypeError / ValueError: as :func:`add_hand`; ValueError for a non-positive timestep.
+    """
+    ct, ca = (1, 1) if self_collision else (1, 0)
+    return _standalone(hand, config, prefix, False, self_collision, ct, ca, f"{prefix}paper_hand_{hand.side}",
+                       timestep)
+
+
+def hand_xml(hand, config: MJCFConfig | None = None, *, prefix: str = "", self_collision: bool = True,
+             timestep: float = 0.002) -> str:
+    """MJCF text of :func:`hand_spec` (MuJoCo's writer: numbers to 6 significant digits; compile
+    :func:`hand_spec` for the exact model)."""
+    return hand_spec(hand, config, prefix=prefix, self_collision=self_collision, timestep=timestep).to_xml()
+
+
+def mounted_hand_spec(hand, config: MJCFConfig | None = None, *, prefix: str = "", timestep: float = 0.002):
+    """Standalone ``mujoco.MjSpec`` of the hand on the actuated 6-DOF arm mount (module docstring), no self
+    collision (conaffinity 0), lit from 1.5 m above.
+
+    qpos / ctrl layout: the 6 mount joints / actuators first (``MOUNT_JOINTS``), then the 21 hand joints and
+    the 22 gears. Gravity-compensated.
 
     Raises:
-      TypeError / ValueError: as :func:`hand_parts`; ValueError for a non-positive timestep.
+      TypeError / ValueError: as :func:`add_hand`; ValueError for a non-positive timestep.
     """
-    if not (timestep > 0 and math.isfinite(timestep)):
-        raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
-    ct, ca = (1, 1) if self_collision else (1, 0)
-    parts = hand_parts(hand, config, prefix=prefix, mount=False, self_collision=self_collision, contype=ct,
-                       conaffinity=ca)
-    return _standalone(parts, f"{prefix}paper_hand_{hand.side}", timestep)
+    return _standalone(hand, config, prefix, True, False, 1, 0, f"{prefix}mounted_hand_{hand.side}", timestep)
 
 
 def mounted_hand_xml(hand, config: MJCFConfig | None = None, *, prefix: str = "", timestep: float = 0.002) -> str:
-    """Standalone MJCF of the hand on the actuated 6-DOF arm mount (module docstring), no self collision.
-
-    qpos / ctrl layout: the 6 mount joints / actuators first (``MOUNT_JOINTS``), then the 21 hand joints and
-    the 22 gears. Gravity-compensated. Returns a complete ``<mujoco>`` document.
-
-    Raises:
-      TypeError / ValueError: as :func:`hand_parts`.
-    """
-    if not (timestep > 0 and math.isfinite(timestep)):
-        raise ValueError(f"timestep must be a positive number of seconds, got {timestep!r}")
-    parts = hand_parts(hand, config, prefix=prefix, mount=True, self_collision=False, contype=1, conaffinity=0)
-    return _standalone(parts, f"{prefix}mounted_hand_{hand.side}", timestep)
+    """MJCF text of :func:`mounted_hand_spec` (MuJoCo's writer: numbers to 6 significant digits)."""
+    return mounted_hand_spec(hand, config, prefix=prefix, timestep=timestep).to_xml()
 
 
 def gear_ctrl(q_target):

@@ -1,8 +1,8 @@
 """Tabletop objects the paper detects and grasps (cube, cup, bowl, bottle) plus two small ones (ball, can).
 
-Each object is an :class:`ObjectSpec` (kind, size parameters in metres, colours, mass, friction) that becomes
-MJCF through :func:`object_asset_xml` (meshes, texture, material; goes inside ``<asset>``) and
-:func:`object_body_xml` (a ``<body>`` with a ``<freejoint>``; goes inside ``<worldbody>``).
+Each object is an :class:`ObjectSpec` (kind, size parameters in metres, colours, mass, friction) that goes into a
+``mujoco.MjSpec`` through :func:`add_object`: :func:`add_object_assets` (meshes, texture, material) and
+:func:`add_object_body` (a body with a free joint).
 
 Body frame: origin at the centre of the object's collision bounding box, +z up when upright, so an upright
 object resting on a surface at height ``s`` has its body at ``z = s + object_half_height(spec)``.
@@ -26,7 +26,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
+
+from jaxhand.world.spec_util import rounded, rounded1
 
 CLASSES: tuple[str, ...] = ("cube", "cup", "bowl", "bottle", "ball", "can")
 """Object kinds, in category order (COCO category id = index + 1)."""
@@ -352,10 +355,6 @@ def _revolve_surface(profile: list[tuple[float, float]], n: int = _VIS_SIDES):
     return verts, faces, uvs
 
 
-def _fmt(a) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
-
-
 def _wall(kind_params: dict[str, float], thickness: float):
     """Profile (r, z) of a thin-walled open vessel (cup, bowl) from outer base centre to inner base centre."""
     rb, rt, h = kind_params["radius_bottom"], kind_params["radius_top"], kind_params["height"]
@@ -457,44 +456,49 @@ def _cup_handle_reach(spec: ObjectSpec) -> float:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# MJCF
+# MjSpec builders
 
 
-def material_xml(name: str, rgba, rgba2, texture: str) -> str:
-    """MJCF ``<material name="{name}_mat">`` (and its ``<texture name="{name}_tex">`` unless ``texture`` is
-    "none") of a surface coloured ``rgba`` (4 floats in [0, 1]), with ``rgba2`` the second colour of a
-    ``texture`` from :data:`TEXTURES`: "checker" squares, a "gradient", or "noise" speckles on the flat colour."""
+def add_material(mjspec, name: str, rgba, rgba2, texture: str) -> None:
+    """Adds the material ``{name}_mat`` (and its texture ``{name}_tex`` unless ``texture`` is "none") of a surface
+    coloured ``rgba`` (4 floats in [0, 1]) to ``mjspec``, with ``rgba2`` the second colour of a ``texture`` from
+    :data:`TEXTURES`: "checker" squares (4 x 4 per face), a "gradient", or "noise" speckles (15 %) on the flat
+    colour. Textures are 64 x 64; specular and shininess 0.3. Colours are rounded to 9 significant digits."""
     if texture not in TEXTURES:
         raise ValueError(f"unknown texture {texture!r}; expected one of {TEXTURES}")
     if texture == "none":
-        return f'<material name="{name}_mat" rgba="{_fmt(rgba)}" specular="0.3" shininess="0.3"/>'
-    rgb1, rgb2 = _fmt(tuple(rgba)[:3]), _fmt(tuple(rgba2)[:3])
+        mjspec.add_material(name=f"{name}_mat", rgba=rounded(rgba, 9), specular=0.3, shininess=0.3)
+        return
+    B = mujoco.mjtBuiltin
+    rgb1, rgb2 = rounded(tuple(rgba)[:3], 9), rounded(tuple(rgba2)[:3], 9)
+    tex = mjspec.add_texture(name=f"{name}_tex", type=mujoco.mjtTexture.mjTEXTURE_2D, width=64, height=64)
     if texture == "checker":
-        tex = f'builtin="checker" rgb1="{rgb1}" rgb2="{rgb2}"'
-        rep = "4 4"
+        tex.builtin, tex.rgb1, tex.rgb2, rep = B.mjBUILTIN_CHECKER, rgb1, rgb2, [4.0, 4.0]
     elif texture == "gradient":
-        tex = f'builtin="gradient" rgb1="{rgb1}" rgb2="{rgb2}"'
-        rep = "1 1"
+        tex.builtin, tex.rgb1, tex.rgb2, rep = B.mjBUILTIN_GRADIENT, rgb1, rgb2, [1.0, 1.0]
     else:  # noise: flat colour with random speckles of the second colour
-        tex = f'builtin="flat" rgb1="{rgb1}" rgb2="{rgb1}" mark="random" markrgb="{rgb2}" random="0.15"'
-        rep = "1 1"
-    return (f'<texture name="{name}_tex" type="2d" {tex} width="64" height="64"/>'
-            f'<material name="{name}_mat" texture="{name}_tex" texrepeat="{rep}" rgba="1 1 1 1" '
-            f'specular="0.3" shininess="0.3"/>')
+        tex.builtin, tex.rgb1, tex.rgb2, rep = B.mjBUILTIN_FLAT, rgb1, rgb1, [1.0, 1.0]
+        tex.mark, tex.markrgb, tex.random = mujoco.mjtMark.mjMARK_RANDOM, rgb2, 0.15
+    mat = mjspec.add_material(name=f"{name}_mat", texrepeat=rep, rgba=[1.0, 1.0, 1.0, 1.0], specular=0.3,
+                              shininess=0.3)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = f"{name}_tex"
 
 
-def _meshes(spec: ObjectSpec, name: str) -> list[str]:
+def _add_meshes(mjspec, spec: ObjectSpec, name: str) -> None:
+    """The object's meshes (collision parts / hull, then the visual shell), vertices rounded to 9 digits."""
     p = spec.params
-    out = []
+
+    def hull(mname, verts):
+        mjspec.add_mesh(name=mname, uservert=rounded(verts, 9))
 
     def vis_mesh(mname, profile):
         v, f, uv = _revolve_surface(profile)
-        out.append(f'<mesh name="{mname}" vertex="{_fmt(v)}" face="{_fmt(f)}" texcoord="{_fmt(uv)}" '
-                   f'inertia="shell"/>')
+        mjspec.add_mesh(name=mname, uservert=rounded(v, 9), userface=[int(i) for i in np.ravel(f)],
+                        usertexcoord=rounded(uv, 9), inertia=mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL)
 
     if spec.kind in ("cup", "bowl"):
         for i, verts in enumerate(_vessel_collision_parts(spec.kind, p)):
-            out.append(f'<mesh name="{name}_part{i}" vertex="{_fmt(verts)}"/>')
+            hull(f"{name}_part{i}", verts)
     if spec.kind == "cup":
         vis_mesh(f"{name}_shell", _wall(p, thickness=min(0.004, 0.1 * p["radius_bottom"])))
     elif spec.kind == "bowl":
@@ -509,30 +513,24 @@ def _meshes(spec: ObjectSpec, name: str) -> list[str]:
         z0, zs = -h / 2, h / 2 - ln - ls
         # Collision: body + shoulder as one convex hull (the shoulder narrows to the neck radius); the neck
         # is a capsule.
-        hull = [tuple(v) for v in bottle_collision_profile(p)]
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices(hull, BOTTLE_SIDES))}"/>')
+        hull(f"{name}_hull", _hull_vertices([tuple(v) for v in bottle_collision_profile(p)], BOTTLE_SIDES))
         fine = [(rn + (r - rn) * math.cos(0.5 * math.pi * s), zs + ls * s) for s in np.linspace(0, 1, 8)]
         vis_mesh(f"{name}_shell", [(0.0, z0), (r, z0)] + fine + [(rn, h / 2), (0.0, h / 2)])
     elif spec.kind == "can":
         hh = p["height"] / 2
-        out.append(f'<mesh name="{name}_hull" vertex="{_fmt(_hull_vertices([(p["radius"], -hh), (p["radius"], hh)]))}"/>')
-    return out
+        hull(f"{name}_hull", _hull_vertices([(p["radius"], -hh), (p["radius"], hh)]))
 
 
-def object_asset_xml(spec: ObjectSpec, name: str) -> str:
-    """MJCF children of ``<asset>`` the object's body refers to (meshes, texture, material).
-
-    Args:
-      spec: the object. name: the body name used with :func:`object_body_xml` (asset names get its prefix).
-
-    Returns:
-      str of ``<mesh>``/``<texture>``/``<material>`` elements (no enclosing ``<asset>``).
+def add_object_assets(mjspec, spec: ObjectSpec, name: str) -> None:
+    """Adds the meshes, texture and material the body of :func:`add_object_body` named ``name`` refers to
+    (asset names get the prefix ``{name}_``).
 
     Raises:
       ValueError: empty name or one with characters unsafe in MJCF names.
     """
     _check_name(name)
-    return "\n".join(_meshes(spec, name) + [material_xml(name, spec.rgba, spec.rgba2, spec.texture)])
+    _add_meshes(mjspec, spec, name)
+    add_material(mjspec, name, spec.rgba, spec.rgba2, spec.texture)
 
 
 def _check_name(name: str) -> None:
@@ -547,93 +545,102 @@ def _vec(x, n: int, what: str) -> np.ndarray:
     return a
 
 
-def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int = 1, conaffinity: int = 1,
-                    condim: int = 4, solref: str | None = None) -> str:
-    """MJCF ``<body>`` (with ``<freejoint>``) of the object, for ``<worldbody>``.
+def _geoms(spec: ObjectSpec, name: str) -> tuple[list, list]:
+    """``(collision, visual)`` geom attributes (type, size, pose, mesh) of the object's body; sizes rounded to 6
+    significant digits, capsule ends to 9."""
+    G = mujoco.mjtGeom
+    p = spec.params
+    r6 = lambda x: rounded1(x, 6)  # noqa: E731
+    cols: list[dict] = []   # type-and-size of the collision geoms; the mass is split over them
+    vis: list[dict] = []    # visual geoms (their own attributes)
 
-    The model must also hold ``object_asset_xml(spec, name)`` in its ``<asset>``.
+    if spec.kind == "cube":
+        e = rounded([p["edge"] / 2] * 3, 9)
+        cols.append(dict(type=G.mjGEOM_BOX, size=e))
+        vis.append(dict(type=G.mjGEOM_BOX, size=e))
+    elif spec.kind == "ball":
+        cols.append(dict(type=G.mjGEOM_SPHERE, size=[r6(p["radius"]), 0, 0]))
+        vis.append(dict(type=G.mjGEOM_SPHERE, size=[r6(p["radius"]), 0, 0]))
+    elif spec.kind == "can":
+        r, hh = p["radius"], p["height"] / 2
+        cols.append(dict(type=G.mjGEOM_MESH, meshname=f"{name}_hull"))
+        vis.append(dict(type=G.mjGEOM_CYLINDER, size=[r6(r), r6(hh - 0.002), 0]))
+        # Rolled rims at both ends, slightly narrower, as on a real can.
+        for z in (hh - 0.001, -(hh - 0.001)):
+            vis.append(dict(type=G.mjGEOM_CYLINDER, size=[r6(r * 0.94), 0.001, 0], pos=[0, 0, r6(z)]))
+    elif spec.kind == "cup":
+        cols.extend(dict(type=G.mjGEOM_MESH, meshname=f"{name}_part{i}") for i in range(_vessel_num_parts("cup")))
+        vis.append(dict(type=G.mjGEOM_MESH, meshname=f"{name}_shell"))
+        # Handle: a "C" of capsules in the xz-plane on the +x side.
+        h, rt, rb = p["height"], p["radius_top"], p["radius_bottom"]
+        reach = _cup_handle_reach(spec)
+        tube = 0.0055
+        za, zb = 0.3 * h, -0.25 * h
+        x_wall = lambda z: rb + (rt - rb) * (z + h / 2) / h - 0.002  # noqa: E731
+        pts = [(x_wall(za), za), (x_wall(za) + 0.6 * reach, za + 0.02 * h), (x_wall(0.0) + reach - tube, 0.02 * h),
+               (x_wall(zb) + 0.6 * reach, zb - 0.02 * h), (x_wall(zb), zb)]
+        for k in range(len(pts) - 1):
+            (x1, z1), (x2, z2) = pts[k], pts[k + 1]
+            vis.append(dict(type=G.mjGEOM_CAPSULE, size=[r6(tube), 0, 0], fromto=rounded([x1, 0, z1, x2, 0, z2], 9)))
+    elif spec.kind == "bowl":
+        cols.extend(dict(type=G.mjGEOM_MESH, meshname=f"{name}_part{i}") for i in range(_vessel_num_parts("bowl")))
+        vis.append(dict(type=G.mjGEOM_MESH, meshname=f"{name}_shell"))
+    elif spec.kind == "bottle":
+        r, h, rn, ln = p["radius"], p["height"], p["neck_radius"], p["neck_length"]
+        cols.append(dict(type=G.mjGEOM_MESH, meshname=f"{name}_hull"))
+        # Neck capsule: its top cap ends flush with the bottle's top.
+        z_top = h / 2 - rn
+        z_bot = h / 2 - ln - 0.5 * rn
+        cols.append(dict(type=G.mjGEOM_CAPSULE, size=[r6(rn), 0, 0], fromto=[0, 0, r6(z_bot), 0, 0, r6(z_top)]))
+        vis.append(dict(type=G.mjGEOM_MESH, meshname=f"{name}_shell"))
+        cap_h = min(0.012, 0.5 * ln)
+        vis.append(dict(type=G.mjGEOM_CYLINDER, size=[r6(rn * 1.12), r6(cap_h / 2), 0], pos=[0, 0, r6(h / 2 - cap_h / 2)],
+                        rgba=rounded(spec.rgba2, 9), material=""))
+    return cols, vis
+
+
+def add_object_body(parent, spec: ObjectSpec, name: str, pos, quat=None, *, contype: int = 1,
+                    conaffinity: int = 1, condim: int = 4, solref=None):
+    """Adds the object's body (with a free joint ``{name}_free``) as a child of ``parent`` (an ``MjsBody``,
+    e.g. ``mjspec.worldbody``); the spec must also hold :func:`add_object_assets` of the same ``name``.
 
     Args:
+      parent: the ``mujoco.MjsBody`` the body goes into.
       spec: the object.
       name: body name (unique in the model).
-      pos: [3] body position in the world (metres); use ``object_rest_z`` for z.
-      quat: optional [4] MuJoCo (w, x, y, z) orientation; normalized here.
+      pos: [3] body position in the parent frame (metres); use ``object_rest_z`` for z. Rounded to 9 digits.
+      quat: optional [4] MuJoCo (w, x, y, z) orientation; normalized here, rounded to 9 digits.
       contype, conaffinity: collision bitmasks of the collision geoms (prune pairs for MJX through these).
       condim: contact dimensionality of the collision geoms (1, 3, 4 or 6; 4 adds torsional friction).
-      solref: optional MuJoCo solref string for the collision geoms.
+      solref: optional MuJoCo solref of the collision geoms: 2 numbers or their text ("0.02 1").
 
     Returns:
-      str, one ``<body>`` element.
+      the new ``mujoco.MjsBody``. Collision geoms ``{name}_col{i}`` (group 3, carrying the mass, split by
+      volume), visual geoms ``{name}_vis{i}`` (group 2, no contacts, no mass), a site ``{name}_center``
+      at the origin (group 5). Sizes, positions and masses are rounded to 6 significant digits, vectors
+      (box sizes, capsule ends, colours, friction) to 9.
 
     Raises:
       ValueError: bad name, pos/quat not finite of the right length, zero quaternion, bad condim.
     """
     _check_name(name)
     p3 = _vec(pos, 3, "pos")
-    attrs = f'name="{name}" pos="{_fmt(p3)}"'
+    q = None
     if quat is not None:
         q = _vec(quat, 4, "quat")
         nq = np.linalg.norm(q)
         if nq < 1e-12:
             raise ValueError("quat must be non-zero")
-        attrs += f' quat="{_fmt(q / nq)}"'
+        q = rounded(q / nq, 9)
     if condim not in (1, 3, 4, 6):
         raise ValueError(f"condim must be 1, 3, 4 or 6, got {condim}")
-    fr = _fmt(spec.friction)
-    sr = f' solref="{solref}"' if solref else ""
-    # Collision geoms: hidden group 3, share the mass; rgba kept so debug renders of group 3 look right.
-    col = (f'contype="{int(contype)}" conaffinity="{int(conaffinity)}" condim="{condim}" friction="{fr}"{sr} '
-           f'group="3" rgba="{_fmt(spec.rgba)}"')
-    vis = f'contype="0" conaffinity="0" group="2" mass="0" material="{name}_mat"'
+    sr = [float(v) for v in solref.split()] if isinstance(solref, str) else solref
     p = spec.params
-    geoms: list[str] = []
-    cols: list[str] = []  # (type-and-size attributes) of collision geoms; the mass is split over them
-
-    if spec.kind == "cube":
-        e = p["edge"] / 2
-        cols.append(f'type="box" size="{_fmt([e, e, e])}"')
-        geoms.append(f'<geom name="{name}_vis0" type="box" size="{_fmt([e, e, e])}" {vis}/>')
-    elif spec.kind == "ball":
-        cols.append(f'type="sphere" size="{p["radius"]:.6g}"')
-        geoms.append(f'<geom name="{name}_vis0" type="sphere" size="{p["radius"]:.6g}" {vis}/>')
-    elif spec.kind == "can":
-        r, hh = p["radius"], p["height"] / 2
-        cols.append(f'type="mesh" mesh="{name}_hull"')
-        geoms.append(f'<geom name="{name}_vis0" type="cylinder" size="{r:.6g} {hh - 0.002:.6g}" {vis}/>')
-        # Rolled rims at both ends, slightly narrower, as on a real can.
-        for k, z in enumerate((hh - 0.001, -(hh - 0.001))):
-            geoms.append(f'<geom name="{name}_vis{k + 1}" type="cylinder" size="{r * 0.94:.6g} 0.001" '
-                         f'pos="0 0 {z:.6g}" {vis}/>')
-    elif spec.kind == "cup":
-        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_vessel_num_parts("cup")))
-        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
-        # Handle: a "C" of capsules in the xz-plane on the +x side.
-        h, rt, rb = p["height"], p["radius_top"], p["radius_bottom"]
-        reach = _cup_handle_reach(spec)
-        tube = 0.0055
-        za, zb = 0.3 * h, -0.25 * h
-        x_wall = lambda z: rb + (rt - rb) * (z + h / 2) / h - 0.002
-        pts = [(x_wall(za), za), (x_wall(za) + 0.6 * reach, za + 0.02 * h), (x_wall(0.0) + reach - tube, 0.02 * h),
-               (x_wall(zb) + 0.6 * reach, zb - 0.02 * h), (x_wall(zb), zb)]
-        for k in range(len(pts) - 1):
-            (x1, z1), (x2, z2) = pts[k], pts[k + 1]
-            geoms.append(f'<geom name="{name}_vis{k + 1}" type="capsule" size="{tube:.6g}" '
-                         f'fromto="{_fmt([x1, 0, z1, x2, 0, z2])}" {vis}/>')
-    elif spec.kind == "bowl":
-        cols.extend(f'type="mesh" mesh="{name}_part{i}"' for i in range(_vessel_num_parts("bowl")))
-        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
-    elif spec.kind == "bottle":
-        r, h, rn, ln = p["radius"], p["height"], p["neck_radius"], p["neck_length"]
-        cols.append(f'type="mesh" mesh="{name}_hull"')
-        # Neck capsule: its top cap ends flush with the bottle's top.
-        z_top = h / 2 - rn
-        z_bot = h / 2 - ln - 0.5 * rn
-        cols.append(f'type="capsule" size="{rn:.6g}" fromto="0 0 {z_bot:.6g} 0 0 {z_top:.6g}"')
-        geoms.append(f'<geom name="{name}_vis0" type="mesh" mesh="{name}_shell" {vis}/>')
-        cap_h = min(0.012, 0.5 * ln)
-        geoms.append(f'<geom name="{name}_vis1" type="cylinder" size="{rn * 1.12:.6g} {cap_h / 2:.6g}" '
-                     f'pos="0 0 {h / 2 - cap_h / 2:.6g}" contype="0" conaffinity="0" group="2" mass="0" '
-                     f'rgba="{_fmt(spec.rgba2)}"/>')
+    body = parent.add_body(name=name, pos=rounded(p3, 9))
+    if q is not None:
+        body.quat = q
+    body.add_freejoint(name=f"{name}_free")
+    cols, vis = _geoms(spec, name)
     if spec.kind == "bottle":
         masses = _bottle_mass_split(spec)
     elif spec.kind in ("cup", "bowl"):
@@ -641,10 +648,27 @@ def object_body_xml(spec: ObjectSpec, name: str, pos, quat=None, *, contype: int
         masses = list(spec.mass * vol / vol.sum())
     else:
         masses = [spec.mass]
-    col_xml = [f'<geom name="{name}_col{i}" {c} mass="{m:.6g}" {col}/>' for i, (c, m) in enumerate(zip(cols, masses))]
-    body = [f'<body {attrs}>', f'<freejoint name="{name}_free"/>', *col_xml, *geoms,
-            f'<site name="{name}_center" size="0.002" group="5"/>', "</body>"]
-    return "\n".join(body)
+    # Collision geoms: hidden group 3, share the mass; rgba kept so debug renders of group 3 look right.
+    col = dict(contype=int(contype), conaffinity=int(conaffinity), condim=condim, friction=rounded(spec.friction, 9),
+               group=3, rgba=rounded(spec.rgba, 9))
+    if sr is not None:
+        col["solref"] = [float(v) for v in sr]
+    for i, (c, m) in enumerate(zip(cols, masses)):
+        body.add_geom(name=f"{name}_col{i}", mass=rounded1(m, 6), **c, **col)
+    for i, v in enumerate(vis):
+        look = dict(contype=0, conaffinity=0, group=2, mass=0.0, material=f"{name}_mat")
+        look.update(v)
+        body.add_geom(name=f"{name}_vis{i}", **look)
+    site = body.add_site(name=f"{name}_center", group=5)
+    site.size[0] = 0.002
+    return body
+
+
+def add_object(mjspec, spec: ObjectSpec, name: str, pos, quat=None, **body_kwargs):
+    """Adds the object (:func:`add_object_assets` and :func:`add_object_body` under the world body) to
+    ``mjspec``; ``body_kwargs`` go to :func:`add_object_body`. Returns the body."""
+    add_object_assets(mjspec, spec, name)
+    return add_object_body(mjspec.worldbody, spec, name, pos, quat, **body_kwargs)
 
 
 def _bottle_mass_split(spec: ObjectSpec) -> list[float]:
@@ -656,17 +680,28 @@ def _bottle_mass_split(spec: ObjectSpec) -> list[float]:
     return [spec.mass * f, spec.mass * (1 - f)]
 
 
-def object_mjcf(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, floor: bool = True,
-                **body_kwargs) -> str:
-    """Standalone MJCF model: the object (upright at rest on a floor plane at z = 0 unless ``pos`` is
-    given) and, if ``floor``, the plane. For tests and quick looks; ``body_kwargs`` go to
-    :func:`object_body_xml`."""
+def object_spec(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, floor: bool = True,
+                **body_kwargs) -> mujoco.MjSpec:
+    """Standalone model of the object (upright at rest on a floor plane at z = 0 unless ``pos`` is given) and,
+    if ``floor``, the plane (2 m x 2 m), lit from 2 m above. For tests and quick looks; ``body_kwargs`` go to
+    :func:`add_object_body`."""
     if pos is None:
         pos = (0.0, 0.0, object_rest_z(spec))
-    floor_xml = '<geom name="floor" type="plane" size="1 1 0.05" rgba="0.5 0.5 0.5 1"/>' if floor else ""
-    return (f'<mujoco model="{name}">\n<asset>\n{object_asset_xml(spec, name)}\n</asset>\n<worldbody>\n'
-            '<light pos="0 0 2" dir="0 0 -1"/>\n'
-            f'{floor_xml}\n{object_body_xml(spec, name, pos, quat, **body_kwargs)}\n</worldbody>\n</mujoco>\n')
+    mjspec = mujoco.MjSpec()
+    mjspec.modelname = name
+    add_object_assets(mjspec, spec, name)
+    mjspec.worldbody.add_light(pos=[0, 0, 2], dir=[0, 0, -1])
+    if floor:
+        mjspec.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.05],
+                                  rgba=[0.5, 0.5, 0.5, 1])
+    add_object_body(mjspec.worldbody, spec, name, pos, quat, **body_kwargs)
+    return mjspec
+
+
+def object_mjcf(spec: ObjectSpec, name: str = "object", pos=None, quat=None, *, floor: bool = True,
+                **body_kwargs) -> str:
+    """MJCF text of :func:`object_spec` (MuJoCo's writer: numbers to 6 significant digits)."""
+    return object_spec(spec, name, pos, quat, floor=floor, **body_kwargs).to_xml()
 
 
 def yaw_quat(yaw: float) -> tuple:

@@ -20,22 +20,23 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 
 from jaxhand.world import camera as cam
 from jaxhand.world import randomization as rnd
-from jaxhand.world.distractors import Distractor, distractor_asset_xml, distractor_body_xml, sample_distractors
+from jaxhand.world.distractors import Distractor, add_distractor, sample_distractors
 from jaxhand.world.objects import (
     CLASSES,
     N_SIDES,
     ObjectSpec,
-    object_asset_xml,
-    object_body_xml,
+    add_object,
     object_half_extents,
     object_rest_z,
     sample_object,
 )
 from jaxhand.world.randomization import Appearance, Randomization, sample_appearance
+from jaxhand.world.spec_util import new_spec, rounded, rounded1
 
 CAMERA_NAME = "kinect"
 HAND_PREFIX = "hand/"
@@ -199,7 +200,8 @@ class Scene:
       table_z: table top height (metres).
       appearance: looks.
       config: the SceneConfig used.
-      hand_xml: optional standalone MJCF of a hand attached to the wrist mount (root = first worldbody body).
+      hand_xml: optional hand attached to the wrist mount: standalone MJCF text or a ``mujoco.MjSpec`` (e.g.
+        ``jaxhand.world.mjcf.hand_spec(hand)``; the exact model, where MJCF text holds 6 digits).
       arm_qpos: [6] wrist mount joint values (see :data:`ARM_JOINTS`) used when a hand is attached.
       distractors: shapes on the table that are no object (:mod:`jaxhand.world.distractors`): rendered and
         colliding, labelled background.
@@ -211,7 +213,7 @@ class Scene:
     table_z: float
     appearance: Appearance
     config: SceneConfig
-    hand_xml: str | None = None
+    hand_xml: str | mujoco.MjSpec | None = None
     arm_qpos: tuple[float, ...] = (0.0,) * 6
     distractors: tuple[Distractor, ...] = ()
 
@@ -327,15 +329,15 @@ def _place_objects(rng: np.random.Generator, cfg: SceneConfig, view_dir: np.ndar
     return placed
 
 
-def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, hand_xml: str | None = None,
+def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, hand_xml=None,
                  arm_qpos=None) -> Scene:
     """Draws a random scene (objects, camera, looks, distractors) from ``rng``.
 
     Args:
       rng: NumPy generator; the scene is a deterministic function of its state.
       cfg: SceneConfig (``default_config()`` if None).
-      hand_xml: optional standalone hand MJCF (e.g. ``jaxhand.world.mjcf.hand_xml(hand)``) to attach to the
-        wrist mount.
+      hand_xml: optional hand to attach to the wrist mount: standalone MJCF text or a ``mujoco.MjSpec`` (e.g.
+        ``jaxhand.world.mjcf.hand_spec(hand)``).
       arm_qpos: optional [6] wrist mount pose (:data:`ARM_JOINTS`); random above the table if None.
 
     Returns: Scene. Raises: ValueError on a bad config; TypeError if rng is not a Generator.
@@ -363,7 +365,7 @@ def sample_scene(rng: np.random.Generator, cfg: SceneConfig | None = None, *, ha
 
 
 def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearance: Appearance | None = None,
-               hand_xml: str | None = None, arm_qpos=(0.0,) * 6, distractors=()) -> Scene:
+               hand_xml=None, arm_qpos=(0.0,) * 6, distractors=()) -> Scene:
     """A scene with given objects (PlacedObject sequence), T_world_cam [4, 4] (OpenCV axes) and optional
     distractors (:class:`jaxhand.world.distractors.Distractor` sequence), e.g. for tests or a fixed demo. Looks
     default to a plain grey table and one light.
@@ -388,127 +390,182 @@ def make_scene(objects, camera_pose, cfg: SceneConfig | None = None, *, appearan
 
 
 # ----------------------------------------------------------------------------------------------------------
-# MJCF
+# MjSpec builders
 
 
-def _f(a) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.ravel(a))
-
-
-def _arm_xml(cfg: SceneConfig) -> str:
-    # A 6-DoF wrist mount (3 slides + 3 hinges in one body) with position servos, gravity-compensated so it
-    # holds a pose; its forearm is visual only. The hand is attached at the site "arm_wrist_site".
-    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0")
-    kinds = ("slide",) * 3 + ("hinge",) * 3
-    rng_ = ("-1 1",) * 3 + ("-3.1416 3.1416",) * 3
-    joints = "".join(f'<joint name="{n}" type="{k}" axis="{a}" range="{r}" damping="{50 if k == "slide" else 5}"/>'
-                     for n, k, a, r in zip(ARM_JOINTS, kinds, axes, rng_))
-    return (f'<body name="arm_mount" pos="{_f(cfg.arm_base)}" gravcomp="1">{joints}'
-            '<inertial pos="0 0 0" mass="1" diaginertia="0.01 0.01 0.01"/>'
-            '<geom name="arm_forearm" type="capsule" fromto="0 0 0 -0.22 0 0.0" size="0.03" contype="0" '
-            'conaffinity="0" group="1" rgba="0.25 0.25 0.28 1" mass="0"/>'
-            '<site name="arm_wrist_site" pos="0 0 0" size="0.005" group="5"/>'
-            '</body>')
-
-
-def _arm_actuators() -> str:
-    kp = (2000, 2000, 2000, 300, 300, 300)
-    return "".join(f'<position name="{n}_servo" joint="{n}" kp="{k}" ctrllimited="false"/>'
-                   for n, k in zip(ARM_JOINTS, kp))
-
-
-def _tex_xml(name: str, kind: str, rgb1, rgb2, size=256) -> str:
+def _add_surface_texture(mjspec, name: str, kind: str, rgb1, rgb2, size: int = 256) -> None:
+    """A 2-D texture ``name`` of a table or floor: one of :data:`jaxhand.world.objects.TEXTURES` ("none" is a flat
+    8 x 8 texture of ``rgb1``, "noise" ``rgb2`` speckles (20 %) on it), ``size`` x ``size`` texels."""
+    B = mujoco.mjtBuiltin
+    tex = mjspec.add_texture(name=name, type=mujoco.mjtTexture.mjTEXTURE_2D, rgb1=rounded(rgb1, 9), width=size,
+                             height=size)
     if kind == "none":
-        return f'<texture name="{name}" type="2d" builtin="flat" rgb1="{_f(rgb1)}" rgb2="{_f(rgb1)}" width="8" height="8"/>'
-    if kind == "noise":
-        return (f'<texture name="{name}" type="2d" builtin="flat" rgb1="{_f(rgb1)}" rgb2="{_f(rgb1)}" mark="random" '
-                f'markrgb="{_f(rgb2)}" random="0.2" width="{size}" height="{size}"/>')
-    return f'<texture name="{name}" type="2d" builtin="{kind}" rgb1="{_f(rgb1)}" rgb2="{_f(rgb2)}" width="{size}" height="{size}"/>'
+        tex.builtin, tex.rgb2, tex.width, tex.height = B.mjBUILTIN_FLAT, rounded(rgb1, 9), 8, 8
+    elif kind == "noise":
+        tex.builtin, tex.rgb2 = B.mjBUILTIN_FLAT, rounded(rgb1, 9)
+        tex.mark, tex.markrgb, tex.random = mujoco.mjtMark.mjMARK_RANDOM, rounded(rgb2, 9), 0.2
+    else:
+        tex.builtin = {"checker": B.mjBUILTIN_CHECKER, "gradient": B.mjBUILTIN_GRADIENT}[kind]
+        tex.rgb2 = rounded(rgb2, 9)
+
+
+def _add_material(mjspec, name: str, texture: str | None = None, **attrs):
+    mat = mjspec.add_material(name=name, **attrs)
+    if texture is not None:
+        mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = texture
+    return mat
+
+
+def add_room(mjspec, app: Appearance) -> None:
+    """Adds the skybox, the floor (an 8 m x 8 m plane at z = 0, material ``floor_mat``) and the wall behind the
+    table (8 m wide, 3 m high, at y = 2.5 m; visual only, ``wall_mat``) in the colours and textures of ``app``.
+    Also adds the table's texture and material (``table_tex``, ``table_mat``, 3 x 3 repeats) for
+    :func:`add_table`."""
+    wall = rounded(app.wall_rgb, 9)
+    mjspec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                       rgb1=wall, rgb2=rounded(np.asarray(app.wall_rgb) * 0.6, 9), width=64, height=64)
+    _add_surface_texture(mjspec, "table_tex", app.table_texture, app.table_rgb, app.table_rgb2)
+    _add_material(mjspec, "table_mat", "table_tex", texrepeat=[3, 3], specular=0.2, shininess=0.2)
+    _add_surface_texture(mjspec, "floor_tex", app.floor_texture, app.floor_rgb, app.floor_rgb2, size=128)
+    _add_material(mjspec, "floor_mat", "floor_tex", texrepeat=[8, 8], specular=0.05)
+    _add_material(mjspec, "wall_mat", rgba=wall + [1.0], specular=0.0)
+    G, wb = mujoco.mjtGeom, mjspec.worldbody
+    wb.add_geom(name="floor", type=G.mjGEOM_PLANE, size=[4, 4, 0.1], material="floor_mat")
+    wb.add_geom(name="wall", type=G.mjGEOM_BOX, size=[4, 0.02, 1.5], pos=[0, 2.5, 1.5], material="wall_mat",
+                contype=0, conaffinity=0)
+
+
+def add_table(mjspec, table_z: float, half_size, thickness: float = 0.02) -> None:
+    """Adds the table under the world body: the top ``table_top`` (a box of half sizes ``half_size`` (x, y) and
+    ``thickness`` (z), metres, its top face at ``table_z``) and four visual legs ``table_leg0..3`` (5 cm square,
+    5 cm in from the corners), all of material ``table_mat``. Sizes rounded to 6 significant digits."""
+    G, wb, r6 = mujoco.mjtGeom, mjspec.worldbody, (lambda x: rounded1(x, 6))
+    hx, hy = half_size
+    th = thickness
+    wb.add_geom(name="table_top", type=G.mjGEOM_BOX, size=[r6(hx), r6(hy), r6(th)], pos=[0, 0, r6(table_z - th)],
+                material="table_mat")
+    leg = r6((table_z - 2 * th) / 2)
+    for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        wb.add_geom(name=f"table_leg{k}", type=G.mjGEOM_BOX, size=[0.025, 0.025, leg],
+                    pos=[r6(sx * (hx - 0.05)), r6(sy * (hy - 0.05)), leg], material="table_mat", contype=0,
+                    conaffinity=0)
+
+
+def add_lights(mjspec, app: Appearance, shadows: bool) -> None:
+    """Adds the lights ``light0..`` of ``app`` (position, direction (metres, world), diffuse intensity times its
+    colour; specular 0.1) under the world body, casting shadows if ``shadows``."""
+    tints = app.light_rgb or ((1.0, 1.0, 1.0),) * len(app.lights)
+    for i, ((p, d, df), rgb) in enumerate(zip(app.lights, tints)):
+        mjspec.worldbody.add_light(name=f"light{i}", pos=rounded(p, 9), dir=rounded(d, 9),
+                                   diffuse=rounded([df * k for k in rgb], 9), specular=[0.1, 0.1, 0.1],
+                                   castshadow=bool(shadows))
+
+
+def add_camera(mjspec, T_world_cam, fovy_deg: float) -> None:
+    """Adds the camera :data:`CAMERA_NAME` under the world body at ``T_world_cam`` ([4, 4], OpenCV axes) with a
+    vertical field of view of ``fovy_deg`` degrees."""
+    T = np.asarray(T_world_cam, np.float64)
+    c = mjspec.worldbody.add_camera(name=CAMERA_NAME, pos=rounded(T[:3, 3], 9), fovy=rounded1(fovy_deg, 6))
+    c.alt.type = mujoco.mjtOrientation.mjORIENTATION_XYAXES
+    c.alt.xyaxes = rounded(cam.mujoco_xyaxes(T), 9)
+
+
+def add_arm_mount(mjspec, base) -> None:
+    """Adds the 6-DoF wrist mount ``arm_mount`` at ``base`` (metres, world): one body with the slides and hinges
+    :data:`ARM_JOINTS` (slides within +-1 m, damping 50 N s/m; hinges within +-3.1416 rad, damping 5 N m s/rad),
+    1 kg, gravity-compensated, a visual forearm capsule and the site ``arm_wrist_site`` where a hand attaches;
+    and its position servos ``{joint}_servo`` (kp 2000 N/m, 300 N m/rad, unlimited controls)."""
+    G, J = mujoco.mjtGeom, mujoco.mjtJoint
+    axes = ([1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1], [0, 1, 0], [1, 0, 0])
+    body = mjspec.worldbody.add_body(name="arm_mount", pos=rounded(base, 9), gravcomp=1.0)
+    for i, (n, a) in enumerate(zip(ARM_JOINTS, axes)):
+        slide = i < 3
+        body.add_joint(name=n, type=J.mjJNT_SLIDE if slide else J.mjJNT_HINGE, axis=a,
+                       range=[-1, 1] if slide else [-3.1416, 3.1416], damping=50 if slide else 5)
+    body.explicitinertial = True
+    body.ipos, body.mass, body.inertia = [0, 0, 0], 1.0, [0.01, 0.01, 0.01]
+    body.add_geom(name="arm_forearm", type=G.mjGEOM_CAPSULE, fromto=[0, 0, 0, -0.22, 0, 0], size=[0.03, 0, 0],
+                  contype=0, conaffinity=0, group=1, rgba=[0.25, 0.25, 0.28, 1], mass=0.0)
+    body.add_site(name="arm_wrist_site", pos=[0, 0, 0], group=5).size[0] = 0.005
+    for n, kp in zip(ARM_JOINTS, (2000, 2000, 2000, 300, 300, 300)):
+        act = mjspec.add_actuator(name=f"{n}_servo", target=n, trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                                  ctrllimited=mujoco.mjtLimited.mjLIMITED_FALSE)
+        act.set_to_position(kp=kp)
+
+
+def world_spec(scene: Scene) -> mujoco.MjSpec:
+    """The scene's world as a ``mujoco.MjSpec`` without the hand (:func:`scene_spec` attaches it): room,
+    table, lights, camera, the wrist mount (when a hand is attached), objects, distractors. Render settings: the
+    offscreen buffer at least 640 x 480 and the camera size, clip planes ``znear`` / ``zfar`` of the camera
+    config, 2048-texel shadow maps, the appearance's ambient and headlight."""
+    cfg, app, c = scene.config, scene.appearance, scene.config.camera
+    tz = scene.table_z
+    extent = 2.0
+    mjspec = new_spec("tabletop", 0.002)
+    mjspec.stat.extent = extent
+    mjspec.stat.center = [0, 0, rounded1(tz, 6)]
+    v = mjspec.visual
+    v.global_.offwidth, v.global_.offheight = max(c.width, 640), max(c.height, 480)
+    v.map.znear, v.map.zfar = rounded1(c.znear / extent, 6), rounded1(c.zfar / extent, 6)
+    v.quality.shadowsize = 2048
+    v.headlight.ambient = rounded([app.ambient] * 3, 9)
+    v.headlight.diffuse = rounded([app.headlight] * 3, 9)
+    v.headlight.specular = [0.05, 0.05, 0.05]
+    add_lights(mjspec, app, cfg.shadows)
+    add_room(mjspec, app)
+    add_table(mjspec, tz, cfg.table_half_size)
+    add_camera(mjspec, scene.camera_pose, c.fovy_deg)
+    if scene.hand_xml is not None:
+        add_arm_mount(mjspec, cfg.arm_base)
+    for o in scene.objects:
+        add_object(mjspec, o.spec, o.name, o.pos, o.quat)
+    for d in scene.distractors:
+        add_distractor(mjspec, d)
+    return mjspec
 
 
 def scene_xml(scene: Scene) -> str:
-    """MJCF string of a scene's world without the hand (see :func:`build_model` to attach it)."""
-    cfg, app, c = scene.config, scene.appearance, scene.config.camera
-    tz = scene.table_z
-    hx, hy = cfg.table_half_size
-    th = 0.02
-    extent = 2.0
-    W, H = c.width, c.height
-    shadow = "true" if cfg.shadows else "false"
-    tints = app.light_rgb or ((1.0, 1.0, 1.0),) * len(app.lights)
-    lights = "".join(f'<light name="light{i}" pos="{_f(p)}" dir="{_f(d)}" diffuse="{_f([df * k for k in rgb])}" '
-                     f'specular="0.1 0.1 0.1" castshadow="{shadow}"/>'
-                     for i, ((p, d, df), rgb) in enumerate(zip(app.lights, tints)))
-    T = scene.camera_pose
-    cam_xml = (f'<camera name="{CAMERA_NAME}" pos="{_f(T[:3, 3])}" xyaxes="{_f(cam.mujoco_xyaxes(T))}" '
-               f'fovy="{c.fovy_deg:.6g}"/>')
-    legs = "".join(f'<geom name="table_leg{k}" type="box" size="0.025 0.025 {(tz - 2 * th) / 2:.6g}" '
-                   f'pos="{sx * (hx - 0.05):.6g} {sy * (hy - 0.05):.6g} {(tz - 2 * th) / 2:.6g}" material="table_mat" '
-                   'contype="0" conaffinity="0"/>' for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))))
-    assets = "\n".join([object_asset_xml(o.spec, o.name) for o in scene.objects]
-                       + [distractor_asset_xml(d) for d in scene.distractors])
-    bodies = "\n".join([object_body_xml(o.spec, o.name, o.pos, o.quat) for o in scene.objects]
-                       + [distractor_body_xml(d) for d in scene.distractors])
-    arm = _arm_xml(cfg) if scene.hand_xml is not None else ""
-    actuators = f"<actuator>{_arm_actuators()}</actuator>" if scene.hand_xml is not None else ""
-    return f"""<mujoco model="tabletop">
-<compiler angle="radian"/>
-<option timestep="0.002" integrator="implicitfast"/>
-<statistic extent="{extent}" center="0 0 {tz:.6g}"/>
-<visual>
-  <global offwidth="{max(W, 640)}" offheight="{max(H, 480)}"/>
-  <map znear="{c.znear / extent:.6g}" zfar="{c.zfar / extent:.6g}"/>
-  <quality shadowsize="2048"/>
-  <headlight ambient="{_f([app.ambient] * 3)}" diffuse="{_f([app.headlight] * 3)}" specular="0.05 0.05 0.05"/>
-</visual>
-<asset>
-  <texture name="sky" type="skybox" builtin="gradient" rgb1="{_f(app.wall_rgb)}" rgb2="{_f(np.asarray(app.wall_rgb) * 0.6)}" width="64" height="64"/>
-  {_tex_xml("table_tex", app.table_texture, app.table_rgb, app.table_rgb2)}
-  <material name="table_mat" texture="table_tex" texrepeat="3 3" specular="0.2" shininess="0.2"/>
-  {_tex_xml("floor_tex", app.floor_texture, app.floor_rgb, app.floor_rgb2, size=128)}
-  <material name="floor_mat" texture="floor_tex" texrepeat="8 8" specular="0.05"/>
-  <material name="wall_mat" rgba="{_f(app.wall_rgb)} 1" specular="0"/>
-{assets}
-</asset>
-<worldbody>
-  {lights}
-  <geom name="floor" type="plane" size="4 4 0.1" material="floor_mat"/>
-  <geom name="wall" type="box" size="4 0.02 1.5" pos="0 2.5 1.5" material="wall_mat" contype="0" conaffinity="0"/>
-  <geom name="table_top" type="box" size="{hx:.6g} {hy:.6g} {th:.6g}" pos="0 0 {tz - th:.6g}" material="table_mat"/>
-  {legs}
-  {cam_xml}
-  {arm}
-{bodies}
-</worldbody>
-{actuators}
-</mujoco>
-"""
+    """MJCF text of :func:`world_spec`, the world without the hand (MuJoCo's writer: numbers to 6 significant
+    digits)."""
+    return world_spec(scene).to_xml()
 
 
-def build_model(scene: Scene):
-    """Compiles the scene into a ``mujoco.MjModel``, attaching ``scene.hand_xml`` (if any) to the wrist
-    mount under the name prefix :data:`HAND_PREFIX`: the hand MJCF's worldbody children go to the mount's
-    site ``arm_wrist_site`` with their own poses, so the hand's base frame is the wrist frame.
+def scene_spec(scene: Scene) -> mujoco.MjSpec:
+    """The whole scene as a ``mujoco.MjSpec``: :func:`world_spec` with ``scene.hand_xml`` (if any: MJCF text or a
+    ``mujoco.MjSpec``, which is copied) attached to the wrist mount under the name prefix :data:`HAND_PREFIX`:
+    the hand's worldbody children go to the mount's site ``arm_wrist_site`` with their own poses, so the hand's
+    base frame is the wrist frame; its bodies are gravity-compensated.
 
-    Raises: ValueError if the hand MJCF does not parse or compile (MuJoCo's message attached)."""
-    import mujoco
-
-    xml = scene_xml(scene)
+    Raises: ValueError if the hand MJCF does not parse."""
+    spec = world_spec(scene)
     if scene.hand_xml is None:
-        return mujoco.MjModel.from_xml_string(xml)
-    spec = mujoco.MjSpec.from_string(xml)
-    try:
-        hand = mujoco.MjSpec.from_string(scene.hand_xml)
-    except Exception as e:  # MuJoCo raises ValueError-like errors of its own types
-        raise ValueError(f"hand_xml does not parse: {e}") from e
+        return spec
+    if isinstance(scene.hand_xml, mujoco.MjSpec):
+        hand = scene.hand_xml.copy()
+    else:
+        try:
+            hand = mujoco.MjSpec.from_string(scene.hand_xml)
+        except Exception as e:  # MuJoCo raises ValueError-like errors of its own types
+            raise ValueError(f"hand_xml does not parse: {e}") from e
     site = spec.site("arm_wrist_site")
     spec.attach(hand, prefix=HAND_PREFIX, site=site)
     for b in spec.bodies:
         if b.name.startswith(HAND_PREFIX):
             b.gravcomp = 1.0
+    return spec
+
+
+def build_model(scene: Scene):
+    """Compiles :func:`scene_spec` into a ``mujoco.MjModel``.
+
+    Raises: ValueError if the hand MJCF does not parse or the scene with the hand does not compile (MuJoCo's
+    message attached)."""
+    spec = scene_spec(scene)
     try:
         return spec.compile()
     except Exception as e:
+        if scene.hand_xml is None:
+            raise
         raise ValueError(f"scene with hand does not compile: {e}") from e
 
 
