@@ -209,14 +209,17 @@ def _is_planar(F) -> bool:
             and np.allclose(tool, np.eye(4), atol=1e-7))
 
 
-def _planar_sincos(qs, P, pad=1):
-    """cos/sin of the abduction angle and of the three cumulative flexion angles: 8 arrays."""
+def _planar_sincos(qs, P, pad=1, cs=None):
+    """cos/sin of the abduction angle and of the three cumulative flexion angles: 8 arrays (``cs(x)`` gives
+    ``(cos x, sin x)``; default ``jnp.cos`` / ``jnp.sin``)."""
     ex = (slice(None),) + (None,) * pad
     off = lambda i: P["offset"][:, i][ex]
     t1 = qs[0] + off(0)
     ph2 = qs[1] + off(1)
     ph3 = ph2 + qs[2] + off(2)
     ph4 = ph3 + qs[3] + off(3)
+    if cs is not None:
+        return sum((cs(x) for x in (t1, ph2, ph3, ph4)), ())
     return (jnp.cos(t1), jnp.sin(t1), jnp.cos(ph2), jnp.sin(ph2), jnp.cos(ph3), jnp.sin(ph3), jnp.cos(ph4),
             jnp.sin(ph4))
 
@@ -454,6 +457,318 @@ def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir
     return qw, qf, cost, worst, iters
 
 
+def _sincos_poly(x):
+    """``(cos x, sin x)`` in float32 by Cody-Waite reduction to ``[-pi/4, pi/4]`` and the Cephes ``sinf`` /
+    ``cosf`` polynomials: within 1e-7 of the exact values for ``|x| < 100`` (joint angles here stay within
+    ``[-2 pi, 2 pi]``), in multiplies, adds and selects only. XLA's CPU sine and cosine cost about 7 ns an element
+    each on this machine's 2 cores; this about a third of that, and XLA fuses it into its consumers."""
+    k = jnp.round(x * np.float32(2 / np.pi))
+    r = x - k * np.float32(1.5703125) - k * np.float32(4.837512969970703125e-4) - k * np.float32(7.54978995489188216e-8)
+    r2 = r * r
+    s = r + r * r2 * (np.float32(-1.6666654611e-1) + r2 * (np.float32(8.3321608736e-3)
+                                                           + r2 * np.float32(-1.9515295891e-4)))
+    c = 1.0 - 0.5 * r2 + r2 * r2 * (np.float32(4.166664568298827e-2) + r2 * (np.float32(-1.388731625493765e-3)
+                                                                             + r2 * np.float32(2.443315711809948e-5)))
+    q = k.astype(jnp.int32)
+    swap = (q & 1) == 1
+    sn, cs = jnp.where(swap, c, s), jnp.where(swap, s, c)
+    return jnp.where(((q + 1) & 2) == 2, -cs, cs), jnp.where((q & 2) == 2, -sn, sn)
+
+
+def _wrist_affine(hand, v, translate=True):
+    """Points (or, ``translate=False``, directions) ``v`` (3 arrays ``[5, 1, B]``, the mount's parent frame) in
+    each finger's D-H frame 0 as functions of the wrist: ``v_f(theta) = cos(theta) a + sin(theta) b + k``
+    exactly (the finger bases ride on a revolute joint: ``base_f(theta) = F Rot_z(theta) G_f``), with
+    ``theta = q_wrist + offset``. Returns ``(a, b, k)``, each 3 arrays ``[5, 1, B]``, from three wrist angles."""
+    off = hand.wrist.offset[0]
+    ws = jnp.stack([-off, -off + 0.5 * jnp.pi, -off + jnp.pi]).astype(v[0].dtype)
+    base, _ = _finger_base_entries(hand, ws)                                          # 12 x [3, 5]
+    out = []
+    for n in range(3):
+        E = tuple(e[n][:, None, None] for e in base)                                  # [5, 1, 1]
+        if translate:
+            out.append(_invert_apply(E, v))
+        else:
+            out.append(tuple(E[j] * v[0] + E[4 + j] * v[1] + E[8 + j] * v[2] for j in range(3)))
+    k = tuple(0.5 * (out[0][j] + out[2][j]) for j in range(3))
+    a = tuple(0.5 * (out[0][j] - out[2][j]) for j in range(3))
+    b = tuple(out[1][j] - k[j] for j in range(3))
+    return a, b, k
+
+
+def _wrist_axis_local(hand, dt):
+    """The wrist's joint axis in each finger's D-H frame 0, ``3 x [5, 1, 1]`` (constant: both lie in the palm).
+    From ``_wrist_affine`` of the three basis directions, ``R(theta) = cos A + sin B + K``: at theta = 0 a
+    direction moves as ``dv/dtheta = B v = -z x R(0) v`` (the targets turn by -theta), so ``[z]_x = -B R(0)^T``."""
+    eye = jnp.eye(3, dtype=dt)
+    cols = [_wrist_affine(hand, tuple(jnp.broadcast_to(eye[k, j], (5, 1, 1)) for k in range(3)), translate=False)
+            for j in range(3)]                                                        # column j: image of e_j
+    A = lambda t, i, j: cols[j][t][i]                                                  # t: 0 a, 1 b, 2 k
+    R0 = lambda i, j: A(0, i, j) + A(2, i, j)
+    W = lambda i, j: -sum(A(1, i, m) * R0(j, m) for m in range(3))                    # -B R0^T
+    return (0.5 * (W(2, 1) - W(1, 2)), 0.5 * (W(0, 2) - W(2, 0)), 0.5 * (W(1, 0) - W(0, 1)))
+
+
+def _lm_coupled_local(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0,
+                      poly=True):
+    """``_lm_coupled`` (same arguments and results) with every residual in its finger's own D-H frame 0: the
+    targets move with the wrist instead of the fingers (``_wrist_affine``), so no per-finger frame is composed
+    or rotated inside the loop. A rotation of each finger's 3 residual rows leaves ``J^T J`` and ``J^T r``
+    unchanged, so the steps are those of ``_lm_coupled``. Needs a revolute wrist."""
+    S, B = qw0.shape
+    dt = qw0.dtype
+    P = _finger_params(hand)
+    W = hand.wrist
+    lo, hi = hand.lower, hand.upper
+    shape = (5, S, B)
+    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
+    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
+    m = mask.astype(dt)                                                               # [5, 1, B]
+    freeze2 = (0.1 * tol) ** 2
+    ta, tb, tk = _wrist_affine(hand, tgt)
+    zl = _wrist_axis_local(hand, dt)
+    cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+    if dtg is not None:
+        da, db, dk = _wrist_affine(hand, dtg, translate=False)
+        wgt = dir_weight * m
+
+    def sincos(qw, qf):
+        th = qw + W.offset[0]
+        cs = _sincos_poly if poly else (lambda x: (jnp.cos(x), jnp.sin(x)))
+        return cs(th) + (_planar_sincos(qf, P, pad=2, cs=cs) if planar else ())
+
+    def residual(qf, sc):
+        c, s = sc[0][None], sc[1][None]                                               # [1, S, B]
+        if planar:
+            p, cols, xa, xcols = _finger_local_planar(None, P, shape, pad=2, sc=sc[2:])
+        else:
+            p, cols, xa, xcols = _finger_local(qf, P, shape, pad=2)
+        r = tuple((p[k] - (c * ta[k] + s * tb[k] + tk[k])) * m for k in range(3))
+        # The wrist column: the world frame's z x (p - o), rotated into frame 0, = z x (t - o) + z x r (the
+        # derivative of r itself would differ by z x r: another Gauss-Newton model of the same objective).
+        cw = tuple((s * ta[k] - c * tb[k]) * m + x for k, x in enumerate(cross(zl, r)))
+        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, B]
+        cost = jnp.sum(pos2, axis=0)
+        rows = [(r, cols, cw)]
+        if dtg is not None:
+            rd = tuple((xa[k] - (c * da[k] + s * db[k] + dk[k])) * wgt for k in range(3))
+            cwd = tuple((s * da[k] - c * db[k]) * wgt + x for k, x in enumerate(cross(zl, rd)))
+            rows.append((rd, [tuple(x * wgt for x in col) for col in xcols], cwd))
+            cost = cost + jnp.sum(rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2], axis=0)
+        return rows, cost, jnp.max(pos2, axis=0)
+
+    def body(state):
+        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
+        rows, _, _ = residual(qf, sc)
+        qwn, qfn = _coupled_step_ldl(rows, qw, qf, lam, lo[0], hi[0], flo, fhi)
+        scn = jax.lax.optimization_barrier(sincos(qwn, qfn))
+        _, cn, wn = residual(qfn, scn)
+        live = jnp.logical_not(frozen)
+        acc = jnp.logical_and(cn < cost, live)
+        qw = jnp.where(acc, qwn, qw)
+        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
+        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
+        cost = jnp.where(acc, cn, cost)
+        worst = jnp.where(acc, wn, worst)
+        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
+        iters = iters + live.astype(jnp.int32)
+        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
+        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
+
+    def cond(state):
+        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
+
+    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
+    _, c0, w0 = residual(qf0, sc0)
+    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
+    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
+             jnp.zeros((B,), jnp.int32))
+    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
+    return qw, qf, cost, worst, iters
+
+
+def _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol, poly=True):
+    """``_lm_coupled`` (same arguments and results, no tip directions) for the abduction + planar-3R fingers.
+
+    Residuals in each finger's frame 0 (``_wrist_affine``), expressed in the finger's rotating basis
+    ``(e_perp, e_r, e_z)`` (normal to the flexion plane, then the plane's two axes): there the abduction column
+    of ``J`` is ``(u, 0, 0)`` and flexion column k is ``(0, -v_k, u_k)``, ``(u_k, v_k)`` the tip relative to
+    joint k in the plane. So ``J^T J`` has no abduction-flexion terms, and the 3x3 flexion block is
+    ``P^T P`` with ``P`` 2x3: ``(P^T P + lam I)^{-1} P^T = P^T (P P^T + lam I)^{-1}`` leaves one scalar and one
+    2x2 solve per finger (its determinant by Cauchy-Binet, a sum of non-negative terms), and the wrist's Schur
+    complement follows from the same 2x2 inverse. Same steps as ``_coupled_step`` (exact arithmetic)."""
+    S, B = qw0.shape
+    dt = qw0.dtype
+    P = _finger_params(hand)
+    W = hand.wrist
+    lo, hi = hand.lower, hand.upper
+    shape = (5, S, B)
+    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
+    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
+    m = mask.astype(dt)                                                               # [5, 1, B]
+    freeze2 = (0.1 * tol) ** 2
+    lev = _LEV
+    ta, tb, tk = _wrist_affine(hand, tgt)
+    zl = _wrist_axis_local(hand, dt)
+    sg = jnp.sign(jnp.sin(P["alpha"][:, 0]))[:, None, None]
+    a1, a2, a3 = (P["a"][:, i][:, None, None] for i in (1, 2, 3))
+    cs = _sincos_poly if poly else (lambda x: (jnp.cos(x), jnp.sin(x)))
+
+    def sincos(qw, qf):
+        return cs(qw + W.offset[0]) + _planar_sincos(qf, P, pad=2, cs=cs)
+
+    def geometry(sc):
+        """Residual ``r'`` and, for the step, the wrist column ``k'`` and the planar lever arms."""
+        c, s = sc[0][None], sc[1][None]
+        c1, s1, c2, s2, c3, s3, c4, s4 = sc[2:]
+        t = tuple(c * ta[k] + s * tb[k] + tk[k] for k in range(3))
+        u4, v4 = a3 * c4, a3 * s4
+        u3, v3 = a2 * c3 + u4, a2 * s3 + v4
+        u, v = a1 * c2 + u3, a1 * s2 + v3
+        r = ((c1 * t[1] - s1 * t[0]) * -m, (u - (c1 * t[0] + s1 * t[1])) * m, (v - sg * t[2]) * m)
+        return r, (t, (u, v), (u3, v3), (u4, v4))
+
+    def cost_of(r):
+        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+        return jnp.sum(pos2, axis=0), jnp.max(pos2, axis=0)
+
+    def step(qw, qf, sc, lam):
+        c, s = sc[0][None], sc[1][None]
+        c1, s1 = sc[2], sc[3]
+        r, (t, uv2, uv3, uv4) = geometry(sc)
+        u = uv2[0]
+        rot = lambda x: (c1 * x[1] - s1 * x[0], c1 * x[0] + s1 * x[1], sg * x[2])          # -> (perp, r, z)
+        mw = rot(tuple(s * ta[k] - c * tb[k] for k in range(3)))                          # z x (t - o)
+        z = rot(zl)
+        # z x r in the basis (e_perp, e_r, e_z), whose orientation is -sg: the cross product changes sign.
+        zr = (z[1] * r[2] - z[2] * r[1], z[2] * r[0] - z[0] * r[2], z[0] * r[1] - z[1] * r[0])
+        kap = tuple((mw[k] - sg * zr[k]) * m for k in range(3))                            # wrist column
+        levers = (uv2, uv3, uv4)
+        gf = [u * r[0]] + [u_k * r[2] - v_k * r[1] for u_k, v_k in levers]
+        gw = jnp.sum(kap[0] * r[0] + kap[1] * r[1] + kap[2] * r[2], axis=0)
+        cww = jnp.sum(kap[0] * kap[0] + kap[1] * kap[1] + kap[2] * kap[2], axis=0)
+        held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
+        fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
+        win = jnp.logical_not(held(qw, gw, lo[0], hi[0])).astype(dt)                      # [S, B]
+        lm_ = lam * lev
+        # Abduction: a scalar.
+        al = fin[0] * u * u + lm_ + (1.0 - fin[0])
+        # Flexion: M = lam I + P P^T over the free joints, P's columns (-v_k, u_k).
+        w = fin[1:]
+        m11 = lm_ + sum(wk * vk * vk for wk, (_, vk) in zip(w, levers))
+        m22 = lm_ + sum(wk * uk * uk for wk, (uk, _) in zip(w, levers))
+        m12 = -sum(wk * uk * vk for wk, (uk, vk) in zip(w, levers))
+        cb = sum(w[i] * w[j] * (levers[i][0] * levers[j][1] - levers[j][0] * levers[i][1]) ** 2
+                 for i in range(3) for j in range(i + 1, 3))
+        det = lm_ * lm_ + lm_ * sum(wk * (uk * uk + vk * vk) for wk, (uk, vk) in zip(w, levers)) + cb
+        idet = 1.0 / jnp.maximum(det, 1e-37)
+        minv = lambda x: ((m22 * x[0] - m12 * x[1]) * idet, (m11 * x[1] - m12 * x[0]) * idet)
+        rf, kf = (r[1], r[2]), (kap[1], kap[2])
+        Mk, Mr = minv(kf), minv(rf)
+        ia = fin[0] * u * u / al
+        bab = ia * kap[0] * kap[0] + kf[0] * kf[0] + kf[1] * kf[1] - lm_ * (kf[0] * Mk[0] + kf[1] * Mk[1])
+        bag = ia * kap[0] * r[0] + kf[0] * rf[0] + kf[1] * rf[1] - lm_ * (kf[0] * Mr[0] + kf[1] * Mr[1])
+        sch = (cww * win + lm_ + (1.0 - win)) - win * jnp.sum(bab, axis=0)
+        rhs = win * (jnp.sum(bag, axis=0) - gw)
+        dw = rhs / jnp.maximum(sch, 1e-12)
+        kd = win * dw
+        dq0 = -fin[0] * u * (r[0] + kap[0] * kd) / al
+        eta = (Mr[0] + Mk[0] * kd, Mr[1] + Mk[1] * kd)
+        dqs = [dq0] + [-wk * (uk * eta[1] - vk * eta[0]) for wk, (uk, vk) in zip(w, levers)]
+        qwn = jnp.clip(qw + dw, lo[0], hi[0])
+        qfn = tuple(jnp.clip(qf[i] + dqs[i], flo[i], fhi[i]) for i in range(4))
+        return qwn, qfn
+
+    def body(state):
+        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
+        qwn, qfn = step(qw, qf, sc, lam)
+        scn = sincos(qwn, qfn)
+        cn, wn = cost_of(geometry(scn)[0])
+        live = jnp.logical_not(frozen)
+        acc = jnp.logical_and(cn < cost, live)
+        qw = jnp.where(acc, qwn, qw)
+        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
+        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
+        cost = jnp.where(acc, cn, cost)
+        worst = jnp.where(acc, wn, worst)
+        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
+        iters = iters + live.astype(jnp.int32)
+        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
+        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
+
+    def cond(state):
+        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
+
+    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
+    c0, w0 = cost_of(geometry(sc0)[0])
+    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
+    qf0 = tuple(jnp.broadcast_to(x, shape) for x in qf0)
+    state = (jnp.int32(0), qw0, qf0, sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
+             jnp.zeros((B,), jnp.int32))
+    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
+    return qw, qf, cost, worst, iters
+
+
+def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
+    """``_coupled_step`` by one LDL^T factorization of each finger's 4x4 block (no square roots; one reciprocal
+    per pivot) and the Schur complement on the wrist from the forward substitutions alone."""
+    dt = qw.dtype
+    lev = _LEV
+    gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
+    gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
+    held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
+    fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
+    win = jnp.logical_not(held(qw, gw, wlo, whi)).astype(dt)
+    A, bw, cww = {}, [0.0] * 4, 0.0
+    for r, cols, cw in rows:
+        for i in range(4):
+            for j in range(i + 1):
+                A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
+            bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))
+        cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
+    for i in range(4):
+        for j in range(i):
+            A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
+        A[(i, i)] = A[(i, i)] * fin[i] + lam * lev + (1.0 - fin[i])
+        bw[i] = bw[i] * fin[i] * win
+        gf[i] = gf[i] * fin[i]
+    gw = gw * win
+    cww = cww * win + lam * lev + (1.0 - win)
+    L, d, dinv = {}, [], []
+    for j in range(4):
+        dj = A[(j, j)]
+        for k in range(j):
+            dj = dj - L[(j, k)] * L[(j, k)] * d[k]
+        d.append(jnp.maximum(dj, 1e-30))
+        dinv.append(1.0 / d[j])
+        for i in range(j + 1, 4):
+            v = A[(i, j)]
+            for k in range(j):
+                v = v - L[(i, k)] * L[(j, k)] * d[k]
+            L[(i, j)] = v * dinv[j]
+    y, z = [], []
+    for i in range(4):
+        yi, zi = bw[i], gf[i]
+        for k in range(i):
+            yi = yi - L[(i, k)] * y[k]
+            zi = zi - L[(i, k)] * z[k]
+        y.append(yi)
+        z.append(zi)
+    s = cww - jnp.sum(sum(y[i] * y[i] * dinv[i] for i in range(4)), axis=0)
+    rhs = -gw + jnp.sum(sum(y[i] * z[i] * dinv[i] for i in range(4)), axis=0)
+    dw = rhs / jnp.maximum(s, 1e-12)
+    u = [-(z[i] + y[i] * dw) * dinv[i] for i in range(4)]
+    dq = [None] * 4
+    for i in reversed(range(4)):
+        v = u[i]
+        for k in range(i + 1, 4):
+            v = v - L[(k, i)] * dq[k]
+        dq[i] = v
+    qwn = jnp.clip(qw + dw, wlo, whi)
+    qfn = tuple(jnp.clip(qf[i] + dq[i], flo[i], fhi[i]) for i in range(4))
+    return qwn, qfn
+
+
 def _coupled_step(rows, qw, qf, lam, wlo, whi, flo, fhi):
     """One damped projected Gauss-Newton step of the coupled problem, clipped to the box: ``qwn [S, B]``, 4 x
     ``qfn [5, S, B]``. ``rows``: ``(residual, finger columns, wrist column)`` triples (position, then direction)."""
@@ -506,7 +821,35 @@ def _pick_start(qw, qf, cost, worst, tol):
     return qwb, jnp.swapaxes(qfb, 0, 1), take(worst), take(cost)
 
 
-def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight):
+COUPLED_IMPLS = ("auto", "planar", "local", "world")
+
+
+def _coupled_impl(hand, impl, planar, with_dirs):
+    """The LM loop ``impl`` names (``COUPLED_IMPLS``); ``"auto"``: ``"planar"`` for the paper hand's finger
+    structure without tip directions, else ``"local"``; both need a revolute wrist, else ``"world"``."""
+    if impl not in COUPLED_IMPLS:
+        raise ValueError(f"coupled_impl must be one of {COUPLED_IMPLS}, got {impl!r}")
+    revolute = hand.wrist.joint_types[0] == "revolute"
+    if impl == "auto":
+        impl = ("planar" if planar and not with_dirs else "local") if revolute else "world"
+    if impl == "planar" and not (planar and not with_dirs and revolute):
+        raise ValueError("coupled_impl='planar' needs closed-form (planar) fingers, a revolute wrist and no "
+                         "tip_directions")
+    if impl == "local" and not revolute:
+        raise ValueError("coupled_impl='local' needs a revolute wrist")
+    return impl
+
+
+def _lm_coupled_impl(impl, hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0):
+    if impl == "planar":
+        return _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol)
+    if impl == "local":
+        return _lm_coupled_local(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg, dir_weight, poly=True)
+    return _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg, dir_weight)
+
+
+def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight,
+                   impl="world"):
     """The coupled 21-joint solve (module docstring): a cascade of phases (``_PHASES``). Phase 1 runs every
     target from one start; each later phase takes the targets still above ``tol / 10``, ``B / div`` at a time
     (static shapes; the number of chunks depends on the data), and runs LM from their current pose plus
@@ -519,8 +862,8 @@ def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol,
     (_, it1, _), *later = _phases(num_seeds, max_iters)
     # Phase 1: every target from the middle of the joint box.
     qs = jnp.broadcast_to(start, (B, 21))
-    qw, qf, cost, worst, iters = _lm_coupled(
-        hand, tuple(T(targets[..., k])[:, None] for k in range(3)), T(mask)[:, None], T(qs[:, :1]),
+    qw, qf, cost, worst, iters = _lm_coupled_impl(
+        impl,         hand, tuple(T(targets[..., k])[:, None] for k in range(3)), T(mask)[:, None], T(qs[:, :1]),
         tuple(T(qs[:, 1 + i::4])[:, None] for i in range(4)), it1, tol, planar,
         None if dirs is None else tuple(T(dirs[..., k])[:, None] for k in range(3)), dir_weight)
     qwb, qfb, worst, _ = _pick_start(qw, qf, cost, worst, tol)
@@ -540,8 +883,8 @@ def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol,
             g = lambda x: T(x[rows])
             q0 = jnp.concatenate([q[rows][:, None], jnp.broadcast_to(seeds[None], (C,) + seeds.shape)], 1)
             q0 = jnp.moveaxis(q0, 0, -1)                                              # [starts, 21, C]
-            qw, qf, cost, wst, it2 = _lm_coupled(
-                hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
+            qw, qf, cost, wst, it2 = _lm_coupled_impl(
+                impl,                 hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
                 tuple(jnp.swapaxes(q0[:, 1 + i::4], 0, 1) for i in range(4)), its, tol, planar,
                 None if dirs is None else tuple(g(dirs[..., j])[:, None] for j in range(3)), dir_weight)
             qwb, qfb, wb, _ = _pick_start(qw, qf, cost, wst, tol)
@@ -561,13 +904,14 @@ def _phases(num_seeds, max_iters):
     return tuple((num_seeds if s is None else s, max_iters if i is None else i, d) for s, i, d in _PHASES)
 
 
-@functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar"))
-def _solve_jit(hand, targets, key, mask, wrist, tol, dirs, dir_weight, num_seeds, max_iters, free_wrist, planar):
+@functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar", "coupled_impl"))
+def _solve_jit(hand, targets, key, mask, wrist, tol, dirs, dir_weight, num_seeds, max_iters, free_wrist, planar,
+               coupled_impl="world"):
     dt = targets.dtype
     if free_wrist:
         start = (hand.lower + hand.upper) / 2
         q, iters = _solve_coupled(hand, targets, mask, start, jax.random.uniform(key, (21,), dt), num_seeds,
-                                  max_iters, tol, planar, dirs, dir_weight)
+                                  max_iters, tol, planar, dirs, dir_weight, coupled_impl)
         # Fingers not asked for rest at the limit-clipped zero pose (open hand), as with the wrist held.
         rest = jnp.clip(jnp.zeros((20,), dt), hand.fingers.lower.reshape(-1), hand.fingers.upper.reshape(-1))
         q = jnp.concatenate([q[:, :1], jnp.where(jnp.repeat(mask, 4, axis=1), q[:, 1:], rest)], -1)
@@ -635,7 +979,8 @@ def _wrist_angles(wrist_target, B: int, dtype):
 
 def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool | None = None,
           num_seeds: int = default_num_seeds, max_iters: int = 30, tol: float = 1e-3,
-          tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True) -> IKResult:
+          tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True,
+          coupled_impl: str = "auto") -> IKResult:
     """Fingertip IK for a batch of targets (module docstring: algorithm and why it is fast).
 
     Two problems, chosen by ``wrist_target``::
@@ -719,9 +1064,11 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     bad_w = jnp.logical_not(jnp.isfinite(w))
     w = jnp.where(bad_w, 0.0, w)
     bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
+    planar = bool(_is_planar(hand.fingers)) if use_closed_form else False
+    impl = _coupled_impl(hand, coupled_impl, planar, dirs is not None)
     res = _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
-                     num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist,
-                     planar=bool(_is_planar(hand.fingers)) if use_closed_form else False)
+                     num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist, planar=planar,
+                     coupled_impl=impl if free_wrist else "world")
     if _concrete(bad_f) and not np.any(np.asarray(bad_f)):
         return res
     return _flag_bad_rows(hand, res, mask, bad_f)
@@ -737,3 +1084,4 @@ def _flag_bad_rows(hand, res, mask, bad_f):
                     success=jnp.logical_and(res.success, jnp.logical_not(bad)),
                     iterations=jnp.where(bad, 0, res.iterations), finger_error=fe,
                     direction_error=jnp.where(bad[:, None], 0.0, res.direction_error))
+
