@@ -50,6 +50,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -362,101 +363,6 @@ def _halton_seeds(hand, S, shift, dt):
     return lo + (hi - lo) * u
 
 
-def _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0):
-    """Coupled wrist + 5 fingers projected LM from ``S`` starts per target (Schur complement on the wrist).
-
-    Batch-minor layout (the batch is the innermost, vectorized axis on a CPU): ``tgt`` 3 arrays ``[5, 1, B]``,
-    ``mask [5, 1, B]`` bool, ``qw0 [S, B]``, ``qf0`` 4 arrays ``[5, S, B]`` (joint k of finger f), ``dtg`` None or
-    3 arrays ``[5, 1, B]`` (unit tip directions). Returns the end state of every start: ``qw [S, B]``, ``qf`` 4 x
-    ``[5, S, B]``, ``cost [S, B]`` (the objective), ``worst [S, B]`` (largest squared fingertip distance),
-    ``iters [B]`` (iterations until that target was frozen).
-    """
-    S, B = qw0.shape
-    dt = qw0.dtype
-    P = _finger_params(hand)
-    lo, hi = hand.lower, hand.upper
-    shape = (5, S, B)
-    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
-    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
-    m = mask.astype(dt)                                                               # [5, 1, B]
-    freeze2 = (0.1 * tol) ** 2
-    mount = _entries_from_matrix(hand.mount)
-    fbase = tuple(e[:, None, None] for e in _entries_from_matrix(hand.fingers.base))  # [5, 1, 1]
-    wtool = _entries_from_matrix(hand.wrist.tool)
-    local = _finger_local_planar if planar else _finger_local
-    cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    if dtg is not None:
-        wgt = dir_weight * m
-
-    W = hand.wrist
-    wrev = W.joint_types[0] == "revolute"
-    f0 = _compose(mount, _entries_from_matrix(W.base))
-    ca, sa = jnp.cos(W.alpha[0]), jnp.sin(W.alpha[0])
-
-    def sincos(qw, qf):
-        """The transcendental part of the FK (wrist cos/sin, the fingers' 8 of ``_planar_sincos``): computed
-        once per trial point and carried in the loop state, so no XLA fusion recomputes it."""
-        th = qw + W.offset[0] if wrev else W.offset[0] + 0.0 * qw
-        return (jnp.cos(th), jnp.sin(th)) + (_planar_sincos(qf, P, pad=2) if planar else ())
-
-    def residual(qw, qf, sc):
-        # Finger FK in its frame 0, then into the parent frame through the wrist-dependent finger base.
-        dw = W.d[0] + (0.0 if wrev else qw)
-        wf = (f0, _compose(f0, _link_entries_cs(sc[0], sc[1], dw, W.a[0], ca, sa, W.convention)))   # [S, B]
-        palm = _compose(wf[1], wtool)
-        base = _compose(tuple(e[None] for e in palm), fbase)                          # [5, S, B]
-        if planar:
-            p, cols, xa, xcols = _finger_local_planar(None, P, shape, pad=2, sc=sc[2:])
-        else:
-            p, cols, xa, xcols = _finger_local(qf, P, shape, pad=2)
-        rot = lambda v: tuple(base[4 * k] * v[0] + base[4 * k + 1] * v[1] + base[4 * k + 2] * v[2]
-                              for k in range(3))
-        pw = tuple(x + base[4 * k + 3] for k, x in enumerate(rot(p)))
-        zw = tuple(wf[0][4 * k + 2][None] for k in range(3))                          # wrist axis [1, S, B]
-        ow = tuple(wf[0][4 * k + 3][None] for k in range(3))
-        r = tuple((pw[k] - tgt[k]) * m for k in range(3))
-        cw = tuple(x * m for x in cross(zw, tuple(pw[k] - ow[k] for k in range(3))))
-        colsw = [tuple(x * m for x in rot(c)) for c in cols]
-        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, B]
-        cost = jnp.sum(pos2, axis=0)                                                  # [S, B]
-        rows = [(r, colsw, cw)]
-        if dtg is not None:     # weighted direction residual w (x_tip - d): rotates with the wrist too
-            xw = rot(xa)
-            rd = tuple((xw[k] - dtg[k]) * wgt for k in range(3))
-            rows.append((rd, [tuple(x * wgt for x in rot(c)) for c in xcols], tuple(x * wgt for x in cross(zw, xw))))
-            cost = cost + jnp.sum(rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2], axis=0)
-        return rows, cost, jnp.max(pos2, axis=0)
-
-    def body(state):
-        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
-        rows, _, _ = residual(qw, qf, sc)
-        qwn, qfn = _coupled_step(rows, qw, qf, lam, lo[0], hi[0], flo, fhi)
-        scn = sincos(qwn, qfn)
-        _, cn, wn = residual(qwn, qfn, scn)
-        live = jnp.logical_not(frozen)                                                # [B]
-        acc = jnp.logical_and(cn < cost, live)                                        # [S, B]
-        qw = jnp.where(acc, qwn, qw)
-        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
-        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
-        cost = jnp.where(acc, cn, cost)
-        worst = jnp.where(acc, wn, worst)
-        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
-        iters = iters + live.astype(jnp.int32)
-        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
-        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
-
-    def cond(state):
-        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
-
-    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
-    _, c0, w0 = residual(qw0, qf0, sc0)
-    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
-    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
-             jnp.zeros((B,), jnp.int32))
-    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
-    return qw, qf, cost, worst, iters
-
-
 def _sincos_poly(x):
     """``(cos x, sin x)`` in float32 by Cody-Waite reduction to ``[-pi/4, pi/4]`` and the Cephes ``sinf`` /
     ``cosf`` polynomials: within 1e-7 of the exact values for ``|x| < 100`` (joint angles here stay within
@@ -509,36 +415,156 @@ def _wrist_axis_local(hand, dt):
     return (0.5 * (W(2, 1) - W(1, 2)), 0.5 * (W(0, 2) - W(2, 0)), 0.5 * (W(1, 0) - W(0, 1)))
 
 
-def _lm_coupled_local(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0,
-                      poly=True):
-    """``_lm_coupled`` (same arguments and results) with every residual in its finger's own D-H frame 0: the
-    targets move with the wrist instead of the fingers (``_wrist_affine``), so no per-finger frame is composed
-    or rotated inside the loop. A rotation of each finger's 3 residual rows leaves ``J^T J`` and ``J^T r``
-    unchanged, so the steps are those of ``_lm_coupled``. Needs a revolute wrist."""
-    S, B = qw0.shape
-    dt = qw0.dtype
+# ------------------------------------------------------------------------------------------------------------
+# The coupled problem. An LM kernel works on "slots": data of one row has the slot axis R last (targets and
+# mask 3 x / ``[5, 1, R]``), the state of each start ``[S, R]`` (wrist) or ``[5, S, R]`` (fingers; joint k of
+# finger f). ``kernel.prep(tgt, mask, dtg) -> consts``; ``kernel.init(consts, qw0, qf0) -> st``, a dict of
+# ``qw``, ``qf`` (4 arrays), ``sc`` (the FK's cos/sin at ``q``), ``cost`` (objective), ``worst`` (``_miss``: fingertips not within tol / 10, tol; was the largest squared
+# fingertip distance) and ``lam``; ``kernel.step(consts, st, live [R]) -> st``: one LM iteration of the live slots.
+class _Kernel(NamedTuple):
+    prep: Callable
+    init: Callable
+    step: Callable
+
+
+def _accept(st, qwn, qfn, scn, cn, wn, live):
+    """The LM update of a trial point: taken where it lowers the objective (then ``lam / 3``), else ``lam * 4``."""
+    acc = jnp.logical_and(cn < st["cost"], live)                                       # [S, R]
+    sel = lambda a, b: jnp.where(acc, a, b)
+    lam = st["lam"]
+    return dict(qw=sel(qwn, st["qw"]), qf=tuple(map(sel, qfn, st["qf"])), sc=tuple(map(sel, scn, st["sc"])),
+                cost=sel(cn, st["cost"]), worst=sel(wn, st["worst"]),
+                lam=jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam))
+
+
+def _init_state(qw0, qf0, sc0, c0, w0):
+    S, R = qw0.shape
+    shape = (5, S, R)
+    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if x.ndim < 3 else shape) for x in sc0)
+    return dict(qw=qw0, qf=tuple(jnp.broadcast_to(x, shape) for x in qf0), sc=sc0, cost=c0, worst=w0,
+                lam=jnp.full((S, R), 1e-3, qw0.dtype))
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _fsum(x):
+    """Sum over the leading (finger) axis. On a CPU by a dot with ones: XLA (CPU) otherwise fuses the operand's
+    whole computation into a reduce fusion that it does not vectorize (the reduce fusions of the planar kernel
+    took 2x the rest of an LM iteration at 256 lanes); elsewhere a plain reduce."""
+    return jax.lax.platform_dependent(
+        x, cpu=lambda x: jnp.einsum("f,f...->...", jnp.ones((x.shape[0],), x.dtype), x),
+        default=lambda x: jnp.sum(x, axis=0))
+
+
+def _miss(pos2, tol):
+    """Per start, from the squared fingertip distances ``pos2 [5, ...]``: the number of fingers not within
+    ``tol / 10`` plus 8 x the number not within ``tol`` (exact small integers, as floats; NaN counts as not
+    within). So ``miss == 0``: every fingertip within ``tol / 10`` (the row is frozen), ``miss < 8``: every one
+    within ``tol``. (A max over the fingers would be the natural statistic; a sum vectorizes, see ``_fsum``.)"""
+    far = jnp.logical_not(pos2 < (0.1 * tol) ** 2).astype(pos2.dtype)
+    out = jnp.logical_not(pos2 < tol * tol).astype(pos2.dtype)
+    return _fsum(far + 8.0 * out)
+
+
+def _finger_limits(hand):
+    return ([hand.fingers.lower[:, i][:, None, None] for i in range(4)],
+            [hand.fingers.upper[:, i][:, None, None] for i in range(4)])
+
+
+def _kernel_world(hand, planar, dir_weight, tol):
+    """The fingertips composed into the mount's parent frame through the wrist-dependent finger bases, the
+    normal equations by ``_coupled_step`` (unrolled Cholesky on each 4x4 block, Schur complement on the wrist)."""
     P = _finger_params(hand)
     W = hand.wrist
     lo, hi = hand.lower, hand.upper
-    shape = (5, S, B)
-    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
-    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
-    m = mask.astype(dt)                                                               # [5, 1, B]
-    freeze2 = (0.1 * tol) ** 2
-    ta, tb, tk = _wrist_affine(hand, tgt)
-    zl = _wrist_axis_local(hand, dt)
-    cross = lambda a, b: (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-    if dtg is not None:
-        da, db, dk = _wrist_affine(hand, dtg, translate=False)
-        wgt = dir_weight * m
+    flo, fhi = _finger_limits(hand)
+    fbase = tuple(e[:, None, None] for e in _entries_from_matrix(hand.fingers.base))  # [5, 1, 1]
+    wtool = _entries_from_matrix(hand.wrist.tool)
+    wrev = W.joint_types[0] == "revolute"
+    f0 = _compose(_entries_from_matrix(hand.mount), _entries_from_matrix(W.base))
+    ca, sa = jnp.cos(W.alpha[0]), jnp.sin(W.alpha[0])
 
     def sincos(qw, qf):
-        th = qw + W.offset[0]
-        cs = _sincos_poly if poly else (lambda x: (jnp.cos(x), jnp.sin(x)))
-        return cs(th) + (_planar_sincos(qf, P, pad=2, cs=cs) if planar else ())
+        """The transcendental part of the FK (wrist cos/sin, the fingers' 8 of ``_planar_sincos``): computed
+        once per trial point and carried in the loop state, so no XLA fusion recomputes it."""
+        th = qw + W.offset[0] if wrev else W.offset[0] + 0.0 * qw
+        return (jnp.cos(th), jnp.sin(th)) + (_planar_sincos(qf, P, pad=2) if planar else ())
 
-    def residual(qf, sc):
-        c, s = sc[0][None], sc[1][None]                                               # [1, S, B]
+    def residual(consts, qw, qf, sc):
+        tgt, m, dtg = consts
+        shape = (5,) + qw.shape
+        dw = W.d[0] + (0.0 if wrev else qw)
+        wf = (f0, _compose(f0, _link_entries_cs(sc[0], sc[1], dw, W.a[0], ca, sa, W.convention)))   # [S, R]
+        palm = _compose(wf[1], wtool)
+        base = _compose(tuple(e[None] for e in palm), fbase)                          # [5, S, R]
+        if planar:
+            p, cols, xa, xcols = _finger_local_planar(None, P, shape, pad=2, sc=sc[2:])
+        else:
+            p, cols, xa, xcols = _finger_local(qf, P, shape, pad=2)
+        rot = lambda v: tuple(base[4 * k] * v[0] + base[4 * k + 1] * v[1] + base[4 * k + 2] * v[2]
+                              for k in range(3))
+        pw = tuple(x + base[4 * k + 3] for k, x in enumerate(rot(p)))
+        zw = tuple(wf[0][4 * k + 2][None] for k in range(3))                          # wrist axis [1, S, R]
+        ow = tuple(wf[0][4 * k + 3][None] for k in range(3))
+        r = tuple((pw[k] - tgt[k]) * m for k in range(3))
+        cw = tuple(x * m for x in _cross(zw, tuple(pw[k] - ow[k] for k in range(3))))
+        colsw = [tuple(x * m for x in rot(c)) for c in cols]
+        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, R]
+        cost = jnp.sum(pos2, axis=0)                                                  # [S, R]
+        rows = [(r, colsw, cw)]
+        if dtg is not None:     # weighted direction residual w (x_tip - d): rotates with the wrist too
+            wgt = dir_weight * m
+            xw = rot(xa)
+            rd = tuple((xw[k] - dtg[k]) * wgt for k in range(3))
+            rows.append((rd, [tuple(x * wgt for x in rot(c)) for c in xcols], tuple(x * wgt for x in _cross(zw, xw))))
+            cost = cost + jnp.sum(rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2], axis=0)
+        return rows, cost, _miss(pos2, tol)
+
+    def prep(tgt, mask, dtg):
+        return tgt, mask.astype(tgt[0].dtype), dtg
+
+    def init(consts, qw0, qf0):
+        sc0 = sincos(qw0, qf0)
+        _, c0, w0 = residual(consts, qw0, qf0, sc0)
+        return _init_state(qw0, qf0, sc0, c0, w0)
+
+    def step(consts, st, live):
+        rows, _, _ = residual(consts, st["qw"], st["qf"], st["sc"])
+        qwn, qfn = _coupled_step(rows, st["qw"], st["qf"], st["lam"], lo[0], hi[0], flo, fhi)
+        scn = sincos(qwn, qfn)
+        _, cn, wn = residual(consts, qwn, qfn, scn)
+        return _accept(st, qwn, qfn, scn, cn, wn, live)
+
+    return _Kernel(prep, init, step)
+
+
+def _kernel_local(hand, planar, dir_weight, tol):
+    """``_kernel_world``'s steps with every residual in its finger's own D-H frame 0: the targets move with the
+    wrist instead of the fingers (``_wrist_affine``), so no per-finger frame is composed or rotated in the loop.
+    A rotation of each finger's 3 residual rows leaves ``J^T J`` and ``J^T r`` unchanged, so the steps are the
+    same (float64 iterates agree to 1e-12). One LDL^T per finger block (``_coupled_step_ldl``), the polynomial
+    sincos. Needs a revolute wrist."""
+    P = _finger_params(hand)
+    W = hand.wrist
+    lo, hi = hand.lower, hand.upper
+    flo, fhi = _finger_limits(hand)
+
+    def sincos(qw, qf):
+        return _sincos_poly(qw + W.offset[0]) + (_planar_sincos(qf, P, pad=2, cs=_sincos_poly) if planar else ())
+
+    zl = _wrist_axis_local(hand, W.d.dtype)
+
+    def prep(tgt, mask, dtg):
+        m = mask.astype(tgt[0].dtype)
+        d = None if dtg is None else (_wrist_affine(hand, dtg, translate=False), dir_weight * m)
+        return _wrist_affine(hand, tgt), m, d
+
+    def residual(consts, qf, sc):
+        (ta, tb, tk), m, d = consts
+        c, s = sc[0][None], sc[1][None]                                               # [1, S, R]
+        shape = (5,) + sc[0].shape
         if planar:
             p, cols, xa, xcols = _finger_local_planar(None, P, shape, pad=2, sc=sc[2:])
         else:
@@ -546,79 +572,63 @@ def _lm_coupled_local(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=Non
         r = tuple((p[k] - (c * ta[k] + s * tb[k] + tk[k])) * m for k in range(3))
         # The wrist column: the world frame's z x (p - o), rotated into frame 0, = z x (t - o) + z x r (the
         # derivative of r itself would differ by z x r: another Gauss-Newton model of the same objective).
-        cw = tuple((s * ta[k] - c * tb[k]) * m + x for k, x in enumerate(cross(zl, r)))
-        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, B]
+        cw = tuple((s * ta[k] - c * tb[k]) * m + x for k, x in enumerate(_cross(zl, r)))
+        pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]                                # [5, S, R]
         cost = jnp.sum(pos2, axis=0)
         rows = [(r, cols, cw)]
-        if dtg is not None:
+        if d is not None:
+            (da, db, dk), wgt = d
             rd = tuple((xa[k] - (c * da[k] + s * db[k] + dk[k])) * wgt for k in range(3))
-            cwd = tuple((s * da[k] - c * db[k]) * wgt + x for k, x in enumerate(cross(zl, rd)))
+            cwd = tuple((s * da[k] - c * db[k]) * wgt + x for k, x in enumerate(_cross(zl, rd)))
             rows.append((rd, [tuple(x * wgt for x in col) for col in xcols], cwd))
             cost = cost + jnp.sum(rd[0] * rd[0] + rd[1] * rd[1] + rd[2] * rd[2], axis=0)
-        return rows, cost, jnp.max(pos2, axis=0)
+        return rows, cost, _miss(pos2, tol)
 
-    def body(state):
-        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
-        rows, _, _ = residual(qf, sc)
-        qwn, qfn = _coupled_step_ldl(rows, qw, qf, lam, lo[0], hi[0], flo, fhi)
-        scn = jax.lax.optimization_barrier(sincos(qwn, qfn))
-        _, cn, wn = residual(qfn, scn)
-        live = jnp.logical_not(frozen)
-        acc = jnp.logical_and(cn < cost, live)
-        qw = jnp.where(acc, qwn, qw)
-        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
-        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
-        cost = jnp.where(acc, cn, cost)
-        worst = jnp.where(acc, wn, worst)
-        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
-        iters = iters + live.astype(jnp.int32)
-        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
-        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
+    def init(consts, qw0, qf0):
+        sc0 = sincos(qw0, qf0)
+        _, c0, w0 = residual(consts, qf0, sc0)
+        return _init_state(qw0, qf0, sc0, c0, w0)
 
-    def cond(state):
-        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
+    def step(consts, st, live):
+        rows, _, _ = residual(consts, st["qf"], st["sc"])
+        qwn, qfn = _coupled_step_ldl(rows, st["qw"], st["qf"], st["lam"], lo[0], hi[0], flo, fhi)
+        scn = sincos(qwn, qfn)
+        _, cn, wn = residual(consts, qfn, scn)
+        return _accept(st, qwn, qfn, scn, cn, wn, live)
 
-    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
-    _, c0, w0 = residual(qf0, sc0)
-    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
-    state = (jnp.int32(0), qw0, tuple(qf0), sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
-             jnp.zeros((B,), jnp.int32))
-    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
-    return qw, qf, cost, worst, iters
+    return _Kernel(prep, init, step)
 
 
-def _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol, poly=True):
-    """``_lm_coupled`` (same arguments and results, no tip directions) for the abduction + planar-3R fingers.
+def _kernel_planar(hand, tol):
+    """``_kernel_local`` for the abduction + planar-3R fingers without tip directions.
 
-    Residuals in each finger's frame 0 (``_wrist_affine``), expressed in the finger's rotating basis
-    ``(e_perp, e_r, e_z)`` (normal to the flexion plane, then the plane's two axes): there the abduction column
-    of ``J`` is ``(u, 0, 0)`` and flexion column k is ``(0, -v_k, u_k)``, ``(u_k, v_k)`` the tip relative to
-    joint k in the plane. So ``J^T J`` has no abduction-flexion terms, and the 3x3 flexion block is
-    ``P^T P`` with ``P`` 2x3: ``(P^T P + lam I)^{-1} P^T = P^T (P P^T + lam I)^{-1}`` leaves one scalar and one
-    2x2 solve per finger (its determinant by Cauchy-Binet, a sum of non-negative terms), and the wrist's Schur
-    complement follows from the same 2x2 inverse. Same steps as ``_coupled_step`` (exact arithmetic)."""
-    S, B = qw0.shape
-    dt = qw0.dtype
+    Residuals in each finger's frame 0, expressed in the finger's rotating basis ``(e_perp, e_r, e_z)`` (normal
+    to the flexion plane, then the plane's two axes): there the abduction column of ``J`` is ``(u, 0, 0)`` and
+    flexion column k is ``(0, -v_k, u_k)``, ``(u_k, v_k)`` the tip relative to joint k in the plane. So ``J^T J``
+    has no abduction-flexion terms, and the 3x3 flexion block is ``P^T P`` with ``P`` 2x3:
+    ``(P^T P + lam I)^{-1} P^T = P^T (P P^T + lam I)^{-1}`` leaves one scalar and one 2x2 solve per finger (its
+    determinant by Cauchy-Binet, a sum of non-negative terms), and the wrist's Schur complement follows from
+    the same 2x2 inverse. Same steps as ``_coupled_step`` in exact arithmetic (float64: 1e-12)."""
     P = _finger_params(hand)
     W = hand.wrist
     lo, hi = hand.lower, hand.upper
-    shape = (5, S, B)
-    flo = [hand.fingers.lower[:, i][:, None, None] for i in range(4)]
-    fhi = [hand.fingers.upper[:, i][:, None, None] for i in range(4)]
-    m = mask.astype(dt)                                                               # [5, 1, B]
-    freeze2 = (0.1 * tol) ** 2
+    flo, fhi = _finger_limits(hand)
     lev = _LEV
-    ta, tb, tk = _wrist_affine(hand, tgt)
-    zl = _wrist_axis_local(hand, dt)
     sg = jnp.sign(jnp.sin(P["alpha"][:, 0]))[:, None, None]
     a1, a2, a3 = (P["a"][:, i][:, None, None] for i in (1, 2, 3))
-    cs = _sincos_poly if poly else (lambda x: (jnp.cos(x), jnp.sin(x)))
 
     def sincos(qw, qf):
-        return cs(qw + W.offset[0]) + _planar_sincos(qf, P, pad=2, cs=cs)
+        return _sincos_poly(qw + W.offset[0]) + _planar_sincos(qf, P, pad=2, cs=_sincos_poly)
 
-    def geometry(sc):
-        """Residual ``r'`` and, for the step, the wrist column ``k'`` and the planar lever arms."""
+    zl = _wrist_axis_local(hand, W.d.dtype)
+
+    def prep(tgt, mask, dtg):
+        assert dtg is None
+        return _wrist_affine(hand, tgt), mask.astype(tgt[0].dtype)
+
+    def geometry(consts, sc):
+        """Residual ``r'`` in the rotating basis, the target in frame 0 and the planar lever arms."""
+        (ta, tb, tk), m = consts
         c, s = sc[0][None], sc[1][None]
         c1, s1, c2, s2, c3, s3, c4, s4 = sc[2:]
         t = tuple(c * ta[k] + s * tb[k] + tk[k] for k in range(3))
@@ -626,33 +636,35 @@ def _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol, poly=True):
         u3, v3 = a2 * c3 + u4, a2 * s3 + v4
         u, v = a1 * c2 + u3, a1 * s2 + v3
         r = ((c1 * t[1] - s1 * t[0]) * -m, (u - (c1 * t[0] + s1 * t[1])) * m, (v - sg * t[2]) * m)
-        return r, (t, (u, v), (u3, v3), (u4, v4))
+        return r, ((u, v), (u3, v3), (u4, v4))
 
     def cost_of(r):
         pos2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
-        return jnp.sum(pos2, axis=0), jnp.max(pos2, axis=0)
+        return _fsum(pos2), _miss(pos2, tol)
 
-    def step(qw, qf, sc, lam):
+    def init(consts, qw0, qf0):
+        sc0 = sincos(qw0, qf0)
+        return _init_state(qw0, qf0, sc0, *cost_of(geometry(consts, sc0)[0]))
+
+    def newton(consts, qw, qf, sc, lam):
+        (ta, tb, _), m = consts
         c, s = sc[0][None], sc[1][None]
         c1, s1 = sc[2], sc[3]
-        r, (t, uv2, uv3, uv4) = geometry(sc)
-        u = uv2[0]
+        r, levers = geometry(consts, sc)
+        u = levers[0][0]
         rot = lambda x: (c1 * x[1] - s1 * x[0], c1 * x[0] + s1 * x[1], sg * x[2])          # -> (perp, r, z)
         mw = rot(tuple(s * ta[k] - c * tb[k] for k in range(3)))                          # z x (t - o)
-        z = rot(zl)
         # z x r in the basis (e_perp, e_r, e_z), whose orientation is -sg: the cross product changes sign.
-        zr = (z[1] * r[2] - z[2] * r[1], z[2] * r[0] - z[0] * r[2], z[0] * r[1] - z[1] * r[0])
+        zr = _cross(rot(zl), r)
         kap = tuple((mw[k] - sg * zr[k]) * m for k in range(3))                            # wrist column
-        levers = (uv2, uv3, uv4)
         gf = [u * r[0]] + [u_k * r[2] - v_k * r[1] for u_k, v_k in levers]
-        gw = jnp.sum(kap[0] * r[0] + kap[1] * r[1] + kap[2] * r[2], axis=0)
-        cww = jnp.sum(kap[0] * kap[0] + kap[1] * kap[1] + kap[2] * kap[2], axis=0)
+        gw = _fsum(kap[0] * r[0] + kap[1] * r[1] + kap[2] * r[2])
+        cww = _fsum(kap[0] * kap[0] + kap[1] * kap[1] + kap[2] * kap[2])
         held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
-        fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
-        win = jnp.logical_not(held(qw, gw, lo[0], hi[0])).astype(dt)                      # [S, B]
+        fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(qw.dtype) for i in range(4)]
+        win = jnp.logical_not(held(qw, gw, lo[0], hi[0])).astype(qw.dtype)                # [S, R]
         lm_ = lam * lev
-        # Abduction: a scalar.
-        al = fin[0] * u * u + lm_ + (1.0 - fin[0])
+        al = fin[0] * u * u + lm_ + (1.0 - fin[0])                                          # abduction: a scalar
         # Flexion: M = lam I + P P^T over the free joints, P's columns (-v_k, u_k).
         w = fin[1:]
         m11 = lm_ + sum(wk * vk * vk for wk, (_, vk) in zip(w, levers))
@@ -668,45 +680,20 @@ def _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol, poly=True):
         ia = fin[0] * u * u / al
         bab = ia * kap[0] * kap[0] + kf[0] * kf[0] + kf[1] * kf[1] - lm_ * (kf[0] * Mk[0] + kf[1] * Mk[1])
         bag = ia * kap[0] * r[0] + kf[0] * rf[0] + kf[1] * rf[1] - lm_ * (kf[0] * Mr[0] + kf[1] * Mr[1])
-        sch = (cww * win + lm_ + (1.0 - win)) - win * jnp.sum(bab, axis=0)
-        rhs = win * (jnp.sum(bag, axis=0) - gw)
-        dw = rhs / jnp.maximum(sch, 1e-12)
+        sch = (cww * win + lm_ + (1.0 - win)) - win * _fsum(bab)
+        dw = win * (_fsum(bag) - gw) / jnp.maximum(sch, 1e-12)
         kd = win * dw
-        dq0 = -fin[0] * u * (r[0] + kap[0] * kd) / al
         eta = (Mr[0] + Mk[0] * kd, Mr[1] + Mk[1] * kd)
-        dqs = [dq0] + [-wk * (uk * eta[1] - vk * eta[0]) for wk, (uk, vk) in zip(w, levers)]
-        qwn = jnp.clip(qw + dw, lo[0], hi[0])
-        qfn = tuple(jnp.clip(qf[i] + dqs[i], flo[i], fhi[i]) for i in range(4))
-        return qwn, qfn
+        dqs = [-fin[0] * u * (r[0] + kap[0] * kd) / al] + [-wk * (uk * eta[1] - vk * eta[0])
+                                                            for wk, (uk, vk) in zip(w, levers)]
+        return jnp.clip(qw + dw, lo[0], hi[0]), tuple(jnp.clip(qf[i] + dqs[i], flo[i], fhi[i]) for i in range(4))
 
-    def body(state):
-        it, qw, qf, sc, cost, worst, lam, frozen, iters = state
-        qwn, qfn = step(qw, qf, sc, lam)
+    def step(consts, st, live):
+        qwn, qfn = newton(consts, st["qw"], st["qf"], st["sc"], st["lam"])
         scn = sincos(qwn, qfn)
-        cn, wn = cost_of(geometry(scn)[0])
-        live = jnp.logical_not(frozen)
-        acc = jnp.logical_and(cn < cost, live)
-        qw = jnp.where(acc, qwn, qw)
-        qf = tuple(jnp.where(acc, qfn[i], qf[i]) for i in range(4))
-        sc = tuple(jnp.where(acc, a, b) for a, b in zip(scn, sc))
-        cost = jnp.where(acc, cn, cost)
-        worst = jnp.where(acc, wn, worst)
-        lam = jnp.where(live, jnp.where(acc, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e7)), lam)
-        iters = iters + live.astype(jnp.int32)
-        frozen = jnp.logical_or(frozen, jnp.min(worst, axis=0) < freeze2)
-        return it + 1, qw, qf, sc, cost, worst, lam, frozen, iters
+        return _accept(st, qwn, qfn, scn, *cost_of(geometry(consts, scn)[0]), live)
 
-    def cond(state):
-        return jnp.logical_and(state[0] < max_iters, jnp.logical_not(jnp.all(state[7])))
-
-    sc0 = tuple(jnp.broadcast_to(x, qw0.shape if i < 2 else shape) for i, x in enumerate(sincos(qw0, qf0)))
-    c0, w0 = cost_of(geometry(sc0)[0])
-    frozen0 = jnp.logical_or(jnp.logical_not(jnp.any(mask, axis=(0, 1))), jnp.min(w0, 0) < freeze2)
-    qf0 = tuple(jnp.broadcast_to(x, shape) for x in qf0)
-    state = (jnp.int32(0), qw0, qf0, sc0, c0, w0, jnp.full((S, B), 1e-3, dt), frozen0,
-             jnp.zeros((B,), jnp.int32))
-    _, qw, qf, _, cost, worst, _, _, iters = jax.lax.while_loop(cond, body, state)
-    return qw, qf, cost, worst, iters
+    return _Kernel(prep, init, step)
 
 
 def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
@@ -809,23 +796,101 @@ def _coupled_step(rows, qw, qf, lam, wlo, whi, flo, fhi):
     return qwn, qfn
 
 
-def _pick_start(qw, qf, cost, worst, tol):
-    """The best start per target: ``qw [B]``, ``qf [B, 5, 4]``, ``worst [B]``, ``cost [B]``. Starts that reached
-    ``tol`` (every fingertip) first, then the smallest objective (for an unreachable target: the closest pose in
-    the least-squares sense, the objective LM minimized)."""
-    ok = worst < tol * tol
-    best = jnp.argmin(jnp.where(jnp.logical_or(ok, jnp.logical_not(jnp.any(ok, 0))), cost, jnp.inf), axis=0)
-    take = lambda x: jnp.take_along_axis(x, best[None], 0)[0]
-    qwb = take(qw)
-    qfb = jnp.stack([jnp.take_along_axis(qf[i], best[None, None], 1)[:, 0] for i in range(4)], -1)  # [5, B, 4]
-    return qwb, jnp.swapaxes(qfb, 0, 1), take(worst), take(cost)
+def _run_pool(kernel, data, q, worst, iters, order, n, seeds, R, cap, tol, refill):
+    """LM on rows ``order[:n]`` (the rest of ``order`` is padding), ``R`` at a time, each from its pose in ``q``
+    plus the whole-hand ``seeds`` (``S = 1 + len(seeds)`` starts). A slot (row) is done when it is frozen (a start
+    within ``tol / 10``) or at ``cap`` iterations; once ``ceil(refill * R)`` slots are done (all of them when the
+    queue is empty), each done row's best start is written back to ``q`` / ``worst`` / ``iters`` and its slot
+    takes the next row of the queue. ``refill=1`` runs the rows in chunks of ``R``. A row's iterations do not
+    depend on its slot or on the other rows, so neither does its answer.
+
+    Batch-minor throughout: ``data = (targets [3, 5, B], mask [5, B], dirs [3, 5, B] or None)``, ``q [21, B]``,
+    rows gathered along the last axis, and the kernel sees ``S * R`` lanes of one start each (lane ``s * R + r``:
+    start s of slot r), so every array it touches is contiguous along its lanes. (Gathering ``[B, ...]`` rows
+    and transposing left XLA a strided layout inside the loop, 1.6x slower at 256 slots; ``[S, R]`` arrays of
+    ``R = 32`` ran 1.6x slower than 256 lanes.) Returns the updated ``(q [21, B], worst [B], iters [B])``."""
+    targets, mask, dirs = data
+    B = q.shape[-1]
+    S = 1 + seeds.shape[0]
+    need = max(1, math.ceil(refill * R))
+    seeds = [jnp.broadcast_to(x[:, None], (21, R)) for x in seeds]                      # S - 1 x [21, R]
+    lanes = lambda x: jnp.tile(x, S)                                                     # [R] -> [S * R]
+    per_row = lambda x: x[0].reshape(S, R)                                               # [1, S * R] -> [S, R]
+
+    def load(rows, valid, q):
+        take = lambda x: jnp.take(x, lanes(rows), axis=-1)
+        consts = kernel.prep(tuple(x[:, None] for x in take(targets)), take(mask)[:, None],
+                             None if dirs is None else tuple(x[:, None] for x in take(dirs)))
+        q0 = jnp.concatenate([jnp.take(q, rows, axis=-1)] + seeds, -1)                 # [21, S * R]
+        st = kernel.init(consts, q0[:1], tuple(q0[1 + i::4][:, None] for i in range(4)))
+        idle = jnp.logical_or(jnp.logical_not(valid), jnp.logical_not(jnp.any(jnp.take(mask, rows, axis=-1), 0)))
+        return consts, st, jnp.logical_or(idle, jnp.min(per_row(st["worst"]), 0) < 0.5)
+
+    def live_of(c):
+        return jnp.logical_and(jnp.logical_not(c["frozen"]), c["it"] < cap)
+
+    def run_slots(c):
+        """LM iterations until ``need`` slots are done, or all of them once the queue is empty."""
+        consts, queue_empty = c["consts"], c["ptr"] >= n
+
+        def iterate(s):
+            live = live_of(s)
+            st = kernel.step(consts, s["st"], lanes(live))
+            return dict(st=st, it=s["it"] + live.astype(jnp.int32),
+                        frozen=jnp.logical_or(s["frozen"], jnp.min(per_row(st["worst"]), 0) < 0.5))
+
+        def keep_going(s):
+            live = live_of(s)
+            done = R - jnp.sum(live.astype(jnp.int32))
+            return jnp.logical_and(jnp.any(live), jnp.logical_or(queue_empty, done < need))
+
+        s = jax.lax.while_loop(keep_going, iterate, dict(st=c["st"], it=c["it"], frozen=c["frozen"]))
+        return dict(c, **s)
+
+    def best_starts(st):
+        """Each slot's best start as ``q [21, R]``, ``worst [R]``: starts with every fingertip within ``tol``
+        first, then the smallest objective (for an unreachable target: the closest pose in the least-squares
+        sense, the objective LM minimized)."""
+        ok = per_row(st["worst"]) < 7.5
+        cost = jnp.where(jnp.logical_or(ok, jnp.logical_not(jnp.any(ok, 0))), per_row(st["cost"]), jnp.inf)
+        lane = jnp.argmin(cost, axis=0) * R + jnp.arange(R)
+        ql = jnp.concatenate([st["qw"]] + [st["qf"][k][f] for f in range(5) for k in range(4)], 0)   # [21, S * R]
+        return jnp.take(ql, lane, axis=-1), jnp.take(st["worst"][0], lane)
+
+    def refill_slots(c):
+        live = live_of(c)
+        qb, wb = best_starts(c["st"])
+        dst = jnp.where(jnp.logical_and(c["valid"], jnp.logical_not(live)), c["rows"], B)   # finished rows
+        q = c["q"].at[:, dst].set(qb, mode="drop")
+        worst = c["worst"].at[dst].set(wb, mode="drop")
+        iters = c["iters"].at[dst].add(c["it"], mode="drop")
+        free = jnp.logical_not(live)
+        idx = c["ptr"] + jnp.cumsum(free.astype(jnp.int32)) - 1
+        valid = jnp.logical_and(free, idx < n)
+        rows = order[jnp.minimum(idx, B - 1)]
+        consts, st, frozen = load(rows, valid, q)
+        pick = lambda a, b: jnp.where(free, a, b)
+        pick_l = lambda a, b: jnp.where(lanes(free), a, b)
+        return dict(ptr=c["ptr"] + jnp.sum(valid.astype(jnp.int32)), rows=pick(rows, c["rows"]),
+                    valid=pick(valid, c["valid"]), consts=jax.tree.map(pick_l, consts, c["consts"]),
+                    st=jax.tree.map(pick_l, st, c["st"]), frozen=pick(frozen, c["frozen"]),
+                    it=jnp.where(free, 0, c["it"]), q=q, worst=worst, iters=iters)
+
+    rows = order[jnp.minimum(jnp.arange(R), B - 1)]
+    valid = jnp.arange(R) < n
+    consts, st, frozen = load(rows, valid, q)
+    c = dict(ptr=jnp.minimum(n, R).astype(jnp.int32), rows=rows, valid=valid, consts=consts, st=st, frozen=frozen,
+             it=jnp.zeros((R,), jnp.int32), q=q, worst=worst, iters=iters)
+    c = jax.lax.while_loop(lambda c: jnp.logical_or(c["ptr"] < n, jnp.any(live_of(c))),
+                           lambda c: refill_slots(run_slots(c)), c)
+    return c["q"], c["worst"], c["iters"]
 
 
 COUPLED_IMPLS = ("auto", "planar", "local", "world")
 
 
 def _coupled_impl(hand, impl, planar, with_dirs):
-    """The LM loop ``impl`` names (``COUPLED_IMPLS``); ``"auto"``: ``"planar"`` for the paper hand's finger
+    """The LM kernel ``impl`` names (``COUPLED_IMPLS``); ``"auto"``: ``"planar"`` for the paper hand's finger
     structure without tip directions, else ``"local"``; both need a revolute wrist, else ``"world"``."""
     if impl not in COUPLED_IMPLS:
         raise ValueError(f"coupled_impl must be one of {COUPLED_IMPLS}, got {impl!r}")
@@ -840,63 +905,33 @@ def _coupled_impl(hand, impl, planar, with_dirs):
     return impl
 
 
-def _lm_coupled_impl(impl, hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg=None, dir_weight=0.0):
-    if impl == "planar":
-        return _lm_coupled_planar(hand, tgt, mask, qw0, qf0, max_iters, tol)
-    if impl == "local":
-        return _lm_coupled_local(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg, dir_weight, poly=True)
-    return _lm_coupled(hand, tgt, mask, qw0, qf0, max_iters, tol, planar, dtg, dir_weight)
-
-
 def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight,
-                   impl="world"):
+                   impl="world", lanes=0, refill=1.0):
     """The coupled 21-joint solve (module docstring): a cascade of phases (``_PHASES``). Phase 1 runs every
-    target from one start; each later phase takes the targets still above ``tol / 10``, ``B / div`` at a time
-    (static shapes; the number of chunks depends on the data), and runs LM from their current pose plus
-    ``starts - 1`` whole-hand Halton seeds. Each row's answer depends on that row only, so a batch equals its
-    rows one by one. Returns ``q [B, 21]``, ``iters [B]`` (LM iterations, all phases)."""
+    target from one start; each later phase takes the targets still above ``tol / 10`` and runs LM from their
+    current pose plus ``starts - 1`` whole-hand Halton seeds. Each phase is one ``_run_pool``: ``lanes`` (static)
+    LM lanes, ``lanes // starts`` rows at a time, refilled as rows finish (``refill``); ``lanes=0``: ``B / div``
+    rows at a time, refilled when all are done (chunks). Each row's answer depends on that row only, so a batch
+    equals its rows one by one. Returns ``q [B, 21]``, ``iters [B]`` (LM iterations, all phases)."""
     B = targets.shape[0]
     dt = targets.dtype
-    T = lambda x: jnp.moveaxis(x, 0, -1)                                               # [B, ...] -> [..., B]
-    freeze2 = (0.1 * tol) ** 2
-    (_, it1, _), *later = _phases(num_seeds, max_iters)
-    # Phase 1: every target from the middle of the joint box.
-    qs = jnp.broadcast_to(start, (B, 21))
-    qw, qf, cost, worst, iters = _lm_coupled_impl(
-        impl,         hand, tuple(T(targets[..., k])[:, None] for k in range(3)), T(mask)[:, None], T(qs[:, :1]),
-        tuple(T(qs[:, 1 + i::4])[:, None] for i in range(4)), it1, tol, planar,
-        None if dirs is None else tuple(T(dirs[..., k])[:, None] for k in range(3)), dir_weight)
-    qwb, qfb, worst, _ = _pick_start(qw, qf, cost, worst, tol)
-    q = jnp.concatenate([qwb[:, None], qfb.reshape(B, 20)], -1)
-    for starts, its, div in later:
-        C = min(B, max(1, -(-B // div)))
-        todo = worst >= freeze2
-        n = jnp.sum(todo)
-        order = jnp.argsort(jnp.logical_not(todo), stable=True)                       # unsolved rows first
-        order = jnp.concatenate([order, jnp.zeros((C,), order.dtype)])                # room for the last chunk
+    kernel = {"planar": lambda: _kernel_planar(hand, tol), "local": lambda: _kernel_local(hand, planar, dir_weight, tol),
+              "world": lambda: _kernel_world(hand, planar, dir_weight, tol)}[impl]()
+    q = jnp.broadcast_to(start[:, None], (21, B))
+    data = (jnp.transpose(targets, (2, 1, 0)), mask.T, None if dirs is None else jnp.transpose(dirs, (2, 1, 0)))
+    worst = jnp.full((B,), jnp.inf, dt)
+    iters = jnp.zeros((B,), jnp.int32)
+    for k, (starts, its, div) in enumerate(_phases(num_seeds, max_iters)):
+        if k == 0:
+            order, n = jnp.arange(B), jnp.int32(B)
+        else:
+            todo = worst >= 0.5                                                       # not within tol / 10
+            order, n = jnp.argsort(jnp.logical_not(todo), stable=True), jnp.sum(todo.astype(jnp.int32))
         seeds = _halton_seeds(hand, starts - 1, shift, dt) if starts > 1 else jnp.zeros((0, 21), dt)
-
-        def chunk(carry, C=C, order=order, n=n, seeds=seeds, its=its):
-            k, q, worst, iters = carry
-            rows = jax.lax.dynamic_slice(order, (k * C,), (C,))
-            valid = k * C + jnp.arange(C) < n
-            g = lambda x: T(x[rows])
-            q0 = jnp.concatenate([q[rows][:, None], jnp.broadcast_to(seeds[None], (C,) + seeds.shape)], 1)
-            q0 = jnp.moveaxis(q0, 0, -1)                                              # [starts, 21, C]
-            qw, qf, cost, wst, it2 = _lm_coupled_impl(
-                impl,                 hand, tuple(g(targets[..., j])[:, None] for j in range(3)), g(mask)[:, None], q0[:, 0],
-                tuple(jnp.swapaxes(q0[:, 1 + i::4], 0, 1) for i in range(4)), its, tol, planar,
-                None if dirs is None else tuple(g(dirs[..., j])[:, None] for j in range(3)), dir_weight)
-            qwb, qfb, wb, _ = _pick_start(qw, qf, cost, wst, tol)
-            rows = jnp.where(valid, rows, B)                                          # padded slots: dropped
-            q = q.at[rows].set(jnp.concatenate([qwb[:, None], qfb.reshape(C, 20)], -1), mode="drop")
-            worst = worst.at[rows].set(wb, mode="drop")
-            iters = iters.at[rows].add(it2, mode="drop")
-            return k + 1, q, worst, iters
-
-        _, q, worst, iters = jax.lax.while_loop(lambda c, C=C, n=n: c[0] * C < n, chunk,
-                                                (jnp.int32(0), q, worst, iters))
-    return q, iters
+        R = min(B, max(1, lanes // starts if lanes else -(-B // div)))
+        q, worst, iters = _run_pool(kernel, data, q, worst, iters, order, n, seeds, R, its, tol,
+                                    refill if lanes else 1.0)
+    return q.T, iters
 
 
 def _phases(num_seeds, max_iters):
@@ -904,14 +939,16 @@ def _phases(num_seeds, max_iters):
     return tuple((num_seeds if s is None else s, max_iters if i is None else i, d) for s, i, d in _PHASES)
 
 
-@functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar", "coupled_impl"))
+@functools.partial(jax.jit, static_argnames=("num_seeds", "max_iters", "free_wrist", "planar", "coupled_impl",
+                                             "coupled_lanes", "coupled_refill"))
 def _solve_jit(hand, targets, key, mask, wrist, tol, dirs, dir_weight, num_seeds, max_iters, free_wrist, planar,
-               coupled_impl="world"):
+               coupled_impl="world", coupled_lanes=0, coupled_refill=1.0):
     dt = targets.dtype
     if free_wrist:
         start = (hand.lower + hand.upper) / 2
         q, iters = _solve_coupled(hand, targets, mask, start, jax.random.uniform(key, (21,), dt), num_seeds,
-                                  max_iters, tol, planar, dirs, dir_weight, coupled_impl)
+                                  max_iters, tol, planar, dirs, dir_weight, coupled_impl, coupled_lanes,
+                                  coupled_refill)
         # Fingers not asked for rest at the limit-clipped zero pose (open hand), as with the wrist held.
         rest = jnp.clip(jnp.zeros((20,), dt), hand.fingers.lower.reshape(-1), hand.fingers.upper.reshape(-1))
         q = jnp.concatenate([q[:, :1], jnp.where(jnp.repeat(mask, 4, axis=1), q[:, 1:], rest)], -1)
@@ -980,7 +1017,7 @@ def _wrist_angles(wrist_target, B: int, dtype):
 def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target=None, free_wrist: bool | None = None,
           num_seeds: int = default_num_seeds, max_iters: int = 30, tol: float = 1e-3,
           tip_directions=None, direction_weight: float = 0.01, use_closed_form: bool = True,
-          coupled_impl: str = "auto") -> IKResult:
+          coupled_impl: str = "auto", coupled_lanes: int | None = None, coupled_refill: float = 0.25) -> IKResult:
     """Fingertip IK for a batch of targets (module docstring: algorithm and why it is fast).
 
     Two problems, chosen by ``wrist_target``::
@@ -1013,6 +1050,17 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
         1 cm of position error).
       use_closed_form: use the closed-form finger FK/Jacobian when the fingers have the paper hand's structure
         (abduction then planar 3R; checked statically); False forces the generic D-H path (same answer).
+      coupled_impl: the coupled solve's LM iteration (same steps, different arithmetic; static): ``"auto"``
+        (default: ``"planar"`` when the closed form applies and there are no tip directions, else ``"local"``;
+        ``"world"`` for a prismatic wrist), ``"planar"`` (per finger a scalar and a 2x2 solve in the flexion
+        plane), ``"local"`` (residuals in each finger's own frame, an LDL^T per finger), ``"world"`` (the
+        fingertips composed into the parent frame, a Cholesky per finger: the first implementation).
+      coupled_lanes: how many LM lanes (start x target) each phase of the coupled solve keeps busy; a target
+        leaves its lane when it is done and the next one takes it (static). ``None`` (default): 256 on a CPU
+        backend, where arrays of that size stay in the first-level cache, else 0; ``0``: each phase in chunks of
+        ``batch / divisor`` targets that run until all of them are done (the first implementation).
+      coupled_refill: share of the lanes' targets that must be done before the waiting targets move in (the
+        refill costs about an LM iteration); static.
     Returns:
       ``IKResult`` (``.q [B, 21]``, ``.error [B]``, ``.success [B]``, ``.iterations [B]``, ``.finger_error``).
       ``q`` is always finite and within the limits. Under ``jit`` (values not checkable here), a row whose
@@ -1066,9 +1114,15 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
     planar = bool(_is_planar(hand.fingers)) if use_closed_form else False
     impl = _coupled_impl(hand, coupled_impl, planar, dirs is not None)
+    if coupled_lanes is None:
+        coupled_lanes = 256 if jax.default_backend() == "cpu" else 0
+    if int(coupled_lanes) < 0 or not 0 < coupled_refill <= 1:
+        raise ValueError(f"need coupled_lanes >= 0 and 0 < coupled_refill <= 1; got {coupled_lanes}, "
+                         f"{coupled_refill}")
     res = _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
                      num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist, planar=planar,
-                     coupled_impl=impl if free_wrist else "world")
+                     coupled_impl=impl if free_wrist else "world", coupled_lanes=int(coupled_lanes),
+                     coupled_refill=float(coupled_refill))
     if _concrete(bad_f) and not np.any(np.asarray(bad_f)):
         return res
     return _flag_bad_rows(hand, res, mask, bad_f)
