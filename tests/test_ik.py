@@ -327,6 +327,61 @@ def test_coupled_fk_agrees_with_mujoco(hand, coupled_case):
         assert (d < 1e-3) == ok[b]
 
 
+def test_coupled_kernels_take_the_same_steps():
+    """The coupled LM kernels are one Gauss-Newton iteration in different arithmetic ('world': fingertips composed
+    into the parent frame, a Cholesky per finger block; 'local': residuals in each finger's own frame, the targets
+    riding the wrist, an LDL^T per block; 'planar': a scalar and a 2x2 solve in each flexion plane): in float64
+    their iterates agree after 6 iterations, with finger masks, tip directions and the generic D-H form."""
+    with jax.enable_x64(True):
+        hand64 = paper_hand("right", dtype=jnp.float64)
+        rng = np.random.default_rng(44)
+        R = 48
+        out = hand64.fk(jnp.asarray(rand_q(hand64, rng, R, wrist=None)))
+        T = lambda x: jnp.moveaxis(x, 0, -1)[:, None]                                   # [R, 5] -> [5, 1, R]
+        tgt = tuple(T(out.fingertips[..., k]) for k in range(3))
+        dirs = tuple(T(out.tips[..., k, 0]) for k in range(3))
+        mask = T(jnp.asarray(rng.random((R, 5)) < 0.7))
+        q0 = jnp.broadcast_to(((hand64.lower + hand64.upper) / 2)[:, None], (21, R))
+        qw0, qf0 = q0[:1], tuple(q0[1 + i::4][:, None] for i in range(4))
+
+        def run(kernel, d):
+            consts = kernel.prep(tgt, mask, d)
+            st = kernel.init(consts, qw0, qf0)
+            for _ in range(6):
+                st = kernel.step(consts, st, jnp.ones((R,), bool))
+            return np.concatenate([np.asarray(st["qw"])] + [np.asarray(x).reshape(5, R) for x in st["qf"]])
+
+        for planar in (True, False):
+            for d in (None, dirs):
+                ref = run(ik._kernel_world(hand64, planar, 0.01, 1e-3), d)
+                assert np.ptp(ref) > 0.5                                                   # the joints moved
+                np.testing.assert_allclose(run(ik._kernel_local(hand64, planar, 0.01, 1e-3), d), ref, atol=1e-9)
+        ref = run(ik._kernel_world(hand64, True, 0.0, 1e-3), None)
+        np.testing.assert_allclose(run(ik._kernel_planar(hand64, 1e-3), None), ref, atol=1e-9)
+
+
+def test_coupled_lanes_and_first_implementation(hand, coupled_case):
+    """Few lanes (targets leave them when done and waiting ones move in: several refills per phase) give each
+    target the iterations and pose of the default; the first implementation (coupled_impl='world', in chunks)
+    meets the same bar. Bad settings are refused."""
+    _, targets, res = coupled_case
+    t = jnp.asarray(targets, jnp.float32)
+    key = jax.random.key(4)
+    few = ik.solve(hand, t, key, coupled_lanes=64)             # phase 1: 64 slots for 256 targets; 3: 8 x 8 starts
+    same = np.asarray(few.iterations) == np.asarray(res.iterations)
+    assert np.mean(same) >= 0.99
+    np.testing.assert_allclose(np.asarray(few.q)[same], np.asarray(res.q)[same], atol=1e-4)
+    first = ik.solve(hand, t, key, coupled_impl="world", coupled_lanes=0)
+    check_limits(hand, first.q)
+    assert np.mean(np.asarray(first.success)) >= 0.995
+    with pytest.raises(ValueError, match="coupled_impl"):
+        ik.solve(hand, t[:2], key, coupled_impl="fast")
+    with pytest.raises(ValueError, match="tip_directions"):
+        ik.solve(hand, t[:2], key, coupled_impl="planar", tip_directions=jnp.ones((2, 5, 3)))
+    with pytest.raises(ValueError, match="coupled_lanes"):
+        ik.solve(hand, t[:2], key, coupled_lanes=-1)
+
+
 @settings(max_examples=6, deadline=None)
 @given(hnp.arrays(np.float64, (4, 5, 3), elements=st.floats(-0.25, 0.25)))
 def test_coupled_any_finite_targets_property(hand, pts):

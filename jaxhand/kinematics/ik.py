@@ -367,7 +367,10 @@ def _sincos_poly(x):
     """``(cos x, sin x)`` in float32 by Cody-Waite reduction to ``[-pi/4, pi/4]`` and the Cephes ``sinf`` /
     ``cosf`` polynomials: within 1e-7 of the exact values for ``|x| < 100`` (joint angles here stay within
     ``[-2 pi, 2 pi]``), in multiplies, adds and selects only. XLA's CPU sine and cosine cost about 7 ns an element
-    each on this machine's 2 cores; this about a third of that, and XLA fuses it into its consumers."""
+    each on this machine's 2 cores; this about a third of that, and XLA fuses it into its consumers. Other
+    dtypes (float64 hands): ``jnp.cos`` / ``jnp.sin``, since these polynomials are float32-accurate."""
+    if x.dtype != jnp.float32:
+        return jnp.cos(x), jnp.sin(x)
     k = jnp.round(x * np.float32(2 / np.pi))
     r = x - k * np.float32(1.5703125) - k * np.float32(4.837512969970703125e-4) - k * np.float32(7.54978995489188216e-8)
     r2 = r * r
