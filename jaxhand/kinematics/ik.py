@@ -17,9 +17,9 @@ seeds a scrambled Halton sequence in the joint box (radical inverses in bases 2,
 by ``key``: a Cranley-Patterson rotation shared by the batch); per (target, finger) the best seed is kept.
 
 **Coupled** (the default: the wrist shared by all five chains). The normal matrix is block-arrow shaped (five 4x4
-finger blocks coupled only through the wrist column), solved exactly by the Schur complement on the wrist with
-the same unrolled 4x4 Cholesky factors; a start is a whole hand. What made it reliable (measured on random
-21-DOF targets, this module's tests and ``experiments/hand/bench_full_ik.py``):
+finger blocks coupled only through the wrist column), solved exactly by the Schur complement on the wrist; a
+start is a whole hand. What made it reliable (measured on random 21-DOF targets, this module's tests and
+``experiments/hand/bench_full_ik.py``):
 
 * a projected Gauss-Newton step: a joint at a bound whose gradient points out of the box is held for that
   iteration (row and column dropped), so the other joints take the Gauss-Newton step of the free set instead of
@@ -28,14 +28,37 @@ the same unrolled 4x4 Cholesky factors; a start is a whole hand. What made it re
 * Levenberg (identity) damping ``lam * 1e-2 * I`` rather than Marquardt scaling (97.5% vs 92.6% from one start);
 * a cascade of phases (``_PHASES``), since one start solves most targets in ~5 iterations: phase 1 runs every
   target from the middle of the joint box for 8 iterations; phase 2 continues the targets still above
-  ``tol / 10`` for 22 more, ``B / 4`` rows at a time; phase 3 restarts what is left from its current pose plus
-  ``num_seeds - 1`` whole-hand Halton seeds (``max_iters`` iterations), ``B / 32`` rows at a time. A chunk has a
-  static shape; how many chunks run depends on the data (a ``while_loop``), so an all-unreachable batch costs
-  the full multi-start and an easy one little more than phase 1. A search over wrist candidates solved by the
-  fixed-wrist path, then a coupled polish, was tried first and lost: 98.5-99.3% within 1 mm at lower speed than
-  whole-hand starts (1000 targets, this CPU);
-* the FK's sin/cos carried in the loop state: XLA (CPU) otherwise re-evaluates them inside each of the ~20
-  fusions that read them (12 -> 1.5 us per target-iteration on 2 CPU cores).
+  ``tol / 10`` for 22 more; phase 3 restarts what is left from its current pose plus ``num_seeds - 1`` whole-hand
+  Halton seeds (``max_iters`` iterations). An all-unreachable batch costs the full multi-start and an easy one
+  little more than phase 1. A search over wrist candidates solved by the fixed-wrist path, then a coupled
+  polish, was tried first and lost: 98.5-99.3% within 1 mm at lower speed than whole-hand starts (1000
+  targets, this CPU).
+
+What made it fast on a CPU (``solve(coupled_impl=..., coupled_lanes=...)``; issue #30: on the 2-core CPU of
+BENCHMARKS.md 4.6x (batch 1000) and 4.9x (4096) the first implementation, which is still
+``coupled_impl="world", coupled_lanes=0``, same process, same targets):
+
+* one LM iteration, three forms with the same steps (float64 iterates agree to 1e-9, tests): ``"world"``
+  composes each fingertip into the parent frame through the wrist-dependent finger base and solves each block
+  by Cholesky; ``"local"`` keeps every residual in its finger's own D-H frame 0 and moves the targets with the
+  wrist instead (exactly ``cos(theta) a + sin(theta) b + k`` per target and finger, ``_wrist_affine``), so
+  nothing is composed or rotated inside the loop, with one LDL^T per block; ``"planar"`` (the paper hand, no
+  tip directions) also works in each finger's rotating basis of its flexion plane, where the abduction column
+  is orthogonal to the three flexion ones and the flexion block is ``P^T P`` (P 2x3): a scalar and one 2x2
+  solve per finger (``_kernel_planar``);
+* the FK's sin/cos carried in the loop state (XLA, CPU, otherwise re-evaluates them inside each of the ~20
+  fusions that read them: 12 -> 1.5 us per target-iteration), in float32 by polynomials (``_sincos_poly``):
+  XLA's CPU ``sin`` / ``cos`` cost about 7 ns an element each;
+* each phase as a pool of ``coupled_lanes`` LM lanes (start x target; 256 on a CPU): a target leaves its lane
+  when it is frozen or at the phase's cap, and once a quarter of the lanes are free the waiting targets move in
+  (``_run_pool``). So no lane iterates for a target that is done, the arrays stay in the first-level cache
+  (256 lanes: 0.25 us per lane-iteration against 0.5 at 1024 and more), and the multi-start phase no longer
+  runs every chunk for ``max_iters`` because one of its targets is hard. ``coupled_lanes=0``: chunks of
+  ``B / divisor`` targets (the third entry of each phase), each run until all of them are done (what a GPU
+  gets by default);
+* arrays laid out lanes-last and contiguous (rows gathered along the last axis, lane ``s * R + r``), and the
+  sums over the five fingers by a dot on the CPU (``_fsum``): XLA otherwise left a strided layout in the loop
+  (1.6x slower iterations at 256 lanes) or reduce fusions that LLVM did not vectorize (2x).
 
 Both problems: a step is accepted only if it lowers the objective (then ``lam /= 3``), otherwise ``lam *= 4``;
 every iterate and the returned ``q`` are within ``[lower, upper]``. A target (or, wrist held, a (target, finger))
@@ -66,7 +89,8 @@ default_num_seeds = 8
 # (identity) damping, not the fixed-wrist path's Marquardt scaling: from the middle of the box it solved 97.5% of
 # 2000 random 21-DOF targets in 30 iterations against 92.6% with Marquardt scaling (this CPU, 2026-12-24).
 _LEV = 1e-2
-# Coupled solve: (starts, LM iterations, a chunk is batch / divisor); None = num_seeds / max_iters.
+# Coupled solve: (starts, LM iterations, batch divisor: chunks of batch / divisor targets when coupled_lanes=0);
+# None = num_seeds / max_iters.
 _PHASES = ((1, 8, 1), (1, 22, 4), (None, None, 32))
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97)
 
@@ -892,9 +916,11 @@ def _run_pool(kernel, data, q, worst, iters, order, n, seeds, R, cap, tol, refil
 COUPLED_IMPLS = ("auto", "planar", "local", "world")
 
 
-def _coupled_impl(hand, impl, planar, with_dirs):
-    """The LM kernel ``impl`` names (``COUPLED_IMPLS``); ``"auto"``: ``"planar"`` for the paper hand's finger
-    structure without tip directions, else ``"local"``; both need a revolute wrist, else ``"world"``."""
+def _coupled_settings(hand, impl, lanes, refill, planar, with_dirs):
+    """``solve``'s ``coupled_impl`` / ``coupled_lanes`` / ``coupled_refill`` resolved and checked: the LM kernel
+    (``COUPLED_IMPLS``; ``"auto"``: ``"planar"`` for the paper hand's finger structure without tip directions,
+    else ``"local"``; both need a revolute wrist, else ``"world"``), the lanes (``None``: 256 on a CPU backend,
+    where arrays of that size stay in the first-level cache, else 0) and the refill share."""
     if impl not in COUPLED_IMPLS:
         raise ValueError(f"coupled_impl must be one of {COUPLED_IMPLS}, got {impl!r}")
     revolute = hand.wrist.joint_types[0] == "revolute"
@@ -905,7 +931,11 @@ def _coupled_impl(hand, impl, planar, with_dirs):
                          "tip_directions")
     if impl == "local" and not revolute:
         raise ValueError("coupled_impl='local' needs a revolute wrist")
-    return impl
+    if lanes is None:
+        lanes = 256 if jax.default_backend() == "cpu" else 0
+    if int(lanes) < 0 or not 0 < refill <= 1:
+        raise ValueError(f"need coupled_lanes >= 0 and 0 < coupled_refill <= 1; got {lanes}, {refill}")
+    return impl, int(lanes), float(refill)
 
 
 def _solve_coupled(hand, targets, mask, start, shift, num_seeds, max_iters, tol, planar, dirs, dir_weight,
@@ -1053,17 +1083,10 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
         1 cm of position error).
       use_closed_form: use the closed-form finger FK/Jacobian when the fingers have the paper hand's structure
         (abduction then planar 3R; checked statically); False forces the generic D-H path (same answer).
-      coupled_impl: the coupled solve's LM iteration (same steps, different arithmetic; static): ``"auto"``
-        (default: ``"planar"`` when the closed form applies and there are no tip directions, else ``"local"``;
-        ``"world"`` for a prismatic wrist), ``"planar"`` (per finger a scalar and a 2x2 solve in the flexion
-        plane), ``"local"`` (residuals in each finger's own frame, an LDL^T per finger), ``"world"`` (the
-        fingertips composed into the parent frame, a Cholesky per finger: the first implementation).
-      coupled_lanes: how many LM lanes (start x target) each phase of the coupled solve keeps busy; a target
-        leaves its lane when it is done and the next one takes it (static). ``None`` (default): 256 on a CPU
-        backend, where arrays of that size stay in the first-level cache, else 0; ``0``: each phase in chunks of
-        ``batch / divisor`` targets that run until all of them are done (the first implementation).
-      coupled_refill: share of the lanes' targets that must be done before the waiting targets move in (the
-        refill costs about an LM iteration); static.
+      coupled_impl, coupled_lanes, coupled_refill: how the coupled solve runs (same steps; static; module
+        docstring, ``_coupled_settings``): its LM iteration (``"auto"``, ``"planar"``, ``"local"``, ``"world"``),
+        the LM lanes each phase keeps busy (``None``: 256 on a CPU backend, else 0: chunks of ``batch / divisor``
+        targets; ``"world"`` with 0 is the first implementation), the share of lanes free before a refill.
     Returns:
       ``IKResult`` (``.q [B, 21]``, ``.error [B]``, ``.success [B]``, ``.iterations [B]``, ``.finger_error``).
       ``q`` is always finite and within the limits. Under ``jit`` (values not checkable here), a row whose
@@ -1116,16 +1139,11 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     w = jnp.where(bad_w, 0.0, w)
     bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
     planar = bool(_is_planar(hand.fingers)) if use_closed_form else False
-    impl = _coupled_impl(hand, coupled_impl, planar, dirs is not None)
-    if coupled_lanes is None:
-        coupled_lanes = 256 if jax.default_backend() == "cpu" else 0
-    if int(coupled_lanes) < 0 or not 0 < coupled_refill <= 1:
-        raise ValueError(f"need coupled_lanes >= 0 and 0 < coupled_refill <= 1; got {coupled_lanes}, "
-                         f"{coupled_refill}")
+    impl, lanes, refill = _coupled_settings(hand, coupled_impl, coupled_lanes, coupled_refill, planar,
+                                            dirs is not None)
     res = _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
                      num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist, planar=planar,
-                     coupled_impl=impl if free_wrist else "world", coupled_lanes=int(coupled_lanes),
-                     coupled_refill=float(coupled_refill))
+                     coupled_impl=impl if free_wrist else "world", coupled_lanes=lanes, coupled_refill=refill)
     if _concrete(bad_f) and not np.any(np.asarray(bad_f)):
         return res
     return _flag_bad_rows(hand, res, mask, bad_f)
