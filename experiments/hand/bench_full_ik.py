@@ -123,13 +123,16 @@ def bench_ours(out, hand, targets, device, reps):
     e = np.asarray(res.error)
     q = np.asarray(res.q)
     within = bool(np.all((q >= np.asarray(hand.lower)) & (q <= np.asarray(hand.upper))) and np.all(np.isfinite(q)))
+    # solve's defaults as they resolve here (the lanes depend on the default backend, not on ``device``).
+    impl, lanes, refill = ik._coupled_settings(hand, "auto", None, 0.25, bool(ik._is_planar(hand.fingers)), False)
     rec = dict(kind="ik_coupled", impl="jax", platform=device.platform, device=str(device), batch=n,
                first_call_s=round(first, 2), times_s=[round(x, 4) for x in times],
                solves_per_s=n / statistics.median(times), success_1mm=float(np.mean(e < 1e-3)),
                success_0_1mm=float(np.mean(e < 1e-4)), median_error_m=float(np.median(e)),
                max_error_m=float(np.max(e)), median_iterations=float(np.median(np.asarray(res.iterations))),
                p99_iterations=float(np.percentile(np.asarray(res.iterations), 99)),
-               within_limits=within, num_seeds=ik.default_num_seeds, max_iters=30, tol_m=1e-3)
+               within_limits=within, num_seeds=ik.default_num_seeds, max_iters=30, tol_m=1e-3,
+               coupled_impl=impl, coupled_lanes=lanes, coupled_refill=refill)
     emit(out, **rec)
     return rec
 
