@@ -35,8 +35,8 @@ start is a whole hand. What made it reliable (measured on random 21-DOF targets,
   targets, this CPU).
 
 What made it fast on a CPU (``solve(coupled_impl=..., coupled_lanes=...)``; issue #30: on the 2-core CPU of
-BENCHMARKS.md 4.6x (batch 1000) and 4.9x (4096) the first implementation, which is still
-``coupled_impl="world", coupled_lanes=0``, same process, same targets):
+BENCHMARKS.md 3.9-4.6x (batch 1000) and 4.4-4.9x (4096) the first implementation, which is still
+``coupled_impl="world", coupled_lanes=0``, two runs of interleaved calls on the same targets; run K5):
 
 * one LM iteration, three forms with the same steps (float64 iterates agree to 1e-9, tests): ``"world"``
   composes each fingertip into the parent frame through the wrist-dependent finger base and solves each block
