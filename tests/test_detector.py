@@ -74,7 +74,7 @@ def test_single_image_and_batch_agree_with_direct_model_call(model, detector):
 def test_per_image_and_batch_upload_give_bitwise_equal_detections(model):
     """upload="per_image" (the default: each image copied to the device by its host thread, stacked there) and
     upload="batch" (one host-assembled copy) feed the model the same bytes, a partial last batch included."""
-    imgs = [image(300, 400, 20), image(400, 300, 21), image(240, 330, 22), image(90, 120, 23), image(200, 260, 24)]
+    imgs = [image(300, 400, 20), image(240, 330, 22), image(90, 120, 23)]  # one bucket: one compile per form
     got = {u: jaxdet.Detector(model, NAMES, batch_size=2, upload=u).detect(imgs) for u in ("per_image", "batch")}
     for a, b in zip(got["per_image"], got["batch"]):
         for k in ("boxes", "scores", "labels"):
