@@ -723,23 +723,29 @@ def _kernel_planar(hand, tol):
     return _Kernel(prep, init, step)
 
 
-def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
-    """``_coupled_step`` by one LDL^T factorization of each finger's 4x4 block (no square roots; one reciprocal
-    per pivot) and the Schur complement on the wrist from the forward substitutions alone."""
+def _coupled_normal_equations(rows, qw, qf, lam, wlo, whi, flo, fhi):
+    """The damped normal equations of one coupled step, the active set applied (a held joint's row and column
+    replaced by identity): ``(A {(i, j): [5, S, B]} the lower 4x4 finger blocks, bw 4 x [5, S, B] the
+    finger-wrist coupling, cww [S, B] the wrist diagonal, gf 4 x [5, S, B] and gw [S, B] the gradients, fin 4 x
+    and win the free-joint masks)``."""
     dt = qw.dtype
     lev = _LEV
     gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
     gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
+    # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
+    # this iteration (its row and column dropped), so the others take the Gauss-Newton step of the free
+    # joints instead of a step that assumed the held joint would move and is clipped afterwards.
     held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
     fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
-    win = jnp.logical_not(held(qw, gw, wlo, whi)).astype(dt)
+    win = jnp.logical_not(held(qw, gw, wlo, whi)).astype(dt)                         # [S, B]
     A, bw, cww = {}, [0.0] * 4, 0.0
     for r, cols, cw in rows:
         for i in range(4):
             for j in range(i + 1):
                 A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
-            bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))
+            bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))             # coupling [5, S, B]
         cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
+    # Levenberg damping lam * lev * I (lev in m^2 per rad^2; the Jacobian's columns are lengths).
     for i in range(4):
         for j in range(i):
             A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
@@ -748,6 +754,13 @@ def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
         gf[i] = gf[i] * fin[i]
     gw = gw * win
     cww = cww * win + lam * lev + (1.0 - win)
+    return A, bw, cww, gf, gw, fin, win
+
+
+def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
+    """``_coupled_step`` by one LDL^T factorization of each finger's 4x4 block (no square roots; one reciprocal
+    per pivot) and the Schur complement on the wrist from the forward substitutions alone."""
+    A, bw, cww, gf, gw, fin, win = _coupled_normal_equations(rows, qw, qf, lam, wlo, whi, flo, fhi)
     L, d, dinv = {}, [], []
     for j in range(4):
         dj = A[(j, j)]
@@ -786,32 +799,7 @@ def _coupled_step_ldl(rows, qw, qf, lam, wlo, whi, flo, fhi):
 def _coupled_step(rows, qw, qf, lam, wlo, whi, flo, fhi):
     """One damped projected Gauss-Newton step of the coupled problem, clipped to the box: ``qwn [S, B]``, 4 x
     ``qfn [5, S, B]``. ``rows``: ``(residual, finger columns, wrist column)`` triples (position, then direction)."""
-    dt = qw.dtype
-    lev = _LEV
-    gf = [sum(sum(cols[i][k] * r[k] for k in range(3)) for r, cols, _ in rows) for i in range(4)]
-    gw = sum(jnp.sum(cw[0] * r[0] + cw[1] * r[1] + cw[2] * r[2], axis=0) for r, _, cw in rows)
-    # Active set (projected Gauss-Newton): a joint at a bound whose gradient points out of the box is held
-    # this iteration (its row and column dropped), so the others take the Gauss-Newton step of the free
-    # joints instead of a step that assumed the held joint would move and is clipped afterwards.
-    held = lambda x, g, l, h: jnp.logical_or(jnp.logical_and(x <= l, g > 0), jnp.logical_and(x >= h, g < 0))
-    fin = [jnp.logical_not(held(qf[i], gf[i], flo[i], fhi[i])).astype(dt) for i in range(4)]
-    win = jnp.logical_not(held(qw, gw, wlo, whi)).astype(dt)                         # [S, B]
-    A, bw, cww = {}, [0.0] * 4, 0.0
-    for r, cols, cw in rows:
-        for i in range(4):
-            for j in range(i + 1):
-                A[(i, j)] = A.get((i, j), 0.0) + sum(cols[i][k] * cols[j][k] for k in range(3))
-            bw[i] = bw[i] + sum(cols[i][k] * cw[k] for k in range(3))             # coupling [5, S, B]
-        cww = cww + jnp.sum(cw[0] * cw[0] + cw[1] * cw[1] + cw[2] * cw[2], axis=0)
-    # Levenberg damping lam * lev * I (lev in m^2 per rad^2; the Jacobian's columns are lengths).
-    for i in range(4):
-        for j in range(i):
-            A[(i, j)] = A[(i, j)] * fin[i] * fin[j]
-        A[(i, i)] = A[(i, i)] * fin[i] + lam * lev + (1.0 - fin[i])
-        bw[i] = bw[i] * fin[i] * win
-        gf[i] = gf[i] * fin[i]
-    gw = gw * win
-    cww = cww * win + lam * lev + (1.0 - win)
+    A, bw, cww, gf, gw, fin, win = _coupled_normal_equations(rows, qw, qf, lam, wlo, whi, flo, fhi)
     # Schur complement on the wrist: (cww - sum b^T A^-1 b) dw = -gw + sum b^T A^-1 gf.
     Ainv_b = _chol_solve(A, bw, 4)
     Ainv_g = _chol_solve(A, gf, 4)
