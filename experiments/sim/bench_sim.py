@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # the repository r
 from experiments import common  # noqa: E402
 from jaxhand import bimanual, grasp, objects, sim  # noqa: E402
 from jaxhand import hand as H  # noqa: E402
+from jaxhand.sim.engines import MJXEngine  # noqa: E402
 
 
 def jitter(base: sim.GraspCandidates, n: int, seed: int) -> sim.GraspCandidates:
@@ -98,6 +99,9 @@ def main(argv=None):
                     help="2: both hands clamp the cube at once (cube only)")
     ap.add_argument("--engines", default="mjx",
                     help="comma list of MJX backends to time: mjx (JAX), warp (MuJoCo Warp, the warp extra)")
+    ap.add_argument("--warp-constraints", type=int, default=None,
+                    help="MuJoCo Warp's constraint rows per candidate (MJXEngine.constraints_per_world; default "
+                         "its bound from the contacts it allows)")
     ap.add_argument("--quick", action="store_true", help="tiny CPU smoke run")
     ap.add_argument("--out", default="")
     args = ap.parse_args(argv)
@@ -141,6 +145,8 @@ def main(argv=None):
         for centry in args.configs.split(","):
             cname, cfg = config_of(centry)
             v = sim.GraspValidator(hands, spec, object_pos=pos, config=cfg)
+            if args.warp_constraints is not None:
+                v.engines["warp"] = MJXEngine(v.vm, impl="warp", constraints_per_world=args.warp_constraints)
             for n in sizes:
                 cands = shake(base, n, seed=n)
                 row = dict(object=kind, hands=args.hands, config=cname, batch=n, steps=cfg.total_steps,
@@ -148,6 +154,9 @@ def main(argv=None):
                            ls_iterations=cfg.ls_iterations, max_contact_points=cfg.max_contact_points,
                            max_geom_pairs=cfg.max_geom_pairs, plan_s=round(t_plan, 2),
                            planned=plan.candidates.batch_size, feasible=int(plan.feasible.sum()))
+                if "warp" in impls:
+                    row.update(warp_contacts_per_world=v.engines["warp"].contacts_per_world,
+                               warp_constraints_per_world=v.engines["warp"].constraints_per_world)
                 mjx_res, mjx_t = {}, {}
                 for impl in impls:
                     key = "mjx" if impl == "jax" else "warp"

@@ -34,7 +34,7 @@ from jaxhand.sim.model import ValidationModel
 # which deadlocked a 2-core machine's validation (jaxhand.sim.cpu_cholesky)
 _cpu_cholesky.install()
 
-__all__ = ["MJXEngine", "CEngine", "IMPLS", "import_mjx", "cpu_device", "c_records"]
+__all__ = ["MJXEngine", "CEngine", "IMPLS", "import_mjx", "cpu_device", "c_records", "constraint_rows_bound"]
 
 
 def import_mjx():
@@ -90,6 +90,25 @@ def _quiet_iteration_limit(mx):
         warn_overflow=int(o.warn_overflow) & ~int(OverflowType.ITERATIONS))))
 
 
+def constraint_rows_bound(m: mujoco.MjModel, contacts: int) -> int:
+    """An upper bound on the constraint rows of one candidate's step with at most ``contacts`` contacts: MuJoCo
+    Warp's ``njmax`` (rows per world), which it allocates once; a step that makes more drops the rest (MuJoCo C
+    sizes them per step). Each contact gives the rows of the model's largest ``condim`` (1 for frictionless;
+    ``2 (condim - 1)`` on the pyramidal cone, ``condim`` on the elliptic one), plus one row per limited joint
+    and tendon and per DOF with friction loss, and 6 per equality constraint. Warp's own guess ignores
+    contacts: 64 rows for these models, while the cup's vessel of 13 convex parts makes up to 256 rows in C (63
+    contacts, condim 3, pyramidal), and Warp then dropped rows on every candidate (69% unstable on an H100,
+    ``experiments/results/sim/bench_sim_h100_s28_warp_cup.json``)."""
+    if int(contacts) < 1:
+        raise ValueError(f"contacts must be >= 1, got {contacts}")
+    condim = max([int(m.geom_condim.max(initial=1))] + ([int(m.pair_dim.max())] if m.npair else []))
+    elliptic = m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    per_contact = 1 if condim == 1 else (condim if elliptic else 2 * (condim - 1))
+    other = (int(np.count_nonzero(m.jnt_limited)) + int(np.count_nonzero(m.tendon_limited))
+             + int(np.count_nonzero(m.dof_frictionloss > 0)) + 6 * int(m.neq))
+    return int(contacts) * per_contact + other
+
+
 class MJXEngine:
     """MJX runs of a :class:`~jaxhand.sim.model.ValidationModel`.
 
@@ -101,18 +120,26 @@ class MJXEngine:
         candidates of a call (``vmap`` rows are its worlds), sized ``rows * contacts_per_world``; a step that
         finds more contacts than that drops some, so :meth:`run` returns ``contact_overflow`` and
         :meth:`jaxhand.sim.validator.GraspValidator.run_mjx` raises on it.
-    Raises ValueError for an unknown ``impl`` or ``contacts_per_world < 1``.
+      constraints_per_world: Warp only: constraint rows per candidate (Warp's ``njmax``); ``None``:
+        :func:`constraint_rows_bound` of ``contacts_per_world`` contacts. A step that makes more drops rows,
+        so :meth:`run` returns ``constraint_overflow`` and ``run_mjx`` raises on it.
+    Raises ValueError for an unknown ``impl``, ``contacts_per_world < 1`` or ``constraints_per_world < 1``.
     """
 
-    def __init__(self, vm: ValidationModel, impl: str = "jax", contacts_per_world: int = 96):
+    def __init__(self, vm: ValidationModel, impl: str = "jax", contacts_per_world: int = 96,
+                 constraints_per_world: Optional[int] = None):
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
         if int(contacts_per_world) < 1:
             raise ValueError(f"contacts_per_world must be >= 1, got {contacts_per_world}")
+        if constraints_per_world is not None and int(constraints_per_world) < 1:
+            raise ValueError(f"constraints_per_world must be >= 1, got {constraints_per_world}")
         self.vm = vm
         self.impl = impl
         self.name = "mjx" if impl == "jax" else "warp"
         self.contacts_per_world = int(contacts_per_world)
+        self.constraints_per_world = (constraint_rows_bound(vm.model, self.contacts_per_world)
+                                      if constraints_per_world is None else int(constraints_per_world))
         self._model = None
 
     @property
@@ -135,20 +162,25 @@ class MJXEngine:
         return self._model
 
     def _contacts(self, d, world, naconmax):
-        """``(geom1, geom2, dist, valid, overflow)`` of the contacts of the step just taken that belong to this
-        row: MJX's JAX backend keeps each row's own contacts; MuJoCo Warp one list for every world of the
-        call, of which this row owns the entries marked with its ``world`` index below ``nacon``."""
+        """``(geom1, geom2, dist, valid, contact overflow, constraint overflow)`` of the contacts of the step
+        just taken that belong to this row: MJX's JAX backend keeps each row's own contacts; MuJoCo Warp one
+        list for every world of the call, of which this row owns the entries marked with its ``world`` index
+        below ``nacon``, and flags a world whose constraint rows exceeded ``njmax`` in its ``overflow`` bits."""
         if self.impl == "jax":
             con = d._impl.contact
-            return con.geom1, con.geom2, con.dist, jnp.ones(con.dist.shape, bool), jnp.zeros((), bool)
+            no = jnp.zeros((), bool)
+            return con.geom1, con.geom2, con.dist, jnp.ones(con.dist.shape, bool), no, no
+        from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
         w = d._impl
         n = jnp.reshape(w.nacon, ())
         valid = (jnp.arange(w.contact__dist.shape[0]) < n) & (w.contact__worldid == world)
-        return w.contact__geom[:, 0], w.contact__geom[:, 1], w.contact__dist, valid, n > naconmax
+        rows_over = jnp.any((w.overflow & int(OverflowType.NEFC)) != 0)
+        return w.contact__geom[:, 0], w.contact__geom[:, 1], w.contact__dist, valid, n > naconmax, rows_over
 
     def rollout_one(self, mx, c1, qpos_object=None, force=None, *, world=0, naconmax=None):
         """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|,
-        contact overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial
+        contact overflow, constraint overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial
         free-joint pose instead of the model's; ``force``: the disturbance magnitude instead of this object's;
         ``world`` and ``naconmax`` (Warp): this row's index and the call's contact slots (see the class)."""
         mjx = import_mjx()
@@ -160,7 +192,7 @@ class MJXEngine:
             d = mjx.make_data(mx)
         else:
             naconmax = int(naconmax or self.contacts_per_world)
-            d = mjx.make_data(vm.model, impl="warp", naconmax=naconmax)
+            d = mjx.make_data(vm.model, impl="warp", naconmax=naconmax, njmax=self.constraints_per_world)
         q0 = _schedule.initial_qpos(lay, vm.config, c1)
         if qpos_object is not None:
             q0 = q0.at[lay.q_object].set(qpos_object)
@@ -168,11 +200,11 @@ class MJXEngine:
         nq = d.qpos.shape[0]
 
         def body(carry, i):
-            d, rec_q, rec_p, vmax, over = carry
+            d, rec_q, rec_p, vmax, over, rows_over = carry
             qpre = d.qpos
             ctrl = _schedule.controls_at(lay, vm.config, c1, i.astype(jnp.float32), force)
             d = mjx.step(mx, d.replace(ctrl=ctrl.astype(d.ctrl.dtype)))
-            g1, g2, dist, valid, overflow = self._contacts(d, world, naconmax)
+            g1, g2, dist, valid, overflow, rows_overflow = self._contacts(d, world, naconmax)
             ho = valid & ((jnp.isin(g1, obj_g) & jnp.isin(g2, hand_g)) | (jnp.isin(g2, obj_g) & jnp.isin(g1, hand_g)))
             pen = jnp.max(jnp.where(ho, -dist, 0.0), initial=0.0)
             hit = i == ck                                           # [K]
@@ -180,13 +212,13 @@ class MJXEngine:
             rec_p = jnp.where(hit, pen, rec_p)
             v = jnp.max(jnp.abs(d.qvel))
             vmax = jnp.where(jnp.isfinite(v), jnp.maximum(vmax, v), jnp.inf)
-            return (d, rec_q, rec_p, vmax, over | overflow), None
+            return (d, rec_q, rec_p, vmax, over | overflow, rows_over | rows_overflow), None
 
         K = len(vm.config.checkpoints)
         init = (d, jnp.zeros((K, nq), d.qpos.dtype), jnp.zeros((K,), d.qpos.dtype), jnp.zeros((), d.qpos.dtype),
-                jnp.zeros((), bool))
-        (d, rec_q, rec_p, vmax, over), _ = jax.lax.scan(body, init, jnp.arange(vm.T, dtype=jnp.int32))
-        return rec_q, rec_p, vmax, over
+                jnp.zeros((), bool), jnp.zeros((), bool))
+        (d, rec_q, rec_p, vmax, over, rows_over), _ = jax.lax.scan(body, init, jnp.arange(vm.T, dtype=jnp.int32))
+        return rec_q, rec_p, vmax, over, rows_over
 
     def run(self, mx, c, per_row=(), rollout=None):
         """Records of checked candidates ``c`` ``[B]`` on MJX model ``mx`` (traceable; callers jit it).
@@ -198,15 +230,15 @@ class MJXEngine:
             if self.impl != "jax":
                 raise NotImplementedError("per-row models (robust validation) run on MJX's JAX backend only")
             rec_q, rec_p, vmax = jax.vmap(rollout, in_axes=(None, 0) + (0,) * len(per_row))(mx, c, *per_row)
-            over = jnp.zeros(rec_p.shape[0], bool)
+            over = rows_over = jnp.zeros(rec_p.shape[0], bool)
         else:
             rows = c.batch_size
             fn = functools.partial(self.rollout_one, naconmax=rows * self.contacts_per_world)
-            rec_q, rec_p, vmax, over = jax.vmap(
+            rec_q, rec_p, vmax, over, rows_over = jax.vmap(
                 lambda mx, c1, w, *r: fn(mx, c1, *r, world=w), in_axes=(None, 0, 0) + (0,) * len(per_row))(
                 mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
         return dict(qpos=rec_q, penetration=rec_p, max_speed=vmax, reset=jnp.zeros(rec_p.shape[0], bool),
-                    invalid=invalid, contact_overflow=over)
+                    invalid=invalid, contact_overflow=over, constraint_overflow=rows_over)
 
 
 class CEngine:

@@ -114,23 +114,37 @@ class GraspValidator:
 
         Returns:
           ``(records, ValidationResult)``; records: ``qpos [B, 3, nq]`` at the checkpoints, ``penetration
-          [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``, ``contact_overflow [B]``
-          (False on the JAX backend; on Warp an overflow raises, outside a trace).
+          [B, 3]``, ``max_speed [B]``, ``reset [B]`` (always False), ``invalid [B]``, ``contact_overflow [B]``,
+          ``constraint_overflow [B]`` (False on the JAX backend; on Warp either overflow raises, outside a trace).
         Raises:
           ValueError / TypeError: bad candidate shapes or types (:class:`BimanualCandidates` for two hands), an
             unknown ``impl``.
-          RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``).
+          RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``) or a
+            candidate's step made more constraint rows than Warp allocated (``constraints_per_world``).
         """
         engine = self._mjx_engine(impl)
         c = self.checked(cands)
         if impl not in self._mjx_fn:
             self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
         records, res = self._mjx_fn[impl](engine.model, c)
-        over = records["contact_overflow"]
-        if impl == "warp" and not isinstance(over, jax.core.Tracer) and bool(np.any(np.asarray(over))):
-            raise RuntimeError(f"MuJoCo Warp found more contacts than its {engine.contacts_per_world} slots per "
-                               f"candidate: raise GraspValidator.engines['warp'].contacts_per_world")
+        if impl == "warp":
+            self._raise_on_warp_overflow(engine, records)
         return records, res
+
+    @staticmethod
+    def _raise_on_warp_overflow(engine: MJXEngine, records: dict) -> None:
+        """RuntimeError naming the buffer (contacts or constraint rows) Warp overflowed on some candidate, and
+        the engine field that sizes it; nothing inside a trace."""
+        for key, what, field, size in (
+                ("contact_overflow", "contacts than its", "contacts_per_world", engine.contacts_per_world),
+                ("constraint_overflow", "constraint rows than its", "constraints_per_world",
+                 engine.constraints_per_world)):
+            over = records[key]
+            if not isinstance(over, jax.core.Tracer) and bool(np.any(np.asarray(over))):
+                n = int(np.count_nonzero(np.asarray(over)))
+                raise RuntimeError(f"MuJoCo Warp made more {what} {size} per candidate on {n} of "
+                                   f"{np.asarray(over).size} candidates: raise "
+                                   f"GraspValidator.engines['warp'].{field}")
 
     def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
         """Simulate on MuJoCo's C engine through ``mujoco.rollout`` with ``nthread`` threads (default: all
