@@ -41,13 +41,18 @@ SCRIPT = textwrap.dedent("""
     def ik_part():
         rng = np.random.default_rng(0)
         lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
-        q = jnp.asarray(lo + rng.uniform(size=(10, 21)) * (hi - lo), jnp.float32).at[:, 0].set(0.0)
+        q = jnp.asarray(lo + rng.uniform(size=(10, 21)) * (hi - lo), jnp.float32)
         tips = hand.fk(q).fingertips
         key = jax.random.PRNGKey(3)
         mask = np.ones((10, 5), bool); mask[::3, 4] = False
-        ref = ik.solve(hand, tips, key, fingers=mask, num_seeds=4, max_iters=20)
-        out = solve_sharded(hand, tips, key, mesh=mesh, fingers=mask, num_seeds=4, max_iters=20)
+        # per-row masks and wrist angles travel sharded with the targets (the held-wrist solve; the coupled
+        # solve's rows are independent of each other too: tests/test_ik.py's batch-equals-rows test)
+        wrist = jnp.asarray(q[:, 0])
+        ref = ik.solve(hand, tips, key, fingers=mask, wrist_target=wrist, num_seeds=4, max_iters=20)
+        out = solve_sharded(hand, tips, key, mesh=mesh, fingers=mask, wrist_target=wrist, num_seeds=4,
+                            max_iters=20)
         assert out.q.shape == (10, 21), out.q.shape
+        np.testing.assert_allclose(np.asarray(out.q[:, 0]), np.asarray(wrist), atol=1e-6)  # each row's own wrist
         np.testing.assert_allclose(np.asarray(out.q), np.asarray(ref.q), atol=1e-5)
         np.testing.assert_array_equal(np.asarray(out.success), np.asarray(ref.success))
         placed = jax.device_put(jnp.zeros((12, 5, 3)),
