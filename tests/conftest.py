@@ -11,12 +11,21 @@ Also shared here (the suite must stay well inside CI's 15 minutes on 2 cores, wh
   * Reproducible randomness: NumPy generators in the tests take fixed seeds, and hypothesis runs the
     ``repro`` profile (derandomized: the same examples on every run, so CI cannot fail by luck of the draw).
     ``pytest --hypothesis-profile=explore`` draws fresh examples when hunting for new failures.
+  * One persistent JAX compilation cache per test session (``JAX_COMPILATION_CACHE_DIR``, a fresh temporary
+    folder made by the controlling process and removed at its end, unless the caller set one): the xdist
+    workers and the subprocesses the tests start (CLI runs, two-process training, forced-device sharding)
+    inherit it, so a program compiled in one process is loaded, not compiled again, in the others. XLA's
+    cache key covers the program, the compile options (``cheap_compiles`` included), the JAX version and the
+    backend, so a hit is the same executable; nothing persists between sessions, so CI's clean runs and local
+    ones time the same work.
   * ``cube_validation`` / ``cube_mjx``: the test cube's grasp plan, validator, candidate batch and its MJX run,
     shared by tests/test_sim.py and tests/test_sharding.py (one grasp plan, one MJX compile per session).
 """
 import contextlib
 import dataclasses
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -44,9 +53,24 @@ def cheap_compiles(on: bool = True):
         jax.config.update("jax_disable_most_optimizations", old)
 
 
+_CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+
+
 def pytest_configure(config):
+    # the controlling process (no xdist ``workerinput``) makes the session's cache before the workers start;
+    # they and every subprocess inherit the variable, which JAX reads at import
+    if not hasattr(config, "workerinput") and not os.environ.get(_CACHE_ENV):
+        config._jax_cache_dir = tempfile.mkdtemp(prefix="jax-compile-cache-")
+        os.environ[_CACHE_ENV] = config._jax_cache_dir
     config.addinivalue_line("markers", "cheap_compiles: the module's tests and module-scoped fixtures run inside "
                                        "cheap_compiles() (set it in the module's pytestmark)")
+
+
+def pytest_unconfigure(config):
+    path = getattr(config, "_jax_cache_dir", None)
+    if path:
+        os.environ.pop(_CACHE_ENV, None)
+        shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="module", autouse=True)
