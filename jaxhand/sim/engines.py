@@ -161,28 +161,37 @@ class MJXEngine:
             self._model = mx
         return self._model
 
-    def _contacts(self, d, world, naconmax):
-        """``(geom1, geom2, dist, valid, contact overflow, constraint overflow)`` of the contacts of the step
-        just taken that belong to this row: MJX's JAX backend keeps each row's own contacts; MuJoCo Warp one
-        list for every world of the call, of which this row owns the entries marked with its ``world`` index
-        below ``nacon``, and flags a world whose constraint rows exceeded ``njmax`` in its ``overflow`` bits."""
+    def _penetration(self, d, world, rows, naconmax, obj_g, hand_g):
+        """``(penetration, contact overflow, constraint overflow)`` of this row's step just taken: the depth
+        (metres, >= 0) of its deepest hand-object contact. MJX's JAX backend keeps each row's own contacts.
+        MuJoCo Warp keeps one list for every world of the call (entries below ``nacon``, each marked with its
+        world) that every row of the ``vmap`` sees whole; the deepest contact of each of the ``rows`` worlds is
+        one segment maximum over that list, which does not depend on the row and so runs once per step (a
+        per-row filter of the list would cost rows x naconmax per step), and the row takes its own. Warp flags a
+        world whose constraint rows exceeded ``njmax`` in its ``overflow`` bits."""
+        def hand_object(g1, g2):
+            return (jnp.isin(g1, obj_g) & jnp.isin(g2, hand_g)) | (jnp.isin(g2, obj_g) & jnp.isin(g1, hand_g))
+
         if self.impl == "jax":
             con = d._impl.contact
             no = jnp.zeros((), bool)
-            return con.geom1, con.geom2, con.dist, jnp.ones(con.dist.shape, bool), no, no
+            return jnp.max(jnp.where(hand_object(con.geom1, con.geom2), -con.dist, 0.0), initial=0.0), no, no
         from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
 
         w = d._impl
         n = jnp.reshape(w.nacon, ())
-        valid = (jnp.arange(w.contact__dist.shape[0]) < n) & (w.contact__worldid == world)
+        ho = (jnp.arange(w.contact__dist.shape[0]) < n) & hand_object(w.contact__geom[:, 0], w.contact__geom[:, 1])
+        deepest = jax.ops.segment_max(jnp.where(ho, -w.contact__dist, 0.0), jnp.where(ho, w.contact__worldid, 0),
+                                      num_segments=rows)
         rows_over = jnp.any((w.overflow & int(OverflowType.NEFC)) != 0)
-        return w.contact__geom[:, 0], w.contact__geom[:, 1], w.contact__dist, valid, n > naconmax, rows_over
+        return jnp.maximum(deepest[world], 0.0), n > naconmax, rows_over
 
-    def rollout_one(self, mx, c1, qpos_object=None, force=None, *, world=0, naconmax=None):
+    def rollout_one(self, mx, c1, qpos_object=None, force=None, *, world=0, rows=1, naconmax=None):
         """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|,
         contact overflow, constraint overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial
         free-joint pose instead of the model's; ``force``: the disturbance magnitude instead of this object's;
-        ``world`` and ``naconmax`` (Warp): this row's index and the call's contact slots (see the class)."""
+        ``world``, ``rows`` and ``naconmax`` (Warp): this row's index, the call's rows and its contact slots (see
+        the class)."""
         mjx = import_mjx()
         vm, lay = self.vm, self.vm.layout
         ck = jnp.asarray(vm.config.checkpoints, jnp.int32)
@@ -204,9 +213,7 @@ class MJXEngine:
             qpre = d.qpos
             ctrl = _schedule.controls_at(lay, vm.config, c1, i.astype(jnp.float32), force)
             d = mjx.step(mx, d.replace(ctrl=ctrl.astype(d.ctrl.dtype)))
-            g1, g2, dist, valid, overflow, rows_overflow = self._contacts(d, world, naconmax)
-            ho = valid & ((jnp.isin(g1, obj_g) & jnp.isin(g2, hand_g)) | (jnp.isin(g2, obj_g) & jnp.isin(g1, hand_g)))
-            pen = jnp.max(jnp.where(ho, -dist, 0.0), initial=0.0)
+            pen, overflow, rows_overflow = self._penetration(d, world, rows, naconmax, obj_g, hand_g)
             hit = i == ck                                           # [K]
             rec_q = jnp.where(hit[:, None], qpre[None, :], rec_q)
             rec_p = jnp.where(hit, pen, rec_p)
@@ -233,7 +240,7 @@ class MJXEngine:
             over = rows_over = jnp.zeros(rec_p.shape[0], bool)
         else:
             rows = c.batch_size
-            fn = functools.partial(self.rollout_one, naconmax=rows * self.contacts_per_world)
+            fn = functools.partial(self.rollout_one, rows=rows, naconmax=rows * self.contacts_per_world)
             rec_q, rec_p, vmax, over, rows_over = jax.vmap(
                 lambda mx, c1, w, *r: fn(mx, c1, *r, world=w), in_axes=(None, 0, 0) + (0,) * len(per_row))(
                 mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
