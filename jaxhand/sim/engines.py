@@ -188,10 +188,10 @@ class MJXEngine:
 
     def rollout_one(self, mx, c1, qpos_object=None, force=None, *, world=0, rows=1, naconmax=None):
         """One candidate's rollout on MJX model ``mx``: ``(qpos [K, nq], penetration [K], max |qvel|,
-        contact overflow, constraint overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the object's initial
-        free-joint pose instead of the model's; ``force``: the disturbance magnitude instead of this object's;
-        ``world``, ``rows`` and ``naconmax`` (Warp): this row's index, the call's rows and its contact slots (see
-        the class)."""
+        contact overflow, constraint overflow)`` at the checkpoints. ``qpos_object`` ``[7]`` (optional): the
+        object's initial free-joint pose instead of the model's; ``force``: the disturbance magnitude instead of
+        this object's; ``world``, ``rows`` and ``naconmax`` (Warp): this row's index, the call's rows and its
+        contact slots (see the class)."""
         mjx = import_mjx()
         vm, lay = self.vm, self.vm.layout
         ck = jnp.asarray(vm.config.checkpoints, jnp.int32)
