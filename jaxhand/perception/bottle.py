@@ -121,14 +121,6 @@ def _body_axis(pts: np.ndarray, centre: np.ndarray, table_z: float, top_z: float
     return c, r
 
 
-def _iou(a, b) -> float:
-    iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
-    ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
 def fit_bottle(depth, intr: Intrinsics, T_world_cam, box, table_z: float, *, search_box=None,
                radius_range=(0.024, 0.042), body_band=(0.10, 0.35), envelope_radius: float = 0.038,
                tol: float = 0.004, margin: float = 0.3, max_shift: float = 0.01, trim: float = 0.5) -> BottleFit | None:
@@ -167,10 +159,9 @@ def fit_bottle(depth, intr: Intrinsics, T_world_cam, box, table_z: float, *, sea
         axis, r = (fit if fit is not None else (centre, math.nan))
         env = (r if math.isfinite(r) else envelope_radius) + tol
         inside = (np.linalg.norm(pts[:, :2] - axis, axis=1) <= env) & (pts[:, 2] <= top + tol)
-        if inside.sum() < 8:
+        score = _face._explained_iou(uv, inside, b, trim)
+        if score is None:
             continue
-        lo, hi = np.percentile(uv[inside], trim, axis=0), np.percentile(uv[inside], 100 - trim, axis=0)
-        score = _iou(b, (lo[0], lo[1], hi[0] + 1, hi[1] + 1))
         if best is None or score > best.iou + 1e-9:
             best = BottleFit(axis=np.asarray(axis, np.float64), top_z=float(top), cap_half=float(np.mean(half)),
                              body_radius=float(r), iou=score, support=int(inside.sum()), candidates=len(cands))

@@ -103,6 +103,26 @@ def _crop(depth, intr: Intrinsics, T_world_cam, box, margin: float, smooth_px: i
     return _Crop(uv, d, ray, t, z, in_box)
 
 
+def _box_iou(a, b) -> float:
+    """IoU of two ``[4]`` xyxy pixel boxes (0 when the union is empty)."""
+    iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
+    ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
+    inter = iw * ih
+    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return float(inter / union) if union > 0 else 0.0
+
+
+def _explained_iou(uv: np.ndarray, inside: np.ndarray, box, trim: float, min_pixels: int = 8):
+    """How well the pixels ``uv[inside]`` (``[n, 2]`` pixel centres a candidate object explains) account for
+    detection ``box``: the IoU of their box, ``trim`` percent of their coordinates left out at each end (a few
+    stray points), with ``box``; None when fewer than ``min_pixels`` are explained. Shared by the bottle and
+    vessel fits (:mod:`jaxhand.perception.bottle`, :mod:`jaxhand.perception.vessel`)."""
+    if inside.sum() < min_pixels:
+        return None
+    lo, hi = np.percentile(uv[inside], trim, axis=0), np.percentile(uv[inside], 100 - trim, axis=0)
+    return _box_iou(box, (lo[0], lo[1], hi[0] + 1, hi[1] + 1))
+
+
 def _labels(c: _Crop, top_z: float, tol: float):
     """``(xy [n, 2], face [n], free [n], above [n], in_box [n])`` of the crop's rays that go down to the plane
     ``z = top_z`` (``above``: seen higher than ``top_z + tol``, placed where seen)."""

@@ -179,13 +179,12 @@ def fit_vessel(depth, intr: Intrinsics, T_world_cam, box, table_z: float, kind: 
     Returns: the chosen :class:`RimFit` (its ``iou`` and ``support`` set), or None.
     """
     b = np.asarray(box, np.float64).reshape(-1)
-    c = _face._crop(depth, intr, T_world_cam, b, margin, 0)
+    c = _face._crop(depth, intr, T_world_cam, b, margin, 2)     # z: 5 x 5 median heights; d: the raw depth
     seen = c.d > 0
     uv = c.uv[seen]
     pts = c.t + c.d[seen, None] * c.ray[seen]
     above = pts[:, 2] > float(table_z) + 0.004
-    uv, pts, in_box = uv[above], pts[above], c.in_box[seen][above]
-    zs = _face._crop(depth, intr, T_world_cam, b, margin, 2).z[seen][above]
+    uv, pts, in_box, zs = uv[above], pts[above], c.in_box[seen][above], c.z[seen][above]
     cands = rim_candidates(pts[in_box], float(table_z), kind, over_z=zs[in_box])
     _, _, ratio = VESSEL_GEOMETRY[kind]
     best = None
@@ -194,14 +193,9 @@ def fit_vessel(depth, intr: Intrinsics, T_world_cam, box, table_z: float, kind: 
         frac = np.clip((pts[:, 2] - float(table_z)) / max(hgt, 1e-6), 0.0, 1.0)
         env = (cand.radius + tol) * (ratio + (1.0 - ratio) * frac)
         inside = (np.linalg.norm(pts[:, :2] - cand.centre, axis=1) <= env) & (pts[:, 2] <= cand.top_z + tol)
-        if inside.sum() < 8:
+        score = _face._explained_iou(uv, inside, b, trim)
+        if score is None:
             continue
-        lo, hi = np.percentile(uv[inside], trim, axis=0), np.percentile(uv[inside], 100 - trim, axis=0)
-        iw = max(min(b[2], hi[0] + 1) - max(b[0], lo[0]), 0.0)
-        ih = max(min(b[3], hi[1] + 1) - max(b[1], lo[1]), 0.0)
-        inter = iw * ih
-        union = (b[2] - b[0]) * (b[3] - b[1]) + (hi[0] + 1 - lo[0]) * (hi[1] + 1 - lo[1]) - inter
-        score = float(inter / union) if union > 0 else 0.0
         if best is None or score > best.iou + 1e-9:
             best = dataclasses.replace(cand, iou=score, support=int(inside.sum()))
     return best
