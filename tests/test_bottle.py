@@ -6,28 +6,17 @@ bottle alone, a taller bottle behind whose cap is the box's highest point, a bot
 bottle in front hides, two bottles of one height whose caps share a band, sensor-like noise and dropouts, a stray
 high point, an empty table.
 """
-import math
 
 import numpy as np
 
 from jaxhand.perception import bottle as B
 from jaxhand.perception import localize as L
-from jaxhand.world import camera as C
 
-TABLE_Z = 0.75
-INTR = C.kinect_v2_intrinsics()
+import raycast as R
 
-
-def _camera(target=(0.0, 0.0, TABLE_Z), distance=0.8, elevation_deg=45.0, azimuth_deg=10.0):
-    el, az = math.radians(elevation_deg), math.radians(azimuth_deg)
-    back = np.array([math.sin(az), -math.cos(az), 0.0]) * math.cos(el) + np.array([0.0, 0.0, math.sin(el)])
-    return C.look_at(np.asarray(target) + distance * back, target)
-
-
-def _rays(T):
-    v, u = np.mgrid[0:INTR.height, 0:INTR.width] + 0.5
-    d = np.stack([(u - INTR.cx) / INTR.fx, (v - INTR.cy) / INTR.fy, np.ones_like(u)], -1)
-    return d @ T[:3, :3].T, T[:3, 3]
+TABLE_Z, INTR = R.TABLE_Z, R.INTR
+_camera = R.camera
+_rays, _box_of = R.rays, R.box_of
 
 
 def _hit_cylinder(o, r, x, y, radius, z0, z1):
@@ -73,14 +62,6 @@ def _render(T, bottles):
     i = np.argmin(t, axis=0)
     depth = np.take_along_axis(t, i[None], 0)[0]
     return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), np.asarray(owner)[i]
-
-
-def _box_of(seg, k, pad=0.05):
-    ii, jj = np.nonzero(seg == k)
-    b = np.array([jj.min(), ii.min(), jj.max() + 1, ii.max() + 1], np.float64)
-    w, h = b[2] - b[0], b[3] - b[1]
-    return np.array([max(b[0] - pad * w, 0), max(b[1] - pad * h, 0), min(b[2] + pad * w, INTR.width),
-                     min(b[3] + pad * h, INTR.height)])
 
 
 def _localize_err(T, depth, box, x, y):

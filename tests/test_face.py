@@ -5,6 +5,7 @@ sphere, the table plane), no renderer; brute-force loops for the window statisti
 checks: a face partly hidden by a taller box in front, a neighbour whose top is 4 mm higher touching the cube, a
 face cut by the image border, sensor-like noise and dropouts, a ball (no face), an empty table (no face).
 """
+import functools
 import math
 
 import numpy as np
@@ -13,23 +14,12 @@ import pytest
 from jaxhand.perception import depth as D
 from jaxhand.perception import face as F
 from jaxhand.perception import localize as L
-from jaxhand.world import camera as C
 
-TABLE_Z = 0.75
-INTR = C.kinect_v2_intrinsics()
+import raycast as R
 
-
-def _camera(target=(0.0, 0.0, TABLE_Z), distance=0.7, elevation_deg=50.0, azimuth_deg=10.0):
-    el, az = math.radians(elevation_deg), math.radians(azimuth_deg)
-    back = np.array([math.sin(az), -math.cos(az), 0.0]) * math.cos(el) + np.array([0.0, 0.0, math.sin(el)])
-    return C.look_at(np.asarray(target) + distance * back, target)
-
-
-def _rays(T, intr=INTR):
-    """World ray per unit z-depth [H, W, 3] of every pixel centre, and the camera centre [3]."""
-    v, u = np.mgrid[0:intr.height, 0:intr.width] + 0.5
-    d = np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], -1)
-    return d @ T[:3, :3].T, T[:3, 3]
+TABLE_Z, INTR = R.TABLE_Z, R.INTR
+_camera = functools.partial(R.camera, distance=0.7, elevation_deg=50.0)
+_rays, _box_of = R.rays, R.box_of
 
 
 def _hit_box(o, r, centre, half, yaw):
@@ -67,14 +57,6 @@ def _render(T, boxes=(), spheres=()):
 
 def _cube(edge, x, y, yaw):
     return ((x, y, TABLE_Z + edge / 2), (edge / 2,) * 3, yaw)
-
-
-def _box_of(seg, k, pad=0.05):
-    ii, jj = np.nonzero(seg == k)
-    b = np.array([jj.min(), ii.min(), jj.max() + 1, ii.max() + 1], np.float64)
-    w, h = b[2] - b[0], b[3] - b[1]
-    return np.array([max(b[0] - pad * w, 0), max(b[1] - pad * h, 0), min(b[2] + pad * w, INTR.width),
-                     min(b[3] + pad * h, INTR.height)])
 
 
 def _yaw_err(a, b):

@@ -1,6 +1,7 @@
 """The validation on MJX's Warp backend (engine "warp"): the same verdicts as MuJoCo's C engine on the test
-cube's known grasps and failures, Warp's shared contact list filtered per candidate, its overflow an error;
-and the engine's arguments checked. The Warp rows need ``warp-lang`` (the ``warp`` extra)."""
+cube's known grasps and failures, each candidate's deepest contact taken from Warp's shared contact list, an
+overflow of either of Warp's buffers an error, the constraint-row bound that sizes one checked against MuJoCo C's
+own rows, and the engine's arguments checked. The Warp rows need ``warp-lang`` (the ``warp`` extra)."""
 import mujoco
 import numpy as np
 import pytest
@@ -81,17 +82,11 @@ def test_warp_verdicts_equal_the_c_engine(warp_and_c):
     assert not np.asarray(rec_w["constraint_overflow"]).any()
 
 
-def test_warp_contact_overflow_is_an_error(warp_and_c):
+@pytest.mark.parametrize("field, size", [("contacts_per_world", 1), ("constraints_per_world", 8)])
+def test_warp_overflow_is_an_error(warp_and_c, field, size):
+    """Too few contact slots or constraint rows per candidate: run raises, naming the field that sizes them."""
     v, batch, _, _ = warp_and_c
     small = sim.GraspValidator(v.hand, v.spec)
-    small.engines["warp"] = MJXEngine(small.vm, impl="warp", contacts_per_world=1)
-    with pytest.raises(RuntimeError, match="contacts_per_world"):
-        small.run(batch[np.array([0, 1])], "warp")
-
-
-def test_warp_constraint_overflow_is_an_error(warp_and_c):
-    v, batch, _, _ = warp_and_c
-    small = sim.GraspValidator(v.hand, v.spec)
-    small.engines["warp"] = MJXEngine(small.vm, impl="warp", constraints_per_world=8)
-    with pytest.raises(RuntimeError, match="constraints_per_world"):
+    small.engines["warp"] = MJXEngine(small.vm, impl="warp", **{field: size})
+    with pytest.raises(RuntimeError, match=field):
         small.run(batch[np.array([0, 1])], "warp")
