@@ -80,14 +80,16 @@ IMPLS = ("jax", "warp")
 
 
 def _quiet_iteration_limit(mx):
-    """The Warp model with the solver's "iterations limit reached" warning off: the validation runs a fixed,
-    small number of solver iterations by design (``ValidationConfig``), so Warp would print it every step.
-    Its other overflow warnings (constraint and contact buffers) stay on."""
+    """The Warp model with the solver's "iterations limit reached" and "linesearch iterations limit reached"
+    warnings off: the validation runs a fixed, small number of solver and line-search iterations by design
+    (``ValidationConfig``; MuJoCo C runs the same limits silently), so Warp would print them every step (about
+    two line-search warnings per step at batch 4096 on an H100). Its other overflow warnings (constraint and
+    contact buffers) stay on."""
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
 
     o = mx.opt._impl
     return mx.replace(opt=mx.opt.replace(_impl=o.replace(
-        warn_overflow=int(o.warn_overflow) & ~int(OverflowType.ITERATIONS))))
+        warn_overflow=int(o.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS))))
 
 
 def constraint_rows_bound(m: mujoco.MjModel, contacts: int) -> int:
@@ -98,7 +100,7 @@ def constraint_rows_bound(m: mujoco.MjModel, contacts: int) -> int:
     and tendon and per DOF with friction loss, and 6 per equality constraint. Warp's own guess ignores
     contacts: 64 rows for these models, while the cup's vessel of 13 convex parts makes up to 256 rows in C (63
     contacts, condim 3, pyramidal), and Warp then dropped rows on every candidate (69% unstable on an H100,
-    ``experiments/results/sim/bench_sim_h100_s28_warp_cup.json``)."""
+    ``experiments/results/archive/bench_sim_h100_s28_warp_cup.json``)."""
     if int(contacts) < 1:
         raise ValueError(f"contacts must be >= 1, got {contacts}")
     condim = max([int(m.geom_condim.max(initial=1))] + ([int(m.pair_dim.max())] if m.npair else []))
