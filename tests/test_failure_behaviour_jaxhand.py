@@ -320,3 +320,16 @@ def test_ik_under_jit_fails_the_non_finite_row_with_a_finite_rest_pose(hand_tips
     np.testing.assert_array_equal(q[1], np.clip(np.zeros(21), np.asarray(hand.lower), np.asarray(hand.upper)))
     ref = ik.solve(hand, tips[:1], jax.random.key(0), wrist_target=0.2, **kw)
     assert np.isfinite(float(r.error[0])) and abs(float(r.error[0]) - float(ref.error[0])) < 1e-5
+
+
+def test_unknown_or_missing_validation_engine_is_refused(monkeypatch):
+    """An engine name outside ``jaxhand.sim.ENGINES`` names the choices; ``physics="warp"`` without NVIDIA Warp
+    says what to install, at configuration time rather than at the first validation minutes later."""
+    import importlib.util
+
+    with pytest.raises(ValueError, match="'mjx', 'c', 'warp', got 'cuda'"):
+        pipeline.default_config(physics="cuda")
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "warp" else real(name, *a))
+    with pytest.raises(ValueError, match=r"pip install -e '\.\[warp\]'"):
+        pipeline.default_config(physics="warp")

@@ -57,9 +57,9 @@ def add_validation_options(p: argparse.ArgumentParser, *, physics: str = "mjx", 
     """``--physics``, ``--candidates``, ``--hypotheses`` and ``--refine``: how a pipeline run validates its grasp
     candidates (``pipeline.default_config``'s arguments), shared by ``demo`` / ``grasp`` and
     ``experiments/pipeline/pipeline_eval.py``, which differ only in the defaults given here."""
-    p.add_argument("--physics", choices=("mjx", "c"), default=physics,
-                   help="validation engine: MJX (batched on the accelerator) or MuJoCo C (mujoco.rollout); "
-                        "default %(default)s")
+    p.add_argument("--physics", choices=("mjx", "c", "warp"), default=physics,
+                   help="validation engine: MJX (batched on the accelerator), MuJoCo C (mujoco.rollout) or MJX on "
+                        "MuJoCo Warp (pip install -e '.[warp]'; fast on an NVIDIA GPU); default %(default)s")
     p.add_argument("--candidates", type=int, default=candidates,
                    help="grasp candidates validated at once (default %(default)s)")
     p.add_argument("--hypotheses", type=int, default=hypotheses,

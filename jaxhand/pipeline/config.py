@@ -4,6 +4,7 @@ engine's defaults for hypotheses, batch sizes, obstacles and refinement)."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import math
 from typing import Optional
 
@@ -46,7 +47,8 @@ class PipelineConfig:
         then both hands at once for a cube within both hands' reach. The
         left hand plans as the right hand's mirror image (:func:`jaxhand.planning.grasp.plan_grasps`). "both": only
         two-hand clamps (:func:`jaxhand.planning.bimanual.plan_bimanual`; cubes only, else "no IK solution").
-      physics: "mjx" or "c" (validation engine).
+      physics: "mjx", "c" or "warp" (the validation engine, :data:`jaxhand.sim.ENGINES`; "warp": MJX on MuJoCo
+        Warp, with the ``warp`` extra, fast on an NVIDIA GPU; it runs as "mjx" does, fixed batches on one model).
       max_candidates: at most this many candidates are validated in one batch (fixed batch: the MJX compile
         is reused across calls; the batch is padded by repeating candidates): the IK-feasible ones by IK
         error, then, if room is left, those within ``near_ik_error`` (the simulation is the judge; a
@@ -137,8 +139,12 @@ class PipelineConfig:
             raise ValueError(f"unknown target class {self.target!r}; expected one of {_obj.CLASSES}")
         if self.side not in ("right", "left", "both", "auto"):
             raise ValueError(f"side must be 'right', 'left', 'both' or 'auto', got {self.side!r}")
-        if self.physics not in ("mjx", "c"):
-            raise ValueError(f"physics must be 'mjx' or 'c', got {self.physics!r}")
+        if self.physics not in _sim.ENGINES:
+            raise ValueError(f"physics must be one of {', '.join(repr(e) for e in _sim.ENGINES)}, "
+                             f"got {self.physics!r}")
+        if self.physics == "warp" and importlib.util.find_spec("warp") is None:
+            raise ValueError("physics='warp' needs NVIDIA Warp (warp-lang), which is not installed: "
+                             "pip install -e '.[warp]'")
         if int(self.max_candidates) < 1:
             raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
         if self.hypotheses is not None and int(self.hypotheses) < 1:
@@ -176,7 +182,7 @@ class FrameSettings:
       config: the :class:`PipelineConfig` itself.
       table_z: metres, the table height of this frame.
       grasp, bimanual, validation: the planners' and the validation's configs with ``table_z`` set.
-      engine: "mjx" or "c" (``config.physics``).
+      engine: "mjx", "c" or "warp" (``config.physics``).
       hypotheses: K, object hypotheses per validation (``config.hypotheses``; default 6 on C, 1 on MJX).
       max_batch: candidates per validation: ``max_candidates``, at most ``max_rollouts // K`` (default
         rollouts 256 on C, 64 on MJX), at least 1.
@@ -199,9 +205,9 @@ class FrameSettings:
 
     @property
     def fixed_batches(self) -> bool:
-        """Whether validation batches are padded to fixed sizes: MJX compiles once per batch size, while the C
-        engine has nothing to compile per size that a new object does not recompile anyway."""
-        return self.engine == "mjx"
+        """Whether validation batches are padded to fixed sizes: MJX (either backend) compiles once per batch
+        size, while the C engine has nothing to compile per size that a new object does not recompile anyway."""
+        return self.engine != "c"
 
     @property
     def vary_size(self) -> bool:

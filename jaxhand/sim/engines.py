@@ -39,8 +39,8 @@ __all__ = ["MJXEngine", "CEngine", "IMPLS", "import_mjx", "cpu_device", "c_recor
 
 def import_mjx():
     """``mujoco.mjx``, imported without the lines its optional Warp backend prints to stdout when NVIDIA Warp is
-    not installed ("Failed to import warp: ..."): jaxhand runs MJX's JAX backend only, so they are noise in a
-    user's output. Anything else the import prints is passed on."""
+    not installed ("Failed to import warp: ..."): without it jaxhand runs MJX's JAX backend, and they are noise
+    in a user's output. Anything else the import prints is passed on."""
     if "mujoco.mjx" in sys.modules:
         return sys.modules["mujoco.mjx"]
     buf = io.StringIO()
@@ -232,20 +232,18 @@ class MJXEngine:
     def run(self, mx, c, per_row=(), rollout=None):
         """Records of checked candidates ``c`` ``[B]`` on MJX model ``mx`` (traceable; callers jit it).
 
-        ``rollout(mx, c1, *row)`` (default :meth:`rollout_one`) runs one candidate with its rows of the
-        ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object hypothesis."""
+        ``rollout(mx, c1, *row, **where)`` (default :meth:`rollout_one`) runs one candidate with its rows of the
+        ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object hypothesis; on Warp
+        it must pass ``where`` (``world``, ``rows``, ``naconmax``: the row's place in the call's shared contact
+        list) on to :meth:`rollout_one`."""
         c, invalid = _schedule.sanitize(c)
-        if rollout is not None:
-            if self.impl != "jax":
-                raise NotImplementedError("per-row models (robust validation) run on MJX's JAX backend only")
-            rec_q, rec_p, vmax = jax.vmap(rollout, in_axes=(None, 0) + (0,) * len(per_row))(mx, c, *per_row)
-            over = rows_over = jnp.zeros(rec_p.shape[0], bool)
-        else:
-            rows = c.batch_size
-            fn = functools.partial(self.rollout_one, rows=rows, naconmax=rows * self.contacts_per_world)
-            rec_q, rec_p, vmax, over, rows_over = jax.vmap(
-                lambda mx, c1, w, *r: fn(mx, c1, *r, world=w), in_axes=(None, 0, 0) + (0,) * len(per_row))(
-                mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
+        rows = c.batch_size
+        if rollout is None:
+            rollout = self.rollout_one
+        where = dict(rows=rows, naconmax=rows * self.contacts_per_world) if self.impl == "warp" else {}
+        rec_q, rec_p, vmax, over, rows_over = jax.vmap(
+            lambda mx, c1, w, *r: rollout(mx, c1, *r, **(dict(where, world=w) if where else {})),
+            in_axes=(None, 0, 0) + (0,) * len(per_row))(mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
         return dict(qpos=rec_q, penetration=rec_p, max_speed=vmax, reset=jnp.zeros(rec_p.shape[0], bool),
                     invalid=invalid, contact_overflow=over, constraint_overflow=rows_over)
 

@@ -2,6 +2,7 @@
 call), for choosing the grasp that holds across what one view of the object cannot pin down."""
 from __future__ import annotations
 
+import functools
 import time
 from typing import Optional
 
@@ -68,7 +69,7 @@ class RobustValidator:
                 raise ValueError("object hypotheses give validation models of different sizes")
         self.object_z0 = np.array([v.object_z0 for v in self.validators], np.float32)
         self.force = np.array([v.force for v in self.validators], np.float32)
-        self._mjx_fn = None
+        self._mjx_fn = {}
         self._eval_fn = None
         self.last_c_timing = None
 
@@ -150,23 +151,24 @@ class RobustValidator:
                     geom_friction=np.stack([v.model.geom_friction[og] for v in self.validators]))
         return qo, rows, self.force
 
-    def _mjx_run(self, mx, c, qo, rows, force):
+    def _mjx_run(self, mx, c, qo, rows, force, impl="jax"):
         v0 = self.validators[0]
-        engine = v0.engines["mjx"]
+        engine = v0.mjx_engine(impl)
         d = v0.layout.disturb_ctrl
         where = dict(body_mass=v0.object_body, body_inertia=v0.object_body, body_invweight0=v0.object_body,
                      dof_invweight0=v0.layout.object_dofs, actuator_ctrlrange=slice(d, d + 3),
                      geom_friction=jnp.asarray(v0.object_geoms))
 
-        def one(mx, c1, qo1, r1, force1):
+        def one(mx, c1, qo1, r1, force1, **place):
             mx1 = mx.replace(**{k: getattr(mx, k).at[where[k]].set(r1[k].astype(getattr(mx, k).dtype))
                                 for k in r1})
-            return engine.rollout_one(mx1, c1, qpos_object=qo1, force=force1)[:3]
+            return engine.rollout_one(mx1, c1, qpos_object=qo1, force=force1, **place)
 
         return engine.run(mx, c, per_row=(qo, rows, force), rollout=one)
 
-    def run_mjx(self, cands: GraspCandidates):
-        """All ``K * B`` rollouts in one MJX call (see the class docstring).
+    def run_mjx(self, cands: GraspCandidates, impl: str = "jax"):
+        """All ``K * B`` rollouts in one MJX call (see the class docstring), on MJX's JAX backend (``impl="jax"``)
+        or on MuJoCo Warp (``"warp"``).
 
         Returns: ``(records, ValidationResult)`` as :meth:`run_c`.
         Raises: ValueError when the hypotheses differ in geometry; as :meth:`GraspValidator.run_mjx`.
@@ -180,18 +182,23 @@ class RobustValidator:
         qo, rows, force = self.mjx_rows()
         rep = lambda x: jnp.asarray(np.repeat(x, B, axis=0), jnp.float32)  # noqa: E731
         c_all = type(c).concatenate([c] * K)
-        if self._mjx_fn is None:
-            self._mjx_fn = jax.jit(self._mjx_run)
-        records = self._mjx_fn(v0.mjx_model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
+        engine = v0.mjx_engine(impl)
+        if impl not in self._mjx_fn:
+            self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
+        records = self._mjx_fn[impl](engine.model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
+        if impl == "warp":
+            GraspValidator.raise_on_warp_overflow(engine, records)
         if self._eval_fn is None:
             self._eval_fn = jax.jit(v0.verdict)
         res = self._eval_fn(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))
         return records, self._reshape(res, B)
 
-    def validate_mjx(self, cands: GraspCandidates) -> ValidationResult:
+    def validate_mjx(self, cands: GraspCandidates, impl: str = "jax") -> ValidationResult:
         """MJX verdicts ``[K, B]`` (see :meth:`run_mjx`)."""
-        return self.run_mjx(cands)[1]
+        return self.run_mjx(cands, impl)[1]
 
     def validate(self, cands: GraspCandidates, engine: str = "mjx") -> ValidationResult:
-        """Verdicts ``[K, B]`` on ``engine``: "mjx" (:meth:`validate_mjx`) or "c" (:meth:`validate_c`)."""
-        return {"mjx": self.validate_mjx, "c": self.validate_c}[check_engine(engine)](cands)
+        """Verdicts ``[K, B]`` on ``engine``: "mjx" (:meth:`validate_mjx`), "c" (:meth:`validate_c`) or "warp"
+        (:meth:`validate_mjx` on MuJoCo Warp)."""
+        runs = {"mjx": self.validate_mjx, "c": self.validate_c, "warp": lambda c: self.validate_mjx(c, "warp")}
+        return runs[check_engine(engine)](cands)

@@ -98,14 +98,14 @@ class GraspValidator:
         return self.engines["mjx"].model
 
     # -- engines -----------------------------------------------------------------------------------------
-    def _mjx_engine(self, impl: str) -> MJXEngine:
+    def mjx_engine(self, impl: str) -> MJXEngine:
         """The MJX engine of backend ``impl`` ("jax": ``engines["mjx"]``, "warp": ``engines["warp"]``)."""
         if impl not in IMPLS:
             raise ValueError(f"impl must be one of {IMPLS}, got {impl!r}")
         return self.engines["mjx" if impl == "jax" else "warp"]
 
     def _mjx_run(self, mx, c, impl="jax"):
-        records = self._mjx_engine(impl).run(mx, c)
+        records = self.mjx_engine(impl).run(mx, c)
         return records, self.verdict(records)
 
     def run_mjx(self, cands, impl: str = "jax"):
@@ -122,17 +122,17 @@ class GraspValidator:
           RuntimeError: Warp's contact list overflowed (raise ``engines["warp"].contacts_per_world``) or a
             candidate's step made more constraint rows than Warp allocated (``constraints_per_world``).
         """
-        engine = self._mjx_engine(impl)
+        engine = self.mjx_engine(impl)
         c = self.checked(cands)
         if impl not in self._mjx_fn:
             self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
         records, res = self._mjx_fn[impl](engine.model, c)
         if impl == "warp":
-            self._raise_on_warp_overflow(engine, records)
+            self.raise_on_warp_overflow(engine, records)
         return records, res
 
     @staticmethod
-    def _raise_on_warp_overflow(engine: MJXEngine, records: dict) -> None:
+    def raise_on_warp_overflow(engine: MJXEngine, records: dict) -> None:
         """RuntimeError naming the buffer (contacts or constraint rows) Warp overflowed on some candidate, and
         the engine field that sizes it; nothing inside a trace."""
         for key, what, field, size in (
