@@ -384,6 +384,23 @@ def test_coupled_lanes_and_first_implementation(hand, coupled_case):
         ik.solve(hand, t[:2], key, coupled_lanes=-1)
 
 
+def test_lanes_default_follows_the_targets_device(hand):
+    """``coupled_lanes=None``: 256 lanes for targets on a CPU, chunks (0) on an accelerator, read from the
+    targets' own device (a CPU solve on a GPU machine gets the CPU default), JAX's default backend under a
+    trace; an explicit value is kept."""
+    from jaxhand.kinematics.ik import _coupled_settings, _platform_of
+
+    def lanes(platform, given=None):
+        return _coupled_settings(hand, "auto", given, 0.25, True, False, platform)[1]
+
+    assert (lanes("cpu"), lanes("gpu"), lanes("tpu"), lanes("gpu", 64)) == (256, 0, 0, 64)
+    x = jax.device_put(jnp.zeros((2, 5, 3)), jax.devices("cpu")[0])
+    assert _platform_of(x) == "cpu" and _platform_of(np.zeros(3)) == jax.default_backend()
+    seen = []
+    jax.jit(lambda y: seen.append(_platform_of(y)) or y)(x)
+    assert seen == [jax.default_backend()]
+
+
 @settings(max_examples=6, deadline=None)
 @given(hnp.arrays(np.float64, (4, 5, 3), elements=st.floats(-0.25, 0.25)))
 def test_coupled_any_finite_targets_property(hand, pts):

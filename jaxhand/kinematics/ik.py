@@ -904,11 +904,20 @@ def _run_pool(kernel, data, q, worst, iters, order, n, seeds, R, cap, tol, refil
 COUPLED_IMPLS = ("auto", "planar", "local", "world")
 
 
-def _coupled_settings(hand, impl, lanes, refill, planar, with_dirs):
+def _platform_of(x) -> str:
+    """The platform (``"cpu"``, ``"gpu"``, ...) of the device array ``x`` lives on; for a traced value, whose
+    device the trace does not know, JAX's default backend."""
+    if isinstance(x, jax.core.Tracer) or not hasattr(x, "devices"):
+        return jax.default_backend()
+    return next(iter(x.devices())).platform
+
+
+def _coupled_settings(hand, impl, lanes, refill, planar, with_dirs, platform="cpu"):
     """``solve``'s ``coupled_impl`` / ``coupled_lanes`` / ``coupled_refill`` resolved and checked: the LM kernel
     (``COUPLED_IMPLS``; ``"auto"``: ``"planar"`` for the paper hand's finger structure without tip directions,
-    else ``"local"``; both need a revolute wrist, else ``"world"``), the lanes (``None``: 256 on a CPU backend,
-    where arrays of that size stay in the first-level cache, else 0) and the refill share."""
+    else ``"local"``; both need a revolute wrist, else ``"world"``), the lanes (``None``: 256 where the targets
+    live on a CPU (``platform``), where arrays of that size stay in the first-level cache, else 0) and the refill
+    share."""
     if impl not in COUPLED_IMPLS:
         raise ValueError(f"coupled_impl must be one of {COUPLED_IMPLS}, got {impl!r}")
     revolute = hand.wrist.joint_types[0] == "revolute"
@@ -920,7 +929,7 @@ def _coupled_settings(hand, impl, lanes, refill, planar, with_dirs):
     if impl == "local" and not revolute:
         raise ValueError("coupled_impl='local' needs a revolute wrist")
     if lanes is None:
-        lanes = 256 if jax.default_backend() == "cpu" else 0
+        lanes = 256 if platform == "cpu" else 0
     if int(lanes) < 0 or not 0 < refill <= 1:
         raise ValueError(f"need coupled_lanes >= 0 and 0 < coupled_refill <= 1; got {lanes}, {refill}")
     return impl, int(lanes), float(refill)
@@ -1073,7 +1082,7 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
         (abduction then planar 3R; checked statically); False forces the generic D-H path (same answer).
       coupled_impl, coupled_lanes, coupled_refill: how the coupled solve runs (same steps; static; module
         docstring, ``_coupled_settings``): its LM iteration (``"auto"``, ``"planar"``, ``"local"``, ``"world"``),
-        the LM lanes each phase keeps busy (``None``: 256 on a CPU backend, else 0: chunks of ``batch / divisor``
+        the LM lanes each phase keeps busy (``None``: 256 for targets on a CPU, else 0: chunks of ``batch / divisor``
         targets; ``"world"`` with 0 is the first implementation), the share of lanes free before a refill.
     Returns:
       ``IKResult`` (``.q [B, 21]``, ``.error [B]``, ``.success [B]``, ``.iterations [B]``, ``.finger_error``).
@@ -1128,7 +1137,7 @@ def solve(hand: HandModel, fingertip_targets, key, *, fingers=None, wrist_target
     bad_f = jnp.logical_or(bad_f, jnp.logical_and(mask, bad_w[:, None]))
     planar = bool(_is_planar(hand.fingers)) if use_closed_form else False
     impl, lanes, refill = _coupled_settings(hand, coupled_impl, coupled_lanes, coupled_refill, planar,
-                                            dirs is not None)
+                                            dirs is not None, _platform_of(t))
     res = _solve_jit(hand, t, key, mask, w, jnp.asarray(tol, t.dtype), dirs, jnp.asarray(direction_weight, t.dtype),
                      num_seeds=int(num_seeds), max_iters=int(max_iters), free_wrist=free_wrist, planar=planar,
                      coupled_impl=impl if free_wrist else "world", coupled_lanes=lanes, coupled_refill=refill)
