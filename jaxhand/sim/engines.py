@@ -13,7 +13,6 @@ Both read checkpoint ``i`` as the state after ``i`` steps (see :mod:`jaxhand.sim
 from __future__ import annotations
 
 import contextlib
-import functools
 import io
 import math
 import os
