@@ -13,6 +13,7 @@ import pytest
 
 from jaxhand.perception import depth as D
 from jaxhand.perception import face as F
+from jaxhand.perception import region
 from jaxhand.perception import localize as L
 
 import raycast as R
@@ -205,7 +206,7 @@ def test_local_median_against_brute_force():
     rng = np.random.default_rng(3)
     z = rng.normal(size=(9, 11))
     z[rng.random(z.shape) < 0.3] = np.nan
-    got = F._local_median(z, 2)
+    got = region.local_median(z, 2)
     for i in range(9):
         for j in range(11):
             if np.isnan(z[i, j]):
@@ -214,7 +215,7 @@ def test_local_median_against_brute_force():
             w = z[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3]
             v = np.sort(w[~np.isnan(w)])
             assert got[i, j] == v[(len(v) - 1) // 2]  # the lower median, a value of the window
-    assert F._local_median(z, 0) is z
+    assert region.local_median(z, 0) is z
 
 
 def test_window_sums_against_brute_force():

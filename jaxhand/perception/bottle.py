@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from jaxhand.perception import face as _face
+from jaxhand.perception import region as _region
 from jaxhand.world.camera import Intrinsics
 
 __all__ = ["BottleFit", "cap_candidates", "fit_bottle"]
@@ -145,7 +145,7 @@ def fit_bottle(depth, intr: Intrinsics, T_world_cam, box, table_z: float, *, sea
     """
     b = np.asarray(box, np.float64).reshape(-1)
     sb = b if search_box is None else np.asarray(search_box, np.float64).reshape(-1)
-    c = _face._crop(depth, intr, T_world_cam, sb if search_box is not None else b, margin, 0)
+    c = _region.crop(depth, intr, T_world_cam, sb if search_box is not None else b, margin, 0)
     seen = c.d > 0
     uv = c.uv[seen]
     pts = c.t + c.d[seen, None] * c.ray[seen]
@@ -159,7 +159,7 @@ def fit_bottle(depth, intr: Intrinsics, T_world_cam, box, table_z: float, *, sea
         axis, r = (fit if fit is not None else (centre, math.nan))
         env = (r if math.isfinite(r) else envelope_radius) + tol
         inside = (np.linalg.norm(pts[:, :2] - axis, axis=1) <= env) & (pts[:, 2] <= top + tol)
-        score = _face._explained_iou(uv, inside, b, trim)
+        score = _region.explained_iou(uv, inside, b, trim)
         if score is None:
             continue
         if best is None or score > best.iou + 1e-9:

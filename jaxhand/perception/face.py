@@ -24,11 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
 
 import numpy as np
 
-from jaxhand.world.camera import Intrinsics, pixel_grid
+from jaxhand.perception.region import Crop, crop
+from jaxhand.world.camera import Intrinsics
 
 __all__ = ["SquareFit", "plane_evidence", "fit_square_face", "level_candidates", "fit_cube_top"]
 
@@ -57,73 +57,7 @@ class SquareFit:
     spread: np.ndarray
 
 
-class _Crop(NamedTuple):
-    """The pixels of a box widened by a margin: centres ``uv`` [n, 2], z-depth ``d`` [n] (0 = none), world ray
-    per unit z-depth ``ray`` [n, 3], camera centre ``t`` [3], local median of the seen points' world z ``z`` [n]
-    (NaN = none), and whether each lies in the box itself (``in_box`` [n])."""
-
-    uv: np.ndarray
-    d: np.ndarray
-    ray: np.ndarray
-    t: np.ndarray
-    z: np.ndarray
-    in_box: np.ndarray
-
-
-def _local_median(z: np.ndarray, radius: int) -> np.ndarray:
-    """The lower median of each pixel's (2 ``radius`` + 1)^2 window of ``z`` [h, w] over the entries that are not
-    NaN (NaN where the pixel is NaN): a height robust to the sensor's noise, flying pixels and dropouts, which
-    keeps a straight edge where it is."""
-    if radius <= 0:
-        return z
-    h, w = z.shape
-    p = np.pad(z, radius, constant_values=np.nan)
-    win = np.stack([p[a:a + h, b:b + w] for a in range(2 * radius + 1) for b in range(2 * radius + 1)])
-    count = np.sum(~np.isnan(win), axis=0)
-    srt = np.sort(win, axis=0)  # NaN last
-    med = np.take_along_axis(srt, np.maximum(count - 1, 0)[None] // 2, axis=0)[0]
-    return np.where(np.isnan(z), np.nan, med)
-
-
-def _crop(depth, intr: Intrinsics, T_world_cam, box, margin: float, smooth_px: int) -> _Crop:
-    """:class:`_Crop` of ``box`` [4] xyxy pixels widened by ``margin`` of its longer side, clipped to the image."""
-    b = np.asarray(box, np.float64)
-    m = margin * max(b[2] - b[0], b[3] - b[1])
-    j0, i0 = max(int(math.floor(b[0] - m)), 0), max(int(math.floor(b[1] - m)), 0)
-    j1, i1 = min(int(math.ceil(b[2] + m)), intr.width), min(int(math.ceil(b[3] + m)), intr.height)
-    T = np.asarray(T_world_cam, np.float64)
-    uv = pixel_grid(intr.height, intr.width)[i0:i1, j0:j1].reshape(-1, 2).astype(np.float64)
-    d = np.asarray(depth)[i0:i1, j0:j1].astype(np.float64)
-    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).reshape(-1)
-    ray = np.stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy, np.ones(len(uv))], 1) @ T[:3, :3].T
-    t = T[:3, 3]
-    z = np.where(d > 0, t[2] + d * ray[:, 2], np.nan)
-    z = _local_median(z.reshape(i1 - i0, j1 - j0), smooth_px).reshape(-1)
-    in_box = (uv[:, 0] >= b[0]) & (uv[:, 0] <= b[2]) & (uv[:, 1] >= b[1]) & (uv[:, 1] <= b[3])
-    return _Crop(uv, d, ray, t, z, in_box)
-
-
-def _box_iou(a, b) -> float:
-    """IoU of two ``[4]`` xyxy pixel boxes (0 when the union is empty)."""
-    iw = max(min(a[2], b[2]) - max(a[0], b[0]), 0.0)
-    ih = max(min(a[3], b[3]) - max(a[1], b[1]), 0.0)
-    inter = iw * ih
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / union) if union > 0 else 0.0
-
-
-def _explained_iou(uv: np.ndarray, inside: np.ndarray, box, trim: float, min_pixels: int = 8):
-    """How well the pixels ``uv[inside]`` (``[n, 2]`` pixel centres a candidate object explains) account for
-    detection ``box``: the IoU of their box, ``trim`` percent of their coordinates left out at each end (a few
-    stray points), with ``box``; None when fewer than ``min_pixels`` are explained. Shared by the bottle and
-    vessel fits (:mod:`jaxhand.perception.bottle`, :mod:`jaxhand.perception.vessel`)."""
-    if inside.sum() < min_pixels:
-        return None
-    lo, hi = np.percentile(uv[inside], trim, axis=0), np.percentile(uv[inside], 100 - trim, axis=0)
-    return _box_iou(box, (lo[0], lo[1], hi[0] + 1, hi[1] + 1))
-
-
-def _labels(c: _Crop, top_z: float, tol: float):
+def _labels(c: Crop, top_z: float, tol: float):
     """``(xy [n, 2], face [n], free [n], above [n], in_box [n])`` of the crop's rays that go down to the plane
     ``z = top_z`` (``above``: seen higher than ``top_z + tol``, placed where seen)."""
     down = c.ray[:, 2] < -1e-6
@@ -144,7 +78,7 @@ def _labels(c: _Crop, top_z: float, tol: float):
 def plane_evidence(depth, intr: Intrinsics, T_world_cam, box, top_z: float, *, tol: float = 0.0025,
                    margin: float = 0.6, smooth_px: int = 2):
     """Each pixel of ``box`` widened by ``margin`` of its longer side (clipped to the image) against the plane
-    ``z = top_z``, labelled by the local median (:func:`_local_median`, radius ``smooth_px`` pixels) of the
+    ``z = top_z``, labelled by the local median (:func:`jaxhand.perception.region.local_median`, radius ``smooth_px`` pixels) of the
     observed points' heights.
 
     Args:
@@ -157,7 +91,7 @@ def plane_evidence(depth, intr: Intrinsics, T_world_cam, box, top_z: float, *, t
     was seen; and its label (module docstring; ``above`` the unknown pixels with a reading). Rays that do not go
     down to the plane are left out.
     """
-    return _labels(_crop(depth, intr, T_world_cam, box, margin, smooth_px), top_z, tol)
+    return _labels(crop(depth, intr, T_world_cam, box, margin, smooth_px), top_z, tol)
 
 
 def _window_sums(ab: np.ndarray, w: np.ndarray, lo: np.ndarray, shape, n: int) -> np.ndarray:
@@ -192,7 +126,7 @@ def _best_at_yaw(q, w, yaw: float, side: float, cell: float):
 YAW_STEPS = (6.0, 1.0, 0.2)
 
 
-def _fit(c: _Crop, top_z: float, side: float, tol: float, cell: float, free_weight: float, steps,
+def _fit(c: Crop, top_z: float, side: float, tol: float, cell: float, free_weight: float, steps,
          min_face: int) -> SquareFit | None:
     """:func:`fit_square_face` on a prepared crop; ``steps`` the yaw steps (degrees)."""
     xy, face, free, above, in_box = _labels(c, top_z, tol)
@@ -234,11 +168,11 @@ def fit_square_face(depth, intr: Intrinsics, T_world_cam, box, top_z: float, sid
 
     Returns: :class:`SquareFit`, or None when the box holds fewer than ``min_face`` face points.
     """
-    c = _crop(depth, intr, T_world_cam, box, margin, smooth_px)
+    c = crop(depth, intr, T_world_cam, box, margin, smooth_px)
     return _fit(c, top_z, side, tol, cell, free_weight, YAW_STEPS, min_face)
 
 
-def _levels(c: _Crop, lo_z: float, hi_z: float, bin_size: float, smooth: float, min_points: int, k: int) -> list:
+def _levels(c: Crop, lo_z: float, hi_z: float, bin_size: float, smooth: float, min_points: int, k: int) -> list:
     z = c.z[c.in_box]
     z = z[np.isfinite(z) & (z >= lo_z) & (z <= hi_z)]
     if len(z) < min_points:
@@ -263,11 +197,11 @@ def _levels(c: _Crop, lo_z: float, hi_z: float, bin_size: float, smooth: float, 
 def level_candidates(depth, intr: Intrinsics, T_world_cam, box, lo_z: float, hi_z: float, *, bin_size: float = 0.001,
                      smooth: float = 1.0, min_points: int = 20, k: int = 4, smooth_px: int = 2) -> list:
     """Heights (metres, world z) where the box's points pile up between ``lo_z`` and ``hi_z``: a horizontal face
-    is a peak of the points' z histogram (local medians, :func:`_local_median`), a vertical side a flat stretch.
+    is a peak of the points' z histogram (local medians, :func:`jaxhand.perception.region.local_median`), a vertical side a flat stretch.
     The ``k`` tallest local maxima of the histogram (``bin_size`` bins smoothed by a Gaussian of ``smooth``
     bins) holding at least ``min_points`` points within 3 bins, each refined to the mean z of those points;
     the tallest first."""
-    return _levels(_crop(depth, intr, T_world_cam, box, 0.0, smooth_px), lo_z, hi_z, bin_size, smooth,
+    return _levels(crop(depth, intr, T_world_cam, box, 0.0, smooth_px), lo_z, hi_z, bin_size, smooth,
                    min_points, k)
 
 
@@ -283,7 +217,7 @@ def fit_cube_top(depth, intr: Intrinsics, T_world_cam, box, table_z: float, edge
     reaches into the box also continues beyond it, the box's own object does not. Levels are compared on a
     grid of twice ``cell`` at the coarsest yaw step; the winner is then fitted in full. Other arguments as
     :func:`fit_square_face`."""
-    c = _crop(depth, intr, T_world_cam, box, margin, smooth_px)
+    c = crop(depth, intr, T_world_cam, box, margin, smooth_px)
     best, best_score = None, -math.inf
     for level in _levels(c, table_z + edge_range[0], table_z + edge_range[1], 0.001, 1.0, min_face, 4):
         fit = _fit(c, level, level - table_z, tol, 2 * cell, free_weight, YAW_STEPS[:1], min_face)

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from jaxhand.perception import face as _face
+from jaxhand.perception import region as _region
 from jaxhand.world.camera import Intrinsics
 
 __all__ = ["RimFit", "rim_candidates", "fit_vessel", "VESSEL_GEOMETRY"]
@@ -179,7 +179,7 @@ def fit_vessel(depth, intr: Intrinsics, T_world_cam, box, table_z: float, kind: 
     Returns: the chosen :class:`RimFit` (its ``iou`` and ``support`` set), or None.
     """
     b = np.asarray(box, np.float64).reshape(-1)
-    c = _face._crop(depth, intr, T_world_cam, b, margin, 2)     # z: 5 x 5 median heights; d: the raw depth
+    c = _region.crop(depth, intr, T_world_cam, b, margin, 2)     # z: 5 x 5 median heights; d: the raw depth
     seen = c.d > 0
     uv = c.uv[seen]
     pts = c.t + c.d[seen, None] * c.ray[seen]
@@ -193,7 +193,7 @@ def fit_vessel(depth, intr: Intrinsics, T_world_cam, box, table_z: float, kind: 
         frac = np.clip((pts[:, 2] - float(table_z)) / max(hgt, 1e-6), 0.0, 1.0)
         env = (cand.radius + tol) * (ratio + (1.0 - ratio) * frac)
         inside = (np.linalg.norm(pts[:, :2] - cand.centre, axis=1) <= env) & (pts[:, 2] <= cand.top_z + tol)
-        score = _face._explained_iou(uv, inside, b, trim)
+        score = _region.explained_iou(uv, inside, b, trim)
         if score is None:
             continue
         if best is None or score > best.iou + 1e-9:
