@@ -127,10 +127,21 @@ def _pipeline_config(args: argparse.Namespace):
     from jaxhand.planning import grasp
     from jaxhand import pipeline
 
-    return pipeline.default_config(
+    cfg = pipeline.default_config(
         target=args.target, physics=args.physics, max_candidates=args.candidates, side=args.hand,
         score_threshold=args.score_threshold, frames=args.frames, seed=args.seed, hypotheses=args.hypotheses,
         refine=args.refine, grasp=dataclasses.replace(grasp.default_config(), ik_seeds=args.seeds))
+    if args.quiet and cfg.physics == "warp":
+        _quiet_warp()
+    return cfg
+
+
+def _quiet_warp() -> None:
+    """NVIDIA Warp's info lines off (its start-up banner and one line per kernel module it loads): ``--quiet``
+    with ``--physics warp``; its warnings stay."""
+    import warp
+
+    warp.config.log_level = warp.LOG_WARNING
 
 
 def _demo_run(args: argparse.Namespace) -> int:
