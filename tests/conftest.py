@@ -125,3 +125,15 @@ def cube_mjx(cube_validation):
     with cheap_compiles():
         rec, res = cube_validation["v"].run_mjx(cube_validation["batch"])
         return jax.tree.map(np.asarray, rec), res.numpy()
+
+
+@pytest.fixture(scope="session")
+def cube_hypotheses(cube_validation):
+    """Two object hypotheses of the test cube that share its geometry, for the robust validation tests
+    (tests/test_sim.py on MJX's JAX backend and C, tests/test_warp_engine.py on Warp): the cube itself, and a 300 g
+    one with friction 0.6 placed 2 mm off in x and y (its disturbance 3x)."""
+    from jaxhand.world import objects
+
+    spec = cube_validation["spec"]
+    other = dataclasses.replace(spec, mass=0.3, friction=(0.6, 0.01, 1e-4))
+    return [(spec, None, None), (other, (0.002, -0.002, objects.object_rest_z(other)), None)]

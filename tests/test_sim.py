@@ -324,14 +324,11 @@ def test_robust_validator_rejects_mixed_kinds_and_mjx_size_changes(robust_setup)
         per.run_mjx(r["rbatch"])
 
 
-def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation):
+def test_robust_validator_mjx_matches_c_on_shared_geometry(cube_validation, cube_hypotheses):
     """MJX rows: hypotheses that share the geometry (mass, friction and pose differ) in one compiled model;
     verdicts as the C engine's per-hypothesis models."""
     c = cube_validation
-    spec = c["spec"]
-    other = dataclasses.replace(spec, mass=0.3, friction=(0.6, 0.01, 1e-4))
-    hyps = [(spec, None, None), (other, (0.002, -0.002, objects.object_rest_z(other)), None)]
-    rv = sim.RobustValidator(c["hand"], hyps)
+    rv = sim.RobustValidator(c["hand"], cube_hypotheses)
     batch = c["batch"][np.array([0, 1, 2])]
     rec_m, res_m = rv.run_mjx(batch)
     res_m = res_m.numpy()

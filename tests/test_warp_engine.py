@@ -92,20 +92,13 @@ def test_warp_overflow_is_an_error(warp_and_c, field, size):
         small.run(batch[np.array([0, 1])], "warp")
 
 
-def test_robust_validator_on_warp_equals_c(cube_validation):
+def test_robust_validator_on_warp_equals_c(cube_validation, cube_hypotheses):
     """K hypotheses on Warp (``RobustValidator.validate(engine="warp")``): the per-row mass, friction, pose and
     disturbance reach Warp's kernels, so the verdicts and measures follow each row's hypothesis as the C engine's
     per-hypothesis models do."""
     pytest.importorskip("warp")
-    import dataclasses
-
-    from jaxhand.world import objects
-
     c = cube_validation
-    spec = c["spec"]
-    other = dataclasses.replace(spec, mass=0.3, friction=(0.6, 0.01, 1e-4))
-    rv = sim.RobustValidator(c["hand"], [(spec, None, None),
-                                         (other, (0.002, -0.002, objects.object_rest_z(other)), None)])
+    rv = sim.RobustValidator(c["hand"], cube_hypotheses)
     batch = c["batch"][np.array([0, 1, 2])]
     res_w = rv.validate(batch, engine="warp").numpy()
     res_c = rv.validate_c(batch, nthread=2).numpy()

@@ -120,10 +120,10 @@ class MJXEngine:
       contacts_per_world: Warp only: contact slots per candidate. MuJoCo Warp keeps one contact list for all
         candidates of a call (``vmap`` rows are its worlds), sized ``rows * contacts_per_world``; a step that
         finds more contacts than that drops some, so :meth:`run` returns ``contact_overflow`` and
-        :meth:`jaxhand.sim.validator.GraspValidator.run_mjx` raises on it.
+        :meth:`raise_on_overflow` (which the validators call after each run) raises on it.
       constraints_per_world: Warp only: constraint rows per candidate (Warp's ``njmax``); ``None``:
         :func:`constraint_rows_bound` of ``contacts_per_world`` contacts. A step that makes more drops rows,
-        so :meth:`run` returns ``constraint_overflow`` and ``run_mjx`` raises on it.
+        so :meth:`run` returns ``constraint_overflow`` and :meth:`raise_on_overflow` raises on it.
     Raises ValueError for an unknown ``impl``, ``contacts_per_world < 1`` or ``constraints_per_world < 1``.
     """
 
@@ -231,20 +231,36 @@ class MJXEngine:
     def run(self, mx, c, per_row=(), rollout=None):
         """Records of checked candidates ``c`` ``[B]`` on MJX model ``mx`` (traceable; callers jit it).
 
-        ``rollout(mx, c1, *row, **where)`` (default :meth:`rollout_one`) runs one candidate with its rows of the
-        ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object hypothesis; on Warp
-        it must pass ``where`` (``world``, ``rows``, ``naconmax``: the row's place in the call's shared contact
-        list) on to :meth:`rollout_one`."""
+        ``rollout(mx, c1, *row, world=, rows=, naconmax=)`` (default :meth:`rollout_one`) runs one candidate with
+        its rows of the ``per_row`` arrays (each ``[B, ...]``), e.g. a model and an initial pose per object
+        hypothesis, and passes the keywords (the row's place in Warp's shared contact list; unused on the JAX
+        backend) on to :meth:`rollout_one`."""
         c, invalid = _schedule.sanitize(c)
         rows = c.batch_size
-        if rollout is None:
-            rollout = self.rollout_one
-        where = dict(rows=rows, naconmax=rows * self.contacts_per_world) if self.impl == "warp" else {}
+        rollout = self.rollout_one if rollout is None else rollout
+        naconmax = rows * self.contacts_per_world
         rec_q, rec_p, vmax, over, rows_over = jax.vmap(
-            lambda mx, c1, w, *r: rollout(mx, c1, *r, **(dict(where, world=w) if where else {})),
+            lambda mx, c1, w, *r: rollout(mx, c1, *r, world=w, rows=rows, naconmax=naconmax),
             in_axes=(None, 0, 0) + (0,) * len(per_row))(mx, c, jnp.arange(rows, dtype=jnp.int32), *per_row)
         return dict(qpos=rec_q, penetration=rec_p, max_speed=vmax, reset=jnp.zeros(rec_p.shape[0], bool),
                     invalid=invalid, contact_overflow=over, constraint_overflow=rows_over)
+
+    def raise_on_overflow(self, records: dict) -> None:
+        """RuntimeError naming the buffer (contacts or constraint rows) Warp overflowed on some candidate of a
+        :meth:`run`'s ``records``, and the engine field that sizes it; nothing on the JAX backend (which keeps
+        every row's contacts) or inside a trace."""
+        if self.impl == "jax":
+            return
+        for key, what, field, size in (
+                ("contact_overflow", "contacts than its", "contacts_per_world", self.contacts_per_world),
+                ("constraint_overflow", "constraint rows than its", "constraints_per_world",
+                 self.constraints_per_world)):
+            over = records[key]
+            if not isinstance(over, jax.core.Tracer) and bool(np.any(np.asarray(over))):
+                n = int(np.count_nonzero(np.asarray(over)))
+                raise RuntimeError(f"MuJoCo Warp made more {what} {size} per candidate on {n} of "
+                                   f"{np.asarray(over).size} candidates: raise "
+                                   f"GraspValidator.engines['warp'].{field}")
 
 
 class CEngine:

@@ -186,8 +186,7 @@ class RobustValidator:
         if impl not in self._mjx_fn:
             self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
         records = self._mjx_fn[impl](engine.model, c_all, rep(qo), jax.tree.map(rep, rows), rep(force))
-        if impl == "warp":
-            GraspValidator.raise_on_warp_overflow(engine, records)
+        engine.raise_on_overflow(records)
         if self._eval_fn is None:
             self._eval_fn = jax.jit(v0.verdict)
         res = self._eval_fn(records, jnp.asarray(np.repeat(self.object_z0, B)), jnp.asarray(self._obstacle_xy0(B)))

@@ -127,24 +127,8 @@ class GraspValidator:
         if impl not in self._mjx_fn:
             self._mjx_fn[impl] = jax.jit(functools.partial(self._mjx_run, impl=impl))
         records, res = self._mjx_fn[impl](engine.model, c)
-        if impl == "warp":
-            self.raise_on_warp_overflow(engine, records)
+        engine.raise_on_overflow(records)
         return records, res
-
-    @staticmethod
-    def raise_on_warp_overflow(engine: MJXEngine, records: dict) -> None:
-        """RuntimeError naming the buffer (contacts or constraint rows) Warp overflowed on some candidate, and
-        the engine field that sizes it; nothing inside a trace."""
-        for key, what, field, size in (
-                ("contact_overflow", "contacts than its", "contacts_per_world", engine.contacts_per_world),
-                ("constraint_overflow", "constraint rows than its", "constraints_per_world",
-                 engine.constraints_per_world)):
-            over = records[key]
-            if not isinstance(over, jax.core.Tracer) and bool(np.any(np.asarray(over))):
-                n = int(np.count_nonzero(np.asarray(over)))
-                raise RuntimeError(f"MuJoCo Warp made more {what} {size} per candidate on {n} of "
-                                   f"{np.asarray(over).size} candidates: raise "
-                                   f"GraspValidator.engines['warp'].{field}")
 
     def run_c(self, cands: GraspCandidates, nthread: Optional[int] = None, chunk: int = 1024):
         """Simulate on MuJoCo's C engine through ``mujoco.rollout`` with ``nthread`` threads (default: all
